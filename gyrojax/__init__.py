@@ -1,0 +1,27 @@
+"""gyrojax: noise characterisation and fusion of MEMS gyroscope arrays, in JAX.
+
+Importing gyrojax turns on JAX's float64 mode (see `gyrojax._precision`).
+"""
+
+from importlib.metadata import PackageNotFoundError, version
+
+from . import _precision as _precision  # first: sets jax_enable_x64
+from . import units as units
+from ._allan import AllanCovariance as AllanCovariance
+from ._allan import AllanVariance as AllanVariance
+from ._allan import allan_covariance as allan_covariance
+from ._allan import allan_variance as allan_variance
+from ._allan import cluster_sizes as cluster_sizes
+from ._noise import NoiseParams as NoiseParams
+from ._noise import avar_model as avar_model
+from ._noise import avar_terms as avar_terms
+from ._noise import psd_model as psd_model
+from ._plot import plot_allan as plot_allan
+from ._rate_table import RateTable as RateTable
+from ._rate_table import rate_table as rate_table
+from ._simulate import simulate as simulate
+
+try:
+    __version__ = version("gyrojax")
+except PackageNotFoundError:  # running from a source tree without installation
+    __version__ = "0.0.0"

@@ -1,0 +1,279 @@
+"""Fully overlapping Allan variance and covariance of gyro rate logs (the paper's eq. 4)."""
+
+import math
+import os
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+from ._allan_kernel import (
+    CHUNK,
+    exact_mean,
+    phase_buffer,
+    second_difference_sums,
+    subblock_sums,
+)
+from ._confidence import NOISE_TYPES, chi2_bounds, edf_overlapping, noise_alpha
+from ._precision import require_float64
+
+
+class AllanVariance(eqx.Module):
+    """The overlapping Allan variance of a rate log, with EDF-based confidence bounds.
+
+    Arrays are over tau (axis 0), with a trailing channel axis for `(T, C)` input.
+
+    **Fields:**
+
+    - `tau`: averaging times [s]; `m`: cluster sizes (tau = m / fs).
+    - `avar`: Allan variance [u^2]; `adev` (property): its square root [u].
+    - `edf`: equivalent degrees of freedom of each point.
+    - `alpha`: the power-law noise exponent each point's EDF assumes (2 quantization,
+      0 angle random walk, -1 bias instability, -2 rate random walk).
+    - `ci_low`, `ci_high`: chi-square bounds on the AVAR at level `confidence`.
+    - `fs` [Hz], `n_samples`, `confidence`: how it was computed.
+    """
+
+    tau: Float[Array, " tau"]
+    m: Int[Array, " tau"]
+    avar: Float[Array, " tau *channel"]
+    edf: Float[Array, " tau *channel"]
+    alpha: Int[Array, " tau *channel"]
+    ci_low: Float[Array, " tau *channel"]
+    ci_high: Float[Array, " tau *channel"]
+    fs: float = eqx.field(static=True)
+    n_samples: int = eqx.field(static=True)
+    confidence: float = eqx.field(static=True)
+
+    @property
+    def adev(self) -> Float[Array, " tau *channel"]:
+        return jnp.sqrt(self.avar)
+
+    @property
+    def adev_low(self) -> Float[Array, " tau *channel"]:
+        return jnp.sqrt(self.ci_low)
+
+    @property
+    def adev_high(self) -> Float[Array, " tau *channel"]:
+        return jnp.sqrt(self.ci_high)
+
+    @property
+    def n_channels(self) -> int:
+        return 1 if self.avar.ndim == 1 else self.avar.shape[1]
+
+    def channel(self, i: int) -> "AllanVariance":
+        """The result of one channel of a multi-channel log."""
+        if self.avar.ndim == 1:
+            if i != 0:
+                raise IndexError(f"channel {i} of a single-channel result")
+            return self
+        pick = lambda a: a[:, i]  # noqa: E731
+        return AllanVariance(
+            tau=self.tau, m=self.m, avar=pick(self.avar), edf=pick(self.edf),
+            alpha=pick(self.alpha), ci_low=pick(self.ci_low), ci_high=pick(self.ci_high),
+            fs=self.fs, n_samples=self.n_samples, confidence=self.confidence,
+        )
+
+
+def cluster_sizes(taus, n_samples: int, fs: float) -> np.ndarray:
+    """Cluster sizes m for a named grid or an array of averaging times [s].
+
+    Named grids run from m = 1 to m = floor(T / 2), the largest cluster with one term:
+    `"octave"` (powers of 2), `"decade"` (1, 2, 4 x 10^k), `"log"` (about 10 per decade),
+    `"all"` (every m; its cost grows as T^2). Arrays are rounded to whole cluster sizes,
+    then sorted with duplicates removed.
+    """
+    m_max = n_samples // 2
+    if m_max < 1:
+        raise ValueError(f"`rate` has {n_samples} sample(s); at least 2 are needed")
+    if isinstance(taus, str):
+        if taus == "octave":
+            ms = 2 ** np.arange(int(math.log2(m_max)) + 1)
+        elif taus == "decade":
+            ms = np.array([b * 10**k for k in range(int(math.log10(m_max)) + 1) for b in (1, 2, 4)])
+        elif taus == "log":
+            decades = math.log10(m_max)
+            ms = np.rint(np.logspace(0, decades, max(2, int(round(10 * decades)) + 1)))
+        elif taus == "all":
+            ms = np.arange(1, m_max + 1)
+        else:
+            raise ValueError(
+                f"`taus` must be 'octave', 'decade', 'log', 'all' or an array of seconds; "
+                f"got {taus!r}"
+            )
+        ms = ms[(ms >= 1) & (ms <= m_max)]
+        return np.unique(ms.astype(np.int64))
+    tau = np.atleast_1d(np.asarray(taus, dtype=np.float64))
+    if tau.ndim != 1 or tau.size == 0:
+        raise ValueError(f"`taus` must be a non-empty 1-D array of seconds, got shape {tau.shape}")
+    if not np.all(np.isfinite(tau)):
+        raise ValueError("`taus` contains NaN or inf")
+    lo, hi = 1.0 / fs, m_max / fs
+    bad = (tau < lo * (1 - 1e-9)) | (tau > hi * (1 + 1e-9))
+    if np.any(bad):
+        raise ValueError(
+            f"`taus` has {int(bad.sum())} value(s) outside [1/fs, T/(2 fs)] = [{lo:g}, {hi:g}] s "
+            f"for {n_samples} samples at {fs:g} Hz: {tau[bad][:5].tolist()}"
+        )
+    return np.unique(np.clip(np.rint(tau * fs), 1, m_max).astype(np.int64))
+
+
+def _check_fs(fs) -> float:
+    try:
+        fs = float(fs)
+    except (TypeError, ValueError):
+        raise TypeError(f"`fs` must be a number of Hz, got {fs!r}") from None
+    if not (math.isfinite(fs) and fs > 0):
+        raise ValueError(f"`fs` must be a positive, finite sample rate in Hz, got {fs}")
+    return fs
+
+
+def _check_confidence(confidence) -> float:
+    confidence = float(confidence)
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"`confidence` must lie in (0, 1), got {confidence}")
+    return confidence
+
+
+def first_nonfinite(block: np.ndarray, row_offset: int = 0) -> tuple[int, int] | None:
+    """(row, column) of the first NaN/inf in a 2-D block, or None."""
+    bad = ~np.isfinite(block)
+    if not bad.any():
+        return None
+    row, col = np.argwhere(bad)[0]
+    return int(row) + row_offset, int(col)
+
+
+def _as_rate_matrix(rate, name: str) -> tuple[np.ndarray, bool]:
+    """(T, C) float64 numpy view of the input and whether it was 1-D."""
+    x = np.asarray(rate)
+    if x.dtype.kind not in "fiu":
+        raise TypeError(f"`{name}` must be a real numeric array, got dtype {x.dtype}")
+    if x.ndim not in (1, 2):
+        raise ValueError(f"`{name}` must have shape (T,) or (T, C), got {x.shape}")
+    one_d = x.ndim == 1
+    x = x.reshape(x.shape[0], -1) if not one_d else x[:, None]
+    if x.shape[0] == 0 or x.shape[1] == 0:
+        raise ValueError(f"`{name}` is empty (shape {np.shape(rate)})")
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    where = first_nonfinite(x)
+    if where is not None:
+        raise ValueError(
+            f"`{name}` contains NaN or inf at row {where[0]}, column {where[1]}; "
+            "remove or interpolate the gap first"
+        )
+    return x, one_d
+
+
+def _finish(sums, ms, n_samples, fs, one_d, noise, confidence) -> AllanVariance:
+    n_terms = n_samples + 1 - 2 * ms
+    avar = sums / (2.0 * ms.astype(np.float64) ** 2 * n_terms)[:, None]
+    tau = ms / fs
+    alpha = noise_alpha(noise, tau, avar)
+    edf = edf_overlapping(alpha, n_samples + 1, ms[:, None])
+    low, high = chi2_bounds(avar, edf, confidence)
+    squeeze = (lambda a: a[:, 0]) if one_d else (lambda a: a)
+    return AllanVariance(
+        tau=jnp.asarray(tau), m=jnp.asarray(ms), avar=jnp.asarray(squeeze(avar)),
+        edf=jnp.asarray(squeeze(edf)), alpha=jnp.asarray(squeeze(alpha)),
+        ci_low=squeeze(low), ci_high=squeeze(high),
+        fs=fs, n_samples=int(n_samples), confidence=confidence,
+    )
+
+
+def allan_variance(
+    rate,
+    fs: float,
+    taus="log",
+    *,
+    confidence: float = 0.683,
+    noise="auto",
+    chunk_size: int | None = None,
+) -> AllanVariance:
+    """Fully overlapping Allan variance of a rate log (Cho & Kwag 2021, eq. 4).
+
+    The mean rate is removed before the float64 cumulative sum (a biased rate would otherwise
+    bury the fluctuations in rounding), every cluster size is evaluated in one compiled pass,
+    and memory stays O(T).
+
+    **Arguments:**
+
+    - `rate`: rate samples, shape `(T,)` or `(T, C)`, in any rate unit `u` (float32 accepted).
+      A path to a `.npy` file or an `np.memmap` is read out of core, in chunks.
+    - `fs`: sample rate [Hz].
+    - `taus`: `"octave"`, `"decade"`, `"log"` (about 10 per decade, the default), `"all"`,
+      or an array of averaging times [s] (rounded to whole cluster sizes).
+    - `confidence`: two-sided level of `ci_low`/`ci_high` (default 68.3%, "1 sigma").
+    - `noise`: the noise type each tau's EDF assumes: `"auto"` (from the local slope of the
+      measured curve), a name (`"quantization"`, `"arw"`, `"bias_instability"`, `"rrw"`), or
+      alphas per tau.
+    - `chunk_size`: samples per read for out-of-core input (peak memory is a few times this).
+
+    **Returns:**
+
+    An `AllanVariance` (AVAR in u^2, tau in s).
+    """
+    require_float64()
+    fs = _check_fs(fs)
+    confidence = _check_confidence(confidence)
+    if isinstance(rate, (str, os.PathLike)) or isinstance(rate, np.memmap):
+        from ._allan_stream import streamed_sums
+
+        return streamed_sums(rate, fs, taus, chunk_size, lambda *a: _finish(*a, noise, confidence))
+    x, one_d = _as_rate_matrix(rate, "rate")
+    n = x.shape[0]
+    ms = cluster_sizes(taus, n, fs)
+    theta = phase_buffer(x, exact_mean(subblock_sums(x), n), CHUNK)
+    del x
+    sums = second_difference_sums(theta, ms, n + 1 - 2 * ms)
+    return _finish(sums, ms, n, fs, one_d, noise, confidence)
+
+
+class AllanCovariance(eqx.Module):
+    """The overlapping Allan covariance of a multi-gyro log.
+
+    **Fields:** `tau` [s], `m`, `acov` [u^2] of shape `(n_tau, n, n)`, `fs` [Hz], `n_samples`.
+    The diagonal `acov[:, i, i]` is gyro i's Allan variance.
+    """
+
+    tau: Float[Array, " tau"]
+    m: Int[Array, " tau"]
+    acov: Float[Array, " tau gyro gyro"]
+    fs: float = eqx.field(static=True)
+    n_samples: int = eqx.field(static=True)
+
+    @property
+    def correlation(self) -> Float[Array, " tau gyro gyro"]:
+        """The Allan correlation acov_ij / sqrt(acov_ii acov_jj) at each tau."""
+        d = jnp.sqrt(jnp.diagonal(self.acov, axis1=1, axis2=2))
+        return self.acov / (d[:, :, None] * d[:, None, :])
+
+
+def allan_covariance(rates, fs: float, taus="log") -> AllanCovariance:
+    """Overlapping Allan covariance of `(T, n)` rates: eq. (4) with the product of gyro i's
+    and gyro j's second differences in place of the square.
+
+    **Arguments:** as `allan_variance` (`rates` must be 2-D).
+
+    **Returns:** an `AllanCovariance` with `acov` of shape `(n_tau, n, n)` [u^2].
+    """
+    require_float64()
+    fs = _check_fs(fs)
+    if np.ndim(rates) != 2:
+        raise ValueError(f"`rates` must have shape (T, n), got {np.shape(rates)}")
+    x, _ = _as_rate_matrix(rates, "rates")
+    n = x.shape[0]
+    ms = cluster_sizes(taus, n, fs)
+    theta = phase_buffer(x, exact_mean(subblock_sums(x), n), CHUNK)
+    del x
+    n_terms = n + 1 - 2 * ms
+    sums = second_difference_sums(theta, ms, n_terms, covariance=True)
+    acov = sums / (2.0 * ms.astype(np.float64) ** 2 * n_terms)[:, None, None]
+    return AllanCovariance(
+        tau=jnp.asarray(ms / fs), m=jnp.asarray(ms), acov=jnp.asarray(acov), fs=fs, n_samples=n
+    )
+
+
+__all__ = ["AllanVariance", "AllanCovariance", "allan_variance", "allan_covariance",
+           "cluster_sizes", "NOISE_TYPES"]

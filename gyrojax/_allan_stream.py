@@ -1,0 +1,180 @@
+"""Out-of-core Allan variance: logs read from disk in chunks, with memory bounded by the chunk.
+
+Pass 1 reads the log for its mean (and rejects NaN/inf, naming the row and column). Pass 2
+writes the mean-removed phase theta to a temporary file. Then, window by window, the cluster
+sizes with 2m <= chunk are evaluated by the in-memory kernel on one phase window, and the larger
+ones from their three shifted windows. Peak memory is a few chunks, whatever the log length.
+"""
+
+import os
+import tempfile
+
+import numpy as np
+
+from ._allan_kernel import (
+    CHUNK,
+    PHASE_BLOCK,
+    add_carries,
+    exact_mean,
+    local_phase,
+    second_difference_sums,
+    subblock_sums,
+)
+
+DEFAULT_CHUNK = 1 << 20
+
+
+class _NpyFile:
+    """Row blocks of a 1-D or 2-D C-ordered `.npy` file, read with plain file I/O (no mmap)."""
+
+    def __init__(self, path):
+        self.path = os.fspath(path)
+        try:
+            self._file = open(self.path, "rb")
+        except OSError as e:
+            raise ValueError(f"cannot open rate log {self.path!r}: {e.strerror}") from None
+        try:
+            version = np.lib.format.read_magic(self._file)
+            read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                           else np.lib.format.read_array_header_2_0)
+            shape, fortran, dtype = read_header(self._file)
+        except ValueError as e:
+            self._file.close()
+            raise ValueError(f"{self.path!r} is not a valid .npy file: {e}") from None
+        if fortran or len(shape) not in (1, 2) or dtype.kind not in "fiu":
+            self._file.close()
+            raise ValueError(
+                f"{self.path!r}: expected a C-ordered numeric array of shape (T,) or (T, C), "
+                f"got shape {shape}, dtype {dtype}, fortran_order={fortran}"
+            )
+        self.one_d = len(shape) == 1
+        self.n_rows = shape[0]
+        self.n_cols = 1 if self.one_d else shape[1]
+        self.dtype = dtype
+        self._offset = self._file.tell()
+
+    def read(self, lo: int, hi: int) -> np.ndarray:
+        row_bytes = self.n_cols * self.dtype.itemsize
+        self._file.seek(self._offset + lo * row_bytes)
+        block = np.fromfile(self._file, dtype=self.dtype, count=(hi - lo) * self.n_cols)
+        if block.size != (hi - lo) * self.n_cols:
+            raise ValueError(f"{self.path!r} is truncated: rows {lo}..{hi} could not be read")
+        return block.reshape(hi - lo, self.n_cols).astype(np.float64)
+
+    def close(self):
+        self._file.close()
+
+
+class _MemmapSource:
+    """Row blocks of an `np.memmap` (reads go through the page cache)."""
+
+    def __init__(self, mm: np.memmap):
+        if mm.ndim not in (1, 2) or mm.dtype.kind not in "fiu":
+            raise ValueError(f"`rate` memmap must be numeric (T,) or (T, C), got {mm.shape}")
+        self.path = getattr(mm, "filename", "memmap")
+        self.one_d = mm.ndim == 1
+        self._mm = mm if mm.ndim == 2 else mm[:, None]
+        self.n_rows, self.n_cols = self._mm.shape
+
+    def read(self, lo: int, hi: int) -> np.ndarray:
+        return np.array(self._mm[lo:hi], dtype=np.float64)
+
+    def close(self):
+        pass
+
+
+class _PhaseFile:
+    """The phase theta_0..theta_T (plus zero padding) of a log, in a temporary file."""
+
+    def __init__(self, n_cols: int):
+        self.n_cols = n_cols
+        self._file = tempfile.TemporaryFile()
+        self.n_rows = 0
+
+    def append(self, rows: np.ndarray):
+        try:
+            self._file.write(np.ascontiguousarray(rows, dtype=np.float64).tobytes())
+        except OSError as e:
+            raise OSError(f"cannot write the temporary phase file: {e.strerror}") from None
+        self.n_rows += rows.shape[0]
+
+    def read(self, lo: int, length: int) -> np.ndarray:
+        """Rows lo..lo+length, zero-filled past the end."""
+        out = np.zeros((length, self.n_cols))
+        hi = min(lo + length, self.n_rows)
+        if hi > lo:
+            self._file.seek(lo * self.n_cols * 8)
+            got = np.fromfile(self._file, dtype=np.float64, count=(hi - lo) * self.n_cols)
+            out[: hi - lo] = got.reshape(hi - lo, self.n_cols)
+        return out
+
+    def close(self):
+        self._file.close()
+
+
+def _open(rate):
+    if isinstance(rate, np.memmap):
+        return _MemmapSource(rate)
+    return _NpyFile(rate)
+
+
+def streamed_sums(rate, fs, taus, chunk_size, finish):
+    """Out-of-core counterpart of the in-memory path of `allan_variance`."""
+    from ._allan import cluster_sizes, first_nonfinite
+
+    block = DEFAULT_CHUNK if chunk_size is None else int(chunk_size)
+    if block < PHASE_BLOCK or block % PHASE_BLOCK:
+        raise ValueError(
+            f"`chunk_size` must be a positive multiple of {PHASE_BLOCK} samples, got {chunk_size}"
+        )
+    source = _open(rate)
+    phase = None
+    try:
+        n, c = source.n_rows, source.n_cols
+        if n == 0:
+            raise ValueError(f"rate log {source.path!r} is empty")
+        ms = cluster_sizes(taus, n, fs)
+
+        # Pass 1: the mean (the same sub-block sums as the in-memory path).
+        block_sums = []
+        for lo in range(0, n, block):
+            x = source.read(lo, min(lo + block, n))
+            where = first_nonfinite(x, lo)
+            if where is not None:
+                raise ValueError(
+                    f"rate log {source.path!r} contains NaN or inf at row {where[0]}, "
+                    f"column {where[1]}"
+                )
+            block_sums.append(subblock_sums(x))
+        mean = exact_mean(np.concatenate(block_sums), n)
+
+        # Pass 2: the mean-removed phase, to disk, built exactly as `phase_buffer` does.
+        phase = _PhaseFile(c)
+        phase.append(np.zeros((1, c)))
+        carry = np.zeros(c)
+        for lo in range(0, n, block):
+            x = source.read(lo, min(lo + block, n))
+            theta = np.empty_like(x)
+            local_phase(x, mean, theta)
+            carry = add_carries(theta, carry)
+            phase.append(theta)
+
+        n_terms = n + 1 - 2 * ms
+        small = 2 * ms <= block
+        sums = np.zeros((ms.size, c))
+        window = block + 2 * int(ms[small].max(initial=0)) + CHUNK
+        for k0 in range(0, int(n_terms.max()), block):
+            local = np.clip(n_terms - k0, 0, block)
+            if np.any(small & (local > 0)):
+                theta = phase.read(k0, window)
+                sums[small] += second_difference_sums(theta, ms[small], local[small])
+            for i in np.flatnonzero(~small & (local > 0)):
+                m, length = int(ms[i]), int(local[i])
+                d = phase.read(k0 + 2 * m, length) - 2.0 * phase.read(k0 + m, length)
+                d += phase.read(k0, length)
+                sums[i] += np.sum(d * d, axis=0)
+        return finish(sums, ms, n, fs, source.one_d)
+    finally:
+        source.close()
+        if phase is not None:
+            phase.close()

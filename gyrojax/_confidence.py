@@ -1,0 +1,111 @@
+"""Equivalent degrees of freedom and chi-square confidence bounds for Allan variances.
+
+EDFs are the NIST SP 1065 (Riley 2008) Table 5 formulas for the fully overlapping AVAR, one per
+power-law noise type $S_y(f) \\propto f^\\alpha$. Each tau's type is read from the local log-log
+slope $\\mu$ of the measured AVAR ($\\mu = -\\alpha - 1$): quantization and white phase noise
+($\\mu \\approx -2$, $\\alpha = 2$), angle random walk ($\\mu \\approx -1$, $\\alpha = 0$),
+bias instability ($\\mu \\approx 0$, $\\alpha = -1$), rate random walk and steeper
+($\\mu \\ge 1$, $\\alpha = -2$; a ramp gets the random-walk EDF, the smallest of the set).
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.scipy.stats import chi2
+
+# Power-law exponents alpha of S_y(f) and the noise each stands for in a gyro log.
+NOISE_TYPES = {2: "white phase (quantization)", 0: "white rate (ARW)",
+               -1: "flicker rate (bias instability)", -2: "random-walk rate (RRW)"}
+_NAMED = {"quantization": 2, "arw": 0, "white": 0, "bias_instability": -1, "flicker": -1,
+          "rrw": -2, "random_walk": -2}
+
+
+def edf_overlapping(alpha: np.ndarray, n_phase: int, m: np.ndarray) -> np.ndarray:
+    """NIST SP 1065 Table 5 EDF of the overlapping AVAR.
+
+    **Arguments:**
+
+    - `alpha`: noise exponent per tau (2, 0, -1 or -2).
+    - `n_phase`: number of phase (integrated-rate) points, T + 1 for T rate samples.
+    - `m`: cluster size per tau.
+    """
+    n = float(n_phase)
+    m = np.asarray(m, dtype=np.float64)
+    alpha = np.broadcast_to(np.asarray(alpha), np.broadcast_shapes(np.shape(alpha), m.shape))
+    m = np.broadcast_to(m, alpha.shape)
+    white_pm = (n + 1) * (n - 2 * m) / (2 * (n - m))
+    white_fm = (3 * (n - 1) / (2 * m) - 2 * (n - 2) / n) * (4 * m**2) / (4 * m**2 + 5)
+    flicker_fm = np.where(m == 1, 2 * (n - 2) / (2.3 * n - 4.9), 5 * n**2 / (4 * m * (n + 3 * m)))
+    rw_fm = (n - 2) / (m * (n - 3) ** 2) * ((n - 1) ** 2 - 3 * m * (n - 1) + 4 * m**2)
+    edf = np.select([alpha == 2, alpha == 0, alpha == -1], [white_pm, white_fm, flicker_fm], rw_fm)
+    # The formulas are asymptotic; one AVAR term can never carry more than one degree of
+    # freedom per independent cluster pair, nor less than one.
+    n_terms = n - 2 * m
+    return np.clip(edf, 1.0, np.maximum(n_terms, 1.0))
+
+
+def alpha_from_slope(tau: np.ndarray, avar: np.ndarray) -> np.ndarray:
+    """Noise exponent per tau from the local log-log slope of the AVAR (axis 0 is tau).
+
+    The slope is a least-squares line through each tau and its neighbours (a window of up to
+    five points, about half a decade on the default grid), rounded to the nearest type.
+    """
+    lt = np.log(np.asarray(tau, dtype=np.float64))
+    la = np.log(np.maximum(np.asarray(avar, dtype=np.float64), np.finfo(np.float64).tiny))
+    n = lt.shape[0]
+    if n == 1:
+        return np.zeros(la.shape, dtype=np.int64)
+    slopes = np.empty_like(la)
+    for i in range(n):
+        lo, hi = max(0, i - 2), min(n, i + 3)
+        x = lt[lo:hi] - lt[lo:hi].mean()
+        y = la[lo:hi] - la[lo:hi].mean(axis=0)
+        slopes[i] = np.tensordot(x, y, axes=(0, 0)) / np.sum(x * x)
+    mu = np.clip(np.rint(slopes), -2, 1).astype(np.int64)
+    return np.where(mu <= -2, 2, -mu - 1)
+
+
+def noise_alpha(spec, tau, avar) -> np.ndarray:
+    """Resolve the `noise` argument of `allan_variance` into an alpha per tau (and channel)."""
+    if isinstance(spec, str):
+        if spec == "auto":
+            return alpha_from_slope(tau, avar)
+        key = spec.lower()
+        if key not in _NAMED:
+            raise ValueError(
+                f"`noise` must be 'auto', one of {sorted(_NAMED)}, or an array of alphas; "
+                f"got {spec!r}"
+            )
+        return np.full(np.shape(avar), _NAMED[key], dtype=np.int64)
+    alpha = np.broadcast_to(np.asarray(spec, dtype=np.int64), np.shape(avar))
+    if not np.all(np.isin(alpha, list(NOISE_TYPES))):
+        raise ValueError(f"`noise` alphas must be among {sorted(NOISE_TYPES)}, got {spec!r}")
+    return alpha
+
+
+@jax.jit
+def chi2_ppf(q: jax.Array, df: jax.Array) -> jax.Array:
+    """Quantile of the chi-square distribution (bisection on its CDF, to float64 precision)."""
+    q, df = jnp.broadcast_arrays(jnp.asarray(q, jnp.float64), jnp.asarray(df, jnp.float64))
+    # chi2 quantiles for q in (1e-12, 1 - 1e-12) lie inside [0, df + 40 sqrt(df) + 100]
+    lo = jnp.zeros_like(df)
+    hi = df + 40.0 * jnp.sqrt(df) + 100.0
+
+    def step(_, bounds):
+        lo, hi = bounds
+        mid = 0.5 * (lo + hi)
+        below = chi2.cdf(mid, df) < q
+        return jnp.where(below, mid, lo), jnp.where(below, hi, mid)
+
+    lo, hi = jax.lax.fori_loop(0, 200, step, (lo, hi))
+    return 0.5 * (lo + hi)
+
+
+def chi2_bounds(avar, edf, confidence: float):
+    """Two-sided chi-square interval `edf s^2 / chi2_{1-a/2} <= sigma^2 <= edf s^2 / chi2_{a/2}`."""
+    a = 1.0 - confidence
+    edf = jnp.asarray(edf, jnp.float64)
+    upper_q = chi2_ppf(jnp.full_like(edf, 1.0 - a / 2), edf)
+    lower_q = chi2_ppf(jnp.full_like(edf, a / 2), edf)
+    avar = jnp.asarray(avar, jnp.float64)
+    return edf * avar / upper_q, edf * avar / lower_q

@@ -1,0 +1,135 @@
+"""Reading rate logs (CSV, .npy) and writing results without leaving half-written files."""
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+
+def _parse_columns(spec, names: list[str], path: str) -> list[int]:
+    """Column selection: names or 0-based indices, a list or a comma-separated string."""
+    if spec is None:
+        return list(range(len(names)))
+    items = spec.split(",") if isinstance(spec, str) else list(spec)
+    out = []
+    for item in items:
+        item = str(item).strip()
+        if item in names:
+            out.append(names.index(item))
+        elif item.lstrip("-").isdigit() and -len(names) <= int(item) < len(names):
+            out.append(int(item) % len(names))
+        else:
+            raise ValueError(
+                f"{path}: column {item!r} not found; the file has columns {names} "
+                f"(give names or 0-based indices)"
+            )
+    return out
+
+
+def _is_number(token: str) -> bool:
+    try:
+        float(token)
+    except ValueError:
+        return False
+    return True
+
+
+def load_log(path, columns=None) -> tuple[np.ndarray, list[str]]:
+    """A rate log as a `(T, C)` float64 array and its column names.
+
+    CSV files (comma, semicolon, tab or whitespace separated, with or without a header line)
+    and `.npy` files of shape (T,) or (T, C). Errors name the file, row and column.
+    """
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise ValueError(f"{path}: no such file")
+    if path.endswith(".npy"):
+        try:
+            data = np.load(path, allow_pickle=False)
+        except (ValueError, OSError) as e:
+            raise ValueError(f"{path}: not a readable .npy file ({e})") from None
+        if data.ndim not in (1, 2) or data.dtype.kind not in "fiu":
+            raise ValueError(f"{path}: expected a numeric (T,) or (T, C) array, got "
+                             f"shape {data.shape} dtype {data.dtype}")
+        data = data.reshape(data.shape[0], -1)
+        names = [f"col{i}" for i in range(data.shape[1])]
+        header_rows = 0
+    else:
+        with open(path, encoding="utf-8", errors="replace") as f:
+            first = f.readline()
+        if not first.strip():
+            raise ValueError(f"{path}: the file is empty")
+        delimiter = next((d for d in (",", ";", "\t") if d in first), None)
+        tokens = [t.strip() for t in (first.split(delimiter) if delimiter else first.split())]
+        has_header = not all(_is_number(t) for t in tokens)
+        names = tokens if has_header else [f"col{i}" for i in range(len(tokens))]
+        header_rows = 1 if has_header else 0
+        try:
+            data = np.loadtxt(path, delimiter=delimiter, skiprows=header_rows, ndmin=2,
+                              dtype=np.float64)
+        except ValueError as e:
+            raise ValueError(f"{path}: {e} (rows counted from 1, including the header)") from None
+        if data.shape[1] != len(names):
+            raise ValueError(f"{path}: the header has {len(names)} columns but rows have "
+                             f"{data.shape[1]}")
+    cols = _parse_columns(columns, names, path)
+    data = data[:, cols]
+    if data.shape[0] == 0:
+        raise ValueError(f"{path}: no data rows")
+    bad = ~np.isfinite(data)
+    if bad.any():
+        row, col = np.argwhere(bad)[0]
+        raise ValueError(
+            f"{path}: non-finite value {data[row, col]} at data row {row + 1} "
+            f"(file line {row + 1 + header_rows}), column {names[cols[col]]!r}"
+        )
+    return np.ascontiguousarray(data, dtype=np.float64), [names[c] for c in cols]
+
+
+def atomic_write(path, write) -> None:
+    """Write a file through a temporary sibling and rename it into place.
+
+    `write(tmp_path)` produces the content; on any error the target is untouched.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_json(path, obj) -> None:
+    def write(tmp):
+        with open(tmp, "w") as f:
+            json.dump(obj, f, indent=1)
+            f.write("\n")
+
+    atomic_write(path, write)
+
+
+def allan_to_json(allan, names: list[str], unit: str) -> dict:
+    """The JSON form of an `AllanVariance`: one list per channel for every per-tau field."""
+    per_channel = lambda a: np.asarray(a).reshape(len(allan.tau), -1).T.tolist()  # noqa: E731
+    return {
+        "unit": {"tau": "s", "adev": unit, "avar": f"({unit})^2"},
+        "fs": allan.fs,
+        "n_samples": allan.n_samples,
+        "confidence": allan.confidence,
+        "channels": names,
+        "tau": np.asarray(allan.tau).tolist(),
+        "m": np.asarray(allan.m).tolist(),
+        "adev": per_channel(allan.adev),
+        "adev_low": per_channel(allan.adev_low),
+        "adev_high": per_channel(allan.adev_high),
+        "avar": per_channel(allan.avar),
+        "edf": per_channel(allan.edf),
+        "noise_alpha": per_channel(allan.alpha),
+    }

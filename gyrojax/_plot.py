@@ -1,0 +1,74 @@
+"""Report-ready figures (matplotlib's Agg canvas: no windows, no global pyplot state)."""
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from . import units
+from ._noise import avar_model, avar_terms
+
+_TERM_STYLE = {
+    "Q": ("quantization", "tab:purple"),
+    "N": ("angle random walk", "tab:blue"),
+    "B": ("bias instability", "tab:green"),
+    "K": ("rate random walk", "tab:red"),
+    "R": ("rate ramp", "tab:brown"),
+}
+
+
+def _term_label(term: str, params_ds) -> str:
+    value = float(getattr(params_ds, term))
+    return f"{_TERM_STYLE[term][0]}: {term} = {value:.3g} {units.DATASHEET_UNITS[term]}"
+
+
+def plot_allan(allan, params=None, *, unit: str = "deg/s", display_unit: str = "deg/h",
+               names=None, title: str | None = None, model_fs: float | None = None) -> Figure:
+    """Log-log Allan deviation per channel with confidence bars, and optionally a noise model.
+
+    **Arguments:**
+
+    - `allan`: an `AllanVariance` in `unit`.
+    - `params`: a `NoiseParams` in `unit` (one entry per channel) to draw as the model and its
+      term lines, labelled in datasheet units.
+    - `display_unit`: the rate unit of the y axis.
+    - `names`: channel names; `title`: figure title; `model_fs`: draw the discrete-time model.
+
+    **Returns:** a matplotlib `Figure` (save it with `fig.savefig(path, dpi=...)`).
+    """
+    n_ch = allan.n_channels
+    names = names or [f"channel {i}" for i in range(n_ch)]
+    scale = units.convert_rate(1.0, unit, display_unit)
+    fig = Figure(figsize=(6.4 * n_ch, 5.0), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, n_ch, squeeze=False)[0]
+    tau = np.asarray(allan.tau)
+    dense = np.geomspace(tau[0], tau[-1], 200)
+    params_ds = None if params is None else units.to_datasheet(params, unit)
+    for i, ax in enumerate(axes):
+        ch = allan.channel(i)
+        adev = np.asarray(ch.adev) * scale
+        low, high = np.asarray(ch.adev_low) * scale, np.asarray(ch.adev_high) * scale
+        ax.errorbar(tau, adev, yerr=[adev - low, high - adev], fmt="o", ms=3, color="black",
+                    ecolor="0.55", elinewidth=1, capsize=1.5,
+                    label=f"measured ({100 * allan.confidence:.1f}% interval)")
+        if params is not None:
+            p_i, ds_i = params.select(i), params_ds.select(i)
+            ax.loglog(dense, np.sqrt(np.asarray(avar_model(p_i, dense, model_fs))) * scale,
+                      color="tab:orange", lw=2, label="model")
+            for term, curve in avar_terms(p_i, dense, model_fs).items():
+                if float(getattr(p_i, term)) > 0:
+                    name, color = _TERM_STYLE[term]
+                    ax.loglog(dense, np.sqrt(np.asarray(curve)) * scale, "--", color=color,
+                              lw=1.2, label=_term_label(term, ds_i))
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        top = np.nanmax(high)
+        ax.set_ylim(np.nanmin(low) / 2, top * 2)
+        ax.set_xlabel("averaging time tau [s]")
+        ax.set_ylabel(f"Allan deviation [{display_unit}]")
+        ax.set_title(names[i])
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8, loc="best")
+    if title:
+        fig.suptitle(title)
+    return fig

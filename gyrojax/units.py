@@ -1,0 +1,101 @@
+"""Unit conversions between rate units, datasheet units and Kalibr's SI noise parameters.
+
+The library computes in the data's rate unit `u` and seconds (see `NoiseParams`). Datasheets
+quote N in deg/sqrt(h), B in deg/h, K in deg/h/sqrt(h); Kalibr's `imu.yaml` wants continuous-time
+SI: `gyroscope_noise_density` = N [rad/s/sqrt(Hz)], `gyroscope_random_walk` = K
+[rad/s^2/sqrt(Hz)] (a rate random walk, never the bias instability B).
+"""
+
+import math
+
+import jax.numpy as jnp
+
+from ._noise import NoiseParams
+
+# Radians per second in one unit of each supported rate unit.
+RATE_UNITS = {
+    "rad/s": 1.0,
+    "mrad/s": 1e-3,
+    "deg/s": math.pi / 180.0,
+    "deg/h": math.pi / 180.0 / 3600.0,
+    "rad/h": 1.0 / 3600.0,
+    "rpm": 2.0 * math.pi / 60.0,
+}
+
+# Units of each field after `to_datasheet`.
+DATASHEET_UNITS = {
+    "Q": "deg",
+    "N": "deg/sqrt(h)",
+    "B": "deg/h",
+    "K": "deg/h/sqrt(h)",
+    "R": "deg/h^2",
+    "f0": "Hz",
+}
+
+# Datasheet value per deg/s-based value of each field: N [deg/sqrt(s)] * 60 = N [deg/sqrt(h)], ...
+_DATASHEET_FROM_DEG_S = {
+    "Q": 1.0,
+    "N": 60.0,
+    "B": 3600.0,
+    "K": 3600.0 * 60.0,
+    "R": 3600.0**2,
+}
+
+
+def rate_factor(unit: str) -> float:
+    """Radians per second in one `unit`; a clear error names the unknown unit."""
+    try:
+        return RATE_UNITS[unit]
+    except KeyError:
+        raise ValueError(
+            f"unknown rate unit {unit!r}; known units: {', '.join(RATE_UNITS)}"
+        ) from None
+
+
+def convert_rate(value, from_unit: str, to_unit: str):
+    """Convert a rate (or any quantity linear in the rate unit) between rate units."""
+    return value * (rate_factor(from_unit) / rate_factor(to_unit))
+
+
+def convert_params(params: NoiseParams, from_unit: str, to_unit: str) -> NoiseParams:
+    """Re-express noise parameters given in `from_unit` in `to_unit` (f0 is unchanged)."""
+    s = rate_factor(from_unit) / rate_factor(to_unit)
+    return NoiseParams(
+        Q=params.Q * s, N=params.N * s, B=params.B * s, K=params.K * s, R=params.R * s,
+        f0=params.f0,
+    )
+
+
+def to_datasheet(params: NoiseParams, unit: str) -> NoiseParams:
+    """Noise parameters in `unit` and seconds -> datasheet units (see `DATASHEET_UNITS`)."""
+    p = convert_params(params, unit, "deg/s")
+    return NoiseParams(
+        **{t: getattr(p, t) * k for t, k in _DATASHEET_FROM_DEG_S.items()}, f0=p.f0
+    )
+
+
+def from_datasheet(params: NoiseParams, unit: str) -> NoiseParams:
+    """Datasheet-unit noise parameters -> `unit` and seconds (inverse of `to_datasheet`)."""
+    p = NoiseParams(
+        **{t: getattr(params, t) / k for t, k in _DATASHEET_FROM_DEG_S.items()}, f0=params.f0
+    )
+    return convert_params(p, "deg/s", unit)
+
+
+def to_kalibr(params: NoiseParams, unit: str) -> dict:
+    """Kalibr's continuous-time gyro noise: N [rad/s/sqrt(Hz)] and K [rad/s^2/sqrt(Hz)].
+
+    The discrete-time standard deviations Kalibr derives are density / sqrt(dt) for the white
+    noise and density * sqrt(dt) for the random walk.
+    """
+    p = convert_params(params, unit, "rad/s")
+    return {"gyroscope_noise_density": p.N, "gyroscope_random_walk": p.K}
+
+
+def from_kalibr(gyroscope_noise_density, gyroscope_random_walk, unit: str) -> NoiseParams:
+    """Kalibr's SI gyro noise -> `NoiseParams` in `unit` (only N and K are set)."""
+    p = NoiseParams(
+        N=jnp.asarray(gyroscope_noise_density, dtype=jnp.float64),
+        K=jnp.asarray(gyroscope_random_walk, dtype=jnp.float64),
+    )
+    return convert_params(p, "rad/s", unit)

@@ -1,0 +1,30 @@
+"""Reference implementations the tests compare against."""
+
+import numpy as np
+
+
+def brute_force_avar(rate: np.ndarray, fs: float, m: int) -> float:
+    """The paper's eq. (4), term by term, from theta_k = dt * sum_{i<=k} rate_i (theta_0 = 0)."""
+    dt = 1.0 / fs
+    theta = np.concatenate([[0.0], np.cumsum(rate) * dt])
+    tau = m * dt
+    n_terms = len(theta) - 2 * m
+    total = 0.0
+    for k in range(n_terms):
+        total += (theta[k + 2 * m] - 2.0 * theta[k + m] + theta[k]) ** 2
+    return total / (2.0 * tau**2 * n_terms)
+
+
+def sampled_random_walk_avar(m: int, k_rrw: float, dt: float) -> float:
+    """Expected AVAR at cluster size m of b_k = b_{k-1} + K sqrt(dt) w_k, by exact linear algebra.
+
+    The second difference of theta is a linear combination of the driving w's; its variance is
+    the squared norm of the coefficient vector (stationary increments, so any k will do).
+    """
+    n = 3 * m + 2
+    # rate_j = K sqrt(dt) sum_{i<=j} w_i ; theta_k = dt sum_{j<=k} rate_j
+    rate_coef = np.tril(np.ones((n, n))) * k_rrw * np.sqrt(dt)
+    theta_coef = np.vstack([np.zeros(n), np.cumsum(rate_coef, axis=0) * dt])
+    k = 1
+    d = theta_coef[k + 2 * m] - 2.0 * theta_coef[k + m] + theta_coef[k]
+    return float(d @ d) / (2.0 * (m * dt) ** 2)

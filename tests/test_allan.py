@@ -1,0 +1,221 @@
+import os
+import subprocess
+import sys
+import textwrap
+
+import allantools
+import jax
+import numpy as np
+import pytest
+from helpers import brute_force_avar
+from scipy import stats
+
+import gyrojax as gj
+from gyrojax import _allan_kernel
+from gyrojax._confidence import chi2_ppf, edf_overlapping
+
+
+@pytest.fixture(scope="module")
+def rng():
+    return np.random.default_rng(1234)
+
+
+def test_matches_brute_force_eq4_for_every_cluster_size(rng):
+    x = 0.3 * rng.standard_normal(301) + np.cumsum(rng.standard_normal(301)) * 0.05 + 2.0
+    r = gj.allan_variance(x, 10.0, "all")
+    assert np.array_equal(np.asarray(r.m), np.arange(1, 151))
+    want = [brute_force_avar(x, 10.0, m) for m in range(1, 151)]
+    np.testing.assert_allclose(np.asarray(r.avar), want, rtol=1e-11)
+
+
+def test_multichannel_equals_each_channel(rng):
+    x = rng.standard_normal((5000, 3)) * [1.0, 2.0, 0.5]
+    r = gj.allan_variance(x, 100.0, "octave")
+    assert r.avar.shape == (len(r.tau), 3)
+    for i in range(3):
+        np.testing.assert_allclose(r.avar[:, i], gj.allan_variance(x[:, i], 100.0, "octave").avar,
+                                   rtol=1e-13)
+        np.testing.assert_allclose(r.channel(i).ci_high, gj.allan_variance(
+            x[:, i], 100.0, "octave").ci_high, rtol=1e-13)
+
+
+def test_matches_allantools_oadev_on_a_million_samples(rng):
+    n = 1_000_000
+    x = 5.0 + 0.01 * rng.standard_normal(n) + 1e-5 * np.cumsum(rng.standard_normal(n))
+    ours = gj.allan_variance(x, 200.0, "octave")
+    taus, adev, _, _ = allantools.oadev(x, rate=200.0, data_type="freq", taus=np.asarray(ours.tau))
+    np.testing.assert_allclose(taus, ours.tau)
+    np.testing.assert_allclose(np.asarray(ours.adev), adev, rtol=1e-9)
+
+
+@pytest.mark.slow
+def test_float32_input_on_paper_length_log_matches_float64(rng):
+    n = 24_000_000
+    x64 = 0.25 + 1e-3 * rng.standard_normal(n) + 1e-6 * np.cumsum(rng.standard_normal(n))
+    x32 = x64.astype(np.float32)
+    r32 = gj.allan_variance(x32, 1000.0, "octave")
+    r64 = gj.allan_variance(x32.astype(np.float64), 1000.0, "octave")
+    assert r32.avar.dtype == np.float64
+    np.testing.assert_allclose(np.asarray(r32.avar), np.asarray(r64.avar), rtol=1e-6)
+    # and against the unrounded data: float32 storage of the input costs < 1e-6 too
+    r_orig = gj.allan_variance(x64, 1000.0, "octave")
+    np.testing.assert_allclose(np.asarray(r32.avar), np.asarray(r_orig.avar), rtol=1e-6)
+
+
+def test_one_compilation_serves_every_tau(rng):
+    x = rng.standard_normal(20_000)
+    gj.allan_variance(x, 50.0, np.arange(1, 41) / 50.0)
+    before = _allan_kernel._kernel_jit._cache_size()
+    gj.allan_variance(x, 50.0, np.arange(101, 141) / 50.0)
+    gj.allan_variance(x + 1.0, 50.0, np.arange(3, 43) * 2 / 50.0)
+    assert _allan_kernel._kernel_jit._cache_size() == before
+
+
+def test_allan_covariance(rng):
+    common = rng.standard_normal(4000)
+    x = np.stack([common + rng.standard_normal(4000), -common + 0.5 * rng.standard_normal(4000)],
+                 axis=1)
+    ac = gj.allan_covariance(x, 20.0, "octave")
+    av = gj.allan_variance(x, 20.0, "octave")
+    assert ac.acov.shape == (len(ac.tau), 2, 2)
+    np.testing.assert_allclose(np.diagonal(ac.acov, axis1=1, axis2=2), av.avar, rtol=1e-13)
+    np.testing.assert_allclose(ac.acov[:, 0, 1], ac.acov[:, 1, 0], rtol=1e-15)
+    theta = np.concatenate([np.zeros((1, 2)), np.cumsum(x - x.mean(axis=0), axis=0)]) / 20.0
+    for i, m in enumerate(np.asarray(ac.m)):
+        d = theta[2 * m:] - 2 * theta[m:-m] + theta[: -2 * m]
+        want = np.sum(d[:, 0] * d[:, 1]) / (2 * (m / 20.0) ** 2 * len(d))
+        np.testing.assert_allclose(ac.acov[i, 0, 1], want, rtol=1e-10)
+
+
+def test_out_of_core_equals_in_memory(tmp_path, rng):
+    n = 1 << 21
+    x = (0.7 + 0.02 * rng.standard_normal((n, 2)) + 1e-4 * np.cumsum(rng.standard_normal((n, 2)),
+                                                                      axis=0)).astype(np.float32)
+    path = tmp_path / "log.npy"
+    np.save(path, x)
+    chunk = 1 << 16  # the log is 32 chunks long
+    for taus in ("log", "octave"):
+        streamed = gj.allan_variance(str(path), 400.0, taus, chunk_size=chunk)
+        in_memory = gj.allan_variance(x, 400.0, taus)
+        np.testing.assert_array_equal(streamed.m, in_memory.m)
+        np.testing.assert_allclose(streamed.avar, in_memory.avar, rtol=1e-12)
+    mm = np.load(path, mmap_mode="r")
+    np.testing.assert_allclose(gj.allan_variance(mm, 400.0, chunk_size=chunk).avar,
+                               gj.allan_variance(x, 400.0).avar, rtol=1e-12)
+
+
+@pytest.mark.slow
+def test_out_of_core_peak_memory_is_bounded_by_the_chunk(tmp_path):
+    """A 20 M-sample (160 MB) log read in 1 MB chunks raises the process's peak resident memory
+    by far less than the log: the in-memory path would need 160 MB for the phase alone."""
+    path = tmp_path / "big.npy"
+    small = tmp_path / "small.npy"
+    script = textwrap.dedent(f"""
+        import numpy as np, gyrojax as gj
+        n = 20_000_000
+        mm = np.lib.format.open_memmap({str(path)!r}, mode="w+", dtype=np.float64, shape=(n,))
+        rng = np.random.default_rng(0)
+        for lo in range(0, n, 1 << 20):
+            mm[lo:lo + (1 << 20)] = rng.standard_normal(min(1 << 20, n - lo))
+        mm.flush(); del mm
+        np.save({str(small)!r}, rng.standard_normal(1 << 19))
+        def hwm():
+            for line in open("/proc/self/status"):
+                if line.startswith("VmHWM"):
+                    return int(line.split()[1]) * 1024
+        gj.allan_variance({str(small)!r}, 100.0, chunk_size=1 << 17)  # compile outside
+        base = hwm()
+        gj.allan_variance({str(path)!r}, 100.0, chunk_size=1 << 17)
+        print(hwm() - base)
+    """)
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         check=True, env={**os.environ, "PYTHONWARNINGS": "ignore"})
+    growth = int(out.stdout.split()[-1])
+    assert growth < 64 * 2**20, f"peak memory grew by {growth / 2**20:.1f} MiB"
+
+
+def test_edf_matches_sp1065_as_in_allantools():
+    n, ms = 100_001, np.array([1, 2, 10, 100, 1000, 10000])
+    for alpha in (2, 0, -1, -2):
+        ours = edf_overlapping(np.full(ms.shape, alpha), n, ms)
+        ref = [allantools.edf_simple(n, m, alpha) for m in ms]
+        np.testing.assert_allclose(ours, np.clip(ref, 1, n - 2 * ms), rtol=1e-12)
+
+
+def test_chi2_ppf_matches_scipy():
+    q = np.array([0.0005, 0.1585, 0.5, 0.8415, 0.9995])
+    for df in (1.0, 2.7, 30.0, 1e3, 1e6):
+        np.testing.assert_allclose(chi2_ppf(q, np.full(5, df)), stats.chi2.ppf(q, df), rtol=1e-9)
+
+
+@pytest.mark.parametrize("params,noise", [(gj.NoiseParams(N=0.1), "arw"),
+                                          (gj.NoiseParams(K=0.01), "rrw"),
+                                          (gj.NoiseParams(N=0.1), "auto")])
+def test_confidence_intervals_cover_at_their_level(params, noise):
+    """Over 400 independent logs the 68.3% interval must contain the true AVAR in 68.3% of
+    them; the binomial standard error of that fraction is sqrt(.683 .317 / 400) = 2.3%, and
+    the check allows 4 of them."""
+    runs, n, fs = 400, 4096, 10.0
+    keys = jax.random.split(jax.random.key(11), runs)
+    logs = np.asarray(jax.vmap(lambda k: gj.simulate(k, params, fs, n))(keys))
+    taus = np.array([1, 4, 16, 64]) / fs
+    truth = np.asarray(gj.avar_model(params, taus, fs=fs))
+    inside = np.zeros(len(taus))
+    for x in logs:
+        r = gj.allan_variance(x, fs, taus, noise=noise)
+        inside += (np.asarray(r.ci_low) <= truth) & (truth <= np.asarray(r.ci_high))
+    coverage = inside / runs
+    se = np.sqrt(0.683 * 0.317 / runs)
+    assert np.all(np.abs(coverage - 0.683) < 4 * se), coverage
+
+
+def test_auto_noise_identification(rng):
+    fs, n = 100.0, 1 << 18
+    white = gj.allan_variance(rng.standard_normal(n), fs, "octave")
+    assert np.mean(np.asarray(white.alpha)[:12] == 0) == 1.0
+    walk = gj.allan_variance(np.cumsum(rng.standard_normal(n)), fs, "octave")
+    assert np.all(np.asarray(walk.alpha)[2:12] == -2)
+
+
+def test_tau_grids():
+    assert np.array_equal(gj.cluster_sizes("octave", 1000, 1.0), 2 ** np.arange(9))
+    assert np.array_equal(gj.cluster_sizes("decade", 1000, 1.0), [1, 2, 4, 10, 20, 40, 100,
+                                                                   200, 400])
+    log = gj.cluster_sizes("log", 10**6, 1.0)
+    assert log[0] == 1 and log[-1] == 500_000 and 50 <= len(log) <= 58
+    assert np.array_equal(gj.cluster_sizes("all", 11, 1.0), np.arange(1, 6))
+    # seconds rounded to whole clusters, sorted, duplicates removed
+    assert np.array_equal(gj.cluster_sizes([0.5, 0.1, 0.52, 0.01], 1000, 100.0), [1, 10, 50, 52])
+
+
+@pytest.mark.parametrize(
+    "rate,fs,taus,exc,match",
+    [
+        (np.array([1.0, np.nan, 2.0, 3.0]), 1.0, "octave", ValueError, "NaN or inf at row 1"),
+        (np.array([[1.0, 2.0], [np.inf, 1.0], [0.0, 0.0]]), 1.0, "octave", ValueError,
+         "row 1, column 0"),
+        (np.array([]), 1.0, "octave", ValueError, "empty"),
+        (np.array([1.0]), 1.0, "octave", ValueError, "at least 2"),
+        (np.ones(100), 0.0, "octave", ValueError, "`fs` must be a positive"),
+        (np.ones(100), float("nan"), "octave", ValueError, "`fs` must be a positive"),
+        (np.ones(100), 10.0, [0.05], ValueError, r"outside \[1/fs, T/\(2 fs\)\]"),
+        (np.ones(100), 10.0, [6.0], ValueError, "outside"),
+        (np.ones(100), 10.0, "weekly", ValueError, "`taus` must be"),
+        (np.ones((10, 2, 2)), 10.0, "octave", ValueError, r"shape \(T,\) or \(T, C\)"),
+        (np.array(["a", "b"]), 10.0, "octave", TypeError, "real numeric"),
+    ],
+)
+def test_bad_input_is_named(rate, fs, taus, exc, match):
+    with pytest.raises(exc, match=match):
+        gj.allan_variance(rate, fs, taus)
+
+
+def test_bad_out_of_core_input(tmp_path):
+    x = np.ones(100_000)
+    x[76_543] = np.nan
+    path = tmp_path / "gap.npy"
+    np.save(path, x)
+    with pytest.raises(ValueError, match="gap.npy.*row 76543, column 0"):
+        gj.allan_variance(str(path), 10.0, chunk_size=1 << 16)
+    with pytest.raises(ValueError, match="no such file|cannot open"):
+        gj.allan_variance(str(tmp_path / "missing.npy"), 10.0)

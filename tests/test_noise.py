@@ -1,0 +1,150 @@
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import sampled_random_walk_avar
+
+import gyrojax as gj
+
+
+def _avar_from_psd(params, tau, f_max=np.inf, n_periods=400):
+    """sigma^2(tau) = 4 int_0^inf S(f) sin^4(pi f tau)/(pi f tau)^2 df in u = pi f tau, by
+    64-point Gauss-Legendre on each interval between zeros of sin (the integrand is smooth
+    there), with psd_model evaluated once on all nodes."""
+    u_max = min(np.pi * f_max * tau, n_periods * np.pi)
+    edges = np.arange(0, int(u_max / np.pi) + 1) * np.pi
+    if edges[-1] < u_max:
+        edges = np.append(edges, u_max)
+    x, w = np.polynomial.legendre.leggauss(64)
+    half = 0.5 * np.diff(edges)[:, None]
+    u = (edges[:-1, None] + half * (x + 1)).ravel()
+    weights = (half * w).ravel()
+    s = np.asarray(gj.psd_model(params, u / (np.pi * tau)))
+    return float(np.sum(weights * 4.0 * s * np.sin(u) ** 4 / u**2 / (np.pi * tau)))
+
+
+@pytest.mark.parametrize("tau", [0.01, 1.0, 30.0])
+def test_white_noise_avar_matches_its_psd(tau):
+    p = gj.NoiseParams(N=0.3)
+    # The 1/u^2 tail beyond the last piece adds 4 N^2 (3/8) / (pi tau) / u_max.
+    tail = 4 * 0.09 * 0.375 / (np.pi * tau) / (400 * np.pi)
+    got = _avar_from_psd(p, tau) + tail
+    np.testing.assert_allclose(float(gj.avar_model(p, [tau])[0]), got, rtol=1e-6)
+
+
+@pytest.mark.parametrize("tau", [0.5, 10.0])
+def test_random_walk_avar_matches_its_psd(tau):
+    p = gj.NoiseParams(K=0.02)
+    np.testing.assert_allclose(float(gj.avar_model(p, [tau])[0]), _avar_from_psd(p, tau),
+                               rtol=1e-7)
+
+
+@pytest.mark.parametrize("f0,tau", [(0.2, 0.1), (0.2, 3.0), (5.0, 0.02), (5.0, 1.0), (1.0, 40.0)])
+def test_bias_instability_cosine_integral_form_matches_its_psd(f0, tau):
+    p = gj.NoiseParams(B=0.01, f0=f0)
+    np.testing.assert_allclose(float(gj.avar_model(p, [tau])[0]),
+                               _avar_from_psd(p, tau, f_max=f0), rtol=1e-7)
+
+
+def test_bias_instability_limits():
+    b = 0.05
+    plateau = 2 * math.log(2) / math.pi * b**2
+    tau = np.logspace(-6, 4, 41)
+    inf_form = np.asarray(gj.avar_model(gj.NoiseParams(B=b), tau))
+    np.testing.assert_allclose(inf_form, plateau, rtol=1e-14)
+    np.testing.assert_allclose(np.sqrt(plateau) / b, 0.664, atol=5e-4)
+    finite = np.asarray(gj.avar_model(gj.NoiseParams(B=b, f0=1.0), tau))
+    assert finite[-1] == pytest.approx(plateau, rel=1e-3)
+    # tau << 1/f0: the bracket goes as x^2/2 (x = pi f0 tau); across the series switch at
+    # x = 1e-3 both branches agree with it
+    x = np.pi * tau[:15]
+    np.testing.assert_allclose(finite[:15], plateau * (x**2 / 2 - x**4 / 6) / math.log(2),
+                               rtol=1e-8)
+    assert np.all(np.diff(finite) > 0)
+
+
+def test_closed_form_terms():
+    tau = np.array([0.1, 1.0, 7.0])
+    p = gj.NoiseParams(Q=1e-3, N=0.2, K=0.03, R=1e-4)
+    want = 3 * 1e-6 / tau**2 + 0.04 / tau + 9e-4 * tau / 3 + 1e-8 * tau**2 / 2
+    np.testing.assert_allclose(np.asarray(gj.avar_model(p, tau)), want, rtol=1e-14)
+
+
+@pytest.mark.parametrize("m", [1, 2, 3, 7])
+def test_discrete_random_walk_is_exact(m):
+    fs, k = 50.0, 0.4
+    want = sampled_random_walk_avar(m, k, 1 / fs)
+    got = float(gj.avar_model(gj.NoiseParams(K=k), [m / fs], fs=fs)[0])
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+    # m = 1: the continuous form is 22% low in ADEV (REFERENCE sec. 1)
+    if m == 1:
+        cont = float(gj.avar_model(gj.NoiseParams(K=k), [m / fs])[0])
+        assert np.sqrt(cont / got) == pytest.approx(np.sqrt(2 / 3), rel=1e-12)
+
+
+@pytest.mark.parametrize("f0", [np.inf, 40.0])
+@pytest.mark.parametrize("m", [1, 2, 5, 30, 400])
+def test_discrete_bias_instability_matches_sampled_spectrum(f0, m):
+    """Sampled flicker: (2B^2/pi) int_0^u0 sin^4(mu)/(m^2 u sin^2 u) du, u0 = pi min(f0,fs/2)/fs."""
+    fs, b = 100.0, 0.02
+    u0 = np.pi * min(f0, fs / 2) / fs
+    # 64-point Gauss-Legendre on each of 4m pieces (sin^4(mu) has m/2 periods on [0, pi/2])
+    edges = np.linspace(0, u0, 4 * m + 1)
+    x, w = np.polynomial.legendre.leggauss(64)
+    half = 0.5 * np.diff(edges)[:, None]
+    u = (edges[:-1, None] + half * (x + 1)).ravel()
+    integral = np.sum((half * w).ravel() * np.sin(m * u) ** 4 / (m * m * u * np.sin(u) ** 2))
+    want = 2 * b**2 / np.pi * integral
+    got = float(gj.avar_model(gj.NoiseParams(B=b, f0=f0), [m / fs], fs=fs)[0])
+    np.testing.assert_allclose(got, want, rtol=1e-9)
+
+
+def test_gradients_match_finite_differences():
+    tau = jnp.array([0.003, 0.2, 5.0, 300.0])
+
+    def loss(v):
+        p = gj.NoiseParams(Q=v[0], N=v[1], B=v[2], K=v[3], R=v[4], f0=v[5])
+        return jnp.sum(jnp.log(gj.avar_model(p, tau, fs=400.0)))
+
+    v = jnp.array([2e-4, 0.05, 0.01, 0.003, 1e-5, 0.7])
+    g = jax.grad(loss)(v)
+    assert np.all(np.isfinite(g))
+    for i in range(v.size):
+        h = 1e-6 * v[i]
+        fd = (loss(v.at[i].add(h)) - loss(v.at[i].add(-h))) / (2 * h)
+        np.testing.assert_allclose(g[i], fd, rtol=1e-6)
+
+
+def test_vector_params_and_vmap_agree():
+    p = gj.NoiseParams(N=jnp.array([0.1, 0.2, 0.3]), K=jnp.array([0.01, 0.0, 0.02]), B=0.005)
+    tau = jnp.logspace(-2, 3, 9)
+    batch = gj.avar_model(p, tau, fs=100.0)
+    assert batch.shape == (9, 3)
+    mapped = jax.vmap(lambda q: gj.avar_model(q, tau, fs=100.0), out_axes=1)(p.broadcast())
+    np.testing.assert_allclose(batch, mapped, rtol=1e-14)
+    for i in range(3):
+        np.testing.assert_allclose(batch[:, i], gj.avar_model(p.select(i), tau, fs=100.0))
+
+
+def test_psd_model_terms():
+    f = np.array([0.01, 1.0, 30.0])
+    p = gj.NoiseParams(Q=1e-3, N=0.2, B=0.01, K=0.03, R=1e-4, f0=2.0)
+    fs = 100.0
+    want = ((2 * np.pi * f) ** 2 * 1e-6 / fs + 0.04 + np.where(f <= 2.0, 1e-4 / (2 * np.pi * f), 0)
+            + (0.03 / (2 * np.pi)) ** 2 / f**2 + 1e-8 / (2 * np.pi * f) ** 3)
+    np.testing.assert_allclose(np.asarray(gj.psd_model(p, f, fs=fs)), want, rtol=1e-14)
+    np.testing.assert_allclose(np.asarray(gj.psd_model(p, -f, fs=fs)), want, rtol=1e-14)
+
+
+def test_psd_quantization_needs_fs():
+    with pytest.raises(Exception, match="needs `fs`"):
+        gj.psd_model(gj.NoiseParams(Q=1e-3), np.array([1.0]))
+
+
+def test_avar_terms_sum_to_model():
+    p = gj.NoiseParams(Q=1e-3, N=0.2, B=0.01, K=0.03, R=1e-4, f0=2.0)
+    tau = np.logspace(-2, 3, 7)
+    terms = gj.avar_terms(p, tau, fs=100.0)
+    np.testing.assert_allclose(sum(terms.values()), gj.avar_model(p, tau, fs=100.0), rtol=1e-13)

@@ -1,0 +1,46 @@
+import math
+
+import numpy as np
+import pytest
+
+import gyrojax as gj
+from gyrojax import units
+
+
+def test_datasheet_units_reference_values():
+    # 1 deg/sqrt(h) = 1/60 deg/s/sqrt(Hz); 1 deg/h = 1/3600 deg/s; 1 deg/h/sqrt(h) = 1/216000
+    p = gj.NoiseParams(N=1 / 60, B=1 / 3600, K=1 / 216000, Q=2.0, R=1 / 3600**2)
+    ds = units.to_datasheet(p, "deg/s")
+    for name in ("N", "B", "K", "R"):
+        assert float(getattr(ds, name)) == pytest.approx(1.0, rel=1e-14)
+    assert float(ds.Q) == pytest.approx(2.0, rel=1e-14)
+
+
+@pytest.mark.parametrize("unit", sorted(units.RATE_UNITS))
+def test_datasheet_round_trip(unit):
+    p = gj.NoiseParams(Q=1e-5, N=[3e-3, 4e-3], B=2e-4, K=1e-5, R=1e-7, f0=0.3)
+    back = units.from_datasheet(units.to_datasheet(p, unit), unit)
+    for name in ("Q", "N", "B", "K", "R", "f0"):
+        np.testing.assert_allclose(getattr(back, name), getattr(p, name), rtol=1e-14)
+
+
+def test_kalibr_matches_euroc_style_numbers():
+    # EuRoC's ADIS16448 calibration: 1.6968e-4 rad/s/sqrt(Hz), 1.9393e-5 rad/s^2/sqrt(Hz)
+    p = units.from_kalibr(1.6968e-4, 1.9393e-5, "deg/s")
+    assert float(p.N) == pytest.approx(1.6968e-4 * 180 / math.pi, rel=1e-14)
+    # in datasheet units: 0.583 deg/sqrt(h), near the datasheet's 0.66 deg/sqrt(h)
+    assert float(units.to_datasheet(p, "deg/s").N) == pytest.approx(0.5833, rel=1e-3)
+    k = units.to_kalibr(p, "deg/s")
+    assert float(k["gyroscope_noise_density"]) == pytest.approx(1.6968e-4, rel=1e-14)
+    assert float(k["gyroscope_random_walk"]) == pytest.approx(1.9393e-5, rel=1e-14)
+    assert set(k) == {"gyroscope_noise_density", "gyroscope_random_walk"}
+
+
+def test_rate_conversion():
+    assert units.convert_rate(1.0, "deg/s", "deg/h") == pytest.approx(3600.0)
+    assert units.convert_rate(180.0, "deg/s", "rad/s") == pytest.approx(math.pi)
+
+
+def test_unknown_unit_is_named():
+    with pytest.raises(ValueError, match="unknown rate unit 'furlong/s'"):
+        units.to_datasheet(gj.NoiseParams(N=1.0), "furlong/s")
