@@ -177,7 +177,7 @@ def _finish(sums, ms, n_samples, fs, one_d, noise, confidence) -> AllanVariance:
     return AllanVariance(
         tau=jnp.asarray(tau), m=jnp.asarray(ms), avar=jnp.asarray(squeeze(avar)),
         edf=jnp.asarray(squeeze(edf)), alpha=jnp.asarray(squeeze(alpha)),
-        ci_low=squeeze(low), ci_high=squeeze(high),
+        ci_low=jnp.asarray(squeeze(low)), ci_high=jnp.asarray(squeeze(high)),
         fs=fs, n_samples=int(n_samples), confidence=confidence,
     )
 

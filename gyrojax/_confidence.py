@@ -11,6 +11,7 @@ bias instability ($\\mu \\approx 0$, $\\alpha = -1$), rate random walk and steep
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.scipy.special import ndtri
 from jax.scipy.stats import chi2
 
 # Power-law exponents alpha of S_y(f) and the noise each stands for in a gyro log.
@@ -83,22 +84,33 @@ def noise_alpha(spec, tau, avar) -> np.ndarray:
     return alpha
 
 
+_WH_DF = 1e4  # above this, Wilson-Hilferty is within 1e-6 of the exact quantile
+
+
 @jax.jit
 def chi2_ppf(q: jax.Array, df: jax.Array) -> jax.Array:
-    """Quantile of the chi-square distribution (bisection on its CDF, to float64 precision)."""
+    """Quantile of the chi-square distribution.
+
+    Bisection on the exact CDF up to df = 1e4; above, the Wilson-Hilferty cube-root normal
+    approximation, whose relative error there is below 1e-6 for q in [5e-4, 1 - 5e-4] (its
+    cost does not grow with df, unlike the incomplete gamma function's).
+    """
     q, df = jnp.broadcast_arrays(jnp.asarray(q, jnp.float64), jnp.asarray(df, jnp.float64))
+    df_exact = jnp.minimum(df, _WH_DF)
     # chi2 quantiles for q in (1e-12, 1 - 1e-12) lie inside [0, df + 40 sqrt(df) + 100]
-    lo = jnp.zeros_like(df)
-    hi = df + 40.0 * jnp.sqrt(df) + 100.0
+    lo = jnp.zeros_like(df_exact)
+    hi = df_exact + 40.0 * jnp.sqrt(df_exact) + 100.0
 
     def step(_, bounds):
         lo, hi = bounds
         mid = 0.5 * (lo + hi)
-        below = chi2.cdf(mid, df) < q
+        below = chi2.cdf(mid, df_exact) < q
         return jnp.where(below, mid, lo), jnp.where(below, hi, mid)
 
-    lo, hi = jax.lax.fori_loop(0, 200, step, (lo, hi))
-    return 0.5 * (lo + hi)
+    lo, hi = jax.lax.fori_loop(0, 64, step, (lo, hi))
+    h = 2.0 / (9.0 * df)
+    wilson_hilferty = df * (1.0 - h + ndtri(q) * jnp.sqrt(h)) ** 3
+    return jnp.where(df > _WH_DF, wilson_hilferty, 0.5 * (lo + hi))
 
 
 def chi2_bounds(avar, edf, confidence: float):
@@ -108,4 +120,4 @@ def chi2_bounds(avar, edf, confidence: float):
     upper_q = chi2_ppf(jnp.full_like(edf, 1.0 - a / 2), edf)
     lower_q = chi2_ppf(jnp.full_like(edf, a / 2), edf)
     avar = jnp.asarray(avar, jnp.float64)
-    return edf * avar / upper_q, edf * avar / lower_q
+    return np.asarray(edf * avar / upper_q), np.asarray(edf * avar / lower_q)

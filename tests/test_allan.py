@@ -144,8 +144,10 @@ def test_edf_matches_sp1065_as_in_allantools():
 
 def test_chi2_ppf_matches_scipy():
     q = np.array([0.0005, 0.1585, 0.5, 0.8415, 0.9995])
-    for df in (1.0, 2.7, 30.0, 1e3, 1e6):
+    for df in (1.0, 2.7, 30.0, 1e3, 9999.0):  # exact branch
         np.testing.assert_allclose(chi2_ppf(q, np.full(5, df)), stats.chi2.ppf(q, df), rtol=1e-9)
+    for df in (1.0001e4, 1e6, 1e8):  # Wilson-Hilferty branch: its stated 1e-6
+        np.testing.assert_allclose(chi2_ppf(q, np.full(5, df)), stats.chi2.ppf(q, df), rtol=1e-6)
 
 
 @pytest.mark.parametrize("params,noise", [(gj.NoiseParams(N=0.1), "arw"),

@@ -1,0 +1,93 @@
+"""The command line, as a user runs it: a subprocess, exit codes, files and messages."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+ENV = {**os.environ, "PYTHONWARNINGS": "ignore", "MPLBACKEND": "Agg"}
+
+
+def run(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "gyrojax._cli", *args], capture_output=True,
+                          text=True, env=ENV, cwd=cwd)
+
+
+def test_demo_writes_plot_and_json(tmp_path):
+    out = tmp_path / "demo"
+    res = run("demo", "--out", str(out), "--duration", "120")
+    assert res.returncode == 0, res.stderr
+    assert (out / "allan.png").stat().st_size > 20_000
+    doc = json.loads((out / "allan.json").read_text())
+    assert doc["channels"] == ["X", "Y"]
+    assert len(doc["adev"]) == 2 and len(doc["adev"][0]) == len(doc["tau"])
+    assert doc["unit"]["adev"] == "deg/s" and doc["unit"]["tau"] == "s"
+    # ADEV at 1 s is the angle random walk: X axis N = 0.0079 deg/sqrt(h) = 1.317e-4 deg/s
+    i = int(np.argmin(np.abs(np.array(doc["tau"]) - 1.0)))
+    assert doc["adev"][0][i] == pytest.approx(0.0079 / 60, rel=0.1)
+    assert "Table 3" in res.stdout or "Simulated noise" in res.stdout
+
+
+def test_allan_on_csv_with_header_and_columns(tmp_path):
+    rng = np.random.default_rng(0)
+    data = np.column_stack([np.arange(4000) / 100.0, rng.standard_normal(4000),
+                            3.0 * rng.standard_normal(4000)])
+    path = tmp_path / "log.csv"
+    np.savetxt(path, data, delimiter=",", header="time,gx,gz", comments="")
+    out = tmp_path / "allan.json"
+    png = tmp_path / "allan.png"
+    res = run("allan", str(path), "--rate", "100", "--columns", "gx,gz", "--json", str(out),
+              "--plot", str(png), "--taus", "octave")
+    assert res.returncode == 0, res.stderr
+    doc = json.loads(out.read_text())
+    assert doc["channels"] == ["gx", "gz"]
+    assert doc["tau"][0] == pytest.approx(0.01)
+    # white noise: ADEV(tau) = sigma / sqrt(m)
+    assert doc["adev"][1][0] == pytest.approx(3.0, rel=0.05)
+    assert png.stat().st_size > 10_000
+
+
+def test_allan_on_npy_and_out_of_core(tmp_path):
+    x = np.random.default_rng(1).standard_normal((200_000, 2))
+    path = tmp_path / "log.npy"
+    np.save(path, x)
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    assert run("allan", str(path), "--rate", "50", "--json", str(a)).returncode == 0
+    res = run("allan", str(path), "--rate", "50", "--json", str(b), "--chunk-size", "65536")
+    assert res.returncode == 0, res.stderr
+    ja, jb = json.loads(a.read_text()), json.loads(b.read_text())
+    np.testing.assert_allclose(ja["adev"], jb["adev"], rtol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "content,args,message",
+    [
+        ("gx,gy\n1,2\n3,nan\n5,6\n", [], "non-finite value nan at data row 2 (file line 3), "
+                                         "column 'gy'"),
+        ("gx,gy\n1,2\n3,abc\n5,6\n", [], "abc"),
+        ("gx,gy\n1,2\n3,4\n5,6\n", ["--columns", "gq"], "column 'gq' not found"),
+        ("gx,gy\n1,2\n3,4\n5,6\n", ["--units", "furlong/s"], "unknown rate unit 'furlong/s'"),
+        ("gx,gy\n1,2\n3,4\n5,6\n", ["--taus", "100"], "outside [1/fs, T/(2 fs)]"),
+        ("", [], "empty"),
+    ],
+)
+def test_bad_input_exits_cleanly_without_output(tmp_path, content, args, message):
+    path = tmp_path / "bad.csv"
+    path.write_text(content)
+    out = tmp_path / "out.json"
+    res = run("allan", str(path), "--rate", "10", "--json", str(out), *args)
+    assert res.returncode == 2
+    assert message in res.stderr
+    assert "Traceback" not in res.stderr
+    assert not out.exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".out")]
+
+
+def test_missing_file_and_bad_rate(tmp_path):
+    res = run("allan", str(tmp_path / "nope.csv"), "--rate", "10", "--json", "x.json")
+    assert res.returncode == 2 and "no such file" in res.stderr and "Traceback" not in res.stderr
+    res = run("allan", str(tmp_path / "nope.csv"), "--rate", "-5", "--json", "x.json")
+    assert res.returncode == 2 and "--rate must be a positive" in res.stderr
