@@ -4,6 +4,11 @@ from importlib.metadata import PackageNotFoundError, version
 
 import gyrojax as _gyrojax  # noqa: F401  (float64 mode, shared types)
 
+from ._allan_fit import AllanFit as AllanFit
+from ._allan_fit import FitError as FitError
+from ._allan_fit import fit_allan as fit_allan
+from ._slope import slope_method as slope_method
+
 try:
     __version__ = version("gyrojax")
 except PackageNotFoundError:

@@ -12,6 +12,7 @@ from ._allan import AllanVariance as AllanVariance
 from ._allan import allan_covariance as allan_covariance
 from ._allan import allan_variance as allan_variance
 from ._allan import cluster_sizes as cluster_sizes
+from ._estimator_stats import estimator_covariance as estimator_covariance
 from ._noise import NoiseParams as NoiseParams
 from ._noise import avar_model as avar_model
 from ._noise import avar_terms as avar_terms

@@ -1,0 +1,387 @@
+"""Noise-model identification from an Allan variance: weighted nonlinear least squares in log
+space with optimistix, automatic term selection, and parameter uncertainty.
+
+The fit minimises || W (ln model(theta) - ln avar) ||^2 over theta = ln(Q, N, B, K, R, f0).
+
+Weights and the correlation between taus. Stage 1 weights each tau by its own EDF
+(Var ln sigma^2 = 2 / edf, taus treated as independent) to get a first model. Overlapping AVAR
+estimates at neighbouring taus are strongly correlated (0.6 for white noise at a tau ratio of
+1.8, still 0.4 for a rate random walk at a ratio of 10), so stage 2 recomputes the full covariance
+of the ln-AVAR estimates under the stage-1 model (`gyrojax.estimator_covariance`, from the model
+spectrum) and refits with W its inverse Cholesky factor: a generalised least-squares fit whose
+whitened residuals are independent, so chi-square, the information criterion and the parameter
+covariance (J^T J)^-1 are honest. Where the best model still leaves chi^2/dof > 1 (real sensors
+are not the model), the covariance is scaled by chi^2/dof.
+
+Term selection: every non-empty subset of the requested terms (bias instability both as a plateau
+and with a fitted cutoff f0) is fitted under one `vmap`, and the subset with the lowest BIC wins.
+"""
+
+import itertools
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+from jax.scipy.special import ndtri
+from jaxtyping import Array, Float
+
+from gyrojax import AllanVariance, NoiseParams, estimator_covariance, units
+from gyrojax._noise import PARAM_UNITS, TERMS, _bias_instability_factor, _discrete_bi_excess
+
+PARAMS = (*TERMS, "f0")
+_LN2 = math.log(2.0)
+_PRIOR_SD = 20.0  # ln units: a weak prior that only keeps unsupported terms finite
+_N_U = 96  # grid of the discrete flicker correction in ln(u0)
+
+
+class FitError(RuntimeError):
+    """A fit that cannot be done or did not converge (with `throw=True`)."""
+
+
+class _Design(eqx.Module):
+    """What the model needs of the data, precomputed once per tau grid."""
+
+    tau: Array
+    m: Array
+    dt: Array
+    discrete: bool = eqx.field(static=True)
+    log_u: Array  # grid of ln(u0), u0 = pi min(f0, fs/2) / fs
+    excess: Array  # discrete flicker correction I(m, u0) / m^2 on that grid, (n_tau, n_u)
+
+
+def _design(tau, fs, discrete: bool) -> _Design:
+    tau = jnp.asarray(tau, jnp.float64)
+    dt = jnp.asarray(1.0 / fs, jnp.float64)
+    m = tau / dt
+    log_u = jnp.linspace(math.log(0.5 * math.pi * 1e-6), math.log(0.5 * math.pi), _N_U)
+    if discrete:
+        u = jnp.exp(log_u)
+        excess = jax.vmap(lambda uu: _discrete_bi_excess(m, jnp.full_like(m, uu)), out_axes=1)(u)
+    else:
+        excess = jnp.zeros((m.shape[0], _N_U))
+    return _Design(tau=tau, m=m, dt=dt, discrete=discrete, log_u=log_u, excess=excess)
+
+
+def _params_from_theta(theta, mask) -> NoiseParams:
+    """mask[:5]: which terms are on; mask[5]: whether f0 is fitted (else the plateau)."""
+    v = jnp.exp(theta)
+    on = mask > 0.5
+    return NoiseParams(Q=jnp.where(on[0], v[0], 0.0), N=jnp.where(on[1], v[1], 0.0),
+                       B=jnp.where(on[2], v[2], 0.0), K=jnp.where(on[3], v[3], 0.0),
+                       R=jnp.where(on[4], v[4], 0.0), f0=jnp.where(on[5], v[5], jnp.inf))
+
+
+def _log_avar(theta, mask, d: _Design):
+    """ln of the model AVAR (the same formulas as `gyrojax.avar_model`, with the discrete
+    flicker correction read from a precomputed table instead of integrated per call)."""
+    v = jnp.exp(theta)
+    on = mask > 0.5
+    q2, n2, b2, k2, r2 = (jnp.where(on[i], v[i] ** 2, 0.0) for i in range(5))
+    tau = d.tau
+    rrw = tau / 3.0 + (d.dt**2 / (6.0 * tau) if d.discrete else 0.0)
+    if d.discrete:
+        f0 = jnp.where(on[5], v[5], jnp.inf)
+        u0 = jnp.pi * jnp.minimum(f0, 0.5 / d.dt) * d.dt
+        lu = jnp.log(u0)
+        # below the table the correction falls as u0^4 (and is negligible there)
+        table = jax.vmap(lambda row: jnp.interp(jnp.maximum(lu, d.log_u[0]), d.log_u, row))(
+            d.excess)
+        table = table * jnp.exp(4.0 * jnp.minimum(lu - d.log_u[0], 0.0))
+        bracket = _bias_instability_factor(d.m * u0) + table / _LN2
+    else:
+        x = jnp.pi * jnp.where(on[5], v[5], 1.0) * tau
+        bracket = jnp.where(on[5], _bias_instability_factor(x), 1.0)
+    avar = (3.0 * q2 / tau**2 + n2 / tau + (2.0 * _LN2 / jnp.pi) * b2 * bracket + k2 * rrw
+            + r2 * tau**2 / 2.0)
+    return jnp.log(avar)
+
+
+def _residuals(theta, args):
+    mask, theta0, y, w, d = args
+    fit = w @ (_log_avar(theta, mask, d) - y)
+    prior = (theta - theta0) / _PRIOR_SD
+    return jnp.concatenate([fit, prior])
+
+
+_SOLVER = optx.LevenbergMarquardt(rtol=1e-8, atol=1e-8)
+
+
+def _solve_one(theta0, mask, y, w, d: _Design):
+    sol = optx.least_squares(_residuals, _SOLVER, theta0, args=(mask, theta0, y, w, d),
+                             max_steps=400, throw=False)
+    theta = sol.value
+    r = w @ (_log_avar(theta, mask, d) - y)
+    jac = jax.jacfwd(lambda t: w @ _log_avar(t, mask, d))(theta)
+    ok = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(r))
+    return theta, jnp.sum(r * r), r, jac, ok
+
+
+def _candidate_masks(terms, fit_f0: bool) -> np.ndarray:
+    idx = [TERMS.index(t) for t in terms]
+    masks = []
+    for k in range(1, len(idx) + 1):
+        for subset in itertools.combinations(idx, k):
+            base = np.zeros(6)
+            base[list(subset)] = 1.0
+            masks.append(base)
+            if 2 in subset and fit_f0:
+                with_f0 = base.copy()
+                with_f0[5] = 1.0
+                masks.append(with_f0)
+    return np.array(masks)
+
+
+def _tangent_start(tau, avar):
+    """For each term, the largest coefficient it could have alone without exceeding the data
+    anywhere (its tangent to the measured curve), and the tangency tau of the plateau."""
+    t, a = np.asarray(tau), np.asarray(avar)
+    q = np.min(np.sqrt(a * t**2 / 3.0))
+    n = np.min(np.sqrt(a * t))
+    b = np.min(np.sqrt(a * math.pi / (2.0 * _LN2)))
+    k = np.min(np.sqrt(3.0 * a / t))
+    r = np.min(np.sqrt(2.0 * a / t**2))
+    f0 = 1.0 / t[np.argmin(a)]
+    return np.log(np.array([q, n, b, k, r, f0]))
+
+
+class AllanFit(eqx.Module):
+    """A fitted noise model with its uncertainty.
+
+    **Fields:**
+
+    - `params`, `ci_low`, `ci_high`: estimate and two-sided interval at level `confidence`, as
+      `NoiseParams` in the data's rate unit and seconds. Terms that were not kept are 0 in all
+      three. When the bias-instability cutoff is not resolved, `params.f0` is inf and
+      `ci_low.f0` is its lower bound.
+    - `terms`: the kept terms; `f0_resolved`: whether f0 was fitted.
+    - `cov_log`: covariance of ln(Q, N, B, K, R, f0) (zero rows for what was not fitted).
+    - `status`: `"success"` or what went wrong; `chi2`, `dof`, `bic`; `residuals`: whitened
+      residuals per tau (about N(0, 1) each when the model fits).
+    - `tau`, `avar`: the data fitted; `fs`, `discrete`: the model form used.
+    """
+
+    params: NoiseParams
+    ci_low: NoiseParams
+    ci_high: NoiseParams
+    cov_log: Float[Array, "6 6"]
+    residuals: Float[Array, " tau"]
+    tau: Float[Array, " tau"]
+    avar: Float[Array, " tau"]
+    chi2: float = eqx.field(static=True)
+    dof: int = eqx.field(static=True)
+    bic: float = eqx.field(static=True)
+    terms: tuple = eqx.field(static=True)
+    f0_resolved: bool = eqx.field(static=True)
+    status: str = eqx.field(static=True)
+    confidence: float = eqx.field(static=True)
+    fs: float = eqx.field(static=True)
+    discrete: bool = eqx.field(static=True)
+
+    def to_datasheet(self, unit: str) -> dict:
+        """Estimate and interval in datasheet units: {name: (value, low, high, unit)}."""
+        est, lo, hi = (units.to_datasheet(p, unit) for p in (self.params, self.ci_low,
+                                                             self.ci_high))
+        return {f: (float(getattr(est, f)), float(getattr(lo, f)), float(getattr(hi, f)),
+                    units.DATASHEET_UNITS[f]) for f in PARAMS}
+
+    def to_kalibr(self, unit: str) -> dict:
+        """Kalibr's `gyroscope_noise_density` (N) and `gyroscope_random_walk` (K), SI."""
+        return {k: float(v) for k, v in units.to_kalibr(self.params, unit).items()}
+
+    def to_json(self, unit: str) -> dict:
+        """Value, interval and unit of every parameter, in `unit` and seconds."""
+        out = {}
+        for f in PARAMS:
+            out[f] = {"value": float(getattr(self.params, f)),
+                      "low": float(getattr(self.ci_low, f)),
+                      "high": float(getattr(self.ci_high, f)),
+                      "unit": PARAM_UNITS[f].format(u=unit)}
+        out["f0"]["resolved"] = self.f0_resolved
+        return out
+
+
+def _interval(theta, cov, active, z):
+    sd = np.sqrt(np.clip(np.diagonal(cov), 0.0, None))
+    return np.where(active, theta - z * sd, theta), np.where(active, theta + z * sd, theta)
+
+
+# channels x (candidates x starts): one compile fits every channel and every candidate
+_solve_all = eqx.filter_jit(jax.vmap(jax.vmap(_solve_one, in_axes=(0, 0, None, None, None)),
+                                     in_axes=(0, None, 0, 0, None)))
+
+
+def _select(theta, chi2, ok, feasible, k_free, n_tau):
+    """Best start per candidate, then the candidate with the lowest BIC; per channel."""
+    nc = len(k_free)
+    chi2 = np.where(ok & np.concatenate([feasible, feasible]), chi2, np.inf)
+    pick = np.where(chi2[:, :nc] <= chi2[:, nc:], np.arange(nc), np.arange(nc) + nc)
+    bic = np.take_along_axis(chi2, pick, axis=1) + k_free * math.log(n_tau)
+    best = pick[np.arange(len(pick)), np.argmin(bic, axis=1)]
+    return best, bic.min(axis=1)
+
+
+def _fit_all(allan, masks, fs, d, confidence):
+    tau = np.asarray(allan.tau)
+    avar = np.asarray(allan.avar).reshape(len(tau), -1).T  # (C, n_tau)
+    edf = np.asarray(allan.edf).reshape(len(tau), -1).T
+    n_ch, n_tau = avar.shape
+    y = jnp.log(jnp.asarray(avar))
+    k_free = masks[:, :5].sum(axis=1) + masks[:, 5]
+    feasible = k_free + 1 <= n_tau
+    if not feasible.any():
+        raise FitError(f"{n_tau} taus are too few to fit any candidate model")
+    # two starts per candidate and channel: each term at 1/2 and 1/10 of its tangent value
+    start = np.stack([_tangent_start(tau, a) for a in avar])  # (C, 6)
+    s1, s2 = start + math.log(0.5), start + math.log(0.1)
+    s1[:, 5] = s2[:, 5] = start[:, 5]
+    theta0 = np.concatenate([np.repeat(s1[:, None], len(masks), 1),
+                             np.repeat(s2[:, None], len(masks), 1)], axis=1)
+    all_masks = jnp.asarray(np.concatenate([masks, masks]))
+
+    def run(w):
+        theta, chi2, r, jac, ok = _solve_all(jnp.asarray(theta0), all_masks, y, w, d)
+        best, bic = _select(np.asarray(theta), np.asarray(chi2), np.asarray(ok), feasible,
+                            k_free, n_tau)
+        ch = np.arange(n_ch)
+        return (best, np.asarray(theta)[ch, best], np.asarray(chi2)[ch, best],
+                np.asarray(r)[ch, best], np.asarray(jac)[ch, best], bic)
+
+    w_diag = jnp.asarray(np.stack([np.diag(np.sqrt(e / 2.0)) for e in edf]))
+    best, theta, chi2, _, _, _ = run(w_diag)
+    all_masks_np = np.asarray(all_masks)
+    # Stage 2: generalised least squares with the model covariance of the ln-AVAR estimates.
+    w_gls = []
+    for c in range(n_ch):
+        if not np.isfinite(chi2[c]):
+            w_gls.append(np.asarray(w_diag[c]))
+            continue
+        p1 = _params_from_theta(jnp.asarray(theta[c]), jnp.asarray(all_masks_np[best[c]]))
+        _, _, cov_ln = estimator_covariance(p1, tau * fs, allan.n_samples, fs)
+        cov_ln = np.asarray(cov_ln)
+        chol = np.linalg.cholesky(cov_ln + 1e-12 * np.diag(np.diagonal(cov_ln)))
+        w_gls.append(np.linalg.solve(chol, np.eye(n_tau)))
+    w_gls = jnp.asarray(np.stack(w_gls))
+    best, theta, chi2, r, jac, bic = run(w_gls)
+    z = float(ndtri(0.5 + confidence / 2.0))
+    fits = []
+    for c in range(n_ch):
+        if not np.isfinite(chi2[c]):
+            fits.append(FitError(f"channel {c}: no candidate model converged"))
+            continue
+        mask = all_masks_np[best[c]]
+        active = mask > 0.5
+        dof = max(n_tau - int(active.sum()), 1)
+        j = jac[c][:, active]
+        cov = np.zeros((6, 6))
+        cov[np.ix_(active, active)] = np.linalg.pinv(j.T @ j) * max(1.0, chi2[c] / dof)
+        lo, hi = _interval(theta[c], cov, active, z)
+        m_j = jnp.asarray(mask)
+        est, low, high = (_params_from_theta(jnp.asarray(t), m_j) for t in (theta[c], lo, hi))
+        f0_resolved = bool(active[5]) and not (d.discrete and math.exp(hi[5]) >= fs / 2)
+        if not f0_resolved and active[2]:
+            bound = _f0_lower_bound(theta[c], mask, y[c], w_gls[c], d, chi2[c], confidence,
+                                    tau, fs)
+            est = eqx.tree_at(lambda p: p.f0, est, jnp.asarray(jnp.inf))
+            low = eqx.tree_at(lambda p: p.f0, low, jnp.asarray(bound))
+            high = eqx.tree_at(lambda p: p.f0, high, jnp.asarray(jnp.inf))
+            cov[5, :] = cov[:, 5] = 0.0
+        fits.append(AllanFit(
+            params=est, ci_low=low, ci_high=high, cov_log=jnp.asarray(cov),
+            residuals=jnp.asarray(r[c]), tau=jnp.asarray(tau), avar=jnp.asarray(avar[c]),
+            chi2=float(chi2[c]), dof=dof, bic=float(bic[c]),
+            terms=tuple(t for t, on in zip(TERMS, active[:5]) if on), f0_resolved=f0_resolved,
+            status="success", confidence=confidence, fs=fs, discrete=d.discrete))
+    return fits
+
+
+def _fit_fixed_f0(theta0, mask, y, w, d):
+    """chi^2 of the best fit with f0 held at exp(theta0[5])."""
+    def res(t, args):
+        return _residuals(jnp.concatenate([t, theta0[5:]]), (mask, theta0, y, w, d))
+
+    sol = optx.least_squares(res, _SOLVER, theta0[:5], max_steps=400, throw=False)
+    r = w @ (_log_avar(jnp.concatenate([sol.value, theta0[5:]]), mask, d) - y)
+    return jnp.sum(r * r)
+
+
+_profile_f0 = eqx.filter_jit(jax.vmap(_fit_fixed_f0, in_axes=(0, 0, None, None, None)))
+
+
+def _f0_lower_bound(theta, mask, y, w, d, chi2_plateau, confidence, tau, fs):
+    """Smallest f0 whose profile chi-square stays within the chi2_1 quantile of the best fit."""
+    from gyrojax._confidence import chi2_ppf
+
+    crit = float(chi2_ppf(jnp.asarray(confidence), jnp.asarray(1.0)))
+    hi = fs / 2 if d.discrete else 100.0 / float(np.min(tau))
+    grid = np.geomspace(0.01 / float(np.max(tau)), hi, 40)
+    masks = np.tile(mask, (len(grid), 1))
+    masks[:, 5] = 1.0
+    theta0 = np.tile(theta, (len(grid), 1))
+    theta0[:, 5] = np.log(grid)
+    chi2 = np.asarray(_profile_f0(jnp.asarray(theta0), jnp.asarray(masks), y, w, d))
+    ok = chi2 - chi2_plateau <= crit
+    return float(grid[np.argmax(ok)]) if ok.any() else float(hi)
+
+
+def fit_allan(
+    allan: AllanVariance,
+    terms=("Q", "N", "B", "K", "R"),
+    fs: float | None = None,
+    *,
+    select: bool = True,
+    fit_f0: bool = True,
+    continuous: bool = False,
+    confidence: float = 0.95,
+    throw: bool = True,
+):
+    """Fit the Allan-variance noise model to a measured Allan variance.
+
+    **Arguments:**
+
+    - `allan`: an `AllanVariance` (one or several channels).
+    - `terms`: the candidate terms. With `select=True` (default) every subset is fitted and the
+      one with the lowest BIC kept; with `select=False` exactly these terms are fitted.
+    - `fs`: sample rate [Hz] of the discrete-time model; default `allan.fs`.
+    - `fit_f0`: also try the bias instability with a fitted cutoff f0.
+    - `continuous`: fit the continuous-time formulas instead of the exact sampled-data ones.
+    - `confidence`: level of the parameter intervals (default 95%).
+    - `throw`: raise `FitError` on a failed fit (else report it in `status`).
+
+    **Returns:**
+
+    An `AllanFit`, or a list of them (one per channel) for a multi-channel `allan`.
+    """
+    fs = float(allan.fs if fs is None else fs)
+    if not (math.isfinite(fs) and fs > 0):
+        raise ValueError(f"`fs` must be a positive sample rate in Hz, got {fs}")
+    terms = tuple(terms)
+    bad = [t for t in terms if t not in TERMS]
+    if bad or not terms:
+        raise ValueError(f"`terms` must be a non-empty subset of {TERMS}, got {terms}")
+    if not 0 < confidence < 1:
+        raise ValueError(f"`confidence` must lie in (0, 1), got {confidence}")
+    avar = np.asarray(allan.avar)
+    if not np.all(np.isfinite(avar)) or np.any(avar <= 0):
+        bad_i = np.argwhere(~np.isfinite(avar) | (avar <= 0))[0]
+        raise ValueError(f"the Allan variance has a zero, negative or non-finite value at tau "
+                         f"index {int(bad_i[0])}; fit only positive, finite AVARs")
+    if select:
+        masks = _candidate_masks(terms, fit_f0)
+    else:
+        full = np.zeros(6)
+        full[[TERMS.index(t) for t in terms]] = 1.0
+        masks = [full]
+        if fit_f0 and "B" in terms:
+            masks.append(np.concatenate([full[:5], [1.0]]))
+        masks = np.array(masks)
+    d = _design(allan.tau, fs, not continuous)
+    fits = _fit_all(allan, masks, fs, d, confidence)
+    for i, fit in enumerate(fits):
+        if isinstance(fit, FitError):
+            if throw:
+                raise fit
+            fits[i] = fit.args[0]
+    return fits if np.ndim(allan.avar) == 2 else fits[0]

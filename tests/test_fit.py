@@ -1,0 +1,132 @@
+"""The Allan-variance fit against truth, the slope method, and bad input."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import fitting
+import gyrojax as gj
+from fitting import _allan_fit as F
+
+FS = 100.0
+
+
+@pytest.fixture(scope="module")
+def arw_rrw_log():
+    p = gj.NoiseParams(N=jnp.array([0.02, 0.05]), K=jnp.array([2e-3, 5e-4]))
+    x = np.asarray(gj.simulate(jax.random.key(3), p, FS, 1 << 20))
+    return p, gj.allan_variance(x, FS)
+
+
+def test_recovers_arw_and_rrw_within_intervals(arw_rrw_log):
+    p, av = arw_rrw_log
+    fits = fitting.fit_allan(av)
+    assert len(fits) == 2
+    for i, fit in enumerate(fits):
+        assert fit.status == "success"
+        assert set(fit.terms) == {"N", "K"}
+        for name in ("N", "K"):
+            truth = float(getattr(p, name)[i])
+            lo, hi = float(getattr(fit.ci_low, name)), float(getattr(fit.ci_high, name))
+            assert lo < truth < hi, (name, lo, truth, hi)
+        for name in ("Q", "B", "R"):
+            assert float(getattr(fit.params, name)) == 0.0 == float(getattr(fit.ci_high, name))
+        # whitened residuals of a correct model: chi^2 within 4 sd of its dof
+        assert abs(fit.chi2 - fit.dof) < 4 * np.sqrt(2 * fit.dof)
+
+
+def test_resolves_a_bias_instability_cutoff():
+    p = gj.NoiseParams(N=0.01, B=3e-3, f0=0.05, K=1e-5)
+    x = np.asarray(gj.simulate(jax.random.key(5), p, FS, 1 << 21))
+    fit = fitting.fit_allan(gj.allan_variance(x, FS))
+    assert "B" in fit.terms and fit.f0_resolved
+    assert float(fit.ci_low.f0) < 0.05 < float(fit.ci_high.f0)
+    assert float(fit.ci_low.B) < 3e-3 < float(fit.ci_high.B)
+
+
+def test_unresolved_cutoff_is_reported_as_a_bound():
+    p = gj.NoiseParams(N=0.01, B=2e-3)  # f0 = inf: the plateau everywhere
+    x = np.asarray(gj.simulate(jax.random.key(6), p, FS, 1 << 19))
+    fit = fitting.fit_allan(gj.allan_variance(x, FS))
+    assert "B" in fit.terms and not fit.f0_resolved
+    assert float(fit.params.f0) == np.inf and float(fit.ci_high.f0) == np.inf
+    assert 0 < float(fit.ci_low.f0) < FS / 2
+    assert float(fit.ci_low.B) < 2e-3 < float(fit.ci_high.B)
+
+
+def test_forced_terms_are_all_fitted(arw_rrw_log):
+    _, av = arw_rrw_log
+    fit = fitting.fit_allan(av.channel(0), terms=("N", "B", "K"), select=False)
+    assert fit.terms == ("N", "B", "K")
+
+
+def test_residual_gradients_match_finite_differences():
+    tau = jnp.logspace(-2, 3, 30)
+    d = F._design(tau, FS, True)
+    mask = jnp.ones(6)
+    theta = jnp.log(jnp.array([1e-4, 0.02, 3e-3, 1e-4, 1e-6, 0.3]))
+    y = F._log_avar(theta, mask, d) + 0.01 * jnp.sin(jnp.arange(30.0))
+    w = jnp.eye(30)
+    args = (mask, theta, y, w, d)
+    jac = jax.jacfwd(F._residuals)(theta, args)
+    for k in range(6):
+        h = 1e-6
+        e = jnp.zeros(6).at[k].set(h)
+        fd = (F._residuals(theta + e, args) - F._residuals(theta - e, args)) / (2 * h)
+        np.testing.assert_allclose(jac[:, k], fd, rtol=1e-6, atol=1e-9)
+
+
+def test_fit_model_equals_avar_model():
+    """The fit's table-based discrete model is gyrojax.avar_model to 1e-6."""
+    tau = np.unique(np.rint(np.logspace(0, 5, 40))) / FS
+    for f0 in (np.inf, 0.7, 20.0):
+        p = gj.NoiseParams(Q=1e-4, N=0.02, B=3e-3, K=1e-4, R=1e-6, f0=f0)
+        mask = jnp.array([1, 1, 1, 1, 1, float(np.isfinite(f0))])
+        theta = jnp.log(jnp.array([1e-4, 0.02, 3e-3, 1e-4, 1e-6, f0 if np.isfinite(f0) else 1.]))
+        got = np.exp(np.asarray(F._log_avar(theta, mask, F._design(tau, FS, True))))
+        np.testing.assert_allclose(got, gj.avar_model(p, tau, fs=FS), rtol=1e-6)
+
+
+def test_slope_method_on_an_exact_curve():
+    """On noise-free model curves with well separated terms the read-off is close to truth."""
+    p = gj.NoiseParams(N=0.01, K=1e-5)
+    tau = np.logspace(-2, 5, 71)
+    avar = np.asarray(gj.avar_model(p, tau))
+    edf = np.full_like(avar, 1e6)
+    av = gj.AllanVariance(tau=jnp.asarray(tau), m=jnp.asarray(np.rint(tau * FS)),
+                          avar=jnp.asarray(avar), edf=jnp.asarray(edf),
+                          alpha=jnp.zeros(71, dtype=int), ci_low=jnp.asarray(avar),
+                          ci_high=jnp.asarray(avar), fs=FS, n_samples=10**8, confidence=0.683)
+    sm = fitting.slope_method(av)
+    assert float(sm.N) == pytest.approx(0.01, rel=0.02)
+    assert float(sm.K) == pytest.approx(1e-5, rel=0.05)
+
+
+def test_datasheet_and_kalibr_views(arw_rrw_log):
+    _, av = arw_rrw_log
+    fit = fitting.fit_allan(av.channel(0))
+    ds = fit.to_datasheet("deg/s")
+    value, low, high, unit = ds["N"]
+    assert unit == "deg/sqrt(h)" and low < value < high
+    assert value == pytest.approx(float(fit.params.N) * 60)
+    kal = fit.to_kalibr("deg/s")
+    assert kal["gyroscope_noise_density"] == pytest.approx(float(fit.params.N) * np.pi / 180)
+    assert kal["gyroscope_random_walk"] == pytest.approx(float(fit.params.K) * np.pi / 180)
+    js = fit.to_json("deg/s")
+    assert js["N"]["unit"] == "deg/s/sqrt(Hz)" and js["K"]["unit"] == "deg/s/sqrt(s)"
+
+
+def test_bad_input():
+    av = gj.allan_variance(np.random.default_rng(0).standard_normal(1000), FS)
+    with pytest.raises(ValueError, match="`terms`"):
+        fitting.fit_allan(av, terms=("N", "X"))
+    zero = gj.AllanVariance(tau=av.tau, m=av.m, avar=av.avar.at[3].set(0.0), edf=av.edf,
+                            alpha=av.alpha, ci_low=av.ci_low, ci_high=av.ci_high, fs=FS,
+                            n_samples=1000, confidence=0.683)
+    with pytest.raises(ValueError, match="tau index 3"):
+        fitting.fit_allan(zero)
+    short = gj.allan_variance(np.random.default_rng(0).standard_normal(4), FS)  # 2 taus
+    with pytest.raises(fitting.FitError, match="too few"):
+        fitting.fit_allan(short, terms=("N", "K"), select=False)
+    assert isinstance(fitting.fit_allan(short, terms=("N", "K"), select=False, throw=False), str)
