@@ -378,7 +378,10 @@ def fit_allan(
             masks.append(np.concatenate([full[:5], [1.0]]))
         masks = np.array(masks)
     d = _design(allan.tau, fs, not continuous)
-    fits = _fit_all(allan, masks, fs, d, confidence)
+    try:
+        fits = _fit_all(allan, masks, fs, d, confidence)
+    except FitError as e:
+        fits = [e] * allan.n_channels
     for i, fit in enumerate(fits):
         if isinstance(fit, FitError):
             if throw:

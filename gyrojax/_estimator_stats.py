@@ -6,7 +6,8 @@ With E_m = int |H_m|^2 S dnu and M_ij = int |H_i|^2 |H_j|^2 S^2 dnu (Parseval on
 cross-covariance of the two second-difference sequences), the estimates sigma^2_i from n_i terms
 have, for m << T,
 
-    E[sigma^2_i] = E_i / (2 m_i^2),   Cov(ln sigma^2_i, ln sigma^2_j) = 2 M_ij / (max(n_i, n_j) E_i E_j),
+    E[sigma^2_i] = E_i / (2 m_i^2),
+    Cov(ln sigma^2_i, ln sigma^2_j) = 2 M_ij / (max(n_i, n_j) E_i E_j),
 
 so edf_i = n_i E_i^2 / M_ii (Greenhall's spectral EDF). This is what the fit uses to weight
 correlated neighbouring taus. The integrals run on a log-spaced frequency grid; where a cluster's
