@@ -6,6 +6,7 @@ import gyrojax as _gyrojax  # noqa: F401  (float64 mode, shared types)
 
 from ._allan_fit import AllanFit as AllanFit
 from ._allan_fit import FitError as FitError
+from ._allan_fit import filtered_prefix as filtered_prefix
 from ._allan_fit import fit_allan as fit_allan
 from ._slope import slope_method as slope_method
 

@@ -17,6 +17,7 @@ Term selection: every non-empty subset of the requested terms (bias instability 
 and with a fitted cutoff f0) is fitted under one `vmap`, and the subset with the lowest BIC wins.
 """
 
+import dataclasses
 import itertools
 import math
 
@@ -213,22 +214,48 @@ _solve_all = eqx.filter_jit(jax.vmap(jax.vmap(_solve_one, in_axes=(0, 0, None, N
                                      in_axes=(0, None, 0, 0, None)))
 
 
-def _select(theta, chi2, ok, feasible, k_free, n_tau):
-    """Best start per candidate, then the candidate with the lowest BIC; per channel."""
+def _select(theta, chi2, ok, feasible, k_free, penalty):
+    """Best start per candidate, then the candidate with the lowest chi^2 + penalty * k."""
     nc = len(k_free)
     chi2 = np.where(ok & np.concatenate([feasible, feasible]), chi2, np.inf)
     pick = np.where(chi2[:, :nc] <= chi2[:, nc:], np.arange(nc), np.arange(nc) + nc)
-    bic = np.take_along_axis(chi2, pick, axis=1) + k_free * math.log(n_tau)
+    bic = np.take_along_axis(chi2, pick, axis=1) + k_free * penalty
     best = pick[np.arange(len(pick)), np.argmin(bic, axis=1)]
     return best, bic.min(axis=1)
 
 
-def _fit_all(allan, masks, fs, d, confidence):
+_EIG_FLOOR = 1e-2
+
+
+def _whitening(cov_ln: np.ndarray) -> np.ndarray:
+    """W with W^T W = C^-1 for the modelled covariance C of the ln-AVAR estimates.
+
+    The correlation matrix's eigenvalues are floored at 1%: neighbouring taus are correlated
+    up to 0.99+, and the modelled correlations are only good to about a percent (the m << T
+    approximation, the fitted rather than true model), so directions with less variance than
+    that would weigh the data by the model's own error.
+    """
+    sd = np.sqrt(np.diagonal(cov_ln))
+    ev, vec = np.linalg.eigh(cov_ln / np.outer(sd, sd))
+    corr = (vec * np.maximum(ev, _EIG_FLOOR)) @ vec.T
+    chol = np.linalg.cholesky(corr * np.outer(sd, sd))
+    return np.linalg.solve(chol, np.eye(len(sd)))
+
+
+def _drop_leading(allan: AllanVariance, k: int) -> AllanVariance:
+    return AllanVariance(tau=allan.tau[k:], m=allan.m[k:], avar=allan.avar[k:],
+                         edf=allan.edf[k:], alpha=allan.alpha[k:], ci_low=allan.ci_low[k:],
+                         ci_high=allan.ci_high[k:], fs=allan.fs, n_samples=allan.n_samples,
+                         confidence=allan.confidence)
+
+
+def _fit_all(allan, masks, fs, d, confidence, criterion):
     tau = np.asarray(allan.tau)
     avar = np.asarray(allan.avar).reshape(len(tau), -1).T  # (C, n_tau)
     edf = np.asarray(allan.edf).reshape(len(tau), -1).T
     n_ch, n_tau = avar.shape
     y = jnp.log(jnp.asarray(avar))
+    penalty = {"bic": math.log(n_tau), "aic": 2.0}[criterion]
     k_free = masks[:, :5].sum(axis=1) + masks[:, 5]
     feasible = k_free + 1 <= n_tau
     if not feasible.any():
@@ -241,16 +268,16 @@ def _fit_all(allan, masks, fs, d, confidence):
                              np.repeat(s2[:, None], len(masks), 1)], axis=1)
     all_masks = jnp.asarray(np.concatenate([masks, masks]))
 
-    def run(w):
+    def run(w, theta0):
         theta, chi2, r, jac, ok = _solve_all(jnp.asarray(theta0), all_masks, y, w, d)
-        best, bic = _select(np.asarray(theta), np.asarray(chi2), np.asarray(ok), feasible,
-                            k_free, n_tau)
+        theta = np.asarray(theta)
+        best, bic = _select(theta, np.asarray(chi2), np.asarray(ok), feasible, k_free, penalty)
         ch = np.arange(n_ch)
-        return (best, np.asarray(theta)[ch, best], np.asarray(chi2)[ch, best],
-                np.asarray(r)[ch, best], np.asarray(jac)[ch, best], bic)
+        return (best, theta[ch, best], np.asarray(chi2)[ch, best], np.asarray(r)[ch, best],
+                np.asarray(jac)[ch, best], bic, theta)
 
     w_diag = jnp.asarray(np.stack([np.diag(np.sqrt(e / 2.0)) for e in edf]))
-    best, theta, chi2, _, _, _ = run(w_diag)
+    best, theta, chi2, _, _, _, theta_all = run(w_diag, theta0)
     all_masks_np = np.asarray(all_masks)
     # Stage 2: generalised least squares with the model covariance of the ln-AVAR estimates.
     w_gls = []
@@ -260,11 +287,13 @@ def _fit_all(allan, masks, fs, d, confidence):
             continue
         p1 = _params_from_theta(jnp.asarray(theta[c]), jnp.asarray(all_masks_np[best[c]]))
         _, _, cov_ln = estimator_covariance(p1, tau * fs, allan.n_samples, fs)
-        cov_ln = np.asarray(cov_ln)
-        chol = np.linalg.cholesky(cov_ln + 1e-12 * np.diag(np.diagonal(cov_ln)))
-        w_gls.append(np.linalg.solve(chol, np.eye(n_tau)))
+        w_gls.append(_whitening(np.asarray(cov_ln)))
     w_gls = jnp.asarray(np.stack(w_gls))
-    best, theta, chi2, r, jac, bic = run(w_gls)
+    # stage 2 starts from stage 1's solution of each candidate and from the tangent start
+    nc = len(masks)
+    warm = theta0.copy()
+    warm[:, :nc] = np.where(np.isfinite(theta_all[:, :nc]), theta_all[:, :nc], theta0[:, :nc])
+    best, theta, chi2, r, jac, bic, _ = run(w_gls, warm)
     z = float(ndtri(0.5 + confidence / 2.0))
     fits = []
     for c in range(n_ch):
@@ -326,12 +355,34 @@ def _f0_lower_bound(theta, mask, y, w, d, chi2_plateau, confidence, tau, fs):
     return float(grid[np.argmax(ok)]) if ok.any() else float(hi)
 
 
+def filtered_prefix(allan: AllanVariance) -> int:
+    """Number of leading taus bent by a sensor's internal low-pass filter.
+
+    Below a filter's time constant white noise averages less than N^2/tau: the ADEV curve starts
+    shallower than the -1/2 slope and only then steepens to it (no model term is shallower than
+    -1/2 at the shortest taus while steeper ones follow). The leading taus whose local slope
+    is above -0.4, when a slope of -0.4 or steeper follows within the first decade, are those.
+    """
+    tau = np.asarray(allan.tau)
+    la = np.log(np.asarray(allan.avar).reshape(len(tau), -1)).mean(axis=1)
+    if len(tau) < 4:
+        return 0
+    slope = np.gradient(la, np.log(tau)) / 2.0  # ADEV slope
+    decade = tau <= 10.0 * tau[0]
+    steep = np.flatnonzero((slope <= -0.4) & decade)
+    if steep.size == 0 or steep[0] == 0:
+        return 0
+    return int(steep[0])
+
+
 def fit_allan(
     allan: AllanVariance,
     terms=("Q", "N", "B", "K", "R"),
     fs: float | None = None,
     *,
     select: bool = True,
+    tau_min="auto",
+    criterion: str = "bic",
     fit_f0: bool = True,
     continuous: bool = False,
     confidence: float = 0.95,
@@ -345,6 +396,10 @@ def fit_allan(
     - `terms`: the candidate terms. With `select=True` (default) every subset is fitted and the
       one with the lowest BIC kept; with `select=False` exactly these terms are fitted.
     - `fs`: sample rate [Hz] of the discrete-time model; default `allan.fs`.
+    - `criterion`: the information criterion of the term selection, `"bic"` (penalty ln n_tau
+      per parameter) or `"aic"` (2 per parameter: keeps weakly supported terms more often).
+    - `tau_min`: shortest tau [s] to fit; `"auto"` drops the taus bent by a sensor's internal
+      filter (`filtered_prefix`), `None` fits every tau.
     - `fit_f0`: also try the bias instability with a fitted cutoff f0.
     - `continuous`: fit the continuous-time formulas instead of the exact sampled-data ones.
     - `confidence`: level of the parameter intervals (default 95%).
@@ -363,6 +418,8 @@ def fit_allan(
         raise ValueError(f"`terms` must be a non-empty subset of {TERMS}, got {terms}")
     if not 0 < confidence < 1:
         raise ValueError(f"`confidence` must lie in (0, 1), got {confidence}")
+    if criterion not in ("bic", "aic"):
+        raise ValueError(f"`criterion` must be 'bic' or 'aic', got {criterion!r}")
     avar = np.asarray(allan.avar)
     if not np.all(np.isfinite(avar)) or np.any(avar <= 0):
         bad_i = np.argwhere(~np.isfinite(avar) | (avar <= 0))[0]
@@ -377,12 +434,23 @@ def fit_allan(
         if fit_f0 and "B" in terms:
             masks.append(np.concatenate([full[:5], [1.0]]))
         masks = np.array(masks)
+    skip = 0
+    if tau_min == "auto":
+        skip = filtered_prefix(allan)
+    elif tau_min is not None:
+        skip = int(np.searchsorted(np.asarray(allan.tau), float(tau_min) * (1 - 1e-9)))
+    if skip:
+        allan = _drop_leading(allan, skip)
     d = _design(allan.tau, fs, not continuous)
     try:
-        fits = _fit_all(allan, masks, fs, d, confidence)
+        fits = _fit_all(allan, masks, fs, d, confidence, criterion)
     except FitError as e:
         fits = [e] * allan.n_channels
     for i, fit in enumerate(fits):
+        if skip and isinstance(fit, AllanFit):
+            fits[i] = dataclasses.replace(
+                fit, status=f"success ({skip} short taus below {float(allan.tau[0]):g} s "
+                "excluded: internal filtering)")
         if isinstance(fit, FitError):
             if throw:
                 raise fit

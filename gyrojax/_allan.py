@@ -62,6 +62,34 @@ class AllanVariance(eqx.Module):
     def n_channels(self) -> int:
         return 1 if self.avar.ndim == 1 else self.avar.shape[1]
 
+    @classmethod
+    def from_adev(cls, tau, adev, fs: float, n_samples: int, *, confidence: float = 0.683,
+                  noise="auto") -> "AllanVariance":
+        """An `AllanVariance` from a published or externally computed ADEV curve.
+
+        **Arguments:** `tau` [s] and `adev` [u] (shape `(n_tau,)` or `(n_tau, C)`), the sample
+        rate `fs` [Hz] and the log length `n_samples` the curve came from (it sets the EDFs; when
+        unknown, `2 * max(m) + 1` is the shortest log consistent with the curve, hence the most
+        conservative).
+        """
+        fs = _check_fs(fs)
+        tau = np.asarray(tau, dtype=np.float64)
+        adev = np.asarray(adev, dtype=np.float64)
+        if tau.ndim != 1 or adev.shape[0] != tau.shape[0] or adev.ndim > 2:
+            raise ValueError(f"`tau` must be 1-D and `adev` (n_tau,) or (n_tau, C); got "
+                             f"{tau.shape} and {adev.shape}")
+        if not (np.all(np.isfinite(adev)) and np.all(adev > 0)):
+            raise ValueError("`adev` must be positive and finite")
+        ms = np.rint(tau * fs).astype(np.int64)
+        if np.any(ms < 1) or np.any(np.diff(ms) <= 0) or 2 * ms.max() > n_samples:
+            raise ValueError("`tau` must be increasing multiples of 1/fs no longer than "
+                             "n_samples / (2 fs)")
+        a2 = adev.reshape(len(tau), -1) ** 2
+        n_terms = n_samples + 1 - 2 * ms
+        sums = a2 * (2.0 * ms.astype(np.float64) ** 2 * n_terms)[:, None]
+        return _finish(sums, ms, int(n_samples), fs, adev.ndim == 1, noise,
+                       _check_confidence(confidence))
+
     def channel(self, i: int) -> "AllanVariance":
         """The result of one channel of a multi-channel log."""
         if self.avar.ndim == 1:

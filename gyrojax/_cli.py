@@ -1,4 +1,4 @@
-"""The `gyrojax` command line: `gyrojax demo` and `gyrojax allan`."""
+"""The `gyrojax` command line: `gyrojax demo`, `gyrojax allan`, `gyrojax fit`."""
 
 import argparse
 import sys
@@ -21,6 +21,26 @@ class _Progress:
                   flush=True)
 
 
+class _Bar:
+    """A progress bar over a known number of steps, on stderr ('\\r'-redrawn on a terminal)."""
+
+    def __init__(self, total: int, quiet: bool = False, width: int = 30):
+        self.total, self.done, self.quiet, self.width = max(total, 1), 0, quiet, width
+        self.start = time.perf_counter()
+        self.tty = sys.stderr.isatty()
+
+    def step(self, message: str):
+        self.done += 1
+        if self.quiet:
+            return
+        filled = int(self.width * self.done / self.total)
+        bar = "#" * filled + "." * (self.width - filled)
+        line = (f"[{bar}] {self.done}/{self.total} {time.perf_counter() - self.start:6.1f} s "
+                f"{message}")
+        end = "\n" if (not self.tty or self.done == self.total) else ""
+        print(("\r" if self.tty else "") + line[:160], end=end, file=sys.stderr, flush=True)
+
+
 def _save_figure(fig, path):
     from ._io import atomic_write
 
@@ -30,7 +50,7 @@ def _save_figure(fig, path):
 def _demo(args) -> int:
     import jax
 
-    from . import _paper, units
+    from . import _paper
     from ._allan import allan_variance
     from ._io import allan_to_json, write_json
     from ._plot import plot_allan
@@ -60,17 +80,58 @@ def _demo(args) -> int:
                      names=[f"AM-GYRO V02, {a} axis (simulated)" for a in names],
                      title=f"Overlapping Allan deviation, {duration / 3600:.2f} h at {fs:g} Hz")
     _save_figure(fig, out / "allan.png")
-    ds = units.to_datasheet(params, "deg/s")
-    print("\nSimulated noise (Table 3 units) and the measured Allan deviation:")
-    print(f"{'axis':<6}{'N [deg/sqrt(h)]':>17}{'K [deg/h/sqrt(h)]':>19}{'B [deg/h]':>11}"
-          f"{'ADEV(1 s) [deg/h]':>19}{'min ADEV [deg/h]':>18}")
-    adev_h = np.asarray(allan.adev) * 3600.0
-    i1 = int(np.argmin(np.abs(np.asarray(allan.tau) - 1.0)))
-    for i, a in enumerate(names):
-        print(f"{a:<6}{float(ds.N[i]):>17.4f}{float(ds.K[i]):>19.4f}{float(ds.B[i]):>11.4f}"
-              f"{adev_h[i1, i]:>19.4f}{adev_h[:, i].min():>18.4f}")
     say(f"wrote {out / 'allan.png'} and {out / 'allan.json'}")
+    _demo_fit(allan, params, names, out, duration, say)
     return 0
+
+
+def _demo_fit(allan, params, names, out, duration, say):
+    """Fit both axes, compare with Table 3, and write fit.png, fit.json and table3.md."""
+    from fitting import fit_allan, slope_method
+    from fitting._report import covers, fit_note, table3
+
+    from . import _paper
+    from ._io import atomic_write, write_json
+    from ._plot import plot_allan
+
+    say("fitting the noise model to both axes (term selection by BIC, 95% intervals)")
+    auto = dict(zip(names, fit_allan(allan)))
+    say("fitting the paper's three-term model (N, B, K) as well")
+    paper_model = dict(zip(names, fit_allan(allan, terms=("N", "B", "K"), select=False)))
+    slope = {a: slope_method(allan, i) for i, a in enumerate(names)}
+    truth = _paper.TABLE3_DATASHEET
+    text = [f"# Table 3 reproduced from a simulated {duration / 3600:.2f} h log at 1 kHz", "",
+            "Automatic term selection:", "", table3(truth, auto, slope, "deg/s", names), "",
+            "The paper's model (N, B, K forced):", "",
+            table3(truth, paper_model, slope, "deg/s", names), ""]
+    for a in names:
+        text.append(f"- {a}: kept {'+'.join(auto[a].terms)}; truth inside the three-term "
+                    f"model's intervals: {covers(paper_model[a], truth[a], 'deg/s')}")
+    if duration < 6 * 3600:
+        text.append("- RRW only rises above the bias-instability plateau beyond about 3000 s for "
+                    "these values; a log this short cannot resolve K (run --paper-length).")
+    report = "\n".join(text) + "\n"
+    print("\n" + report)
+    atomic_write(out / "table3.md", lambda tmp: Path(tmp).write_text(report))
+    write_json(out / "fit.json", {"unit": "deg/s", "channels": [
+        {"name": a, "terms": list(auto[a].terms), "status": auto[a].status,
+         "params": auto[a].to_json("deg/s"),
+         "paper_model": paper_model[a].to_json("deg/s")} for a in names]})
+    fig = plot_allan(allan, paper_model_params(paper_model, names), unit="deg/s",
+                     display_unit="deg/h", model_fs=allan.fs, model_label="fitted N+B+K model",
+                     names=[f"AM-GYRO V02, {a} axis (simulated)" for a in names],
+                     notes=[fit_note(paper_model[a], "deg/s") for a in names],
+                     title="Noise-model fit (95% intervals)")
+    _save_figure(fig, out / "fit.png")
+    say(f"wrote {out / 'fit.png'}, {out / 'fit.json'} and {out / 'table3.md'}")
+
+
+def paper_model_params(fits, names):
+    """One NoiseParams with an entry per axis, from per-axis fits."""
+    from ._noise import FIELDS, NoiseParams
+
+    return NoiseParams(**{f: np.array([float(getattr(fits[a].params, f)) for a in names])
+                          for f in FIELDS})
 
 
 def _params_json(params, unit, names):
@@ -122,6 +183,73 @@ def _allan(args) -> int:
     return 0
 
 
+def _fit(args) -> int:
+    from fitting import fit_allan
+    from fitting._report import fit_note, kalibr_values, kalibr_yaml
+
+    from . import units
+    from ._allan import allan_variance
+    from ._io import atomic_write, load_log, write_json
+    from ._plot import plot_allan
+
+    units.rate_factor(args.units)
+    terms = tuple(t.strip() for t in args.terms.split(","))
+    for f in args.files:
+        if not Path(f).exists():
+            raise ValueError(f"{f}: no such file")
+    bar = _Bar(3 * len(args.files), args.quiet)
+    channels, kalibr_files, failures = [], {}, 0
+    for path in args.files:
+        stem = Path(path).stem
+        data, names = load_log(path, args.columns)
+        bar.step(f"{Path(path).name}: {data.shape[0]:,} x {data.shape[1]} loaded")
+        allan = allan_variance(data, args.rate, "log")
+        del data
+        bar.step(f"{Path(path).name}: Allan deviation, {len(allan.tau)} taus")
+        fits = fit_allan(allan, terms=terms, select=not args.no_select, throw=False)
+        fits = fits if isinstance(fits, list) else [fits]
+        bar.step(f"{Path(path).name}: fitted {len(fits)} channel(s)")
+        axes, notes, models = {}, [], []
+        for name, fit in zip(names, fits):
+            entry = {"name": name, "file": str(path)}
+            if isinstance(fit, str):
+                failures += 1
+                print(f"gyrojax: {path} column {name!r}: fit failed: {fit}", file=sys.stderr)
+                entry.update(status=f"failed: {fit}", terms=[], params=None)
+                notes.append(f"fit failed: {fit}")
+                models.append(None)
+            else:
+                entry.update(status=fit.status, terms=list(fit.terms),
+                             params=fit.to_json(args.units),
+                             datasheet={k: {"value": v[0], "low": v[1], "high": v[2], "unit": v[3]}
+                                        for k, v in fit.to_datasheet(args.units).items()},
+                             chi2=fit.chi2, dof=fit.dof, confidence=fit.confidence)
+                axes[name] = kalibr_values(fit, args.units)
+                entry["kalibr"] = axes[name]
+                notes.append(fit_note(fit, args.units))
+                models.append(fit.params)
+            channels.append(entry)
+        if args.plot:
+            for i, name in enumerate(names):
+                fig = plot_allan(allan.channel(i), models[i], unit=args.units,
+                                 display_unit=args.plot_units, names=[f"{stem}: {name}"],
+                                 model_fs=args.rate, notes=[notes[i]], model_label="fitted model")
+                _save_figure(fig, Path(args.plot) / f"{stem}_{name}.png")
+        if args.kalibr and axes:
+            text = kalibr_yaml(str(path), axes, args.rate)
+            target = Path(args.kalibr) / f"{stem}.imu.yaml"
+            atomic_write(target, lambda tmp, text=text: Path(tmp).write_text(text))
+            kalibr_files[str(path)] = str(target)
+    write_json(args.json, {"unit": args.units, "fs": args.rate, "channels": channels,
+                           "kalibr_files": kalibr_files})
+    if not args.quiet:
+        for c in channels:
+            kept = "+".join(c["terms"]) or "-"
+            print(f"{c['file']} {c['name']}: {kept} ({c['status']})", file=sys.stderr)
+        print(f"wrote {args.json}", file=sys.stderr)
+    return 1 if failures else 0
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="gyrojax", description="Noise characterisation and fusion of MEMS gyroscopes.")
@@ -150,6 +278,21 @@ def _parser() -> argparse.ArgumentParser:
     allan.add_argument("--chunk-size", type=int, help="read a .npy out of core in chunks")
     allan.add_argument("--quiet", action="store_true")
     allan.set_defaults(func=_allan)
+
+    fit = sub.add_parser("fit", help="Allan deviation and noise-model fit of rate logs")
+    fit.add_argument("files", nargs="+", help="CSV or .npy logs, one column per gyro axis")
+    fit.add_argument("--rate", type=float, required=True, help="sample rate in Hz")
+    fit.add_argument("--units", default="deg/s", help="rate unit of the logs (default deg/s)")
+    fit.add_argument("--columns", help="comma-separated column names or 0-based indices")
+    fit.add_argument("--json", required=True, help="output JSON with every channel's fit")
+    fit.add_argument("--plot", help="folder for one PNG per channel")
+    fit.add_argument("--plot-units", default="deg/h", help="y-axis unit of the plots")
+    fit.add_argument("--kalibr", help="folder for one Kalibr <stem>.imu.yaml per file")
+    fit.add_argument("--terms", default="Q,N,B,K,R", help="candidate terms (default Q,N,B,K,R)")
+    fit.add_argument("--no-select", action="store_true",
+                     help="fit exactly --terms instead of selecting the supported ones")
+    fit.add_argument("--quiet", action="store_true")
+    fit.set_defaults(func=_fit)
     return parser
 
 

@@ -55,7 +55,7 @@ def _grid(n_samples: int):
 def _moments(params: NoiseParams, m, nu, w, step, fs):
     s = rate_psd_per_sample(params, nu, fs)
     phase = jnp.pi * m[:, None] * nu[None, :]
-    fast = m[:, None] * step[None, :] > 0.5
+    fast = m[:, None] * step[None, :] > 0.2
     sin4 = jnp.where(fast, 0.375, jnp.sin(phase) ** 4)
     a = 4.0 * sin4 / jnp.sin(jnp.pi * nu)[None, :] ** 2
     # the grid covers (0, 1/2]; the integrands are even in nu, hence the factors 2

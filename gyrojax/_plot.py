@@ -22,7 +22,8 @@ def _term_label(term: str, params_ds) -> str:
 
 
 def plot_allan(allan, params=None, *, unit: str = "deg/s", display_unit: str = "deg/h",
-               names=None, title: str | None = None, model_fs: float | None = None) -> Figure:
+               names=None, title: str | None = None, model_fs: float | None = None,
+               notes=None, model_label: str = "model") -> Figure:
     """Log-log Allan deviation per channel with confidence bars, and optionally a noise model.
 
     **Arguments:**
@@ -32,6 +33,7 @@ def plot_allan(allan, params=None, *, unit: str = "deg/s", display_unit: str = "
       term lines, labelled in datasheet units.
     - `display_unit`: the rate unit of the y axis.
     - `names`: channel names; `title`: figure title; `model_fs`: draw the discrete-time model.
+    - `notes`: one text block per channel printed on its panel (e.g. fitted values).
 
     **Returns:** a matplotlib `Figure` (save it with `fig.savefig(path, dpi=...)`).
     """
@@ -54,7 +56,7 @@ def plot_allan(allan, params=None, *, unit: str = "deg/s", display_unit: str = "
         if params is not None:
             p_i, ds_i = params.select(i), params_ds.select(i)
             ax.loglog(dense, np.sqrt(np.asarray(avar_model(p_i, dense, model_fs))) * scale,
-                      color="tab:orange", lw=2, label="model")
+                      color="tab:orange", lw=2, label=model_label)
             for term, curve in avar_terms(p_i, dense, model_fs).items():
                 if float(getattr(p_i, term)) > 0:
                     name, color = _TERM_STYLE[term]
@@ -68,7 +70,11 @@ def plot_allan(allan, params=None, *, unit: str = "deg/s", display_unit: str = "
         ax.set_ylabel(f"Allan deviation [{display_unit}]")
         ax.set_title(names[i])
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=8, loc="best")
+        ax.legend(fontsize=8, loc="upper right")
+        if notes is not None and notes[i]:
+            ax.text(0.02, 0.02, notes[i], transform=ax.transAxes, fontsize=7.5, family="monospace",
+                    va="bottom", ha="left", bbox=dict(boxstyle="round", fc="white", ec="0.7",
+                                                      alpha=0.9))
     if title:
         fig.suptitle(title)
     return fig

@@ -91,3 +91,41 @@ def test_missing_file_and_bad_rate(tmp_path):
     assert res.returncode == 2 and "no such file" in res.stderr and "Traceback" not in res.stderr
     res = run("allan", str(tmp_path / "nope.csv"), "--rate", "-5", "--json", "x.json")
     assert res.returncode == 2 and "--rate must be a positive" in res.stderr
+
+
+def test_fit_writes_json_plots_and_kalibr(tmp_path):
+    import jax
+
+    import gyrojax as gj
+
+    p = gj.NoiseParams(N=np.array([0.02, 0.05]), K=np.array([2e-3, 5e-4]))
+    x = np.asarray(gj.simulate(jax.random.key(3), p, 100.0, 1 << 18))
+    path = tmp_path / "imu.npy"
+    np.save(path, x)
+    out = tmp_path / "fit.json"
+    res = run("fit", str(path), "--rate", "100", "--units", "deg/s", "--json", str(out),
+              "--plot", str(tmp_path / "plots"), "--kalibr", str(tmp_path / "kalibr"))
+    assert res.returncode == 0, res.stderr
+    doc = json.loads(out.read_text())
+    assert [c["name"] for c in doc["channels"]] == ["col0", "col1"]
+    for c, n_true in zip(doc["channels"], (0.02, 0.05)):
+        assert c["status"].startswith("success")
+        n = c["params"]["N"]
+        assert n["unit"] == "deg/s/sqrt(Hz)" and n["low"] < n_true < n["high"]
+        assert set(c["params"]) == {"Q", "N", "B", "K", "R", "f0"}
+    assert (tmp_path / "plots" / "imu_col0.png").stat().st_size > 20_000
+    yaml = (tmp_path / "kalibr" / "imu.imu.yaml").read_text()
+    n_si = max(c["kalibr"]["gyroscope_noise_density"] for c in doc["channels"])
+    assert f"gyroscope_noise_density: {n_si:.6e}" in yaml
+    assert n_si == pytest.approx(0.05 * np.pi / 180, rel=0.02)
+    assert "gyroscope_random_walk:" in yaml and "col0" in yaml and "col1" in yaml
+    assert "[" in res.stderr  # the progress bar
+
+
+def test_fit_bad_file_leaves_no_output(tmp_path):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("gx\n1\nnan\n")
+    out = tmp_path / "fit.json"
+    res = run("fit", str(bad), "--rate", "100", "--json", str(out))
+    assert res.returncode == 2 and "non-finite" in res.stderr and "Traceback" not in res.stderr
+    assert not out.exists()

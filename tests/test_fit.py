@@ -1,5 +1,7 @@
 """The Allan-variance fit against truth, the slope method, and bad input."""
 
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -130,3 +132,29 @@ def test_bad_input():
     with pytest.raises(fitting.FitError, match="too few"):
         fitting.fit_allan(short, terms=("N", "K"), select=False)
     assert isinstance(fitting.fit_allan(short, terms=("N", "K"), select=False, throw=False), str)
+
+
+ADIS = Path(__file__).parent / "data" / "adis16448_gyro_adev.csv"
+
+
+def test_real_adis16448_curve():
+    """A measured curve is not the model: the filtered short taus are excluded, the misfit
+    inflates the intervals, and N lands near the published values (datasheet 0.66 deg/sqrt(h),
+    EuRoC's Kalibr calibration 1.6968e-4 rad/s/sqrt(Hz) = 0.583 deg/sqrt(h))."""
+    d = np.loadtxt(ADIS, delimiter=",", skiprows=1)
+    tau, adev = d[:, 0], d[:, 1:] / 3600.0  # deg/h -> deg/s
+    fs = 200.0
+    av = gj.AllanVariance.from_adev(tau, adev, fs, n_samples=2 * int(round(tau[-1] * fs)) + 1)
+    assert fitting.filtered_prefix(av) >= 1
+    fits = fitting.fit_allan(av)
+    for fit in fits:
+        assert "excluded: internal filtering" in fit.status
+        assert {"N", "B"} <= set(fit.terms)
+        n_ds = fit.to_datasheet("deg/s")["N"][0]
+        assert 0.45 < n_ds < 0.75
+        # chi^2/dof >> 1 on real data, and the intervals were widened by it
+        assert fit.chi2 / fit.dof > 3
+        b = fit.to_datasheet("deg/s")["B"]
+        assert b[1] < b[0] < b[2]
+        # the bias instability sits at the curve's minimum / 0.664, within a factor 1.5
+        assert 1 / 1.5 < b[0] / (adev.min(axis=0).mean() * 3600 / 0.664) < 1.5

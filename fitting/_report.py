@@ -1,0 +1,85 @@
+"""Human-readable views of fits: the figure note, the Kalibr file, the paper's Table 3 layout."""
+
+import math
+
+import numpy as np
+
+from gyrojax import units
+
+from ._allan_fit import AllanFit
+
+
+def fit_note(fit: AllanFit, unit: str) -> str:
+    """The fitted terms in datasheet units with their intervals, one per line."""
+    ds = fit.to_datasheet(unit)
+    pct = f"{100 * fit.confidence:g}%"
+    lines = [f"fit: {'+'.join(fit.terms)}  ({pct} intervals, chi2/dof {fit.chi2:.0f}/{fit.dof})"]
+    for term in fit.terms:
+        v, lo, hi, u = ds[term]
+        lines.append(f"{term} = {v:.3g} [{lo:.3g}, {hi:.3g}] {u}")
+    if "B" in fit.terms:
+        v, lo, hi, _ = ds["f0"]
+        lines.append(f"f0 = {v:.3g} [{lo:.3g}, {hi:.3g}] Hz" if fit.f0_resolved
+                     else f"f0 unresolved: > {lo:.3g} Hz")
+    return "\n".join(lines)
+
+
+def kalibr_values(fit: AllanFit, unit: str) -> dict:
+    """Kalibr N and K of one axis [SI]; an unresolved K is replaced by its upper bound
+    sqrt(3 AVAR(tau_max) / tau_max), the largest rate random walk the log allows."""
+    k = fit.to_kalibr(unit)
+    note = ""
+    if "K" not in fit.terms:
+        tau, avar = float(fit.tau[-1]), float(fit.avar[-1])
+        k_bound = math.sqrt(3.0 * avar / tau)
+        k["gyroscope_random_walk"] = float(units.convert_rate(k_bound, unit, "rad/s"))
+        note = "K not resolved by this log: upper bound from the longest tau"
+    if "N" not in fit.terms:
+        note = (note + "; " if note else "") + "N not resolved by this log"
+    return {**k, "note": note}
+
+
+def kalibr_yaml(source: str, axes: dict, fs: float) -> str:
+    """A Kalibr `imu.yaml` gyro section: the largest value over the axes, each axis below."""
+    n = max(v["gyroscope_noise_density"] for v in axes.values())
+    k = max(v["gyroscope_random_walk"] for v in axes.values())
+    lines = [
+        f"# gyrojax fit of {source}: continuous-time gyroscope noise for Kalibr.",
+        "# One value per IMU: the largest over the gyro axes below (the conservative choice).",
+        f"gyroscope_noise_density: {n:.6e}  # [rad/s/sqrt(Hz)] angle random walk N",
+        f"gyroscope_random_walk: {k:.6e}  # [rad/s^2/sqrt(Hz)] rate random walk K "
+        "(not the bias instability)",
+        f"update_rate: {fs:g}  # [Hz]",
+        "# per axis:",
+    ]
+    for name, v in axes.items():
+        extra = f"  ({v['note']})" if v.get("note") else ""
+        lines.append(f"#   {name}: gyroscope_noise_density {v['gyroscope_noise_density']:.6e}, "
+                     f"gyroscope_random_walk {v['gyroscope_random_walk']:.6e}{extra}")
+    return "\n".join(lines) + "\n"
+
+
+def table3(truth: dict, fits: dict, slope: dict, unit: str, axes) -> str:
+    """The paper's Table 3 layout (N deg/sqrt(h), K deg/h/sqrt(h), B deg/h), one column per axis:
+    truth, our estimate with its interval, the slope method's read-off."""
+    rows = [("Angle Random Walk (N) [deg/sqrt(h)]", "N"), ("Rate Random Walk (K) [deg/h/sqrt(h)]",
+                                                          "K"), ("Bias Stability (B) [deg/h]", "B")]
+    head = "| noise | " + " | ".join(f"{a} truth | {a} gyrojax (95%) | {a} slope" for a in axes)
+    out = [head + " |", "|---" * (1 + 3 * len(axes)) + "|"]
+    for label, term in rows:
+        cells = [label]
+        for a in axes:
+            v, lo, hi, _ = fits[a].to_datasheet(unit)[term]
+            est = (f"{v:.4f} [{lo:.4f}, {hi:.4f}]" if term in fits[a].terms
+                   else "not resolved")
+            sm = float(getattr(units.to_datasheet(slope[a], unit), term))
+            cells += [f"{truth[a][term]:.4f}", est, f"{sm:.4f}"]
+        out.append("| " + " | ".join(cells) + " |")
+    return "\n".join(out)
+
+
+def covers(fit: AllanFit, truth_datasheet: dict, unit: str) -> dict:
+    """Whether each true datasheet value lies inside the fit's interval."""
+    ds = fit.to_datasheet(unit)
+    return {t: bool(ds[t][1] <= v <= ds[t][2]) for t, v in truth_datasheet.items()
+            if not np.isnan(v)}
