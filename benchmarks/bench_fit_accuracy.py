@@ -79,7 +79,8 @@ def main():
     import gyrojax as gj
 
     lines = [f"### bench_fit_accuracy.py: {args.runs} logs per scenario at "
-             f"{FS:g} Hz, term selection by {args.criterion.upper()}, {datetime.date.today()}, {platform.machine()}, {os.cpu_count()} cores",
+             f"{FS:g} Hz, term selection by {args.criterion.upper()}, "
+             f"{datetime.date.today()}, {platform.machine()}, {os.cpu_count()} cores",
              ""]
     t_start = time.perf_counter()
     for name, (truth, n_samples) in SCENARIOS.items():
