@@ -8,6 +8,9 @@ from ._allan_fit import AllanFit as AllanFit
 from ._allan_fit import FitError as FitError
 from ._allan_fit import filtered_prefix as filtered_prefix
 from ._allan_fit import fit_allan as fit_allan
+from ._covariance_fit import CovarianceFit as CovarianceFit
+from ._covariance_fit import fit_allan_covariance as fit_allan_covariance
+from ._covariance_fit import nearest_correlation as nearest_correlation
 from ._slope import slope_method as slope_method
 
 try:

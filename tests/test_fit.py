@@ -158,3 +158,29 @@ def test_real_adis16448_curve():
         assert b[1] < b[0] < b[2]
         # the bias instability sits at the curve's minimum / 0.664, within a factor 1.5
         assert 1 / 1.5 < b[0] / (adev.min(axis=0).mean() * 3600 / 0.664) < 1.5
+
+
+def test_array_correlations_from_the_allan_covariance():
+    """White-noise correlations come from taus with huge EDF (sampling error ~1e-3, checked to
+    0.02); random-walk ones from the few long-tau clusters (a few tens of degrees of freedom:
+    standard error ~0.15, checked to 3 of them)."""
+    rw = np.array([[1, 0.5, -0.3], [0.5, 1, 0.2], [-0.3, 0.2, 1]])
+    rk = np.array([[1, -0.4, 0.6], [-0.4, 1, -0.2], [0.6, -0.2, 1]])
+    p = gj.NoiseParams(N=jnp.array([0.02, 0.03, 0.015]), K=jnp.array([2e-3, 1.5e-3, 3e-3]))
+    x = np.asarray(gj.simulate(jax.random.key(0), p, FS, 1 << 20, white_correlation=rw,
+                               rrw_correlation=rk))
+    fits = fitting.fit_allan(gj.allan_variance(x, FS))
+    cf = fitting.fit_allan_covariance(gj.allan_covariance(x, FS), fits)
+    np.testing.assert_allclose(cf.white_correlation, rw, atol=0.02)
+    np.testing.assert_allclose(cf.rrw_correlation, rk, atol=0.45)
+    assert np.linalg.eigvalsh(np.asarray(cf.rrw_cov)).min() >= -1e-15
+    np.testing.assert_allclose(np.diagonal(cf.white_cov), np.asarray(cf.N) ** 2)
+
+
+def test_nearest_correlation_repairs_an_invalid_matrix():
+    bad = np.array([[1.0, 0.9, -0.9], [0.9, 1.0, 0.9], [-0.9, 0.9, 1.0]])
+    fixed = fitting.nearest_correlation(bad)
+    assert np.linalg.eigvalsh(fixed).min() >= -1e-10
+    np.testing.assert_allclose(np.diagonal(fixed), 1.0)
+    good = np.array([[1.0, 0.3], [0.3, 1.0]])
+    np.testing.assert_allclose(fitting.nearest_correlation(good), good)

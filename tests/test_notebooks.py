@@ -18,6 +18,7 @@ def test_notebook_executes(path, tmp_path, monkeypatch):
     monkeypatch.setenv("GYROJAX_NOTEBOOK_SMALL", "1")
     monkeypatch.setenv("MPLBACKEND", "Agg")
     monkeypatch.setenv("PYTHONWARNINGS", "ignore")
+    monkeypatch.setenv("GYROJAX_REPO", str(path.parent.parent))
     client = NotebookClient(nb, timeout=600, kernel_name="python3",
                             resources={"metadata": {"path": str(tmp_path)}})
     client.execute()
