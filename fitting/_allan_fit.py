@@ -1,10 +1,13 @@
 """Noise-model identification from an Allan variance: weighted nonlinear least squares in log
 space with optimistix, automatic term selection, and parameter uncertainty.
 
-The fit minimises || W (ln model(theta) - ln avar) ||^2 over theta = ln(Q, N, B, K, R, f0).
+The fit minimises || W (ln model(theta) + b - ln avar) ||^2 over theta = ln(Q, N, B, K, R, f0),
+where b = psi(edf/2) - ln(edf/2) is the mean of ln(chi^2_edf / edf): at the long taus, with few
+degrees of freedom, the log of an AVAR estimate is biased low (by 0.37 at edf = 3), not just
+noisy, and leaving that out biases the long-tau terms (K, R) low.
 
 Weights and the correlation between taus. Stage 1 weights each tau by its own EDF
-(Var ln sigma^2 = 2 / edf, taus treated as independent) to get a first model. Overlapping AVAR
+(Var ln sigma^2 = psi'(edf/2), about 2 / edf; taus treated as independent) to get a first model. Overlapping AVAR
 estimates at neighbouring taus are strongly correlated (0.6 for white noise at a tau ratio of
 1.8, still 0.4 for a rate random walk at a ratio of 10), so stage 2 recomputes the full covariance
 of the ln-AVAR estimates under the stage-1 model (`gyrojax.estimator_covariance`, from the model
@@ -26,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
-from jax.scipy.special import ndtri
+from jax.scipy.special import digamma, ndtri, polygamma
 from jaxtyping import Array, Float
 
 from gyrojax import AllanVariance, NoiseParams, estimator_covariance, units
@@ -227,8 +230,21 @@ def _select(theta, chi2, ok, feasible, k_free, penalty):
 _EIG_FLOOR = 1e-2
 
 
-def _whitening(cov_ln: np.ndarray) -> np.ndarray:
+def _ln_chi2_bias(edf):
+    """E[ln(chi2_nu / nu)] = psi(nu/2) - ln(nu/2) (-1/nu for large nu)."""
+    half = 0.5 * np.asarray(edf, dtype=np.float64)
+    return np.asarray(digamma(half)) - np.log(half)
+
+
+def _ln_chi2_var(edf):
+    """Var[ln(chi2_nu / nu)] = psi'(nu/2) (2/nu for large nu)."""
+    return np.asarray(polygamma(1, 0.5 * jnp.asarray(edf, dtype=jnp.float64)))
+
+
+def _whitening(cov_ln: np.ndarray, var_ln: np.ndarray) -> np.ndarray:
     """W with W^T W = C^-1 for the modelled covariance C of the ln-AVAR estimates.
+
+    C keeps the modelled correlations and takes the exact variance of ln chi^2 per tau.
 
     The correlation matrix's eigenvalues are floored at 1%: neighbouring taus are correlated
     up to 0.99+, and the modelled correlations are only good to about a percent (the m << T
@@ -238,6 +254,7 @@ def _whitening(cov_ln: np.ndarray) -> np.ndarray:
     sd = np.sqrt(np.diagonal(cov_ln))
     ev, vec = np.linalg.eigh(cov_ln / np.outer(sd, sd))
     corr = (vec * np.maximum(ev, _EIG_FLOOR)) @ vec.T
+    sd = np.sqrt(var_ln)
     chol = np.linalg.cholesky(corr * np.outer(sd, sd))
     return np.linalg.solve(chol, np.eye(len(sd)))
 
@@ -276,19 +293,27 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
         return (best, theta[ch, best], np.asarray(chi2)[ch, best], np.asarray(r)[ch, best],
                 np.asarray(jac)[ch, best], bic, theta)
 
-    w_diag = jnp.asarray(np.stack([np.diag(np.sqrt(e / 2.0)) for e in edf]))
+    # ln of a chi^2_nu / nu variable has mean psi(nu/2) - ln(nu/2) and variance psi'(nu/2):
+    # the log-AVAR at long taus (few degrees of freedom) is biased low, not just noisier
+    y_raw = y
+    y = y_raw - _ln_chi2_bias(edf)
+    w_diag = jnp.asarray(np.stack([np.diag(1.0 / np.sqrt(_ln_chi2_var(e))) for e in edf]))
     best, theta, chi2, _, _, _, theta_all = run(w_diag, theta0)
     all_masks_np = np.asarray(all_masks)
     # Stage 2: generalised least squares with the model covariance of the ln-AVAR estimates.
-    w_gls = []
+    w_gls, y_gls = [], []
     for c in range(n_ch):
         if not np.isfinite(chi2[c]):
             w_gls.append(np.asarray(w_diag[c]))
+            y_gls.append(np.asarray(y[c]))
             continue
         p1 = _params_from_theta(jnp.asarray(theta[c]), jnp.asarray(all_masks_np[best[c]]))
-        _, _, cov_ln = estimator_covariance(p1, tau * fs, allan.n_samples, fs)
-        w_gls.append(_whitening(np.asarray(cov_ln)))
+        _, edf_model, cov_ln = estimator_covariance(p1, tau * fs, allan.n_samples, fs)
+        edf_model = np.asarray(edf_model)
+        w_gls.append(_whitening(np.asarray(cov_ln), _ln_chi2_var(edf_model)))
+        y_gls.append(np.asarray(y_raw[c]) - _ln_chi2_bias(edf_model))
     w_gls = jnp.asarray(np.stack(w_gls))
+    y = jnp.asarray(np.stack(y_gls))
     # stage 2 starts from stage 1's solution of each candidate and from the tangent start
     nc = len(masks)
     warm = theta0.copy()
