@@ -7,14 +7,15 @@ degrees of freedom, the log of an AVAR estimate is biased low (by 0.37 at edf = 
 noisy, and leaving that out biases the long-tau terms (K, R) low.
 
 Weights and the correlation between taus. Stage 1 weights each tau by its own EDF
-(Var ln sigma^2 = psi'(edf/2), about 2 / edf; taus treated as independent) to get a first model. Overlapping AVAR
-estimates at neighbouring taus are strongly correlated (0.6 for white noise at a tau ratio of
-1.8, still 0.4 for a rate random walk at a ratio of 10), so stage 2 recomputes the full covariance
-of the ln-AVAR estimates under the stage-1 model (`gyrojax.estimator_covariance`, from the model
-spectrum) and refits with W its inverse Cholesky factor: a generalised least-squares fit whose
-whitened residuals are independent, so chi-square, the information criterion and the parameter
-covariance (J^T J)^-1 are honest. Where the best model still leaves chi^2/dof > 1 (real sensors
-are not the model), the covariance is scaled by chi^2/dof.
+(Var ln sigma^2 = psi'(edf/2), about 2 / edf; taus treated as independent) to get a first
+model. Overlapping AVAR estimates at neighbouring taus are strongly correlated (0.6 for white
+noise at a tau ratio of 1.8, still 0.4 for a rate random walk at a ratio of 10), so stage 2
+recomputes the full covariance of the ln-AVAR estimates under the stage-1 model
+(`gyrojax.estimator_covariance`, from the model spectrum) and refits with W its inverse
+Cholesky factor: a generalised least-squares fit whose whitened residuals are independent, so
+chi-square, the information criterion and the parameter covariance (J^T J)^-1 are honest.
+Where the best model still leaves chi^2/dof > 1 (real sensors are not the model), the
+covariance is scaled by chi^2/dof.
 
 Term selection: every non-empty subset of the requested terms (bias instability both as a plateau
 and with a fitted cutoff f0) is fitted under one `vmap`, and the subset with the lowest BIC wins.
@@ -259,13 +260,6 @@ def _whitening(cov_ln: np.ndarray, var_ln: np.ndarray) -> np.ndarray:
     return np.linalg.solve(chol, np.eye(len(sd)))
 
 
-def _drop_leading(allan: AllanVariance, k: int) -> AllanVariance:
-    return AllanVariance(tau=allan.tau[k:], m=allan.m[k:], avar=allan.avar[k:],
-                         edf=allan.edf[k:], alpha=allan.alpha[k:], ci_low=allan.ci_low[k:],
-                         ci_high=allan.ci_high[k:], fs=allan.fs, n_samples=allan.n_samples,
-                         confidence=allan.confidence)
-
-
 def _fit_all(allan, masks, fs, d, confidence, criterion):
     tau = np.asarray(allan.tau)
     avar = np.asarray(allan.avar).reshape(len(tau), -1).T  # (C, n_tau)
@@ -465,7 +459,7 @@ def fit_allan(
     elif tau_min is not None:
         skip = int(np.searchsorted(np.asarray(allan.tau), float(tau_min) * (1 - 1e-9)))
     if skip:
-        allan = _drop_leading(allan, skip)
+        allan = allan.taus_from(skip)
     d = _design(allan.tau, fs, not continuous)
     try:
         fits = _fit_all(allan, masks, fs, d, confidence, criterion)

@@ -90,18 +90,26 @@ class AllanVariance(eqx.Module):
         return _finish(sums, ms, int(n_samples), fs, adev.ndim == 1, noise,
                        _check_confidence(confidence))
 
+    def _with(self, per_tau=lambda a: a, per_point=lambda a: a) -> "AllanVariance":
+        """A copy with `per_tau` applied to tau and m and `per_point` to the per-tau results."""
+        return AllanVariance(
+            tau=per_tau(self.tau), m=per_tau(self.m), avar=per_point(self.avar),
+            edf=per_point(self.edf), alpha=per_point(self.alpha),
+            ci_low=per_point(self.ci_low), ci_high=per_point(self.ci_high),
+            fs=self.fs, n_samples=self.n_samples, confidence=self.confidence,
+        )
+
     def channel(self, i: int) -> "AllanVariance":
         """The result of one channel of a multi-channel log."""
         if self.avar.ndim == 1:
             if i != 0:
                 raise IndexError(f"channel {i} of a single-channel result")
             return self
-        pick = lambda a: a[:, i]  # noqa: E731
-        return AllanVariance(
-            tau=self.tau, m=self.m, avar=pick(self.avar), edf=pick(self.edf),
-            alpha=pick(self.alpha), ci_low=pick(self.ci_low), ci_high=pick(self.ci_high),
-            fs=self.fs, n_samples=self.n_samples, confidence=self.confidence,
-        )
+        return self._with(per_point=lambda a: a[:, i])
+
+    def taus_from(self, k: int) -> "AllanVariance":
+        """The same result without its first `k` taus."""
+        return self._with(per_tau=lambda a: a[k:], per_point=lambda a: a[k:])
 
 
 def cluster_sizes(taus, n_samples: int, fs: float) -> np.ndarray:

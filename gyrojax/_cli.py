@@ -117,7 +117,7 @@ def _demo_fit(allan, params, names, out, duration, say):
         {"name": a, "terms": list(auto[a].terms), "status": auto[a].status,
          "params": auto[a].to_json("deg/s"),
          "paper_model": paper_model[a].to_json("deg/s")} for a in names]})
-    fig = plot_allan(allan, paper_model_params(paper_model, names), unit="deg/s",
+    fig = plot_allan(allan, _stack_params(paper_model, names), unit="deg/s",
                      display_unit="deg/h", model_fs=allan.fs, model_label="fitted N+B+K model",
                      names=[f"AM-GYRO V02, {a} axis (simulated)" for a in names],
                      notes=[fit_note(paper_model[a], "deg/s") for a in names],
@@ -126,7 +126,7 @@ def _demo_fit(allan, params, names, out, duration, say):
     say(f"wrote {out / 'fit.png'}, {out / 'fit.json'} and {out / 'table3.md'}")
 
 
-def paper_model_params(fits, names):
+def _stack_params(fits, names):
     """One NoiseParams with an entry per axis, from per-axis fits."""
     from ._noise import FIELDS, NoiseParams
 
