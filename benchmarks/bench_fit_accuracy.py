@@ -101,8 +101,10 @@ def main():
                     continue
                 kept.append(fit.terms)
                 est["gyrojax fit"].append({t: float(getattr(fit.params, t)) for t in truth})
+                # a dropped term's interval is [0, its upper bound]
                 covered.append({t: float(getattr(fit.ci_low, t)) <= v <= float(
-                    getattr(fit.ci_high, t)) for t, v in truth.items()})
+                    getattr(fit.ci_high if t in fit.terms or t == "f0" else fit.upper, t))
+                    for t, v in truth.items()})
                 sm = fitting.slope_method(av, c)
                 est["slope method"].append({t: float(getattr(sm, t)) for t in truth if t != "f0"})
                 pe, _ = estimate_parameters(np.asarray(av.tau), np.asarray(av.avar[:, c]))
@@ -130,7 +132,8 @@ def main():
         lines.append("")
         print(f"scenario ({name}) done after {time.perf_counter() - t_start:.0f} s", flush=True)
     lines.append(f"Total time {time.perf_counter() - t_start:.0f} s. Relative errors are "
-                 "estimate / truth - 1; a term the fit dropped counts as 0 (error -1). f0 is "
+                 "estimate / truth - 1; a term the fit dropped counts as 0 (error -1), and as "
+                 "covered when the truth lies below its upper bound (`AllanFit.upper`). f0 is "
                  "counted as covered when the interval (or the lower bound of an unresolved "
                  "cutoff) contains it.")
     lines.append("")

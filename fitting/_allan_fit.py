@@ -161,6 +161,9 @@ class AllanFit(eqx.Module):
       `NoiseParams` in the data's rate unit and seconds. Terms that were not kept are 0 in all
       three. When the bias-instability cutoff is not resolved, `params.f0` is inf and
       `ci_low.f0` is its lower bound.
+    - `upper`: an upper bound on every term: `ci_high` where the term was kept; where it was
+      dropped, the upper end of its interval in the fit that adds it back ("K < upper.K": what
+      the log still allows).
     - `terms`: the kept terms; `f0_resolved`: whether f0 was fitted.
     - `cov_log`: covariance of ln(Q, N, B, K, R, f0) (zero rows for what was not fitted).
     - `status`: `"success"` or what went wrong; `chi2`, `dof`, `bic`; `residuals`: whitened
@@ -171,6 +174,7 @@ class AllanFit(eqx.Module):
     params: NoiseParams
     ci_low: NoiseParams
     ci_high: NoiseParams
+    upper: NoiseParams
     cov_log: Float[Array, "6 6"]
     residuals: Float[Array, " tau"]
     tau: Float[Array, " tau"]
@@ -197,15 +201,27 @@ class AllanFit(eqx.Module):
         return {k: float(v) for k, v in units.to_kalibr(self.params, unit).items()}
 
     def to_json(self, unit: str) -> dict:
-        """Value, interval and unit of every parameter, in `unit` and seconds."""
+        """Value, interval, upper bound and unit of every parameter, in `unit` and seconds.
+
+        Standard JSON: an infinite or undefined number is `null` (an unresolved f0 has value
+        and high `null`, its lower bound in `low`, and `"resolved": false`).
+        """
         out = {}
         for f in PARAMS:
-            out[f] = {"value": float(getattr(self.params, f)),
-                      "low": float(getattr(self.ci_low, f)),
-                      "high": float(getattr(self.ci_high, f)),
+            out[f] = {"value": _num(getattr(self.params, f)),
+                      "low": _num(getattr(self.ci_low, f)),
+                      "high": _num(getattr(self.ci_high, f)),
                       "unit": PARAM_UNITS[f].format(u=unit)}
+            if f in TERMS:
+                out[f]["kept"] = f in self.terms
+                out[f]["upper"] = _num(getattr(self.upper, f))
         out["f0"]["resolved"] = self.f0_resolved
         return out
+
+
+def _num(x):
+    x = float(x)
+    return x if math.isfinite(x) else None
 
 
 def _interval(theta, cov, active, z):
@@ -284,6 +300,7 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
         theta = np.asarray(theta)
         best, bic = _select(theta, np.asarray(chi2), np.asarray(ok), feasible, k_free, penalty)
         ch = np.arange(n_ch)
+        run.all = (theta, np.where(np.asarray(ok), np.asarray(chi2), np.inf), np.asarray(jac))
         return (best, theta[ch, best], np.asarray(chi2)[ch, best], np.asarray(r)[ch, best],
                 np.asarray(jac)[ch, best], bic, theta)
 
@@ -328,7 +345,7 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
         lo, hi = _interval(theta[c], cov, active, z)
         m_j = jnp.asarray(mask)
         est, low, high = (_params_from_theta(jnp.asarray(t), m_j) for t in (theta[c], lo, hi))
-        f0_resolved = bool(active[5]) and not (d.discrete and math.exp(hi[5]) >= fs / 2)
+        f0_resolved = bool(active[5]) and not (d.discrete and hi[5] >= math.log(fs / 2))
         if not f0_resolved and active[2]:
             bound = _f0_lower_bound(theta[c], mask, y[c], w_gls[c], d, chi2[c], confidence,
                                     tau, fs)
@@ -336,13 +353,44 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
             low = eqx.tree_at(lambda p: p.f0, low, jnp.asarray(bound))
             high = eqx.tree_at(lambda p: p.f0, high, jnp.asarray(jnp.inf))
             cov[5, :] = cov[:, 5] = 0.0
+        upper = _upper_bounds(c, mask, masks, run.all, est, high, n_tau, z)
         fits.append(AllanFit(
-            params=est, ci_low=low, ci_high=high, cov_log=jnp.asarray(cov),
+            params=est, ci_low=low, ci_high=high, upper=upper, cov_log=jnp.asarray(cov),
             residuals=jnp.asarray(r[c]), tau=jnp.asarray(tau), avar=jnp.asarray(avar[c]),
             chi2=float(chi2[c]), dof=dof, bic=float(bic[c]),
             terms=tuple(t for t, on in zip(TERMS, active[:5]) if on), f0_resolved=f0_resolved,
             status="success", confidence=confidence, fs=fs, discrete=d.discrete))
     return fits
+
+
+def _upper_bounds(c, mask, masks, run_all, est, high, n_tau, z) -> NoiseParams:
+    """Upper confidence bounds of every term: `ci_high` for the kept ones; for a term the
+    selection dropped, the upper bound of that term in the candidate that adds it to the kept
+    set (its value is then "below this, at the interval's one-sided level")."""
+    theta_all, chi2_all, jac_all = run_all
+    nc = len(masks)
+    values = {t: float(getattr(high, t)) for t in TERMS}
+    for i, t in enumerate(TERMS):
+        if mask[i] > 0.5:
+            continue
+        want = mask.copy()
+        want[i] = 1.0
+        hits = np.flatnonzero(np.all(masks == want, axis=1))
+        if hits.size == 0:
+            values[t] = np.nan  # not a requested term
+            continue
+        k = hits[0] if chi2_all[c, hits[0]] <= chi2_all[c, hits[0] + nc] else hits[0] + nc
+        if not np.isfinite(chi2_all[c, k]):
+            values[t] = np.inf
+            continue
+        active = masks[k % nc] > 0.5
+        j = jac_all[c, k][:, active]
+        dof = max(n_tau - int(active.sum()), 1)
+        cov = np.linalg.pinv(j.T @ j) * max(1.0, chi2_all[c, k] / dof)
+        pos = int(np.flatnonzero(active).tolist().index(i))
+        with np.errstate(over="ignore"):  # an unconstrained term's bound is inf
+            values[t] = float(np.exp(theta_all[c, k, i] + z * np.sqrt(max(cov[pos, pos], 0.0))))
+    return NoiseParams(**values, f0=est.f0)
 
 
 def _fit_fixed_f0(theta0, mask, y, w, d):

@@ -17,6 +17,11 @@ def fit_note(fit: AllanFit, unit: str) -> str:
     for term in fit.terms:
         v, lo, hi, u = ds[term]
         lines.append(f"{term} = {v:.3g} [{lo:.3g}, {hi:.3g}] {u}")
+    upper = units.to_datasheet(fit.upper, unit)
+    for term in ("N", "B", "K"):
+        bound = float(getattr(upper, term))
+        if term not in fit.terms and np.isfinite(bound):
+            lines.append(f"{term} not resolved: < {bound:.3g} {units.DATASHEET_UNITS[term]}")
     if "B" in fit.terms:
         v, lo, hi, _ = ds["f0"]
         lines.append(f"f0 = {v:.3g} [{lo:.3g}, {hi:.3g}] Hz" if fit.f0_resolved
@@ -25,15 +30,20 @@ def fit_note(fit: AllanFit, unit: str) -> str:
 
 
 def kalibr_values(fit: AllanFit, unit: str) -> dict:
-    """Kalibr N and K of one axis [SI]; an unresolved K is replaced by its upper bound
-    sqrt(3 AVAR(tau_max) / tau_max), the largest rate random walk the log allows."""
+    """Kalibr N and K of one axis [SI]. An unresolved K is replaced by its upper bound
+    (`fit.upper.K`; failing that, sqrt(3 AVAR(tau_max) / tau_max), the largest rate random walk
+    the longest tau allows): a filter tuned with K = 0 would trust its bias forever."""
     k = fit.to_kalibr(unit)
     note = ""
     if "K" not in fit.terms:
-        tau, avar = float(fit.tau[-1]), float(fit.avar[-1])
-        k_bound = math.sqrt(3.0 * avar / tau)
+        k_bound = float(fit.upper.K)
+        how = "its upper confidence bound"
+        if not np.isfinite(k_bound):
+            tau, avar = float(fit.tau[-1]), float(fit.avar[-1])
+            k_bound = math.sqrt(3.0 * avar / tau)
+            how = "the largest value the longest tau allows"
         k["gyroscope_random_walk"] = float(units.convert_rate(k_bound, unit, "rad/s"))
-        note = "K not resolved by this log: upper bound from the longest tau"
+        note = f"K not resolved by this log: {how}"
     if "N" not in fit.terms:
         note = (note + "; " if note else "") + "N not resolved by this log"
     return {**k, "note": note}
