@@ -41,6 +41,12 @@ class _Bar:
         print(("\r" if self.tty else "") + line[:160], end=end, file=sys.stderr, flush=True)
 
 
+def _num(x):
+    """A JSON number, or null for inf/NaN (standard JSON has neither)."""
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
 def _save_figure(fig, path):
     from ._io import atomic_write
 
@@ -139,7 +145,7 @@ def _params_json(params, unit, names):
 
     p = params.broadcast()
     return {
-        name: {f: {"value": float(np.ravel(getattr(p, f))[i]),
+        name: {f: {"value": _num(np.ravel(getattr(p, f))[i]),
                    "unit": PARAM_UNITS[f].format(u=unit)} for f in FIELDS}
         for i, name in enumerate(names)
     }
@@ -221,7 +227,8 @@ def _fit(args) -> int:
             else:
                 entry.update(status=fit.status, terms=list(fit.terms),
                              params=fit.to_json(args.units),
-                             datasheet={k: {"value": v[0], "low": v[1], "high": v[2], "unit": v[3]}
+                             datasheet={k: {"value": _num(v[0]), "low": _num(v[1]),
+                                            "high": _num(v[2]), "unit": v[3]}
                                         for k, v in fit.to_datasheet(args.units).items()},
                              chi2=fit.chi2, dof=fit.dof, confidence=fit.confidence)
                 axes[name] = kalibr_values(fit, args.units)

@@ -109,7 +109,7 @@ def atomic_write(path, write) -> None:
 def write_json(path, obj) -> None:
     def write(tmp):
         with open(tmp, "w") as f:
-            json.dump(obj, f, indent=1)
+            json.dump(obj, f, indent=1, allow_nan=False)
             f.write("\n")
 
     atomic_write(path, write)
