@@ -87,11 +87,11 @@ def _demo(args) -> int:
                      title=f"Overlapping Allan deviation, {duration / 3600:.2f} h at {fs:g} Hz")
     _save_figure(fig, out / "allan.png")
     say(f"wrote {out / 'allan.png'} and {out / 'allan.json'}")
-    _demo_fit(allan, params, names, out, duration, say)
+    _demo_fit(allan, names, out, duration, say)
     return 0
 
 
-def _demo_fit(allan, params, names, out, duration, say):
+def _demo_fit(allan, names, out, duration, say):
     """Fit both axes, compare with Table 3, and write fit.png, fit.json and table3.md."""
     from fitting import fit_allan, slope_method
     from fitting._report import covers, fit_note, table3
