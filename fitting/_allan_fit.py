@@ -34,6 +34,8 @@ from jax.scipy.special import digamma, ndtri, polygamma
 from jaxtyping import Array, Float
 
 from gyrojax import AllanVariance, NoiseParams, estimator_covariance, units
+from gyrojax._confidence import chi2_ppf
+from gyrojax._io import json_number
 from gyrojax._noise import PARAM_UNITS, TERMS, _bias_instability_factor, _discrete_bi_excess
 
 PARAMS = (*TERMS, "f0")
@@ -208,20 +210,15 @@ class AllanFit(eqx.Module):
         """
         out = {}
         for f in PARAMS:
-            out[f] = {"value": _num(getattr(self.params, f)),
-                      "low": _num(getattr(self.ci_low, f)),
-                      "high": _num(getattr(self.ci_high, f)),
+            out[f] = {"value": json_number(getattr(self.params, f)),
+                      "low": json_number(getattr(self.ci_low, f)),
+                      "high": json_number(getattr(self.ci_high, f)),
                       "unit": PARAM_UNITS[f].format(u=unit)}
             if f in TERMS:
                 out[f]["kept"] = f in self.terms
-                out[f]["upper"] = _num(getattr(self.upper, f))
+                out[f]["upper"] = json_number(getattr(self.upper, f))
         out["f0"]["resolved"] = self.f0_resolved
         return out
-
-
-def _num(x):
-    x = float(x)
-    return x if math.isfinite(x) else None
 
 
 def _interval(theta, cov, active, z):
@@ -300,16 +297,17 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
         theta = np.asarray(theta)
         best, bic = _select(theta, np.asarray(chi2), np.asarray(ok), feasible, k_free, penalty)
         ch = np.arange(n_ch)
-        run.all = (theta, np.where(np.asarray(ok), np.asarray(chi2), np.inf), np.asarray(jac))
+        jac = np.asarray(jac)
+        every = (theta, np.where(np.asarray(ok), np.asarray(chi2), np.inf), jac)
         return (best, theta[ch, best], np.asarray(chi2)[ch, best], np.asarray(r)[ch, best],
-                np.asarray(jac)[ch, best], bic, theta)
+                jac[ch, best], bic, every)
 
     # ln of a chi^2_nu / nu variable has mean psi(nu/2) - ln(nu/2) and variance psi'(nu/2):
     # the log-AVAR at long taus (few degrees of freedom) is biased low, not just noisier
     y_raw = y
     y = y_raw - _ln_chi2_bias(edf)
     w_diag = jnp.asarray(np.stack([np.diag(1.0 / np.sqrt(_ln_chi2_var(e))) for e in edf]))
-    best, theta, chi2, _, _, _, theta_all = run(w_diag, theta0)
+    best, theta, chi2, _, _, _, (theta_all, _, _) = run(w_diag, theta0)
     all_masks_np = np.asarray(all_masks)
     # Stage 2: generalised least squares with the model covariance of the ln-AVAR estimates.
     w_gls, y_gls = [], []
@@ -329,7 +327,7 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
     nc = len(masks)
     warm = theta0.copy()
     warm[:, :nc] = np.where(np.isfinite(theta_all[:, :nc]), theta_all[:, :nc], theta0[:, :nc])
-    best, theta, chi2, r, jac, bic, _ = run(w_gls, warm)
+    best, theta, chi2, r, jac, bic, every = run(w_gls, warm)
     z = float(ndtri(0.5 + confidence / 2.0))
     fits = []
     for c in range(n_ch):
@@ -338,10 +336,9 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
             continue
         mask = all_masks_np[best[c]]
         active = mask > 0.5
-        dof = max(n_tau - int(active.sum()), 1)
-        j = jac[c][:, active]
+        cov_active, dof = _param_cov(jac[c], active, chi2[c], n_tau)
         cov = np.zeros((6, 6))
-        cov[np.ix_(active, active)] = np.linalg.pinv(j.T @ j) * max(1.0, chi2[c] / dof)
+        cov[np.ix_(active, active)] = cov_active
         lo, hi = _interval(theta[c], cov, active, z)
         m_j = jnp.asarray(mask)
         est, low, high = (_params_from_theta(jnp.asarray(t), m_j) for t in (theta[c], lo, hi))
@@ -353,7 +350,7 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
             low = eqx.tree_at(lambda p: p.f0, low, jnp.asarray(bound))
             high = eqx.tree_at(lambda p: p.f0, high, jnp.asarray(jnp.inf))
             cov[5, :] = cov[:, 5] = 0.0
-        upper = _upper_bounds(c, mask, masks, run.all, est, high, n_tau, z)
+        upper = _upper_bounds(c, mask, masks, every, est, high, n_tau, z)
         fits.append(AllanFit(
             params=est, ci_low=low, ci_high=high, upper=upper, cov_log=jnp.asarray(cov),
             residuals=jnp.asarray(r[c]), tau=jnp.asarray(tau), avar=jnp.asarray(avar[c]),
@@ -361,6 +358,14 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
             terms=tuple(t for t, on in zip(TERMS, active[:5]) if on), f0_resolved=f0_resolved,
             status="success", confidence=confidence, fs=fs, discrete=d.discrete))
     return fits
+
+
+def _param_cov(jac, active, chi2, n_tau):
+    """Covariance of the fitted ln-parameters, (J^T J)^-1 of the whitened residuals, scaled
+    by chi^2/dof where the model fits worse than chance; and the degrees of freedom."""
+    j = jac[:, active]
+    dof = max(n_tau - int(active.sum()), 1)
+    return np.linalg.pinv(j.T @ j) * max(1.0, chi2 / dof), dof
 
 
 def _upper_bounds(c, mask, masks, run_all, est, high, n_tau, z) -> NoiseParams:
@@ -384,9 +389,7 @@ def _upper_bounds(c, mask, masks, run_all, est, high, n_tau, z) -> NoiseParams:
             values[t] = np.inf
             continue
         active = masks[k % nc] > 0.5
-        j = jac_all[c, k][:, active]
-        dof = max(n_tau - int(active.sum()), 1)
-        cov = np.linalg.pinv(j.T @ j) * max(1.0, chi2_all[c, k] / dof)
+        cov, _ = _param_cov(jac_all[c, k], active, chi2_all[c, k], n_tau)
         pos = int(np.flatnonzero(active).tolist().index(i))
         with np.errstate(over="ignore"):  # an unconstrained term's bound is inf
             values[t] = float(np.exp(theta_all[c, k, i] + z * np.sqrt(max(cov[pos, pos], 0.0))))
@@ -408,8 +411,6 @@ _profile_f0 = eqx.filter_jit(jax.vmap(_fit_fixed_f0, in_axes=(0, 0, None, None, 
 
 def _f0_lower_bound(theta, mask, y, w, d, chi2_plateau, confidence, tau, fs):
     """Smallest f0 whose profile chi-square stays within the chi2_1 quantile of the best fit."""
-    from gyrojax._confidence import chi2_ppf
-
     crit = float(chi2_ppf(jnp.asarray(confidence), jnp.asarray(1.0)))
     hi = fs / 2 if d.discrete else 100.0 / float(np.min(tau))
     grid = np.geomspace(0.01 / float(np.max(tau)), hi, 40)

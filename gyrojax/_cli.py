@@ -41,12 +41,6 @@ class _Bar:
         print(("\r" if self.tty else "") + line[:160], end=end, file=sys.stderr, flush=True)
 
 
-def _num(x):
-    """A JSON number, or null for inf/NaN (standard JSON has neither)."""
-    x = float(x)
-    return x if np.isfinite(x) else None
-
-
 def _save_figure(fig, path):
     from ._io import atomic_write
 
@@ -141,11 +135,12 @@ def _stack_params(fits, names):
 
 
 def _params_json(params, unit, names):
+    from ._io import json_number
     from ._noise import FIELDS, PARAM_UNITS
 
     p = params.broadcast()
     return {
-        name: {f: {"value": _num(np.ravel(getattr(p, f))[i]),
+        name: {f: {"value": json_number(np.ravel(getattr(p, f))[i]),
                    "unit": PARAM_UNITS[f].format(u=unit)} for f in FIELDS}
         for i, name in enumerate(names)
     }
@@ -195,7 +190,7 @@ def _fit(args) -> int:
 
     from . import units
     from ._allan import allan_variance
-    from ._io import atomic_write, load_log, write_json
+    from ._io import atomic_write, json_number, load_log, write_json
     from ._plot import plot_allan
 
     units.rate_factor(args.units)
@@ -227,8 +222,8 @@ def _fit(args) -> int:
             else:
                 entry.update(status=fit.status, terms=list(fit.terms),
                              params=fit.to_json(args.units),
-                             datasheet={k: {"value": _num(v[0]), "low": _num(v[1]),
-                                            "high": _num(v[2]), "unit": v[3]}
+                             datasheet={k: {"value": json_number(v[0]), "low": json_number(v[1]),
+                                            "high": json_number(v[2]), "unit": v[3]}
                                         for k, v in fit.to_datasheet(args.units).items()},
                              chi2=fit.chi2, dof=fit.dof, confidence=fit.confidence)
                 axes[name] = kalibr_values(fit, args.units)

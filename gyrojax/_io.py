@@ -1,6 +1,7 @@
 """Reading rate logs (CSV, .npy) and writing results without leaving half-written files."""
 
 import json
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -104,6 +105,12 @@ def atomic_write(path, write) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def json_number(x):
+    """A JSON number, or null for inf/NaN (standard JSON has neither)."""
+    x = float(x)
+    return x if math.isfinite(x) else None
 
 
 def write_json(path, obj) -> None:
