@@ -49,7 +49,9 @@ def alpha_from_slope(tau: np.ndarray, avar: np.ndarray) -> np.ndarray:
     """Noise exponent per tau from the local log-log slope of the AVAR (axis 0 is tau).
 
     The slope is a least-squares line through each tau and its neighbours (a window of up to
-    five points, about half a decade on the default grid), rounded to the nearest type.
+    five points, about half a decade on the default grid), rounded to the nearest type, and
+    the type never returns to a whiter one at a longer tau (a bias-instability roll-off then
+    keeps the flicker EDF, 17% below the white one: the conservative side).
     """
     lt = np.log(np.asarray(tau, dtype=np.float64))
     la = np.log(np.maximum(np.asarray(avar, dtype=np.float64), np.finfo(np.float64).tiny))
@@ -63,7 +65,11 @@ def alpha_from_slope(tau: np.ndarray, avar: np.ndarray) -> np.ndarray:
         y = la[lo:hi] - la[lo:hi].mean(axis=0)
         slopes[i] = np.tensordot(x, y, axes=(0, 0)) / np.sum(x * x)
     mu = np.clip(np.rint(slopes), -2, 1).astype(np.int64)
-    return np.where(mu <= -2, 2, -mu - 1)
+    alpha = np.where(mu <= -2, 2, -mu - 1)
+    # A sum of power laws has a log-log slope that only rises with tau, so the type can only
+    # get redder: at the last taus, where a few clusters make the slope noise, this keeps a
+    # chance dip from reading as white phase noise (whose EDF there is n / 2, not ~1).
+    return np.minimum.accumulate(alpha, axis=0)
 
 
 def noise_alpha(spec, tau, avar) -> np.ndarray:

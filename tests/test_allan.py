@@ -142,6 +142,20 @@ def test_edf_matches_sp1065_as_in_allantools():
         np.testing.assert_allclose(ours, np.clip(ref, 1, n - 2 * ms), rtol=1e-12)
 
 
+def test_noise_type_never_turns_whiter_at_long_taus():
+    """A chance dip in the last few points of a random-walk curve (a slope of -2 there) must
+    not read as white phase noise, whose EDF would be n/2 where one or two clusters remain."""
+    from gyrojax._confidence import alpha_from_slope
+
+    tau = np.geomspace(1.0, 1000.0, 16)
+    avar = 1e-2 / tau + 1e-4 * tau
+    avar[-4:] = avar[-5] * (tau[-5] / tau[-4:]) ** 2
+    alpha = alpha_from_slope(tau, avar)
+    assert np.all(np.diff(alpha) <= 0), alpha
+    assert alpha[-1] == -2, alpha
+    assert alpha[0] == 0
+
+
 def test_chi2_ppf_matches_scipy():
     q = np.array([0.0005, 0.1585, 0.5, 0.8415, 0.9995])
     for df in (1.0, 2.7, 30.0, 1e3, 9999.0):  # exact branch
