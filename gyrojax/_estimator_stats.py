@@ -1,81 +1,146 @@
-"""Statistics of the overlapping AVAR estimator under a noise model, from its spectrum.
+"""Exact statistics of the overlapping AVAR estimator under a noise model, for any log length.
 
-For Gaussian noise with rate PSD S(nu) (nu in cycles per sample), the second differences of the
-phase at cluster size m are the rate filtered by H_m, |H_m(nu)|^2 = 4 sin^4(pi m nu)/sin^2(pi nu).
-With E_m = int |H_m|^2 S dnu and M_ij = int |H_i|^2 |H_j|^2 S^2 dnu (Parseval on the
-cross-covariance of the two second-difference sequences), the estimates sigma^2_i from n_i terms
-have, for m << T,
+The AVAR at cluster size m is S_m / (2 m^2 tau0^2 n_m), S_m = sum_k d_k^2 over the n_m = T + 1 - 2m
+second differences d_k = x_{k+2m} - 2 x_{k+m} + x_k of the phase x. For Gaussian noise with a
+deterministic ramp (d_k = mu_m + noise), with c_ij(l) = Cov(d^i_k, d^j_{k+l}),
 
-    E[sigma^2_i] = E_i / (2 m_i^2),
-    Cov(ln sigma^2_i, ln sigma^2_j) = 2 M_ij / (max(n_i, n_j) E_i E_j),
+    E[S_i]         = n_i (c_ii(0) + mu_i^2),
+    Cov(S_i, S_j)  = 2 sum_l N_ij(l) c_ij(l)^2 + 4 mu_i mu_j sum_l N_ij(l) c_ij(l),
 
-so edf_i = n_i E_i^2 / M_ii (Greenhall's spectral EDF). This is what the fit uses to weight
-correlated neighbouring taus. The integrals run on a log-spaced frequency grid; where a cluster's
-filter oscillates faster than the grid resolves, sin^4 is replaced by its mean 3/8.
+where N_ij(l) counts the index pairs (k, k + l) inside both sums: the exact finite-length
+counts, which matter at the longest taus, where a log holds only a few clusters (the usual
+m << T approximation puts 30% too much variance there and none of the ramp's signal).
+
+Each c_ij(l) is a 9-term combination of the phase's generalised covariance G(s), which exists
+for every term because d annihilates constants and linear trends:
+  quantization  Q^2 [s = 0],          angle random walk  -N^2 tau0 |s| / 2,
+  rate random walk  K^2 tau0^3 (|s|^3 - |s|) / 12 (exact for the sampled walk),
+  bias instability  -(B^2 t^2 / 2 pi) F(pi f0 t), t = |s| tau0,
+      F(x) = 3/2 - sin^2 x / (2x^2) - sin 2x / (2x) - Cin(2x)   (continuous-time flicker),
+  ramp  mu_m = R m^2 tau0^2.
+All but flicker are exact for sampled data; flicker uses its continuous-time form, whose AVAR
+is below the sampled one at the first cluster sizes (13% at m = 1 for f0 = 0.3 fs, under 0.5%
+from m = 13), where white noise usually dominates anyway.
+
+Lag sums run over every integer lag where c can be non-zero (|l| < 2(m_i + m_j), flicker's tail
+included to that range) or, beyond 513 lags, by the trapezoid rule on 513 of them: c is a
+piecewise polynomial in l there, good to 1e-5 (tested against the all-integer sum).
+Quantization's covariance sits on 9 isolated lags and is added there exactly.
 """
 
-import math
-
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._noise import NoiseParams
+from ._noise import NoiseParams, _cin
 
-_N_GRID = 4000
-
-
-def rate_psd_per_sample(params: NoiseParams, nu, fs):
-    """Two-sided PSD of the sampled rate, in u^2 per (cycle/sample), of the simulated processes:
-    differentiated white angle (Q), white rate (N), band-limited flicker (B, f0), sampled random
-    walk (K). The ramp is deterministic and carries no variance."""
-    dt = 1.0 / fs
-    s2 = jnp.sin(jnp.pi * nu) ** 2
-    quant = params.Q**2 * fs**2 * 4.0 * s2
-    white = params.N**2 * fs
-    flicker = jnp.where(nu * fs <= jnp.minimum(params.f0, fs / 2),
-                        params.B**2 / (2.0 * jnp.pi * nu), 0.0)
-    walk = params.K**2 * dt / (4.0 * s2)
-    return quant + white + flicker + walk
+_N_LAGS = 513
+_COEF = np.array([1.0, -2.0, 1.0])
 
 
-def _grid(n_samples: int):
-    lo = math.log(1e-3 / n_samples)
-    x = np.linspace(lo, math.log(0.5), _N_GRID)
-    nu = np.exp(x)
-    w = np.full(_N_GRID, (x[1] - x[0])) * nu  # trapezoid in ln(nu): dnu = nu dln(nu)
-    w[0] *= 0.5
-    w[-1] *= 0.5
-    # the grid's resolution in nu at each point, for deciding when to average sin^4
-    step = nu * (x[1] - x[0])
-    return nu, w, step
+def _flicker_f(x):
+    """F(x) = int_0^x (sin^2 u - u^2) / u^3 du, with its series below x = 1e-2."""
+    small = x < 1e-2
+    xs = jnp.where(small, 1.0, x)
+    closed = (1.5 - jnp.sin(xs) ** 2 / (2.0 * xs**2) - jnp.sin(2.0 * xs) / (2.0 * xs)
+              - _cin(2.0 * xs))
+    return jnp.where(small, -(x**2) / 6.0 + x**4 / 90.0, closed)
+
+
+def _generalised_cov(params: NoiseParams, s, tau0, fs):
+    """G(s) of the phase [u^2 s^2] at lag s samples (any real s)."""
+    a = jnp.abs(s)
+    quant = jnp.where(a == 0, params.Q**2, 0.0)
+    white = -0.5 * params.N**2 * tau0 * a
+    walk = params.K**2 * tau0**3 * (a**3 - a) / 12.0
+    t = a * tau0
+    f0 = jnp.minimum(params.f0, fs / 2.0)
+    safe_t = jnp.where(t > 0, t, 1.0)
+    plateau = params.B**2 * t**2 / (2.0 * jnp.pi) * jnp.log(safe_t)
+    cut = -params.B**2 * t**2 / (2.0 * jnp.pi) * _flicker_f(
+        jnp.pi * jnp.where(jnp.isfinite(f0), f0, 1.0) * t)
+    flicker = jnp.where(t > 0, jnp.where(jnp.isfinite(f0), cut, plateau), 0.0)
+    return quant + white + walk + flicker
+
+
+def _pair_moments(params: NoiseParams, m_i, m_j, n_i, n_j, tau0, fs):
+    """For one pair of cluster sizes: c_ij(0) and the lag sums sum N c^2 and sum N c."""
+    reach = 2.0 * (m_i + m_j)
+    lo = jnp.maximum(-(n_i - 1.0), -reach)
+    hi = jnp.minimum(n_j - 1.0, reach)
+    span = hi - lo
+    step = jnp.maximum(span / (_N_LAGS - 1), 1.0)
+    idx = jnp.arange(_N_LAGS, dtype=jnp.float64)
+    lag = lo + step * idx
+    last = jnp.floor(span / step + 1e-9)
+    # trapezoid weights; on an integer grid (step 1) every weight is 1
+    w = jnp.where(idx <= last, step, 0.0)
+    w = jnp.where((idx == 0) | (idx == last), w - 0.5 * (step - 1.0), w)
+    offsets = (jnp.asarray([0.0, 1.0, 2.0])[None, :] * m_j
+               - jnp.asarray([0.0, 1.0, 2.0])[:, None] * m_i)  # q - p, (3, 3)
+    cc = jnp.asarray(_COEF[:, None] * _COEF[None, :])
+
+    smooth = eqx.tree_at(lambda pr: pr.Q, params, jnp.zeros_like(params.Q))
+
+    def c_at(pr, lags):
+        g = _generalised_cov(pr, lags[:, None, None] + offsets, tau0, fs)
+        return jnp.sum(g * cc, axis=(-2, -1))
+
+    def count(lags):
+        return jnp.maximum(0.0, jnp.minimum(n_i, n_j - lags) - jnp.maximum(0.0, -lags))
+
+    c = c_at(smooth, lag)
+    sum_c2 = jnp.sum(w * count(lag) * c * c)
+    sum_c = jnp.sum(w * count(lag) * c)
+    # quantization's covariance lives on the 9 lags p - q alone: added there exactly, each
+    # distinct lag once
+    spikes = -offsets.ravel()
+    once = 1.0 / jnp.sum(jnp.where(spikes[:, None] == spikes[None, :], 1.0, 0.0), axis=1)
+    c_rest = c_at(smooth, spikes)
+    c_full = c_at(params, spikes)
+    n_s = count(spikes) * once
+    sum_c2 = sum_c2 + jnp.sum(n_s * (c_full**2 - c_rest**2))
+    sum_c = sum_c + jnp.sum(n_s * (c_full - c_rest))
+    c0 = c_at(params, jnp.zeros(1))[0]
+    return c0, sum_c2, sum_c
 
 
 @jax.jit
-def _moments(params: NoiseParams, m, nu, w, step, fs):
-    s = rate_psd_per_sample(params, nu, fs)
-    phase = jnp.pi * m[:, None] * nu[None, :]
-    fast = m[:, None] * step[None, :] > 0.2
-    sin4 = jnp.where(fast, 0.375, jnp.sin(phase) ** 4)
-    a = 4.0 * sin4 / jnp.sin(jnp.pi * nu)[None, :] ** 2
-    # the grid covers (0, 1/2]; the integrands are even in nu, hence the factors 2
-    e = 2.0 * (a @ (s * w))
-    mm = 2.0 * ((a * (s * s * w)[None, :]) @ a.T)
-    return e, mm
+def _moments(params: NoiseParams, m_i, m_j, n_i, n_j, tau0, fs):
+    def one(args):
+        return _pair_moments(params, *args, tau0, fs)
+
+    return jax.lax.map(one, (m_i, m_j, n_i, n_j), batch_size=128)
 
 
 def estimator_covariance(params: NoiseParams, m, n_samples: int, fs: float):
     """Model AVAR, EDF and the covariance of ln(AVAR estimates) at cluster sizes `m`.
 
-    **Arguments:** scalar `params` [u, s], cluster sizes `m`, log length `n_samples`, `fs` [Hz].
+    **Arguments:** scalar `params` [u, s], integer cluster sizes `m` (each <= n_samples / 2),
+    log length `n_samples` (rate samples), `fs` [Hz].
 
     **Returns:** `(avar, edf, cov_ln)`: the expected AVAR [u^2] (n_tau,), the equivalent degrees
-    of freedom (n_tau,), and Cov(ln sigma^2_i, ln sigma^2_j) (n_tau, n_tau).
+    of freedom 2 E[S]^2 / Var S (n_tau,), and Cov(ln sigma^2_i, ln sigma^2_j) (n_tau, n_tau),
+    to first order (delta method).
     """
-    m = jnp.asarray(m, dtype=jnp.float64)
-    nu, w, step = (jnp.asarray(a) for a in _grid(n_samples))
-    e, mm = _moments(params, m, nu, w, step, jnp.asarray(fs, dtype=jnp.float64))
-    n_terms = n_samples + 1 - 2.0 * m
-    cov = 2.0 * mm / (jnp.maximum(n_terms[:, None], n_terms[None, :]) * e[:, None] * e[None, :])
-    edf = n_terms * e**2 / jnp.diagonal(mm)
-    return e / (2.0 * m**2), edf, cov
+    m = np.rint(np.asarray(m, dtype=np.float64))
+    if np.any(m < 1) or np.any(2 * m > n_samples):
+        raise ValueError(f"cluster sizes must lie in [1, {n_samples // 2}], got "
+                         f"{m.min():g}..{m.max():g}")
+    n_tau = m.shape[0]
+    iu, ju = np.triu_indices(n_tau)
+    n_terms = n_samples + 1.0 - 2.0 * m
+    tau0 = 1.0 / fs
+    c0, sum_c2, sum_c = _moments(params, *(jnp.asarray(a) for a in (
+        m[iu], m[ju], n_terms[iu], n_terms[ju])), tau0, float(fs))
+    mu = params.R * jnp.asarray(m) ** 2 * tau0**2
+    diag = iu == ju
+    c_diag = jnp.zeros(n_tau).at[iu[diag]].set(c0[diag])
+    mean_s = jnp.asarray(n_terms) * (c_diag + mu**2)
+    cov_pairs = 2.0 * sum_c2 + 4.0 * mu[iu] * mu[ju] * sum_c
+    cov_s = jnp.zeros((n_tau, n_tau)).at[iu, ju].set(cov_pairs).at[ju, iu].set(cov_pairs)
+    avar = mean_s / (jnp.asarray(n_terms) * 2.0 * jnp.asarray(m) ** 2 * tau0**2)
+    edf = 2.0 * mean_s**2 / jnp.diagonal(cov_s)
+    return avar, edf, cov_s / (mean_s[:, None] * mean_s[None, :])
+

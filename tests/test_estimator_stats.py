@@ -1,4 +1,5 @@
-"""The spectral covariance of overlapping AVAR estimates against closed forms and Monte Carlo."""
+"""The covariance of overlapping AVAR estimates against exact linear algebra, closed forms and
+Monte Carlo."""
 
 import jax
 import numpy as np
@@ -12,13 +13,80 @@ N_SAMPLES = 1 << 15
 MS = np.unique(np.rint(np.logspace(0, np.log10(N_SAMPLES // 8), 24))).astype(int)
 
 
+def _exact_moments(params, ms, n_samples, fs):
+    """E S_m, Cov(S_i, S_j) of S_m = sum_k d_k^2 by dense linear algebra on the simulated
+    processes: rate = L xi for standard normal xi, phase x = dt cumsum(rate), d = D_m x."""
+    dt = 1.0 / fs
+    t = n_samples
+    white = np.eye(t) * params.N * np.sqrt(fs)
+    walk = np.tril(np.ones((t, t))) * params.K * np.sqrt(dt)
+    angle = params.Q * (np.eye(t, t + 1, 1) - np.eye(t, t + 1)) / dt  # differentiated angle
+    rate_map = np.hstack([white, walk, angle])
+    x_map = np.vstack([np.zeros(rate_map.shape[1]), np.cumsum(rate_map, axis=0) * dt])
+    d_maps = []
+    for m in ms:
+        n = t + 1 - 2 * m
+        d = np.zeros((n, t + 1))
+        k = np.arange(n)
+        d[k, k], d[k, k + m], d[k, k + 2 * m] = 1.0, -2.0, 1.0
+        d_maps.append(d @ x_map)
+    mu = params.R * np.asarray(ms, dtype=float) ** 2 * dt**2
+    mean = np.array([np.trace(a @ a.T) + a.shape[0] * u**2 for a, u in zip(d_maps, mu)])
+    cov = np.empty((len(ms), len(ms)))
+    for i, a in enumerate(d_maps):
+        for j, b in enumerate(d_maps):
+            c = a @ b.T
+            cov[i, j] = 2.0 * np.sum(c * c) + 4.0 * mu[i] * mu[j] * c.sum()
+    return mean, cov
+
+
+def test_moments_equal_exact_linear_algebra_at_every_length():
+    """Quantization, ARW, RRW and ramp are exact for sampled data, at every cluster size up
+    to T/2 (where one cluster pair is left): equal to dense linear algebra to 1e-10."""
+    params = gj.NoiseParams(Q=0.05, N=0.3, K=0.02, R=0.004)
+    n_samples, fs = 60, 2.0
+    ms = np.array([1, 2, 3, 5, 8, 13, 20, 27, 30])
+    mean, cov = _exact_moments(params, ms, n_samples, fs)
+    n_terms = n_samples + 1 - 2 * ms
+    avar, edf, cov_ln = gj.estimator_covariance(params, ms, n_samples, fs)
+    np.testing.assert_allclose(avar, mean / (n_terms * 2 * ms**2 / fs**2), rtol=1e-10)
+    np.testing.assert_allclose(edf, 2 * mean**2 / np.diagonal(cov), rtol=1e-10)
+    np.testing.assert_allclose(cov_ln, cov / np.outer(mean, mean), rtol=1e-10, atol=1e-14)
+
+
 @pytest.mark.parametrize("params", [gj.NoiseParams(N=0.3), gj.NoiseParams(K=0.01),
-                                    gj.NoiseParams(B=0.02, f0=0.05), gj.NoiseParams(Q=0.1),
-                                    gj.NoiseParams(N=0.1, B=0.01, K=1e-4)])
+                                    gj.NoiseParams(Q=0.1), gj.NoiseParams(N=0.1, K=1e-4)])
 def test_expected_avar_equals_the_exact_discrete_model(params):
-    """The log-grid integrals are good to 0.2% (the flicker cutoff falls between grid points)."""
     avar, _, _ = gj.estimator_covariance(params, MS, N_SAMPLES, FS)
-    np.testing.assert_allclose(avar, gj.avar_model(params, MS / FS, fs=FS), rtol=2e-3)
+    np.testing.assert_allclose(avar, gj.avar_model(params, MS / FS, fs=FS), rtol=1e-12)
+
+
+@pytest.mark.parametrize("f0", [0.05, 0.3])
+def test_flicker_is_the_continuous_band_limited_form(f0):
+    """Flicker uses the continuous-time generalised covariance: its expected AVAR equals the
+    cosine-integral formula to 1e-9. Sampling adds 13% at m = 1 for f0 = 0.3 fs (0.4% for
+    f0 = 0.05 fs), falling below 0.5% from m = 13 on; that is what the weights give up."""
+    params = gj.NoiseParams(B=0.02, f0=f0)
+    avar, _, _ = gj.estimator_covariance(params, MS, N_SAMPLES, FS)
+    np.testing.assert_allclose(avar, gj.avar_model(params, MS / FS), rtol=1e-9)
+    sampled = np.asarray(gj.avar_model(params, MS / FS, fs=FS))
+    np.testing.assert_allclose(avar[MS >= 13], sampled[MS >= 13], rtol=5e-3)
+
+
+def test_subsampled_lag_sums_match_the_all_integer_sum(monkeypatch):
+    """Beyond 513 lags the sums are trapezoid rules; against every integer lag they agree to
+    1e-4 on the EDF and correlations, quantization's spikes included."""
+    import gyrojax._estimator_stats as es
+
+    params = gj.NoiseParams(Q=2e-3, N=1e-2, B=1e-3, K=1e-4, R=1e-6)
+    ms = np.array([1, 10, 100, 300, 1000, 3000])
+    _, edf, cov = gj.estimator_covariance(params, ms, 1 << 14, 100.0)
+    monkeypatch.setattr(es, "_N_LAGS", 1 << 15)
+    _, edf_ref, cov_ref = es.estimator_covariance(params, ms, 1 << 14, 100.0)
+    np.testing.assert_allclose(edf, edf_ref, rtol=1e-4)
+    sd = np.sqrt(np.diagonal(cov_ref))
+    np.testing.assert_allclose(np.asarray(cov) / np.outer(sd, sd), np.asarray(cov_ref) /
+                               np.outer(sd, sd), atol=1e-4)
 
 
 @pytest.mark.parametrize("params,alpha", [(gj.NoiseParams(N=1.0), 0), (gj.NoiseParams(K=1.0), -2)])
@@ -50,3 +118,23 @@ def test_correlations_match_monte_carlo(params):
     # and the variance of ln AVAR: within 4 standard errors of a variance, sqrt(2/runs)
     np.testing.assert_allclose(ln.var(axis=0, ddof=1)[:16], np.diagonal(cov)[:16],
                                rtol=4 * np.sqrt(2 / runs))
+
+
+@pytest.mark.slow
+def test_variance_at_the_longest_taus_matches_monte_carlo():
+    """Var(sigma^2 / E sigma^2) = 2 / edf exactly, out to a single cluster pair. Over 400 logs,
+    the check allows 4 standard errors of the sample variance (from the sample's own fourth
+    moment); the m << T approximation puts 20% to 50% too much variance at m = T/4 and T/3."""
+    runs, n, fs = 400, 1 << 12, 1.0
+    params = gj.NoiseParams(N=0.1, K=0.01, R=2e-5)
+    ms = np.array([16, 64, 256, 512, 1024, 1536, 2048])
+    keys = jax.random.split(jax.random.key(5), runs)
+    logs = np.asarray(jax.vmap(lambda k: gj.simulate(k, params, fs, n))(keys))
+    est = np.stack([np.asarray(gj.allan_variance(x, fs, ms / fs).avar) for x in logs])
+    avar, edf, _ = gj.estimator_covariance(params, ms, n, fs)
+    ratio = est / np.asarray(avar)
+    edf = np.asarray(edf)
+    assert np.all(np.abs(ratio.mean(axis=0) - 1.0) < 4 * np.sqrt(2 / edf / runs))
+    dev2 = (ratio - ratio.mean(axis=0)) ** 2
+    se = dev2.std(axis=0, ddof=1) / np.sqrt(runs)
+    assert np.all(np.abs(dev2.mean(axis=0) - 2 / edf) < 4 * se), (dev2.mean(axis=0), 2 / edf, se)
