@@ -1,0 +1,175 @@
+"""The gyro-array state-space model (the paper's eqs. 13-17 for N gyros measuring one axis).
+
+State X = [b_1 .. b_N, omega]; measurement z_i = omega + b_i + v_i, so H = [I_N | 1_N].
+Each bias b_i is a random walk driven by its rate random walk K_i; v_i is white with the angle
+random walk N_i; omega is a random walk with driving PSD q_omega (or, as an option, a
+first-order Gauss-Markov rate with correlation time tau_omega and the same driving PSD).
+Continuous Q = blkdiag(Q_b, q_omega), Q_b = D_K C_b D_K, R = D_N C_v D_N; at dt = 1/fs the
+discrete model is exact: Van Loan's matrix exponential, which for the random walks is just
+Q dt, and R_d = R / dt (the variance of a white-noise sample of PSD N^2 at rate fs).
+
+Units: rates in the log's unit u, time in s. N_i [u/sqrt(Hz)] = [u sqrt(s)], K_i [u/s/sqrt(Hz)],
+q_omega [u^2/s^3] (the rate's random-walk PSD: Var(omega(t + dt) - omega(t)) = q_omega dt).
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ._noise import NoiseParams
+
+OMEGA_MODELS = ("random_walk", "gauss_markov")
+
+
+def van_loan(a, g_qc_g, dt):
+    """Exact discretisation of dx = A x dt + dW, Cov dW = G Qc G^T dt: returns (Phi, Q_d)."""
+    n = a.shape[0]
+    m = jnp.block([[-a, g_qc_g], [jnp.zeros((n, n)), a.T]]) * dt
+    e = jax.scipy.linalg.expm(m)
+    phi = e[n:, n:].T
+    q = phi @ e[:n, n:]
+    return phi, 0.5 * (q + q.T)
+
+
+def _check_correlation(c, n, name):
+    c = np.asarray(c, dtype=np.float64)
+    if c.shape != (n, n):
+        raise ValueError(f"`{name}` must be {n} x {n} (one row per gyro), got shape {c.shape}")
+    if not np.allclose(c, c.T, atol=1e-12):
+        raise ValueError(f"`{name}` must be symmetric")
+    if not np.allclose(np.diagonal(c), 1.0, atol=1e-12):
+        raise ValueError(f"`{name}` must have a unit diagonal (it is a correlation matrix)")
+    lo = float(np.linalg.eigvalsh(c).min())
+    if lo <= 1e-12:
+        raise ValueError(f"`{name}` must be positive definite; its smallest eigenvalue is "
+                         f"{lo:.3g}")
+    return c
+
+
+class GyroArrayModel(eqx.Module):
+    """N gyros measuring one rate: noise parameters, discretisation and prior.
+
+    **Fields** (use `from_noise` to build one):
+
+    - `arw`: N_i per gyro [u/sqrt(Hz)]; `rrw`: K_i per gyro [u/s/sqrt(Hz)].
+    - `q_omega`: driving PSD of the rate omega [u^2/s^3].
+    - `corr_white`, `corr_rrw`: correlation between gyros of the white noise and of the bias
+      random walks (identity: independent gyros).
+    - `x0` [u], `P0` [u^2]: the state's prior mean and covariance at the first sample.
+    - `fs` [Hz], `omega_model` ("random_walk" or "gauss_markov"), `tau_omega` [s] (Gauss-Markov
+      correlation time).
+    """
+
+    arw: Float[Array, " n"]
+    rrw: Float[Array, " n"]
+    q_omega: Float[Array, ""]
+    corr_white: Float[Array, "n n"]
+    corr_rrw: Float[Array, "n n"]
+    x0: Float[Array, " n1"]
+    P0: Float[Array, "n1 n1"]
+    tau_omega: Float[Array, ""]
+    fs: float = eqx.field(static=True)
+    omega_model: str = eqx.field(static=True, default="random_walk")
+
+    @property
+    def n_gyros(self) -> int:
+        return int(self.arw.shape[-1])
+
+    @classmethod
+    def from_noise(cls, params, fs: float, q_omega: float, *, corr_white=None, corr_rrw=None,
+                   omega_model: str = "random_walk", tau_omega: float = np.inf,
+                   bias_sd: float = 10.0, omega_sd: float = 1e-3, x0=None, P0=None):
+        """The array model from fitted noise, in one call.
+
+        **Arguments:**
+
+        - `params`: a `NoiseParams` with one entry per gyro (`N`, `K` of shape (N,)), an
+          `AllanFit` fitted on an array log, or a list of per-gyro `AllanFit`s. Only N and K
+          enter the filter (bias instability has no finite-state form; it is left out, as in
+          the paper). A K the fit dropped is taken at its upper bound (`AllanFit.upper`), the
+          conservative choice.
+        - `fs` [Hz]; `q_omega` [u^2/s^3]: how fast the true rate may wander (the filter's
+          bandwidth knob; it has no Allan counterpart).
+        - `corr_white`, `corr_rrw`: N x N correlation matrices (validated positive definite).
+        - `omega_model`: "random_walk" (default) or "gauss_markov" with `tau_omega` [s].
+        - `bias_sd` [u], `omega_sd` [u]: the default prior P0 = diag(bias_sd^2 .., omega_sd^2)
+          with x0 = 0: biases unknown, the log starting at rest (the usual bias-initialisation
+          period). `x0`, `P0` override it.
+        """
+        arw, rrw = _noise_arrays(params)
+        n = arw.shape[0]
+        if not np.all(np.isfinite(arw)) or np.any(arw <= 0):
+            raise ValueError(f"every gyro needs an angle random walk N > 0, got {arw}")
+        if not np.all(np.isfinite(rrw)) or np.any(rrw <= 0):
+            raise ValueError(f"every gyro needs a rate random walk K > 0 (its bias must be "
+                             f"allowed to drift), got {rrw}")
+        if not (np.isfinite(q_omega) and q_omega > 0):
+            raise ValueError(f"`q_omega` must be a positive PSD [u^2/s^3], got {q_omega}")
+        if not (np.isfinite(fs) and fs > 0):
+            raise ValueError(f"`fs` must be a positive sample rate in Hz, got {fs}")
+        if omega_model not in OMEGA_MODELS:
+            raise ValueError(f"`omega_model` must be one of {OMEGA_MODELS}, got {omega_model!r}")
+        if omega_model == "gauss_markov" and not (np.isfinite(tau_omega) and tau_omega > 0):
+            raise ValueError("a Gauss-Markov rate needs a finite `tau_omega` > 0 [s]")
+        cw = np.eye(n) if corr_white is None else _check_correlation(corr_white, n, "corr_white")
+        cb = np.eye(n) if corr_rrw is None else _check_correlation(corr_rrw, n, "corr_rrw")
+        x0 = np.zeros(n + 1) if x0 is None else np.asarray(x0, dtype=np.float64)
+        if P0 is None:
+            P0 = np.diag(np.r_[np.full(n, float(bias_sd) ** 2), float(omega_sd) ** 2])
+        P0 = np.asarray(P0, dtype=np.float64)
+        if x0.shape != (n + 1,) or P0.shape != (n + 1, n + 1):
+            raise ValueError(f"`x0` must have shape ({n + 1},) and `P0` ({n + 1}, {n + 1}): "
+                             f"the state is [b_1 .. b_{n}, omega]")
+        if np.linalg.eigvalsh(0.5 * (P0 + P0.T)).min() <= 0:
+            raise ValueError("`P0` must be positive definite")
+        return cls(arw=jnp.asarray(arw), rrw=jnp.asarray(rrw),
+                   q_omega=jnp.asarray(float(q_omega)), corr_white=jnp.asarray(cw),
+                   corr_rrw=jnp.asarray(cb), x0=jnp.asarray(x0), P0=jnp.asarray(P0),
+                   tau_omega=jnp.asarray(float(tau_omega)), fs=float(fs),
+                   omega_model=omega_model)
+
+    def continuous(self):
+        """Continuous-time (A, Q_c, H, R_c): dX = A X dt + dW, Cov dW = Q_c dt."""
+        n = self.n_gyros
+        qb = self.rrw[:, None] * self.corr_rrw * self.rrw[None, :]
+        qc = jnp.zeros((n + 1, n + 1)).at[:n, :n].set(qb).at[n, n].set(self.q_omega)
+        a = jnp.zeros((n + 1, n + 1))
+        if self.omega_model == "gauss_markov":
+            a = a.at[n, n].set(-1.0 / self.tau_omega)
+        h = jnp.concatenate([jnp.eye(n), jnp.ones((n, 1))], axis=1)
+        r = self.arw[:, None] * self.corr_white * self.arw[None, :]
+        return a, qc, h, r
+
+    def discrete(self):
+        """Discrete (F, Q, H, R) at dt = 1/fs: exact (Van Loan); R = R_c fs."""
+        a, qc, h, r = self.continuous()
+        dt = 1.0 / self.fs
+        if self.omega_model == "random_walk":
+            f, q = jnp.eye(a.shape[0]), qc * dt  # Van Loan's result for A = 0, exactly
+        else:
+            f, q = van_loan(a, qc, dt)
+        return f, q, h, r * self.fs
+
+
+def _noise_arrays(params):
+    """(N_i, K_i) per gyro from NoiseParams, an AllanFit, or a list of AllanFits."""
+    from fitting import AllanFit  # the fitting package builds on gyrojax, not the reverse
+
+    def from_fit(fit):
+        k = fit.params.K if "K" in fit.terms else fit.upper.K
+        return np.atleast_1d(np.asarray(fit.params.N)), np.atleast_1d(np.asarray(k))
+
+    if isinstance(params, NoiseParams):
+        p = params.broadcast()
+        return (np.atleast_1d(np.asarray(p.N, dtype=np.float64)),
+                np.atleast_1d(np.asarray(p.K, dtype=np.float64)))
+    if isinstance(params, AllanFit):
+        return from_fit(params)
+    if isinstance(params, (list, tuple)) and params and all(isinstance(f, AllanFit)
+                                                              for f in params):
+        n, k = zip(*(from_fit(f) for f in params))
+        return np.concatenate(n), np.concatenate(k)
+    raise TypeError("`params` must be a NoiseParams with one entry per gyro, an AllanFit, or a "
+                    f"list of AllanFits; got {type(params).__name__}")

@@ -1,0 +1,178 @@
+"""What fusing N gyros can achieve, the paper's fusion variants, and the baselines.
+
+Analytic limits (REFERENCE sec. 3): the fused rate's white-noise floor 1 / (1^T R^-1 1), its
+drift floor q* = 1 / (1^T Q_b^-1 1), and the growth rate q_omega q* / (q_omega + q*) of the
+variance of the rate error, which the unobservable common mode makes unbounded.
+
+Fusion variants, one interface (`fuse`):
+- "measurement": all gyros stacked into one update (`kalman_filter`).
+- "weighted": the measurements combined first into one information vector H^T R^-1 z with
+  information H^T R^-1 H (Gan & Harris method II), then one information-form update. With one
+  state shared by all gyros this is algebraically the stacked update, so the two coincide to
+  rounding; here H^T R^-1 H is singular (the common mode), which the information form handles
+  and a combined "measurement" (H^T R^-1 H)^-1 H^T R^-1 z could not.
+- "track": a filter per gyro on its own [b_i, omega], the N rate estimates then fused by their
+  variances (track-to-track fusion ignoring cross-covariances). Each local filter sees one gyro
+  and cannot tell its bias from the rate, and the common rate makes the local errors
+  correlated, so this is suboptimal: it does not coincide with the other two.
+
+Baselines: one gyro, the plain average, the optimal fixed linear combination
+c = Q_b^-1 1 / (1^T Q_b^-1 1) (minimum drift), and a causal Butterworth low-pass filter.
+"""
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._array_model import GyroArrayModel
+from ._kalman import FilterResult, _check_inputs, kalman_filter
+
+FUSION_METHODS = ("measurement", "weighted", "track")
+
+
+class FusedNoise(eqx.Module):
+    """Predicted noise of the fused rate (units: the model's rate unit u, seconds).
+
+    - `white_var` [u^2]: per-sample white-noise floor 1 / (1^T R_d^-1 1).
+    - `arw` [u/sqrt(Hz)]: the equivalent fused angle random walk N.
+    - `drift_psd` [u^2/s^3]: q* = 1 / (1^T Q_b^-1 1); `rrw` = sqrt(q*) [u/s/sqrt(Hz)].
+    - `drift_growth` [u^2/s]: d Var(omega_hat - omega) / dt = q_omega q* / (q_omega + q*).
+    - `weights_white`, `weights_drift`: the combinations attaining each floor.
+    """
+
+    white_var: jax.Array
+    arw: jax.Array
+    drift_psd: jax.Array
+    rrw: jax.Array
+    drift_growth: jax.Array
+    weights_white: jax.Array
+    weights_drift: jax.Array
+
+
+def fused_noise(model: GyroArrayModel) -> FusedNoise:
+    """The analytic limits of fusing `model`'s gyros (see the module docstring)."""
+    _, qc, _, rc = model.continuous()
+    n = model.n_gyros
+    ones = jnp.ones(n)
+    rinv1 = jnp.linalg.solve(rc, ones)
+    qinv1 = jnp.linalg.solve(qc[:n, :n], ones)
+    white_c = 1.0 / (ones @ rinv1)
+    q_star = 1.0 / (ones @ qinv1)
+    return FusedNoise(white_var=white_c * model.fs, arw=jnp.sqrt(white_c), drift_psd=q_star,
+                      rrw=jnp.sqrt(q_star),
+                      drift_growth=model.q_omega * q_star / (model.q_omega + q_star),
+                      weights_white=rinv1 * white_c, weights_drift=qinv1 * q_star)
+
+
+def optimal_combination(model: GyroArrayModel, z):
+    """The minimum-drift fixed combination of the raw rates, c^T z_k per sample [u]."""
+    return jnp.asarray(z) @ fused_noise(model).weights_drift
+
+
+def butterworth_sos(order: int, cutoff: float, fs: float) -> np.ndarray:
+    """Digital Butterworth low-pass as second-order sections (rows b0 b1 b2 a0 a1 a2), by the
+    bilinear transform with pre-warped cutoff [Hz]; unit gain at DC."""
+    if not (isinstance(order, int | np.integer) and order >= 1):
+        raise ValueError(f"`order` must be a positive integer, got {order!r}")
+    if not (0.0 < cutoff < fs / 2):
+        raise ValueError(f"`cutoff` must lie in (0, fs/2) = (0, {fs / 2:g}) Hz, got {cutoff}")
+    warped = 2.0 * fs * math.tan(math.pi * cutoff / fs)
+    k = np.arange(order)
+    poles = warped * np.exp(1j * math.pi * (2 * k + order + 1) / (2 * order))
+    zp = (2.0 * fs + poles) / (2.0 * fs - poles)
+    sections = []
+    upper = sorted([p for p in zp if p.imag > 1e-14], key=lambda p: -abs(p))
+    for p in upper:
+        a = np.array([1.0, -2.0 * p.real, abs(p) ** 2])
+        b = np.array([1.0, 2.0, 1.0])
+        sections.append(np.r_[b * a.sum() / b.sum(), a])
+    real = [p.real for p in zp if abs(p.imag) <= 1e-14]
+    for p in real:  # the one real pole of an odd order
+        a = np.array([1.0, -p, 0.0])
+        b = np.array([1.0, 1.0, 0.0])
+        sections.append(np.r_[b * a.sum() / b.sum(), a])
+    return np.array(sections)
+
+
+@jax.jit
+def _sosfilt(sos, x):
+    def section(x, s):
+        b, a = s[:3], s[3:]
+
+        def step(w, xk):  # transposed direct form II
+            y = b[0] * xk + w[0]
+            w = jnp.stack([b[1] * xk - a[1] * y + w[1], b[2] * xk - a[2] * y])
+            return w, y
+
+        # start at rest at the first sample's level (no start-up transient from zero)
+        w0 = jnp.stack([x[0] * (b[1:].sum() - a[1:].sum()), x[0] * (b[2] - a[2])])
+        _, y = jax.lax.scan(step, w0, x)
+        return y, None
+
+    y, _ = jax.lax.scan(section, x, sos)
+    return y
+
+
+def lowpass(x, cutoff: float, fs: float, order: int = 2):
+    """Causal Butterworth low-pass of a 1-D signal [u], started at rest at its first value."""
+    return _sosfilt(jnp.asarray(butterworth_sos(order, cutoff, fs)), jnp.asarray(x, jnp.float64))
+
+
+def _track_filters(model: GyroArrayModel, z, mask):
+    """A [b_i, omega] filter per gyro (vmapped), then variance-weighted fusion of the rates."""
+    n = model.n_gyros
+    idx = np.arange(n)
+
+    def local(i):
+        sub = GyroArrayModel(
+            arw=model.arw[i][None], rrw=model.rrw[i][None], q_omega=model.q_omega,
+            corr_white=jnp.eye(1), corr_rrw=jnp.eye(1),
+            x0=jnp.stack([model.x0[i], model.x0[n]]),
+            P0=jnp.array([[model.P0[i, i], model.P0[i, n]], [model.P0[n, i], model.P0[n, n]]]),
+            tau_omega=model.tau_omega, fs=model.fs, omega_model=model.omega_model)
+        return kalman_filter(sub, z[:, i:i + 1], mask[:, i:i + 1])
+
+    res = [local(i) for i in idx]
+    w = jnp.stack([1.0 / r.omega_var for r in res], axis=1)
+    omega = jnp.sum(w * jnp.stack([r.omega for r in res], axis=1), axis=1) / w.sum(axis=1)
+    bias = jnp.stack([r.bias[:, 0] for r in res], axis=1)
+    return FilterResult(omega=omega, omega_var=1.0 / w.sum(axis=1), bias=bias)
+
+
+@eqx.filter_jit
+def _information_scan(f, q, h, r, x0, p0, z):
+    info = h.T @ jnp.linalg.solve(r, h)
+    n1 = f.shape[0]
+
+    def step(carry, zk):
+        x, p = carry
+        # combined first: one information vector and matrix for all gyros
+        y_meas = h.T @ jnp.linalg.solve(r, zk)
+        y_prior = jnp.linalg.solve(p, x)
+        ppost = jnp.linalg.inv(jnp.linalg.inv(p) + info)
+        ppost = 0.5 * (ppost + ppost.T)
+        x = ppost @ (y_prior + y_meas)
+        return (f @ x, f @ ppost @ f.T + q), (x, ppost[n1 - 1, n1 - 1])
+
+    _, out = jax.lax.scan(step, (x0, p0), z)
+    return out
+
+
+def fuse(model: GyroArrayModel, z, method: str = "measurement", mask=None) -> FilterResult:
+    """Fuse an array log by one of `FUSION_METHODS` (see the module docstring)."""
+    if method not in FUSION_METHODS:
+        raise ValueError(f"`method` must be one of {FUSION_METHODS}, got {method!r}")
+    if method == "measurement":
+        return kalman_filter(model, z, mask)
+    zc, m = _check_inputs(model, z, mask)
+    if method == "track":
+        return _track_filters(model, zc, m)
+    if mask is not None:
+        raise ValueError("the weighted-measurement variant takes no mask")
+    f, q, h, r = model.discrete()
+    xs, pw = _information_scan(f, q, h, r, model.x0, model.P0, zc)
+    n = model.n_gyros
+    return FilterResult(omega=xs[:, n], omega_var=pw, bias=xs[:, :n])

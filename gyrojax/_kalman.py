@@ -1,0 +1,307 @@
+"""The array Kalman filter, its steady state and the RTS smoother: jit + `lax.scan` over time,
+vectorised over gyros, float64.
+
+Convention: `model.x0`, `model.P0` are the prior at the first sample; each step updates with
+z_k, records the filtered state, then predicts to k + 1.
+
+The update. With the white noise uncorrelated between gyros (or whitened once by R's Cholesky
+factor, z' = L^-1 z, H' = L^-1 H), the N measurements of a step are processed one at a time as
+scalar updates in Joseph form: no matrix inverse, the covariance positive semi-definite, and
+re-symmetrised every step (exactly symmetric, so it cannot drift over 10^8 steps). A masked
+sample is a scalar update that is skipped. With correlated white noise and a mask, whitening
+would mix a missing gyro into the others, so that case takes a joint update (Cholesky of S,
+Joseph form) with the masked rows removed.
+
+The common mode [1_N; -1] is unobservable: P grows along it without bound while the gain
+converges. `steady_state_gain` gets the converged gain from the observable part alone (see its
+docstring), and `kalman_filter(..., steady_state=True)` runs the fixed-gain recursion.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ._array_model import GyroArrayModel
+from ._precision import require_float64
+
+
+class FilterResult(eqx.Module):
+    """Output of `kalman_filter` / `rts_smoother` over T samples of N gyros.
+
+    - `omega` (T,) [u]: the fused rate; `omega_var` (T,) [u^2] its error variance.
+    - `bias` (T, N) [u]: each gyro's estimated bias.
+    - `mean` (T, N+1), `cov` (T, N+1, N+1): the full state, only with `full=True`.
+    - `gain`: the steady-state gain (N+1, N) with `steady_state=True`, else None.
+    """
+
+    omega: Float[Array, " T"]
+    omega_var: Float[Array, " T"]
+    bias: Float[Array, "T n"]
+    mean: Float[Array, "T n1"] | None = None
+    cov: Float[Array, "T n1 n1"] | None = None
+    gain: Float[Array, "n1 n"] | None = None
+
+
+def _check_inputs(model: GyroArrayModel, z, mask):
+    require_float64()
+    z = jnp.asarray(z)
+    if z.ndim != 2 or z.shape[1] != model.n_gyros:
+        raise ValueError(f"`z` must have shape (T, {model.n_gyros}) (one column per gyro), got "
+                         f"{z.shape}")
+    if z.shape[0] < 1:
+        raise ValueError("`z` has no samples")
+    if mask is None:
+        bad = ~jnp.isfinite(z)
+        if bool(jnp.any(bad)):
+            r, c = np.argwhere(np.asarray(bad))[0]
+            raise ValueError(f"`z` is not finite at row {r}, column {c}; pass `mask` (False "
+                             "there) to skip missing samples")
+        mask = jnp.ones(z.shape, dtype=bool)
+    else:
+        mask = jnp.asarray(mask)
+        if mask.shape != z.shape or mask.dtype != jnp.bool_:
+            raise ValueError(f"`mask` must be a boolean array of shape {z.shape}, got "
+                             f"{mask.dtype} {mask.shape}")
+        bad = mask & ~jnp.isfinite(z)
+        if bool(jnp.any(bad)):
+            r, c = np.argwhere(np.asarray(bad))[0]
+            raise ValueError(f"`z` is not finite at row {r}, column {c}, where `mask` is True")
+    return jnp.where(mask, z, 0.0).astype(jnp.float64), mask
+
+
+def _mv(a, x):
+    """a @ x written elementwise: XLA:CPU fuses it into the step's loop, where a dot on a
+    3 x 3 matrix would be a library call costing more than the whole step."""
+    return jnp.sum(a * x[None, :], axis=1)
+
+
+def _sequential_update(x, p, z, m, h, r_diag):
+    """Scalar Joseph-form updates, one per measurement row; rows with m False are skipped."""
+    def one(carry, row):
+        x, p = carry
+        hi, zi, ri, mi = row
+        ph = _mv(p, hi)
+        s = jnp.sum(hi * ph) + ri
+        k = jnp.where(mi, ph / s, 0.0)
+        x = x + k * (zi - jnp.sum(hi * x))
+        # Joseph form (I - k h^T) P (I - k h^T)^T + r k k^T, expanded: O(n^2)
+        kph = jnp.outer(k, ph)
+        p = p - kph - kph.T + s * jnp.outer(k, k)
+        return (x, p), None
+
+    (x, p), _ = jax.lax.scan(one, (x, p), (h, z, r_diag, m), unroll=True)
+    return x, 0.5 * (p + p.T)
+
+
+def _joint_update(x, p, z, m, h, r):
+    """One Joseph-form update with every unmasked row; masked rows carry no information."""
+    mf = m.astype(x.dtype)
+    hm = h * mf[:, None]
+    rm = r * (mf[:, None] * mf[None, :]) + jnp.diag(1.0 - mf)
+    s = hm @ p @ hm.T + rm
+    cho = jax.scipy.linalg.cho_factor(s, lower=True)
+    k = jax.scipy.linalg.cho_solve(cho, hm @ p).T
+    x = x + k @ (z * mf - hm @ x)
+    a = jnp.eye(x.shape[0]) - k @ hm
+    p = a @ p @ a.T + k @ rm @ k.T
+    return x, 0.5 * (p + p.T)
+
+
+def _whitened(h, r):
+    """(L^-1 H, L^-1, diag ones) for R = L L^T."""
+    chol = jnp.linalg.cholesky(r)
+    li = jax.scipy.linalg.solve_triangular(chol, jnp.eye(r.shape[0]), lower=True)
+    return li @ h, li
+
+
+@eqx.filter_jit
+def _filter_scan(f, q, h, r, x0, p0, z, mask, joint: bool, full: bool):
+    if joint:
+        def update(x, p, zk, mk):
+            return _joint_update(x, p, zk, mk, h, r)
+    else:
+        hw, li = _whitened(h, r)
+        ones = jnp.ones(h.shape[0])
+
+        def update(x, p, zk, mk):
+            return _sequential_update(x, p, _mv(li, zk), mk, hw, ones)
+
+    fd = jnp.diagonal(f)  # the model's F is diagonal: predict elementwise
+    ff = jnp.outer(fd, fd)
+
+    def step(carry, inp):
+        x, p = carry
+        zk, mk = inp
+        x, p = update(x, p, zk, mk)
+        out = (x, p) if full else (x, p[-1, -1])
+        return (fd * x, ff * p + q), out
+
+    _, out = jax.lax.scan(step, (x0, p0), (z, mask))
+    return out
+
+
+def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = False,
+                  warmup: int | None = None, full: bool = False) -> FilterResult:
+    """Fuse an array log into one rate with the Kalman filter of `model`.
+
+    **Arguments:**
+
+    - `model`: a `GyroArrayModel` (`GyroArrayModel.from_noise`).
+    - `z`: (T, N) rates [u], one column per gyro.
+    - `mask`: optional (T, N) booleans; False samples contribute nothing (missing data, a
+      failed gyro, padding so arrays of different sizes share one compiled function).
+    - `steady_state`: run the full filter for `warmup` samples (default
+      `settling_steps(model)`: ten of the filter's slowest observable time constants), then
+      the fixed-gain recursion with `steady_state_gain(model)` from its state (no mask). The
+      warm-up is needed: the full filter's early, large gains are what pin the biases and the
+      unobservable common mode, and a fixed-gain filter started cold would keep that error.
+      After the warm-up `omega_var` grows linearly at the common-mode rate.
+    - `full`: also return the full state mean and covariance per step.
+    """
+    z, mask = _check_inputs(model, z, mask)
+    f, q, h, r = model.discrete()
+    n = model.n_gyros
+    correlated = not bool(jnp.all(model.corr_white == jnp.eye(n)))
+    if steady_state:
+        if not bool(jnp.all(mask)):
+            raise ValueError("`steady_state=True` assumes every gyro at every step; use the "
+                             "full filter with a mask")
+        gain, growth, _ = _steady_state(model)
+        if warmup is None:
+            warmup = settling_steps(model, gain)
+        w = int(min(max(warmup, 1), z.shape[0]))
+        xs_head, pw_head = _filter_scan(f, q, h, r, model.x0, model.P0, z[:w], mask[:w], False,
+                                        False)
+        xs_tail = _fixed_gain_scan(f, h, gain, jnp.diagonal(f) * xs_head[-1], z[w:])
+        xs = jnp.concatenate([xs_head, xs_tail])
+        k = jnp.arange(1, z.shape[0] - w + 1, dtype=jnp.float64)
+        omega_var = jnp.concatenate([pw_head, pw_head[-1] + k * growth])
+        return FilterResult(omega=xs[:, n], omega_var=omega_var, bias=xs[:, :n],
+                            mean=xs if full else None, gain=gain)
+    joint = correlated and not bool(jnp.all(mask))
+    out = _filter_scan(f, q, h, r, model.x0, model.P0, z, mask, joint, full)
+    if full:
+        xs, ps = out
+        return FilterResult(omega=xs[:, n], omega_var=ps[:, n, n], bias=xs[:, :n], mean=xs,
+                            cov=ps)
+    xs, pw = out
+    return FilterResult(omega=xs[:, n], omega_var=pw, bias=xs[:, :n])
+
+
+@jax.jit
+def _fixed_gain_scan(f, h, gain, x0, z):
+    a = jnp.eye(f.shape[0]) - gain @ h
+    fd = jnp.diagonal(f)
+
+    def step(x, zk):
+        x = _mv(a, x) + _mv(gain, zk)
+        return fd * x, x
+
+    _, xs = jax.lax.scan(step, x0, z)
+    return xs
+
+
+def _dare_filter(f, q, h, r, iterations: int = 80):
+    """Stabilising solution of P = F P F^T - F P H^T (H P H^T + R)^-1 H P F^T + Q (the
+    predicted covariance) by the structured doubling algorithm: quadratic convergence, each
+    iteration doubling the horizon, so 80 iterations cover any time constant."""
+    n = f.shape[0]
+    g = h.T @ jnp.linalg.solve(r, h)
+
+    def body(_, c):
+        a, gg, hh = c
+        w = jnp.eye(n) + gg @ hh
+        wa = jnp.linalg.solve(w, a)
+        wg = jnp.linalg.solve(w, gg)
+        a_new = a @ wa
+        g_new = gg + a @ wg @ a.T
+        h_new = hh + a.T @ hh @ wa
+        return a_new, 0.5 * (g_new + g_new.T), 0.5 * (h_new + h_new.T)
+
+    _, _, x = jax.lax.fori_loop(0, iterations, body, (f.T, g, q))
+    return x
+
+
+@eqx.filter_jit
+def _steady_state(model: GyroArrayModel):
+    """(gain, growth per step of the rate's error variance, filtered covariance) at steady
+    state, without forming the diverging covariance."""
+    f, q, h, r = model.discrete()
+    n = model.n_gyros
+    if model.omega_model == "gauss_markov":
+        # omega decays while the biases do not, so the full state is observable
+        pm = _dare_filter(f, q, h, r)
+        s = h @ pm @ h.T + r
+        gain = jnp.linalg.solve(s, h @ pm).T
+        a = jnp.eye(n + 1) - gain @ h
+        post = a @ pm @ a.T + gain @ r @ gain.T
+        return gain, jnp.zeros(()), post
+    # Random-walk rate: d = b + 1 omega is an N-dim random walk observed directly (z = d + v),
+    # fully observable: P_d from the DARE. c = omega is unobservable, but its cross-covariance
+    # with d obeys p <- p S^-1 R + q_w 1^T, which contracts to p = q_w 1^T P_d^-1 S, so its gain
+    # is K_c = q_w 1^T P_d^-1 and the biases' gain is K_d - 1 K_c.
+    qb, qw = q[:n, :n], q[n, n]
+    ones = jnp.ones(n)
+    qd = qb + qw * jnp.outer(ones, ones)
+    pm = _dare_filter(jnp.eye(n), qd, jnp.eye(n), r)
+    s = pm + r
+    k_d = jnp.linalg.solve(s, pm).T
+    k_c = qw * jnp.linalg.solve(pm, ones)
+    gain = jnp.concatenate([k_d - jnp.outer(ones, k_c), k_c[None, :]], axis=0)
+    p_cd = qw * ones @ jnp.linalg.solve(pm, s)  # predicted Cov(c, d)
+    growth = qw - p_cd @ jnp.linalg.solve(s, p_cd)
+    post_dd = pm - pm @ jnp.linalg.solve(s, pm)
+    post_cd = p_cd - k_c @ pm
+    # filtered covariance of (d, c) mapped to x = (d - 1 c, c); the c-c entry is the
+    # steady-state part at the first step (the growth is added per step by the caller)
+    p_cc = jnp.asarray(model.P0[n, n])
+    t = jnp.concatenate([jnp.concatenate([jnp.eye(n), -ones[:, None]], 1),
+                         jnp.concatenate([jnp.zeros((1, n)), jnp.ones((1, 1))], 1)], 0)
+    pdc = jnp.block([[post_dd, post_cd[:, None]], [post_cd[None, :], p_cc[None, None]]])
+    return gain, growth, t @ pdc @ t.T
+
+
+def settling_steps(model: GyroArrayModel, gain=None) -> int:
+    """Ten times the slowest time constant [samples] of the steady-state filter's observable
+    error dynamics (I - K H) F; the unobservable common mode (eigenvalue 1) is left out."""
+    f, _, h, _ = model.discrete()
+    gain = steady_state_gain(model) if gain is None else gain
+    lam = np.abs(np.linalg.eigvals(np.asarray((jnp.eye(f.shape[0]) - gain @ h) @ f)))
+    lam = lam[lam < 1.0 - 1e-12]
+    if lam.size == 0:
+        return 1
+    return int(np.ceil(10.0 / -np.log(lam.max())))
+
+
+def steady_state_gain(model: GyroArrayModel):
+    """The converged Kalman gain (N+1, N) of `model`, without forming the diverging P."""
+    return _steady_state(model)[0]
+
+
+@eqx.filter_jit
+def _smoother_scan(f, q, xs, ps):
+    def step(carry, inp):
+        x_next, p_next = carry
+        x, p = inp
+        pp = f @ p @ f.T + q
+        c = jnp.linalg.solve(pp, f @ p).T  # P F^T Pp^-1 (Pp symmetric)
+        xs_ = x + c @ (x_next - f @ x)
+        ps_ = p + c @ (p_next - pp) @ c.T
+        ps_ = 0.5 * (ps_ + ps_.T)
+        return (xs_, ps_), (xs_, ps_)
+
+    _, (xsm, psm) = jax.lax.scan(step, (xs[-1], ps[-1]), (xs[:-1], ps[:-1]), reverse=True)
+    return jnp.concatenate([xsm, xs[-1:]]), jnp.concatenate([psm, ps[-1:]])
+
+
+def rts_smoother(model: GyroArrayModel, z, mask=None, *, full: bool = False) -> FilterResult:
+    """Rauch-Tung-Striebel smoothing of an offline log: the filter forward, then the backward
+    pass; each estimate uses the whole log."""
+    res = kalman_filter(model, z, mask, full=True)
+    f, q, _, _ = model.discrete()
+    xs, ps = _smoother_scan(f, q, res.mean, res.cov)
+    n = model.n_gyros
+    return FilterResult(omega=xs[:, n], omega_var=ps[:, n, n], bias=xs[:, :n],
+                        mean=xs if full else None, cov=ps if full else None)

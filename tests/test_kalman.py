@@ -1,0 +1,261 @@
+"""The array model, the Kalman filter, its steady state, the smoother and the fusion variants,
+against independent numpy implementations, closed forms and scipy."""
+
+import jax
+import numpy as np
+import pytest
+import scipy.signal
+
+import gyrojax as gj
+
+FS = 100.0
+
+
+def _array(n=3, corr=False):
+    p = gj.NoiseParams(N=np.linspace(0.01, 0.02, n), K=np.linspace(1e-3, 2e-3, n))
+    cw = cb = None
+    if corr:
+        cw = np.full((n, n), -0.2) + 1.2 * np.eye(n)
+        cb = np.full((n, n), 0.3) + 0.7 * np.eye(n)
+    return gj.GyroArrayModel.from_noise(p, FS, q_omega=1e-2, corr_white=cw, corr_rrw=cb)
+
+
+def _log(model, t, seed=0):
+    """Static-rate-free truth: omega a random walk, biases random walks with offsets."""
+    rng = np.random.default_rng(seed)
+    f, q, h, r = (np.asarray(a) for a in model.discrete())
+    n = model.n_gyros
+    w = rng.multivariate_normal(np.zeros(n + 1), q, size=t)
+    x = np.cumsum(w, axis=0) + np.r_[rng.normal(0, 0.5, n), 0.0]
+    v = rng.multivariate_normal(np.zeros(n), r, size=t)
+    return x[:, n], x @ h.T + v
+
+
+def _numpy_filter(model, z, mask=None):
+    """Textbook covariance-form Kalman filter on the same discrete matrices."""
+    f, q, h, r = (np.asarray(a) for a in model.discrete())
+    x, p = np.asarray(model.x0).copy(), np.asarray(model.P0).copy()
+    xs, ps = [], []
+    for k in range(len(z)):
+        keep = np.ones(z.shape[1], bool) if mask is None else mask[k]
+        if keep.any():
+            hk, rk = h[keep], r[np.ix_(keep, keep)]
+            s = hk @ p @ hk.T + rk
+            gain = p @ hk.T @ np.linalg.inv(s)
+            x = x + gain @ (z[k, keep] - hk @ x)
+            p = p - gain @ hk @ p
+        xs.append(x.copy())
+        ps.append(p.copy())
+        x, p = f @ x, f @ p @ f.T + q
+    return np.array(xs), np.array(ps)
+
+
+def test_discretisation_is_exact():
+    """Random-walk states: Q dt and R fs; the Gauss-Markov rate: Van Loan equals the closed
+    form q tau / 2 (1 - exp(-2 dt / tau)) and Phi = exp(-dt / tau)."""
+    m = _array(2)
+    f, q, _, r = (np.asarray(a) for a in m.discrete())
+    np.testing.assert_allclose(f, np.eye(3))
+    np.testing.assert_allclose(np.diagonal(q), np.r_[np.asarray(m.rrw) ** 2, 1e-2] / FS)
+    np.testing.assert_allclose(np.diagonal(r), np.asarray(m.arw) ** 2 * FS)
+    p = gj.NoiseParams(N=np.array([0.01, 0.02]), K=np.array([1e-3, 2e-3]))
+    gm = gj.GyroArrayModel.from_noise(p, FS, 1e-2, omega_model="gauss_markov", tau_omega=0.5)
+    f, q, _, _ = (np.asarray(a) for a in gm.discrete())
+    dt = 1 / FS
+    np.testing.assert_allclose(f[2, 2], np.exp(-dt / 0.5), rtol=1e-13)
+    np.testing.assert_allclose(q[2, 2], 1e-2 * 0.5 / 2 * (1 - np.exp(-2 * dt / 0.5)), rtol=1e-12)
+    np.testing.assert_allclose(q[:2, :2], np.diag(np.asarray(p.K) ** 2) * dt, rtol=1e-12)
+
+
+@pytest.mark.parametrize("corr", [False, True])
+def test_filter_equals_an_independent_filter(corr):
+    """The rate to 1e-9 relative to its spread; the biases to 1e-9 of theirs too (their common
+    mode is ill-conditioned, yet at 2000 steps float64 keeps it)."""
+    m = _array(3, corr)
+    _, z = _log(m, 2000)
+    res = gj.kalman_filter(m, z, full=True)
+    xs, ps = _numpy_filter(m, z)
+    scale = np.std(xs[:, 3])
+    assert np.max(np.abs(np.asarray(res.omega) - xs[:, 3])) < 1e-9 * scale
+    assert np.max(np.abs(np.asarray(res.bias) - xs[:, :3])) < 1e-9 * np.std(xs[:, :3])
+    np.testing.assert_allclose(res.omega_var, ps[:, 3, 3], rtol=1e-9)
+    cov = np.asarray(res.cov)
+    np.testing.assert_array_equal(cov, np.swapaxes(cov, 1, 2))  # exactly symmetric
+    assert np.linalg.eigvalsh(cov).min() > 0
+
+
+@pytest.mark.parametrize("corr", [False, True])
+def test_masked_samples_contribute_nothing(corr):
+    m = _array(3, corr)
+    _, z = _log(m, 1500, seed=1)
+    rng = np.random.default_rng(2)
+    mask = rng.random(z.shape) > 0.3
+    mask[500:800, 1] = False  # a failed gyro for a while
+    z_bad = np.where(mask, z, np.nan)
+    res = gj.kalman_filter(m, z_bad, mask)
+    xs, _ = _numpy_filter(m, z, mask)
+    np.testing.assert_allclose(res.omega, xs[:, 3], atol=1e-9 * np.std(xs[:, 3]))
+
+
+def test_padding_gyros_with_a_mask_equals_the_smaller_array():
+    """A 2-gyro array padded to 4 with masked columns gives the 2-gyro filter's rate."""
+    p2 = gj.NoiseParams(N=np.array([0.01, 0.02]), K=np.array([1e-3, 2e-3]))
+    p4 = gj.NoiseParams(N=np.array([0.01, 0.02, 0.01, 0.01]), K=np.array([1e-3, 2e-3, 1e-3,
+                                                                          1e-3]))
+    m2 = gj.GyroArrayModel.from_noise(p2, FS, 1e-2)
+    m4 = gj.GyroArrayModel.from_noise(p4, FS, 1e-2)
+    _, z = _log(m2, 1000)
+    z4 = np.concatenate([z, np.zeros_like(z)], axis=1)
+    mask = np.zeros(z4.shape, bool)
+    mask[:, :2] = True
+    np.testing.assert_allclose(gj.kalman_filter(m4, z4, mask).omega,
+                               gj.kalman_filter(m2, z).omega, rtol=1e-10, atol=1e-12)
+
+
+def test_steady_state_gain_and_growth_match_the_full_filter():
+    m = _array(3)
+    _, z = _log(m, 40000, seed=3)
+    full = gj.kalman_filter(m, z, full=True)
+    f, q, h, r = (np.asarray(a) for a in m.discrete())
+    pp = np.asarray(full.cov[-2]) + q
+    k_full = pp @ h.T @ np.linalg.inv(h @ pp @ h.T + r)
+    np.testing.assert_allclose(gj.steady_state_gain(m), k_full, rtol=1e-6, atol=1e-12)
+    ss = gj.kalman_filter(m, z, steady_state=True)
+    w = gj.settling_steps(m)
+    assert w < 40000
+    # after the warm-up the fixed-gain recursion follows the full filter to 1e-9 of the
+    # rate's spread, and its variance grows at the analytic common-mode rate
+    dev = np.abs(np.asarray(ss.omega) - np.asarray(full.omega))[w:]
+    assert dev.max() < 1e-9 * np.std(np.asarray(full.omega))
+    growth = np.diff(np.asarray(full.omega_var))[-1000:].mean()
+    np.testing.assert_allclose(growth, gj.fused_noise(m).drift_growth / FS, rtol=1e-6)
+    np.testing.assert_allclose(np.diff(np.asarray(ss.omega_var))[-1], growth, rtol=1e-6)
+
+
+def test_gauss_markov_rate_has_a_steady_state():
+    """With a decaying rate the full state is observable: the gain from scipy's DARE solver."""
+    import scipy.linalg
+
+    p = gj.NoiseParams(N=np.array([0.01, 0.02]), K=np.array([1e-3, 2e-3]))
+    m = gj.GyroArrayModel.from_noise(p, FS, 1e-2, omega_model="gauss_markov", tau_omega=2.0)
+    f, q, h, r = (np.asarray(a) for a in m.discrete())
+    pp = scipy.linalg.solve_discrete_are(f.T, h.T, q, r)
+    k_ref = pp @ h.T @ np.linalg.inv(h @ pp @ h.T + r)
+    np.testing.assert_allclose(gj.steady_state_gain(m), k_ref, rtol=1e-8, atol=1e-14)
+
+
+def test_smoother_equals_the_dense_gaussian_posterior():
+    """On a short log the RTS smoother's rate equals the posterior mean from the full joint
+    Gaussian of states and measurements (one linear solve)."""
+    m = _array(2)
+    _, z = _log(m, 60, seed=5)
+    f, q, h, r = (np.asarray(a) for a in m.discrete())
+    t, n1 = z.shape[0], 3
+    # x_k = x0 + sum_{j<k} w_j: the joint covariance of the stacked states
+    p0, x0 = np.asarray(m.P0), np.asarray(m.x0)
+    cov_x = np.zeros((t * n1, t * n1))
+    for i in range(t):
+        for j in range(t):
+            cov_x[i * n1:(i + 1) * n1, j * n1:(j + 1) * n1] = p0 + min(i, j) * q
+    hb = np.kron(np.eye(t), h)
+    s = hb @ cov_x @ hb.T + np.kron(np.eye(t), r)
+    mean = np.tile(x0, t) + cov_x @ hb.T @ np.linalg.solve(s, z.ravel() - hb @ np.tile(x0, t))
+    sm = gj.rts_smoother(m, z)
+    np.testing.assert_allclose(sm.omega, mean.reshape(t, n1)[:, 2], rtol=1e-7, atol=1e-10)
+
+
+def test_fusion_variants():
+    """Stacked and weighted-measurement fusion coincide; track-to-track fusion does not and
+    is worse on the rate."""
+    m = _array(3)
+    omega, z = _log(m, 6000, seed=6)
+    a, b, c = (gj.fuse(m, z, meth) for meth in gj.FUSION_METHODS)
+    np.testing.assert_allclose(a.omega, b.omega, atol=1e-9 * np.std(omega))
+    np.testing.assert_allclose(a.omega_var, b.omega_var, rtol=1e-8)
+    err_a = np.sqrt(np.mean((np.asarray(a.omega) - omega)[1000:] ** 2))
+    err_c = np.sqrt(np.mean((np.asarray(c.omega) - omega)[1000:] ** 2))
+    assert err_c > 1.05 * err_a
+
+
+def test_fused_noise_closed_forms():
+    """Equal gyros: floor r / N; equicorrelated biases: q (1 + (N-1) rho) / N."""
+    n, rho = 4, -0.2
+    p = gj.NoiseParams(N=np.full(n, 0.01), K=np.full(n, 1e-3))
+    cb = np.full((n, n), rho) + (1 - rho) * np.eye(n)
+    fn = gj.fused_noise(gj.GyroArrayModel.from_noise(p, FS, 1e-2, corr_rrw=cb))
+    np.testing.assert_allclose(fn.arw, 0.01 / np.sqrt(n), rtol=1e-12)
+    np.testing.assert_allclose(fn.drift_psd, 1e-6 * (1 + (n - 1) * rho) / n, rtol=1e-12)
+    np.testing.assert_allclose(fn.weights_drift, np.full(n, 1 / n), rtol=1e-12)
+    q_star = float(fn.drift_psd)
+    np.testing.assert_allclose(fn.drift_growth, 1e-2 * q_star / (1e-2 + q_star), rtol=1e-12)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("n,rho", [(1, 0.0), (2, 0.0), (4, 0.0), (8, 0.0), (4, -0.25),
+                                   (4, 0.5)])
+def test_filter_output_allan_variance_matches_fused_noise(n, rho):
+    """A static array (omega = 0): the fused rate's AVAR is the fused white floor N_f^2 / tau
+    plus the common-mode walk growth tau / 3, past the filter's settling. Each tau's truth
+    must lie in its 99.9% chi-square interval (6 taus: a false failure under 1%)."""
+    fs, t = 100.0, 1 << 19
+    p = gj.NoiseParams(N=np.full(n, 0.02), K=np.full(n, 2e-3))
+    cw = np.full((n, n), rho) + (1 - rho) * np.eye(n)
+    cb = np.full((n, n), rho / 2) + (1 - rho / 2) * np.eye(n)
+    m = gj.GyroArrayModel.from_noise(p, fs, q_omega=1e-3, corr_white=cw, corr_rrw=cb)
+    rng = np.random.default_rng(10 + n)
+    f, q, h, r = (np.asarray(a) for a in m.discrete())
+    bias = np.cumsum(rng.multivariate_normal(np.zeros(n), q[:n, :n], size=t), axis=0)
+    z = bias + rng.multivariate_normal(np.zeros(n), r, size=t)
+    out = np.asarray(gj.kalman_filter(m, z, steady_state=True).omega)
+    fn = gj.fused_noise(m)
+    w = gj.settling_steps(m)
+    taus = np.geomspace(max(20 * w / 10, 1.0) / fs, t / fs / 20, 6)
+    av = gj.allan_variance(out[w:], fs, taus, confidence=0.999)
+    pred = float(fn.arw) ** 2 / av.tau + float(fn.drift_growth) * av.tau / 3
+    assert np.all((np.asarray(av.ci_low) <= pred) & (pred <= np.asarray(av.ci_high))), (
+        np.asarray(av.avar) / pred)
+
+
+def test_butterworth_matches_scipy():
+    x = np.random.default_rng(0).normal(size=3000)
+    for order in (1, 2, 3, 5):
+        ref = scipy.signal.butter(order, 3.0, fs=FS, output="sos")
+        # the same filter (sections may come in another order)
+        _, h_ours = scipy.signal.sosfreqz(gj.butterworth_sos(order, 3.0, FS), 512, fs=FS)
+        _, h_ref = scipy.signal.sosfreqz(ref, 512, fs=FS)
+        np.testing.assert_allclose(h_ours, h_ref, atol=1e-12)
+        zi = scipy.signal.sosfilt_zi(ref) * x[0]
+        np.testing.assert_allclose(gj.lowpass(x, 3.0, FS, order),
+                                   scipy.signal.sosfilt(ref, x, zi=zi)[0], atol=1e-12)
+
+
+def test_bad_input_is_named():
+    m = _array(2)
+    with pytest.raises(ValueError, match="shape"):
+        gj.kalman_filter(m, np.zeros((10, 3)))
+    z = np.zeros((10, 2))
+    z[4, 1] = np.nan
+    with pytest.raises(ValueError, match="row 4, column 1"):
+        gj.kalman_filter(m, z)
+    with pytest.raises(ValueError, match="positive definite"):
+        gj.GyroArrayModel.from_noise(gj.NoiseParams(N=np.ones(2), K=np.ones(2)), FS, 1.0,
+                                     corr_white=np.array([[1.0, 1.0], [1.0, 1.0]]))
+    with pytest.raises(ValueError, match="rate random walk K > 0"):
+        gj.GyroArrayModel.from_noise(gj.NoiseParams(N=np.ones(2)), FS, 1.0)
+    with pytest.raises(ValueError, match="mask"):
+        gj.kalman_filter(m, z, np.ones((10, 2), bool), steady_state=True)
+    with pytest.raises(ValueError, match="cutoff"):
+        gj.butterworth_sos(2, 60.0, FS)
+
+
+def test_from_allan_fits_uses_the_upper_bound_of_a_dropped_k():
+    import fitting
+
+    p = gj.NoiseParams(N=np.array([0.02, 0.02]), K=np.array([2e-3, 3e-5]))
+    x = np.asarray(gj.simulate(jax.random.key(3), p, FS, 1 << 17))
+    fits = fitting.fit_allan(gj.allan_variance(x, FS), terms=("N", "K"))
+    m = gj.GyroArrayModel.from_noise(fits, FS, 1e-2)
+    for i, fit in enumerate(fits):
+        k = fit.params.K if "K" in fit.terms else fit.upper.K
+        assert float(m.rrw[i]) == pytest.approx(float(k))
+    assert np.all(np.asarray(m.rrw) > 0)
