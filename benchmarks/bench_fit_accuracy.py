@@ -69,6 +69,7 @@ def main():
     ap.add_argument("--runs", type=int, default=50)
     ap.add_argument("--batch", type=int, default=10, help="logs fitted together (vmapped)")
     ap.add_argument("--criterion", default="bic", choices=["bic", "aic"])
+    ap.add_argument("--scenarios", default="abc", help="which scenarios to run, e.g. 'b'")
     ap.add_argument("--record", action="store_true")
     args = ap.parse_args()
 
@@ -84,6 +85,8 @@ def main():
              ""]
     t_start = time.perf_counter()
     for name, (truth, n_samples) in SCENARIOS.items():
+        if name not in args.scenarios:
+            continue
         params = gj.NoiseParams(**truth)
         est = {"gyrojax fit": [], "slope method": [], "allan-variance": [], "MLE": []}
         covered = []

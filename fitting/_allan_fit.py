@@ -1,20 +1,21 @@
 """Noise-model identification from an Allan variance: weighted nonlinear least squares in log
 space with optimistix, automatic term selection, and parameter uncertainty.
 
-The fit minimises || W (ln model(theta) + b - ln avar) ||^2 over theta = ln(Q, N, B, K, R, f0),
-where b = psi(edf/2) - ln(edf/2) is the mean of ln(chi^2_edf / edf): at the long taus, with few
-degrees of freedom, the log of an AVAR estimate is biased low (by 0.37 at edf = 3), not just
-noisy, and leaving that out biases the long-tau terms (K, R) low.
+The fit minimises || W (ln model(theta) + b - ln avar) / s ||^2 over
+theta = ln(Q, N, B, K, R, f0), where b = psi(edf/2) - ln(edf/2) and s^2 = psi'(edf/2) are the
+mean and variance of ln(chi^2_edf / edf): at the long taus, with few degrees of freedom, the log
+of an AVAR estimate is biased low (by 0.37 at edf = 3), not just noisy, and leaving that out
+biases the long-tau terms (K, R) low.
 
-Weights and the correlation between taus. Stage 1 weights each tau by its own EDF
-(Var ln sigma^2 = psi'(edf/2), about 2 / edf; taus treated as independent) to get a first
-model. Overlapping AVAR estimates at neighbouring taus are strongly correlated (0.6 for white
-noise at a tau ratio of 1.8, still 0.4 for a rate random walk at a ratio of 10), so stage 2
-recomputes the full covariance of the ln-AVAR estimates under the stage-1 model
-(`gyrojax.estimator_covariance`, from the model spectrum) and refits with W its inverse
-Cholesky factor: a generalised least-squares fit whose whitened residuals are independent, so
-chi-square, the information criterion and the parameter covariance (J^T J)^-1 are honest.
-Where the best model still leaves chi^2/dof > 1 (real sensors are not the model), the
+Weights and the correlation between taus. Stage 1 uses each tau's EDF from the measured curve
+(`AllanVariance.edf`) and treats taus as independent, to get a first model. Overlapping AVAR
+estimates at neighbouring taus are strongly correlated (0.6 for white noise at a tau ratio of
+1.8, still 0.4 for a rate random walk at a ratio of 10), so stage 2 recomputes, under the
+stage-1 model, the exact EDF and correlation matrix of the estimates for this log length
+(`gyrojax.estimator_covariance`) and refits with W the inverse Cholesky factor of that
+correlation: a generalised least-squares fit whose whitened residuals are close to independent
+N(0, 1), so chi-square, the information criterion and the parameter covariance (J^T J)^-1 are
+honest. Where the best model still leaves chi^2/dof > 1 (real sensors are not the model), the
 covariance is scaled by chi^2/dof.
 
 Term selection: every non-empty subset of the requested terms (bias instability both as a plateau
@@ -57,6 +58,9 @@ class _Design(eqx.Module):
     discrete: bool = eqx.field(static=True)
     log_u: Array  # grid of ln(u0), u0 = pi min(f0, fs/2) / fs
     excess: Array  # discrete flicker correction I(m, u0) / m^2 on that grid, (n_tau, n_u)
+    # a cutoff below 1 / (pi tau_max) puts every tau on the flicker's tau^2 flank, where B and
+    # f0 trade off along a ramp-like curve: the fit keeps f0 above it
+    log_f0_min: Array
 
 
 def _design(tau, fs, discrete: bool) -> _Design:
@@ -69,7 +73,8 @@ def _design(tau, fs, discrete: bool) -> _Design:
         excess = jax.vmap(lambda uu: _discrete_bi_excess(m, jnp.full_like(m, uu)), out_axes=1)(u)
     else:
         excess = jnp.zeros((m.shape[0], _N_U))
-    return _Design(tau=tau, m=m, dt=dt, discrete=discrete, log_u=log_u, excess=excess)
+    return _Design(tau=tau, m=m, dt=dt, discrete=discrete, log_u=log_u, excess=excess,
+                   log_f0_min=-jnp.log(jnp.pi * jnp.max(tau)))
 
 
 def _params_from_theta(theta, mask) -> NoiseParams:
@@ -106,11 +111,24 @@ def _log_avar(theta, mask, d: _Design):
     return jnp.log(avar)
 
 
+def _fit_residuals(theta, mask, y, w, d: _Design):
+    """Whitened residuals of ln AVAR. y = (ln avar, edf) per tau; w whitens their correlation.
+
+    ln of a chi^2_nu / nu variable has mean psi(nu/2) - ln(nu/2) and variance psi'(nu/2): at
+    the long taus (few degrees of freedom) the log-AVAR is biased low (by 0.37 at nu = 3), not
+    just noisier, and leaving that out biases the long-tau terms (K, R) low.
+    """
+    half = 0.5 * y[1]
+    bias = digamma(half) - jnp.log(half)
+    sd = jnp.sqrt(polygamma(1, half))
+    return w @ ((_log_avar(theta, mask, d) + bias - y[0]) / sd)
+
+
 def _residuals(theta, args):
     mask, theta0, y, w, d = args
-    fit = w @ (_log_avar(theta, mask, d) - y)
     prior = (theta - theta0) / _PRIOR_SD
-    return jnp.concatenate([fit, prior])
+    barrier = jnp.where(mask[5] > 0.5, 1e2 * jnp.maximum(d.log_f0_min - theta[5], 0.0), 0.0)
+    return jnp.concatenate([_fit_residuals(theta, mask, y, w, d), prior, barrier[None]])
 
 
 _SOLVER = optx.LevenbergMarquardt(rtol=1e-8, atol=1e-8)
@@ -120,8 +138,8 @@ def _solve_one(theta0, mask, y, w, d: _Design):
     sol = optx.least_squares(_residuals, _SOLVER, theta0, args=(mask, theta0, y, w, d),
                              max_steps=400, throw=False)
     theta = sol.value
-    r = w @ (_log_avar(theta, mask, d) - y)
-    jac = jax.jacfwd(lambda t: w @ _log_avar(t, mask, d))(theta)
+    r = _fit_residuals(theta, mask, y, w, d)
+    jac = jax.jacfwd(lambda t: _fit_residuals(t, mask, y, w, d))(theta)
     ok = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(r))
     return theta, jnp.sum(r * r), r, jac, ok
 
@@ -244,33 +262,17 @@ def _select(theta, chi2, ok, feasible, k_free, penalty):
 _EIG_FLOOR = 1e-2
 
 
-def _ln_chi2_bias(edf):
-    """E[ln(chi2_nu / nu)] = psi(nu/2) - ln(nu/2) (-1/nu for large nu)."""
-    half = 0.5 * np.asarray(edf, dtype=np.float64)
-    return np.asarray(digamma(half)) - np.log(half)
+def _whitening(cov_ln: np.ndarray) -> np.ndarray:
+    """W with W^T W = P^-1 for the modelled correlation matrix P of the AVAR estimates.
 
-
-def _ln_chi2_var(edf):
-    """Var[ln(chi2_nu / nu)] = psi'(nu/2) (2/nu for large nu)."""
-    return np.asarray(polygamma(1, 0.5 * jnp.asarray(edf, dtype=jnp.float64)))
-
-
-def _whitening(cov_ln: np.ndarray, var_ln: np.ndarray) -> np.ndarray:
-    """W with W^T W = C^-1 for the modelled covariance C of the ln-AVAR estimates.
-
-    C keeps the modelled correlations and takes the exact variance of ln chi^2 per tau.
-
-    The correlation matrix's eigenvalues are floored at 1%: neighbouring taus are correlated
-    up to 0.99+, and the modelled correlations are only good to about a percent (the m << T
-    approximation, the fitted rather than true model), so directions with less variance than
-    that would weigh the data by the model's own error.
+    P's eigenvalues are floored at 1%: neighbouring taus are correlated up to 0.99+ and P
+    comes from the fitted, not the true, model, so directions with less variance than that
+    would weigh the data by the model's own error.
     """
     sd = np.sqrt(np.diagonal(cov_ln))
     ev, vec = np.linalg.eigh(cov_ln / np.outer(sd, sd))
     corr = (vec * np.maximum(ev, _EIG_FLOOR)) @ vec.T
-    sd = np.sqrt(var_ln)
-    chol = np.linalg.cholesky(corr * np.outer(sd, sd))
-    return np.linalg.solve(chol, np.eye(len(sd)))
+    return np.linalg.solve(np.linalg.cholesky(corr), np.eye(len(sd)))
 
 
 def _fit_all(allan, masks, fs, d, confidence, criterion):
@@ -278,7 +280,6 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
     avar = np.asarray(allan.avar).reshape(len(tau), -1).T  # (C, n_tau)
     edf = np.asarray(allan.edf).reshape(len(tau), -1).T
     n_ch, n_tau = avar.shape
-    y = jnp.log(jnp.asarray(avar))
     penalty = {"bic": math.log(n_tau), "aic": 2.0}[criterion]
     k_free = masks[:, :5].sum(axis=1) + masks[:, 5]
     feasible = k_free + 1 <= n_tau
@@ -292,24 +293,21 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
                              np.repeat(s2[:, None], len(masks), 1)], axis=1)
     all_masks = jnp.asarray(np.concatenate([masks, masks]))
 
-    def run(w, theta0):
+    def run(w, y, theta0):
         theta, chi2, r, jac, ok = _solve_all(jnp.asarray(theta0), all_masks, y, w, d)
         theta = np.asarray(theta)
         best, bic = _select(theta, np.asarray(chi2), np.asarray(ok), feasible, k_free, penalty)
         ch = np.arange(n_ch)
         jac = np.asarray(jac)
-        every = (theta, np.where(np.asarray(ok), np.asarray(chi2), np.inf), jac)
         return (best, theta[ch, best], np.asarray(chi2)[ch, best], np.asarray(r)[ch, best],
-                jac[ch, best], bic, every)
+                jac[ch, best], bic, theta)
 
-    # ln of a chi^2_nu / nu variable has mean psi(nu/2) - ln(nu/2) and variance psi'(nu/2):
-    # the log-AVAR at long taus (few degrees of freedom) is biased low, not just noisier
-    y_raw = y
-    y = y_raw - _ln_chi2_bias(edf)
-    w_diag = jnp.asarray(np.stack([np.diag(1.0 / np.sqrt(_ln_chi2_var(e))) for e in edf]))
-    best, theta, chi2, _, _, _, (theta_all, _, _) = run(w_diag, theta0)
+    # Stage 1: each tau on its own, with the EDF of the measured curve's noise type.
+    y = jnp.asarray(np.stack([np.log(avar), edf], axis=1))  # (C, 2, n_tau)
+    w_diag = jnp.asarray(np.broadcast_to(np.eye(n_tau), (n_ch, n_tau, n_tau)))
+    best, theta, chi2, _, _, _, theta_all = run(w_diag, y, theta0)
     all_masks_np = np.asarray(all_masks)
-    # Stage 2: generalised least squares with the model covariance of the ln-AVAR estimates.
+    # Stage 2: the exact EDFs and correlations of the estimates under the stage-1 model.
     w_gls, y_gls = [], []
     for c in range(n_ch):
         if not np.isfinite(chi2[c]):
@@ -318,16 +316,16 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
             continue
         p1 = _params_from_theta(jnp.asarray(theta[c]), jnp.asarray(all_masks_np[best[c]]))
         _, edf_model, cov_ln = estimator_covariance(p1, tau * fs, allan.n_samples, fs)
-        edf_model = np.asarray(edf_model)
-        w_gls.append(_whitening(np.asarray(cov_ln), _ln_chi2_var(edf_model)))
-        y_gls.append(np.asarray(y_raw[c]) - _ln_chi2_bias(edf_model))
+        w_gls.append(_whitening(np.asarray(cov_ln)))
+        y_gls.append(np.stack([np.log(avar[c]), np.asarray(edf_model)]))
     w_gls = jnp.asarray(np.stack(w_gls))
     y = jnp.asarray(np.stack(y_gls))
     # stage 2 starts from stage 1's solution of each candidate and from the tangent start
     nc = len(masks)
     warm = theta0.copy()
     warm[:, :nc] = np.where(np.isfinite(theta_all[:, :nc]), theta_all[:, :nc], theta0[:, :nc])
-    best, theta, chi2, r, jac, bic, every = run(w_gls, warm)
+    best, theta, chi2, r, jac, bic, _ = run(w_gls, y, warm)
+    requested = masks[:, :5].max(axis=0) > 0.5
     z = float(ndtri(0.5 + confidence / 2.0))
     fits = []
     for c in range(n_ch):
@@ -350,7 +348,8 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
             low = eqx.tree_at(lambda p: p.f0, low, jnp.asarray(bound))
             high = eqx.tree_at(lambda p: p.f0, high, jnp.asarray(jnp.inf))
             cov[5, :] = cov[:, 5] = 0.0
-        upper = _upper_bounds(c, mask, masks, every, est, high, n_tau, z)
+        upper = _upper_bounds(theta[c], mask, requested, y[c], w_gls[c], d, chi2[c], dof, z,
+                              start[c], high)
         fits.append(AllanFit(
             params=est, ci_low=low, ci_high=high, upper=upper, cov_log=jnp.asarray(cov),
             residuals=jnp.asarray(r[c]), tau=jnp.asarray(tau), avar=jnp.asarray(avar[c]),
@@ -368,45 +367,63 @@ def _param_cov(jac, active, chi2, n_tau):
     return np.linalg.pinv(j.T @ j) * max(1.0, chi2 / dof), dof
 
 
-def _upper_bounds(c, mask, masks, run_all, est, high, n_tau, z) -> NoiseParams:
+def _upper_bounds(theta, mask, requested, y, w, d, chi2, dof, z, start, high) -> NoiseParams:
     """Upper confidence bounds of every term: `ci_high` for the kept ones; for a term the
-    selection dropped, the upper bound of that term in the candidate that adds it to the kept
-    set (its value is then "below this, at the interval's one-sided level")."""
-    theta_all, chi2_all, jac_all = run_all
-    nc = len(masks)
+    selection dropped, a profile bound: the largest value of that term, added to the kept set
+    and held while the others refit, whose chi-square stays within z^2 of the selected fit
+    (scaled by chi^2/dof where that is above 1, as the intervals are). A term near zero is
+    flat in ln space, so a Wald bound there would be meaningless."""
     values = {t: float(getattr(high, t)) for t in TERMS}
-    for i, t in enumerate(TERMS):
-        if mask[i] > 0.5:
-            continue
+    dropped = [i for i in range(5) if mask[i] < 0.5]
+    if not dropped:
+        return NoiseParams(**values, f0=float(high.f0))
+    crit = z * z * max(1.0, chi2 / dof)
+    # from 10^-5 to 10 times the largest value the term could have alone
+    grid = np.linspace(-5.0, 1.0, 49) * math.log(10.0)
+    thetas, masks, holds = [], [], []
+    for i in dropped:
         want = mask.copy()
         want[i] = 1.0
-        hits = np.flatnonzero(np.all(masks == want, axis=1))
-        if hits.size == 0:
-            values[t] = np.nan  # not a requested term
+        hold = np.zeros(6)
+        hold[i] = 1.0
+        for g in grid:
+            t0 = theta.copy()
+            t0[i] = start[i] + g
+            thetas.append(t0)
+            masks.append(want)
+            holds.append(hold)
+    prof = np.asarray(_profile(jnp.asarray(np.array(thetas)), jnp.asarray(np.array(holds)),
+                               jnp.asarray(np.array(masks)), y, w, d)).reshape(len(dropped), -1)
+    for row, i in zip(prof, dropped):
+        if not requested[i]:
+            values[TERMS[i]] = np.nan
             continue
-        k = hits[0] if chi2_all[c, hits[0]] <= chi2_all[c, hits[0] + nc] else hits[0] + nc
-        if not np.isfinite(chi2_all[c, k]):
-            values[t] = np.inf
+        excess = np.where(np.isfinite(row), row - chi2, np.inf)
+        bad = np.flatnonzero(excess > crit)
+        if bad.size == 0:
+            values[TERMS[i]] = float(np.exp(start[i] + grid[-1]))
             continue
-        active = masks[k % nc] > 0.5
-        cov, _ = _param_cov(jac_all[c, k], active, chi2_all[c, k], n_tau)
-        pos = int(np.flatnonzero(active).tolist().index(i))
-        with np.errstate(over="ignore"):  # an unconstrained term's bound is inf
-            values[t] = float(np.exp(theta_all[c, k, i] + z * np.sqrt(max(cov[pos, pos], 0.0))))
-    return NoiseParams(**values, f0=est.f0)
+        j = bad[0]
+        if j == 0:
+            lnv = grid[0]
+        else:  # interpolate the crossing in ln(value)
+            e0, e1 = max(excess[j - 1], 0.0), excess[j]
+            lnv = grid[j - 1] + (grid[j] - grid[j - 1]) * (crit - e0) / (e1 - e0)
+        values[TERMS[i]] = float(np.exp(start[i] + lnv))
+    return NoiseParams(**values, f0=float(high.f0))
 
 
-def _fit_fixed_f0(theta0, mask, y, w, d):
-    """chi^2 of the best fit with f0 held at exp(theta0[5])."""
+def _fit_holding(theta0, hold, mask, y, w, d):
+    """chi^2 of the best fit with the coordinates where `hold` is 1 held at theta0's values."""
     def res(t, args):
-        return _residuals(jnp.concatenate([t, theta0[5:]]), (mask, theta0, y, w, d))
+        return _residuals(jnp.where(hold > 0.5, theta0, t), (mask, theta0, y, w, d))
 
-    sol = optx.least_squares(res, _SOLVER, theta0[:5], max_steps=400, throw=False)
-    r = w @ (_log_avar(jnp.concatenate([sol.value, theta0[5:]]), mask, d) - y)
+    sol = optx.least_squares(res, _SOLVER, theta0, max_steps=400, throw=False)
+    r = _fit_residuals(jnp.where(hold > 0.5, theta0, sol.value), mask, y, w, d)
     return jnp.sum(r * r)
 
 
-_profile_f0 = eqx.filter_jit(jax.vmap(_fit_fixed_f0, in_axes=(0, 0, None, None, None)))
+_profile = eqx.filter_jit(jax.vmap(_fit_holding, in_axes=(0, 0, 0, None, None, None)))
 
 
 def _f0_lower_bound(theta, mask, y, w, d, chi2_plateau, confidence, tau, fs):
@@ -418,7 +435,10 @@ def _f0_lower_bound(theta, mask, y, w, d, chi2_plateau, confidence, tau, fs):
     masks[:, 5] = 1.0
     theta0 = np.tile(theta, (len(grid), 1))
     theta0[:, 5] = np.log(grid)
-    chi2 = np.asarray(_profile_f0(jnp.asarray(theta0), jnp.asarray(masks), y, w, d))
+    holds = np.zeros_like(masks)
+    holds[:, 5] = 1.0
+    chi2 = np.asarray(_profile(jnp.asarray(theta0), jnp.asarray(holds), jnp.asarray(masks),
+                               y, w, d))
     ok = chi2 - chi2_plateau <= crit
     return float(grid[np.argmax(ok)]) if ok.any() else float(hi)
 

@@ -189,11 +189,11 @@ def test_nearest_correlation_repairs_an_invalid_matrix():
 def test_dropped_terms_get_an_upper_bound():
     """A log too short for its rate random walk drops K but bounds it from above, and the
     bound holds the truth."""
-    p = gj.NoiseParams(N=0.02, K=1e-4)  # RRW crosses ARW at 3 N^2 / K^2 = 1.2e5 s
+    p = gj.NoiseParams(N=0.02, K=3e-5)  # RRW crosses ARW at 3 N^2 / K^2 = 1.3e6 s
     x = np.asarray(gj.simulate(jax.random.key(8), p, FS, 1 << 17))
     fit = fitting.fit_allan(gj.allan_variance(x, FS))
     assert "K" not in fit.terms and float(fit.params.K) == 0.0
-    assert 1e-4 < float(fit.upper.K) < np.inf
+    assert 3e-5 < float(fit.upper.K) < np.inf
     assert float(fit.upper.N) == float(fit.ci_high.N)
     js = fit.to_json("deg/s")
     assert js["K"]["kept"] is False and js["K"]["upper"] == pytest.approx(float(fit.upper.K))
