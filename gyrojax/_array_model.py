@@ -53,7 +53,8 @@ class GyroArrayModel(eqx.Module):
 
     **Fields** (use `from_noise` to build one):
 
-    - `arw`: N_i per gyro [u/sqrt(Hz)]; `rrw`: K_i per gyro [u/s/sqrt(Hz)].
+    - `N`: each gyro's angle random walk [u/sqrt(Hz)]; `K`: its rate random walk
+      [u/s/sqrt(Hz)].
     - `q_omega`: driving PSD of the rate omega [u^2/s^3].
     - `corr_white`, `corr_rrw`: correlation between gyros of the white noise and of the bias
       random walks (identity: independent gyros).
@@ -62,8 +63,8 @@ class GyroArrayModel(eqx.Module):
       correlation time).
     """
 
-    arw: Float[Array, " n"]
-    rrw: Float[Array, " n"]
+    N: Float[Array, " n"]
+    K: Float[Array, " n"]
     q_omega: Float[Array, ""]
     corr_white: Float[Array, "n n"]
     corr_rrw: Float[Array, "n n"]
@@ -75,7 +76,7 @@ class GyroArrayModel(eqx.Module):
 
     @property
     def n_gyros(self) -> int:
-        return int(self.arw.shape[-1])
+        return int(self.N.shape[-1])
 
     @classmethod
     def from_noise(cls, params, fs: float, q_omega: float, *, corr_white=None, corr_rrw=None,
@@ -100,6 +101,8 @@ class GyroArrayModel(eqx.Module):
         """
         arw, rrw = _noise_arrays(params)
         n = arw.shape[0]
+        if n < 1:
+            raise ValueError("`params` holds no gyro: the array needs at least one")
         if not np.all(np.isfinite(arw)) or np.any(arw <= 0):
             raise ValueError(f"every gyro needs an angle random walk N > 0, got {arw}")
         if not np.all(np.isfinite(rrw)) or np.any(rrw <= 0):
@@ -124,7 +127,7 @@ class GyroArrayModel(eqx.Module):
                              f"the state is [b_1 .. b_{n}, omega]")
         if np.linalg.eigvalsh(0.5 * (P0 + P0.T)).min() <= 0:
             raise ValueError("`P0` must be positive definite")
-        return cls(arw=jnp.asarray(arw), rrw=jnp.asarray(rrw),
+        return cls(N=jnp.asarray(arw), K=jnp.asarray(rrw),
                    q_omega=jnp.asarray(float(q_omega)), corr_white=jnp.asarray(cw),
                    corr_rrw=jnp.asarray(cb), x0=jnp.asarray(x0), P0=jnp.asarray(P0),
                    tau_omega=jnp.asarray(float(tau_omega)), fs=float(fs),
@@ -133,13 +136,13 @@ class GyroArrayModel(eqx.Module):
     def continuous(self):
         """Continuous-time (A, Q_c, H, R_c): dX = A X dt + dW, Cov dW = Q_c dt."""
         n = self.n_gyros
-        qb = self.rrw[:, None] * self.corr_rrw * self.rrw[None, :]
+        qb = self.K[:, None] * self.corr_rrw * self.K[None, :]
         qc = jnp.zeros((n + 1, n + 1)).at[:n, :n].set(qb).at[n, n].set(self.q_omega)
         a = jnp.zeros((n + 1, n + 1))
         if self.omega_model == "gauss_markov":
             a = a.at[n, n].set(-1.0 / self.tau_omega)
         h = jnp.concatenate([jnp.eye(n), jnp.ones((n, 1))], axis=1)
-        r = self.arw[:, None] * self.corr_white * self.arw[None, :]
+        r = self.N[:, None] * self.corr_white * self.N[None, :]
         return a, qc, h, r
 
     def discrete(self):
@@ -153,10 +156,13 @@ class GyroArrayModel(eqx.Module):
         return f, q, h, r * self.fs
 
 
+def _is_fit(obj) -> bool:
+    """An `fitting.AllanFit`, recognised by its fields (gyrojax never imports fitting)."""
+    return all(hasattr(obj, a) for a in ("params", "terms", "upper"))
+
+
 def _noise_arrays(params):
     """(N_i, K_i) per gyro from NoiseParams, an AllanFit, or a list of AllanFits."""
-    from fitting import AllanFit  # the fitting package builds on gyrojax, not the reverse
-
     def from_fit(fit):
         k = fit.params.K if "K" in fit.terms else fit.upper.K
         return np.atleast_1d(np.asarray(fit.params.N)), np.atleast_1d(np.asarray(k))
@@ -165,10 +171,9 @@ def _noise_arrays(params):
         p = params.broadcast()
         return (np.atleast_1d(np.asarray(p.N, dtype=np.float64)),
                 np.atleast_1d(np.asarray(p.K, dtype=np.float64)))
-    if isinstance(params, AllanFit):
+    if _is_fit(params):
         return from_fit(params)
-    if isinstance(params, (list, tuple)) and params and all(isinstance(f, AllanFit)
-                                                              for f in params):
+    if isinstance(params, (list, tuple)) and params and all(_is_fit(f) for f in params):
         n, k = zip(*(from_fit(f) for f in params))
         return np.concatenate(n), np.concatenate(k)
     raise TypeError("`params` must be a NoiseParams with one entry per gyro, an AllanFit, or a "

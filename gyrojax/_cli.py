@@ -1,4 +1,4 @@
-"""The `gyrojax` command line: `gyrojax demo`, `gyrojax allan`, `gyrojax fit`."""
+"""The `gyrojax` command line: `gyrojax demo`, `allan`, `fit` and `fuse`."""
 
 import argparse
 import sys
@@ -81,8 +81,40 @@ def _demo(args) -> int:
                      title=f"Overlapping Allan deviation, {duration / 3600:.2f} h at {fs:g} Hz")
     _save_figure(fig, out / "allan.png")
     say(f"wrote {out / 'allan.png'} and {out / 'allan.json'}")
-    _demo_fit(allan, names, out, duration, say)
+    paper_model = _demo_fit(allan, names, out, duration, say)
+    _demo_fuse(paper_model, names, out, args.seed, say)
     return 0
+
+
+def _demo_fuse(fits, names, out, seed, say):
+    """The paper's rate-table test with the two fitted axes as two gyros in series."""
+    import jax
+
+    from . import _rate_experiment as rx
+    from ._io import atomic_write, write_json
+
+    params = _stack_params(fits, names)
+    params = _with_upper_k(params, fits, names)
+    say("rate-table test: two gyros in series on the paper's 30 deg/s, +-30 deg swing (60 s), "
+        "Kalman filter from the fitted N and K")
+    z, truth, _ = rx.simulate_paper_rate_table(jax.random.key(seed + 1), duration=60.0)
+    res = rx.run_rate_table(z, truth, 1000.0, params)
+    text = ("# Rate-table test (simulated, 60 s at 1 kHz, scored after 2 s at rest)\n\n"
+            + rx.table_markdown(res) + "\n")
+    print("\n" + text)
+    atomic_write(out / "rate_table.md", lambda tmp: Path(tmp).write_text(text))
+    write_json(out / "rate_table.json", rx.rate_table_json(res))
+    _save_figure(rx.plot_rate_table(res), out / "rate_table.png")
+    say(f"wrote {out / 'rate_table.png'}, {out / 'rate_table.json'} and {out / 'rate_table.md'}")
+
+
+def _with_upper_k(params, fits, names):
+    """Each axis's K where the fit kept it, else its upper bound (the conservative choice)."""
+    import equinox as eqx
+
+    k = [float(fits[a].params.K) if "K" in fits[a].terms else float(fits[a].upper.K)
+         for a in names]
+    return eqx.tree_at(lambda p: p.K, params, np.asarray(k))
 
 
 def _demo_fit(allan, names, out, duration, say):
@@ -124,6 +156,7 @@ def _demo_fit(allan, names, out, duration, say):
                      title="Noise-model fit (95% intervals)")
     _save_figure(fig, out / "fit.png")
     say(f"wrote {out / 'fit.png'}, {out / 'fit.json'} and {out / 'table3.md'}")
+    return paper_model
 
 
 def _stack_params(fits, names):
@@ -252,6 +285,102 @@ def _fit(args) -> int:
     return 1 if failures else 0
 
 
+def _params_from_fit_json(path, n_gyros, unit):
+    """Per-gyro N and K from a `gyrojax fit` JSON (a dropped K at its upper bound)."""
+    import json
+
+    from . import units
+    from ._noise import NoiseParams
+
+    try:
+        doc = json.loads(Path(path).read_text())
+        channels = [c for c in doc["channels"] if c.get("params")]
+        factor = units.rate_factor(doc["unit"]) / units.rate_factor(unit)
+        n = [c["params"]["N"]["value"] for c in channels]
+        k = [c["params"]["K"]["value"] if c["params"]["K"]["kept"] else c["params"]["K"]["upper"]
+             for c in channels]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"{path}: not a `gyrojax fit` JSON ({type(e).__name__}: {e})") from None
+    if len(channels) != n_gyros:
+        raise ValueError(f"{path}: has {len(channels)} fitted channel(s), the log has {n_gyros} "
+                         "gyro column(s)")
+    for name, vals in (("N", n), ("K", k)):
+        if any(v is None or not v > 0 for v in vals):
+            raise ValueError(f"{path}: a channel has no usable {name} ({vals}); refit or pass "
+                             "the filter a model by hand")
+    return NoiseParams(N=np.asarray(n) * factor, K=np.asarray(k) * factor)
+
+
+def _fuse(args) -> int:
+    from . import _rate_experiment as rx
+    from . import units
+    from ._array_model import GyroArrayModel
+    from ._fusion import fused_noise
+    from ._io import atomic_write, load_log, write_json
+    from ._kalman import kalman_filter
+
+    say = _Progress(args.quiet)
+    units.rate_factor(args.units)
+    data, names = load_log(args.file, args.columns)
+    truth = None
+    if args.truth is not None:
+        full, all_names = load_log(args.file, None)
+        if args.truth not in all_names:
+            raise ValueError(f"{args.file}: no column {args.truth!r} for --truth (columns: "
+                             f"{all_names})")
+        truth = full[:, all_names.index(args.truth)]
+        keep = [i for i, nm in enumerate(names) if nm != args.truth]
+        data, names = data[:, keep], [names[i] for i in keep]
+    say(f"{args.file}: {data.shape[0]:,} samples x {data.shape[1]} gyro(s) {names}")
+    params = _params_from_fit_json(args.params, data.shape[1], args.units)
+    out = Path(args.out)
+    if truth is not None:
+        res = rx.run_rate_table(data, truth, args.rate, params, q_omega=args.q_omega,
+                                rest_s=args.rest, unit=args.units)
+        omega = res.outputs["Kalman filter"]
+        q_omega = res.q_omega
+        print(rx.table_markdown(res), file=sys.stderr)
+        write_json(out / "rate_table.json", rx.rate_table_json(res))
+        _save_figure(rx.plot_rate_table(res), out / "rate_table.png")
+    else:
+        q_omega = args.q_omega
+        if q_omega is None:
+            probe = GyroArrayModel.from_noise(params, args.rate, 1.0)
+            q_omega = rx.q_omega_from_data(data, args.rate, float(
+                np.mean(np.asarray(probe.N) ** 2) * args.rate / data.shape[1]))
+    model = GyroArrayModel.from_noise(params, args.rate, q_omega)
+    res_kf = kalman_filter(model, data)
+    omega, sd = np.asarray(res_kf.omega), np.sqrt(np.asarray(res_kf.omega_var))
+    fn = fused_noise(model)
+    t = np.arange(data.shape[0]) / args.rate
+    table = np.column_stack([t, omega, sd])
+    atomic_write(out / "fused.csv", lambda tmp: np.savetxt(
+        tmp, table, delimiter=",", header=f"t_s,omega_{args.units},omega_sd_{args.units}",
+        comments=""))
+    write_json(out / "fused.json", {
+        "file": str(args.file), "unit": args.units, "fs": args.rate, "gyros": names,
+        "q_omega": {"value": q_omega, "unit": f"({args.units})^2/s^3"},
+        "fused_noise_prediction": {
+            "N": {"value": float(fn.N), "unit": f"{args.units}/sqrt(Hz)"},
+            "K": {"value": float(fn.K), "unit": f"{args.units}/s/sqrt(Hz)"},
+            "drift_growth": {"value": float(fn.drift_growth), "unit": f"({args.units})^2/s"}}})
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(10, 4), layout="constrained")
+    ax = fig.subplots()
+    for i, nm in enumerate(names):
+        ax.plot(t, data[:, i], lw=0.4, alpha=0.6, label=f"raw {nm}")
+    ax.plot(t, omega, "k", lw=0.8, label="Kalman filter")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel(f"rate [{args.units}]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(f"{Path(args.file).name}: fused rate")
+    _save_figure(fig, out / "fused.png")
+    say(f"wrote {out / 'fused.csv'}, {out / 'fused.json'} and {out / 'fused.png'}")
+    return 0
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="gyrojax", description="Noise characterisation and fusion of MEMS gyroscopes.")
@@ -295,6 +424,22 @@ def _parser() -> argparse.ArgumentParser:
                      help="fit exactly --terms instead of selecting the supported ones")
     fit.add_argument("--quiet", action="store_true")
     fit.set_defaults(func=_fit)
+
+    fuse = sub.add_parser("fuse", help="Kalman-fuse an array log into one rate")
+    fuse.add_argument("file", help="CSV or .npy log, one column per gyro (same axis)")
+    fuse.add_argument("--rate", type=float, required=True, help="sample rate in Hz")
+    fuse.add_argument("--params", required=True, help="`gyrojax fit` JSON, one channel per gyro")
+    fuse.add_argument("--units", default="deg/s", help="rate unit of the log (default deg/s)")
+    fuse.add_argument("--columns", help="comma-separated gyro column names or 0-based indices")
+    fuse.add_argument("--q-omega", type=float, help="rate random-walk PSD [unit^2/s^3] "
+                      "(default: from the data)")
+    fuse.add_argument("--truth", help="a rate-table truth column: score raw, low-pass and "
+                      "Kalman outputs against it")
+    fuse.add_argument("--rest", type=float, default=2.0,
+                      help="seconds at rest at the start (offset calibration; with --truth)")
+    fuse.add_argument("--out", required=True, help="output folder")
+    fuse.add_argument("--quiet", action="store_true")
+    fuse.set_defaults(func=_fuse)
     return parser
 
 

@@ -37,16 +37,17 @@ class FusedNoise(eqx.Module):
     """Predicted noise of the fused rate (units: the model's rate unit u, seconds).
 
     - `white_var` [u^2]: per-sample white-noise floor 1 / (1^T R_d^-1 1).
-    - `arw` [u/sqrt(Hz)]: the equivalent fused angle random walk N.
-    - `drift_psd` [u^2/s^3]: q* = 1 / (1^T Q_b^-1 1); `rrw` = sqrt(q*) [u/s/sqrt(Hz)].
+    - `N` [u/sqrt(Hz)]: the equivalent angle random walk of the fused rate.
+    - `drift_psd` [u^2/s^3]: q* = 1 / (1^T Q_b^-1 1); `K` = sqrt(q*) [u/s/sqrt(Hz)],
+      its equivalent rate random walk.
     - `drift_growth` [u^2/s]: d Var(omega_hat - omega) / dt = q_omega q* / (q_omega + q*).
     - `weights_white`, `weights_drift`: the combinations attaining each floor.
     """
 
     white_var: jax.Array
-    arw: jax.Array
+    N: jax.Array
     drift_psd: jax.Array
-    rrw: jax.Array
+    K: jax.Array
     drift_growth: jax.Array
     weights_white: jax.Array
     weights_drift: jax.Array
@@ -61,8 +62,8 @@ def fused_noise(model: GyroArrayModel) -> FusedNoise:
     qinv1 = jnp.linalg.solve(qc[:n, :n], ones)
     white_c = 1.0 / (ones @ rinv1)
     q_star = 1.0 / (ones @ qinv1)
-    return FusedNoise(white_var=white_c * model.fs, arw=jnp.sqrt(white_c), drift_psd=q_star,
-                      rrw=jnp.sqrt(q_star),
+    return FusedNoise(white_var=white_c * model.fs, N=jnp.sqrt(white_c), drift_psd=q_star,
+                      K=jnp.sqrt(q_star),
                       drift_growth=model.q_omega * q_star / (model.q_omega + q_star),
                       weights_white=rinv1 * white_c, weights_drift=qinv1 * q_star)
 
@@ -128,7 +129,7 @@ def _track_filters(model: GyroArrayModel, z, mask):
 
     def local(i):
         sub = GyroArrayModel(
-            arw=model.arw[i][None], rrw=model.rrw[i][None], q_omega=model.q_omega,
+            N=model.N[i][None], K=model.K[i][None], q_omega=model.q_omega,
             corr_white=jnp.eye(1), corr_rrw=jnp.eye(1),
             x0=jnp.stack([model.x0[i], model.x0[n]]),
             P0=jnp.array([[model.P0[i, i], model.P0[i, n]], [model.P0[n, i], model.P0[n, n]]]),

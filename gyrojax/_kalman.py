@@ -44,6 +44,11 @@ class FilterResult(eqx.Module):
     gain: Float[Array, "n1 n"] | None = None
 
 
+def _concrete_true(x) -> bool | None:
+    """bool(x) for a concrete array; None under jit/vmap tracing, where values are unknown."""
+    return None if isinstance(x, jax.core.Tracer) else bool(x)
+
+
 def _check_inputs(model: GyroArrayModel, z, mask):
     require_float64()
     z = jnp.asarray(z)
@@ -54,7 +59,7 @@ def _check_inputs(model: GyroArrayModel, z, mask):
         raise ValueError("`z` has no samples")
     if mask is None:
         bad = ~jnp.isfinite(z)
-        if bool(jnp.any(bad)):
+        if _concrete_true(jnp.any(bad)):
             r, c = np.argwhere(np.asarray(bad))[0]
             raise ValueError(f"`z` is not finite at row {r}, column {c}; pass `mask` (False "
                              "there) to skip missing samples")
@@ -65,7 +70,7 @@ def _check_inputs(model: GyroArrayModel, z, mask):
             raise ValueError(f"`mask` must be a boolean array of shape {z.shape}, got "
                              f"{mask.dtype} {mask.shape}")
         bad = mask & ~jnp.isfinite(z)
-        if bool(jnp.any(bad)):
+        if _concrete_true(jnp.any(bad)):
             r, c = np.argwhere(np.asarray(bad))[0]
             raise ValueError(f"`z` is not finite at row {r}, column {c}, where `mask` is True")
     return jnp.where(mask, z, 0.0).astype(jnp.float64), mask
@@ -77,22 +82,49 @@ def _mv(a, x):
     return jnp.sum(a * x[None, :], axis=1)
 
 
+_SMALL = 4  # up to this many gyros the rows are unrolled into the step; beyond, a scan
+
+
 def _sequential_update(x, p, z, m, h, r_diag):
-    """Scalar Joseph-form updates, one per measurement row; rows with m False are skipped."""
-    def one(carry, row):
-        x, p = carry
-        hi, zi, ri, mi = row
-        ph = _mv(p, hi)
-        s = jnp.sum(hi * ph) + ri
+    """Scalar Joseph-form updates, one per measurement row; rows with m False are skipped.
+    Also returns the step's innovation negative log-likelihood sum(ln s + e^2 / s) (without
+    the 2 pi constant): exact for the joint update, as the rows are processed in sequence.
+    `h` None means the array's own H = [I | 1] (row i reads x_i + x_N), without products."""
+    n_rows = z.shape[0]
+
+    def one(x, p, nll, i, hi, zi, ri, mi):
+        if hi is None:  # i is a Python int when unrolled, a tracer inside the scan
+            if isinstance(i, int):
+                ph = p[:, i] + p[:, n_rows]
+                s, e = ph[i] + ph[n_rows] + ri, zi - x[i] - x[n_rows]
+            else:
+                ph = jax.lax.dynamic_index_in_dim(p, i, 1, False) + p[:, n_rows]
+                s = jax.lax.dynamic_index_in_dim(ph, i, 0, False) + ph[n_rows] + ri
+                e = zi - jax.lax.dynamic_index_in_dim(x, i, 0, False) - x[n_rows]
+        else:
+            ph = _mv(p, hi)
+            s = jnp.sum(hi * ph) + ri
+            e = zi - jnp.sum(hi * x)
         k = jnp.where(mi, ph / s, 0.0)
-        x = x + k * (zi - jnp.sum(hi * x))
+        x = x + k * e
         # Joseph form (I - k h^T) P (I - k h^T)^T + r k k^T, expanded: O(n^2)
         kph = jnp.outer(k, ph)
         p = p - kph - kph.T + s * jnp.outer(k, k)
-        return (x, p), None
+        return x, p, nll + jnp.where(mi, jnp.log(s) + e * e / s, 0.0)
 
-    (x, p), _ = jax.lax.scan(one, (x, p), (h, z, r_diag, m), unroll=True)
-    return x, 0.5 * (p + p.T)
+    nll = jnp.zeros((), x.dtype)
+    if n_rows <= _SMALL:  # unrolled: XLA fuses the whole step
+        for i in range(n_rows):
+            x, p, nll = one(x, p, nll, i, None if h is None else h[i], z[i], r_diag[i], m[i])
+    else:
+        def body(c, row):
+            i, hi, zi, ri, mi = row
+            return one(*c, i, None if h is None else hi, zi, ri, mi), None
+
+        hs = jnp.zeros((n_rows, 1)) if h is None else h
+        (x, p, nll), _ = jax.lax.scan(body, (x, p, nll),
+                                      (jnp.arange(n_rows), hs, z, r_diag, m))
+    return x, 0.5 * (p + p.T), nll
 
 
 def _joint_update(x, p, z, m, h, r):
@@ -109,6 +141,9 @@ def _joint_update(x, p, z, m, h, r):
     return x, 0.5 * (p + p.T)
 
 
+_UNROLL = 2
+
+
 def _whitened(h, r):
     """(L^-1 H, L^-1, diag ones) for R = L L^T."""
     chol = jnp.linalg.cholesky(r)
@@ -117,29 +152,45 @@ def _whitened(h, r):
 
 
 @eqx.filter_jit
-def _filter_scan(f, q, h, r, x0, p0, z, mask, joint: bool, full: bool):
+def _filter_scan(f, q, h, r, x0, p0, z, mask, joint: bool, full: bool,
+                 diagonal_r: bool = False):
     if joint:
         def update(x, p, zk, mk):
             return _joint_update(x, p, zk, mk, h, r)
+    elif diagonal_r:
+        r_diag = jnp.diagonal(r)
+
+        def update(x, p, zk, mk):
+            return _sequential_update(x, p, zk, mk, None, r_diag)[:2]
     else:
         hw, li = _whitened(h, r)
         ones = jnp.ones(h.shape[0])
 
         def update(x, p, zk, mk):
-            return _sequential_update(x, p, _mv(li, zk), mk, hw, ones)
+            return _sequential_update(x, p, _mv(li, zk), mk, hw, ones)[:2]
 
     fd = jnp.diagonal(f)  # the model's F is diagonal: predict elementwise
     ff = jnp.outer(fd, fd)
+    n = h.shape[0]
 
-    def step(carry, inp):
-        x, p = carry
-        zk, mk = inp
-        x, p = update(x, p, zk, mk)
-        out = (x, p) if full else (x, p[-1, -1])
-        return (fd * x, ff * p + q), out
+    def run(pick):
+        def step(carry, inp):
+            x, p = carry
+            zk, mk = inp
+            x, p = update(x, p, zk, mk)
+            xn, pn = fd * x, ff * p + q
+            return (xn, pn), ((x, p) if pick is None else pick(xn, pn))
 
-    _, out = jax.lax.scan(step, (x0, p0), (z, mask))
-    return out
+        return jax.lax.scan(step, (x0, p0), (z, mask))[1]
+
+    if full:
+        return run(None)
+    # One stacked output, read from the new carry, and the filtered values recovered outside
+    # the loop (F is diagonal and invertible): on XLA:CPU a step that writes several outputs,
+    # or values the carry does not hold, ran about 2x slower (measured at N = 2).
+    out = run(lambda xn, pn: jnp.concatenate([xn, pn[n, n][None]]))
+    xs, pw = out[:, :n + 1], out[:, n + 1]
+    return xs / fd, (pw - q[n, n]) / fd[n] ** 2
 
 
 def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = False,
@@ -163,9 +214,14 @@ def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = F
     z, mask = _check_inputs(model, z, mask)
     f, q, h, r = model.discrete()
     n = model.n_gyros
-    correlated = not bool(jnp.all(model.corr_white == jnp.eye(n)))
+    # traced values (under jit / vmap) take the general paths, which are right for any input
+    correlated = _concrete_true(jnp.all(model.corr_white == jnp.eye(n))) is not True
+    all_present = _concrete_true(jnp.all(mask)) is True
+    # H = [I | 1] read directly for a few uncorrelated gyros; beyond, whitened dense rows
+    # measured faster (9.4 against 11.4 us/step at N = 16)
+    structured = not correlated and n <= _SMALL
     if steady_state:
-        if not bool(jnp.all(mask)):
+        if not all_present:
             raise ValueError("`steady_state=True` assumes every gyro at every step; use the "
                              "full filter with a mask")
         gain, growth, _ = _steady_state(model)
@@ -173,15 +229,15 @@ def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = F
             warmup = settling_steps(model, gain)
         w = int(min(max(warmup, 1), z.shape[0]))
         xs_head, pw_head = _filter_scan(f, q, h, r, model.x0, model.P0, z[:w], mask[:w], False,
-                                        False)
+                                        False, structured)
         xs_tail = _fixed_gain_scan(f, h, gain, jnp.diagonal(f) * xs_head[-1], z[w:])
         xs = jnp.concatenate([xs_head, xs_tail])
         k = jnp.arange(1, z.shape[0] - w + 1, dtype=jnp.float64)
         omega_var = jnp.concatenate([pw_head, pw_head[-1] + k * growth])
         return FilterResult(omega=xs[:, n], omega_var=omega_var, bias=xs[:, :n],
                             mean=xs if full else None, gain=gain)
-    joint = correlated and not bool(jnp.all(mask))
-    out = _filter_scan(f, q, h, r, model.x0, model.P0, z, mask, joint, full)
+    joint = correlated and not all_present
+    out = _filter_scan(f, q, h, r, model.x0, model.P0, z, mask, joint, full, structured)
     if full:
         xs, ps = out
         return FilterResult(omega=xs[:, n], omega_var=ps[:, n, n], bias=xs[:, :n], mean=xs,
@@ -196,11 +252,11 @@ def _fixed_gain_scan(f, h, gain, x0, z):
     fd = jnp.diagonal(f)
 
     def step(x, zk):
-        x = _mv(a, x) + _mv(gain, zk)
-        return fd * x, x
+        xn = fd * (_mv(a, x) + _mv(gain, zk))
+        return xn, xn  # output the carry (see _filter_scan)
 
     _, xs = jax.lax.scan(step, x0, z)
-    return xs
+    return xs / fd
 
 
 def _dare_filter(f, q, h, r, iterations: int = 80):

@@ -29,6 +29,11 @@ def test_demo_writes_plot_and_json(tmp_path):
     i = int(np.argmin(np.abs(np.array(doc["tau"]) - 1.0)))
     assert doc["adev"][0][i] == pytest.approx(0.0079 / 60, rel=0.1)
     assert "Table 3" in res.stdout or "Simulated noise" in res.stdout
+    # the rate-table step: the Kalman filter beats each raw gyro and the plain average
+    rt = json.loads((out / "rate_table.json").read_text())["scores"]
+    kf = rt["Kalman filter"]["rmse"]
+    assert kf < rt["average"]["rmse"] and kf < rt["raw gyro 1"]["rmse"]
+    assert (out / "rate_table.png").stat().st_size > 20_000
 
 
 def test_allan_on_csv_with_header_and_columns(tmp_path):
@@ -129,3 +134,48 @@ def test_fit_bad_file_leaves_no_output(tmp_path):
     res = run("fit", str(bad), "--rate", "100", "--json", str(out))
     assert res.returncode == 2 and "non-finite" in res.stderr and "Traceback" not in res.stderr
     assert not out.exists()
+
+
+def test_fuse_scores_a_rate_table_log(tmp_path):
+    """fit JSON + a 2-gyro rate-table CSV with a truth column -> fused CSV/JSON/plots."""
+    import jax
+
+    import gyrojax as gj
+    from gyrojax._rate_experiment import simulate_paper_rate_table
+
+    z, truth, params = simulate_paper_rate_table(jax.random.key(0), duration=12.0, fs=200.0)
+    log = tmp_path / "table.csv"
+    np.savetxt(log, np.column_stack([truth, z]), delimiter=",", header="truth,g1,g2",
+               comments="")
+    fit_json = tmp_path / "fit.json"
+    chans = []
+    for i in range(2):
+        p = {"N": {"value": float(params.N[i]), "kept": True},
+             "K": {"value": None, "kept": False, "upper": float(params.K[i])}}
+        chans.append({"name": f"g{i + 1}", "params": p})
+    fit_json.write_text(json.dumps({"unit": "deg/s", "channels": chans}))
+    out = tmp_path / "fused"
+    res = run("fuse", str(log), "--rate", "200", "--params", str(fit_json), "--truth", "truth",
+              "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    fused = np.loadtxt(out / "fused.csv", delimiter=",", skiprows=1)
+    assert fused.shape == (len(truth), 3)
+    scores = json.loads((out / "rate_table.json").read_text())["scores"]
+    assert scores["Kalman filter"]["rmse"] < scores["raw gyro 1"]["rmse"]
+    doc = json.loads((out / "fused.json").read_text())
+    assert doc["fused_noise_prediction"]["N"]["unit"] == "deg/s/sqrt(Hz)"
+    assert gj.GyroArrayModel  # the library the CLI wraps
+    for name in ("fused.png", "rate_table.png"):
+        assert (out / name).stat().st_size > 10_000
+
+
+def test_fuse_bad_params_exit_cleanly(tmp_path):
+    log = tmp_path / "log.csv"
+    np.savetxt(log, np.zeros((100, 2)), delimiter=",")
+    bad = tmp_path / "fit.json"
+    bad.write_text(json.dumps({"unit": "deg/s", "channels": [{"params": {
+        "N": {"value": 0.01}, "K": {"value": 1e-3, "kept": True}}}]}))
+    out = tmp_path / "out"
+    res = run("fuse", str(log), "--rate", "100", "--params", str(bad), "--out", str(out))
+    assert res.returncode == 2 and "1 fitted channel(s), the log has 2" in res.stderr
+    assert "Traceback" not in res.stderr and not out.exists()

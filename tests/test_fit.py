@@ -68,7 +68,8 @@ def test_residual_gradients_match_finite_differences():
     d = F._design(tau, FS, True)
     mask = jnp.ones(6)
     theta = jnp.log(jnp.array([1e-4, 0.02, 3e-3, 1e-4, 1e-6, 0.3]))
-    y = F._log_avar(theta, mask, d) + 0.01 * jnp.sin(jnp.arange(30.0))
+    ln_avar = F._log_avar(theta, mask, d) + 0.01 * jnp.sin(jnp.arange(30.0))
+    y = jnp.stack([ln_avar, jnp.geomspace(1e5, 2.0, 30)])  # (ln AVAR, EDF) per tau
     w = jnp.eye(30)
     args = (mask, theta, y, w, d)
     jac = jax.jacfwd(F._residuals)(theta, args)
@@ -76,7 +77,9 @@ def test_residual_gradients_match_finite_differences():
         h = 1e-6
         e = jnp.zeros(6).at[k].set(h)
         fd = (F._residuals(theta + e, args) - F._residuals(theta - e, args)) / (2 * h)
-        np.testing.assert_allclose(jac[:, k], fd, rtol=1e-6, atol=1e-9)
+        # the residuals are weighted up to 1 / sd ~ 300; central differences at h = 1e-6 then
+        # carry a rounding error of ~1e-8 absolute, so the bound is relative to the column
+        np.testing.assert_allclose(jac[:, k], fd, rtol=1e-6, atol=1e-6 * np.abs(fd).max())
 
 
 def test_fit_model_equals_avar_model():

@@ -56,8 +56,8 @@ def test_discretisation_is_exact():
     m = _array(2)
     f, q, _, r = (np.asarray(a) for a in m.discrete())
     np.testing.assert_allclose(f, np.eye(3))
-    np.testing.assert_allclose(np.diagonal(q), np.r_[np.asarray(m.rrw) ** 2, 1e-2] / FS)
-    np.testing.assert_allclose(np.diagonal(r), np.asarray(m.arw) ** 2 * FS)
+    np.testing.assert_allclose(np.diagonal(q), np.r_[np.asarray(m.K) ** 2, 1e-2] / FS)
+    np.testing.assert_allclose(np.diagonal(r), np.asarray(m.N) ** 2 * FS)
     p = gj.NoiseParams(N=np.array([0.01, 0.02]), K=np.array([1e-3, 2e-3]))
     gm = gj.GyroArrayModel.from_noise(p, FS, 1e-2, omega_model="gauss_markov", tau_omega=0.5)
     f, q, _, _ = (np.asarray(a) for a in gm.discrete())
@@ -183,7 +183,7 @@ def test_fused_noise_closed_forms():
     p = gj.NoiseParams(N=np.full(n, 0.01), K=np.full(n, 1e-3))
     cb = np.full((n, n), rho) + (1 - rho) * np.eye(n)
     fn = gj.fused_noise(gj.GyroArrayModel.from_noise(p, FS, 1e-2, corr_rrw=cb))
-    np.testing.assert_allclose(fn.arw, 0.01 / np.sqrt(n), rtol=1e-12)
+    np.testing.assert_allclose(fn.N, 0.01 / np.sqrt(n), rtol=1e-12)
     np.testing.assert_allclose(fn.drift_psd, 1e-6 * (1 + (n - 1) * rho) / n, rtol=1e-12)
     np.testing.assert_allclose(fn.weights_drift, np.full(n, 1 / n), rtol=1e-12)
     q_star = float(fn.drift_psd)
@@ -211,7 +211,7 @@ def test_filter_output_allan_variance_matches_fused_noise(n, rho):
     w = gj.settling_steps(m)
     taus = np.geomspace(max(20 * w / 10, 1.0) / fs, t / fs / 20, 6)
     av = gj.allan_variance(out[w:], fs, taus, confidence=0.999)
-    pred = float(fn.arw) ** 2 / av.tau + float(fn.drift_growth) * av.tau / 3
+    pred = float(fn.N) ** 2 / av.tau + float(fn.drift_growth) * av.tau / 3
     assert np.all((np.asarray(av.ci_low) <= pred) & (pred <= np.asarray(av.ci_high))), (
         np.asarray(av.avar) / pred)
 
@@ -240,6 +240,11 @@ def test_bad_input_is_named():
     with pytest.raises(ValueError, match="positive definite"):
         gj.GyroArrayModel.from_noise(gj.NoiseParams(N=np.ones(2), K=np.ones(2)), FS, 1.0,
                                      corr_white=np.array([[1.0, 1.0], [1.0, 1.0]]))
+    with pytest.raises(ValueError, match="at least one"):
+        gj.GyroArrayModel.from_noise(gj.NoiseParams(N=np.zeros(0), K=np.zeros(0)), FS, 1.0)
+    with pytest.raises(ValueError, match="N > 0"):
+        gj.GyroArrayModel.from_noise(gj.NoiseParams(N=np.array([0.01, -0.01]), K=np.ones(2)),
+                                     FS, 1.0)
     with pytest.raises(ValueError, match="rate random walk K > 0"):
         gj.GyroArrayModel.from_noise(gj.NoiseParams(N=np.ones(2)), FS, 1.0)
     with pytest.raises(ValueError, match="mask"):
@@ -257,5 +262,5 @@ def test_from_allan_fits_uses_the_upper_bound_of_a_dropped_k():
     m = gj.GyroArrayModel.from_noise(fits, FS, 1e-2)
     for i, fit in enumerate(fits):
         k = fit.params.K if "K" in fit.terms else fit.upper.K
-        assert float(m.rrw[i]) == pytest.approx(float(k))
-    assert np.all(np.asarray(m.rrw) > 0)
+        assert float(m.K[i]) == pytest.approx(float(k))
+    assert np.all(np.asarray(m.K) > 0)

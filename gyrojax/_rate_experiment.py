@@ -1,0 +1,200 @@
+"""The paper's rate-table experiment (its section 3), and the scoring and plots that go with it.
+
+Two gyros in series on the rate table measure the same rate. Outputs compared: each raw gyro,
+the plain average, the minimum-drift combination, a causal Butterworth low-pass of the average
+(order and cutoff picked by a parameter study on the same data against the truth, as the paper
+did), and the array Kalman filter built from the Allan-derived N and K, in its three fusion
+variants (stacked measurements; weighted measurements, which coincides; track-to-track).
+The filter is not tuned on the truth; `q_omega`, the one knob without an Allan counterpart,
+comes from the data (`q_omega_from_data`).
+"""
+
+import dataclasses
+
+import numpy as np
+
+from ._array_model import GyroArrayModel
+from ._fusion import fuse, fused_noise, lowpass, optimal_combination
+from ._kalman import kalman_filter
+from ._noise import NoiseParams
+
+LPF_ORDERS = (1, 2, 3, 4)
+
+
+def q_omega_from_data(z, fs: float, model_white_var: float) -> float:
+    """The rate's random-walk PSD [u^2/s^3] from the averaged log: Var(diff of the average)
+    is q_omega dt plus twice the average's white variance, which the model knows."""
+    zbar = np.mean(np.asarray(z), axis=1)
+    inc = np.var(np.diff(zbar)) - 2.0 * model_white_var
+    return float(max(inc * fs, 1e-12))
+
+
+def score(estimate, truth, fs: float, skip: int = 0) -> dict:
+    """RMSE and max |error| [u], and the angle drift [u s, e.g. deg] of the integrated error."""
+    e = np.asarray(estimate, dtype=np.float64)[skip:] - np.asarray(truth)[skip:]
+    return {"rmse": float(np.sqrt(np.mean(e * e))), "max_error": float(np.max(np.abs(e))),
+            "angle_drift": float(np.sum(e) / fs)}
+
+
+def lowpass_study(x, truth, fs: float, skip: int, orders=LPF_ORDERS, n_cutoffs: int = 24):
+    """RMSE of a Butterworth low-pass of `x` over orders and cutoffs; the best (order, cutoff)
+    and the table of RMSEs (orders x cutoffs)."""
+    cutoffs = np.geomspace(0.2, min(200.0, 0.45 * fs), n_cutoffs)
+    table = np.array([[score(lowpass(x, fc, fs, o), truth, fs, skip)["rmse"] for fc in cutoffs]
+                      for o in orders])
+    i, j = np.unravel_index(np.argmin(table), table.shape)
+    return int(orders[i]), float(cutoffs[j]), cutoffs, table
+
+
+@dataclasses.dataclass
+class RateTableResult:
+    """What `run_rate_table` measured: the series, the table of scores, and the settings."""
+
+    t: np.ndarray
+    truth: np.ndarray
+    raw: np.ndarray  # (T, N)
+    outputs: dict  # name -> (T,) estimate
+    scores: dict  # name -> score()
+    lpf: tuple  # (order, cutoff Hz, cutoffs, rmse table)
+    q_omega: float
+    skip: int  # samples at rest, left out of the scores
+    unit: str
+    fused: dict
+
+
+def run_rate_table(z, truth, fs: float, params: NoiseParams, *, q_omega: float | None = None,
+                   rest_s: float = 2.0, unit: str = "deg/s") -> RateTableResult:
+    """Score every output on a rate-table log `z` (T, N) against the true rate `truth` (T,).
+
+    `params` carries each gyro's N and K (the Allan-derived values). The log starts with
+    `rest_s` seconds at rest: the baselines have each gyro's mean over it subtracted (the usual
+    offset calibration), the filter gets the raw log and estimates the biases itself, and the
+    scores start after it.
+    """
+    z = np.asarray(z, dtype=np.float64)
+    truth = np.asarray(truth, dtype=np.float64)
+    skip = int(round(rest_s * fs))
+    if not 0 < skip < z.shape[0]:
+        raise ValueError(f"`rest_s` = {rest_s} s must be shorter than the log and at least "
+                         "one sample")
+    probe = GyroArrayModel.from_noise(params, fs, q_omega=1.0)
+    if q_omega is None:
+        q_omega = q_omega_from_data(z, fs, float(np.mean(np.asarray(probe.N) ** 2) * fs
+                                                 / z.shape[1]))
+    model = GyroArrayModel.from_noise(params, fs, q_omega=q_omega)
+    zc = z - z[:skip].mean(axis=0)
+    avg = zc.mean(axis=1)
+    order, cutoff, cutoffs, table = lowpass_study(avg, truth, fs, skip)
+    outputs = {f"raw gyro {i + 1}": zc[:, i] for i in range(z.shape[1])}
+    outputs["average"] = avg
+    outputs["min-drift combination"] = np.asarray(optimal_combination(model, zc))
+    outputs[f"low-pass (order {order}, {cutoff:.3g} Hz)"] = np.asarray(lowpass(avg, cutoff, fs,
+                                                                               order))
+    outputs["Kalman filter"] = np.asarray(kalman_filter(model, z).omega)
+    outputs["Kalman, weighted-measurement fusion"] = np.asarray(fuse(model, z, "weighted").omega)
+    outputs["Kalman, track-to-track fusion"] = np.asarray(fuse(model, z, "track").omega)
+    scores = {k: score(v, truth, fs, skip) for k, v in outputs.items()}
+    fn = fused_noise(model)
+    fused = {"N": float(fn.N), "K": float(fn.K), "drift_growth": float(fn.drift_growth)}
+    return RateTableResult(t=np.arange(z.shape[0]) / fs, truth=truth, raw=z, outputs=outputs,
+                           scores=scores, lpf=(order, cutoff, cutoffs, table), q_omega=q_omega,
+                           skip=skip, unit=unit, fused=fused)
+
+
+def simulate_paper_rate_table(key, duration: float = 60.0, fs: float = 1000.0,
+                              offsets=(0.35, -0.21)):
+    """Two AM-GYRO V02 (Table 3's X- and Y-axis values as gyro 1 and 2) in series on the
+    paper's profile (30 deg/s, +-30 deg swing), starting with 2 s at rest, with constant
+    offsets [deg/s] like the paper's raw data. Returns (z (T, 2), truth (T,), params)."""
+    from . import _paper
+    from ._rate_table import rate_table
+    from ._simulate import simulate
+
+    params = _paper.am_gyro_v02("deg/s")
+    rest = int(round(2.0 * fs))
+    table = rate_table("paper", fs, duration - 2.0)
+    truth = np.concatenate([np.zeros(rest), np.asarray(table.rate)])
+    noise = np.asarray(simulate(key, params, fs, truth.size))
+    z = truth[:, None] + noise + np.asarray(offsets)[None, :]
+    return z, truth, params
+
+
+def angle_unit(unit: str) -> str:
+    """The unit of an integrated rate: deg/s -> deg, rad/s -> rad, else 'unit*s'."""
+    return unit[:-2] if unit.endswith("/s") else f"{unit}*s"
+
+
+def table_markdown(res: RateTableResult) -> str:
+    u = res.unit
+    lines = [f"| output | RMSE [{u}] | max error [{u}] | angle drift [{angle_unit(u)}] |",
+             "|---|---|---|---|"]
+    for name, s in res.scores.items():
+        lines.append(f"| {name} | {s['rmse']:.4g} | {s['max_error']:.4g} | "
+                     f"{s['angle_drift']:+.4g} |")
+    return "\n".join(lines)
+
+
+def plot_rate_table(res: RateTableResult, window_s: float = 6.0):
+    """Figures like the paper's 13-14: raw rates, KF vs raw, KF vs low-pass, and the errors."""
+    from matplotlib.figure import Figure
+
+    u = res.unit
+    fig = Figure(figsize=(11, 9), layout="constrained")
+    axs = fig.subplots(2, 2)
+    fs = 1.0 / (res.t[1] - res.t[0])
+    start = res.skip
+    sl = slice(start, start + int(window_s * fs))
+    t = res.t[sl]
+    lpf_name = next(k for k in res.outputs if k.startswith("low-pass"))
+    kf = res.outputs["Kalman filter"]
+    ax = axs[0, 0]
+    for i in range(res.raw.shape[1]):
+        ax.plot(t, res.raw[sl, i], lw=0.5, label=f"raw gyro {i + 1}")
+    ax.plot(t, res.truth[sl], "k--", lw=1, label="true rate")
+    ax.set_title("Raw gyro outputs")
+    ax = axs[0, 1]
+    ax.plot(t, res.raw[sl, 0], lw=0.5, alpha=0.6, label="raw gyro 1")
+    ax.plot(t, kf[sl], lw=1, label="Kalman filter")
+    ax.plot(t, res.truth[sl], "k--", lw=1, label="true rate")
+    ax.set_title("Kalman filter vs raw")
+    ax = axs[1, 0]
+    ax.plot(t, res.outputs[lpf_name][sl], lw=1, label=lpf_name)
+    ax.plot(t, kf[sl], lw=1, label="Kalman filter")
+    ax.plot(t, res.truth[sl], "k--", lw=1, label="true rate")
+    ax.set_title("Kalman filter vs low-pass filter")
+    ax = axs[1, 1]
+    for name in ("raw gyro 1", "average", lpf_name, "Kalman filter"):
+        ax.plot(t, res.outputs[name][sl] - res.truth[sl], lw=0.7,
+                label=f"{name}: RMSE {res.scores[name]['rmse']:.3g} {u}")
+    ax.set_title("Error against the true rate")
+    for ax in axs.ravel():
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel(f"rate [{u}]")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="upper right")
+    fig.suptitle(f"Rate-table test: two gyros in series, q_omega = {res.q_omega:.3g} {u}^2/s^3")
+    return fig
+
+
+def rate_table_json(res: RateTableResult) -> dict:
+    from ._io import json_number
+
+    order, cutoff, cutoffs, table = res.lpf
+    return {"unit": res.unit, "q_omega": {"value": res.q_omega, "unit": f"({res.unit})^2/s^3"},
+            "scored_from_s": res.skip / (1.0 / (res.t[1] - res.t[0])),
+            "scores": {k: {"rmse": json_number(v["rmse"]), "max_error": json_number(
+                v["max_error"]), "angle_drift": json_number(v["angle_drift"]),
+                "units": {"rmse": res.unit, "max_error": res.unit,
+                          "angle_drift": angle_unit(res.unit)}} for k, v in res.scores.items()},
+            "lowpass_study": {"order": order, "cutoff_hz": cutoff,
+                              "cutoffs_hz": [float(c) for c in cutoffs],
+                              "rmse": {str(o): [float(x) for x in row]
+                                       for o, row in zip(LPF_ORDERS, table)}},
+            "fused_noise_prediction": {
+                "N": {"value": res.fused["N"], "unit": f"{res.unit}/sqrt(Hz)"},
+                "K": {"value": res.fused["K"], "unit": f"{res.unit}/s/sqrt(Hz)"},
+                "drift_growth": {"value": res.fused["drift_growth"],
+                                 "unit": f"({res.unit})^2/s"}}}
+
+
+
