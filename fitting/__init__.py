@@ -12,6 +12,9 @@ from ._covariance_fit import CovarianceFit as CovarianceFit
 from ._covariance_fit import fit_allan_covariance as fit_allan_covariance
 from ._covariance_fit import nearest_correlation as nearest_correlation
 from ._slope import slope_method as slope_method
+from ._tune import LOSSES as LOSSES
+from ._tune import TuneResult as TuneResult
+from ._tune import tune_filter as tune_filter
 
 try:
     __version__ = version("gyrojax")

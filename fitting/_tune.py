@@ -1,0 +1,243 @@
+"""Learned noise tuning: the array filter's noise parameters refined by gradient descent through
+the filter, on a rate-table log with a known true rate (tracking error) or on the innovations
+alone (likelihood).
+
+Parameters are theta = (ln N_1..N_N, ln K_1..K_N, ln q_omega): every iterate is a valid model.
+
+Identifiability. The tracking loss only sees the filter's gains, and the gains are unchanged
+when Q, R (and P0, which is held) are scaled together: tracking error fixes ratios, not the
+scale. With `loss="tracking"` the first gyro's N is therefore held at its starting value and
+the identifiable quantities are the ratios to it (K_i^2 / N_1^2, N_i^2 / N_1^2,
+q_omega / N_1^2). The innovation likelihood (`loss="nll"`) fixes the absolute scale as well.
+Either way the Hessian of the loss at the optimum says which directions the data constrain:
+for the NLL its inverse is the parameters' covariance (Fisher information, the loss being a
+log-likelihood); for tracking, directions whose curvature is below 1e-6 of the largest are
+flagged as not constrained, and no standard error is given (a curvature-based one was measured
+10x too small: the rate errors are strongly correlated and the loss far from quadratic).
+
+Gradients are reverse mode through the scan, checkpointed in chunks of about sqrt(T) steps so
+memory grows like sqrt(T), not T.
+"""
+
+import math
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from gyrojax import GyroArrayModel
+from gyrojax._kalman import _check_inputs, _mv, _sequential_update, _whitened
+
+LOSSES = ("tracking", "nll", "combined")
+
+
+class TuneResult(eqx.Module):
+    """Outcome of `tune_filter`.
+
+    - `model`: the tuned `GyroArrayModel`; `start`: the model it started from.
+    - `loss_history`: the loss at every evaluation (line-search trials included).
+    - `status`: the solver's result ("success" or why not); `steps`: iterations taken.
+    - `identifiable`: per parameter name (N_i, K_i, q_omega), whether the data constrain it.
+    - `ratios`: the scale-free quantities K_i^2/N_1^2, N_i^2/N_1^2, q_omega/N_1^2, tuned and
+      start, with a standard error of ln(ratio) where it is identified.
+    - `stderr_log`: standard error of each ln parameter (NaN where held or not identified).
+    """
+
+    model: GyroArrayModel
+    start: GyroArrayModel
+    loss_history: jax.Array
+    loss: str = eqx.field(static=True)
+    status: str = eqx.field(static=True)
+    steps: int = eqx.field(static=True)
+    names: tuple = eqx.field(static=True)
+    identifiable: dict = eqx.field(static=True)
+    stderr_log: dict = eqx.field(static=True)
+    ratios: dict = eqx.field(static=True)
+    seconds: float = eqx.field(static=True)
+
+    def comparison(self, unit: str = "u") -> str:
+        """A Markdown table: start (Allan-derived) vs tuned, per parameter."""
+        rows = ["| parameter | start | tuned | tuned / start | identified | s.e. of ln |",
+                "|---|---|---|---|---|---|"]
+        for name, a, b in zip(self.names, _flat(self.start), _flat(self.model)):
+            se = self.stderr_log[name]
+            rows.append(f"| {name} | {a:.4g} | {b:.4g} | {b / a:.3g} | "
+                        f"{'yes' if self.identifiable[name] else 'no'} | "
+                        f"{'' if not np.isfinite(se) else f'{se:.3g}'} |")
+        return "\n".join(rows)
+
+
+def _flat(model: GyroArrayModel) -> np.ndarray:
+    return np.r_[np.asarray(model.N), np.asarray(model.K), float(model.q_omega)]
+
+
+def _names(n: int) -> tuple:
+    return (*[f"N_{i + 1}" for i in range(n)], *[f"K_{i + 1}" for i in range(n)], "q_omega")
+
+
+def _with_theta(model: GyroArrayModel, theta):
+    n = model.n_gyros
+    v = jnp.exp(theta)
+    return eqx.tree_at(lambda m: (m.N, m.K, m.q_omega), model, (v[:n], v[n:2 * n], v[2 * n]))
+
+
+def _loss_parts(model: GyroArrayModel, z, truth, weight, chunk: int):
+    """(sum of weighted squared rate errors, sum of innovation NLL) over the log, by a
+    checkpointed two-level scan. z, truth, weight are padded to a multiple of `chunk`
+    (padding has weight 0 and is masked out of the updates)."""
+    f, q, h, r = model.discrete()
+    hw, li = _whitened(h, r)
+    ones = jnp.ones(h.shape[0])
+    log_det_r = -2.0 * jnp.sum(jnp.log(jnp.diagonal(li)))
+    fd = jnp.diagonal(f)
+    ff = jnp.outer(fd, fd)
+    n = model.n_gyros
+
+    def step(carry, inp):
+        x, p, sq, nll = carry
+        zk, tk, wk = inp
+        mk = jnp.broadcast_to(wk > 0, (n,))
+        x, p, nll_k = _sequential_update(x, p, _mv(li, zk), mk, hw, ones)
+        err = x[n] - tk
+        sq = sq + wk * err * err
+        nll = nll + jnp.where(wk > 0, nll_k + log_det_r, 0.0)
+        return (fd * x, ff * p + q, sq, nll), None
+
+    @jax.checkpoint
+    def block(carry, inp):
+        return jax.lax.scan(step, carry, inp)[0], None
+
+    shape = (-1, chunk)
+    inputs = (z.reshape(*shape, n), truth.reshape(shape), weight.reshape(shape))
+    zero = jnp.zeros((), z.dtype)
+    (_, _, sq, nll), _ = jax.lax.scan(block, (model.x0, model.P0, zero, zero), inputs)
+    return sq, nll
+
+
+def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking", *,
+                burn_in: int = 0, combined_weight: float = 1.0, max_steps: int = 200,
+                rtol: float = 1e-7, atol: float = 1e-9, verbose: bool = False) -> TuneResult:
+    """Refine `model`'s N_i, K_i and q_omega by BFGS (optimistix) through the Kalman filter.
+
+    **Arguments:**
+
+    - `model`: the starting model (from the Allan fit: `GyroArrayModel.from_noise`).
+    - `z`: (T, N) rate-table log [u]; `omega_true`: (T,) the table's true rate [u] (needed
+      for "tracking" and "combined").
+    - `loss`: "tracking" (mean squared rate error after `burn_in` samples; fixes ratios only,
+      so N_1 is held), "nll" (innovation negative log-likelihood per sample; no truth needed,
+      fixes the scale), or "combined" (nll + `combined_weight` x tracking / its start value).
+    - `verbose`: print the loss as it goes (on stderr).
+    """
+    import sys
+
+    if loss not in LOSSES:
+        raise ValueError(f"`loss` must be one of {LOSSES}, got {loss!r}")
+    zc, mask = _check_inputs(model, z, None)
+    t_len = zc.shape[0]
+    if loss != "nll":
+        if omega_true is None:
+            raise ValueError(f"loss={loss!r} needs `omega_true`, the rate table's true rate")
+        truth = jnp.asarray(omega_true, jnp.float64)
+        if truth.shape != (t_len,) or not bool(jnp.all(jnp.isfinite(truth))):
+            raise ValueError(f"`omega_true` must be {t_len} finite values, one per sample")
+    else:
+        truth = jnp.zeros(t_len)
+    if not 0 <= burn_in < t_len:
+        raise ValueError(f"`burn_in` must lie in [0, {t_len}), got {burn_in}")
+    chunk = max(int(math.ceil(math.sqrt(t_len))), 1)
+    pad = (-t_len) % chunk
+    weight = jnp.where(jnp.arange(t_len) >= burn_in, 1.0, 0.0)
+    # a tiny weight keeps the burn-in samples in the updates (mask is weight > 0)
+    weight = jnp.where(weight > 0, weight, 1e-300)
+    zp = jnp.concatenate([zc, jnp.zeros((pad, zc.shape[1]))])
+    tp = jnp.concatenate([truth, jnp.zeros(pad)])
+    wp = jnp.concatenate([weight, jnp.zeros(pad)])
+    n_scored = float(t_len - burn_in)
+    theta0 = jnp.log(jnp.asarray(_flat(model)))
+    n = model.n_gyros
+    free = np.ones(2 * n + 1, bool)
+    if loss == "tracking":
+        free[0] = False  # the scale: tracking error cannot fix it
+    free_idx = jnp.asarray(np.flatnonzero(free))
+
+    def full_theta(phi):
+        return theta0.at[free_idx].set(phi)
+
+    def parts(phi):
+        sq, nll = _loss_parts(_with_theta(model, full_theta(phi)), zp, tp, wp, chunk)
+        return sq / n_scored, nll / t_len
+
+    mse0 = float(parts(theta0[free_idx])[0]) if loss == "combined" else 1.0
+    history = []
+
+    def record(v):
+        history.append(float(v))
+        if verbose:
+            print(f"  evaluation {len(history):4d}: loss {float(v):.8g}", file=sys.stderr,
+                  flush=True)
+
+    def objective(phi, _):
+        mse, nll = parts(phi)
+        value = {"tracking": mse, "nll": nll,
+                 "combined": nll + combined_weight * mse / mse0}[loss]
+        jax.debug.callback(record, value)
+        return value
+
+    t0 = time.perf_counter()
+    sol = optx.minimise(objective, optx.BFGS(rtol=rtol, atol=atol), theta0[free_idx],
+                        max_steps=max_steps, throw=False)
+    phi = sol.value
+    hess = np.asarray(jax.hessian(lambda p: objective(p, None))(phi))
+    seconds = time.perf_counter() - t0
+    status = "success" if sol.result == optx.RESULTS.successful else str(sol.result)
+    names = _names(n)
+    stderr = {k: np.nan for k in names}
+    ident = {k: False for k in names}
+    ev, vec = np.linalg.eigh(0.5 * (hess + hess.T))
+    good = ev > 1e-6 * max(ev.max(), 1e-300)
+    if loss == "nll":
+        scale = 1.0 / t_len  # the loss is the NLL per sample: Fisher = T x Hessian / 2 ...
+        cov = (vec[:, good] / (ev[good] / scale * 0.5)) @ vec[:, good].T
+    else:
+        # A curvature-based spread of the tracking loss is not a trustworthy uncertainty (the
+        # rate errors are strongly correlated and the loss is far from quadratic in ln K):
+        # measured, it came out 10x too small. Only identifiability is reported.
+        cov = np.full((len(ev), len(ev)), np.nan)
+    # a parameter is constrained when it has no weight along an unconstrained direction
+    weak = np.sum(vec[:, ~good] ** 2, axis=1) if (~good).any() else np.zeros(len(ev))
+    for j, i in enumerate(np.flatnonzero(free)):
+        ident[names[i]] = bool(weak[j] < 1e-2)
+        if ident[names[i]] and np.isfinite(cov[j, j]):
+            stderr[names[i]] = float(np.sqrt(max(cov[j, j], 0.0)))
+    tuned = _with_theta(model, full_theta(phi))
+    ratios = _ratios(model, tuned, names, stderr, ident, free, cov)
+    return TuneResult(model=tuned, start=model, loss_history=jnp.asarray(history), loss=loss,
+                      status=status, steps=int(sol.stats["num_steps"]), names=names,
+                      identifiable=ident, stderr_log=stderr, ratios=ratios, seconds=seconds)
+
+
+def _ratios(start, tuned, names, stderr, ident, free, cov):
+    """Scale-free quantities relative to N_1^2, start and tuned, with s.e. of ln(ratio)."""
+    n = start.n_gyros
+    a, b = _flat(start), _flat(tuned)
+    pos = {i: j for j, i in enumerate(np.flatnonzero(free))}
+    out = {}
+    for i in range(1, 2 * n + 1):
+        name = names[i]
+        label = f"{name}^2 / N_1^2"
+        va, vb = a[i] ** 2 / a[0] ** 2, b[i] ** 2 / b[0] ** 2
+        if name == "q_omega":
+            label, va, vb = "q_omega / N_1^2", a[i] / a[0] ** 2, b[i] / b[0] ** 2
+        w = np.zeros(len(pos))
+        if i in pos:
+            w[pos[i]] = 1.0 if name == "q_omega" else 2.0
+        if 0 in pos:
+            w[pos[0]] -= 2.0
+        se = float(np.sqrt(max(w @ cov @ w, 0.0))) if ident[name] else float("nan")
+        se = se if np.isfinite(se) else float("nan")
+        out[label] = {"start": float(va), "tuned": float(vb), "stderr_ln": se}
+    return out
