@@ -379,7 +379,7 @@ def _upper_bounds(theta, mask, requested, y, w, d, chi2, dof, z, start, high) ->
         return NoiseParams(**values, f0=float(high.f0))
     crit = z * z * max(1.0, chi2 / dof)
     # from 10^-5 to 10 times the largest value the term could have alone
-    grid = np.linspace(-5.0, 1.0, 49) * math.log(10.0)
+    grid = np.linspace(-5.0, 1.0, 25) * math.log(10.0)  # x1.78 steps, crossing interpolated
     thetas, masks, holds = [], [], []
     for i in dropped:
         want = mask.copy()
