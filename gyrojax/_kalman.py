@@ -83,6 +83,45 @@ def _mv(a, x):
 
 
 _SMALL = 4  # up to this many gyros the rows are unrolled into the step; beyond, a scan
+_SCALAR = 2  # up to this many gyros the step is written entry by entry (see _scalar_update)
+
+
+def _scalar_update(x, p, z, m, h, r_diag):
+    """`_sequential_update` written on the individual entries of x and of P's upper triangle.
+
+    For one or two gyros XLA:CPU fuses this whole step into a single loop kernel: 0.045
+    against 0.49 us/step for the array form at N = 2, whose reductions and transposes split
+    the step into about ten kernels, each with its own launch cost. From three gyros on, XLA
+    stops duplicating the divisions into their many consumers and the entry form splits into
+    dozens of kernels (1.6 us/step at N = 3), so larger arrays take the array form. P comes
+    back exactly symmetric: only one triangle is stored."""
+    n_rows, dim = z.shape[0], x.shape[0]
+    xs = [x[a] for a in range(dim)]
+    tri = {(a, b): p[a, b] for a in range(dim) for b in range(a, dim)}
+
+    def pe(a, b):
+        return tri[(a, b) if a <= b else (b, a)]
+
+    nll = jnp.zeros((), x.dtype)
+    for i in range(n_rows):
+        if h is None:  # row i of H = [I | 1] reads x_i + x_N
+            ph = [pe(a, i) + pe(a, n_rows) for a in range(dim)]
+            s = ph[i] + ph[n_rows] + r_diag[i]
+            e = z[i] - xs[i] - xs[n_rows]
+        else:
+            hi = [h[i, b] for b in range(dim)]
+            ph = [sum(pe(a, b) * hi[b] for b in range(dim)) for a in range(dim)]
+            s = sum(hi[a] * ph[a] for a in range(dim)) + r_diag[i]
+            e = z[i] - sum(hi[a] * xs[a] for a in range(dim))
+        w = jnp.where(m[i], 1.0 / s, 0.0)
+        k = [ph[a] * w for a in range(dim)]
+        xs = [xs[a] + k[a] * e for a in range(dim)]
+        # Joseph form (I - k h^T) P (I - k h^T)^T + r k k^T, expanded
+        tri = {(a, b): v - k[a] * ph[b] - ph[a] * k[b] + s * k[a] * k[b]
+               for (a, b), v in tri.items()}
+        nll = nll + jnp.where(m[i], jnp.log(s) + e * e / s, 0.0)
+    p_new = jnp.stack([jnp.stack([pe(a, b) for b in range(dim)]) for a in range(dim)])
+    return jnp.stack(xs), p_new, nll
 
 
 def _sequential_update(x, p, z, m, h, r_diag):
@@ -91,6 +130,8 @@ def _sequential_update(x, p, z, m, h, r_diag):
     the 2 pi constant): exact for the joint update, as the rows are processed in sequence.
     `h` None means the array's own H = [I | 1] (row i reads x_i + x_N), without products."""
     n_rows = z.shape[0]
+    if n_rows <= _SCALAR:
+        return _scalar_update(x, p, z, m, h, r_diag)
 
     def one(x, p, nll, i, hi, zi, ri, mi):
         if hi is None:  # i is a Python int when unrolled, a tracer inside the scan
@@ -228,12 +269,8 @@ def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = F
         if warmup is None:
             warmup = settling_steps(model, gain)
         w = int(min(max(warmup, 1), z.shape[0]))
-        xs_head, pw_head = _filter_scan(f, q, h, r, model.x0, model.P0, z[:w], mask[:w], False,
-                                        False, structured)
-        xs_tail = _fixed_gain_scan(f, h, gain, jnp.diagonal(f) * xs_head[-1], z[w:])
-        xs = jnp.concatenate([xs_head, xs_tail])
-        k = jnp.arange(1, z.shape[0] - w + 1, dtype=jnp.float64)
-        omega_var = jnp.concatenate([pw_head, pw_head[-1] + k * growth])
+        xs, omega_var = _steady_scan(f, q, h, r, model.x0, model.P0, z, gain, growth, w,
+                                     structured)
         return FilterResult(omega=xs[:, n], omega_var=omega_var, bias=xs[:, :n],
                             mean=xs if full else None, gain=gain)
     joint = correlated and not all_present
@@ -244,6 +281,19 @@ def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = F
                             cov=ps)
     xs, pw = out
     return FilterResult(omega=xs[:, n], omega_var=pw, bias=xs[:, :n])
+
+
+@eqx.filter_jit
+def _steady_scan(f, q, h, r, x0, p0, z, gain, growth, warmup: int, structured: bool):
+    """The full filter over the first `warmup` samples, then the fixed-gain recursion from
+    its state; one compiled function, so the two parts and their joins fuse."""
+    mask = jnp.ones((warmup, z.shape[1]), dtype=bool)
+    xs_head, pw_head = _filter_scan(f, q, h, r, x0, p0, z[:warmup], mask, False, False,
+                                    structured)
+    xs_tail = _fixed_gain_scan(f, h, gain, jnp.diagonal(f) * xs_head[-1], z[warmup:])
+    k = jnp.arange(1, z.shape[0] - warmup + 1, dtype=z.dtype)
+    return (jnp.concatenate([xs_head, xs_tail]),
+            jnp.concatenate([pw_head, pw_head[-1] + k * growth]))
 
 
 @jax.jit
