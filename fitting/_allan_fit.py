@@ -374,7 +374,11 @@ def _upper_bounds(theta, mask, requested, y, w, d, chi2, dof, z, start, high) ->
     (scaled by chi^2/dof where that is above 1, as the intervals are). A term near zero is
     flat in ln space, so a Wald bound there would be meaningless."""
     values = {t: float(getattr(high, t)) for t in TERMS}
-    dropped = [i for i in range(5) if mask[i] < 0.5]
+    for i in range(5):
+        if mask[i] < 0.5 and not requested[i]:
+            values[TERMS[i]] = np.nan
+    # only the requested terms are profiled: the others were never candidates
+    dropped = [i for i in range(5) if mask[i] < 0.5 and requested[i]]
     if not dropped:
         return NoiseParams(**values, f0=float(high.f0))
     crit = z * z * max(1.0, chi2 / dof)
@@ -395,9 +399,6 @@ def _upper_bounds(theta, mask, requested, y, w, d, chi2, dof, z, start, high) ->
     prof = np.asarray(_profile(jnp.asarray(np.array(thetas)), jnp.asarray(np.array(holds)),
                                jnp.asarray(np.array(masks)), y, w, d)).reshape(len(dropped), -1)
     for row, i in zip(prof, dropped):
-        if not requested[i]:
-            values[TERMS[i]] = np.nan
-            continue
         excess = np.where(np.isfinite(row), row - chi2, np.inf)
         bad = np.flatnonzero(excess > crit)
         if bad.size == 0:
@@ -527,6 +528,7 @@ def fit_allan(
         skip = filtered_prefix(allan)
     elif tau_min is not None:
         skip = int(np.searchsorted(np.asarray(allan.tau), float(tau_min) * (1 - 1e-9)))
+    why = "internal filtering" if tau_min == "auto" else "tau_min"
     if skip:
         allan = allan.taus_from(skip)
     d = _design(allan.tau, fs, not continuous)
@@ -538,7 +540,7 @@ def fit_allan(
         if skip and isinstance(fit, AllanFit):
             fits[i] = dataclasses.replace(
                 fit, status=f"success ({skip} short taus below {float(allan.tau[0]):g} s "
-                "excluded: internal filtering)")
+                f"excluded: {why})")
         if isinstance(fit, FitError):
             if throw:
                 raise fit
