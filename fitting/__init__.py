@@ -11,6 +11,9 @@ from ._allan_fit import fit_allan as fit_allan
 from ._covariance_fit import CovarianceFit as CovarianceFit
 from ._covariance_fit import fit_allan_covariance as fit_allan_covariance
 from ._covariance_fit import nearest_correlation as nearest_correlation
+from ._montecarlo import MonteCarloResult as MonteCarloResult
+from ._montecarlo import monte_carlo as monte_carlo
+from ._montecarlo import plot_monte_carlo as plot_monte_carlo
 from ._slope import slope_method as slope_method
 from ._tune import LOSSES as LOSSES
 from ._tune import TuneResult as TuneResult

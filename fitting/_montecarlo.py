@@ -1,0 +1,418 @@
+"""Vmapped Monte-Carlo over array sizes: many simulated arrays through one compiled filter.
+
+Each run draws one static log and one rate-table log of `max(sizes)` gyros (equicorrelated
+white noise and random walks, correlation `rho`). Every array size N uses the first N columns of
+the same draws (common random numbers: the size-to-size differences are not swamped by run-to-
+run noise), padded to the largest size with the filter's mask, so one compiled function covers
+all sizes and runs: `vmap` over sizes inside `vmap` over runs.
+
+Per run and size:
+- the static output's Allan variance, fitted (`fit_allan`, terms N and K, above the filter's
+  tracking time constant): the fused angle and rate random walks, against `fused_noise`
+  (white floor N_f, and the common-mode growth: the output's AVAR is N_f^2 / tau + g tau / 3,
+  so the fused K is sqrt(g), REFERENCE.md section 3);
+- the rate-table RMSE of the Allan-derived filter and, with `tune_seconds`, of the filter tuned
+  on a separate training log (`tune_filter`, tracking loss), both after the rest period.
+
+Padding is exact: masked gyros contribute nothing, and with correlated noise the padded model's
+R and Q_b are block-diagonal (the size's own N x N block, identity for the padding), so whitening
+by R's Cholesky factor never mixes a padded column into a present one.
+
+Runs are processed in chunks of `chunk` (memory stays bounded) and each chunk's runs axis is
+sharded over `devices` with `jax.sharding`; each run's key is the `i`-th of one split, so the
+result does not depend on the chunking or on the number of devices.
+"""
+
+import math
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from gyrojax import GyroArrayModel, NoiseParams, allan_variance, fused_noise, rate_table
+from gyrojax._kalman import _SMALL, _filter_scan
+from gyrojax._simulate import _simulate, correlation_factor
+
+from ._allan_fit import AllanFit, fit_allan
+from ._tune import tune_filter
+
+
+class MonteCarloResult(eqx.Module):
+    """What `monte_carlo` measured (units: the rate unit u of `params`, seconds).
+
+    - `sizes`: the array sizes N; `runs`, `rho`, `fs` [Hz]: the settings.
+    - `arw` (runs, sizes) [u/sqrt(Hz)], `rrw` (runs, sizes) [u/s/sqrt(Hz)]: the fused angle and
+      rate random walks fitted to each static output's Allan variance (NaN where the fit
+      dropped K, or failed).
+    - `arw_pred`, `rrw_pred` (sizes,): the same from `fused_noise` (rrw: sqrt of the
+      common-mode growth, what the output's AVAR shows).
+    - `rmse_allan`, `rmse_tuned` (runs, sizes) [u]: rate-table RMSE of the Allan-derived and
+      the tuned filter (`rmse_tuned` NaN without tuning); `rmse_raw` (runs,) [u]: one raw gyro.
+    - `tuned_q_omega` (sizes,) [u^2/s^3], `tuned_k_ratio` (sizes,): the tuned q_omega and mean
+      K_i / K (NaN without tuning); `q_omega` [u^2/s^3]: the Allan-derived filter's.
+    - `seconds`: wall time; `n_devices`: devices the runs were sharded over.
+    """
+
+    sizes: tuple = eqx.field(static=True)
+    runs: int = eqx.field(static=True)
+    rho: float = eqx.field(static=True)
+    fs: float = eqx.field(static=True)
+    unit: str = eqx.field(static=True)
+    arw: np.ndarray
+    rrw: np.ndarray
+    arw_pred: np.ndarray
+    rrw_pred: np.ndarray
+    rmse_allan: np.ndarray
+    rmse_tuned: np.ndarray
+    rmse_raw: np.ndarray
+    q_omega: float
+    tuned_q_omega: np.ndarray
+    tuned_k_ratio: np.ndarray
+    seconds: float = eqx.field(static=True)
+    n_devices: int = eqx.field(static=True)
+
+    def improvement(self) -> dict:
+        """Per size: the mean and standard error over runs of each run's one-gyro / N-gyro
+        ratio (paired: the same draws), for the fitted ARW, the fitted RRW and both RMSEs, and
+        the predictions sqrt(N) and `fused_noise`'s ratio."""
+        one = self.sizes.index(1)
+
+        def ratio(a):
+            r = a[:, one:one + 1] / a
+            ok = np.isfinite(r)
+            k = ok.sum(axis=0)
+            rz = np.where(ok, r, 0.0)
+            m = np.where(k > 0, rz.sum(axis=0) / np.maximum(k, 1), np.nan)
+            dev = np.where(ok, r - m, 0.0)
+            se = np.where(k > 1, np.sqrt((dev ** 2).sum(axis=0) / np.maximum(k - 1, 1)
+                                         / np.maximum(k, 1)), np.nan)
+            return m, se
+
+        out = {"sqrt_n": np.sqrt(np.asarray(self.sizes, float)),
+               "arw_pred": self.arw_pred[one] / self.arw_pred,
+               "rrw_pred": self.rrw_pred[one] / self.rrw_pred}
+        for name in ("arw", "rrw", "rmse_allan", "rmse_tuned"):
+            out[name], out[name + "_se"] = ratio(getattr(self, name))
+        return out
+
+    def to_json(self) -> dict:
+        u = self.unit
+        imp = self.improvement()
+        rows = []
+        for j, n in enumerate(self.sizes):
+            rows.append({
+                "n_gyros": n,
+                "arw_fit_median": {"value": float(np.nanmedian(self.arw[:, j])),
+                                   "unit": f"{u}/sqrt(Hz)"},
+                "arw_predicted": {"value": float(self.arw_pred[j]), "unit": f"{u}/sqrt(Hz)"},
+                "rrw_fit_median": {"value": _nanmedian(self.rrw[:, j]), "unit": f"{u}/s/sqrt(Hz)"},
+                "rrw_kept": int(np.sum(np.isfinite(self.rrw[:, j]))),
+                "rrw_predicted": {"value": float(self.rrw_pred[j]), "unit": f"{u}/s/sqrt(Hz)"},
+                "rmse_allan_mean": {"value": float(np.mean(self.rmse_allan[:, j])), "unit": u},
+                "rmse_tuned_mean": {"value": _nanmean(self.rmse_tuned[:, j]), "unit": u},
+                "tuned_q_omega": {"value": _finite(self.tuned_q_omega[j]), "unit": f"{u}^2/s^3"},
+                "improvement": {k: _finite(v[j]) for k, v in imp.items()},
+            })
+        return {"runs": self.runs, "rho": self.rho, "fs_hz": self.fs, "unit": u,
+                "q_omega": {"value": self.q_omega, "unit": f"{u}^2/s^3"},
+                "rmse_raw_gyro_mean": {"value": float(np.mean(self.rmse_raw)), "unit": u},
+                "seconds": self.seconds, "devices": self.n_devices, "sizes": rows}
+
+    def table_markdown(self) -> str:
+        u = self.unit
+        imp = self.improvement()
+        lines = [f"rho = {self.rho:g}, {self.runs} runs; improvement = one gyro / N gyros "
+                 "(mean +- standard error over runs)", "",
+                 f"| N | fused ARW fit [{u}/sqrt(Hz)] | predicted | ARW improvement | sqrt(N) | "
+                 f"RRW improvement (fit / predicted) | KF RMSE [{u}] | tuned KF RMSE [{u}] | "
+                 "RMSE improvement |", "|---|---|---|---|---|---|---|---|---|"]
+        for j, n in enumerate(self.sizes):
+            lines.append(
+                f"| {n} | {_fmt(_nanmedian(self.arw[:, j]), '.4g')} | {self.arw_pred[j]:.4g} | "
+                f"{_fmt(imp['arw'][j], '.3f')} +- {_fmt(imp['arw_se'][j], '.3f')} | "
+                f"{imp['sqrt_n'][j]:.3f} | {_fmt(imp['rrw'][j], '.2f')} / "
+                f"{imp['rrw_pred'][j]:.2f} | {np.mean(self.rmse_allan[:, j]):.4g} | "
+                f"{_fmt(_nanmean(self.rmse_tuned[:, j]), '.4g')} | "
+                f"{_fmt(imp['rmse_allan'][j], '.3f')} +- {_fmt(imp['rmse_allan_se'][j], '.3f')} |")
+        return "\n".join(lines)
+
+
+def _fmt(x, spec: str) -> str:
+    return "-" if x is None or not math.isfinite(x) else format(x, spec)
+
+
+def _finite(x):
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _nanmedian(a):
+    a = np.asarray(a)[np.isfinite(a)]
+    return float(np.median(a)) if a.size else None
+
+
+def _nanmean(a):
+    a = np.asarray(a)[np.isfinite(a)]
+    return float(np.mean(a)) if a.size else None
+
+
+def _equicorrelation(n: int, rho: float) -> np.ndarray:
+    return np.full((n, n), rho) + (1.0 - rho) * np.eye(n)
+
+
+def _padded_model(n_gyros, arw, rrw, n_max, fs, q_omega, rho) -> GyroArrayModel:
+    """An `n_max`-gyro model whose first `n_gyros` are the array (its own correlation block)
+    and the rest padding (identity block, always masked)."""
+    c = np.eye(n_max)
+    c[:n_gyros, :n_gyros] = _equicorrelation(n_gyros, rho)
+    arw = np.resize(np.asarray(arw, float), n_max)
+    rrw = np.resize(np.asarray(rrw, float), n_max)
+    return GyroArrayModel.from_noise(NoiseParams(N=arw, K=rrw), fs, q_omega, corr_white=c,
+                                     corr_rrw=c)
+
+
+def _stack(models):
+    return jax.tree.map(lambda *a: jnp.stack(a), *models)
+
+
+def _tracking_time(model: GyroArrayModel) -> float:
+    """The rate estimate's time constant [s], sqrt(white density / q_omega): the output's
+    AVAR is the white floor only at taus well above it."""
+    return math.sqrt(float(fused_noise(model).N) ** 2 / float(model.q_omega))
+
+
+def _make_run(p_sim, fs, n_static, truth, white_l, rrw_l, flicker, diagonal_r, rest, n_max):
+    def filter_rate(model, z, mask_row):
+        f, q, h, r = model.discrete()
+        mask = jnp.broadcast_to(mask_row, z.shape)
+        xs, _ = _filter_scan(f, q, h, r, model.x0, model.P0, z, mask, False, False, diagonal_r)
+        return xs[:, n_max]
+
+    def one_run(key, models, tuned, masks):
+        k_static, k_rate = jax.random.split(key)
+        static = _simulate(k_static, p_sim, fs, n_static, white_l, rrw_l, flicker, 2)
+        z = truth[:, None] + _simulate(k_rate, p_sim, fs, truth.shape[0], white_l, rrw_l,
+                                       flicker, 2)
+
+        def rmse(est):
+            e = (est - truth)[rest:]
+            return jnp.sqrt(jnp.mean(e * e))
+
+        def per_size(model, tuned_model, mask_row):
+            out_static = filter_rate(model, static, mask_row)
+            return (out_static, rmse(filter_rate(model, z, mask_row)),
+                    rmse(filter_rate(tuned_model, z, mask_row)))
+
+        outs = jax.vmap(per_size)(models, tuned, masks)
+        e_raw = (z[:, 0] - truth)[rest:]
+        return outs + (jnp.sqrt(jnp.mean(e_raw * e_raw)),)
+
+    return jax.jit(jax.vmap(one_run, in_axes=(0, None, None, None)))
+
+
+def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
+                sizes=(1, 2, 4, 8, 16), runs: int = 32, rho: float = 0.0,
+                static_seconds: float = 600.0,
+                rate_seconds: float = 30.0, rest_seconds: float = 2.0,
+                tune_seconds: float = 0.0, chunk: int | None = None, seed: int = 0,
+                devices=None, unit: str = "u", progress=None) -> MonteCarloResult:
+    """Monte-Carlo of the array filter over seeds and array sizes (see the module docstring).
+
+    **Arguments:**
+
+    - `params`: one gyro type's noise (scalar fields) in the rate unit `unit`; every gyro of
+      the simulated arrays has it (quantization, bias instability and ramp included in the
+      simulation; the filter models N and K only, as the paper's).
+    - `fs` [Hz]; `q_omega` [u^2/s^3]: the Allan-derived filter's rate process noise; default
+      from the profile itself, Var(diff(omega)) fs (the random walk with the profile's
+      increments).
+    - `sizes`: array sizes N (1 is added if missing: improvements are relative to one gyro).
+    - `runs`: simulated arrays per size; `rho`: the correlation between gyros of both the white
+      noise and the random walks (equicorrelated; must keep the largest array's correlation
+      matrix positive definite: rho > -1 / (max(sizes) - 1)).
+    - `static_seconds`: length of each static log (Allan fit of the output); `rate_seconds`:
+      length of each rate-table log (the paper's profile after `rest_seconds` at rest; the
+      RMSEs are scored after the rest).
+    - `tune_seconds`: with > 0, each size's filter is also tuned (`tune_filter`, tracking loss)
+      on one training rate-table log of this length, drawn apart from the runs.
+    - `chunk`: runs per compiled call (default: about 1 GiB of working memory, a multiple of
+      the device count); `devices`: the devices to shard the runs over (default all).
+    - `seed`: the base seed; `progress`: optional callable(str) for progress messages.
+
+    **Returns:**
+
+    A `MonteCarloResult`.
+    """
+    t_start = time.perf_counter()
+    say = progress or (lambda _m: None)
+    if not isinstance(params, NoiseParams) or params.shape != ():
+        raise ValueError("`params` must be one gyro's NoiseParams (scalar fields): every gyro "
+                         "of the simulated arrays shares it")
+    if not (float(params.N) > 0 and float(params.K) > 0):
+        raise ValueError(f"`params` needs N > 0 and K > 0 (the filter's model), got N = "
+                         f"{float(params.N)}, K = {float(params.K)}")
+    try:
+        sizes = sorted({int(s) for s in sizes} | {1})
+    except (TypeError, ValueError):
+        raise ValueError(f"`sizes` must be positive integers, got {sizes!r}") from None
+    if sizes[0] < 1:
+        raise ValueError(f"`sizes` must be positive integers, got {sizes}")
+    n_max = sizes[-1]
+    if not (isinstance(runs, (int, np.integer)) and runs >= 1):
+        raise ValueError(f"`runs` must be a positive integer, got {runs!r}")
+    if not (-1.0 / max(n_max - 1, 1) < rho < 1.0):
+        raise ValueError(f"`rho` = {rho} does not give a positive definite correlation for "
+                         f"{n_max} gyros: it must lie in ({-1.0 / max(n_max - 1, 1):.4g}, 1)")
+    for name, v in (("fs", fs), ("static_seconds", static_seconds),
+                    ("rate_seconds", rate_seconds), ("rest_seconds", rest_seconds)):
+        if not (np.isfinite(v) and v > 0):
+            raise ValueError(f"`{name}` must be a positive number, got {v}")
+    if rest_seconds >= rate_seconds:
+        raise ValueError(f"`rest_seconds` ({rest_seconds}) must be shorter than "
+                         f"`rate_seconds` ({rate_seconds})")
+    devices = list(jax.devices() if devices is None else devices)
+    n_dev = len(devices)
+
+    n_static = int(round(static_seconds * fs))
+    rest = int(round(rest_seconds * fs))
+    table = rate_table("paper", fs, rate_seconds - rest_seconds)
+    truth = jnp.concatenate([jnp.zeros(rest), table.rate])
+    if q_omega is None:
+        q_omega = float(np.var(np.diff(np.asarray(truth))) * fs)
+    if not (np.isfinite(q_omega) and q_omega > 0):
+        raise ValueError(f"`q_omega` must be a positive PSD [u^2/s^3], got {q_omega}")
+    arw0, rrw0 = float(params.N), float(params.K)
+    models = [_padded_model(n, np.full(n, arw0), np.full(n, rrw0), n_max, fs, q_omega, rho)
+              for n in sizes]
+    masks = jnp.asarray(np.arange(n_max)[None, :] < np.asarray(sizes)[:, None])
+
+    tuned_q = np.full(len(sizes), np.nan)
+    tuned_k = np.full(len(sizes), np.nan)
+    tuned_models = models
+    if tune_seconds > 0:
+        tuned_models = []
+        k_train = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
+        c_all = _equicorrelation(n_max, rho)
+        n_train = int(round(tune_seconds * fs))
+        train_truth = np.concatenate([np.zeros(rest), np.asarray(
+            rate_table("paper", fs, max(tune_seconds - rest_seconds, 1.0 / fs)).rate)])[:n_train]
+        for j, n in enumerate(sizes):
+            say(f"tuning the {n}-gyro filter on a {tune_seconds:g} s training log")
+            p_n = jax.tree.map(lambda a: jnp.full(n, a), params.broadcast())
+            c = c_all[:n, :n]
+            noise = _simulate(jax.random.fold_in(k_train, n), p_n, jnp.asarray(fs),
+                              train_truth.size, correlation_factor(c, n, "rho"),
+                              correlation_factor(c, n, "rho"), float(params.B) > 0, 2)
+            start = GyroArrayModel.from_noise(NoiseParams(N=np.full(n, arw0),
+                                                          K=np.full(n, rrw0)),
+                                              fs, q_omega, corr_white=c, corr_rrw=c)
+            res = tune_filter(start, train_truth[:, None] + np.asarray(noise), train_truth,
+                              burn_in=rest)
+            tm = res.model
+            tuned_q[j] = float(tm.q_omega)
+            tuned_k[j] = float(np.mean(np.asarray(tm.K))) / rrw0
+            tuned_models.append(_padded_model(n, np.asarray(tm.N), np.asarray(tm.K), n_max, fs,
+                                              float(tm.q_omega), rho))
+
+    c_all = _equicorrelation(n_max, rho)
+    lchol = correlation_factor(c_all, n_max, "rho")
+    p_sim = jax.tree.map(lambda a: jnp.full(n_max, a), params.broadcast())
+    run_fn = _make_run(p_sim, jnp.asarray(fs), n_static, truth, lchol, lchol,
+                       float(params.B) > 0, rho == 0.0 and n_max <= _SMALL, rest, n_max)
+    if chunk is None:
+        # simulation (flicker grid 2x, complex) and the outputs dominate: ~64 bytes per
+        # sample per gyro and run
+        per_run = 64 * n_max * (n_static + truth.shape[0]) + 8 * len(sizes) * n_static
+        chunk = max(1, int(2 ** 30 // per_run))
+    chunk = max(n_dev, int(math.ceil(min(chunk, runs) / n_dev)) * n_dev)
+    mesh = Mesh(np.asarray(devices), ("runs",))
+    shard = NamedSharding(mesh, PartitionSpec("runs"))
+    replicated = NamedSharding(mesh, PartitionSpec())
+    consts = jax.device_put((_stack(models), _stack(tuned_models), masks), replicated)
+    keys = jax.random.split(jax.random.PRNGKey(seed), runs)
+
+    # the fit of the static output's AVAR: above the slowest size's tracking time constant
+    # (the filter low-passes the white floor below it) and after the warm-up transient
+    skip = min(n_static // 4, int(round(fs * 20 * max(_tracking_time(m) for m in models))))
+    tau_min = 50.0 * max(_tracking_time(m) for m in models)
+    arw = np.full((runs, len(sizes)), np.nan)
+    rrw = np.full((runs, len(sizes)), np.nan)
+    rmse_a = np.zeros((runs, len(sizes)))
+    rmse_t = np.zeros((runs, len(sizes)))
+    rmse_raw = np.zeros(runs)
+    for lo in range(0, runs, chunk):
+        hi = min(lo + chunk, runs)
+        k = keys[lo:hi]
+        if k.shape[0] < chunk:  # the last chunk padded to the compiled size, extras dropped
+            k = jnp.concatenate([k, jnp.repeat(k[-1:], chunk - k.shape[0], axis=0)])
+        say(f"runs {lo + 1}-{hi} of {runs}: simulating and filtering ({n_dev} "
+            f"device{'s' if n_dev > 1 else ''})")
+        out_static, ra, rt, rr = run_fn(jax.device_put(k, shard), *consts)
+        m = hi - lo
+        rmse_a[lo:hi], rmse_t[lo:hi], rmse_raw[lo:hi] = (np.asarray(a)[:m] for a in (ra, rt, rr))
+        series = np.asarray(out_static)[:m, :, skip:]  # (m, sizes, T)
+        av = allan_variance(series.reshape(m * len(sizes), -1).T, fs)
+        say(f"runs {lo + 1}-{hi} of {runs}: fitting the outputs' Allan variances")
+        fits = fit_allan(av, terms=("N", "K"), tau_min=tau_min, throw=False)
+        for i, fit in enumerate(fits):
+            r, s = divmod(i, len(sizes))
+            if not (isinstance(fit, AllanFit) and fit.status.startswith("success")):
+                continue
+            arw[lo + r, s] = float(fit.params.N)
+            if "K" in fit.terms:
+                rrw[lo + r, s] = float(fit.params.K)
+    if tune_seconds <= 0:
+        rmse_t[:] = np.nan
+    preds = [fused_noise(GyroArrayModel.from_noise(
+        NoiseParams(N=np.full(n, arw0), K=np.full(n, rrw0)), fs, q_omega,
+        corr_white=_equicorrelation(n, rho), corr_rrw=_equicorrelation(n, rho)))
+        for n in sizes]
+    return MonteCarloResult(
+        sizes=tuple(sizes), runs=int(runs), rho=float(rho), fs=float(fs), unit=unit, arw=arw,
+        rrw=rrw, arw_pred=np.array([float(p.N) for p in preds]),
+        rrw_pred=np.array([math.sqrt(float(p.drift_growth)) for p in preds]),
+        rmse_allan=rmse_a, rmse_tuned=rmse_t, rmse_raw=rmse_raw, q_omega=float(q_omega),
+        tuned_q_omega=tuned_q, tuned_k_ratio=tuned_k, seconds=time.perf_counter() - t_start,
+        n_devices=n_dev)
+
+
+def plot_monte_carlo(results):
+    """Improvement over one gyro vs N (fitted ARW, RMSE), with the sqrt(N) line and the
+    `fused_noise` curve; one colour per correlation scenario. Returns the figure."""
+    import matplotlib.pyplot as plt
+
+    results = results if isinstance(results, (list, tuple)) else [results]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    n_all = sorted({n for r in results for n in r.sizes})
+    for ax in axes:
+        ax.plot(n_all, np.sqrt(n_all), "k--", lw=1, label="sqrt(N)")
+    for i, r in enumerate(results):
+        imp = r.improvement()
+        colour = f"C{i}"
+        label = f"rho = {r.rho:g}"
+        axes[0].errorbar(r.sizes, imp["arw"], yerr=1.96 * imp["arw_se"], fmt="o", color=colour,
+                         capsize=3, label=f"{label}: fitted ARW")
+        axes[0].plot(r.sizes, imp["arw_pred"], "-", color=colour, lw=1,
+                     label=f"{label}: fused_noise")
+        axes[1].errorbar(r.sizes, imp["rmse_allan"], yerr=1.96 * imp["rmse_allan_se"], fmt="o",
+                         color=colour, capsize=3, label=f"{label}: Allan-derived KF")
+        if np.any(np.isfinite(imp["rmse_tuned"])):
+            axes[1].errorbar(r.sizes, imp["rmse_tuned"], yerr=1.96 * imp["rmse_tuned_se"],
+                             fmt="s", mfc="none", color=colour, capsize=3,
+                             label=f"{label}: tuned KF")
+    axes[0].set_title("Angle random walk of the fused rate")
+    axes[1].set_title("Rate-table RMSE")
+    for ax in axes:
+        ax.set_xscale("log", base=2)
+        ax.set_yscale("log", base=2)
+        ax.set_xlabel("gyros in the array, N")
+        ax.set_ylabel("improvement over one gyro (x)")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7)
+    runs = results[0].runs
+    fig.suptitle(f"Monte-Carlo over array sizes ({runs} runs per size; bars: 95% of the mean)")
+    fig.tight_layout()
+    return fig

@@ -1,0 +1,114 @@
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+import fitting
+import gyrojax as gj
+from fitting._montecarlo import _padded_model
+from gyrojax._kalman import _filter_scan
+
+FS = 100.0
+P = gj.NoiseParams(N=0.01, K=1e-3)
+
+
+@pytest.mark.parametrize("rho", [0.0, 0.3, -0.2])
+def test_padded_filter_equals_the_smaller_array(rho):
+    """The padding that lets one compiled function cover every size is exact: an n_max-gyro
+    model, masked down to n gyros, gives the n-gyro filter's rate (the correlated case goes
+    through the block-diagonal whitening)."""
+    n, n_max = 3, 5
+    c = np.full((n, n), rho) + (1 - rho) * np.eye(n)
+    small = gj.GyroArrayModel.from_noise(gj.NoiseParams(N=np.full(n, 0.01), K=np.full(n, 1e-3)),
+                                         FS, 1.0, corr_white=c, corr_rrw=c)
+    big = _padded_model(n, np.full(n, 0.01), np.full(n, 1e-3), n_max, FS, 1.0, rho)
+    z = np.random.default_rng(0).normal(size=(3000, n_max)) * 0.1
+    mask = np.broadcast_to(np.arange(n_max) < n, z.shape)
+    f, q, h, r = big.discrete()
+    xs, pw = _filter_scan(f, q, h, r, big.x0, big.P0, z, mask, False, False, rho == 0.0)
+    ref = gj.kalman_filter(small, z[:, :n])
+    spread = np.std(np.asarray(ref.omega))
+    np.testing.assert_allclose(np.asarray(xs[:, n_max]), np.asarray(ref.omega), rtol=0,
+                               atol=1e-11 * spread)
+    np.testing.assert_allclose(np.asarray(pw), np.asarray(ref.omega_var), rtol=1e-9)
+
+
+def test_monte_carlo_improvement_follows_fused_noise():
+    """The fitted ARW of the fused static output improves with N as `fused_noise` says.
+
+    Tolerance: 4 standard errors of the mean over the runs (the runs are independent), plus 2%
+    of the prediction: `fused_noise` gives the output's asymptotic white floor, and at the
+    fitted taus the filter's bias tracking still takes a little of it (measured 0.3-0.7% with
+    16 runs in the README's Monte-Carlo)."""
+    res = fitting.monte_carlo(P, FS, sizes=(2, 4), runs=6, static_seconds=200.0,
+                              rate_seconds=8.0)
+    assert res.sizes == (1, 2, 4)  # one gyro is always there: improvements are relative to it
+    imp = res.improvement()
+    assert np.all(np.isfinite(res.arw))
+    tol = 4 * imp["arw_se"] + 0.02 * imp["arw_pred"]
+    assert np.all(np.abs(imp["arw"] - imp["arw_pred"]) <= tol), (imp["arw"], imp["arw_pred"])
+    np.testing.assert_allclose(imp["arw_pred"], np.sqrt([1, 2, 4]), rtol=1e-9)
+    # rate table: averaging noise-dominated gyros helps (white sd 0.1 per sample here)
+    assert np.mean(res.rmse_allan[:, 2]) < np.mean(res.rmse_allan[:, 0])
+    assert np.all(np.isnan(res.rmse_tuned))  # no tuning asked
+    doc = res.to_json()
+    json.dumps(doc)
+    assert doc["sizes"][1]["arw_predicted"]["unit"] == "u/sqrt(Hz)"
+    assert "| 4 |" in res.table_markdown()
+
+
+@pytest.mark.slow
+def test_sharded_over_four_devices_equals_one_device_and_any_chunking():
+    """The runs axis sharded over 4 (forced host) devices gives the single-device result, and
+    so does another chunking (3 runs per call, the last chunk padded): each run's draws come
+    from its own key. The filtered results agree to rounding (1e-12). The fitted ARWs agree
+    to 1e-5 relative: the vmapped fit of a batch of another size takes other solver paths
+    through its two stages and stops elsewhere within its tolerance (measured 3.5e-6), a
+    thousandth of the estimate's own standard error."""
+    script = textwrap.dedent("""
+        import json, sys
+        import jax, numpy as np
+        import gyrojax as gj, fitting
+        assert len(jax.devices()) == 4, jax.devices()
+        p = gj.NoiseParams(N=0.01, K=1e-3)
+        kw = dict(sizes=(2,), runs=8, static_seconds=40.0, rate_seconds=4.0)
+        one = fitting.monte_carlo(p, 100.0, devices=jax.devices()[:1], chunk=3, **kw)
+        four = fitting.monte_carlo(p, 100.0, chunk=4, **kw)
+        assert four.n_devices == 4 and one.n_devices == 1
+        for name, rtol in (("rmse_allan", 1e-12), ("rmse_raw", 1e-12), ("arw", 1e-5)):
+            a, b = getattr(one, name), getattr(four, name)
+            assert np.allclose(a, b, rtol=rtol, atol=0, equal_nan=True), (
+                name, np.nanmax(np.abs(a / b - 1)))
+        print("ok")
+    """)
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
+                         text=True, timeout=600)
+    assert out.returncode == 0 and "ok" in out.stdout, out.stderr[-3000:]
+
+
+@pytest.mark.slow
+def test_monte_carlo_with_tuning():
+    res = fitting.monte_carlo(P, FS, sizes=(1,), runs=2, static_seconds=30.0,
+                              rate_seconds=6.0, tune_seconds=6.0)
+    assert np.all(np.isfinite(res.rmse_tuned)) and np.all(np.isfinite(res.tuned_q_omega))
+    assert res.to_json()["sizes"][0]["tuned_q_omega"]["unit"] == "u^2/s^3"
+
+
+def test_bad_input_is_named():
+    with pytest.raises(ValueError, match="one gyro"):
+        fitting.monte_carlo(gj.NoiseParams(N=[0.01, 0.01], K=[1e-3, 1e-3]), FS)
+    with pytest.raises(ValueError, match="positive definite"):
+        fitting.monte_carlo(P, FS, sizes=(1, 16), rho=-0.1)
+    with pytest.raises(ValueError, match="runs"):
+        fitting.monte_carlo(P, FS, runs=0)
+    with pytest.raises(ValueError, match="sizes"):
+        fitting.monte_carlo(P, FS, sizes=(0, 2))
+    with pytest.raises(ValueError, match="rest_seconds"):
+        fitting.monte_carlo(P, FS, rate_seconds=1.0, rest_seconds=2.0)
+    with pytest.raises(ValueError, match="K > 0"):
+        fitting.monte_carlo(gj.NoiseParams(N=0.01), FS)
