@@ -59,15 +59,72 @@ class TuneResult(eqx.Module):
     seconds: float = eqx.field(static=True)
 
     def comparison(self, unit: str = "u") -> str:
-        """A Markdown table: start (Allan-derived) vs tuned, per parameter."""
-        rows = ["| parameter | start | tuned | tuned / start | identified | s.e. of ln |",
-                "|---|---|---|---|---|---|"]
+        """A Markdown table: start (Allan-derived) vs tuned, per parameter, with units (rates
+        in `unit`, time in s); a parameter the loss holds is marked "held"."""
+        units = _units(unit)
+        rows = ["| parameter | unit | start | tuned | tuned / start | identified | s.e. of ln |",
+                "|---|---|---|---|---|---|---|"]
         for name, a, b in zip(self.names, _flat(self.start), _flat(self.model)):
             se = self.stderr_log[name]
-            rows.append(f"| {name} | {a:.4g} | {b:.4g} | {b / a:.3g} | "
-                        f"{'yes' if self.identifiable[name] else 'no'} | "
+            ident = "held" if self._held(name) else ("yes" if self.identifiable[name] else "no")
+            rows.append(f"| {name} | {units[_kind(name)]} | {a:.4g} | {b:.4g} | {b / a:.3g} | "
+                        f"{ident} | {'' if not np.isfinite(se) else f'{se:.3g}'} |")
+        return "\n".join(rows)
+
+    def ratio_table(self) -> str:
+        """A Markdown table of the scale-free ratios (what tracking error can fix)."""
+        rows = ["| ratio | unit | start | tuned | tuned / start | s.e. of ln |",
+                "|---|---|---|---|---|---|"]
+        for label, r in self.ratios.items():
+            se = r["stderr_ln"]
+            rows.append(f"| {label} | {_RATIO_UNITS[_kind(label)]} | {r['start']:.4g} | "
+                        f"{r['tuned']:.4g} | {r['tuned'] / r['start']:.3g} | "
                         f"{'' if not np.isfinite(se) else f'{se:.3g}'} |")
         return "\n".join(rows)
+
+    def _held(self, name: str) -> bool:
+        return self.loss == "tracking" and name == "N_1"
+
+    def to_json(self, unit: str = "u") -> dict:
+        """Start and tuned value of every parameter with its unit (rates in `unit`, time in
+        s), the ratios, identifiability and the solver's outcome; standard JSON (NaN -> null).
+        """
+        from gyrojax._io import json_number
+
+        units = _units(unit)
+        params = {}
+        for name, a, b in zip(self.names, _flat(self.start), _flat(self.model)):
+            params[name] = {"start": json_number(a), "tuned": json_number(b),
+                            "tuned_over_start": json_number(b / a), "unit": units[_kind(name)],
+                            "held": self._held(name),
+                            "identifiable": bool(self.identifiable[name]),
+                            "stderr_ln": json_number(self.stderr_log[name])}
+        ratios = {label: {"start": json_number(r["start"]), "tuned": json_number(r["tuned"]),
+                          "stderr_ln": json_number(r["stderr_ln"]),
+                          "unit": _RATIO_UNITS[_kind(label)]}
+                  for label, r in self.ratios.items()}
+        loss_unit = {"tracking": f"({unit})^2 (mean squared rate error)",
+                     "nll": f"1 per sample (sum of ln s + e^2 / s over the rows, s in ({unit})^2;"
+                            " -2 ln L up to a constant)",
+                     "combined": "1 (nll + weight x tracking / its start value)"}[self.loss]
+        return {"loss": self.loss, "status": self.status, "steps": self.steps,
+                "evaluations": int(self.loss_history.shape[0]), "seconds": self.seconds,
+                "params": params, "ratios": ratios,
+                "loss_history": {"values": [json_number(v) for v in
+                                            np.asarray(self.loss_history)],
+                                 "unit": loss_unit}}
+
+
+_RATIO_UNITS = {"N": "1", "K": "1/s^2", "q_omega": "1/s^4"}  # N_i^2, K_i^2, q_omega over N_1^2
+
+
+def _units(unit: str) -> dict:
+    return {"N": f"{unit}/sqrt(Hz)", "K": f"{unit}/s/sqrt(Hz)", "q_omega": f"({unit})^2/s^3"}
+
+
+def _kind(name: str) -> str:
+    """"N", "K" or "q_omega" for a parameter name (N_2) or a ratio label (K_2^2 / N_1^2)."""
+    return "q_omega" if name.startswith("q_omega") else name[0]
 
 
 def _flat(model: GyroArrayModel) -> np.ndarray:
@@ -84,14 +141,20 @@ def _with_theta(model: GyroArrayModel, theta):
     return eqx.tree_at(lambda m: (m.N, m.K, m.q_omega), model, (v[:n], v[n:2 * n], v[2 * n]))
 
 
-def _loss_parts(model: GyroArrayModel, z, truth, weight, chunk: int):
+def _loss_parts(model: GyroArrayModel, z, truth, weight, chunk: int, structured: bool = False):
     """(sum of weighted squared rate errors, sum of innovation NLL) over the log, by a
     checkpointed two-level scan. z, truth, weight are padded to a multiple of `chunk`
-    (padding has weight 0 and is masked out of the updates)."""
+    (padding has weight 0 and is masked out of the updates). `structured` (uncorrelated white
+    noise only) reads H = [I | 1] directly with R's diagonal instead of whitened dense rows:
+    the same filter, with a value and gradient 1.5x (tracking) to 2.4x (NLL) faster at N = 2
+    (`benchmarks/bench_tuning.py`), as in `kalman_filter`."""
     f, q, h, r = model.discrete()
-    hw, li = _whitened(h, r)
-    ones = jnp.ones(h.shape[0])
-    log_det_r = -2.0 * jnp.sum(jnp.log(jnp.diagonal(li)))
+    if structured:
+        hw, li, r_rows, log_det_r = None, None, jnp.diagonal(r), 0.0
+    else:
+        hw, li = _whitened(h, r)
+        r_rows = jnp.ones(h.shape[0])
+        log_det_r = -2.0 * jnp.sum(jnp.log(jnp.diagonal(li)))
     fd = jnp.diagonal(f)
     ff = jnp.outer(fd, fd)
     n = model.n_gyros
@@ -100,11 +163,18 @@ def _loss_parts(model: GyroArrayModel, z, truth, weight, chunk: int):
         x, p, sq, nll = carry
         zk, tk, wk = inp
         mk = jnp.broadcast_to(wk > 0, (n,))
-        x, p, nll_k = _sequential_update(x, p, _mv(li, zk), mk, hw, ones)
+        zw = zk if structured else _mv(li, zk)
+        x, p, nll_k = _sequential_update(x, p, zw, mk, hw, r_rows)
         err = x[n] - tk
         sq = sq + wk * err * err
         nll = nll + jnp.where(wk > 0, nll_k + log_det_r, 0.0)
         return (fd * x, ff * p + q, sq, nll), None
+
+    # Rematerialised per step as well as per block: the backward pass then stores only the
+    # carry per step (not the step's ~50 scalar intermediates, each its own buffer and kernel
+    # on XLA:CPU) and recomputes the fused forward step. Measured at N = 2, 10^5 steps: value
+    # and gradient of the tracking loss (whitened rows) 4.2 us/step against 11 without it.
+    step = jax.checkpoint(step)
 
     @jax.checkpoint
     def block(carry, inp):
@@ -163,15 +233,21 @@ def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking
     if loss == "tracking":
         free[0] = False  # the scale: tracking error cannot fix it
     free_idx = jnp.asarray(np.flatnonzero(free))
+    structured = bool(np.array_equal(np.asarray(model.corr_white), np.eye(n)))
 
     def full_theta(phi):
         return theta0.at[free_idx].set(phi)
 
     def parts(phi):
-        sq, nll = _loss_parts(_with_theta(model, full_theta(phi)), zp, tp, wp, chunk)
+        sq, nll = _loss_parts(_with_theta(model, full_theta(phi)), zp, tp, wp, chunk,
+                              structured)
         return sq / n_scored, nll / t_len
 
-    mse0 = float(parts(theta0[free_idx])[0]) if loss == "combined" else 1.0
+    # The tracking loss is optimised relative to its start value: in the log's own units it
+    # can be ~1e-7 (deg/s, MEMS noise), and BFGS's first step (the raw gradient, from an
+    # identity Hessian) would then be below its y tolerance and stop it at once.
+    mse0 = float(parts(theta0[free_idx])[0]) if loss != "nll" else 1.0
+    mse0 = mse0 if mse0 > 0 else 1.0
     history = []
 
     def record(v):
@@ -184,14 +260,14 @@ def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking
         mse, nll = parts(phi)
         value = {"tracking": mse, "nll": nll,
                  "combined": nll + combined_weight * mse / mse0}[loss]
-        jax.debug.callback(record, value)
-        return value
+        jax.debug.callback(record, value)  # the loss as documented (MSE in u^2 for tracking)
+        return value / mse0 if loss == "tracking" else value
 
     t0 = time.perf_counter()
     sol = optx.minimise(objective, optx.BFGS(rtol=rtol, atol=atol), theta0[free_idx],
                         max_steps=max_steps, throw=False)
     phi = sol.value
-    hess = np.asarray(jax.hessian(lambda p: objective(p, None))(phi))
+    hess = np.asarray(jax.jit(jax.hessian(lambda p: objective(p, None)))(phi))
     seconds = time.perf_counter() - t0
     status = "success" if sol.result == optx.RESULTS.successful else str(sol.result)
     names = _names(n)

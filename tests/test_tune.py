@@ -22,9 +22,11 @@ def _simulated(t, seed=0, q_omega=1e-1):
     return true, z, x[:, 2]
 
 
-def test_gradients_match_finite_differences():
+@pytest.mark.parametrize("structured", [False, True])
+def test_gradients_match_finite_differences(structured):
     """Reverse mode through the checkpointed scan against central differences in float64:
-    relative 1e-5 (the differences' own truncation error at step 1e-5 is ~1e-10)."""
+    relative 1e-5 (the differences' own truncation error at step 1e-5 is ~1e-10), for the
+    whitened dense rows and for the structured H = [I | 1] rows."""
     import jax
     import jax.numpy as jnp
 
@@ -35,7 +37,7 @@ def test_gradients_match_finite_differences():
 
     def loss(th, which):
         sq, nll = _loss_parts(_with_theta(model, th), jnp.asarray(z), jnp.asarray(omega), w,
-                              chunk)
+                              chunk, structured)
         return sq if which == 0 else nll
 
     for which in (0, 1):
@@ -94,3 +96,15 @@ def test_bad_input():
         tune_filter(model, z, omega, loss="mse")
     with pytest.raises(ValueError, match="200 finite values"):
         tune_filter(model, z, omega[:10])
+
+
+def test_structured_rows_match_whitened_rows():
+    """The two forms of the update (H = [I | 1] with R's diagonal, and whitened dense rows)
+    are one filter: both loss parts agree to rounding (1e-10 relative)."""
+    import jax.numpy as jnp
+
+    model, z, omega = _simulated(1000, seed=3)
+    w = jnp.ones(len(omega))
+    a = _loss_parts(model, jnp.asarray(z), jnp.asarray(omega), w, 40, False)
+    b = _loss_parts(model, jnp.asarray(z), jnp.asarray(omega), w, 40, True)
+    np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-10)
