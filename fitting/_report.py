@@ -93,3 +93,37 @@ def covers(fit: AllanFit, truth_datasheet: dict, unit: str) -> dict:
     ds = fit.to_datasheet(unit)
     return {t: bool(ds[t][1] <= v <= ds[t][2]) for t, v in truth_datasheet.items()
             if not np.isnan(v)}
+
+
+def plot_tune_loss(res, unit: str):
+    """The loss of a `TuneResult` at every evaluation (line-search trials included) and its
+    running best, with the start value for reference. The axis spans the start and the best
+    value; trials far above it (rejected line-search steps) are drawn at its top edge."""
+    from matplotlib.figure import Figure
+
+    hist = np.asarray(res.loss_history)
+    ylabel = {"tracking": f"mean squared rate error [({unit})^2]",
+              "nll": "innovation NLL per sample [1]",
+              "combined": "NLL + weight x tracking / start [1]"}[res.loss]
+    fig = Figure(figsize=(8, 4.5), layout="constrained")
+    ax = fig.subplots()
+    k = np.arange(1, len(hist) + 1)
+    best = np.minimum.accumulate(np.where(np.isfinite(hist), hist, np.inf))
+    lo, hi = float(best[-1]), float(hist[0])
+    span = max(hi - lo, 1e-12 * max(abs(hi), 1e-300))
+    top = hi + 0.25 * span
+    above = ~(hist <= top)  # NaN included
+    ax.plot(k[~above], hist[~above], ".", ms=4, alpha=0.6, label="every evaluation")
+    if above.any():
+        ax.plot(k[above], np.full(above.sum(), top), "^", ms=5, color="C3",
+                label=f"trial above the axis ({above.sum()})")
+    ax.plot(k, best, lw=1.2, label="best so far")
+    ax.axhline(hi, color="k", ls=":", lw=0.8, label=f"start: {hi:.6g}")
+    ax.set_ylim(lo - 0.1 * span, top + 0.05 * span)
+    ax.set_xlabel("loss evaluation")
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(f"tune_filter, loss={res.loss!r}: {res.status[:40]}, {res.steps} BFGS steps, "
+                 f"{res.seconds:.1f} s; best {lo:.6g}")
+    return fig

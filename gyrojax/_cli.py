@@ -1,4 +1,4 @@
-"""The `gyrojax` command line: `gyrojax demo`, `allan`, `fit` and `fuse`."""
+"""The `gyrojax` command line: `gyrojax demo`, `allan`, `fit`, `fuse` and `tune`."""
 
 import argparse
 import sys
@@ -83,7 +83,74 @@ def _demo(args) -> int:
     say(f"wrote {out / 'allan.png'} and {out / 'allan.json'}")
     paper_model = _demo_fit(allan, names, out, duration, say)
     _demo_fuse(paper_model, names, out, args.seed, say)
+    _demo_tune(paper_model, names, out, args.seed, say, duration=min(200.0, duration))
     return 0
+
+
+def _demo_tune(fits, names, out, seed, say, duration: float = 200.0, max_steps: int = 100):
+    """Learned tuning on a simulated rate-table log: tune the Allan-derived filter (the fitted
+    N, K) on the first half, score on the held-out second half, and both filters on a second,
+    independent log. At most `max_steps` BFGS steps keep the step's time bounded (about 20 s
+    here, 10^5 samples tuned): where a parameter runs off towards 0 or infinity the solver
+    would otherwise use all of the default 200."""
+    import jax
+
+    from . import _rate_experiment as rx
+    from . import units
+    from ._io import json_number
+    from ._kalman import kalman_filter
+
+    params = _with_upper_k(_stack_params(fits, names), fits, names)
+    fs = 1000.0
+    say(f"learned tuning: a {duration:g} s rate-table log ({int(duration * fs):,} samples), the "
+        "filter from the fitted N and K tuned on the tracking error of the first half")
+    z, truth, sim = rx.simulate_paper_rate_table(jax.random.key(seed + 2), duration=duration,
+                                                 fs=fs)
+    res, held, settings = _tune_and_score(
+        z, truth, fs, params, q_omega=None, loss="tracking", holdout=0.5, rest_s=2.0,
+        burn_in_s=None, max_steps=max_steps, unit="deg/s", say=say, verbose=False)
+    ds = units.to_datasheet(sim, "deg/s")
+    lacks = [f"{label} ({', '.join(f'{float(v):.3g}' for v in np.atleast_1d(getattr(ds, t)))}"
+             f" {units.DATASHEET_UNITS[t]})"
+             for t, label in (("Q", "quantization"), ("B", "bias instability"),
+                              ("R", "rate ramp"))
+             if np.any(np.asarray(getattr(sim, t)) > 0)]
+    unresolved = [a for a in names if "K" not in fits[a].terms]
+    mismatch = (f"The simulated gyros (Table 3) also have {' and '.join(lacks)}, which it "
+                "lacks." if lacks else "The simulated gyros have no other noise term.")
+    if unresolved:
+        mismatch += (f" The Allan K of {', '.join(unresolved)} is the fit's upper bound: the "
+                     "demo's log is too short to resolve it.")
+    # the held-out part shares the filter's carried state with the training part; a log with
+    # fresh noise (same profile) is the check that the tuned values carry over
+    z2, truth2, _ = rx.simulate_paper_rate_table(jax.random.key(seed + 3), duration=duration,
+                                                 fs=fs)
+    skip = int(round(2.0 * fs))
+    fresh = {name: rx.score(kalman_filter(model, z2).omega, truth2, fs, skip)
+             for name, model in ((ALLAN_KF, res.start), (TUNED_KF, res.model))}
+    ratio = fresh[TUNED_KF]["rmse"] / fresh[ALLAN_KF]["rmse"]
+    extra = ("## The same filters on an independent log\n\n"
+             f"A second simulated log (fresh noise, the same profile, {duration:g} s, scored "
+             f"after 2 s at rest): RMSE {fresh[TUNED_KF]['rmse']:.4g} deg/s tuned against "
+             f"{fresh[ALLAN_KF]['rmse']:.4g} deg/s Allan-derived (ratio {ratio:.4f}), max "
+             f"error {fresh[TUNED_KF]['max_error']:.4g} against "
+             f"{fresh[ALLAN_KF]['max_error']:.4g} deg/s.\n")
+    report, verdict = _tune_report(
+        out, "tuning", f"Learned noise tuning (simulated, {duration:g} s at {fs:g} Hz)", res,
+        held, settings, "deg/s", mismatch,
+        {"source": "simulated paper rate table (two AM-GYRO V02, Table 3)", "gyros": names},
+        extra_md=extra,
+        extra_json={"independent_log": {
+            "scores": {k: {**{m: json_number(x) for m, x in v.items()},
+                           "units": {"rmse": "deg/s", "max_error": "deg/s",
+                                     "angle_drift": "deg"}} for k, v in fresh.items()},
+            "tuned_over_allan_rmse": json_number(ratio)}})
+    print("\n" + report)
+    say(f"wrote {out / 'tuning.md'}, {out / 'tuning.json'}, {out / 'tuning_loss.png'} and "
+        f"{out / 'tuning_error.png'}")
+    say(f"summary: on held-out data the tuned filter is {verdict['word']} than the "
+        f"Allan-derived one (RMSE {verdict['tuned_rmse']:.4g} against "
+        f"{verdict['allan_rmse']:.4g} deg/s); on an independent log the ratio is {ratio:.3f}")
 
 
 def _demo_fuse(fits, names, out, seed, say):
@@ -285,6 +352,23 @@ def _fit(args) -> int:
     return 1 if failures else 0
 
 
+def _read_gyro_log(path, columns, truth=None):
+    """The gyro columns of a log [rate unit], their names, and with `truth` (a column name)
+    that column, which is never taken as a gyro; None without it."""
+    from ._io import _parse_columns, load_log
+
+    if truth is None:
+        data, names = load_log(path, columns)
+        return data, names, None
+    full, all_names = load_log(path, None)
+    if truth not in all_names:
+        raise ValueError(f"{path}: no column {truth!r} for --truth (columns: {all_names})")
+    cols = [i for i in _parse_columns(columns, all_names, path) if all_names[i] != truth]
+    if not cols:
+        raise ValueError(f"{path}: no gyro column besides the truth column {truth!r}")
+    return full[:, cols], [all_names[i] for i in cols], full[:, all_names.index(truth)]
+
+
 def _params_from_fit_json(path, n_gyros, unit):
     """Per-gyro N and K from a `gyrojax fit` JSON (a dropped K at its upper bound)."""
     import json
@@ -292,6 +376,8 @@ def _params_from_fit_json(path, n_gyros, unit):
     from . import units
     from ._noise import NoiseParams
 
+    if not Path(path).is_file():
+        raise ValueError(f"{path}: no such file (--params: a `gyrojax fit` JSON)")
     try:
         doc = json.loads(Path(path).read_text())
         channels = [c for c in doc["channels"] if c.get("params")]
@@ -316,21 +402,12 @@ def _fuse(args) -> int:
     from . import units
     from ._array_model import GyroArrayModel
     from ._fusion import fused_noise
-    from ._io import atomic_write, load_log, write_json
+    from ._io import atomic_write, write_json
     from ._kalman import kalman_filter
 
     say = _Progress(args.quiet)
     units.rate_factor(args.units)
-    data, names = load_log(args.file, args.columns)
-    truth = None
-    if args.truth is not None:
-        full, all_names = load_log(args.file, None)
-        if args.truth not in all_names:
-            raise ValueError(f"{args.file}: no column {args.truth!r} for --truth (columns: "
-                             f"{all_names})")
-        truth = full[:, all_names.index(args.truth)]
-        keep = [i for i, nm in enumerate(names) if nm != args.truth]
-        data, names = data[:, keep], [names[i] for i in keep]
+    data, names, truth = _read_gyro_log(args.file, args.columns, args.truth)
     say(f"{args.file}: {data.shape[0]:,} samples x {data.shape[1]} gyro(s) {names}")
     params = _params_from_fit_json(args.params, data.shape[1], args.units)
     out = Path(args.out)
@@ -345,9 +422,7 @@ def _fuse(args) -> int:
     else:
         q_omega = args.q_omega
         if q_omega is None:
-            probe = GyroArrayModel.from_noise(params, args.rate, 1.0)
-            q_omega = rx.q_omega_from_data(data, args.rate, float(
-                np.mean(np.asarray(probe.N) ** 2) * args.rate / data.shape[1]))
+            q_omega = rx.default_q_omega(data, args.rate, params)
     model = GyroArrayModel.from_noise(params, args.rate, q_omega)
     res_kf = kalman_filter(model, data)
     omega, sd = np.asarray(res_kf.omega), np.sqrt(np.asarray(res_kf.omega_var))
@@ -378,6 +453,207 @@ def _fuse(args) -> int:
     ax.set_title(f"{Path(args.file).name}: fused rate")
     _save_figure(fig, out / "fused.png")
     say(f"wrote {out / 'fused.csv'}, {out / 'fused.json'} and {out / 'fused.png'}")
+    return 0
+
+
+NOT_WORSE_TOL = 0.01  # "not worse": held-out RMSE at most 1% above the Allan-derived filter's
+ALLAN_KF, TUNED_KF = "Kalman filter, Allan-derived", "Kalman filter, tuned"
+
+
+def _tune_and_score(z, truth, fs, params, *, q_omega, loss, holdout, rest_s, burn_in_s,
+                    max_steps, unit, say, verbose):
+    """Tune the Allan-derived filter on the first (1 - holdout) of a rate-table log and score
+    it, the tuned filter and the baselines on the held-out rest. Validates before any work."""
+    from fitting import tune_filter
+
+    from . import _rate_experiment as rx
+    from ._array_model import GyroArrayModel
+
+    t_len = z.shape[0]
+    n_train = int(round((1.0 - holdout) * t_len))
+    skip = int(round(rest_s * fs))
+    burn = skip if burn_in_s is None else int(round(burn_in_s * fs))
+    if not 0 < skip < n_train:
+        raise ValueError(f"--rest {rest_s} s ({skip} samples) must be at least one sample and "
+                         f"shorter than the training part ({n_train} samples, "
+                         f"{n_train / fs:g} s)")
+    if not 0 <= burn < n_train:
+        raise ValueError(f"--burn-in {burn_in_s} s ({burn} samples) must lie in [0, "
+                         f"{n_train / fs:g} s), the training part")
+    if t_len - n_train < 2:
+        raise ValueError(f"--holdout {holdout} leaves {t_len - n_train} sample(s) to score on")
+    if max_steps < 1:
+        raise ValueError(f"--max-steps must be a positive number of BFGS steps, got {max_steps}")
+    if q_omega is None:
+        q_omega = rx.default_q_omega(z[:n_train], fs, params)
+        q_source = "estimated from the training part of the log (`q_omega_from_data`)"
+    else:
+        q_source = "given (--q-omega)"
+    start = GyroArrayModel.from_noise(params, fs, q_omega)
+    say(f"tuning on {n_train:,} samples ({n_train / fs:g} s; loss {loss!r}, burn-in "
+        f"{burn / fs:g} s), q_omega start {q_omega:.4g} ({unit})^2/s^3, {q_source}")
+    res = tune_filter(start, z[:n_train], truth[:n_train], loss, burn_in=burn,
+                      max_steps=max_steps, verbose=verbose)
+    say(f"  {_short_status(res.status)} after {res.steps} BFGS steps "
+        f"({len(res.loss_history)} loss evaluations) in {res.seconds:.1f} s; scoring on the "
+        f"held-out {t_len - n_train:,} samples")
+    held = rx.run_holdout(z, truth, fs, {ALLAN_KF: start, TUNED_KF: res.model}, n_train,
+                          rest_s=rest_s, unit=unit)
+    settings = {"loss": loss, "holdout": holdout, "rest_s": rest_s, "burn_in_s": burn / fs,
+                "q_omega_start": {"value": q_omega, "unit": f"({unit})^2/s^3",
+                                  "source": q_source}}
+    return res, held, settings
+
+
+def _short_status(status: str) -> str:
+    """"success", or the solver's message without its class name."""
+    if status == "success":
+        return status
+    text = status.split("<", 1)[-1].rstrip(">")
+    return text.split(". ")[0].rstrip(".")
+
+
+def _verdict(held):
+    a, b = held.scores[ALLAN_KF]["rmse"], held.scores[TUNED_KF]["rmse"]
+    ratio = b / a
+    word = ("better" if ratio < 1 else "not worse (within 1%)" if ratio <= 1 + NOT_WORSE_TOL
+            else "worse")
+    return {"allan_rmse": a, "tuned_rmse": b, "tuned_over_allan": ratio,
+            "tolerance": NOT_WORSE_TOL, "not_worse": bool(ratio <= 1 + NOT_WORSE_TOL),
+            "word": word, "unit": held.unit}
+
+
+def _tune_notes(res, held, mismatch: str) -> list:
+    """Why tuned and Allan-derived values differ, from the numbers of this run."""
+    notes = []
+    if res.loss == "tracking":
+        notes.append("N_1 is held at its Allan value: the tracking loss sees only the filter's "
+                     "gains, which do not change when Q and R are scaled together, so it fixes "
+                     "the ratios to N_1^2 (second table), not the overall scale. `--loss nll` "
+                     "fixes the scale as well.")
+    from fitting._tune import _flat
+
+    ratios = dict(zip(res.names, _flat(res.model) / _flat(res.start)))
+    notes.append(f"q_omega (tuned / start = {ratios['q_omega']:.3g}) has no Allan counterpart: "
+                 "it describes the table's motion (how fast the true rate may wander), not the "
+                 "gyros. It starts from the data's estimate, and tuning sets the filter's "
+                 "bandwidth for this profile; the paper's profile (constant rates, sharp "
+                 "reversals) is not a random walk, so no value of it is the true one.")
+    moved = [f"{k} x{v:.3g}" for k, v in ratios.items()
+             if k != "q_omega" and abs(np.log(v)) > np.log(1.1)]
+    if moved:
+        notes.append(f"Changed by more than 10%: {', '.join(moved)}. The filter's model has "
+                     "only white noise (N) and a random-walk bias (K) per gyro. " + mismatch
+                     + " Tuning picks the N and K with which this model tracks best on this "
+                     "log: effective values that absorb what the model lacks (a larger K lets a "
+                     "bias follow a slow wander; a much smaller N_i makes the filter follow gyro "
+                     "i almost sample by sample), not better estimates of the Allan "
+                     "coefficients.")
+    else:
+        notes.append("No N or K moved by more than 10% from its Allan value.")
+    fs = 1.0 / (held.t[1] - held.t[0])
+    seconds = (len(held.t) - held.n_train) / fs
+    mean = {k: held.scores[k]["angle_drift"] / seconds for k in (ALLAN_KF, TUNED_KF)}
+    if any(mean[k] ** 2 >= 0.1 * held.scores[k]["rmse"] ** 2 for k in mean):
+        notes.append(
+            f"Much of both filters' held-out error is a constant offset they carry from the "
+            f"start of the log: mean rate error {mean[ALLAN_KF]:+.3g} {held.unit} (Allan-derived) "
+            f"and {mean[TUNED_KF]:+.3g} {held.unit} (tuned), against RMSEs of "
+            f"{held.scores[ALLAN_KF]['rmse']:.3g} and {held.scores[TUNED_KF]['rmse']:.3g}. The "
+            "common mode of the biases (all up, the rate down) is unobservable, and with a "
+            "q_omega this large the prior that the log starts at rest holds only for the first "
+            "samples: the error their noise leaves persists, in the training and the held-out "
+            "part alike. A held-out gain that comes from a smaller carried offset does not show "
+            "that the tuned values carry over to another log.")
+    weak = [k for k in res.names if not res.identifiable[k] and not res._held(k)]
+    if weak:
+        notes.append(f"Not constrained by this log (flat directions of the loss): "
+                     f"{', '.join(weak)}; their tuned values mean little.")
+    gone = [k for k, v in ratios.items() if v < 1e-6 or v > 1e6]
+    if gone:
+        notes.append(f"Driven to the edge of the range (more than 10^6 from the start): "
+                     f"{', '.join(gone)}. The loss prefers a limit the model does not describe "
+                     "(the rate profile or the gyro noise is far from the filter's model).")
+    return notes
+
+
+def _tune_report(out, stem, title, res, held, settings, unit, mismatch, meta, extra_md="",
+                 extra_json=None):
+    """Write <stem>.json, <stem>.md, <stem>_loss.png and <stem>_error.png; returns the report
+    text and the verdict."""
+    from fitting._report import plot_tune_loss
+
+    from . import _rate_experiment as rx
+    from ._io import atomic_write, write_json
+
+    fs = 1.0 / (held.t[1] - held.t[0])
+    verdict = _verdict(held)
+    t_len = len(held.t)
+    text = [f"# {title}", "",
+            f"Tuned with loss={res.loss!r} on the first {1 - settings['holdout']:.0%} of the log "
+            f"(0 s to {held.n_train / fs:g} s, burn-in {settings['burn_in_s']:g} s), scored on "
+            f"the held-out rest ({held.n_train / fs:g} s to {t_len / fs:g} s). BFGS: "
+            f"{_short_status(res.status)}, {res.steps} steps, {len(res.loss_history)} loss "
+            f"evaluations, {res.seconds:.1f} s. Loss at the start "
+            f"{float(res.loss_history[0]):.6g}, best {float(np.nanmin(res.loss_history)):.6g} "
+            f"[{res.to_json(unit)['loss_history']['unit']}].", "",
+            "## Allan-derived (start) vs tuned", "", res.comparison(unit), "",
+            "Scale-free ratios:", "", res.ratio_table(), "",
+            "## Held-out scores", "", rx.holdout_markdown(held), "",
+            f"**Tuned filter on held-out data: {verdict['word']}** than the Allan-derived "
+            f"one: RMSE {verdict['tuned_rmse']:.4g} {unit} against "
+            f"{verdict['allan_rmse']:.4g} {unit} (ratio {verdict['tuned_over_allan']:.4f}; "
+            f"not worse means at most {NOT_WORSE_TOL:.0%} above).", "",
+            "## Where tuned and Allan-derived values differ", ""]
+    text += [f"- {n}" for n in _tune_notes(res, held, mismatch)]
+    report = "\n".join(text) + "\n" + ("\n" + extra_md if extra_md else "")
+    doc = {**meta, "unit": unit, "fs": fs, **settings, "tuning": res.to_json(unit),
+           "scores": rx.holdout_json(held),
+           "verdict": {k: v for k, v in verdict.items() if k != "word"}, **(extra_json or {})}
+    loss_fig = plot_tune_loss(res, unit)
+    err_fig = rx.plot_holdout_error(held, ALLAN_KF, TUNED_KF)
+    write_json(out / f"{stem}.json", doc)
+    atomic_write(out / f"{stem}.md", lambda tmp: Path(tmp).write_text(report))
+    _save_figure(loss_fig, out / f"{stem}_loss.png")
+    _save_figure(err_fig, out / f"{stem}_error.png")
+    return report, verdict
+
+
+def _tune(args) -> int:
+    from . import units
+
+    say = _Progress(args.quiet)
+    units.rate_factor(args.units)
+    if not 0 < args.holdout < 1:  # before reading anything
+        raise ValueError(f"--holdout must lie strictly between 0 and 1 (the fraction of the log "
+                         f"held out for scoring), got {args.holdout}")
+    if args.q_omega is not None and not (np.isfinite(args.q_omega) and args.q_omega > 0):
+        raise ValueError(f"--q-omega must be a positive PSD [unit^2/s^3], got {args.q_omega}")
+    data, names, truth = _read_gyro_log(args.file, args.columns, args.truth)
+    say(f"{args.file}: {data.shape[0]:,} samples x {data.shape[1]} gyro(s) {names}, truth "
+        f"column {args.truth!r}")
+    params = _params_from_fit_json(args.params, data.shape[1], args.units)
+    res, held, settings = _tune_and_score(
+        data, truth, args.rate, params, q_omega=args.q_omega, loss=args.loss,
+        holdout=args.holdout, rest_s=args.rest, burn_in_s=args.burn_in,
+        max_steps=args.max_steps, unit=args.units, say=say, verbose=not args.quiet)
+    mismatch = ("Where the gyros have noise it lacks (bias instability, quantization, "
+                "temperature drift; a K the fit dropped enters at its upper bound), the "
+                "Allan values are not the filter's best setting.")
+    out = Path(args.out)
+    report, verdict = _tune_report(
+        out, "tune", f"Learned noise tuning: {Path(args.file).name}", res, held, settings,
+        args.units, mismatch, {"file": str(args.file), "params_file": str(args.params),
+                               "gyros": names, "truth_column": args.truth})
+    if not args.quiet:
+        print(report, file=sys.stderr)
+    say(f"wrote {out / 'tune.json'}, {out / 'tune.md'}, {out / 'tune_loss.png'} and "
+        f"{out / 'tune_error.png'}")
+    if res.status != "success":
+        print(f"gyrojax: tuning did not converge ({_short_status(res.status)}); the outputs "
+              "hold the last iterate (try --max-steps, or see tune.md for a parameter that "
+              "ran off)", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -440,6 +716,30 @@ def _parser() -> argparse.ArgumentParser:
     fuse.add_argument("--out", required=True, help="output folder")
     fuse.add_argument("--quiet", action="store_true")
     fuse.set_defaults(func=_fuse)
+
+    tune = sub.add_parser("tune", help="tune the array filter's noise on a rate-table log and "
+                          "score it on a held-out part")
+    tune.add_argument("file", help="CSV or .npy log: one column per gyro and a truth column")
+    tune.add_argument("--rate", type=float, required=True, help="sample rate in Hz")
+    tune.add_argument("--truth", required=True, help="the rate-table truth column")
+    tune.add_argument("--params", required=True, help="`gyrojax fit` JSON, one channel per gyro")
+    tune.add_argument("--out", required=True, help="output folder")
+    tune.add_argument("--columns", help="comma-separated gyro column names or 0-based indices")
+    tune.add_argument("--units", default="deg/s", help="rate unit of the log (default deg/s)")
+    tune.add_argument("--loss", choices=("tracking", "nll", "combined"), default="tracking",
+                      help="tracking error (default), innovation likelihood, or both")
+    tune.add_argument("--q-omega", type=float, help="start value of the rate random-walk PSD "
+                      "[unit^2/s^3] (default: from the training part of the data)")
+    tune.add_argument("--rest", type=float, default=2.0, help="seconds at rest at the start "
+                      "(offset calibration of the baselines; default %(default)s)")
+    tune.add_argument("--burn-in", type=float, help="seconds left out of the tracking loss at "
+                      "the start (default: --rest)")
+    tune.add_argument("--holdout", type=float, default=0.5, help="fraction of the log, at its "
+                      "end, held out for scoring (default %(default)s)")
+    tune.add_argument("--max-steps", type=int, default=200, help="BFGS steps at most "
+                      "(default %(default)s)")
+    tune.add_argument("--quiet", action="store_true", help="no progress or loss lines")
+    tune.set_defaults(func=_tune)
     return parser
 
 

@@ -7,6 +7,10 @@ did), and the array Kalman filter built from the Allan-derived N and K, in its t
 variants (stacked measurements; weighted measurements, which coincides; track-to-track).
 The filter is not tuned on the truth; `q_omega`, the one knob without an Allan counterpart,
 comes from the data (`q_omega_from_data`).
+
+`run_holdout` scores filters that were tuned on the first part of a log (`fitting.tune_filter`)
+on the held-out rest, against the same baselines, with everything the baselines pick from the
+truth picked on the first part too.
 """
 
 import dataclasses
@@ -27,6 +31,14 @@ def q_omega_from_data(z, fs: float, model_white_var: float) -> float:
     zbar = np.mean(np.asarray(z), axis=1)
     inc = np.var(np.diff(zbar)) - 2.0 * model_white_var
     return float(max(inc * fs, 1e-12))
+
+
+def default_q_omega(z, fs: float, params: NoiseParams) -> float:
+    """`q_omega_from_data` [u^2/s^3] with the average's white variance from `params`' N
+    (mean N_i^2 fs / n for n independent gyros): the default wherever none is given."""
+    z = np.asarray(z)
+    probe = GyroArrayModel.from_noise(params, fs, q_omega=1.0)
+    return q_omega_from_data(z, fs, float(np.mean(np.asarray(probe.N) ** 2) * fs / z.shape[1]))
 
 
 def score(estimate, truth, fs: float, skip: int = 0) -> dict:
@@ -77,10 +89,8 @@ def run_rate_table(z, truth, fs: float, params: NoiseParams, *, q_omega: float |
     if not 0 < skip < z.shape[0]:
         raise ValueError(f"`rest_s` = {rest_s} s must be shorter than the log and at least "
                          "one sample")
-    probe = GyroArrayModel.from_noise(params, fs, q_omega=1.0)
     if q_omega is None:
-        q_omega = q_omega_from_data(z, fs, float(np.mean(np.asarray(probe.N) ** 2) * fs
-                                                 / z.shape[1]))
+        q_omega = default_q_omega(z, fs, params)
     model = GyroArrayModel.from_noise(params, fs, q_omega=q_omega)
     zc = z - z[:skip].mean(axis=0)
     avg = zc.mean(axis=1)
@@ -99,6 +109,126 @@ def run_rate_table(z, truth, fs: float, params: NoiseParams, *, q_omega: float |
     return RateTableResult(t=np.arange(z.shape[0]) / fs, truth=truth, raw=z, outputs=outputs,
                            scores=scores, lpf=(order, cutoff, cutoffs, table), q_omega=q_omega,
                            skip=skip, unit=unit, fused=fused)
+
+
+@dataclasses.dataclass
+class HoldoutResult:
+    """What `run_holdout` measured: the series, scores on both parts, and the settings."""
+
+    t: np.ndarray
+    truth: np.ndarray
+    outputs: dict  # name -> (T,) estimate over the whole log
+    scores: dict  # name -> score() on the held-out part [n_train, T)
+    train_scores: dict  # name -> score() on the training part [skip, n_train)
+    lpf: tuple  # (order, cutoff Hz), picked on the training part
+    n_train: int
+    skip: int
+    unit: str
+
+
+def run_holdout(z, truth, fs: float, models: dict, n_train: int, *, rest_s: float = 2.0,
+                unit: str = "deg/s") -> HoldoutResult:
+    """Score the raw gyros, their average, a low-pass and each filter in `models` on the
+    held-out part `[n_train, T)` of a rate-table log.
+
+    **Arguments:**
+
+    - `z`: (T, N) log [u]; `truth`: (T,) the table's rate [u]; `fs` [Hz].
+    - `models`: name -> `GyroArrayModel` (e.g. the Allan-derived one and the tuned one).
+    - `n_train`: samples of the training part, where the filters were tuned.
+    - `rest_s`: seconds at rest at the start: the baselines' offsets are each gyro's mean
+      over it (as `run_rate_table`), and the training part is scored after it.
+
+    Whatever is picked against the truth is picked on the training part only: the low-pass
+    order and cutoff (`lowpass_study`), like the tuning of the filters. Every output runs over
+    the whole log (a filter's state carries into the held-out part, as it would in use);
+    only the scores are split.
+
+    **Returns:** a `HoldoutResult`.
+    """
+    z = np.asarray(z, dtype=np.float64)
+    truth = np.asarray(truth, dtype=np.float64)
+    t_len = z.shape[0]
+    skip = int(round(rest_s * fs))
+    if not 0 < skip < n_train < t_len:
+        raise ValueError(f"need 0 < rest ({skip} samples) < training part ({n_train} samples) "
+                         f"< log ({t_len} samples)")
+    zc = z - z[:skip].mean(axis=0)
+    avg = zc.mean(axis=1)
+    order, cutoff, _, _ = lowpass_study(avg[:n_train], truth[:n_train], fs, skip)
+    outputs = {f"raw gyro {i + 1}": zc[:, i] for i in range(z.shape[1])}
+    outputs["average"] = avg
+    outputs[f"low-pass (order {order}, {cutoff:.3g} Hz)"] = np.asarray(lowpass(avg, cutoff, fs,
+                                                                               order))
+    for name, model in models.items():
+        outputs[name] = np.asarray(kalman_filter(model, z).omega)
+    held = {k: score(v[n_train:], truth[n_train:], fs) for k, v in outputs.items()}
+    train = {k: score(v[:n_train], truth[:n_train], fs, skip) for k, v in outputs.items()}
+    return HoldoutResult(t=np.arange(t_len) / fs, truth=truth, outputs=outputs, scores=held,
+                         train_scores=train, lpf=(order, cutoff), n_train=n_train, skip=skip,
+                         unit=unit)
+
+
+def holdout_markdown(res: HoldoutResult) -> str:
+    u = res.unit
+    fs = 1.0 / (res.t[1] - res.t[0])
+    lines = [f"| output | held-out RMSE [{u}] | held-out max error [{u}] | held-out angle drift "
+             f"[{angle_unit(u)}] | training-part RMSE [{u}] |", "|---|---|---|---|---|"]
+    for name, s in res.scores.items():
+        lines.append(f"| {name} | {s['rmse']:.4g} | {s['max_error']:.4g} | "
+                     f"{s['angle_drift']:+.4g} | {res.train_scores[name]['rmse']:.4g} |")
+    lines.append("")
+    lines.append(f"Training part: {res.skip / fs:g} s to {res.n_train / fs:g} s (scored after "
+                 f"the rest period); held out: {res.n_train / fs:g} s to {len(res.t) / fs:g} s.")
+    return "\n".join(lines)
+
+
+def holdout_json(res: HoldoutResult) -> dict:
+    from ._io import json_number
+
+    fs = 1.0 / (res.t[1] - res.t[0])
+    units = {"rmse": res.unit, "max_error": res.unit, "angle_drift": angle_unit(res.unit)}
+
+    def table(scores):
+        return {k: {**{m: json_number(v[m]) for m in units}, "units": units}
+                for k, v in scores.items()}
+
+    return {"unit": res.unit,
+            "training_part_s": [res.skip / fs, res.n_train / fs],
+            "held_out_part_s": [res.n_train / fs, len(res.t) / fs],
+            "lowpass": {"order": res.lpf[0], "cutoff_hz": res.lpf[1],
+                        "picked_on": "training part"},
+            "held_out": table(res.scores), "training_part": table(res.train_scores)}
+
+
+def plot_holdout_error(res: HoldoutResult, before: str, after: str, window_s: float = 4.0):
+    """The rate error of two outputs (`before`, `after`) over the held-out part, and a zoom on
+    its first `window_s` seconds with the true rate for reference."""
+    from matplotlib.figure import Figure
+
+    u = res.unit
+    fs = 1.0 / (res.t[1] - res.t[0])
+    fig = Figure(figsize=(11, 7), layout="constrained")
+    ax_all, ax_zoom = fig.subplots(2, 1)
+    held = slice(res.n_train, None)
+    zoom = slice(res.n_train, res.n_train + int(window_s * fs))
+    for name in (before, after):
+        e = res.outputs[name] - res.truth
+        label = (f"{name}: RMSE {res.scores[name]['rmse']:.3g} {u}, "
+                 f"max {res.scores[name]['max_error']:.3g} {u}")
+        ax_all.plot(res.t[held], e[held], lw=0.5, label=label)
+        ax_zoom.plot(res.t[zoom], e[zoom], lw=0.8, label=name)
+    ax_all.set_title("Rate error on the held-out part")
+    twin = ax_zoom.twinx()
+    twin.plot(res.t[zoom], res.truth[zoom], "k--", lw=0.8, alpha=0.5)
+    twin.set_ylabel(f"true rate [{u}] (dashed)")
+    ax_zoom.set_title(f"First {window_s:g} s of the held-out part")
+    for ax in (ax_all, ax_zoom):
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel(f"rate error [{u}]")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="upper right")
+    return fig
 
 
 def simulate_paper_rate_table(key, duration: float = 60.0, fs: float = 1000.0,

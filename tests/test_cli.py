@@ -34,6 +34,17 @@ def test_demo_writes_plot_and_json(tmp_path):
     kf = rt["Kalman filter"]["rmse"]
     assert kf < rt["average"]["rmse"] and kf < rt["raw gyro 1"]["rmse"]
     assert (out / "rate_table.png").stat().st_size > 20_000
+    # the tuning step: tuned on the first half of its log, scored on the second; the verdict
+    # follows from the two held-out RMSEs it reports
+    tu = json.loads((out / "tuning.json").read_text())
+    held = tu["scores"]["held_out"]
+    a, b = held["Kalman filter, Allan-derived"]["rmse"], held["Kalman filter, tuned"]["rmse"]
+    assert tu["verdict"]["not_worse"] == (b <= 1.01 * a)
+    assert tu["tuning"]["params"]["N_1"]["held"] and tu["scores"]["unit"] == "deg/s"
+    assert set(tu["independent_log"]["scores"]) == {"Kalman filter, Allan-derived",
+                                                    "Kalman filter, tuned"}
+    assert "Tuned filter on held-out data" in (out / "tuning.md").read_text()
+    assert (out / "tuning_error.png").stat().st_size > 20_000
 
 
 def test_allan_on_csv_with_header_and_columns(tmp_path):
@@ -136,14 +147,14 @@ def test_fit_bad_file_leaves_no_output(tmp_path):
     assert not out.exists()
 
 
-def test_fuse_scores_a_rate_table_log(tmp_path):
-    """fit JSON + a 2-gyro rate-table CSV with a truth column -> fused CSV/JSON/plots."""
+def _rate_table_files(tmp_path, duration, fs, seed=0):
+    """A simulated two-gyro rate-table CSV (columns truth, g1, g2) and a `gyrojax fit`-style
+    JSON with the simulated N and K (K as a dropped term at its upper bound)."""
     import jax
 
-    import gyrojax as gj
     from gyrojax._rate_experiment import simulate_paper_rate_table
 
-    z, truth, params = simulate_paper_rate_table(jax.random.key(0), duration=12.0, fs=200.0)
+    z, truth, params = simulate_paper_rate_table(jax.random.key(seed), duration=duration, fs=fs)
     log = tmp_path / "table.csv"
     np.savetxt(log, np.column_stack([truth, z]), delimiter=",", header="truth,g1,g2",
                comments="")
@@ -154,6 +165,14 @@ def test_fuse_scores_a_rate_table_log(tmp_path):
              "K": {"value": None, "kept": False, "upper": float(params.K[i])}}
         chans.append({"name": f"g{i + 1}", "params": p})
     fit_json.write_text(json.dumps({"unit": "deg/s", "channels": chans}))
+    return log, fit_json, z, truth, params
+
+
+def test_fuse_scores_a_rate_table_log(tmp_path):
+    """fit JSON + a 2-gyro rate-table CSV with a truth column -> fused CSV/JSON/plots."""
+    import gyrojax as gj
+
+    log, fit_json, z, truth, params = _rate_table_files(tmp_path, 12.0, 200.0)
     out = tmp_path / "fused"
     res = run("fuse", str(log), "--rate", "200", "--params", str(fit_json), "--truth", "truth",
               "--out", str(out))
@@ -179,3 +198,107 @@ def test_fuse_bad_params_exit_cleanly(tmp_path):
     res = run("fuse", str(log), "--rate", "100", "--params", str(bad), "--out", str(out))
     assert res.returncode == 2 and "1 fitted channel(s), the log has 2" in res.stderr
     assert "Traceback" not in res.stderr and not out.exists()
+
+
+def test_tune_scores_the_held_out_part(tmp_path):
+    """`gyrojax tune` on a 2 x 10^4-sample simulated rate-table log (100 s at 200 Hz).
+
+    Checked against what can fail: the start values are the fit JSON's; N_1 is held (tracking
+    fixes only ratios); every held-out and training-part RMSE in tune.json is recomputed here
+    from the JSON's numbers through `kalman_filter` (to 1e-9); the training-part MSE of the
+    tuned filter is one of tune_filter's own loss evaluations and no larger than the start's
+    (BFGS only accepts descent). On the held-out part the tuned filter must be within 1% of
+    the Allan-derived one: measured over seeds 0-5 at this size the ratio was 0.79-0.998,
+    within 0.01 of the training-part ratio, as both parts share the constant offset the
+    filter carries from the first samples (see the README); it is not a claim that the tuned
+    values carry over to another log.
+    """
+    import gyrojax as gj
+
+    fs, rest = 200.0, 400
+    log, fit_json, z, truth, params = _rate_table_files(tmp_path, 100.0, fs)
+    out = tmp_path / "tuned"
+    res = run("tune", str(log), "--rate", "200", "--truth", "truth", "--params", str(fit_json),
+              "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    assert "evaluation" in res.stderr and "Traceback" not in res.stderr  # the loss progress
+    doc = json.loads((out / "tune.json").read_text())
+    tune = doc["tuning"]
+    assert tune["status"] == "success" and tune["loss"] == "tracking"
+    p = tune["params"]
+    assert p["N_1"]["unit"] == "deg/s/sqrt(Hz)" and p["K_2"]["unit"] == "deg/s/s/sqrt(Hz)"
+    assert p["q_omega"]["unit"] == "(deg/s)^2/s^3"
+    for i in range(2):
+        assert p[f"N_{i + 1}"]["start"] == pytest.approx(float(params.N[i]), rel=1e-12)
+        assert p[f"K_{i + 1}"]["start"] == pytest.approx(float(params.K[i]), rel=1e-12)
+    assert p["N_1"]["held"] and not p["N_1"]["identifiable"]
+    assert p["N_1"]["tuned"] == pytest.approx(p["N_1"]["start"], rel=1e-12)
+    hist = tune["loss_history"]["values"]
+    assert len(hist) == tune["evaluations"] and tune["loss_history"]["unit"].startswith("(deg/s)^2")
+    assert doc["q_omega_start"]["value"] == pytest.approx(p["q_omega"]["start"], rel=1e-12)
+
+    held, train = doc["scores"]["held_out"], doc["scores"]["training_part"]
+    n_train = int(round(doc["scores"]["held_out_part_s"][0] * fs))
+    assert n_train == len(truth) // 2
+    allan, tuned = "Kalman filter, Allan-derived", "Kalman filter, tuned"
+    for name, which in ((allan, "start"), (tuned, "tuned")):
+        model = gj.GyroArrayModel.from_noise(
+            gj.NoiseParams(N=np.array([p["N_1"][which], p["N_2"][which]]),
+                           K=np.array([p["K_1"][which], p["K_2"][which]])), fs,
+            p["q_omega"][which])
+        e = np.asarray(gj.kalman_filter(model, z).omega) - truth
+        assert held[name]["rmse"] == pytest.approx(np.sqrt(np.mean(e[n_train:] ** 2)), rel=1e-9)
+        assert held[name]["max_error"] == pytest.approx(np.abs(e[n_train:]).max(), rel=1e-9)
+        assert train[name]["rmse"] == pytest.approx(np.sqrt(np.mean(e[rest:n_train] ** 2)),
+                                                    rel=1e-9)
+        assert held[name]["units"] == {"rmse": "deg/s", "max_error": "deg/s",
+                                       "angle_drift": "deg"}
+    raw = z[:, 0] - z[:rest, 0].mean()  # offset removed over the rest period
+    assert held["raw gyro 1"]["rmse"] == pytest.approx(
+        np.sqrt(np.mean((raw - truth)[n_train:] ** 2)), rel=1e-9)
+    assert "average" in held and any(k.startswith("low-pass") for k in held)
+    mse_start, mse_tuned = train[allan]["rmse"] ** 2, train[tuned]["rmse"] ** 2
+    assert hist[0] == pytest.approx(mse_start, rel=1e-9)
+    assert min(abs(h - mse_tuned) for h in hist) < 1e-6 * mse_tuned
+    assert mse_tuned <= mse_start
+    assert held[tuned]["rmse"] <= 1.01 * held[allan]["rmse"]
+    assert doc["verdict"]["not_worse"] is True
+    md = (out / "tune.md").read_text()
+    assert "| N_2 | deg/s/sqrt(Hz) |" in md and "held-out RMSE [deg/s]" in md
+    assert "N_1 is held" in md
+    for name in ("tune_loss.png", "tune_error.png"):
+        assert (out / name).stat().st_size > 10_000
+
+
+@pytest.mark.parametrize(
+    "edit,args,message",
+    [
+        (None, ["--truth", "omega"], "no column 'omega' for --truth"),
+        ("nan", [], "non-finite value nan at data row 3 (file line 4), column 'truth'"),
+        (None, ["--holdout", "1.5"], "--holdout must lie strictly between 0 and 1"),
+        (None, ["--holdout", "0"], "--holdout must lie strictly between 0 and 1"),
+        (None, ["--rest", "30"], "--rest 30.0 s (3000 samples) must be at least one sample"),
+        (None, ["--params", "nope.json"], "nope.json: no such file"),
+    ],
+)
+def test_tune_bad_input_exits_cleanly_without_output(tmp_path, edit, args, message):
+    rng = np.random.default_rng(0)
+    rows = np.column_stack([np.zeros(4000), 1e-3 * rng.standard_normal((4000, 2))])
+    if edit == "nan":
+        rows[2, 0] = np.nan
+    log = tmp_path / "table.csv"
+    np.savetxt(log, rows, delimiter=",", header="truth,g1,g2", comments="")
+    fit_json = tmp_path / "fit.json"
+    chans = [{"name": f"g{i}", "params": {"N": {"value": 1e-4, "kept": True},
+                                          "K": {"value": 1e-6, "kept": True}}} for i in (1, 2)]
+    fit_json.write_text(json.dumps({"unit": "deg/s", "channels": chans}))
+    base = {"--truth": "truth", "--params": str(fit_json)}
+    for flag, value in zip(args[::2], args[1::2]):
+        base[flag] = str(tmp_path / value) if flag == "--params" else value
+    out = tmp_path / "out"
+    res = run("tune", str(log), "--rate", "100", "--out", str(out),
+              *[x for kv in base.items() for x in kv])
+    assert res.returncode == 2, res.stderr
+    assert message in res.stderr
+    assert "Traceback" not in res.stderr
+    assert not out.exists()
