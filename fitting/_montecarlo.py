@@ -33,7 +33,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from gyrojax import GyroArrayModel, NoiseParams, allan_variance, fused_noise, rate_table
-from gyrojax._kalman import _SMALL, _filter_scan
+from gyrojax._kalman import _filter_scan
 from gyrojax._simulate import _simulate, correlation_factor
 
 from ._allan_fit import AllanFit, fit_allan
@@ -105,8 +105,7 @@ class MonteCarloResult(eqx.Module):
         for j, n in enumerate(self.sizes):
             rows.append({
                 "n_gyros": n,
-                "arw_fit_median": {"value": float(np.nanmedian(self.arw[:, j])),
-                                   "unit": f"{u}/sqrt(Hz)"},
+                "arw_fit_median": {"value": _nanmedian(self.arw[:, j]), "unit": f"{u}/sqrt(Hz)"},
                 "arw_predicted": {"value": float(self.arw_pred[j]), "unit": f"{u}/sqrt(Hz)"},
                 "rrw_fit_median": {"value": _nanmedian(self.rrw[:, j]), "unit": f"{u}/s/sqrt(Hz)"},
                 "rrw_kept": int(np.sum(np.isfinite(self.rrw[:, j]))),
@@ -184,12 +183,19 @@ def _tracking_time(model: GyroArrayModel) -> float:
     return math.sqrt(float(fused_noise(model).N) ** 2 / float(model.q_omega))
 
 
-def _make_run(p_sim, fs, n_static, truth, white_l, rrw_l, flicker, diagonal_r, rest, n_max):
+def padded_filter(model: GyroArrayModel, z, mask_row, diagonal_r: bool):
+    """The fused rate of a padded model (`_padded_model`) on z (T, n_max), gyros where
+    `mask_row` is False left out. `diagonal_r` (uncorrelated white noise) takes the filter's
+    structured H rows, about 2x faster under `vmap` than the whitened dense rows."""
+    f, q, h, r = model.discrete()
+    mask = jnp.broadcast_to(mask_row, z.shape)
+    xs, _ = _filter_scan(f, q, h, r, model.x0, model.P0, z, mask, False, False, diagonal_r)
+    return xs[:, -1]
+
+
+def _make_run(p_sim, fs, n_static, truth, white_l, rrw_l, flicker, diagonal_r, rest):
     def filter_rate(model, z, mask_row):
-        f, q, h, r = model.discrete()
-        mask = jnp.broadcast_to(mask_row, z.shape)
-        xs, _ = _filter_scan(f, q, h, r, model.x0, model.P0, z, mask, False, False, diagonal_r)
-        return xs[:, n_max]
+        return padded_filter(model, z, mask_row, diagonal_r)
 
     def one_run(key, models, tuned, masks):
         k_static, k_rate = jax.random.split(key)
@@ -321,7 +327,7 @@ def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
     lchol = correlation_factor(c_all, n_max, "rho")
     p_sim = jax.tree.map(lambda a: jnp.full(n_max, a), params.broadcast())
     run_fn = _make_run(p_sim, jnp.asarray(fs), n_static, truth, lchol, lchol,
-                       float(params.B) > 0, rho == 0.0 and n_max <= _SMALL, rest, n_max)
+                       float(params.B) > 0, rho == 0.0, rest)
     if chunk is None:
         # simulation (flicker grid 2x, complex) and the outputs dominate: ~64 bytes per
         # sample per gyro and run
