@@ -17,6 +17,7 @@ from ._montecarlo import plot_monte_carlo as plot_monte_carlo
 from ._slope import slope_method as slope_method
 from ._tune import LOSSES as LOSSES
 from ._tune import TuneResult as TuneResult
+from ._tune import filter_losses as filter_losses
 from ._tune import tune_filter as tune_filter
 
 try:

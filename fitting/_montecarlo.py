@@ -20,7 +20,10 @@ by R's Cholesky factor never mixes a padded column into a present one.
 
 Runs are processed in chunks of `chunk` (memory stays bounded) and each chunk's runs axis is
 sharded over `devices` with `jax.sharding`; each run's key is the `i`-th of one split, so the
-result does not depend on the chunking or on the number of devices.
+result does not depend on the chunking or on the number of devices. The inputs are built as
+global arrays from values every process can compute alone and the outputs are gathered with
+`process_allgather`, so the same call is meant to run under `jax.distributed` on several hosts
+(tested on one host with forced devices only).
 """
 
 import math
@@ -30,6 +33,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental.multihost_utils import process_allgather
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from gyrojax import GyroArrayModel, NoiseParams, allan_variance, fused_noise, rate_table
@@ -171,6 +175,13 @@ def _padded_model(n_gyros, arw, rrw, n_max, fs, q_omega, rho) -> GyroArrayModel:
     rrw = np.resize(np.asarray(rrw, float), n_max)
     return GyroArrayModel.from_noise(NoiseParams(N=arw, K=rrw), fs, q_omega, corr_white=c,
                                      corr_rrw=c)
+
+
+def _global(a, sharding):
+    """A global array from one every process holds in full (the keys and models are derived
+    from the seed alone): the same call on one host or many (`jax.distributed`)."""
+    a = np.asarray(a)
+    return jax.make_array_from_callback(a.shape, sharding, lambda index: a[index])
 
 
 def _stack(models):
@@ -337,7 +348,8 @@ def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
     mesh = Mesh(np.asarray(devices), ("runs",))
     shard = NamedSharding(mesh, PartitionSpec("runs"))
     replicated = NamedSharding(mesh, PartitionSpec())
-    consts = jax.device_put((_stack(models), _stack(tuned_models), masks), replicated)
+    consts = jax.tree.map(lambda a: _global(a, replicated),
+                          (_stack(models), _stack(tuned_models), masks))
     keys = jax.random.split(jax.random.PRNGKey(seed), runs)
 
     # the fit of the static output's AVAR: above the slowest size's tracking time constant
@@ -356,10 +368,11 @@ def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
             k = jnp.concatenate([k, jnp.repeat(k[-1:], chunk - k.shape[0], axis=0)])
         say(f"runs {lo + 1}-{hi} of {runs}: simulating and filtering ({n_dev} "
             f"device{'s' if n_dev > 1 else ''})")
-        out_static, ra, rt, rr = run_fn(jax.device_put(k, shard), *consts)
+        outs = process_allgather(run_fn(_global(k, shard), *consts), tiled=True)
+        out_static, ra, rt, rr = (np.asarray(a) for a in outs)
         m = hi - lo
-        rmse_a[lo:hi], rmse_t[lo:hi], rmse_raw[lo:hi] = (np.asarray(a)[:m] for a in (ra, rt, rr))
-        series = np.asarray(out_static)[:m, :, skip:]  # (m, sizes, T)
+        rmse_a[lo:hi], rmse_t[lo:hi], rmse_raw[lo:hi] = ra[:m], rt[:m], rr[:m]
+        series = out_static[:m, :, skip:]  # (m, sizes, T)
         av = allan_variance(series.reshape(m * len(sizes), -1).T, fs)
         say(f"runs {lo + 1}-{hi} of {runs}: fitting the outputs' Allan variances")
         fits = fit_allan(av, terms=("N", "K"), tau_min=tau_min, throw=False)

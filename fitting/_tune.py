@@ -187,6 +187,48 @@ def _loss_parts(model: GyroArrayModel, z, truth, weight, chunk: int, structured:
     return sq, nll
 
 
+def _prepare(model, z, omega_true, burn_in, *, needs_truth: bool, what: str):
+    """The log, truth and weights padded to a multiple of the checkpoint chunk (about
+    sqrt(T)), with the chunk, the number of scored samples and T."""
+    zc, _ = _check_inputs(model, z, None)
+    t_len = zc.shape[0]
+    if omega_true is not None or needs_truth:
+        if omega_true is None:
+            raise ValueError(f"loss={what!r} needs `omega_true`, the rate table's true rate")
+        truth = jnp.asarray(omega_true, jnp.float64)
+        if truth.shape != (t_len,) or not bool(jnp.all(jnp.isfinite(truth))):
+            raise ValueError(f"`omega_true` must be {t_len} finite values, one per sample")
+    else:
+        truth = jnp.zeros(t_len)
+    if not 0 <= burn_in < t_len:
+        raise ValueError(f"`burn_in` must lie in [0, {t_len}), got {burn_in}")
+    chunk = max(int(math.ceil(math.sqrt(t_len))), 1)
+    pad = (-t_len) % chunk
+    # a tiny weight keeps the burn-in samples in the updates (mask is weight > 0)
+    weight = jnp.where(jnp.arange(t_len) >= burn_in, 1.0, 1e-300)
+    zp = jnp.concatenate([zc, jnp.zeros((pad, zc.shape[1]))])
+    tp = jnp.concatenate([truth, jnp.zeros(pad)])
+    wp = jnp.concatenate([weight, jnp.zeros(pad)])
+    return zp, tp, wp, chunk, float(t_len - burn_in), t_len
+
+
+def filter_losses(model: GyroArrayModel, z, omega_true=None, *, burn_in: int = 0) -> dict:
+    """The two losses `tune_filter` minimises, for one model: `{"tracking": MSE of the fused
+    rate against `omega_true` after `burn_in` samples [u^2] (NaN without a truth), "nll": the
+    innovation negative log-likelihood per sample (sum of ln s + e^2 / s over the rows, s in
+    u^2: -2 ln L / T up to a constant)}`. For exploring loss landscapes."""
+    zp, tp, wp, chunk, n_scored, t_len = _prepare(model, z, omega_true, burn_in,
+                                                  needs_truth=False, what="tracking")
+    structured = bool(np.array_equal(np.asarray(model.corr_white), np.eye(model.n_gyros)))
+    sq, nll = _loss_parts_jit(model, zp, tp, wp, chunk, structured)
+    return {"tracking": float(sq) / n_scored if omega_true is not None else float("nan"),
+            "nll": float(nll) / t_len}
+
+
+_loss_parts_jit = eqx.filter_jit(lambda m, z, t, w, chunk, structured: _loss_parts(
+    m, z, t, w, chunk, structured))
+
+
 def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking", *,
                 burn_in: int = 0, combined_weight: float = 1.0, max_steps: int = 200,
                 rtol: float = 1e-7, atol: float = 1e-9, verbose: bool = False) -> TuneResult:
@@ -206,27 +248,8 @@ def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking
 
     if loss not in LOSSES:
         raise ValueError(f"`loss` must be one of {LOSSES}, got {loss!r}")
-    zc, mask = _check_inputs(model, z, None)
-    t_len = zc.shape[0]
-    if loss != "nll":
-        if omega_true is None:
-            raise ValueError(f"loss={loss!r} needs `omega_true`, the rate table's true rate")
-        truth = jnp.asarray(omega_true, jnp.float64)
-        if truth.shape != (t_len,) or not bool(jnp.all(jnp.isfinite(truth))):
-            raise ValueError(f"`omega_true` must be {t_len} finite values, one per sample")
-    else:
-        truth = jnp.zeros(t_len)
-    if not 0 <= burn_in < t_len:
-        raise ValueError(f"`burn_in` must lie in [0, {t_len}), got {burn_in}")
-    chunk = max(int(math.ceil(math.sqrt(t_len))), 1)
-    pad = (-t_len) % chunk
-    weight = jnp.where(jnp.arange(t_len) >= burn_in, 1.0, 0.0)
-    # a tiny weight keeps the burn-in samples in the updates (mask is weight > 0)
-    weight = jnp.where(weight > 0, weight, 1e-300)
-    zp = jnp.concatenate([zc, jnp.zeros((pad, zc.shape[1]))])
-    tp = jnp.concatenate([truth, jnp.zeros(pad)])
-    wp = jnp.concatenate([weight, jnp.zeros(pad)])
-    n_scored = float(t_len - burn_in)
+    data = _prepare(model, z, omega_true, burn_in, needs_truth=loss != "nll", what=loss)
+    zp, tp, wp, chunk, n_scored, t_len = data
     theta0 = jnp.log(jnp.asarray(_flat(model)))
     n = model.n_gyros
     free = np.ones(2 * n + 1, bool)

@@ -4,6 +4,7 @@ identifiable quantities from logs simulated from the filter's own model."""
 import numpy as np
 import pytest
 
+import fitting
 import gyrojax as gj
 from fitting import tune_filter
 from fitting._tune import _loss_parts, _with_theta
@@ -108,3 +109,28 @@ def test_structured_rows_match_whitened_rows():
     a = _loss_parts(model, jnp.asarray(z), jnp.asarray(omega), w, 40, False)
     b = _loss_parts(model, jnp.asarray(z), jnp.asarray(omega), w, 40, True)
     np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-10)
+
+
+def test_filter_losses_match_kalman_filter():
+    """`filter_losses` against a direct evaluation: the tracking MSE from `kalman_filter`'s
+    rate, the NLL from the innovations of a plain numpy filter on the same matrices."""
+    rng = np.random.default_rng(3)
+    p = gj.NoiseParams(N=np.array([0.01, 0.02]), K=np.array([1e-3, 2e-3]))
+    model = gj.GyroArrayModel.from_noise(p, 100.0, q_omega=0.5)
+    t = 500
+    truth = np.cumsum(rng.normal(0, 0.07, t))
+    z = truth[:, None] + rng.normal(0, 0.1, (t, 2))
+    got = fitting.filter_losses(model, z, truth, burn_in=50)
+    omega = np.asarray(gj.kalman_filter(model, z).omega)
+    np.testing.assert_allclose(got["tracking"], np.mean((omega - truth)[50:] ** 2), rtol=1e-10)
+    f, q, h, r = (np.asarray(a) for a in model.discrete())
+    x, pc, nll = np.asarray(model.x0), np.asarray(model.P0), 0.0
+    for zk in z:
+        s = h @ pc @ h.T + r
+        e = zk - h @ x
+        nll += np.linalg.slogdet(s)[1] + e @ np.linalg.solve(s, e)
+        k = pc @ h.T @ np.linalg.inv(s)
+        x, pc = x + k @ e, (np.eye(3) - k @ h) @ pc
+        x, pc = f @ x, f @ pc @ f.T + q
+    np.testing.assert_allclose(got["nll"], nll / t, rtol=1e-9)
+    assert np.isnan(fitting.filter_losses(model, z)["tracking"])
