@@ -1,4 +1,4 @@
-"""The `gyrojax` command line: `gyrojax demo`, `allan`, `fit`, `fuse` and `tune`."""
+"""The `gyrojax` command line: `gyrojax demo`, `allan`, `fit`, `fuse`, `tune` and `montecarlo`."""
 
 import argparse
 import sys
@@ -370,7 +370,8 @@ def _read_gyro_log(path, columns, truth=None):
 
 
 def _params_from_fit_json(path, n_gyros, unit):
-    """Per-gyro N and K from a `gyrojax fit` JSON (a dropped K at its upper bound)."""
+    """Per-gyro N and K from a `gyrojax fit` JSON (a dropped K at its upper bound); `n_gyros`
+    None takes every fitted channel."""
     import json
 
     from . import units
@@ -387,7 +388,7 @@ def _params_from_fit_json(path, n_gyros, unit):
              for c in channels]
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise ValueError(f"{path}: not a `gyrojax fit` JSON ({type(e).__name__}: {e})") from None
-    if len(channels) != n_gyros:
+    if n_gyros is not None and len(channels) != n_gyros:
         raise ValueError(f"{path}: has {len(channels)} fitted channel(s), the log has {n_gyros} "
                          "gyro column(s)")
     for name, vals in (("N", n), ("K", k)):
@@ -657,6 +658,69 @@ def _tune(args) -> int:
     return 0
 
 
+def _number_list(text, name, kind):
+    try:
+        values = [kind(v) for v in str(text).split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"{name} must be comma-separated {kind.__name__}s, got {text!r}") \
+            from None
+    if not values:
+        raise ValueError(f"{name} is empty")
+    return values
+
+
+def _montecarlo(args) -> int:
+    import fitting  # the command line may use both sides
+
+    from . import _paper
+    from ._io import atomic_write, write_json
+    from ._noise import NoiseParams
+
+    say = _Progress(args.quiet)
+    sizes = _number_list(args.sizes, "--sizes", int)
+    rhos = _number_list(args.rho, "--rho", float)
+    if args.params is not None:
+        from . import units
+
+        units.rate_factor(args.units)
+        every = _params_from_fit_json(args.params, None, args.units)
+        if not 0 <= args.channel < every.N.shape[0]:
+            raise ValueError(f"{args.params}: no channel {args.channel} (it has "
+                             f"{every.N.shape[0]})")
+        params = NoiseParams(N=float(every.N[args.channel]), K=float(every.K[args.channel]))
+        source = f"{args.params}, channel {args.channel}"
+    else:
+        if args.units != "deg/s":
+            raise ValueError("the default gyro (AM-GYRO V02, Table 3) is given in deg/s; pass "
+                             "--params for another unit")
+        x = _paper.am_gyro_v02("deg/s")
+        params = NoiseParams(N=float(x.N[0]), K=float(x.K[0]), B=float(x.B[0]))
+        source = "AM-GYRO V02 X axis (Cho & Kwag 2021, Table 3)"
+    say(f"gyro: {source}; sizes {sizes}, {args.runs} runs, rho {rhos}, fs {args.rate:g} Hz")
+    results = []
+    for rho in rhos:
+        results.append(fitting.monte_carlo(
+            params, args.rate, args.q_omega, sizes=sizes, runs=args.runs, rho=rho,
+            static_seconds=args.static, rate_seconds=args.rate_table, tune_seconds=args.tune,
+            seed=args.seed, unit=args.units, progress=lambda m, r=rho: say(f"rho {r:g}: {m}")))
+    out = Path(args.out)
+    doc = {"gyro": {"source": source, "N": {"value": float(params.N),
+                                            "unit": f"{args.units}/sqrt(Hz)"},
+                    "K": {"value": float(params.K), "unit": f"{args.units}/s/sqrt(Hz)"}},
+           "scenarios": [r.to_json() for r in results]}
+    md = "\n\n".join([f"# Monte-Carlo over array sizes\n\nGyro: {source}."]
+                     + [r.table_markdown() for r in results]) + "\n"
+    fig = fitting.plot_monte_carlo(results)
+    # everything is computed before the first file is written: a failure leaves no output
+    write_json(out / "montecarlo.json", doc)
+    atomic_write(out / "montecarlo.md", lambda tmp: Path(tmp).write_text(md))
+    _save_figure(fig, out / "montecarlo.png")
+    if not args.quiet:
+        print(md, file=sys.stderr)
+    say(f"wrote {out / 'montecarlo.json'}, {out / 'montecarlo.md'} and {out / 'montecarlo.png'}")
+    return 0
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="gyrojax", description="Noise characterisation and fusion of MEMS gyroscopes.")
@@ -740,6 +804,29 @@ def _parser() -> argparse.ArgumentParser:
                       "(default %(default)s)")
     tune.add_argument("--quiet", action="store_true", help="no progress or loss lines")
     tune.set_defaults(func=_tune)
+
+    mc = sub.add_parser("montecarlo", help="Monte-Carlo of the array filter over array sizes")
+    mc.add_argument("--sizes", default="1,2,4,8,16", help="array sizes (default %(default)s)")
+    mc.add_argument("--runs", type=int, default=32, help="simulated arrays per size")
+    mc.add_argument("--rho", default="0", help="comma-separated correlations between gyros "
+                    "(white noise and random walk), one scenario each (default 0)")
+    mc.add_argument("--params", help="`gyrojax fit` JSON: the gyro to simulate (default: the "
+                    "paper's AM-GYRO V02 X axis, Table 3)")
+    mc.add_argument("--channel", type=int, default=0, help="which fitted channel of --params")
+    mc.add_argument("--units", default="deg/s", help="rate unit (default deg/s)")
+    mc.add_argument("--rate", type=float, default=100.0, help="sample rate in Hz (default 100)")
+    mc.add_argument("--static", type=float, default=600.0,
+                    help="static log per run [s] (Allan fit of the output; default 600)")
+    mc.add_argument("--rate-table", type=float, default=30.0,
+                    help="rate-table log per run [s] (the paper's profile; default 30)")
+    mc.add_argument("--tune", type=float, default=0.0,
+                    help="also tune each size's filter on a training log this long [s]")
+    mc.add_argument("--q-omega", type=float, help="rate random-walk PSD [unit^2/s^3] "
+                    "(default: from the profile)")
+    mc.add_argument("--seed", type=int, default=0)
+    mc.add_argument("--out", required=True, help="output folder")
+    mc.add_argument("--quiet", action="store_true")
+    mc.set_defaults(func=_montecarlo)
     return parser
 
 

@@ -302,3 +302,41 @@ def test_tune_bad_input_exits_cleanly_without_output(tmp_path, edit, args, messa
     assert message in res.stderr
     assert "Traceback" not in res.stderr
     assert not out.exists()
+
+
+def test_montecarlo_writes_json_table_and_plot(tmp_path):
+    fit_json = tmp_path / "fit.json"
+    chans = [{"name": "g", "params": {"N": {"value": 0.6, "kept": True},
+                                      "K": {"value": 3.6, "kept": True}}}]
+    fit_json.write_text(json.dumps({"unit": "deg/h", "channels": chans}))
+    out = tmp_path / "mc"
+    res = run("montecarlo", "--sizes", "2", "--runs", "2", "--rho", "0.2", "--static", "30",
+              "--rate-table", "4", "--params", str(fit_json), "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    doc = json.loads((out / "montecarlo.json").read_text())
+    # the fit's deg/h converted to the run's deg/s
+    assert doc["gyro"]["N"] == {"value": pytest.approx(0.6 / 3600), "unit": "deg/s/sqrt(Hz)"}
+    (scenario,) = doc["scenarios"]
+    assert scenario["rho"] == 0.2 and [s["n_gyros"] for s in scenario["sizes"]] == [1, 2]
+    two = scenario["sizes"][1]
+    assert two["arw_predicted"]["unit"] == "deg/s/sqrt(Hz)"
+    # with rho = 0.2 the white floor of 2 gyros is sqrt((1 + rho) / 2) of one gyro's
+    assert two["arw_predicted"]["value"] == pytest.approx(0.6 / 3600 * np.sqrt(0.6), rel=1e-9)
+    assert "| 2 |" in (out / "montecarlo.md").read_text()
+    assert (out / "montecarlo.png").stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--rho", "-0.5", "--sizes", "1,4"], "does not give a positive definite correlation"),
+    (["--sizes", "1,x"], "--sizes must be comma-separated ints"),
+    (["--runs", "0"], "`runs` must be a positive integer"),
+    (["--units", "rad/s"], "pass --params for another unit"),
+    (["--params", "nope.json"], "nope.json: no such file"),
+])
+def test_montecarlo_bad_input_exits_cleanly_without_output(tmp_path, args, message):
+    out = tmp_path / "mc"
+    res = run("montecarlo", "--out", str(out), *args, cwd=tmp_path)
+    assert res.returncode == 2, res.stderr
+    assert message in res.stderr
+    assert "Traceback" not in res.stderr
+    assert not out.exists()
