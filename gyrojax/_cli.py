@@ -100,7 +100,7 @@ def _demo_tune(fits, names, out, seed, say, duration: float = 200.0, max_steps: 
     from ._io import json_number
     from ._kalman import kalman_filter
 
-    params = _with_upper_k(_stack_params(fits, names), fits, names)
+    params = _filter_params(fits, names)
     fs = 1000.0
     say(f"learned tuning: a {duration:g} s rate-table log ({int(duration * fs):,} samples), the "
         "filter from the fitted N and K tuned on the tracking error of the first half")
@@ -160,8 +160,7 @@ def _demo_fuse(fits, names, out, seed, say):
     from . import _rate_experiment as rx
     from ._io import atomic_write, write_json
 
-    params = _stack_params(fits, names)
-    params = _with_upper_k(params, fits, names)
+    params = _filter_params(fits, names)
     say("rate-table test: two gyros in series on the paper's 30 deg/s, +-30 deg swing (60 s), "
         "Kalman filter from the fitted N and K")
     z, truth, _ = rx.simulate_paper_rate_table(jax.random.key(seed + 1), duration=60.0)
@@ -175,13 +174,14 @@ def _demo_fuse(fits, names, out, seed, say):
     say(f"wrote {out / 'rate_table.png'}, {out / 'rate_table.json'} and {out / 'rate_table.md'}")
 
 
-def _with_upper_k(params, fits, names):
-    """Each axis's K where the fit kept it, else its upper bound (the conservative choice)."""
-    import equinox as eqx
+def _filter_params(fits, names):
+    """Each axis's N and K as the array filter takes them from a fit (a dropped K at its
+    upper bound: `GyroArrayModel.from_noise`'s rule)."""
+    from ._array_model import _noise_arrays
+    from ._noise import NoiseParams
 
-    k = [float(fits[a].params.K) if "K" in fits[a].terms else float(fits[a].upper.K)
-         for a in names]
-    return eqx.tree_at(lambda p: p.K, params, np.asarray(k))
+    n, k = _noise_arrays([fits[a] for a in names])
+    return NoiseParams(N=n, K=k)
 
 
 def _demo_fit(allan, names, out, duration, say):
