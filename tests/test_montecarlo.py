@@ -42,8 +42,9 @@ def test_monte_carlo_improvement_follows_fused_noise():
 
     Tolerance: 4 standard errors of the mean over the runs (the runs are independent), plus 2%
     of the prediction: `fused_noise` gives the output's asymptotic white floor, and at the
-    fitted taus the filter's bias tracking still takes a little of it (measured 0.3-0.7% with
-    16 runs in the README's Monte-Carlo)."""
+    fitted taus the filter's bias tracking still takes a little of it (measured 0.4-1.2% low
+    with these N and K and 16 runs; 0.1% for the AM-GYRO V02 of the README's Monte-Carlo,
+    whose K is far smaller)."""
     res = fitting.monte_carlo(P, FS, sizes=(2, 4), runs=6, static_seconds=200.0,
                               rate_seconds=8.0)
     assert res.sizes == (1, 2, 4)  # one gyro is always there: improvements are relative to it
