@@ -88,8 +88,9 @@ def main():
         if name not in args.scenarios:
             continue
         params = gj.NoiseParams(**truth)
-        est = {"gyrojax fit": [], "slope method": [], "allan-variance": [], "MLE": []}
-        covered = []
+        est = {"gyrojax fit": [], "gyrojax fit, model-averaged": [], "slope method": [],
+               "allan-variance": [], "MLE": []}
+        covered, covered_avg = [], []
         kept = []
         for b0 in range(0, args.runs, args.batch):
             keys = [jax.random.key(1000 * ord(name) + i) for i in range(b0, min(b0 + args.batch,
@@ -101,6 +102,7 @@ def main():
                 if isinstance(fit, str):
                     est["gyrojax fit"].append({t: np.nan for t in truth})
                     covered.append({t: False for t in truth})
+                    covered_avg.append({t: False for t in truth if t != "f0"})
                     continue
                 kept.append(fit.terms)
                 est["gyrojax fit"].append({t: float(getattr(fit.params, t)) for t in truth})
@@ -108,6 +110,10 @@ def main():
                 covered.append({t: float(getattr(fit.ci_low, t)) <= v <= float(
                     getattr(fit.ci_high if t in fit.terms or t == "f0" else fit.upper, t))
                     for t, v in truth.items()})
+                est["gyrojax fit, model-averaged"].append(
+                    {t: float(getattr(fit.averaged, t)) for t in truth if t != "f0"})
+                covered_avg.append({t: float(getattr(fit.averaged_low, t)) <= v <= float(
+                    getattr(fit.averaged_high, t)) for t, v in truth.items() if t != "f0"})
                 sm = fitting.slope_method(av, c)
                 est["slope method"].append({t: float(getattr(sm, t)) for t in truth if t != "f0"})
                 pe, _ = estimate_parameters(np.asarray(av.tau), np.asarray(av.avar[:, c]))
@@ -129,8 +135,9 @@ def main():
                     continue
                 rel = np.where(np.isfinite(vals), vals / v - 1, np.nan)
                 bias, rmse = np.nanmean(rel), np.sqrt(np.nanmean(rel**2))
-                cov = (f"{100 * np.mean([c[t] for c in covered]):.0f}%"
-                       if method == "gyrojax fit" else "")
+                cov = {"gyrojax fit": covered, "gyrojax fit, model-averaged": covered_avg}.get(
+                    method)
+                cov = f"{100 * np.mean([c[t] for c in cov]):.0f}%" if cov else ""
                 lines.append(f"| {t} | {method} | {bias:+.3f} | {rmse:.3f} | {cov} |")
         lines.append("")
         print(f"scenario ({name}) done after {time.perf_counter() - t_start:.0f} s", flush=True)
@@ -138,7 +145,9 @@ def main():
                  "estimate / truth - 1; a term the fit dropped counts as 0 (error -1), and as "
                  "covered when the truth lies below its upper bound (`AllanFit.upper`). f0 is "
                  "counted as covered when the interval (or the lower bound of an unresolved "
-                 "cutoff) contains it.")
+                 "cutoff) contains it. The model-averaged estimate (`AllanFit.averaged`) "
+                 "weights every candidate term set by exp(-BIC / 2); its interval is "
+                 "Buckland's unconditional one.")
     lines.append("")
     text = "\n".join(lines)
     print(text)

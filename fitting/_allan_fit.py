@@ -184,6 +184,10 @@ class AllanFit(eqx.Module):
     - `upper`: an upper bound on every term: `ci_high` where the term was kept; where it was
       dropped, the upper end of its interval in the fit that adds it back ("K < upper.K": what
       the log still allows).
+    - `averaged`, `averaged_low`, `averaged_high`: the model-averaged estimate over every
+      candidate term set (weights exp(-BIC / 2); a term a candidate leaves out is 0 there)
+      and its interval with the selection uncertainty included (Buckland et al. 1997); f0 as
+      in `params`. Use it where a term is near the edge of detection.
     - `terms`: the kept terms; `f0_resolved`: whether f0 was fitted.
     - `cov_log`: covariance of ln(Q, N, B, K, R, f0) (zero rows for what was not fitted).
     - `status`: `"success"` or what went wrong; `chi2`, `dof`, `bic`; `residuals`: whitened
@@ -195,6 +199,9 @@ class AllanFit(eqx.Module):
     ci_low: NoiseParams
     ci_high: NoiseParams
     upper: NoiseParams
+    averaged: NoiseParams
+    averaged_low: NoiseParams
+    averaged_high: NoiseParams
     cov_log: Float[Array, "6 6"]
     residuals: Float[Array, " tau"]
     tau: Float[Array, " tau"]
@@ -275,11 +282,29 @@ def _whitening(cov_ln: np.ndarray) -> np.ndarray:
     return np.linalg.solve(np.linalg.cholesky(corr), np.eye(len(sd)))
 
 
+def _bucket(n_tau: int) -> int:
+    return 32 * math.ceil(n_tau / 32)
+
+
+def _pad_y(y, n_pad):
+    """(..., 2, n_tau) -> (..., 2, n_pad), the last tau's values repeated (kept finite; their
+    weight is zero)."""
+    return np.pad(y, [(0, 0)] * (y.ndim - 1) + [(0, n_pad - y.shape[-1])], mode="edge")
+
+
+def _pad_w(w, n_pad):
+    """(..., n_tau, n_tau) whitening -> (..., n_pad, n_pad) with zero rows and columns for the
+    padding: the padded taus have zero residuals and contribute nothing."""
+    extra = n_pad - w.shape[-1]
+    return np.pad(w, [(0, 0)] * (w.ndim - 2) + [(0, extra), (0, extra)])
+
+
 def _fit_all(allan, masks, fs, d, confidence, criterion):
     tau = np.asarray(allan.tau)
     avar = np.asarray(allan.avar).reshape(len(tau), -1).T  # (C, n_tau)
     edf = np.asarray(allan.edf).reshape(len(tau), -1).T
     n_ch, n_tau = avar.shape
+    n_pad = d.tau.shape[0]
     penalty = {"bic": math.log(n_tau), "aic": 2.0}[criterion]
     k_free = masks[:, :5].sum(axis=1) + masks[:, 5]
     feasible = k_free + 1 <= n_tau
@@ -293,18 +318,19 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
                              np.repeat(s2[:, None], len(masks), 1)], axis=1)
     all_masks = jnp.asarray(np.concatenate([masks, masks]))
 
-    def run(w, y, theta0):
+    def run(w, y, theta0, everything=False):
         theta, chi2, r, jac, ok = _solve_all(jnp.asarray(theta0), all_masks, y, w, d)
-        theta = np.asarray(theta)
-        best, bic = _select(theta, np.asarray(chi2), np.asarray(ok), feasible, k_free, penalty)
+        theta, chi2, ok = np.asarray(theta), np.asarray(chi2), np.asarray(ok)
+        best, bic = _select(theta, chi2, ok, feasible, k_free, penalty)
         ch = np.arange(n_ch)
         jac = np.asarray(jac)
-        return (best, theta[ch, best], np.asarray(chi2)[ch, best], np.asarray(r)[ch, best],
-                jac[ch, best], bic, theta)
+        out = (best, theta[ch, best], chi2[ch, best], np.asarray(r)[ch, best], jac[ch, best],
+               bic, theta)
+        return out + ((chi2, ok, jac) if everything else ())
 
     # Stage 1: each tau on its own, with the EDF of the measured curve's noise type.
-    y = jnp.asarray(np.stack([np.log(avar), edf], axis=1))  # (C, 2, n_tau)
-    w_diag = jnp.asarray(np.broadcast_to(np.eye(n_tau), (n_ch, n_tau, n_tau)))
+    y = jnp.asarray(_pad_y(np.stack([np.log(avar), edf], axis=1), n_pad))  # (C, 2, n_pad)
+    w_diag = jnp.asarray(_pad_w(np.broadcast_to(np.eye(n_tau), (n_ch, n_tau, n_tau)), n_pad))
     best, theta, chi2, _, _, _, theta_all = run(w_diag, y, theta0)
     all_masks_np = np.asarray(all_masks)
     # Stage 2: the exact EDFs and correlations of the estimates under the stage-1 model.
@@ -316,15 +342,16 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
             continue
         p1 = _params_from_theta(jnp.asarray(theta[c]), jnp.asarray(all_masks_np[best[c]]))
         _, edf_model, cov_ln = estimator_covariance(p1, tau * fs, allan.n_samples, fs)
-        w_gls.append(_whitening(np.asarray(cov_ln)))
-        y_gls.append(np.stack([np.log(avar[c]), np.asarray(edf_model)]))
+        w_gls.append(_pad_w(_whitening(np.asarray(cov_ln)), n_pad))
+        y_gls.append(_pad_y(np.stack([np.log(avar[c]), np.asarray(edf_model)]), n_pad))
     w_gls = jnp.asarray(np.stack(w_gls))
     y = jnp.asarray(np.stack(y_gls))
     # stage 2 starts from stage 1's solution of each candidate and from the tangent start
     nc = len(masks)
     warm = theta0.copy()
     warm[:, :nc] = np.where(np.isfinite(theta_all[:, :nc]), theta_all[:, :nc], theta0[:, :nc])
-    best, theta, chi2, r, jac, bic, _ = run(w_gls, y, warm)
+    best, theta, chi2, r, jac, bic, theta_all, chi2_all, ok_all, jac_all = run(
+        w_gls, y, warm, everything=True)
     requested = masks[:, :5].max(axis=0) > 0.5
     z = float(ndtri(0.5 + confidence / 2.0))
     fits = []
@@ -350,13 +377,46 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
             cov[5, :] = cov[:, 5] = 0.0
         upper = _upper_bounds(theta[c], mask, requested, y[c], w_gls[c], d, chi2[c], dof, z,
                               start[c], high)
+        avg, avg_low, avg_high = _model_average(
+            theta_all[c], chi2_all[c], ok_all[c], jac_all[c], all_masks_np, feasible, k_free,
+            penalty, n_tau, z)
+        avg, avg_low, avg_high = (NoiseParams(**dict(zip(TERMS, v)), f0=float(f))
+                                  for v, f in ((avg, est.f0), (avg_low, low.f0),
+                                               (avg_high, high.f0)))
         fits.append(AllanFit(
-            params=est, ci_low=low, ci_high=high, upper=upper, cov_log=jnp.asarray(cov),
-            residuals=jnp.asarray(r[c]), tau=jnp.asarray(tau), avar=jnp.asarray(avar[c]),
+            params=est, ci_low=low, ci_high=high, upper=upper, averaged=avg,
+            averaged_low=avg_low, averaged_high=avg_high, cov_log=jnp.asarray(cov),
+            residuals=jnp.asarray(r[c][:n_tau]), tau=jnp.asarray(tau),
+            avar=jnp.asarray(avar[c]),
             chi2=float(chi2[c]), dof=dof, bic=float(bic[c]),
             terms=tuple(t for t, on in zip(TERMS, active[:5]) if on), f0_resolved=f0_resolved,
             status="success", confidence=confidence, fs=fs, discrete=d.discrete))
     return fits
+
+
+def _model_average(theta, chi2, ok, jac, masks, feasible, k_free, penalty, n_tau, z):
+    """Every candidate model weighted by exp(-BIC / 2) (the BIC's approximation to its
+    posterior probability): the averaged coefficients (a term a candidate leaves out counts as
+    0 there) and an interval from Buckland et al. (1997)'s unconditional standard error
+    sum_m w_m sqrt(Var_m + (v_m - v_avg)^2), which carries the selection uncertainty the
+    selected model's interval leaves out. Linear scale, clipped at 0."""
+    nc = len(k_free)
+    c2 = np.where(ok & np.concatenate([feasible, feasible]), chi2, np.inf)
+    pick = np.where(c2[:nc] <= c2[nc:], np.arange(nc), np.arange(nc) + nc)
+    bic = c2[pick] + k_free * penalty
+    w = np.where(np.isfinite(bic), np.exp(-0.5 * (bic - np.min(bic))), 0.0)
+    w = w / w.sum()
+    vals, var = np.zeros((nc, 5)), np.zeros((nc, 5))
+    for m in np.flatnonzero(w > 1e-8):
+        j = pick[m]
+        active = masks[j] > 0.5
+        var_ln = np.zeros(6)
+        var_ln[active] = np.diagonal(_param_cov(jac[j], active, c2[j], n_tau)[0])
+        v = np.where(active[:5], np.exp(theta[j][:5]), 0.0)
+        vals[m], var[m] = v, v**2 * var_ln[:5]
+    mean = w @ vals
+    se = w @ np.sqrt(var + (vals - mean) ** 2)
+    return mean, np.maximum(mean - z * se, 0.0), mean + z * se
 
 
 def _param_cov(jac, active, chi2, n_tau):
@@ -531,7 +591,11 @@ def fit_allan(
     why = "internal filtering" if tau_min == "auto" else "tau_min"
     if skip:
         allan = allan.taus_from(skip)
-    d = _design(allan.tau, fs, not continuous)
+    # the tau grid padded to a multiple of 32 (repeating the last tau, with zero weight): logs
+    # of different lengths share one compiled fit
+    n_pad = _bucket(len(allan.tau))
+    d = _design(np.pad(np.asarray(allan.tau), (0, n_pad - len(allan.tau)), mode="edge"), fs,
+                not continuous)
     try:
         fits = _fit_all(allan, masks, fs, d, confidence, criterion)
     except FitError as e:

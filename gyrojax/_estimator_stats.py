@@ -132,8 +132,13 @@ def estimator_covariance(params: NoiseParams, m, n_samples: int, fs: float):
     iu, ju = np.triu_indices(n_tau)
     n_terms = n_samples + 1.0 - 2.0 * m
     tau0 = 1.0 / fs
-    c0, sum_c2, sum_c = _moments(params, *(jnp.asarray(a) for a in (
-        m[iu], m[ju], n_terms[iu], n_terms[ju])), tau0, float(fs))
+    # the pairs padded to a multiple of 512 (repeating the last, dropped after): tau grids of
+    # different lengths share one compiled function
+    n_pairs = iu.size
+    pad = (-n_pairs) % 512
+    c0, sum_c2, sum_c = (a[:n_pairs] for a in _moments(params, *(
+        jnp.asarray(np.pad(a, (0, pad), mode="edge")) for a in (
+            m[iu], m[ju], n_terms[iu], n_terms[ju])), tau0, float(fs)))
     mu = params.R * jnp.asarray(m) ** 2 * tau0**2
     diag = iu == ju
     c_diag = jnp.zeros(n_tau).at[iu[diag]].set(c0[diag])

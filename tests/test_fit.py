@@ -201,3 +201,24 @@ def test_dropped_terms_get_an_upper_bound():
     js = fit.to_json("deg/s")
     assert js["K"]["kept"] is False and js["K"]["upper"] == pytest.approx(float(fit.upper.K))
     assert js["f0"]["value"] is None  # standard JSON: no Infinity
+
+
+def test_model_average(arw_rrw_log):
+    """With one candidate the average is that fit; with selection, a strongly supported model
+    dominates and the average stays within its interval, with the truth inside the averaged
+    intervals; a term the selection dropped gets an averaged interval from 0."""
+    p, av = arw_rrw_log
+    one = fitting.fit_allan(av.channel(0), terms=("N", "K"), select=False)
+    for t in ("N", "K"):
+        assert float(getattr(one.averaged, t)) == pytest.approx(float(getattr(one.params, t)),
+                                                                rel=1e-12)
+    fit = fitting.fit_allan(av.channel(0))
+    for t in ("N", "K"):
+        a = float(getattr(fit.averaged, t))
+        assert float(getattr(fit.ci_low, t)) < a < float(getattr(fit.ci_high, t))
+        assert float(getattr(fit.averaged_low, t)) < float(getattr(p, t)[0]) < float(
+            getattr(fit.averaged_high, t))
+    for t in ("Q", "B", "R"):  # dropped: an interval from 0 that holds the average
+        a = float(getattr(fit.averaged, t))
+        assert float(getattr(fit.averaged_low, t)) == 0.0 <= a <= float(
+            getattr(fit.averaged_high, t))
