@@ -116,11 +116,11 @@ class MonteCarloResult(eqx.Module):
                 "rrw_predicted": {"value": float(self.rrw_pred[j]), "unit": f"{u}/s/sqrt(Hz)"},
                 "rmse_allan_mean": {"value": float(np.mean(self.rmse_allan[:, j])), "unit": u},
                 "rmse_tuned_mean": {"value": _nanmean(self.rmse_tuned[:, j]), "unit": u},
-                "tuned_q_omega": {"value": _finite(self.tuned_q_omega[j]), "unit": f"{u}^2/s^3"},
+                "tuned_q_omega": {"value": _finite(self.tuned_q_omega[j]), "unit": f"({u})^2/s^3"},
                 "improvement": {k: _finite(v[j]) for k, v in imp.items()},
             })
         return {"runs": self.runs, "rho": self.rho, "fs_hz": self.fs, "unit": u,
-                "q_omega": {"value": self.q_omega, "unit": f"{u}^2/s^3"},
+                "q_omega": {"value": self.q_omega, "unit": f"({u})^2/s^3"},
                 "rmse_raw_gyro_mean": {"value": float(np.mean(self.rmse_raw)), "unit": u},
                 "seconds": self.seconds, "devices": self.n_devices, "sizes": rows}
 

@@ -311,7 +311,7 @@ def test_montecarlo_writes_json_table_and_plot(tmp_path):
     fit_json.write_text(json.dumps({"unit": "deg/h", "channels": chans}))
     out = tmp_path / "mc"
     res = run("montecarlo", "--sizes", "2", "--runs", "2", "--rho", "0.2", "--static", "30",
-              "--rate-table", "4", "--params", str(fit_json), "--out", str(out))
+              "--rate-table", "4", "--tune", "4", "--params", str(fit_json), "--out", str(out))
     assert res.returncode == 0, res.stderr
     doc = json.loads((out / "montecarlo.json").read_text())
     # the fit's deg/h converted to the run's deg/s
@@ -322,6 +322,9 @@ def test_montecarlo_writes_json_table_and_plot(tmp_path):
     assert two["arw_predicted"]["unit"] == "deg/s/sqrt(Hz)"
     # with rho = 0.2 the white floor of 2 gyros is sqrt((1 + rho) / 2) of one gyro's
     assert two["arw_predicted"]["value"] == pytest.approx(0.6 / 3600 * np.sqrt(0.6), rel=1e-9)
+    # --tune: each size's filter tuned on a training log and scored on every run
+    assert two["rmse_tuned_mean"]["value"] > 0 and two["rmse_tuned_mean"]["unit"] == "deg/s"
+    assert two["tuned_q_omega"]["unit"] == "(deg/s)^2/s^3" and two["tuned_q_omega"]["value"] > 0
     assert "| 2 |" in (out / "montecarlo.md").read_text()
     assert (out / "montecarlo.png").stat().st_size > 10_000
 

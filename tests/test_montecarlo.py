@@ -92,14 +92,6 @@ def test_sharded_over_four_devices_equals_one_device_and_any_chunking():
     assert out.returncode == 0 and "ok" in out.stdout, out.stderr[-3000:]
 
 
-@pytest.mark.slow
-def test_monte_carlo_with_tuning():
-    res = fitting.monte_carlo(P, FS, sizes=(1,), runs=2, static_seconds=30.0,
-                              rate_seconds=6.0, tune_seconds=6.0)
-    assert np.all(np.isfinite(res.rmse_tuned)) and np.all(np.isfinite(res.tuned_q_omega))
-    assert res.to_json()["sizes"][0]["tuned_q_omega"]["unit"] == "u^2/s^3"
-
-
 def test_bad_input_is_named():
     with pytest.raises(ValueError, match="one gyro"):
         fitting.monte_carlo(gj.NoiseParams(N=[0.01, 0.01], K=[1e-3, 1e-3]), FS)
