@@ -1,6 +1,19 @@
+import os
+import tempfile
+
 import jax
 
 import gyrojax  # noqa: F401  (sets float64 mode, as a user's import would)
+
+# One persistent compilation cache for the whole run, shared through the environment with the
+# processes the tests start (CLI runs, notebook kernels): they compile many of the same
+# functions (fits of equal-length tau grids, filters, simulators) as the tests themselves.
+_CACHE = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
+                               tempfile.mkdtemp(prefix="gyrojax-test-jax-cache-"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+jax.config.update("jax_compilation_cache_dir", _CACHE)
+jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                  float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
