@@ -306,13 +306,13 @@ def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
               for n in sizes]
     masks = jnp.asarray(np.arange(n_max)[None, :] < np.asarray(sizes)[:, None])
 
+    c_all = _equicorrelation(n_max, rho)
     tuned_q = np.full(len(sizes), np.nan)
     tuned_k = np.full(len(sizes), np.nan)
     tuned_models = models
     if tune_seconds > 0:
         tuned_models = []
         k_train = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
-        c_all = _equicorrelation(n_max, rho)
         n_train = int(round(tune_seconds * fs))
         train_truth = np.concatenate([np.zeros(rest), np.asarray(
             rate_table("paper", fs, max(tune_seconds - rest_seconds, 1.0 / fs)).rate)])[:n_train]
@@ -334,7 +334,6 @@ def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
             tuned_models.append(_padded_model(n, np.asarray(tm.N), np.asarray(tm.K), n_max, fs,
                                               float(tm.q_omega), rho))
 
-    c_all = _equicorrelation(n_max, rho)
     lchol = correlation_factor(c_all, n_max, "rho")
     p_sim = jax.tree.map(lambda a: jnp.full(n_max, a), params.broadcast())
     run_fn = _make_run(p_sim, jnp.asarray(fs), n_static, truth, lchol, lchol,

@@ -225,8 +225,7 @@ def filter_losses(model: GyroArrayModel, z, omega_true=None, *, burn_in: int = 0
             "nll": float(nll) / t_len}
 
 
-_loss_parts_jit = eqx.filter_jit(lambda m, z, t, w, chunk, structured: _loss_parts(
-    m, z, t, w, chunk, structured))
+_loss_parts_jit = eqx.filter_jit(_loss_parts)
 
 
 def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking", *,
