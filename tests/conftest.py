@@ -5,11 +5,16 @@ import jax
 
 import gyrojax  # noqa: F401  (sets float64 mode, as a user's import would)
 
-# One persistent compilation cache for the whole run, shared through the environment with the
-# processes the tests start (CLI runs, notebook kernels): they compile many of the same
-# functions (fits of equal-length tau grids, filters, simulators) as the tests themselves.
+# One persistent compilation cache per test process, shared through the environment with the
+# processes it starts (CLI runs, notebook kernels): they compile many of the same functions
+# (fits of equal-length tau grids, filters, simulators) as the tests themselves. Each xdist
+# worker gets its own directory: JAX writes cache entries without a lock, and a worker must
+# never read a half-written entry of another.
 _CACHE = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                                tempfile.mkdtemp(prefix="gyrojax-test-jax-cache-"))
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    _CACHE = os.path.join(_CACHE, os.environ["PYTEST_XDIST_WORKER"])
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs",
