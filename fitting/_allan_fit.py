@@ -20,6 +20,11 @@ covariance is scaled by chi^2/dof.
 
 Term selection: every non-empty subset of the requested terms (bias instability both as a plateau
 and with a fitted cutoff f0) is fitted under one `vmap`, and the subset with the lowest BIC wins.
+The stage-2 weights belong to one model, so when the pick under them is a different model, the
+weights are recomputed under that one (and so on, a few rounds at most), and the models that
+supplied weights are compared by their Gaussian likelihood under their own covariance
+(chi^2 + ln det + penalty). Without this, an overfitted stage-1 pick (taus treated as
+independent) could weigh the long taus wrongly for every candidate and drop a true random walk.
 """
 
 import dataclasses
@@ -99,8 +104,13 @@ def _log_avar(theta, mask, d: _Design):
         u0 = jnp.pi * jnp.minimum(f0, 0.5 / d.dt) * d.dt
         lu = jnp.log(u0)
         # below the table the correction falls as u0^4 (and is negligible there)
-        table = jax.vmap(lambda row: jnp.interp(jnp.maximum(lu, d.log_u[0]), d.log_u, row))(
-            d.excess)
+        # linear interpolation on the uniform ln(u0) grid: one index for every tau's row
+        h = d.log_u[1] - d.log_u[0]
+        pos = jnp.clip((lu - d.log_u[0]) / h, 0.0, _N_U - 1.0)
+        lower = jnp.minimum(jnp.floor(pos), _N_U - 2.0)
+        frac = pos - lower
+        i = lower.astype(jnp.int32)
+        table = d.excess[:, i] * (1.0 - frac) + d.excess[:, i + 1] * frac
         table = table * jnp.exp(4.0 * jnp.minimum(lu - d.log_u[0], 0.0))
         bracket = _bias_instability_factor(d.m * u0) + table / _LN2
     else:
@@ -267,10 +277,12 @@ def _select(theta, chi2, ok, feasible, k_free, penalty):
 
 
 _EIG_FLOOR = 1e-2
+_WEIGHT_ROUNDS = 4  # at most this many weight models per fit (almost always 1 or 2)
 
 
-def _whitening(cov_ln: np.ndarray) -> np.ndarray:
-    """W with W^T W = P^-1 for the modelled correlation matrix P of the AVAR estimates.
+def _whitening(cov_ln: np.ndarray, edf: np.ndarray) -> tuple[np.ndarray, float]:
+    """W with W^T W = P^-1 for the modelled correlation matrix P of the AVAR estimates, and
+    the log-determinant of the residuals' covariance (for comparing weight models).
 
     P's eigenvalues are floored at 1%: neighbouring taus are correlated up to 0.99+ and P
     comes from the fitted, not the true, model, so directions with less variance than that
@@ -278,8 +290,12 @@ def _whitening(cov_ln: np.ndarray) -> np.ndarray:
     """
     sd = np.sqrt(np.diagonal(cov_ln))
     ev, vec = np.linalg.eigh(cov_ln / np.outer(sd, sd))
-    corr = (vec * np.maximum(ev, _EIG_FLOOR)) @ vec.T
-    return np.linalg.solve(np.linalg.cholesky(corr), np.eye(len(sd)))
+    ev = np.maximum(ev, _EIG_FLOOR)
+    corr = (vec * ev) @ vec.T
+    # ln det of the covariance of the whitened log residuals' scale: the floored correlation
+    # and the per-tau log-chi^2 standard deviations the residuals are divided by
+    logdet = np.sum(np.log(ev)) + np.sum(np.log(np.asarray(polygamma(1, 0.5 * edf))))
+    return np.linalg.solve(np.linalg.cholesky(corr), np.eye(len(sd))), float(logdet)
 
 
 def _bucket(n_tau: int) -> int:
@@ -318,40 +334,86 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
                              np.repeat(s2[:, None], len(masks), 1)], axis=1)
     all_masks = jnp.asarray(np.concatenate([masks, masks]))
 
-    def run(w, y, theta0, everything=False):
+    def run(w, y, theta0):
         theta, chi2, r, jac, ok = _solve_all(jnp.asarray(theta0), all_masks, y, w, d)
         theta, chi2, ok = np.asarray(theta), np.asarray(chi2), np.asarray(ok)
         best, bic = _select(theta, chi2, ok, feasible, k_free, penalty)
-        ch = np.arange(n_ch)
-        jac = np.asarray(jac)
-        out = (best, theta[ch, best], chi2[ch, best], np.asarray(r)[ch, best], jac[ch, best],
-               bic, theta)
-        return out + ((chi2, ok, jac) if everything else ())
+        return dict(best=best, bic=bic, theta=theta, chi2=chi2, ok=ok, r=np.asarray(r),
+                    jac=np.asarray(jac))
 
     # Stage 1: each tau on its own, with the EDF of the measured curve's noise type.
     y = jnp.asarray(_pad_y(np.stack([np.log(avar), edf], axis=1), n_pad))  # (C, 2, n_pad)
     w_diag = jnp.asarray(_pad_w(np.broadcast_to(np.eye(n_tau), (n_ch, n_tau, n_tau)), n_pad))
-    best, theta, chi2, _, _, _, theta_all = run(w_diag, y, theta0)
+    first = run(w_diag, y, theta0)
     all_masks_np = np.asarray(all_masks)
-    # Stage 2: the exact EDFs and correlations of the estimates under the stage-1 model.
-    w_gls, y_gls = [], []
-    for c in range(n_ch):
-        if not np.isfinite(chi2[c]):
-            w_gls.append(np.asarray(w_diag[c]))
-            y_gls.append(np.asarray(y[c]))
-            continue
-        p1 = _params_from_theta(jnp.asarray(theta[c]), jnp.asarray(all_masks_np[best[c]]))
-        _, edf_model, cov_ln = estimator_covariance(p1, tau * fs, allan.n_samples, fs)
-        w_gls.append(_pad_w(_whitening(np.asarray(cov_ln)), n_pad))
-        y_gls.append(_pad_y(np.stack([np.log(avar[c]), np.asarray(edf_model)]), n_pad))
-    w_gls = jnp.asarray(np.stack(w_gls))
-    y = jnp.asarray(np.stack(y_gls))
-    # stage 2 starts from stage 1's solution of each candidate and from the tangent start
     nc = len(masks)
+    # Stage 2: GLS under the exact EDFs and correlations of the estimates for one model, at
+    # first stage 1's pick. Those weights depend on the model, and a wrong one (stage 1 treats
+    # the taus as independent and can overfit the long taus) misweighs every candidate, so the
+    # weight model is iterated: while the pick is not a model the weights already came from,
+    # the weights are recomputed under it. Each weight model is scored under its own
+    # covariance by the Gaussian likelihood of the ln AVAR estimates plus the penalty,
+    # chi^2 + ln det Cov + k penalty, and the best of them is the fit.
     warm = theta0.copy()
-    warm[:, :nc] = np.where(np.isfinite(theta_all[:, :nc]), theta_all[:, :nc], theta0[:, :nc])
-    best, theta, chi2, r, jac, bic, theta_all, chi2_all, ok_all, jac_all = run(
-        w_gls, y, warm, everything=True)
+    warm[:, :nc] = np.where(np.isfinite(first["theta"][:, :nc]), first["theta"][:, :nc],
+                            theta0[:, :nc])
+    ch = np.arange(n_ch)
+    model = [int(first["best"][c] % nc) if np.isfinite(first["bic"][c]) else None
+             for c in range(n_ch)]
+    model_theta = first["theta"][ch, first["best"]]
+    scored = [{} for _ in range(n_ch)]  # channel -> {candidate: (score, iteration)}
+    rounds = []
+    for it in range(_WEIGHT_ROUNDS):
+        w_gls, y_gls, logdet = [], [], np.zeros(n_ch)
+        for c in range(n_ch):
+            if model[c] is None:
+                w_gls.append(np.asarray(w_diag[c]))
+                y_gls.append(np.asarray(y[c]))
+                continue
+            p1 = _params_from_theta(jnp.asarray(model_theta[c]), jnp.asarray(masks[model[c]]))
+            _, edf_model, cov_ln = estimator_covariance(p1, tau * fs, allan.n_samples, fs)
+            w_c, logdet[c] = _whitening(np.asarray(cov_ln), np.asarray(edf_model))
+            w_gls.append(_pad_w(w_c, n_pad))
+            y_gls.append(_pad_y(np.stack([np.log(avar[c]), np.asarray(edf_model)]), n_pad))
+        out = run(jnp.asarray(np.stack(w_gls)), jnp.asarray(np.stack(y_gls)), warm)
+        out["w"], out["y"] = w_gls, y_gls
+        rounds.append(out)
+        settled = True
+        for c in range(n_ch):
+            if model[c] is None:
+                continue
+            m = model[c]
+            own = np.where(out["ok"][c, [m, m + nc]], out["chi2"][c, [m, m + nc]], np.inf).min()
+            scored[c].setdefault(m, (own + logdet[c] + k_free[m] * penalty, it))
+            pick = int(out["best"][c] % nc)
+            if np.isfinite(out["bic"][c]) and pick not in scored[c]:
+                model[c], model_theta[c] = pick, out["theta"][c, out["best"][c]]
+                settled = False
+        if settled:
+            break
+    # each channel's fit: its best-scoring weight model, from the round that used its weights
+    chosen = []
+    for c in range(n_ch):
+        finite = {m: v for m, v in scored[c].items() if np.isfinite(v[0])}
+        if not finite:
+            chosen.append((0, int(rounds[0]["best"][c])))
+            continue
+        m, (_, it) = min(finite.items(), key=lambda kv: kv[1][0])
+        o = rounds[it]
+        chosen.append((it, m if o["chi2"][c, m] <= o["chi2"][c, m + nc] or not o["ok"][c, m + nc]
+                       else m + nc))
+
+    def pick(key):
+        return np.stack([rounds[it][key][c] for c, (it, _) in enumerate(chosen)])
+
+    best = np.array([b for _, b in chosen])
+    theta_all, chi2_all, ok_all, jac_all = pick("theta"), pick("chi2"), pick("ok"), pick("jac")
+    theta, chi2, r, jac = (a[ch, best] for a in (theta_all, chi2_all, pick("r"), jac_all))
+    chi2 = np.where(ok_all[ch, best], chi2, np.inf)
+    bic = chi2 + k_free[best % nc] * penalty
+    w_gls = np.stack([rounds[it]["w"][c] for c, (it, _) in enumerate(chosen)])
+    y = jnp.asarray(np.stack([rounds[it]["y"][c] for c, (it, _) in enumerate(chosen)]))
+    w_gls = jnp.asarray(w_gls)
     requested = masks[:, :5].max(axis=0) > 0.5
     z = float(ndtri(0.5 + confidence / 2.0))
     fits = []

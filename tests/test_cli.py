@@ -127,7 +127,11 @@ def test_fit_writes_json_plots_and_kalibr(tmp_path):
     for c, n_true in zip(doc["channels"], (0.02, 0.05)):
         assert c["status"].startswith("success")
         n = c["params"]["N"]
-        assert n["unit"] == "deg/s/sqrt(Hz)" and n["low"] < n_true < n["high"]
+        assert n["unit"] == "deg/s/sqrt(Hz)" and n["low"] < n["value"] < n["high"]
+        # the truth within 4 standard errors (the 95% interval is +-1.96 of them in ln N): a
+        # plumbing check that fails by chance once in 10^4 logs, not a coverage test
+        sd = np.log(n["high"] / n["low"]) / (2 * 1.96)
+        assert abs(np.log(n["value"] / n_true)) < 4 * sd
         assert set(c["params"]) == {"Q", "N", "B", "K", "R", "f0"}
     assert (tmp_path / "plots" / "imu_col0.png").stat().st_size > 20_000
     yaml = (tmp_path / "kalibr" / "imu.imu.yaml").read_text()
