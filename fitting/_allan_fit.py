@@ -362,19 +362,22 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
              for c in range(n_ch)]
     model_theta = first["theta"][ch, first["best"]]
     scored = [{} for _ in range(n_ch)]  # channel -> {candidate: (score, iteration)}
+    # channel -> (padded W, padded y, ln det) under its current weight model; a channel whose
+    # model did not change keeps its weights (estimator_covariance is the costly part)
+    weights = [(np.asarray(w_diag[c]), np.asarray(y[c]), 0.0) if model[c] is None else None
+               for c in range(n_ch)]
     rounds = []
     for it in range(_WEIGHT_ROUNDS):
-        w_gls, y_gls, logdet = [], [], np.zeros(n_ch)
         for c in range(n_ch):
-            if model[c] is None:
-                w_gls.append(np.asarray(w_diag[c]))
-                y_gls.append(np.asarray(y[c]))
+            if weights[c] is not None:
                 continue
             p1 = _params_from_theta(jnp.asarray(model_theta[c]), jnp.asarray(masks[model[c]]))
             _, edf_model, cov_ln = estimator_covariance(p1, tau * fs, allan.n_samples, fs)
-            w_c, logdet[c] = _whitening(np.asarray(cov_ln), np.asarray(edf_model))
-            w_gls.append(_pad_w(w_c, n_pad))
-            y_gls.append(_pad_y(np.stack([np.log(avar[c]), np.asarray(edf_model)]), n_pad))
+            w_c, logdet = _whitening(np.asarray(cov_ln), np.asarray(edf_model))
+            weights[c] = (_pad_w(w_c, n_pad),
+                          _pad_y(np.stack([np.log(avar[c]), np.asarray(edf_model)]), n_pad),
+                          logdet)
+        w_gls, y_gls, logdet = zip(*weights)
         out = run(jnp.asarray(np.stack(w_gls)), jnp.asarray(np.stack(y_gls)), warm)
         out["w"], out["y"] = w_gls, y_gls
         rounds.append(out)
@@ -385,9 +388,10 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
             m = model[c]
             own = np.where(out["ok"][c, [m, m + nc]], out["chi2"][c, [m, m + nc]], np.inf).min()
             scored[c].setdefault(m, (own + logdet[c] + k_free[m] * penalty, it))
-            pick = int(out["best"][c] % nc)
-            if np.isfinite(out["bic"][c]) and pick not in scored[c]:
-                model[c], model_theta[c] = pick, out["theta"][c, out["best"][c]]
+            new_pick = int(out["best"][c] % nc)
+            if np.isfinite(out["bic"][c]) and new_pick not in scored[c]:
+                model[c], model_theta[c] = new_pick, out["theta"][c, out["best"][c]]
+                weights[c] = None
                 settled = False
         if settled:
             break
@@ -403,17 +407,15 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
         chosen.append((it, m if o["chi2"][c, m] <= o["chi2"][c, m + nc] or not o["ok"][c, m + nc]
                        else m + nc))
 
-    def pick(key):
+    def from_chosen(key):
         return np.stack([rounds[it][key][c] for c, (it, _) in enumerate(chosen)])
 
     best = np.array([b for _, b in chosen])
-    theta_all, chi2_all, ok_all, jac_all = pick("theta"), pick("chi2"), pick("ok"), pick("jac")
-    theta, chi2, r, jac = (a[ch, best] for a in (theta_all, chi2_all, pick("r"), jac_all))
+    theta_all, chi2_all, ok_all, jac_all = (from_chosen(k) for k in ("theta", "chi2", "ok", "jac"))
+    theta, chi2, r, jac = (a[ch, best] for a in (theta_all, chi2_all, from_chosen("r"), jac_all))
     chi2 = np.where(ok_all[ch, best], chi2, np.inf)
     bic = chi2 + k_free[best % nc] * penalty
-    w_gls = np.stack([rounds[it]["w"][c] for c, (it, _) in enumerate(chosen)])
-    y = jnp.asarray(np.stack([rounds[it]["y"][c] for c, (it, _) in enumerate(chosen)]))
-    w_gls = jnp.asarray(w_gls)
+    w_gls, y = jnp.asarray(from_chosen("w")), jnp.asarray(from_chosen("y"))
     requested = masks[:, :5].max(axis=0) > 0.5
     z = float(ndtri(0.5 + confidence / 2.0))
     fits = []
