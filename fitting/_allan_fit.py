@@ -188,9 +188,10 @@ class AllanFit(eqx.Module):
     **Fields:**
 
     - `params`, `ci_low`, `ci_high`: estimate and two-sided interval at level `confidence`, as
-      `NoiseParams` in the data's rate unit and seconds. Terms that were not kept are 0 in all
-      three. When the bias-instability cutoff is not resolved, `params.f0` is inf and
-      `ci_low.f0` is its lower bound.
+      `NoiseParams` in the data's rate unit and seconds: likelihood-ratio (profile) intervals
+      for the terms, Wald for f0. Terms that were not kept are 0 in all three. When the
+      bias-instability cutoff is not resolved, `params.f0` is inf and `ci_low.f0` is its
+      lower bound.
     - `upper`: an upper bound on every term: `ci_high` where the term was kept; where it was
       dropped, the upper end of its interval in the fit that adds it back ("K < upper.K": what
       the log still allows).
@@ -261,17 +262,71 @@ def _interval(theta, cov, active, z):
     return np.where(active, theta - z * sd, theta), np.where(active, theta + z * sd, theta)
 
 
+# profile points either side of the estimate, in units of the Wald half-width z * sd: dense
+# where a quadratic profile crosses (at 1), sparse out to where a term is nearly unresolved
+_PROFILE_STEPS = np.array([0.25, 0.5, 0.75, 0.9, 1.0, 1.1, 1.25, 1.5, 2.0, 3.0, 5.0, 8.0])
+
+
+def _profile_intervals(theta, cov, mask, y, w, d, chi2, dof, z):
+    """Likelihood-ratio intervals of the kept terms' ln values: where the profile chi-square
+    (the term held, the others refitted) rises z^2 above the fit's (scaled by chi^2/dof where
+    that is above 1, as the covariance is). The Wald interval theta +- z sd assumes a chi-square
+    quadratic in ln value; a weakly determined term's (a random walk seen in the last few
+    taus) rises much more slowly towards small values than towards large ones, and the Wald
+    interval then misses the truth on the low side of an estimate that came out high. f0 keeps
+    its Wald interval. Returns (low, high) ln-parameter vectors; a term whose profile never
+    crosses on the low side (it could be 0) gets -inf there."""
+    active = mask > 0.5
+    lo, hi = _interval(theta, cov, active, z)
+    kept = [i for i in range(5) if active[i]]
+    if not kept:
+        return lo, hi
+    half = z * np.sqrt(np.clip(np.diagonal(cov), 1e-12, None))
+    offsets = np.concatenate([-_PROFILE_STEPS[::-1], _PROFILE_STEPS])
+    thetas, holds = [], []
+    for i in kept:
+        hold = np.zeros(6)
+        hold[i] = 1.0
+        for o in offsets:
+            t0 = theta.copy()
+            t0[i] += o * half[i]
+            thetas.append(t0)
+            holds.append(hold)
+    prof = _profile_batch(thetas, holds, [mask] * len(thetas), y, w, d)
+    crit = z * z * max(1.0, chi2 / dof)
+    n = len(_PROFILE_STEPS)
+    for row, i in zip(prof.reshape(len(kept), -1), kept):
+        excess = np.where(np.isfinite(row), row - chi2, np.inf)
+        for side, sign, bounds in ((excess[:n][::-1], -1.0, lo), (excess[n:], 1.0, hi)):
+            bad = np.flatnonzero(side > crit)
+            if bad.size == 0:
+                bounds[i] = -np.inf if sign < 0 else theta[i] + _PROFILE_STEPS[-1] * half[i]
+                continue
+            j = bad[0]
+            s0, e0 = (0.0, 0.0) if j == 0 else (_PROFILE_STEPS[j - 1], max(side[j - 1], 0.0))
+            step = s0 + (_PROFILE_STEPS[j] - s0) * (crit - e0) / (side[j] - e0)
+            bounds[i] = theta[i] + sign * step * half[i]
+    return lo, hi
+
+
 # channels x (candidates x starts): one compile fits every channel and every candidate
 _solve_all = eqx.filter_jit(jax.vmap(jax.vmap(_solve_one, in_axes=(0, 0, None, None, None)),
                                      in_axes=(0, None, 0, 0, None)))
 
 
-def _select(theta, chi2, ok, feasible, k_free, penalty):
+def _better_start(chi2, ok, nc):
+    """Each candidate's better start: its index among the 2 nc solves (candidate m's starts
+    are m and m + nc) and its chi^2, inf where neither start converged. Works on the last
+    axis, so on one channel or on all."""
+    c2 = np.where(ok, chi2, np.inf)
+    pick = np.where(c2[..., :nc] <= c2[..., nc:], np.arange(nc), np.arange(nc) + nc)
+    return pick, np.take_along_axis(c2, pick, axis=-1)
+
+
+def _select(chi2, ok, feasible, k_free, penalty):
     """Best start per candidate, then the candidate with the lowest chi^2 + penalty * k."""
-    nc = len(k_free)
-    chi2 = np.where(ok & np.concatenate([feasible, feasible]), chi2, np.inf)
-    pick = np.where(chi2[:, :nc] <= chi2[:, nc:], np.arange(nc), np.arange(nc) + nc)
-    bic = np.take_along_axis(chi2, pick, axis=1) + k_free * penalty
+    pick, c2 = _better_start(chi2, ok & np.concatenate([feasible, feasible]), len(k_free))
+    bic = c2 + k_free * penalty
     best = pick[np.arange(len(pick)), np.argmin(bic, axis=1)]
     return best, bic.min(axis=1)
 
@@ -337,7 +392,7 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
     def run(w, y, theta0):
         theta, chi2, r, jac, ok = _solve_all(jnp.asarray(theta0), all_masks, y, w, d)
         theta, chi2, ok = np.asarray(theta), np.asarray(chi2), np.asarray(ok)
-        best, bic = _select(theta, chi2, ok, feasible, k_free, penalty)
+        best, bic = _select(chi2, ok, feasible, k_free, penalty)
         return dict(best=best, bic=bic, theta=theta, chi2=chi2, ok=ok, r=np.asarray(r),
                     jac=np.asarray(jac))
 
@@ -386,7 +441,7 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
             if model[c] is None:
                 continue
             m = model[c]
-            own = np.where(out["ok"][c, [m, m + nc]], out["chi2"][c, [m, m + nc]], np.inf).min()
+            own = _better_start(out["chi2"][c], out["ok"][c], nc)[1][m]
             scored[c].setdefault(m, (own + logdet[c] + k_free[m] * penalty, it))
             new_pick = int(out["best"][c] % nc)
             if np.isfinite(out["bic"][c]) and new_pick not in scored[c]:
@@ -403,9 +458,8 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
             chosen.append((0, int(rounds[0]["best"][c])))
             continue
         m, (_, it) = min(finite.items(), key=lambda kv: kv[1][0])
-        o = rounds[it]
-        chosen.append((it, m if o["chi2"][c, m] <= o["chi2"][c, m + nc] or not o["ok"][c, m + nc]
-                       else m + nc))
+        pick, _ = _better_start(rounds[it]["chi2"][c], rounds[it]["ok"][c], nc)
+        chosen.append((it, int(pick[m])))
 
     def from_chosen(key):
         return np.stack([rounds[it][key][c] for c, (it, _) in enumerate(chosen)])
@@ -428,7 +482,7 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
         cov_active, dof = _param_cov(jac[c], active, chi2[c], n_tau)
         cov = np.zeros((6, 6))
         cov[np.ix_(active, active)] = cov_active
-        lo, hi = _interval(theta[c], cov, active, z)
+        lo, hi = _profile_intervals(theta[c], cov, mask, y[c], w_gls[c], d, chi2[c], dof, z)
         m_j = jnp.asarray(mask)
         est, low, high = (_params_from_theta(jnp.asarray(t), m_j) for t in (theta[c], lo, hi))
         f0_resolved = bool(active[5]) and not (d.discrete and hi[5] >= math.log(fs / 2))
@@ -465,9 +519,9 @@ def _model_average(theta, chi2, ok, jac, masks, feasible, k_free, penalty, n_tau
     sum_m w_m sqrt(Var_m + (v_m - v_avg)^2), which carries the selection uncertainty the
     selected model's interval leaves out. Linear scale, clipped at 0."""
     nc = len(k_free)
-    c2 = np.where(ok & np.concatenate([feasible, feasible]), chi2, np.inf)
-    pick = np.where(c2[:nc] <= c2[nc:], np.arange(nc), np.arange(nc) + nc)
-    bic = c2[pick] + k_free * penalty
+    pick, c2_best = _better_start(chi2, ok & np.concatenate([feasible, feasible]), nc)
+    c2 = np.where(ok, chi2, np.inf)
+    bic = c2_best + k_free * penalty
     w = np.where(np.isfinite(bic), np.exp(-0.5 * (bic - np.min(bic))), 0.0)
     w = w / w.sum()
     vals, var = np.zeros((nc, 5)), np.zeros((nc, 5))
@@ -506,8 +560,10 @@ def _upper_bounds(theta, mask, requested, y, w, d, chi2, dof, z, start, high) ->
     if not dropped:
         return NoiseParams(**values, f0=float(high.f0))
     crit = z * z * max(1.0, chi2 / dof)
-    # from 10^-5 to 10 times the largest value the term could have alone
-    grid = np.linspace(-5.0, 1.0, 25) * math.log(10.0)  # x1.78 steps, crossing interpolated
+    # from 10^-5 to 10^4 times the largest value the term could have alone, judged by the
+    # measured curve: one low, one-cluster estimate at the longest tau can put that value
+    # (the tangent start) far below what the other taus allow, so the grid reaches far above
+    grid = np.linspace(-5.0, 4.0, 37) * math.log(10.0)  # x1.78 steps, crossing interpolated
     thetas, masks, holds = [], [], []
     for i in dropped:
         want = mask.copy()
@@ -520,13 +576,12 @@ def _upper_bounds(theta, mask, requested, y, w, d, chi2, dof, z, start, high) ->
             thetas.append(t0)
             masks.append(want)
             holds.append(hold)
-    prof = np.asarray(_profile(jnp.asarray(np.array(thetas)), jnp.asarray(np.array(holds)),
-                               jnp.asarray(np.array(masks)), y, w, d)).reshape(len(dropped), -1)
+    prof = _profile_batch(thetas, holds, masks, y, w, d).reshape(len(dropped), -1)
     for row, i in zip(prof, dropped):
         excess = np.where(np.isfinite(row), row - chi2, np.inf)
         bad = np.flatnonzero(excess > crit)
         if bad.size == 0:
-            values[TERMS[i]] = float(np.exp(start[i] + grid[-1]))
+            values[TERMS[i]] = math.inf  # never excluded on the grid: no bound
             continue
         j = bad[0]
         if j == 0:
@@ -549,6 +604,15 @@ def _fit_holding(theta0, hold, mask, y, w, d):
 
 
 _profile = eqx.filter_jit(jax.vmap(_fit_holding, in_axes=(0, 0, 0, None, None, None)))
+
+
+def _profile_batch(thetas, holds, masks, y, w, d, multiple: int = 64) -> np.ndarray:
+    """`_profile` on a list of problems, padded to a multiple of `multiple` (the first problem
+    repeated, dropped after) so that batches of different sizes share few compiled shapes."""
+    n = len(thetas)
+    pad = (-n) % multiple
+    stack = [np.array(list(a) + [a[0]] * pad) for a in (thetas, holds, masks)]
+    return np.asarray(_profile(*(jnp.asarray(a) for a in stack), y, w, d))[:n]
 
 
 def _f0_lower_bound(theta, mask, y, w, d, chi2_plateau, confidence, tau, fs):

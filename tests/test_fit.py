@@ -222,3 +222,40 @@ def test_model_average(arw_rrw_log):
         a = float(getattr(fit.averaged, t))
         assert float(getattr(fit.averaged_low, t)) == 0.0 <= a <= float(
             getattr(fit.averaged_high, t))
+
+
+def test_intervals_are_likelihood_ratio_bounds(arw_rrw_log, monkeypatch):
+    """Each kept term's interval ends where its profile chi-square (the term held there, the
+    others refitted under the fit's weights) is z^2 above the fit's: checked by refitting at
+    both ends. Tolerance 5% of z^2: the crossing is interpolated linearly between profile
+    points 0.1 Wald half-widths apart near the quadratic crossing, and a convex profile's
+    linear-interpolation error there is under 1%. For the ARW, determined to 0.1%, the profile
+    is quadratic and the interval is the Wald one."""
+    _, av = arw_rrw_log
+    seen = []
+    original = F._profile_intervals
+
+    def spy(theta, cov, mask, y, w, d, chi2, dof, z):
+        lo, hi = original(theta, cov, mask, y, w, d, chi2, dof, z)
+        seen.append((theta, cov, mask, y, w, d, chi2, dof, z, lo, hi))
+        return lo, hi
+
+    monkeypatch.setattr(F, "_profile_intervals", spy)
+    fit = fitting.fit_allan(av.channel(0))
+    (theta, cov, mask, y, w, d, chi2, dof, z, lo, hi), = seen
+    crit = z * z * max(1.0, chi2 / dof)
+    for name in fit.terms:
+        i = F.TERMS.index(name)
+        hold = np.zeros(6)
+        hold[i] = 1.0
+        for end in (lo[i], hi[i]):
+            t0 = theta.copy()
+            t0[i] = end
+            excess = float(F._fit_holding(jnp.asarray(t0), jnp.asarray(hold), jnp.asarray(mask),
+                                          y, w, d)) - chi2
+            assert excess == pytest.approx(crit, rel=0.05), (name, end, excess, crit)
+        np.testing.assert_allclose(float(getattr(fit.ci_low, name)), np.exp(lo[i]))
+        np.testing.assert_allclose(float(getattr(fit.ci_high, name)), np.exp(hi[i]))
+    i_n = F.TERMS.index("N")
+    half = z * np.sqrt(cov[i_n, i_n])
+    np.testing.assert_allclose([theta[i_n] - lo[i_n], hi[i_n] - theta[i_n]], half, rtol=0.02)
