@@ -298,15 +298,24 @@ def _profile_intervals(theta, cov, mask, y, w, d, chi2, dof, z):
     for row, i in zip(prof.reshape(len(kept), -1), kept):
         excess = np.where(np.isfinite(row), row - chi2, np.inf)
         for side, sign, bounds in ((excess[:n][::-1], -1.0, lo), (excess[n:], 1.0, hi)):
-            bad = np.flatnonzero(side > crit)
-            if bad.size == 0:
+            step = _first_crossing(side, _PROFILE_STEPS, crit, origin=0.0)
+            if step is None:
                 bounds[i] = -np.inf if sign < 0 else theta[i] + _PROFILE_STEPS[-1] * half[i]
-                continue
-            j = bad[0]
-            s0, e0 = (0.0, 0.0) if j == 0 else (_PROFILE_STEPS[j - 1], max(side[j - 1], 0.0))
-            step = s0 + (_PROFILE_STEPS[j] - s0) * (crit - e0) / (side[j] - e0)
-            bounds[i] = theta[i] + sign * step * half[i]
+            else:
+                bounds[i] = theta[i] + sign * step * half[i]
     return lo, hi
+
+
+def _first_crossing(excess, steps, crit, origin):
+    """Where a profile's excess chi-square (at increasing `steps`) first rises above `crit`,
+    interpolated linearly from the step before, or from `origin` (excess 0 there) when the
+    first step already crosses; None when it never does."""
+    bad = np.flatnonzero(excess > crit)
+    if bad.size == 0:
+        return None
+    j = bad[0]
+    s0, e0 = (origin, 0.0) if j == 0 else (steps[j - 1], max(excess[j - 1], 0.0))
+    return s0 + (steps[j] - s0) * (crit - e0) / (excess[j] - e0)
 
 
 # channels x (candidates x starts): one compile fits every channel and every candidate
@@ -579,17 +588,9 @@ def _upper_bounds(theta, mask, requested, y, w, d, chi2, dof, z, start, high) ->
     prof = _profile_batch(thetas, holds, masks, y, w, d).reshape(len(dropped), -1)
     for row, i in zip(prof, dropped):
         excess = np.where(np.isfinite(row), row - chi2, np.inf)
-        bad = np.flatnonzero(excess > crit)
-        if bad.size == 0:
-            values[TERMS[i]] = math.inf  # never excluded on the grid: no bound
-            continue
-        j = bad[0]
-        if j == 0:
-            lnv = grid[0]
-        else:  # interpolate the crossing in ln(value)
-            e0, e1 = max(excess[j - 1], 0.0), excess[j]
-            lnv = grid[j - 1] + (grid[j] - grid[j - 1]) * (crit - e0) / (e1 - e0)
-        values[TERMS[i]] = float(np.exp(start[i] + lnv))
+        lnv = _first_crossing(excess, grid, crit, origin=grid[0])
+        # never excluded on the grid: no bound
+        values[TERMS[i]] = math.inf if lnv is None else float(np.exp(start[i] + lnv))
     return NoiseParams(**values, f0=float(high.f0))
 
 
