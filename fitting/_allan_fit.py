@@ -23,7 +23,8 @@ and with a fitted cutoff f0) is fitted under one `vmap`, and the subset with the
 The stage-2 weights belong to one model, so when the pick under them is a different model, the
 weights are recomputed under that one (and so on, a few rounds at most), and the models that
 supplied weights are compared by their Gaussian likelihood under their own covariance
-(chi^2 + ln det + penalty). Without this, an overfitted stage-1 pick (taus treated as
+(chi^2 + ln det + penalty), among the self-consistent ones (each the pick under its own
+weights) where there are any. Without this, an overfitted stage-1 pick (taus treated as
 independent) could weigh the long taus wrongly for every candidate and drop a true random walk.
 """
 
@@ -324,23 +325,25 @@ _solve_all = eqx.filter_jit(jax.vmap(jax.vmap(_solve_one, in_axes=(0, 0, None, N
 
 
 def _better_start(chi2, ok, nc):
-    """Each candidate's better start: its index among the 2 nc solves (candidate m's starts
-    are m and m + nc) and its chi^2, inf where neither start converged. Works on the last
+    """Each candidate's best start: its index among the _N_STARTS nc solves (candidate m's
+    starts are m, m + nc, ...) and its chi^2, inf where no start converged. Works on the last
     axis, so on one channel or on all."""
     c2 = np.where(ok, chi2, np.inf)
-    pick = np.where(c2[..., :nc] <= c2[..., nc:], np.arange(nc), np.arange(nc) + nc)
+    first = np.argmin(c2.reshape(c2.shape[:-1] + (-1, nc)), axis=-2)  # ties: the earlier
+    pick = first * nc + np.arange(nc)
     return pick, np.take_along_axis(c2, pick, axis=-1)
 
 
 def _select(chi2, ok, feasible, k_free, penalty):
     """Best start per candidate, then the candidate with the lowest chi^2 + penalty * k."""
-    pick, c2 = _better_start(chi2, ok & np.concatenate([feasible, feasible]), len(k_free))
+    pick, c2 = _better_start(chi2, ok & np.tile(feasible, _N_STARTS), len(k_free))
     bic = c2 + k_free * penalty
     best = pick[np.arange(len(pick)), np.argmin(bic, axis=1)]
     return best, bic.min(axis=1)
 
 
 _EIG_FLOOR = 1e-2
+_N_STARTS = 2  # solves per candidate model and channel
 _WEIGHT_ROUNDS = 4  # at most this many weight models per fit (almost always 1 or 2)
 
 
@@ -390,13 +393,16 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
     feasible = k_free + 1 <= n_tau
     if not feasible.any():
         raise FitError(f"{n_tau} taus are too few to fit any candidate model")
-    # two starts per candidate and channel: each term at 1/2 and 1/10 of its tangent value
+    # _N_STARTS starts per candidate and channel. Stage 1: each term at 1/2 and 1/10 of its
+    # tangent value. Stage 2: stage 1's solution and the nested start (see below).
     start = np.stack([_tangent_start(tau, a) for a in avar])  # (C, 6)
-    s1, s2 = start + math.log(0.5), start + math.log(0.1)
-    s1[:, 5] = s2[:, 5] = start[:, 5]
-    theta0 = np.concatenate([np.repeat(s1[:, None], len(masks), 1),
-                             np.repeat(s2[:, None], len(masks), 1)], axis=1)
-    all_masks = jnp.asarray(np.concatenate([masks, masks]))
+    scaled = []
+    for scale in (0.5, 0.1):
+        s_k = start + math.log(scale)
+        s_k[:, 5] = start[:, 5]
+        scaled.append(np.repeat(s_k[:, None], len(masks), 1))
+    theta0 = np.concatenate(scaled, axis=1)
+    all_masks = jnp.asarray(np.tile(masks, (_N_STARTS, 1)))
 
     def run(w, y, theta0):
         theta, chi2, r, jac, ok = _solve_all(jnp.asarray(theta0), all_masks, y, w, d)
@@ -417,15 +423,27 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
     # weight model is iterated: while the pick is not a model the weights already came from,
     # the weights are recomputed under it. Each weight model is scored under its own
     # covariance by the Gaussian likelihood of the ln AVAR estimates plus the penalty,
-    # chi^2 + ln det Cov + k penalty, and the best of them is the fit.
+    # chi^2 + ln det Cov + k penalty. The fit is the best-scoring self-consistent one: a
+    # weight model that is also the pick under its own weights. One whose own weights prefer
+    # another model (in logs of benchmark (b), N + B, whose weights favour N + B + K by 16 in
+    # BIC) can still score best, as its covariance is smaller at the long taus; only when no
+    # weight model is self-consistent is the best of all taken.
     warm = theta0.copy()
-    warm[:, :nc] = np.where(np.isfinite(first["theta"][:, :nc]), first["theta"][:, :nc],
-                            theta0[:, :nc])
+    stage1 = np.take_along_axis(first["theta"], _better_start(first["chi2"], first["ok"], nc)[0][
+        ..., None], axis=1)  # each candidate's best stage-1 solution
+    warm[:, :nc] = np.where(np.isfinite(stage1), stage1, theta0[:, :nc])
+    # The nested start: the weight model's own fit, with the terms it lacks at 1/10 of their
+    # tangent value. Starts from the tangent values alone can all fall into a basin where a
+    # rising term took over the curve (K large, B and f0 collapsed: chi^2 536 against 44 in a
+    # log of benchmark (b)), and the better model then never gets its own weights.
+    tenth = start + math.log(0.1)
+    tenth[:, 5] = start[:, 5]
     ch = np.arange(n_ch)
     model = [int(first["best"][c] % nc) if np.isfinite(first["bic"][c]) else None
              for c in range(n_ch)]
     model_theta = first["theta"][ch, first["best"]]
-    scored = [{} for _ in range(n_ch)]  # channel -> {candidate: (score, iteration)}
+    # channel -> {candidate: (score, iteration, self-consistent)}
+    scored = [{} for _ in range(n_ch)]
     # channel -> (padded W, padded y, ln det) under its current weight model; a channel whose
     # model did not change keeps its weights (estimator_covariance is the costly part)
     weights = [(np.asarray(w_diag[c]), np.asarray(y[c]), 0.0) if model[c] is None else None
@@ -442,6 +460,10 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
                           _pad_y(np.stack([np.log(avar[c]), np.asarray(edf_model)]), n_pad),
                           logdet)
         w_gls, y_gls, logdet = zip(*weights)
+        for c in range(n_ch):
+            if model[c] is not None:
+                on = masks[model[c]] > 0.5
+                warm[c, nc:] = np.where(on, model_theta[c], tenth[c])
         out = run(jnp.asarray(np.stack(w_gls)), jnp.asarray(np.stack(y_gls)), warm)
         out["w"], out["y"] = w_gls, y_gls
         rounds.append(out)
@@ -451,22 +473,24 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
                 continue
             m = model[c]
             own = _better_start(out["chi2"][c], out["ok"][c], nc)[1][m]
-            scored[c].setdefault(m, (own + logdet[c] + k_free[m] * penalty, it))
             new_pick = int(out["best"][c] % nc)
+            scored[c].setdefault(m, (own + logdet[c] + k_free[m] * penalty, it, new_pick == m))
             if np.isfinite(out["bic"][c]) and new_pick not in scored[c]:
                 model[c], model_theta[c] = new_pick, out["theta"][c, out["best"][c]]
                 weights[c] = None
                 settled = False
         if settled:
             break
-    # each channel's fit: its best-scoring weight model, from the round that used its weights
+    # each channel's fit: its best-scoring (self-consistent) weight model, from the round that
+    # used its weights
     chosen = []
     for c in range(n_ch):
         finite = {m: v for m, v in scored[c].items() if np.isfinite(v[0])}
         if not finite:
             chosen.append((0, int(rounds[0]["best"][c])))
             continue
-        m, (_, it) = min(finite.items(), key=lambda kv: kv[1][0])
+        finite = {m: v for m, v in finite.items() if v[2]} or finite
+        m, (_, it, _) = min(finite.items(), key=lambda kv: kv[1][0])
         pick, _ = _better_start(rounds[it]["chi2"][c], rounds[it]["ok"][c], nc)
         chosen.append((it, int(pick[m])))
 
@@ -528,8 +552,7 @@ def _model_average(theta, chi2, ok, jac, masks, feasible, k_free, penalty, n_tau
     sum_m w_m sqrt(Var_m + (v_m - v_avg)^2), which carries the selection uncertainty the
     selected model's interval leaves out. Linear scale, clipped at 0."""
     nc = len(k_free)
-    pick, c2_best = _better_start(chi2, ok & np.concatenate([feasible, feasible]), nc)
-    c2 = np.where(ok, chi2, np.inf)
+    pick, c2_best = _better_start(chi2, ok & np.tile(feasible, _N_STARTS), nc)
     bic = c2_best + k_free * penalty
     w = np.where(np.isfinite(bic), np.exp(-0.5 * (bic - np.min(bic))), 0.0)
     w = w / w.sum()
@@ -538,7 +561,7 @@ def _model_average(theta, chi2, ok, jac, masks, feasible, k_free, penalty, n_tau
         j = pick[m]
         active = masks[j] > 0.5
         var_ln = np.zeros(6)
-        var_ln[active] = np.diagonal(_param_cov(jac[j], active, c2[j], n_tau)[0])
+        var_ln[active] = np.diagonal(_param_cov(jac[j], active, c2_best[m], n_tau)[0])
         v = np.where(active[:5], np.exp(theta[j][:5]), 0.0)
         vals[m], var[m] = v, v**2 * var_ln[:5]
     mean = w @ vals

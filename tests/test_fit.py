@@ -259,3 +259,41 @@ def test_intervals_are_likelihood_ratio_bounds(arw_rrw_log, monkeypatch):
     i_n = F.TERMS.index("N")
     half = z * np.sqrt(cov[i_n, i_n])
     np.testing.assert_allclose([theta[i_n] - lo[i_n], hi[i_n] - theta[i_n]], half, rtol=0.02)
+
+
+def test_fit_is_the_pick_under_its_own_weights(monkeypatch):
+    """The stage-2 weights come from one model; the fit must be a model that those weights,
+    its own, also pick: no model one term away (started nested, from the fit with the added
+    term at 1/10 of its tangent value) has a lower BIC under them. The log is one of
+    benchmark (b) (seed 1000 ord('b') + 22) where the fit used to keep N + B, whose own
+    weights favoured N + B + K by 16 in BIC, with B 6% high and an interval that missed the
+    truth."""
+    p = gj.NoiseParams(N=1e-3, B=2e-3, f0=0.1, K=2e-4)
+    x = np.asarray(gj.simulate(jax.random.key(1000 * ord("b") + 22), p, FS, 1 << 19))
+    av = gj.allan_variance(x, FS)
+    seen = []
+    original = F._profile_intervals
+
+    def spy(theta, cov, mask, y, w, d, chi2, dof, z):
+        seen.append((theta, mask, y, w, d, chi2))
+        return original(theta, cov, mask, y, w, d, chi2, dof, z)
+
+    monkeypatch.setattr(F, "_profile_intervals", spy)
+    fit = fitting.fit_allan(av)
+    (theta, mask, y, w, d, chi2), = seen
+    assert set(fit.terms) == {"N", "B", "K"} and fit.f0_resolved
+    assert float(fit.ci_low.B) < 2e-3 < float(fit.ci_high.B)
+    penalty = np.log(len(np.asarray(av.tau)))
+    tenth = F._tangent_start(np.asarray(av.tau), np.asarray(av.avar)) + np.log(0.1)
+    bic = chi2 + mask.sum() * penalty
+    for i in range(6):
+        other = mask.copy()
+        other[i] = 1.0 - other[i]
+        if other[2] < 0.5:
+            other[5] = 0.0  # no cutoff without the bias instability
+        if np.array_equal(other, mask):
+            continue
+        start = np.where(mask > 0.5, theta, tenth)
+        start[5] = theta[5] if mask[5] > 0.5 else tenth[5] - np.log(0.1)
+        c2 = float(F._fit_holding(jnp.asarray(start), jnp.zeros(6), jnp.asarray(other), y, w, d))
+        assert bic <= c2 + other.sum() * penalty, (F.TERMS + ("f0",))[i]
