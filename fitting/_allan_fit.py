@@ -436,8 +436,7 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
     # tangent value. Starts from the tangent values alone can all fall into a basin where a
     # rising term took over the curve (K large, B and f0 collapsed: chi^2 536 against 44 in a
     # log of benchmark (b)), and the better model then never gets its own weights.
-    tenth = start + math.log(0.1)
-    tenth[:, 5] = start[:, 5]
+    tenth = scaled[1][:, 0]  # stage 1's second start: each term at 1/10 of its tangent value
     ch = np.arange(n_ch)
     model = [int(first["best"][c] % nc) if np.isfinite(first["bic"][c]) else None
              for c in range(n_ch)]
