@@ -649,8 +649,7 @@ def _f0_lower_bound(theta, mask, y, w, d, chi2_plateau, confidence, tau, fs):
     theta0[:, 5] = np.log(grid)
     holds = np.zeros_like(masks)
     holds[:, 5] = 1.0
-    chi2 = np.asarray(_profile(jnp.asarray(theta0), jnp.asarray(holds), jnp.asarray(masks),
-                               y, w, d))
+    chi2 = _profile_batch(theta0, holds, masks, y, w, d)
     ok = chi2 - chi2_plateau <= crit
     return float(grid[np.argmax(ok)]) if ok.any() else float(hi)
 

@@ -284,7 +284,8 @@ def test_fit_is_the_pick_under_its_own_weights(monkeypatch):
     assert set(fit.terms) == {"N", "B", "K"} and fit.f0_resolved
     assert float(fit.ci_low.B) < 2e-3 < float(fit.ci_high.B)
     penalty = np.log(len(np.asarray(av.tau)))
-    tenth = F._tangent_start(np.asarray(av.tau), np.asarray(av.avar)) + np.log(0.1)
+    tangent = F._tangent_start(np.asarray(av.tau), np.asarray(av.avar))
+    tenth = tangent + np.log(0.1)
     bic = chi2 + mask.sum() * penalty
     for i in range(6):
         other = mask.copy()
@@ -294,6 +295,6 @@ def test_fit_is_the_pick_under_its_own_weights(monkeypatch):
         if np.array_equal(other, mask):
             continue
         start = np.where(mask > 0.5, theta, tenth)
-        start[5] = theta[5] if mask[5] > 0.5 else tenth[5] - np.log(0.1)
+        start[5] = theta[5] if mask[5] > 0.5 else tangent[5]
         c2 = float(F._fit_holding(jnp.asarray(start), jnp.zeros(6), jnp.asarray(other), y, w, d))
         assert bic <= c2 + other.sum() * penalty, (F.TERMS + ("f0",))[i]
