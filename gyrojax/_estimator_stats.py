@@ -28,6 +28,8 @@ piecewise polynomial in l there, good to 1e-5 (tested against the all-integer su
 Quantization's covariance sits on 9 isolated lags and is added there exactly.
 """
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -48,12 +50,16 @@ def _flicker_f(x):
     return jnp.where(small, -(x**2) / 6.0 + x**4 / 90.0, closed)
 
 
-def _generalised_cov(params: NoiseParams, s, tau0, fs):
-    """G(s) of the phase [u^2 s^2] at lag s samples (any real s)."""
+def _generalised_cov(params: NoiseParams, s, tau0, fs, with_flicker: bool = True):
+    """G(s) of the phase [u^2 s^2] at lag s samples (any real s); `with_flicker` False leaves
+    out the bias-instability part (for B = 0: its transcendental functions are about 98% of
+    the cost)."""
     a = jnp.abs(s)
     quant = jnp.where(a == 0, params.Q**2, 0.0)
     white = -0.5 * params.N**2 * tau0 * a
     walk = params.K**2 * tau0**3 * (a**3 - a) / 12.0
+    if not with_flicker:
+        return quant + white + walk
     t = a * tau0
     f0 = jnp.minimum(params.f0, fs / 2.0)
     safe_t = jnp.where(t > 0, t, 1.0)
@@ -64,7 +70,7 @@ def _generalised_cov(params: NoiseParams, s, tau0, fs):
     return quant + white + walk + flicker
 
 
-def _pair_moments(params: NoiseParams, m_i, m_j, n_i, n_j, tau0, fs):
+def _pair_moments(params: NoiseParams, m_i, m_j, n_i, n_j, tau0, fs, with_flicker):
     """For one pair of cluster sizes: c_ij(0) and the lag sums sum N c^2 and sum N c."""
     reach = 2.0 * (m_i + m_j)
     lo = jnp.maximum(-(n_i - 1.0), -reach)
@@ -79,13 +85,18 @@ def _pair_moments(params: NoiseParams, m_i, m_j, n_i, n_j, tau0, fs):
     w = jnp.where((idx == 0) | (idx == last), w - 0.5 * (step - 1.0), w)
     offsets = (jnp.asarray([0.0, 1.0, 2.0])[None, :] * m_j
                - jnp.asarray([0.0, 1.0, 2.0])[:, None] * m_i)  # q - p, (3, 3)
-    cc = jnp.asarray(_COEF[:, None] * _COEF[None, :])
 
     smooth = eqx.tree_at(lambda pr: pr.Q, params, jnp.zeros_like(params.Q))
 
     def c_at(pr, lags):
-        g = _generalised_cov(pr, lags[:, None, None] + offsets, tau0, fs)
-        return jnp.sum(g * cc, axis=(-2, -1))
+        # the 9 terms summed one by one: XLA fuses them into one loop over the lags, where a
+        # (lags, 3, 3) array and its reduction ran 10x slower
+        total = jnp.zeros_like(lags)
+        for p in range(3):
+            for q in range(3):
+                g = _generalised_cov(pr, lags + offsets[p, q], tau0, fs, with_flicker)
+                total = total + _COEF[p] * _COEF[q] * g
+        return total
 
     def count(lags):
         return jnp.maximum(0.0, jnp.minimum(n_i, n_j - lags) - jnp.maximum(0.0, -lags))
@@ -106,10 +117,10 @@ def _pair_moments(params: NoiseParams, m_i, m_j, n_i, n_j, tau0, fs):
     return c0, sum_c2, sum_c
 
 
-@jax.jit
-def _moments(params: NoiseParams, m_i, m_j, n_i, n_j, tau0, fs):
+@functools.partial(jax.jit, static_argnames="with_flicker")
+def _moments(params: NoiseParams, m_i, m_j, n_i, n_j, tau0, fs, with_flicker: bool):
     def one(args):
-        return _pair_moments(params, *args, tau0, fs)
+        return _pair_moments(params, *args, tau0, fs, with_flicker)
 
     return jax.lax.map(one, (m_i, m_j, n_i, n_j), batch_size=128)
 
@@ -131,21 +142,27 @@ def estimator_covariance(params: NoiseParams, m, n_samples: int, fs: float):
     n_tau = m.shape[0]
     iu, ju = np.triu_indices(n_tau)
     n_terms = n_samples + 1.0 - 2.0 * m
-    tau0 = 1.0 / fs
     # the pairs padded to a multiple of 512 (repeating the last, dropped after): tau grids of
     # different lengths share one compiled function
-    n_pairs = iu.size
-    pad = (-n_pairs) % 512
-    c0, sum_c2, sum_c = (a[:n_pairs] for a in _moments(params, *(
-        jnp.asarray(np.pad(a, (0, pad), mode="edge")) for a in (
-            m[iu], m[ju], n_terms[iu], n_terms[ju])), tau0, float(fs)))
-    mu = params.R * jnp.asarray(m) ** 2 * tau0**2
+    pad = (-iu.size) % 512
+    with_flicker = isinstance(params.B, jax.core.Tracer) or bool(np.any(np.asarray(params.B)))
+    moments = _moments(params, *(jnp.asarray(np.pad(a, (0, pad), mode="edge")) for a in (
+        m[iu], m[ju], n_terms[iu], n_terms[ju])), 1.0 / fs, float(fs), with_flicker)
+    return _assemble(moments, params.R, m, n_terms, 1.0 / fs)
+
+
+@jax.jit
+def _assemble(moments, ramp, m, n_terms, tau0):
+    """(avar, edf, cov_ln) from the pairs' moments (upper triangle, row by row, padded)."""
+    n_tau = m.shape[0]
+    iu, ju = np.triu_indices(n_tau)
+    c0, sum_c2, sum_c = (a[:iu.size] for a in moments)
+    mu = ramp * m**2 * tau0**2
     diag = iu == ju
     c_diag = jnp.zeros(n_tau).at[iu[diag]].set(c0[diag])
-    mean_s = jnp.asarray(n_terms) * (c_diag + mu**2)
+    mean_s = n_terms * (c_diag + mu**2)
     cov_pairs = 2.0 * sum_c2 + 4.0 * mu[iu] * mu[ju] * sum_c
     cov_s = jnp.zeros((n_tau, n_tau)).at[iu, ju].set(cov_pairs).at[ju, iu].set(cov_pairs)
-    avar = mean_s / (jnp.asarray(n_terms) * 2.0 * jnp.asarray(m) ** 2 * tau0**2)
+    avar = mean_s / (n_terms * 2.0 * m**2 * tau0**2)
     edf = 2.0 * mean_s**2 / jnp.diagonal(cov_s)
     return avar, edf, cov_s / (mean_s[:, None] * mean_s[None, :])
-
