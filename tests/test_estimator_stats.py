@@ -73,6 +73,27 @@ def test_flicker_is_the_continuous_band_limited_form(f0):
     np.testing.assert_allclose(avar[MS >= 13], sampled[MS >= 13], rtol=5e-3)
 
 
+def test_flicker_kernel_equals_the_sine_cosine_integral_form():
+    """The generalised covariance's F(x) = int_0^x (sin^2 u - u^2) / u^3 du, written on sin x
+    and cos x, against scipy's `sici` closed form over x in [1e-2, 1e10] (each branch of the
+    rational approximations and their joins at 2x = 4 and 8) to 1e-14 absolute (F is O(1)
+    to O(20) there), and against quadrature of the integral at a few points."""
+    from scipy.integrate import quad
+    from scipy.special import sici
+
+    import gyrojax._estimator_stats as es
+
+    x = np.concatenate([np.logspace(-2, 10, 20001), [2.0 - 1e-9, 2.0, 2.0 + 1e-9, 4.0 - 1e-9,
+                                                     4.0, 4.0 + 1e-9]])
+    cin = np.euler_gamma + np.log(2 * x) - sici(2 * x)[1]
+    ref = 1.5 - np.sin(x) ** 2 / (2 * x**2) - np.sin(2 * x) / (2 * x) - cin
+    np.testing.assert_allclose(np.asarray(es._flicker_f(x)), ref, rtol=0, atol=1e-14)
+    for xi in (0.5, 3.0, 7.0):
+        val, _ = quad(lambda u: (np.sin(u) ** 2 - u**2) / u**3, 0.0, xi, epsabs=1e-14,
+                      epsrel=1e-13)
+        np.testing.assert_allclose(float(es._flicker_f(np.array(xi))), val, rtol=1e-11)
+
+
 def test_subsampled_lag_sums_match_the_all_integer_sum(monkeypatch):
     """Beyond 513 lags the sums are trapezoid rules; against every integer lag they agree to
     1e-4 on the EDF and correlations, quantization's spikes included."""
