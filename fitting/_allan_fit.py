@@ -143,16 +143,47 @@ def _residuals(theta, args):
 
 
 _SOLVER = optx.LevenbergMarquardt(rtol=1e-8, atol=1e-8)
+# Levenberg-Marquardt steps per pass, and passes. Under vmap a batch of solves runs until its
+# slowest member stops, and the slowest (a term drifting to 0 along a flat direction) take
+# 4-8x the median's ~50 steps: so every solve gets one pass, and only the few still running
+# continue, from where they stopped, in small batches of their own.
+_STEPS = 100
+_PASSES = 4
+_FLAT_BATCH = 64
 
 
-def _solve_one(theta0, mask, y, w, d: _Design):
-    sol = optx.least_squares(_residuals, _SOLVER, theta0, args=(mask, theta0, y, w, d),
-                             max_steps=400, throw=False)
+def _solve_one(start, anchor, mask, y, w, d: _Design):
+    """One pass from `start` (the weak prior centred on `anchor`): the solution, chi^2,
+    residuals, Jacobian, converged, and whether it stopped at the step limit."""
+    sol = optx.least_squares(_residuals, _SOLVER, start, args=(mask, anchor, y, w, d),
+                             max_steps=_STEPS, throw=False)
     theta = sol.value
     r = _fit_residuals(theta, mask, y, w, d)
     jac = jax.jacfwd(lambda t: _fit_residuals(t, mask, y, w, d))(theta)
     ok = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(r))
-    return theta, jnp.sum(r * r), r, jac, ok
+    return theta, jnp.sum(r * r), r, jac, ok, sol.result == optx.RESULTS.max_steps_reached
+
+
+def _continue_passes(out, anchor, problem, solve, n_more):
+    """Run further passes on the problems of `out` (arrays whose leading axes index them,
+    last iterate first, the step-limit flag last) that stopped at the step limit, in
+    batches of _FLAT_BATCH (padded by repeating the first). `problem(idx)` gives the per-
+    problem arguments after (start, anchor) for the index array `idx`; `solve` is the
+    vmapped pass."""
+    more = out[-1]
+    for _ in range(n_more):
+        todo = np.argwhere(more)
+        if todo.size == 0:
+            break
+        for lo in range(0, len(todo), _FLAT_BATCH):
+            idx = todo[lo:lo + _FLAT_BATCH]
+            pad = np.concatenate([idx, np.repeat(idx[:1], _FLAT_BATCH - len(idx), 0)])
+            key = tuple(pad.T)
+            res = solve(jnp.asarray(out[0][key]), jnp.asarray(anchor[key]), *problem(key))
+            for a, v in zip(out, res):
+                a[tuple(idx.T)] = np.asarray(v)[:len(idx)]
+        more = out[-1]
+    return out
 
 
 def _candidate_masks(terms, fit_f0: bool) -> np.ndarray:
@@ -320,8 +351,24 @@ def _first_crossing(excess, steps, crit, origin):
 
 
 # channels x (candidates x starts): one compile fits every channel and every candidate
-_solve_all = eqx.filter_jit(jax.vmap(jax.vmap(_solve_one, in_axes=(0, 0, None, None, None)),
-                                     in_axes=(0, None, 0, 0, None)))
+_solve_nested = eqx.filter_jit(jax.vmap(jax.vmap(_solve_one, in_axes=(0, 0, 0, None, None,
+                                                                      None)),
+                                        in_axes=(0, 0, None, 0, 0, None)))
+_solve_flat = eqx.filter_jit(jax.vmap(_solve_one, in_axes=(0, 0, 0, 0, 0, None)))
+
+
+def _solve_all(theta0, masks, y, w, d):
+    """Every channel (y, w) x every problem (theta0 row, mask) from theta0, to convergence or
+    _PASSES passes: (theta, chi2, r, jac, ok) as numpy arrays, channels first."""
+    anchor = np.asarray(theta0)
+    out = [np.array(a) for a in _solve_nested(theta0, theta0, masks, y, w, d)]
+    masks_np = np.asarray(masks)
+
+    def problem(key):
+        c, j = key
+        return jnp.asarray(masks_np[j]), y[c], w[c], d
+
+    return _continue_passes(out, anchor, problem, _solve_flat, _PASSES - 1)[:5]
 
 
 def _better_start(chi2, ok, nc):
@@ -406,10 +453,8 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
 
     def run(w, y, theta0):
         theta, chi2, r, jac, ok = _solve_all(jnp.asarray(theta0), all_masks, y, w, d)
-        theta, chi2, ok = np.asarray(theta), np.asarray(chi2), np.asarray(ok)
         best, bic = _select(chi2, ok, feasible, k_free, penalty)
-        return dict(best=best, bic=bic, theta=theta, chi2=chi2, ok=ok, r=np.asarray(r),
-                    jac=np.asarray(jac))
+        return dict(best=best, bic=bic, theta=theta, chi2=chi2, ok=ok, r=r, jac=jac)
 
     # Stage 1: each tau on its own, with the EDF of the measured curve's noise type.
     y = jnp.asarray(_pad_y(np.stack([np.log(avar), edf], axis=1), n_pad))  # (C, 2, n_pad)
@@ -616,26 +661,46 @@ def _upper_bounds(theta, mask, requested, y, w, d, chi2, dof, z, start, high) ->
     return NoiseParams(**values, f0=float(high.f0))
 
 
-def _fit_holding(theta0, hold, mask, y, w, d):
-    """chi^2 of the best fit with the coordinates where `hold` is 1 held at theta0's values."""
+def _holding_pass(start, anchor, hold, mask, y, w, d):
+    """One pass of the fit with the coordinates where `hold` is 1 held at anchor's values:
+    (last iterate, chi^2, stopped at the step limit)."""
     def res(t, args):
-        return _residuals(jnp.where(hold > 0.5, theta0, t), (mask, theta0, y, w, d))
+        return _residuals(jnp.where(hold > 0.5, anchor, t), (mask, anchor, y, w, d))
 
-    sol = optx.least_squares(res, _SOLVER, theta0, max_steps=400, throw=False)
-    r = _fit_residuals(jnp.where(hold > 0.5, theta0, sol.value), mask, y, w, d)
-    return jnp.sum(r * r)
+    sol = optx.least_squares(res, _SOLVER, start, max_steps=_STEPS, throw=False)
+    r = _fit_residuals(jnp.where(hold > 0.5, anchor, sol.value), mask, y, w, d)
+    return sol.value, jnp.sum(r * r), sol.result == optx.RESULTS.max_steps_reached
 
 
-_profile = eqx.filter_jit(jax.vmap(_fit_holding, in_axes=(0, 0, 0, None, None, None)))
+def _fit_holding(theta0, hold, mask, y, w, d):
+    """chi^2 of the best fit with the coordinates where `hold` is 1 held at theta0's values
+    (one problem, all passes)."""
+    start = theta0
+    for _ in range(_PASSES):
+        start, chi2, more = _holding_pass(start, theta0, hold, mask, y, w, d)
+        if not bool(more):
+            break
+    return chi2
+
+
+_profile = eqx.filter_jit(jax.vmap(_holding_pass, in_axes=(0, 0, 0, 0, None, None, None)))
 
 
 def _profile_batch(thetas, holds, masks, y, w, d, multiple: int = 64) -> np.ndarray:
-    """`_profile` on a list of problems, padded to a multiple of `multiple` (the first problem
-    repeated, dropped after) so that batches of different sizes share few compiled shapes."""
+    """`_fit_holding` on a list of problems, padded to a multiple of `multiple` (the first
+    problem repeated, dropped after) so that batches of different sizes share few compiled
+    shapes; the first pass on all, further ones on the problems still running."""
     n = len(thetas)
     pad = (-n) % multiple
-    stack = [np.array(list(a) + [a[0]] * pad) for a in (thetas, holds, masks)]
-    return np.asarray(_profile(*(jnp.asarray(a) for a in stack), y, w, d))[:n]
+    thetas, holds, masks = (np.array(list(a) + [a[0]] * pad) for a in (thetas, holds, masks))
+    out = [np.array(a) for a in _profile(*(jnp.asarray(a) for a in (thetas, thetas, holds,
+                                                                        masks)), y, w, d)]
+
+    def problem(key):
+        (i,) = key
+        return jnp.asarray(holds[i]), jnp.asarray(masks[i]), y, w, d
+
+    return _continue_passes(out, thetas, problem, _profile, _PASSES - 1)[1][:n]
 
 
 def _f0_lower_bound(theta, mask, y, w, d, chi2_plateau, confidence, tau, fs):
