@@ -1,9 +1,11 @@
 """Speed of the Monte-Carlo over array sizes: runs x steps per second of the one compiled,
-vmapped, mask-padded filter that `fitting.monte_carlo` runs, against a Python loop over the same
-filter (`gyrojax.kalman_filter`, one call per run and size, each size compiled once) and
-against dynamax `lgssm_filter` under `vmap` (over runs; one call per size, as dynamax has no
-mask). All three on the same simulated logs; the rates are checked to agree first. Then one
-end-to-end `monte_carlo` call (simulation, filtering, Allan fits) for scale.
+mask-padded filter that `fitting.monte_carlo` runs (`shared_gain_rates`: the covariance
+recursion once per size, shared by the runs), and of the same padded filter vmapped over runs
+(each run its own covariance), against a Python loop over the same filter
+(`gyrojax.kalman_filter`, one call per run and size, each size compiled once) and against
+dynamax `lgssm_filter` under `vmap` (over runs; one call per size, as dynamax has no mask). All
+on the same simulated logs; the rates are checked to agree first. Then one end-to-end
+`monte_carlo` call (simulation, filtering, Allan fits) for scale.
 
 Usage: python benchmarks/bench_montecarlo.py [--runs 256] [--steps 10000] [--record]
 """
@@ -45,7 +47,7 @@ def main():
 
     import fitting
     import gyrojax as gj
-    from fitting._montecarlo import _padded_model, _stack, padded_filter
+    from fitting._montecarlo import _padded_model, _stack, padded_filter, shared_gain_rates
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from bench_kalman import _dynamax_filter
@@ -62,6 +64,12 @@ def main():
     keys = jax.random.split(jax.random.PRNGKey(0), runs)
     z = jax.vmap(lambda k: gj.simulate(k, p, fs, steps))(keys)  # (runs, T, n_max)
 
+    # time-major, runs last, as monte_carlo simulates them
+    z_time = jax.block_until_ready(jnp.transpose(z, (1, 2, 0)))
+    shared = jax.jit(lambda zz: jax.vmap(
+        lambda m, mr: shared_gain_rates(m, zz, mr, True))(stacked, masks))
+    t_shared = _best(lambda: shared(z_time))
+    out_shared = np.asarray(shared(z_time)).transpose(2, 0, 1)  # (runs, sizes, T)
     ours = jax.jit(jax.vmap(lambda zz: jax.vmap(
         lambda m, mr: padded_filter(m, zz, mr, True))(stacked, masks)))
     t_ours = _best(lambda: ours(z))
@@ -87,6 +95,7 @@ def main():
     spread = np.std(loop_out)
     agree_loop = np.max(np.abs(out[0] - loop_out)) / spread
     agree_dyn = np.max(np.abs(out[0] - dyn_out)) / spread
+    agree_shared = np.max(np.abs(out_shared - out)) / spread
 
     mc_runs = 32
     t0 = time.perf_counter()
@@ -100,14 +109,16 @@ def main():
              f"jax {jax.__version__}, {jax.devices()[0].platform} x {len(jax.devices())}", "",
              "| method | runs x steps per second | ratio to the Python loop |",
              "|---|---|---|",
-             f"| gyrojax: one vmapped, mask-padded filter (all runs and sizes) | "
+             f"| gyrojax `monte_carlo`'s filter: mask-padded, the gains shared by the runs "
+             f"(all runs and sizes) | {lane_steps / t_shared:.3g} | {t_loop / t_shared:.1f}x |",
+             f"| gyrojax: the mask-padded filter vmapped over runs (each its own covariance) | "
              f"{lane_steps / t_ours:.3g} | {t_loop / t_ours:.1f}x |",
              f"| dynamax `lgssm_filter` under vmap (over runs, one call per size) | "
              f"{lane_steps / t_dyn:.3g} | {t_loop / t_dyn:.1f}x |",
              f"| Python loop over `gyrojax.kalman_filter` ({loop_runs} runs timed, scaled) | "
              f"{lane_steps / t_loop:.3g} | 1 |", "",
-             f"- rates agree: padded vs loop {agree_loop:.1e}, vs dynamax {agree_dyn:.1e} "
-             "(max / sd)",
+             f"- rates agree: padded vs loop {agree_loop:.1e}, shared gains vs padded "
+             f"{agree_shared:.1e}, padded vs dynamax {agree_dyn:.1e} (max / sd)",
              f"- end to end, `monte_carlo` of {mc_runs} runs x sizes {list(res.sizes)} "
              f"(600 s static + 30 s rate table at {fs:g} Hz each; simulation, filters, Allan "
              f"fits, first-call compilation): {t_mc:.1f} s, {mc_steps / t_mc:.3g} filter "

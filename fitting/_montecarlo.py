@@ -4,7 +4,9 @@ Each run draws one static log and one rate-table log of `max(sizes)` gyros (equi
 white noise and random walks, correlation `rho`). Every array size N uses the first N columns of
 the same draws (common random numbers: the size-to-size differences are not swamped by run-to-
 run noise), padded to the largest size with the filter's mask, so one compiled function covers
-all sizes and runs: `vmap` over sizes inside `vmap` over runs.
+all sizes and runs (`vmap` over sizes). The runs of one size share its model and mask, so they
+also share the filter's covariance recursion (`shared_gain_rates`): it runs once per size, and
+each run carries only its mean.
 
 Per run and size:
 - the static output's Allan variance, fitted (`fit_allan`, terms N and K, above the filter's
@@ -37,7 +39,7 @@ from jax.experimental.multihost_utils import process_allgather
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from gyrojax import GyroArrayModel, NoiseParams, allan_variance, fused_noise, rate_table
-from gyrojax._kalman import _filter_scan
+from gyrojax._kalman import _filter_scan, _make_update
 from gyrojax._simulate import _simulate, correlation_factor
 
 from ._allan_fit import AllanFit, fit_allan
@@ -204,30 +206,77 @@ def padded_filter(model: GyroArrayModel, z, mask_row, diagonal_r: bool):
     return xs[:, -1]
 
 
-def _make_run(p_sim, fs, n_static, truth, white_l, rrw_l, flicker, diagonal_r, rest):
-    def filter_rate(model, z, mask_row):
-        return padded_filter(model, z, mask_row, diagonal_r)
+_BLOCK = 256  # time steps whose gains are held at once: sizes x _BLOCK x (N+1) x N floats
 
-    def one_run(key, models, tuned, masks):
+
+def shared_gain_rates(model: GyroArrayModel, z, mask_row, diagonal_r: bool,
+                      block: int = _BLOCK):
+    """`padded_filter` on many logs at once, time-major: z (T, n_max, runs) -> rates (T, runs).
+
+    The filter's covariance and gains depend on the model and the mask, not on the data, so
+    the runs share them: the covariance recursion runs once, a block of steps at a time, and
+    each run carries only its mean, x <- F (x + K_k (z_k - H x)), the runs side by side as
+    the columns of one matrix. K_k is the derivative of `padded_filter`'s own update with
+    respect to z_k (the update is linear in z), so this is the same filter, to rounding."""
+    f, q, h, r = model.discrete()
+    n_steps, n, n_runs = z.shape
+    update = _make_update(h, r, False, diagonal_r)
+    fd = jnp.diagonal(f)
+    ff = jnp.outer(fd, fd)
+    x_zero, z_zero = jnp.zeros(n + 1), jnp.zeros(n)
+    present = mask_row[:, None]
+
+    def covariance_step(p, _):
+        gain, p_post = jax.jacfwd(lambda zk: update(x_zero, p, zk, mask_row), has_aux=True)(
+            z_zero)
+        return ff * p_post + q, gain
+
+    def mean_step(x, inp):  # x (n + 1, runs); H = [I | 1]
+        gain, zk = inp
+        xn = fd[:, None] * (x + gain @ (jnp.where(present, zk, 0.0) - x[:n] - x[n:]))
+        return xn, xn[n]  # read from the new carry (see _filter_scan), F undone outside
+
+    def block_step(carry, zb):
+        p, x = carry
+        p, gains = jax.lax.scan(covariance_step, p, None, length=block)
+        x, omega = jax.lax.scan(mean_step, x, (gains, zb))
+        return (p, x), omega
+
+    n_blocks = -(-n_steps // block)
+    # the last block padded with zero samples, whose rates are dropped
+    zb = jnp.pad(z, ((0, n_blocks * block - n_steps), (0, 0), (0, 0)))
+    zb = zb.reshape(n_blocks, block, n, n_runs)
+    x0 = jnp.broadcast_to(model.x0[:, None], (n + 1, n_runs))
+    _, omega = jax.lax.scan(block_step, (model.P0, x0), zb)
+    return omega.reshape(n_blocks * block, n_runs)[:n_steps] / fd[n]
+
+
+def _make_chunk(p_sim, fs, n_static, truth, white_l, rrw_l, flicker, diagonal_r, rest):
+    def simulate(key):
         k_static, k_rate = jax.random.split(key)
         static = _simulate(k_static, p_sim, fs, n_static, white_l, rrw_l, flicker, 2)
         z = truth[:, None] + _simulate(k_rate, p_sim, fs, truth.shape[0], white_l, rrw_l,
                                        flicker, 2)
+        return static, z
 
-        def rmse(est):
-            e = (est - truth)[rest:]
-            return jnp.sqrt(jnp.mean(e * e))
+    def rmse(est):  # (T, runs) -> (runs,)
+        e = (est - truth[:, None])[rest:]
+        return jnp.sqrt(jnp.mean(e * e, axis=0))
+
+    def chunk(keys, models, tuned, masks):
+        # time-major, runs last: the layout the shared-gain filter scans
+        static, z = jax.vmap(simulate, out_axes=-1)(keys)
 
         def per_size(model, tuned_model, mask_row):
-            out_static = filter_rate(model, static, mask_row)
-            return (out_static, rmse(filter_rate(model, z, mask_row)),
-                    rmse(filter_rate(tuned_model, z, mask_row)))
+            def rates(m, logs):
+                return shared_gain_rates(m, logs, mask_row, diagonal_r)
 
-        outs = jax.vmap(per_size)(models, tuned, masks)
-        e_raw = (z[:, 0] - truth)[rest:]
-        return outs + (jnp.sqrt(jnp.mean(e_raw * e_raw)),)
+            return rates(model, static), rmse(rates(model, z)), rmse(rates(tuned_model, z))
 
-    return jax.jit(jax.vmap(one_run, in_axes=(0, None, None, None)))
+        out_static, ra, rt = jax.vmap(per_size)(models, tuned, masks)  # sizes first
+        return (out_static.transpose(2, 0, 1), ra.T, rt.T, rmse(z[:, 0]))
+
+    return jax.jit(chunk)
 
 
 def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
@@ -336,7 +385,7 @@ def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
 
     lchol = correlation_factor(c_all, n_max, "rho")
     p_sim = jax.tree.map(lambda a: jnp.full(n_max, a), params.broadcast())
-    run_fn = _make_run(p_sim, jnp.asarray(fs), n_static, truth, lchol, lchol,
+    run_fn = _make_chunk(p_sim, jnp.asarray(fs), n_static, truth, lchol, lchol,
                        float(params.B) > 0, rho == 0.0, rest)
     if chunk is None:
         # simulation (flicker grid 2x, complex) and the outputs dominate: ~64 bytes per

@@ -192,9 +192,9 @@ def _whitened(h, r):
     return li @ h, li
 
 
-@eqx.filter_jit
-def _filter_scan(f, q, h, r, x0, p0, z, mask, joint: bool, full: bool,
-                 diagonal_r: bool = False):
+def _make_update(h, r, joint: bool, diagonal_r: bool):
+    """The filter's measurement update (x, p, z_k, mask_k) -> (x, p) for the three cases
+    (see the module docstring)."""
     if joint:
         def update(x, p, zk, mk):
             return _joint_update(x, p, zk, mk, h, r)
@@ -209,7 +209,13 @@ def _filter_scan(f, q, h, r, x0, p0, z, mask, joint: bool, full: bool,
 
         def update(x, p, zk, mk):
             return _sequential_update(x, p, _mv(li, zk), mk, hw, ones)[:2]
+    return update
 
+
+@eqx.filter_jit
+def _filter_scan(f, q, h, r, x0, p0, z, mask, joint: bool, full: bool,
+                 diagonal_r: bool = False):
+    update = _make_update(h, r, joint, diagonal_r)
     fd = jnp.diagonal(f)  # the model's F is diagonal: predict elementwise
     ff = jnp.outer(fd, fd)
     n = h.shape[0]

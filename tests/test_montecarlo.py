@@ -9,7 +9,7 @@ import pytest
 
 import fitting
 import gyrojax as gj
-from fitting._montecarlo import _padded_model
+from fitting._montecarlo import _padded_model, shared_gain_rates
 from gyrojax._kalman import _filter_scan
 
 FS = 100.0
@@ -35,6 +35,25 @@ def test_padded_filter_equals_the_smaller_array(rho):
     np.testing.assert_allclose(np.asarray(xs[:, n_max]), np.asarray(ref.omega), rtol=0,
                                atol=1e-11 * spread)
     np.testing.assert_allclose(np.asarray(pw), np.asarray(ref.omega_var), rtol=1e-9)
+
+
+@pytest.mark.parametrize("rho", [0.0, 0.3])
+def test_shared_gains_equal_the_filter_of_each_run(rho):
+    """`shared_gain_rates` (the covariance recursion once for all runs, a block of steps at a
+    time, each run carrying only its mean) is the filter of each run: equal to
+    `kalman_filter` on the unpadded array, run by run, to rounding (1e-11 of the rate's
+    spread), over block joins and a part-filled last block."""
+    n, n_max, runs, steps = 3, 5, 4, 2500
+    c = np.full((n, n), rho) + (1 - rho) * np.eye(n)
+    small = gj.GyroArrayModel.from_noise(gj.NoiseParams(N=np.full(n, 0.01), K=np.full(n, 1e-3)),
+                                         FS, 1.0, corr_white=c, corr_rrw=c)
+    big = _padded_model(n, np.full(n, 0.01), np.full(n, 1e-3), n_max, FS, 1.0, rho)
+    z = np.random.default_rng(1).normal(size=(runs, steps, n_max)) * 0.1
+    out = np.asarray(shared_gain_rates(big, z.transpose(1, 2, 0), np.arange(n_max) < n,
+                                       rho == 0.0, block=1024))
+    for i in range(runs):
+        ref = np.asarray(gj.kalman_filter(small, z[i, :, :n]).omega)
+        np.testing.assert_allclose(out[:, i], ref, rtol=0, atol=1e-11 * np.std(ref))
 
 
 def test_monte_carlo_improvement_follows_fused_noise():
