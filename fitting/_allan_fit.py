@@ -167,9 +167,9 @@ def _solve_one(start, anchor, mask, y, w, d: _Design):
 def _continue_passes(out, anchor, problem, solve, n_more):
     """Run further passes on the problems of `out` (arrays whose leading axes index them,
     last iterate first, the step-limit flag last) that stopped at the step limit, in
-    batches of _FLAT_BATCH (padded by repeating the first). `problem(idx)` gives the per-
-    problem arguments after (start, anchor) for the index array `idx`; `solve` is the
-    vmapped pass."""
+    batches of _FLAT_BATCH (padded by repeating the first). `problem(key)` gives the per-
+    problem arguments after (start, anchor) for `key`, a tuple of index arrays (one per
+    leading axis); `solve` is the vmapped pass."""
     more = out[-1]
     for _ in range(n_more):
         todo = np.argwhere(more)
@@ -673,8 +673,9 @@ def _holding_pass(start, anchor, hold, mask, y, w, d):
 
 
 def _fit_holding(theta0, hold, mask, y, w, d):
-    """chi^2 of the best fit with the coordinates where `hold` is 1 held at theta0's values
-    (one problem, all passes)."""
+    """chi^2 of the best fit with the coordinates where `hold` is 1 held at theta0's values:
+    one problem, all passes, unbatched (the reference the tests check profiles against;
+    the fit itself goes through `_profile_batch`)."""
     start = theta0
     for _ in range(_PASSES):
         start, chi2, more = _holding_pass(start, theta0, hold, mask, y, w, d)
@@ -687,14 +688,15 @@ _profile = eqx.filter_jit(jax.vmap(_holding_pass, in_axes=(0, 0, 0, 0, None, Non
 
 
 def _profile_batch(thetas, holds, masks, y, w, d, multiple: int = 64) -> np.ndarray:
-    """`_fit_holding` on a list of problems, padded to a multiple of `multiple` (the first
-    problem repeated, dropped after) so that batches of different sizes share few compiled
-    shapes; the first pass on all, further ones on the problems still running."""
+    """What `_fit_holding` gives, for a list of problems, padded to a multiple of `multiple`
+    (the first problem repeated, dropped after) so that batches of different sizes share few
+    compiled shapes; the first pass on all, further ones on the problems still running."""
     n = len(thetas)
     pad = (-n) % multiple
     thetas, holds, masks = (np.array(list(a) + [a[0]] * pad) for a in (thetas, holds, masks))
     out = [np.array(a) for a in _profile(*(jnp.asarray(a) for a in (thetas, thetas, holds,
                                                                         masks)), y, w, d)]
+    out[-1][n:] = False  # the padding is never continued
 
     def problem(key):
         (i,) = key

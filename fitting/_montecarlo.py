@@ -197,9 +197,10 @@ def _tracking_time(model: GyroArrayModel) -> float:
 
 
 def padded_filter(model: GyroArrayModel, z, mask_row, diagonal_r: bool):
-    """The fused rate of a padded model (`_padded_model`) on z (T, n_max), gyros where
-    `mask_row` is False left out. `diagonal_r` (uncorrelated white noise) takes the filter's
-    structured H rows, about 2x faster under `vmap` than the whitened dense rows."""
+    """The fused rate of a padded model (`_padded_model`) on one log z (T, n_max), gyros
+    where `mask_row` is False left out: the per-run reference for `shared_gain_rates`.
+    `diagonal_r` (uncorrelated white noise) takes the filter's structured H rows, about 2x
+    faster under `vmap` than the whitened dense rows."""
     f, q, h, r = model.discrete()
     mask = jnp.broadcast_to(mask_row, z.shape)
     xs, _ = _filter_scan(f, q, h, r, model.x0, model.P0, z, mask, False, False, diagonal_r)
@@ -385,8 +386,8 @@ def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
 
     lchol = correlation_factor(c_all, n_max, "rho")
     p_sim = jax.tree.map(lambda a: jnp.full(n_max, a), params.broadcast())
-    run_fn = _make_chunk(p_sim, jnp.asarray(fs), n_static, truth, lchol, lchol,
-                       float(params.B) > 0, rho == 0.0, rest)
+    chunk_fn = _make_chunk(p_sim, jnp.asarray(fs), n_static, truth, lchol, lchol,
+                           float(params.B) > 0, rho == 0.0, rest)
     if chunk is None:
         # simulation (flicker grid 2x, complex) and the outputs dominate: ~64 bytes per
         # sample per gyro and run
@@ -416,7 +417,7 @@ def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
             k = jnp.concatenate([k, jnp.repeat(k[-1:], chunk - k.shape[0], axis=0)])
         say(f"runs {lo + 1}-{hi} of {runs}: simulating and filtering ({n_dev} "
             f"device{'s' if n_dev > 1 else ''})")
-        outs = process_allgather(run_fn(_global(k, shard), *consts), tiled=True)
+        outs = process_allgather(chunk_fn(_global(k, shard), *consts), tiled=True)
         out_static, ra, rt, rr = (np.asarray(a) for a in outs)
         m = hi - lo
         rmse_a[lo:hi], rmse_t[lo:hi], rmse_raw[lo:hi] = ra[:m], rt[:m], rr[:m]

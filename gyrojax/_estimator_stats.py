@@ -72,6 +72,7 @@ _GD8 = [1.0, 1.68548898811011640017E0, 4.87852258695304967486E-1, 4.679131942596
         1.90284426674399523638E-3, 3.68475504442561108162E-5, 3.57043223443740838771E-7,
         1.72693748966316146736E-9, 3.87830166023954706752E-12, 3.14040098946363335242E-15]
 
+
 def _poly(c, t):
     """Horner's rule, highest power first."""
     acc = jnp.full_like(t, c[0])
@@ -103,7 +104,7 @@ def _flicker_f(x):
     return jnp.where(small, -(x**2) / 6.0 + x**4 / 90.0, closed)
 
 
-def _generalised_cov(params: NoiseParams, s, tau0, fs, with_flicker: bool = True):
+def _generalised_cov(params: NoiseParams, s, tau0, fs, with_flicker: bool):
     """G(s) of the phase [u^2 s^2] at lag s samples (any real s); `with_flicker` False leaves
     out the bias-instability part (for B = 0: its transcendental functions are about 98% of
     the cost)."""
@@ -192,7 +193,7 @@ def estimator_covariance(params: NoiseParams, m, n_samples: int, fs: float):
     iu, ju = np.triu_indices(n_tau)
     n_terms = n_samples + 1.0 - 2.0 * m
     # the pairs padded to a multiple of 512 (repeating the last, dropped after): tau grids of
-    # different lengths share one compiled function
+    # different lengths share one compiled `_moments` (the cheap assembly compiles per length)
     pad = (-iu.size) % 512
     with_flicker = isinstance(params.B, jax.core.Tracer) or bool(np.any(np.asarray(params.B)))
     moments = _moments(params, *(jnp.asarray(np.pad(a, (0, pad), mode="edge")) for a in (

@@ -75,9 +75,11 @@ def test_flicker_is_the_continuous_band_limited_form(f0):
 
 def test_flicker_kernel_equals_the_sine_cosine_integral_form():
     """The generalised covariance's F(x) = int_0^x (sin^2 u - u^2) / u^3 du, written on sin x
-    and cos x, against scipy's `sici` closed form over x in [1e-2, 1e10] (each branch of the
-    rational approximations and their joins at 2x = 4 and 8) to 1e-14 absolute (F is O(1)
-    to O(20) there), and against quadrature of the integral at a few points."""
+    and cos x, against the closed form through scipy's `sici` over x in [1e-2, 1e10] (each
+    branch of the rational approximations and their joins at 2x = 4 and 8) to 1e-14
+    absolute (|F| runs from 2e-5 to 23 there; the two differ by at most 1.8e-15, rounding in
+    the closed form's cancelling terms), and, independently of Cephes' approximations,
+    against quadrature of the integral at a few points."""
     from scipy.integrate import quad
     from scipy.special import sici
 

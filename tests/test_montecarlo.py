@@ -56,6 +56,50 @@ def test_shared_gains_equal_the_filter_of_each_run(rho):
         np.testing.assert_allclose(out[:, i], ref, rtol=0, atol=1e-11 * np.std(ref))
 
 
+def test_compiled_chunk_equals_the_filter_run_by_run():
+    """`monte_carlo`'s compiled chunk (each run's draws, the shared-gain filter vmapped over
+    sizes at its default block, the RMSEs) against `padded_filter` run by run and size by
+    size on the same draws: the static outputs (runs, sizes, T) to rounding, over a
+    part-filled last block, and the rate-table RMSEs."""
+    import jax
+    import jax.numpy as jnp
+
+    from fitting._montecarlo import _make_chunk, _stack, padded_filter
+    from gyrojax._simulate import _simulate, correlation_factor
+
+    sizes, n_max, rho, n_static, rest = [1, 2, 3], 3, 0.3, 700, 50
+    models = [_padded_model(n, np.full(n, 0.01), np.full(n, 1e-3), n_max, FS, 1.0, rho)
+              for n in sizes]
+    masks = np.arange(n_max)[None, :] < np.asarray(sizes)[:, None]
+    lchol = correlation_factor(np.full((n_max, n_max), rho) + (1 - rho) * np.eye(n_max),
+                               n_max, "rho")
+    p_sim = jax.tree.map(lambda a: jnp.full(n_max, a), P.broadcast())
+    truth = jnp.asarray(np.sin(np.arange(400) / 30.0))
+    fs = jnp.asarray(FS)
+    chunk = _make_chunk(p_sim, fs, n_static, truth, lchol, lchol, False, False, rest)
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    out_static, ra, _, rr = (np.asarray(a) for a in chunk(keys, _stack(models), _stack(models),
+                                                           jnp.asarray(masks)))
+    assert out_static.shape == (2, len(sizes), n_static)
+
+    def rmse(e):
+        return np.sqrt(np.mean(np.asarray(e)[rest:] ** 2))
+
+    by_size = jax.jit(jax.vmap(lambda m, mr, x: padded_filter(m, x, mr, False),
+                               in_axes=(0, 0, None)))
+    for r, key in enumerate(keys):
+        k_static, k_rate = jax.random.split(key)
+        static = _simulate(k_static, p_sim, fs, n_static, lchol, lchol, False, 2)
+        z = truth[:, None] + _simulate(k_rate, p_sim, fs, truth.shape[0], lchol, lchol, False, 2)
+        assert rr[r] == pytest.approx(rmse(z[:, 0] - truth), rel=1e-12)
+        ref_static = np.asarray(by_size(_stack(models), jnp.asarray(masks), static))
+        ref_rate = np.asarray(by_size(_stack(models), jnp.asarray(masks), z))
+        for s in range(len(sizes)):
+            np.testing.assert_allclose(out_static[r, s], ref_static[s], rtol=0,
+                                       atol=1e-11 * np.std(ref_static[s]))
+            assert ra[r, s] == pytest.approx(rmse(ref_rate[s] - truth), rel=1e-10)
+
+
 def test_monte_carlo_improvement_follows_fused_noise():
     """The fitted ARW of the fused static output improves with N as `fused_noise` says.
 
