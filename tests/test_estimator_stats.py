@@ -144,6 +144,41 @@ def test_correlations_match_monte_carlo(params):
 
 
 @pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="known: the lag sums stop at 2 (m_i + m_j), but below "
+                   "tau ~ 1 / f0 band-limited flicker's second differences stay correlated "
+                   "out to about fs / f0 lags: the short taus' variances come out too small")
+def test_band_limited_flicker_variances_and_correlations_match_monte_carlo():
+    """Flicker alone with its cutoff inside the tau range (f0 = 5 Hz at 100 Hz), 300
+    simulated logs. The variance of ln AVAR at every tau within 4 standard errors of a
+    sample variance (from the sample's own fourth moment: ln AVAR is skewed at few degrees
+    of freedom), and every correlation within 4 sampling errors of a correlation,
+    (1 - rho^2) / sqrt(300), plus 0.01.
+
+    Fails today (strict xfail, so a fix must remove the mark): the lag sums stop where the
+    other terms' covariance ends, 2 (m_i + m_j), while below tau ~ 1 / f0 the flicker rate is
+    smooth and its second differences stay correlated out to about fs / f0 lags; the model's
+    variance is 2x too small at m = 1 here (70x for fs / f0 = 1000) and some correlations
+    come out above 1. Summing further by differencing G is not the fix: at lags l >> m the
+    9-term combination cancels to (m / l)^4 of G, below double precision at l ~ 10^4 m, so
+    the tail needs G in closed form."""
+    runs, n, fs = 300, 1 << 15, 100.0
+    params = gj.NoiseParams(B=1e-3, f0=5.0)
+    keys = jax.random.split(jax.random.key(11), runs)
+    logs = np.asarray(jax.vmap(lambda k: gj.simulate(k, params, fs, n))(keys))
+    ln = np.log(np.stack([np.asarray(gj.allan_variance(x, fs, MS / fs).avar) for x in logs]))
+    _, _, cov = gj.estimator_covariance(params, MS, n, fs)
+    model_var = np.diagonal(np.asarray(cov))
+    dev = ln - ln.mean(axis=0)
+    var = (dev**2).sum(axis=0) / (runs - 1)
+    se = np.sqrt(np.maximum((dev**4).mean(axis=0) - var**2, 0.0) / runs)
+    assert np.all(np.abs(var - model_var) < 4 * se), np.round(var / model_var, 3)
+    sd = np.sqrt(model_var)
+    model = np.asarray(cov) / np.outer(sd, sd)
+    tol = 4 * (1 - model**2) / np.sqrt(runs) + 0.01
+    assert np.all(np.abs(np.corrcoef(ln.T) - model) < tol)
+
+
+@pytest.mark.slow
 def test_variance_at_the_longest_taus_matches_monte_carlo():
     """Var(sigma^2 / E sigma^2) = 2 / edf exactly, out to a single cluster pair. Over 400 logs,
     the check allows 4 standard errors of the sample variance (from the sample's own fourth
