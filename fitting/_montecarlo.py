@@ -252,7 +252,10 @@ def shared_gain_rates(model: GyroArrayModel, z, mask_row, diagonal_r: bool,
     return omega.reshape(n_blocks * block, n_runs)[:n_steps] / fd[n]
 
 
-def _make_chunk(p_sim, fs, n_static, truth, white_l, rrw_l, flicker, diagonal_r, rest):
+def _make_chunk(p_sim, fs, n_static, truth, white_l, rrw_l, flicker, diagonal_r, rest, *,
+                tuned: bool):
+    """The compiled chunk of runs; without `tuned` (no tuning: the tuned models are the
+    Allan-derived ones) their rate-table filter is not run a second time."""
     def simulate(key):
         k_static, k_rate = jax.random.split(key)
         static = _simulate(k_static, p_sim, fs, n_static, white_l, rrw_l, flicker, 2)
@@ -272,7 +275,9 @@ def _make_chunk(p_sim, fs, n_static, truth, white_l, rrw_l, flicker, diagonal_r,
             def rates(m, logs):
                 return shared_gain_rates(m, logs, mask_row, diagonal_r)
 
-            return rates(model, static), rmse(rates(model, z)), rmse(rates(tuned_model, z))
+            rmse_allan = rmse(rates(model, z))
+            return (rates(model, static), rmse_allan,
+                    rmse(rates(tuned_model, z)) if tuned else rmse_allan)
 
         out_static, ra, rt = jax.vmap(per_size)(models, tuned, masks)  # sizes first
         return (out_static.transpose(2, 0, 1), ra.T, rt.T, rmse(z[:, 0]))
@@ -387,7 +392,7 @@ def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
     lchol = correlation_factor(c_all, n_max, "rho")
     p_sim = jax.tree.map(lambda a: jnp.full(n_max, a), params.broadcast())
     chunk_fn = _make_chunk(p_sim, jnp.asarray(fs), n_static, truth, lchol, lchol,
-                           float(params.B) > 0, rho == 0.0, rest)
+                           float(params.B) > 0, rho == 0.0, rest, tuned=tune_seconds > 0)
     if chunk is None:
         # simulation (flicker grid 2x, complex) and the outputs dominate: ~64 bytes per
         # sample per gyro and run

@@ -76,7 +76,8 @@ def test_compiled_chunk_equals_the_filter_run_by_run():
     p_sim = jax.tree.map(lambda a: jnp.full(n_max, a), P.broadcast())
     truth = jnp.asarray(np.sin(np.arange(400) / 30.0))
     fs = jnp.asarray(FS)
-    chunk = _make_chunk(p_sim, fs, n_static, truth, lchol, lchol, False, False, rest)
+    chunk = _make_chunk(p_sim, fs, n_static, truth, lchol, lchol, False, False, rest,
+                        tuned=True)
     keys = jax.random.split(jax.random.PRNGKey(3), 2)
     out_static, ra, _, rr = (np.asarray(a) for a in chunk(keys, _stack(models), _stack(models),
                                                            jnp.asarray(masks)))
