@@ -22,13 +22,21 @@ All but flicker are exact for sampled data; flicker uses its continuous-time for
 is below the sampled one at the first cluster sizes (13% at m = 1 for f0 = 0.3 fs, under 0.5%
 from m = 13), where white noise usually dominates anyway.
 
-Lag sums run over every integer lag where c can be non-zero (|l| < 2(m_i + m_j), flicker's tail
-included to that range) or, beyond 513 lags, by the trapezoid rule on 513 of them: c is a
-piecewise polynomial in l there, good to 1e-5 (tested against the all-integer sum).
+The core lag sums run over every integer lag within 2 (m_i + m_j) of the lag where the two
+second differences share their centre (every term but flicker ends inside m_i + m_j) or,
+beyond 513 lags, by the trapezoid rule on 513 of them: c is a piecewise polynomial in l
+there, good to 1e-5 (tested against the all-integer sum). Band-limited flicker goes on:
+below tau ~ 1/f0 its rate is smooth and its second differences stay correlated out to
+~fs/f0 lags (leaving it out made the shortest taus' variances 2x too small at fs/f0 = 20,
+70x at 1000). Differencing G cannot reach there (the 9 terms cancel to (m/l)^4 of G), so
+the tail comes from the spectral form of c, as smooth factors of 1, sin and cos of 2 pi f0 l
+tau0, summed over cells of integer lags growing 10% at a time out to the log's end: to 1e-5
+of the sums against quadrature of the spectral integral at every lag (tested).
 Quantization's covariance sits on 9 isolated lags and is added there exactly.
 """
 
 import functools
+import math
 
 import equinox as eqx
 import jax
@@ -81,6 +89,15 @@ def _poly(c, t):
     return acc
 
 
+def _ci_auxiliary(y):
+    """Ci's auxiliary functions f, g for y >= 4: Ci(y) = f(y) sin y - g(y) cos y."""
+    z = 1.0 / (y * y)
+    near = y < 8.0
+    f = jnp.where(near, _poly(_FN4, z) / _poly(_FD4, z), _poly(_FN8, z) / _poly(_FD8, z)) / y
+    g = z * jnp.where(near, _poly(_GN4, z) / _poly(_GD4, z), _poly(_GN8, z) / _poly(_GD8, z))
+    return f, g
+
+
 def _flicker_f(x):
     """F(x) = int_0^x (sin^2 u - u^2) / u^3 du = 3/2 - sin^2 x / (2x^2) - sin 2x / (2x) -
     Cin(2x), with its series below x = 1e-2. Cin(2x) is written on sin x and cos x (one sin,
@@ -94,10 +111,7 @@ def _flicker_f(x):
     t = jnp.where(low, y * y, 1.0)
     cin_low = -t * _poly(_CN, t) / _poly(_CD, t)  # Ci's series less gamma + ln y
     yb = jnp.where(low, 8.0, y)
-    z = 1.0 / (yb * yb)
-    near = yb < 8.0
-    f = jnp.where(near, _poly(_FN4, z) / _poly(_FD4, z), _poly(_FN8, z) / _poly(_FD8, z)) / yb
-    g = z * jnp.where(near, _poly(_GN4, z) / _poly(_GD4, z), _poly(_GN8, z) / _poly(_GD8, z))
+    f, g = _ci_auxiliary(yb)
     # Ci(y) = f sin y - g cos y, with sin 2x = 2 s c and cos 2x = 1 - 2 s^2
     cin_high = np.euler_gamma + jnp.log(yb) - (f * 2.0 * s * c - g * (1.0 - 2.0 * s * s))
     closed = 1.5 - s * s / (2.0 * xs**2) - s * c / xs - jnp.where(low, cin_low, cin_high)
@@ -120,11 +134,164 @@ def _generalised_cov(params: NoiseParams, s, tau0, fs, with_flicker: bool):
     return quant + white + walk + flicker
 
 
-def _pair_moments(params: NoiseParams, m_i, m_j, n_i, n_j, tau0, fs, with_flicker):
+# The flicker tail: lags beyond the core's 2 (m_i + m_j), where every other term's c is 0.
+# There c(s) = (B^2 tau0^2 / pi) int_0^w 16 sin^2(v m_i / 2) sin^2(v m_j / 2) cos(v s) / v^3 dv
+# (w = 2 pi f0 tau0, s the lag between the two second differences' centres), written as
+# P(s) + Q(s) sin ws + R(s) cos ws with P, Q, R smooth, and summed over cells of integer lags
+# 1 + 0.1 s wide: in each cell the smooth factors are taken linear (from two points placed
+# to give the cell's discrete second moment) and the sines are summed exactly.
+_TAIL_GROWTH = 0.1  # 1e-5 of the sums (0.2: 4e-4)
+_TAYLOR_TERMS = 6  # powers of v^2 kept in 16 sin^2 sin^2 / v^4 when w (m_i + m_j) <= 4
+_WM_TAYLOR = 4.0
+_X_SERIES = 3.0  # there, c by its power series in s below w s = 3
+_SERIES_TERMS = 14
+_Y_ASYMPTOTIC = 100.0  # Ci's tail by its asymptotic series beyond
+_CI_CELLS = 32  # beyond, s > 21 start, so w s > 100 wherever w (m_i + m_j) > 4
+
+
+def _sinc2_coefficients(m_i, m_j):
+    """mu_k with 16 sin^2(v m_i / 2) sin^2(v m_j / 2) / v^4 = m_i^2 m_j^2 sum_k mu_k v^(2k):
+    the product of the series sinc^2 u = sum_k (-1)^k 2^(2k+1) u^(2k) / (2k+2)!."""
+    sinc2 = [(-1) ** k * 2.0 ** (2 * k + 1) / math.factorial(2 * k + 2)
+             for k in range(_TAYLOR_TERMS)]
+    ui, uj = (0.5 * m_i) ** 2, (0.5 * m_j) ** 2
+    return [sum(sinc2[a] * sinc2[k - a] * ui**a * uj ** (k - a) for a in range(k + 1))
+            for k in range(_TAYLOR_TERMS)]
+
+
+def _ci_tail_parts(y):
+    """(A, B) with int_y^inf cos u / u^3 du = A sin y + B cos y, y >= 4, along the cells (second
+    axis): from Ci = f sin - g cos, A = f / 2 - 1 / 2y and B = 1 / 2y^2 - g / 2, by their
+    asymptotic series beyond y = 100 (the differences cancel to 1 / y^2 of f and g there),
+    which is all but the first 32 cells can hold."""
+    r = 1.0 / y**2
+    a = -r / y * (1.0 + r * (-12.0 + r * (360.0 + r * (-20160.0))))
+    b = r * r * (3.0 + r * (-60.0 + r * (2520.0 + r * (-181440.0))))
+    near = y[:, :_CI_CELLS]
+    yb = jnp.minimum(near, _Y_ASYMPTOTIC)
+    f, g = _ci_auxiliary(yb)
+    far = near >= _Y_ASYMPTOTIC
+    a_near = jnp.where(far, a[:, :_CI_CELLS], 0.5 * f - 0.5 / yb)
+    b_near = jnp.where(far, b[:, :_CI_CELLS], 0.5 / yb**2 - 0.5 * g)
+    return (jnp.concatenate([a_near, a[:, _CI_CELLS:]], axis=1),
+            jnp.concatenate([b_near, b[:, _CI_CELLS:]], axis=1))
+
+
+def _flicker_tail_parts(s, m_i, m_j, w):
+    """(P, Q, R) of c(s) / (B^2 tau0^2 / pi) at lags s > 2 (m_i + m_j) from the centre.
+
+    Where w (m_i + m_j) <= 4, the sinc^2 factors' Taylor series (6 terms, to 3e-5 at the
+    switch) leaves p(v) cos vs to integrate, p an odd polynomial: by parts, exactly, P, Q and
+    R are polynomials in 1 / s with p's derivatives at 0 and w for coefficients; below
+    w s = 3, where those cancel, c is the power series in s (14 terms), all in P. Beyond,
+    each of the 9 shifted terms is split at w: [0, inf) gives the unbanded flicker's smooth
+    part, the same P (its asymptotic series in the shifts over s; s > 2 (m_i + m_j) keeps the
+    terms 4x apart), and [w, inf) the cosine integral's tail, in closed form per shift."""
+    mu = _sinc2_coefficients(m_i, m_j)
+    coef = [m_i**2 * m_j**2 * u for u in mu]  # p(v) = sum_k coef_k v^(2k+1)
+
+    def deriv_at_w(j):  # p^(j)(w)
+        return sum(coef[k] * math.perm(2 * k + 1, j) * w ** (2 * k + 1 - j)
+                   for k in range(_TAYLOR_TERMS) if 2 * k + 1 >= j)
+
+    inv = 1.0 / s
+    inv2 = inv * inv
+    p_coef = [(-1.0) ** (i + 1) * math.factorial(2 * i + 1) * coef[i] for i in range(_TAYLOR_TERMS)]
+    q_coef = [(-1.0) ** i * deriv_at_w(2 * i) for i in range(_TAYLOR_TERMS)]
+    r_coef = [(-1.0) ** i * deriv_at_w(2 * i + 1) for i in range(_TAYLOR_TERMS)]
+    smooth = _poly(p_coef[::-1], inv2) * inv2
+    taylor_q = _poly(q_coef[::-1], inv2) * inv
+    taylor_r = _poly(r_coef[::-1], inv2) * inv2
+    # c = sum_i (-1)^i s^(2i) / (2i)! E_i, E_i = int_0^w v^(2i) p(v) dv
+    e_coef = [(-1.0) ** i / math.factorial(2 * i) * sum(
+        coef[k] * w ** (2 * k + 2 * i + 2) / (2 * k + 2 * i + 2) for k in range(_TAYLOR_TERMS))
+        for i in range(_SERIES_TERMS)]
+    near = w * s < _X_SERIES
+    series = _poly(e_coef[::-1], jnp.where(near, s * s, 0.0))
+    taylor_p = jnp.where(near, series, smooth)
+    taylor_q, taylor_r = jnp.where(near, 0.0, taylor_q), jnp.where(near, 0.0, taylor_r)
+
+    # the 9 terms' [w, inf) parts (cells on the second axis), on sin ws and cos ws
+    steps = np.array([-1.0, 0.0, 1.0])  # p - 1 and q - 1
+    weights = np.outer(_COEF, _COEF).ravel()
+    shifts = (steps[None, :] * m_j - steps[:, None] * m_i).ravel()
+    ex = (...,) + (None,) * s.ndim
+    sigma = s[None] + shifts[ex]
+    a, b = _ci_tail_parts(jnp.maximum(w * sigma, 4.0))
+    co, so = jnp.cos(w * shifts)[ex], jnp.sin(w * shifts)[ex]
+    c = weights[ex] * sigma**2
+    q = -jnp.sum(c * (a * co - b * so), axis=0)
+    r = -jnp.sum(c * (a * so + b * co), axis=0)
+    taylor = w * (m_i + m_j) <= _WM_TAYLOR
+    return (jnp.where(taylor, taylor_p, smooth), jnp.where(taylor, taylor_q, q),
+            jnp.where(taylor, taylor_r, r))
+
+
+def _wave_sums(phi, h):
+    """(S0, S1): sum_u e^(i phi u) and sum_u u sin(phi u) over the h integers u centred on 0
+    (u = -(h-1)/2 .. (h-1)/2), phi in [-pi, pi]."""
+    small = jnp.abs(phi) * h < 0.1  # by the power series in phi (sums of u^2 and u^4)
+    hs = jnp.where(small, 1.0, jnp.sin(0.5 * phi))
+    u2 = h * (h * h - 1.0) / 12.0
+    u4 = h * (h * h - 1.0) * (3.0 * h * h - 7.0) / 240.0
+    s0 = jnp.where(small, h - phi**2 * u2 / 2.0 + phi**4 * u4 / 24.0,
+                   jnp.sin(0.5 * phi * h) / hs)
+    s1 = jnp.where(small, phi * u2 - phi**3 * u4 / 6.0,
+                   -(0.5 * h * jnp.cos(0.5 * phi * h) * hs - 0.5 * jnp.sin(0.5 * phi * h)
+                     * jnp.cos(0.5 * phi)) / hs**2)
+    return s0, s1
+
+
+def _tail_cells(n_samples: int) -> int:
+    """Cells per side that reach the log's last lag from the nearest start, 5, in 32s (each
+    count compiles `_moments` once): 128 up to 5e5 samples, 224 up to 2e9."""
+    need = math.log(n_samples / 5.0 + 1.0) / math.log1p(_TAIL_GROWTH) + 1.0
+    return 32 * math.ceil(need / 32)
+
+
+def _flicker_tail_sums(params, m_i, m_j, start, stop, lag_of, count, tau0, fs, cells):
+    """sum N c^2 and sum N c over the integer lag offsets |s| in [start, stop] on one side."""
+    f0 = jnp.minimum(params.f0, fs / 2.0)
+    w = 2.0 * jnp.pi * f0 * tau0
+    amp = params.B**2 * tau0**2 / jnp.pi
+    k = jnp.arange(cells + 1, dtype=jnp.float64)
+    grid = k + start * ((1.0 + _TAIL_GROWTH) ** k - 1.0)  # steps >= 1, geometric far out
+    edges = jnp.minimum(start - 0.5 + jnp.round(grid), stop + 0.5)
+    h = jnp.maximum(jnp.diff(edges), 0.0)
+    safe = jnp.maximum(h, 1.0)
+    mid = 0.5 * (edges[1:] + edges[:-1])
+    # two points per cell whose mean of any quadratic is its mean over the cell's integers
+    delta = jnp.sqrt((safe * safe - 1.0) / 12.0)
+    pts = mid[:, None] + jnp.stack([-delta, delta], axis=1)
+    p, q, r = _flicker_tail_parts(pts, m_i, m_j, w)
+    n = count(lag_of(pts))
+    level = jnp.mean(n * (p * p + 0.5 * (q * q + r * r)), axis=1)
+    level_c = jnp.mean(n * p, axis=1)
+
+    def wave(amp_sin, amp_cos, phi):
+        # sum over the cell of a(l) sin(phi l) + b(l) cos(phi l), a and b linear in l
+        phi = jnp.where(phi > jnp.pi, phi - 2.0 * jnp.pi, phi)  # same values at integer l
+        s0, s1 = _wave_sums(phi, safe)
+        sn, cs = jnp.sin(phi * mid), jnp.cos(phi * mid)
+        slope = jnp.where(delta > 0, 0.5 / jnp.where(delta > 0, delta, 1.0), 0.0)
+        a0, a1 = jnp.mean(amp_sin, axis=1), (amp_sin[:, 1] - amp_sin[:, 0]) * slope
+        b0, b1 = jnp.mean(amp_cos, axis=1), (amp_cos[:, 1] - amp_cos[:, 0]) * slope
+        return s0 * (a0 * sn + b0 * cs) + s1 * (a1 * cs - b1 * sn)
+
+    sum_sq = (h * level + wave(2.0 * n * p * q, 2.0 * n * p * r, w)
+              + wave(n * q * r, 0.5 * n * (r * r - q * q), 2.0 * w))
+    sum_lin = h * level_c + wave(n * q, n * r, w)
+    used = h > 0
+    return (amp**2 * jnp.sum(jnp.where(used, sum_sq, 0.0)),
+            amp * jnp.sum(jnp.where(used, sum_lin, 0.0)))
+
+
+def _pair_moments(params: NoiseParams, m_i, m_j, n_i, n_j, tau0, fs, with_flicker, cells):
     """For one pair of cluster sizes: c_ij(0) and the lag sums sum N c^2 and sum N c."""
     reach = 2.0 * (m_i + m_j)
-    lo = jnp.maximum(-(n_i - 1.0), -reach)
-    hi = jnp.minimum(n_j - 1.0, reach)
+    shift = m_i - m_j  # the lag at which the two second differences share their centre
+    lo = jnp.maximum(-(n_i - 1.0), shift - reach)
+    hi = jnp.minimum(n_j - 1.0, shift + reach)
     span = hi - lo
     step = jnp.maximum(span / (_N_LAGS - 1), 1.0)
     idx = jnp.arange(_N_LAGS, dtype=jnp.float64)
@@ -163,14 +330,24 @@ def _pair_moments(params: NoiseParams, m_i, m_j, n_i, n_j, tau0, fs, with_flicke
     n_s = count(spikes) * once
     sum_c2 = sum_c2 + jnp.sum(n_s * (c_full**2 - c_rest**2))
     sum_c = sum_c + jnp.sum(n_s * (c_full - c_rest))
+    if with_flicker:  # beyond the core only flicker's c is non-zero
+
+        def side_sums(start, stop, side):
+            return _flicker_tail_sums(params, m_i, m_j, start, stop, lambda s: shift + side * s,
+                                      count, tau0, fs, cells)
+
+        tail_c2, tail_c = jax.vmap(side_sums)(
+            jnp.stack([hi - shift + 1.0, shift - lo + 1.0]),
+            jnp.stack([n_j - 1.0 - shift, n_i - 1.0 + shift]), jnp.asarray([1.0, -1.0]))
+        sum_c2, sum_c = sum_c2 + jnp.sum(tail_c2), sum_c + jnp.sum(tail_c)
     c0 = c_at(params, jnp.zeros(1))[0]
     return c0, sum_c2, sum_c
 
 
-@functools.partial(jax.jit, static_argnames="with_flicker")
-def _moments(params: NoiseParams, m_i, m_j, n_i, n_j, tau0, fs, with_flicker: bool):
+@functools.partial(jax.jit, static_argnames=("with_flicker", "cells"))
+def _moments(params: NoiseParams, m_i, m_j, n_i, n_j, tau0, fs, with_flicker: bool, cells: int):
     def one(args):
-        return _pair_moments(params, *args, tau0, fs, with_flicker)
+        return _pair_moments(params, *args, tau0, fs, with_flicker, cells)
 
     return jax.lax.map(one, (m_i, m_j, n_i, n_j), batch_size=128)
 
@@ -197,7 +374,8 @@ def estimator_covariance(params: NoiseParams, m, n_samples: int, fs: float):
     pad = (-iu.size) % 512
     with_flicker = isinstance(params.B, jax.core.Tracer) or bool(np.any(np.asarray(params.B)))
     moments = _moments(params, *(jnp.asarray(np.pad(a, (0, pad), mode="edge")) for a in (
-        m[iu], m[ju], n_terms[iu], n_terms[ju])), 1.0 / fs, float(fs), with_flicker)
+        m[iu], m[ju], n_terms[iu], n_terms[ju])), 1.0 / fs, float(fs), with_flicker,
+        _tail_cells(n_samples))
     return _assemble(moments, params.R, m, n_terms, 1.0 / fs)
 
 

@@ -144,9 +144,53 @@ def test_correlations_match_monte_carlo(params):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="known: the lag sums stop at 2 (m_i + m_j), but below "
-                   "tau ~ 1 / f0 band-limited flicker's second differences stay correlated "
-                   "out to about fs / f0 lags: the short taus' variances come out too small")
+def _spectral_flicker_c(s, m_i, m_j, w):
+    """c(s) / (B^2 tau0^2 / pi) = int_0^w 16 sin^2(v m_i / 2) sin^2(v m_j / 2) cos(v s) / v^3
+    dv by Gauss-Legendre, 20 nodes per period of the fastest cosine."""
+    x, wt = np.polynomial.legendre.leggauss(20)
+    panels = int(max(50, w * (np.max(s) + m_i + m_j) / (2 * np.pi) + 1))
+    a = np.linspace(0.0, w, panels + 1)
+    half = 0.5 * np.diff(a)
+    v = (half[:, None] * (x[None] + 1) + a[:-1, None]).ravel()
+    weight = (half[:, None] * wt[None]).ravel()
+    kernel = weight * 16 * np.sin(v * m_i / 2) ** 2 * np.sin(v * m_j / 2) ** 2 / v**3
+    return np.cos(np.outer(s, v)) @ kernel
+
+
+@pytest.mark.parametrize("f0,ms", [(5.0, [1, 3, 10, 60]), (0.5, [1, 10, 50, 200]),
+                                   (50.0, [1, 2, 7, 100])])
+def test_flicker_lag_sums_match_the_spectral_integral_at_every_lag(f0, ms):
+    """Band-limited flicker plus a ramp, n = 1024 at 100 Hz: E S, and Cov S from the sums
+    over every integer lag of N(l) c(l)^2 and N(l) c(l), c from its spectral integral by
+    quadrature (independent of the generalised covariance and of the tail's series and cell
+    sums). fs / f0 from 2 to 200 puts pairs on both sides of the tail's switch at
+    w (m_i + m_j) = 4. EDF and correlations agree to 1e-4 (measured: 1e-5)."""
+    ms = np.array(ms)
+    n, fs = 1024, 100.0
+    params = gj.NoiseParams(B=1e-3, f0=f0, R=3e-4)
+    tau0 = 1.0 / fs
+    w = 2 * np.pi * min(f0, fs / 2) * tau0
+    amp = 1e-3**2 * tau0**2 / np.pi
+    n_terms = n + 1 - 2 * ms
+    mu = 3e-4 * ms.astype(float) ** 2 * tau0**2
+    mean, cov = np.empty(len(ms)), np.empty((len(ms), len(ms)))
+    for i, m_i in enumerate(ms):
+        for j, m_j in enumerate(ms):
+            lags = np.arange(-(n_terms[i] - 1), n_terms[j])
+            c = amp * _spectral_flicker_c(np.abs(lags + m_j - m_i), m_i, m_j, w)
+            count = np.maximum(0, np.minimum(n_terms[i], n_terms[j] - lags) - np.maximum(0, -lags))
+            cov[i, j] = 2 * np.sum(count * c * c) + 4 * mu[i] * mu[j] * np.sum(count * c)
+            if i == j:
+                mean[i] = n_terms[i] * (c[lags == 0][0] + mu[i] ** 2)
+    _, edf, cov_ln = gj.estimator_covariance(params, ms, n, fs)
+    np.testing.assert_allclose(edf, 2 * mean**2 / np.diagonal(cov), rtol=1e-4)
+    ref = cov / np.outer(mean, mean)
+    sd = np.sqrt(np.diagonal(ref))
+    np.testing.assert_allclose(np.asarray(cov_ln) / np.outer(sd, sd), ref / np.outer(sd, sd),
+                               rtol=0, atol=1e-4)
+
+
+@pytest.mark.slow
 def test_band_limited_flicker_variances_and_correlations_match_monte_carlo():
     """Flicker alone with its cutoff inside the tau range (f0 = 5 Hz at 100 Hz), 300
     simulated logs. The variance of ln AVAR at every tau within 4 standard errors of a
@@ -154,13 +198,9 @@ def test_band_limited_flicker_variances_and_correlations_match_monte_carlo():
     of freedom), and every correlation within 4 sampling errors of a correlation,
     (1 - rho^2) / sqrt(300), plus 0.01.
 
-    Fails today (strict xfail, so a fix must remove the mark): the lag sums stop where the
-    other terms' covariance ends, 2 (m_i + m_j), while below tau ~ 1 / f0 the flicker rate is
-    smooth and its second differences stay correlated out to about fs / f0 lags; the model's
-    variance is 2x too small at m = 1 here (70x for fs / f0 = 1000) and some correlations
-    come out above 1. Summing further by differencing G is not the fix: at lags l >> m the
-    9-term combination cancels to (m / l)^4 of G, below double precision at l ~ 10^4 m, so
-    the tail needs G in closed form."""
+    Below tau ~ 1 / f0 the flicker rate is smooth and its second differences stay correlated
+    out to about fs / f0 lags, far beyond the 2 (m_i + m_j) where the other terms' end:
+    without the flicker tail the model's variance was 2x too small at m = 1 here."""
     runs, n, fs = 300, 1 << 15, 100.0
     params = gj.NoiseParams(B=1e-3, f0=5.0)
     keys = jax.random.split(jax.random.key(11), runs)
