@@ -29,9 +29,14 @@ there, good to 1e-5 (tested against the all-integer sum). Band-limited flicker g
 below tau ~ 1/f0 its rate is smooth and its second differences stay correlated out to
 ~fs/f0 lags (leaving it out made the shortest taus' variances 2x too small at fs/f0 = 20,
 70x at 1000). Differencing G cannot reach there (the 9 terms cancel to (m/l)^4 of G), so
-the tail comes from the spectral form of c, as smooth factors of 1, sin and cos of 2 pi f0 l
-tau0, summed over cells of integer lags growing 10% at a time out to the log's end: to 1e-5
-of the sums against quadrature of the spectral integral at every lag (tested).
+the tail comes from the spectral form of c, as smooth factors of 1, sin and cos of 2 pi f0
+tau0 s (s the lag between the two second differences' centres), summed over cells of integer
+lags growing 10% at a time out to the log's end: 1e-5 of the sums against quadrature of the
+spectral integral at every lag (the test asks 1e-4), for fs/f0 from 2 to 200. Known limit:
+where 2 pi f0 tau0 (m_i + m_j) > 4 but 2 pi f0 tau0 min(m_i, m_j) < 1e-5 (a cutoff of hours
+in a long log, the shortest taus against the longest), the 9 cosine-integral tails cancel to
+that squared and the tail's c loses its precision there (10% at 1e-6); the pair's
+correlation, not any EDF, is affected.
 Quantization's covariance sits on 9 isolated lags and is added there exactly.
 """
 
@@ -142,11 +147,11 @@ def _generalised_cov(params: NoiseParams, s, tau0, fs, with_flicker: bool):
 # to give the cell's discrete second moment) and the sines are summed exactly.
 _TAIL_GROWTH = 0.1  # 1e-5 of the sums (0.2: 4e-4)
 _TAYLOR_TERMS = 6  # powers of v^2 kept in 16 sin^2 sin^2 / v^4 when w (m_i + m_j) <= 4
-_WM_TAYLOR = 4.0
+_WM_TAYLOR = 4.0  # the switch: the series still converge, the 9 tails no longer cancel
 _X_SERIES = 3.0  # there, c by its power series in s below w s = 3
-_SERIES_TERMS = 14
+_SERIES_TERMS = 14  # 3^28 / 28! < 1e-16
 _Y_ASYMPTOTIC = 100.0  # Ci's tail by its asymptotic series beyond
-_CI_CELLS = 32  # beyond, s > 21 start, so w s > 100 wherever w (m_i + m_j) > 4
+_CI_CELLS = 32  # beyond, s > 21 start, so every shift's w sigma > 164 where w (m_i + m_j) > 4
 
 
 def _sinc2_coefficients(m_i, m_j):
@@ -162,8 +167,8 @@ def _sinc2_coefficients(m_i, m_j):
 def _ci_tail_parts(y):
     """(A, B) with int_y^inf cos u / u^3 du = A sin y + B cos y, y >= 4, along the cells (second
     axis): from Ci = f sin - g cos, A = f / 2 - 1 / 2y and B = 1 / 2y^2 - g / 2, by their
-    asymptotic series beyond y = 100 (the differences cancel to 1 / y^2 of f and g there),
-    which is all but the first 32 cells can hold."""
+    asymptotic series (Abramowitz & Stegun 5.2.34-35) beyond y = 100, where the differences
+    would cancel to 1 / y^2 of f and g; only the first 32 cells can hold y < 100."""
     r = 1.0 / y**2
     a = -r / y * (1.0 + r * (-12.0 + r * (360.0 + r * (-20160.0))))
     b = r * r * (3.0 + r * (-60.0 + r * (2520.0 + r * (-181440.0))))
@@ -180,10 +185,11 @@ def _ci_tail_parts(y):
 def _flicker_tail_parts(s, m_i, m_j, w):
     """(P, Q, R) of c(s) / (B^2 tau0^2 / pi) at lags s > 2 (m_i + m_j) from the centre.
 
-    Where w (m_i + m_j) <= 4, the sinc^2 factors' Taylor series (6 terms, to 3e-5 at the
-    switch) leaves p(v) cos vs to integrate, p an odd polynomial: by parts, exactly, P, Q and
-    R are polynomials in 1 / s with p's derivatives at 0 and w for coefficients; below
-    w s = 3, where those cancel, c is the power series in s (14 terms), all in P. Beyond,
+    Where w (m_i + m_j) <= 4, the sinc^2 factors' Taylor series (6 terms; at the switch 5e-5
+    of c for equal sizes, 1.7e-3 for m_j = 1, where the tail is a few % of the sums) leaves
+    p(v) cos vs to integrate, p an odd polynomial: by parts, exactly, P, Q and R are
+    polynomials in 1 / s with p's derivatives at 0 and w for coefficients; below w s = 3,
+    where those cancel, c is the power series in s (14 terms), all in P. Beyond,
     each of the 9 shifted terms is split at w: [0, inf) gives the unbanded flicker's smooth
     part, the same P (its asymptotic series in the shifts over s; s > 2 (m_i + m_j) keeps the
     terms 4x apart), and [w, inf) the cosine integral's tail, in closed form per shift."""
@@ -263,6 +269,7 @@ def _flicker_tail_sums(params, m_i, m_j, start, stop, lag_of, count, tau0, fs, c
     # two points per cell whose mean of any quadratic is its mean over the cell's integers
     delta = jnp.sqrt((safe * safe - 1.0) / 12.0)
     pts = mid[:, None] + jnp.stack([-delta, delta], axis=1)
+    pts = jnp.where(h[:, None] > 0, pts, start)  # empty cells: away from s ~ 0 (no overflow)
     p, q, r = _flicker_tail_parts(pts, m_i, m_j, w)
     n = count(lag_of(pts))
     level = jnp.mean(n * (p * p + 0.5 * (q * q + r * r)), axis=1)

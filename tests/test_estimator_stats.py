@@ -143,7 +143,6 @@ def test_correlations_match_monte_carlo(params):
                                rtol=4 * np.sqrt(2 / runs))
 
 
-@pytest.mark.slow
 def _spectral_flicker_c(s, m_i, m_j, w):
     """c(s) / (B^2 tau0^2 / pi) = int_0^w 16 sin^2(v m_i / 2) sin^2(v m_j / 2) cos(v s) / v^3
     dv by Gauss-Legendre, 20 nodes per period of the fastest cosine."""
@@ -199,7 +198,7 @@ def test_band_limited_flicker_variances_and_correlations_match_monte_carlo():
     (1 - rho^2) / sqrt(300), plus 0.01.
 
     Below tau ~ 1 / f0 the flicker rate is smooth and its second differences stay correlated
-    out to about fs / f0 lags, far beyond the 2 (m_i + m_j) where the other terms' end:
+    out to about fs / f0 lags, far beyond the 2 (m_i + m_j) where the other terms' covariances end:
     without the flicker tail the model's variance was 2x too small at m = 1 here."""
     runs, n, fs = 300, 1 << 15, 100.0
     params = gj.NoiseParams(B=1e-3, f0=5.0)
