@@ -275,19 +275,23 @@ def _flicker_tail_sums(params, m_i, m_j, start, stop, lag_of, count, tau0, fs, c
     level = jnp.mean(n * (p * p + 0.5 * (q * q + r * r)), axis=1)
     level_c = jnp.mean(n * p, axis=1)
 
-    def wave(amp_sin, amp_cos, phi):
-        # sum over the cell of a(l) sin(phi l) + b(l) cos(phi l), a and b linear in l
+    slope = jnp.where(delta > 0, 0.5 / jnp.where(delta > 0, delta, 1.0), 0.0)
+
+    def wave_basis(phi):
         phi = jnp.where(phi > jnp.pi, phi - 2.0 * jnp.pi, phi)  # same values at integer l
-        s0, s1 = _wave_sums(phi, safe)
-        sn, cs = jnp.sin(phi * mid), jnp.cos(phi * mid)
-        slope = jnp.where(delta > 0, 0.5 / jnp.where(delta > 0, delta, 1.0), 0.0)
+        return _wave_sums(phi, safe) + (jnp.sin(phi * mid), jnp.cos(phi * mid))
+
+    def wave(amp_sin, amp_cos, basis):
+        # sum over the cell of a(l) sin(phi l) + b(l) cos(phi l), a and b linear in l
+        s0, s1, sn, cs = basis
         a0, a1 = jnp.mean(amp_sin, axis=1), (amp_sin[:, 1] - amp_sin[:, 0]) * slope
         b0, b1 = jnp.mean(amp_cos, axis=1), (amp_cos[:, 1] - amp_cos[:, 0]) * slope
         return s0 * (a0 * sn + b0 * cs) + s1 * (a1 * cs - b1 * sn)
 
-    sum_sq = (h * level + wave(2.0 * n * p * q, 2.0 * n * p * r, w)
-              + wave(n * q * r, 0.5 * n * (r * r - q * q), 2.0 * w))
-    sum_lin = h * level_c + wave(n * q, n * r, w)
+    once, twice = wave_basis(w), wave_basis(2.0 * w)
+    sum_sq = (h * level + wave(2.0 * n * p * q, 2.0 * n * p * r, once)
+              + wave(n * q * r, 0.5 * n * (r * r - q * q), twice))
+    sum_lin = h * level_c + wave(n * q, n * r, once)
     used = h > 0
     return (amp**2 * jnp.sum(jnp.where(used, sum_sq, 0.0)),
             amp * jnp.sum(jnp.where(used, sum_lin, 0.0)))
