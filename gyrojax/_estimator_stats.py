@@ -386,7 +386,7 @@ def estimator_covariance(params: NoiseParams, m, n_samples: int, fs: float):
     with_flicker = isinstance(params.B, jax.core.Tracer) or bool(np.any(np.asarray(params.B)))
     moments = _moments(params, *(jnp.asarray(np.pad(a, (0, pad), mode="edge")) for a in (
         m[iu], m[ju], n_terms[iu], n_terms[ju])), 1.0 / fs, float(fs), with_flicker,
-        _tail_cells(n_samples))
+        _tail_cells(n_samples) if with_flicker else 0)  # no tail: one compile for every length
     return _assemble(moments, params.R, m, n_terms, 1.0 / fs)
 
 
