@@ -32,11 +32,10 @@ below tau ~ 1/f0 its rate is smooth and its second differences stay correlated o
 the tail comes from the spectral form of c, as smooth factors of 1, sin and cos of 2 pi f0
 tau0 s (s the lag between the two second differences' centres), summed over cells of integer
 lags growing 10% at a time out to the log's end: 1e-5 of the sums against quadrature of the
-spectral integral at every lag (the test asks 1e-4), for fs/f0 from 2 to 200. Known limit:
-where 2 pi f0 tau0 (m_i + m_j) > 4 but 2 pi f0 tau0 min(m_i, m_j) < 1e-5 (a cutoff of hours
-in a long log, the shortest taus against the longest), the 9 cosine-integral tails cancel to
-that squared and the tail's c loses its precision there (10% at 1e-6); the pair's
-correlation, not any EDF, is affected.
+spectral integral at every lag (the test asks 1e-4), for fs/f0 from 2 to 200. A cutoff of
+hours in a long log sets the shortest taus against the longest (2 pi f0 tau0 min(m_i, m_j)
+down to 1e-6): there the small cluster's second difference of the cosine-integral tails is
+taken analytically, as the 9-term form cancels to that squared (170% errors at 1e-6).
 Quantization's covariance sits on 9 isolated lags and is added there exactly.
 """
 
@@ -123,6 +122,11 @@ def _flicker_f(x):
     return jnp.where(small, -(x**2) / 6.0 + x**4 / 90.0, closed)
 
 
+def _band_edge(params: NoiseParams, fs):
+    """Flicker's cutoff [Hz] as sampled data see it: the band ends at fs / 2."""
+    return jnp.minimum(params.f0, fs / 2.0)
+
+
 def _generalised_cov(params: NoiseParams, s, tau0, fs, with_flicker: bool):
     """G(s) of the phase [u^2 s^2] at lag s samples (any real s); `with_flicker` False leaves
     out the bias-instability part (for B = 0: its transcendental functions are about 98% of
@@ -134,8 +138,7 @@ def _generalised_cov(params: NoiseParams, s, tau0, fs, with_flicker: bool):
     if not with_flicker:
         return quant + white + walk
     t = a * tau0
-    f0 = jnp.minimum(params.f0, fs / 2.0)  # sampled data: the band ends at fs / 2
-    flicker = -params.B**2 * t**2 / (2.0 * jnp.pi) * _flicker_f(jnp.pi * f0 * t)
+    flicker = -params.B**2 * t**2 / (2.0 * jnp.pi) * _flicker_f(jnp.pi * _band_edge(params, fs) * t)
     return quant + white + walk + flicker
 
 
@@ -151,6 +154,7 @@ _WM_TAYLOR = 4.0  # the switch: the series still converge, the 9 tails no longer
 _X_SERIES = 3.0  # there, c by its power series in s below w s = 3
 _SERIES_TERMS = 14  # 3^28 / 28! < 1e-16
 _Y_ASYMPTOTIC = 100.0  # Ci's tail by its asymptotic series beyond
+_W_SMALL = 1e-2  # below, a cluster's second difference of the tails is taken analytically
 _CI_CELLS = 32  # beyond, s > 21 start, so every shift's w sigma > 164 where w (m_i + m_j) > 4
 
 
@@ -182,6 +186,35 @@ def _ci_tail_parts(y):
             jnp.concatenate([b_near, b[:, _CI_CELLS:]], axis=1))
 
 
+def _small_cluster_tails(a, b, sigma, m_i, m_j, w):
+    """(Q, R) of the 9 cosine-integral tails where w min(m_i, m_j) < 1e-2, from their (A, B)
+    at the shifted lags `sigma` (the 9 shifts first, i's steps outer). There the small
+    cluster's second difference cancels to (w m)^2 of its terms, so it is taken analytically:
+    with F(sigma) = int_w^inf cos(v sigma) / v^3 dv, F2 = Ci(w sigma) and F4 = -w sin(w sigma) /
+    sigma - cos(w sigma) / sigma^2 (its 2nd and 4th derivatives), the difference is
+    m^2 F2 + m^4 F4 / 12; the next term is (w m)^4 / 360 of it, 3e-11 at the switch, where the
+    9-term form is good to 1e-8. Ci = f sin - g cos with f = 2A + 1/y, g = 1/y^2 - 2B."""
+    steps = np.array([-1.0, 0.0, 1.0])
+    ex = (...,) + (None,) * (sigma.ndim - 1)
+    j_small = m_j <= m_i
+
+    def central(v):  # at the large cluster's 3 steps, the small one's centre
+        v = v.reshape((3, 3) + v.shape[1:])
+        return jnp.where(j_small, v[:, 1], v[1, :])
+
+    a, b, sig = central(a), central(b), central(sigma)
+    shift = jnp.where(j_small, -m_i, m_j) * steps[ex]
+    m = jnp.minimum(m_i, m_j)
+    y = w * sig
+    f, g = 2.0 * a + 1.0 / y, 1.0 / y**2 - 2.0 * b
+    u = m**2 * f - m**4 * w / (12.0 * sig)  # on sin(w sigma)
+    v = -(m**2) * g - m**4 / (12.0 * sig**2)  # on cos(w sigma)
+    co, so = jnp.cos(w * shift), jnp.sin(w * shift)
+    q = -jnp.sum(_COEF[ex] * (u * co - v * so), axis=0)
+    r = -jnp.sum(_COEF[ex] * (u * so + v * co), axis=0)
+    return q, r
+
+
 def _flicker_tail_parts(s, m_i, m_j, w):
     """(P, Q, R) of c(s) / (B^2 tau0^2 / pi) at lags s > 2 (m_i + m_j) from the centre.
 
@@ -192,7 +225,8 @@ def _flicker_tail_parts(s, m_i, m_j, w):
     where those cancel, c is the power series in s (14 terms), all in P. Beyond,
     each of the 9 shifted terms is split at w: [0, inf) gives the unbanded flicker's smooth
     part, the same P (its asymptotic series in the shifts over s; s > 2 (m_i + m_j) keeps the
-    terms 4x apart), and [w, inf) the cosine integral's tail, in closed form per shift."""
+    terms 4x apart), and [w, inf) the cosine integral's tail, in closed form per shift
+    (a cluster with w m < 1e-2 differenced analytically: `_small_cluster_tails`)."""
     mu = _sinc2_coefficients(m_i, m_j)
     coef = [m_i**2 * m_j**2 * u for u in mu]  # p(v) = sum_k coef_k v^(2k+1)
 
@@ -228,6 +262,10 @@ def _flicker_tail_parts(s, m_i, m_j, w):
     c = weights[ex] * sigma**2
     q = -jnp.sum(c * (a * co - b * so), axis=0)
     r = -jnp.sum(c * (a * so + b * co), axis=0)
+    # a tiny cluster against a large one: its difference in closed form instead
+    q_small, r_small = _small_cluster_tails(a, b, sigma, m_i, m_j, w)
+    small = w * jnp.minimum(m_i, m_j) < _W_SMALL
+    q, r = jnp.where(small, q_small, q), jnp.where(small, r_small, r)
     taylor = w * (m_i + m_j) <= _WM_TAYLOR
     return (jnp.where(taylor, taylor_p, smooth), jnp.where(taylor, taylor_q, q),
             jnp.where(taylor, taylor_r, r))
@@ -257,8 +295,7 @@ def _tail_cells(n_samples: int) -> int:
 
 def _flicker_tail_sums(params, m_i, m_j, start, stop, lag_of, count, tau0, fs, cells):
     """sum N c^2 and sum N c over the integer lag offsets |s| in [start, stop] on one side."""
-    f0 = jnp.minimum(params.f0, fs / 2.0)
-    w = 2.0 * jnp.pi * f0 * tau0
+    w = 2.0 * jnp.pi * _band_edge(params, fs) * tau0
     amp = params.B**2 * tau0**2 / jnp.pi
     k = jnp.arange(cells + 1, dtype=jnp.float64)
     grid = k + start * ((1.0 + _TAIL_GROWTH) ** k - 1.0)  # steps >= 1, geometric far out

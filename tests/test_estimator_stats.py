@@ -2,11 +2,13 @@
 Monte Carlo."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import gyrojax as gj
 from gyrojax._confidence import edf_overlapping
+from gyrojax._estimator_stats import _flicker_tail_parts
 
 FS = 1.0
 N_SAMPLES = 1 << 15
@@ -187,6 +189,22 @@ def test_flicker_lag_sums_match_the_spectral_integral_at_every_lag(f0, ms):
     sd = np.sqrt(np.diagonal(ref))
     np.testing.assert_allclose(np.asarray(cov_ln) / np.outer(sd, sd), ref / np.outer(sd, sd),
                                rtol=0, atol=1e-4)
+
+
+@pytest.mark.parametrize("w,m_i,m_j", [(1e-6, 1, 5e6), (1e-6, 5e6, 3), (1e-4, 1, 5e4),
+                                       (1e-3, 5, 5e3), (1e-3, 11, 5e3), (0.3, 1, 20)])
+def test_flicker_tail_keeps_its_precision_for_a_tiny_cluster_against_a_large_one(w, m_i, m_j):
+    """The tail's c(s) = P + Q sin ws + R cos ws against quadrature of its spectral integral,
+    far out (10 to 200 (m_i + m_j)), where P's series is at full precision and the 9 cosine-
+    integral tails decide. A cutoff of hours in a long log puts w min(m_i, m_j) near 1e-6:
+    there the 9-term form cancelled to 170% errors; the small cluster's analytic difference
+    (below w m = 1e-2) keeps 1e-12. Required: 1e-7 of the largest |c| (measured: 8e-9 at most,
+    just above the switch)."""
+    s = np.unique(np.round(10 * (m_i + m_j) * np.geomspace(1, 20, 60)))
+    p, q, r = _flicker_tail_parts(jnp.asarray(s), float(m_i), float(m_j), w)
+    c = np.asarray(p + q * jnp.sin(w * s) + r * jnp.cos(w * s))
+    ref = _spectral_flicker_c(s, m_i, m_j, w)
+    assert np.max(np.abs(c - ref)) < 1e-7 * np.max(np.abs(ref))
 
 
 @pytest.mark.slow
