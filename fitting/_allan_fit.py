@@ -687,15 +687,18 @@ def _fit_holding(theta0, hold, mask, y, w, d):
 _profile = eqx.filter_jit(jax.vmap(_holding_pass, in_axes=(0, 0, 0, 0, None, None, None)))
 
 
-def _profile_batch(thetas, holds, masks, y, w, d, multiple: int = 64) -> np.ndarray:
-    """What `_fit_holding` gives, for a list of problems, padded to a multiple of `multiple`
-    (the first problem repeated, dropped after) so that batches of different sizes share few
-    compiled shapes; the first pass on all, further ones on the problems still running."""
+def _profile_batch(thetas, holds, masks, y, w, d) -> np.ndarray:
+    """What `_fit_holding` gives, for a list of problems, in batches of _FLAT_BATCH (the
+    last padded by repeating the first problem, dropped after), so that every profile of a
+    fit shares one compiled shape (two sizes cost 4 s more compiling); the first pass on all,
+    further ones on the problems still running."""
     n = len(thetas)
-    pad = (-n) % multiple
+    pad = (-n) % _FLAT_BATCH
     thetas, holds, masks = (np.array(list(a) + [a[0]] * pad) for a in (thetas, holds, masks))
-    out = [np.array(a) for a in _profile(*(jnp.asarray(a) for a in (thetas, thetas, holds,
-                                                                        masks)), y, w, d)]
+    parts = [_profile(*(jnp.asarray(a[lo:lo + _FLAT_BATCH]) for a in (thetas, thetas, holds,
+                                                                       masks)), y, w, d)
+             for lo in range(0, n + pad, _FLAT_BATCH)]
+    out = [np.concatenate([np.asarray(p[k]) for p in parts]) for k in range(len(parts[0]))]
     out[-1][n:] = False  # the padding is never continued
 
     def problem(key):

@@ -1,8 +1,10 @@
 """The `gyrojax` command line: `gyrojax demo`, `allan`, `fit`, `fuse`, `tune` and `montecarlo`."""
 
 import argparse
+import os
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -830,8 +832,37 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _use_compilation_cache() -> None:
+    """Keep the compiled programs on disk between runs: a first `gyrojax fit` spends about
+    two thirds of its time compiling. The cache lives in $GYROJAX_CACHE_DIR, by default
+    ~/.cache/gyrojax/jax (under $XDG_CACHE_HOME where set); GYROJAX_CACHE_DIR=off turns it
+    off. A cache configured for JAX itself (JAX_COMPILATION_CACHE_DIR) is left as it is."""
+    import jax
+
+    if jax.config.jax_compilation_cache_dir:
+        return
+    where = os.environ.get("GYROJAX_CACHE_DIR")
+    if where is not None and where.strip().lower() in ("", "off", "none", "0"):
+        return
+    if where is None:
+        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+        where = os.path.join(base, "gyrojax", "jax")
+    try:
+        os.makedirs(where, exist_ok=True)
+    except OSError:
+        return  # nowhere to write: compile as usual
+    if not os.access(where, os.W_OK):
+        return
+    jax.config.update("jax_compilation_cache_dir", where)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    # JAX recompiles when an entry cannot be read or written (another run writing it at the
+    # same time, a full disk): nothing for the user to act on
+    warnings.filterwarnings("ignore", message="Error (reading|writing) persistent compilation")
+
+
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
+    _use_compilation_cache()
     if getattr(args, "rate", 1.0) is not None and getattr(args, "rate", 1.0) <= 0:
         print(f"gyrojax: error: --rate must be a positive sample rate in Hz, got {args.rate}",
               file=sys.stderr)

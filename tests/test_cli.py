@@ -78,6 +78,31 @@ def test_allan_on_npy_and_out_of_core(tmp_path):
     np.testing.assert_allclose(ja["adev"], jb["adev"], rtol=1e-12)
 
 
+def test_compiled_programs_are_kept_between_runs(tmp_path):
+    """The CLI keeps what it compiles in $GYROJAX_CACHE_DIR (the test session's own JAX cache
+    is taken out of its environment), and a run from that cache gives the same output;
+    GYROJAX_CACHE_DIR=off keeps nothing."""
+    path = tmp_path / "log.npy"
+    np.save(path, np.random.default_rng(2).standard_normal((20_000, 1)))
+    env = {k: v for k, v in ENV.items() if not k.startswith("JAX_")}
+    cache = tmp_path / "cache"
+    outs = []
+    for name, where in (("a", cache), ("b", cache), ("c", tmp_path / "off")):
+        out = tmp_path / f"{name}.json"
+        setting = "off" if name == "c" else str(where)
+        res = subprocess.run([sys.executable, "-m", "gyrojax._cli", "allan", str(path), "--rate",
+                              "100", "--json", str(out)], capture_output=True, text=True,
+                             env={**env, "GYROJAX_CACHE_DIR": setting})
+        assert res.returncode == 0, res.stderr
+        outs.append(json.loads(out.read_text())["adev"])
+        if name == "a":
+            kept = sorted(cache.iterdir())
+            assert len(kept) > 0
+    assert sorted(cache.iterdir()) == kept  # the second run compiled nothing new
+    assert not (tmp_path / "off").exists()
+    assert outs[0] == outs[1] == outs[2]
+
+
 @pytest.mark.parametrize(
     "content,args,message",
     [
