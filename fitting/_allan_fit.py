@@ -69,14 +69,21 @@ class _Design(eqx.Module):
     log_f0_min: Array
 
 
+@jax.jit
+def _excess_table(m, log_u):
+    """The discrete flicker correction on the ln(u0) grid, (n_tau, n_u): one compiled program
+    (run eagerly, each of its operations was compiled on its own: about 3 s a fit)."""
+    u = jnp.exp(log_u)
+    return jax.vmap(lambda uu: _discrete_bi_excess(m, jnp.full_like(m, uu)), out_axes=1)(u)
+
+
 def _design(tau, fs, discrete: bool) -> _Design:
     tau = jnp.asarray(tau, jnp.float64)
     dt = jnp.asarray(1.0 / fs, jnp.float64)
     m = tau / dt
     log_u = jnp.linspace(math.log(0.5 * math.pi * 1e-6), math.log(0.5 * math.pi), _N_U)
     if discrete:
-        u = jnp.exp(log_u)
-        excess = jax.vmap(lambda uu: _discrete_bi_excess(m, jnp.full_like(m, uu)), out_axes=1)(u)
+        excess = _excess_table(m, log_u)
     else:
         excess = jnp.zeros((m.shape[0], _N_U))
     return _Design(tau=tau, m=m, dt=dt, discrete=discrete, log_u=log_u, excess=excess,
