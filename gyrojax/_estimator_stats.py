@@ -35,7 +35,8 @@ lags growing 10% at a time out to the log's end: 1e-5 of the sums against quadra
 spectral integral at every lag (the test asks 1e-4), for fs/f0 from 2 to 200. A cutoff of
 hours in a long log sets the shortest taus against the longest (2 pi f0 tau0 min(m_i, m_j)
 down to 1e-6): there the small cluster's second difference of the cosine-integral tails is
-taken analytically, as the 9-term form cancels to that squared (170% errors at 1e-6).
+taken analytically, as the 9-term form cancels to that squared (errors as large as c
+itself at 1e-6).
 Quantization's covariance sits on 9 isolated lags and is added there exactly.
 """
 
@@ -205,7 +206,7 @@ def _small_cluster_tails(a, b, sigma, m_i, m_j, w):
     a, b, sig = central(a), central(b), central(sigma)
     shift = jnp.where(j_small, -m_i, m_j) * steps[ex]
     m = jnp.minimum(m_i, m_j)
-    y = w * sig
+    y = jnp.maximum(w * sig, 4.0)  # > 4 wherever used; kept finite where not (gradients)
     f, g = 2.0 * a + 1.0 / y, 1.0 / y**2 - 2.0 * b
     u = m**2 * f - m**4 * w / (12.0 * sig)  # on sin(w sigma)
     v = -(m**2) * g - m**4 / (12.0 * sig**2)  # on cos(w sigma)

@@ -197,9 +197,9 @@ def test_flicker_tail_keeps_its_precision_for_a_tiny_cluster_against_a_large_one
     """The tail's c(s) = P + Q sin ws + R cos ws against quadrature of its spectral integral,
     far out (10 to 200 (m_i + m_j)), where P's series is at full precision and the 9 cosine-
     integral tails decide. A cutoff of hours in a long log puts w min(m_i, m_j) near 1e-6:
-    there the 9-term form cancelled to 170% errors; the small cluster's analytic difference
-    (below w m = 1e-2) keeps 1e-12. Required: 1e-7 of the largest |c| (measured: 8e-9 at most,
-    just above the switch)."""
+    there the 9-term form cancelled to errors as large as c itself; the small cluster's
+    analytic difference (below w m = 1e-2) keeps 3e-11. Required: 1e-7 of the largest |c|
+    (measured: 1e-8 at most, just above the switch)."""
     s = np.unique(np.round(10 * (m_i + m_j) * np.geomspace(1, 20, 60)))
     p, q, r = _flicker_tail_parts(jnp.asarray(s), float(m_i), float(m_j), w)
     c = np.asarray(p + q * jnp.sin(w * s) + r * jnp.cos(w * s))
