@@ -355,14 +355,11 @@ def _pair_moments(params: NoiseParams, m_i, m_j, n_i, n_j, tau0, fs, with_flicke
     smooth = eqx.tree_at(lambda pr: pr.Q, params, jnp.zeros_like(params.Q))
 
     def c_at(pr, lags):
-        # the 9 terms summed one by one: XLA fuses them into one loop over the lags, where a
-        # (lags, 3, 3) array and its reduction ran 10x slower
-        total = jnp.zeros_like(lags)
-        for p in range(3):
-            for q in range(3):
-                g = _generalised_cov(pr, lags + offsets[p, q], tau0, fs, with_flicker)
-                total = total + _COEF[p] * _COEF[q] * g
-        return total
+        # the 9 shifted terms as the rows of one (9, lags) array: one copy of G's code to
+        # compile (9 copies, summed one by one, took 2x the compile time and ran no faster;
+        # a (lags, 3, 3) layout ran 10x slower)
+        g = _generalised_cov(pr, lags[None, :] + offsets.reshape(9, 1), tau0, fs, with_flicker)
+        return jnp.sum(np.outer(_COEF, _COEF).reshape(9, 1) * g, axis=0)
 
     def count(lags):
         return jnp.maximum(0.0, jnp.minimum(n_i, n_j - lags) - jnp.maximum(0.0, -lags))
