@@ -72,7 +72,8 @@ class _Design(eqx.Module):
 @jax.jit
 def _excess_table(m, log_u):
     """The discrete flicker correction on the ln(u0) grid, (n_tau, n_u): one compiled program
-    (run eagerly, each of its operations was compiled on its own: about 3 s a fit)."""
+    (run eagerly, each of its operations was dispatched and compiled on its own: 7 s on a
+    process's first fit, 2 s on each later one)."""
     u = jnp.exp(log_u)
     return jax.vmap(lambda uu: _discrete_bi_excess(m, jnp.full_like(m, uu)), out_axes=1)(u)
 

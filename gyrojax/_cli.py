@@ -834,7 +834,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def _use_compilation_cache() -> None:
     """Keep the compiled programs on disk between runs: a first `gyrojax fit` spends about
-    two thirds of its time compiling. The cache lives in $GYROJAX_CACHE_DIR, by default
+    half its time compiling. The cache lives in $GYROJAX_CACHE_DIR, by default
     ~/.cache/gyrojax/jax (under $XDG_CACHE_HOME where set); GYROJAX_CACHE_DIR=off turns it
     off. A cache configured for JAX itself (JAX_COMPILATION_CACHE_DIR) is left as it is."""
     import jax
