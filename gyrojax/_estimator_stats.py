@@ -52,6 +52,8 @@ from ._noise import NoiseParams
 
 _N_LAGS = 513
 _COEF = np.array([1.0, -2.0, 1.0])
+_WEIGHTS = np.outer(_COEF, _COEF).ravel()  # of the 9 terms p, q (p outer)
+_STEPS = np.array([-1.0, 0.0, 1.0])  # p - 1 and q - 1
 
 
 # Rational approximations of Ci from Cephes (sici.c, as in scipy and jax.scipy.special.sici):
@@ -195,7 +197,6 @@ def _small_cluster_tails(a, b, sigma, m_i, m_j, w):
     sigma - cos(w sigma) / sigma^2 (its 2nd and 4th derivatives), the difference is
     m^2 F2 + m^4 F4 / 12; the next term is (w m)^4 / 360 of it, 3e-11 at the switch, where the
     9-term form is good to 1e-8. Ci = f sin - g cos with f = 2A + 1/y, g = 1/y^2 - 2B."""
-    steps = np.array([-1.0, 0.0, 1.0])
     ex = (...,) + (None,) * (sigma.ndim - 1)
     j_small = m_j <= m_i
 
@@ -204,7 +205,7 @@ def _small_cluster_tails(a, b, sigma, m_i, m_j, w):
         return jnp.where(j_small, v[:, 1], v[1, :])
 
     a, b, sig = central(a), central(b), central(sigma)
-    shift = jnp.where(j_small, -m_i, m_j) * steps[ex]
+    shift = jnp.where(j_small, -m_i, m_j) * _STEPS[ex]
     m = jnp.minimum(m_i, m_j)
     y = jnp.maximum(w * sig, 4.0)  # > 4 wherever used; kept finite where not (gradients)
     f, g = 2.0 * a + 1.0 / y, 1.0 / y**2 - 2.0 * b
@@ -253,14 +254,12 @@ def _flicker_tail_parts(s, m_i, m_j, w):
     taylor_q, taylor_r = jnp.where(near, 0.0, taylor_q), jnp.where(near, 0.0, taylor_r)
 
     # the 9 terms' [w, inf) parts (cells on the second axis), on sin ws and cos ws
-    steps = np.array([-1.0, 0.0, 1.0])  # p - 1 and q - 1
-    weights = np.outer(_COEF, _COEF).ravel()
-    shifts = (steps[None, :] * m_j - steps[:, None] * m_i).ravel()
+    shifts = (_STEPS[None, :] * m_j - _STEPS[:, None] * m_i).ravel()
     ex = (...,) + (None,) * s.ndim
     sigma = s[None] + shifts[ex]
     a, b = _ci_tail_parts(jnp.maximum(w * sigma, 4.0))
     co, so = jnp.cos(w * shifts)[ex], jnp.sin(w * shifts)[ex]
-    c = weights[ex] * sigma**2
+    c = _WEIGHTS[ex] * sigma**2
     q = -jnp.sum(c * (a * co - b * so), axis=0)
     r = -jnp.sum(c * (a * so + b * co), axis=0)
     # a tiny cluster against a large one: its difference in closed form instead
@@ -359,7 +358,7 @@ def _pair_moments(params: NoiseParams, m_i, m_j, n_i, n_j, tau0, fs, with_flicke
         # compile (9 copies, summed one by one, took 2x the compile time and ran no faster;
         # a (lags, 3, 3) layout ran 10x slower)
         g = _generalised_cov(pr, lags[None, :] + offsets.reshape(9, 1), tau0, fs, with_flicker)
-        return jnp.sum(np.outer(_COEF, _COEF).reshape(9, 1) * g, axis=0)
+        return jnp.sum(_WEIGHTS[:, None] * g, axis=0)
 
     def count(lags):
         return jnp.maximum(0.0, jnp.minimum(n_i, n_j - lags) - jnp.maximum(0.0, -lags))
