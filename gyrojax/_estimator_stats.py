@@ -353,28 +353,34 @@ def _pair_moments(params: NoiseParams, m_i, m_j, n_i, n_j, tau0, fs, with_flicke
 
     smooth = eqx.tree_at(lambda pr: pr.Q, params, jnp.zeros_like(params.Q))
 
-    def c_at(pr, lags):
+    def c_smooth(lags):  # c without quantization's
         # the 9 shifted terms as the rows of one (9, lags) array: one copy of G's code to
         # compile (9 copies, summed one by one, took 2x the compile time and ran no faster;
         # a (lags, 3, 3) layout ran 10x slower)
-        g = _generalised_cov(pr, lags[None, :] + offsets.reshape(9, 1), tau0, fs, with_flicker)
+        g = _generalised_cov(smooth, lags[None, :] + offsets.reshape(9, 1), tau0, fs,
+                             with_flicker)
         return jnp.sum(_WEIGHTS[:, None] * g, axis=0)
+
+    def c_quant(lags):  # quantization's c: Q^2 on the 9 lags p - q alone
+        hit = lags[:, None] + offsets.ravel()[None, :] == 0.0
+        return params.Q**2 * jnp.sum(jnp.where(hit, _WEIGHTS, 0.0), axis=1)
 
     def count(lags):
         return jnp.maximum(0.0, jnp.minimum(n_i, n_j - lags) - jnp.maximum(0.0, -lags))
 
-    c = c_at(smooth, lag)
+    c = c_smooth(lag)
     sum_c2 = jnp.sum(w * count(lag) * c * c)
     sum_c = jnp.sum(w * count(lag) * c)
     # quantization's covariance lives on the 9 lags p - q alone: added there exactly, each
-    # distinct lag once
+    # distinct lag once; those lags and lag 0 share one evaluation of the other terms
     spikes = -offsets.ravel()
     once = 1.0 / jnp.sum(jnp.where(spikes[:, None] == spikes[None, :], 1.0, 0.0), axis=1)
-    c_rest = c_at(smooth, spikes)
-    c_full = c_at(params, spikes)
+    few = jnp.concatenate([spikes, jnp.zeros(1)])
+    c_few, q_few = c_smooth(few), c_quant(few)
+    c_rest, c_q = c_few[:-1], q_few[:-1]
     n_s = count(spikes) * once
-    sum_c2 = sum_c2 + jnp.sum(n_s * (c_full**2 - c_rest**2))
-    sum_c = sum_c + jnp.sum(n_s * (c_full - c_rest))
+    sum_c2 = sum_c2 + jnp.sum(n_s * c_q * (2.0 * c_rest + c_q))
+    sum_c = sum_c + jnp.sum(n_s * c_q)
     if with_flicker:  # beyond the core only flicker's c is non-zero
 
         def side_sums(start, stop, side):
@@ -385,8 +391,7 @@ def _pair_moments(params: NoiseParams, m_i, m_j, n_i, n_j, tau0, fs, with_flicke
             jnp.stack([hi - shift + 1.0, shift - lo + 1.0]),
             jnp.stack([n_j - 1.0 - shift, n_i - 1.0 + shift]), jnp.asarray([1.0, -1.0]))
         sum_c2, sum_c = sum_c2 + jnp.sum(tail_c2), sum_c + jnp.sum(tail_c)
-    c0 = c_at(params, jnp.zeros(1))[0]
-    return c0, sum_c2, sum_c
+    return c_few[-1] + q_few[-1], sum_c2, sum_c
 
 
 @functools.partial(jax.jit, static_argnames=("with_flicker", "cells"))
