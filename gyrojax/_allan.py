@@ -226,6 +226,7 @@ def allan_variance(
     confidence: float = 0.683,
     noise="auto",
     chunk_size: int | None = None,
+    columns=None,
 ) -> AllanVariance:
     """Fully overlapping Allan variance of a rate log (Cho & Kwag 2021, eq. 4).
 
@@ -245,6 +246,8 @@ def allan_variance(
       measured curve), a name (`"quantization"`, `"arw"`, `"bias_instability"`, `"rrw"`), or
       alphas per tau.
     - `chunk_size`: samples per read for out-of-core input (peak memory is a few times this).
+    - `columns`: for out-of-core input, the 0-based columns to read (an int gives a
+      single-channel result); default all.
 
     **Returns:**
 
@@ -256,7 +259,13 @@ def allan_variance(
     if isinstance(rate, (str, os.PathLike)) or isinstance(rate, np.memmap):
         from ._allan_stream import streamed_sums
 
-        return streamed_sums(rate, fs, taus, chunk_size, lambda *a: _finish(*a, noise, confidence))
+        def finish(*sums):
+            return _finish(*sums, noise, confidence)
+
+        return streamed_sums(rate, fs, taus, chunk_size, finish, columns)
+    if columns is not None:
+        raise ValueError("`columns` selects the columns of a .npy path or memmap read out of "
+                         "core; index an in-memory array directly")
     x, one_d = _as_rate_matrix(rate, "rate")
     n = x.shape[0]
     ms = cluster_sizes(taus, n, fs)

@@ -27,7 +27,7 @@ DEFAULT_CHUNK = 1 << 20
 class _NpyFile:
     """Row blocks of a 1-D or 2-D C-ordered `.npy` file, read with plain file I/O (no mmap)."""
 
-    def __init__(self, path):
+    def __init__(self, path, columns=None):
         self.path = os.fspath(path)
         try:
             self._file = open(self.path, "rb")
@@ -47,19 +47,28 @@ class _NpyFile:
                 f"{self.path!r}: expected a C-ordered numeric array of shape (T,) or (T, C), "
                 f"got shape {shape}, dtype {dtype}, fortran_order={fortran}"
             )
-        self.one_d = len(shape) == 1
         self.n_rows = shape[0]
-        self.n_cols = 1 if self.one_d else shape[1]
+        self._width = 1 if len(shape) == 1 else shape[1]
+        try:
+            self._cols = _column_indices(columns, self._width, self.path)
+        except ValueError:
+            self._file.close()
+            raise
+        self.one_d = len(shape) == 1 or (columns is not None and np.ndim(columns) == 0)
+        self.n_cols = len(self._cols)
         self.dtype = dtype
         self._offset = self._file.tell()
 
     def read(self, lo: int, hi: int) -> np.ndarray:
-        row_bytes = self.n_cols * self.dtype.itemsize
+        row_bytes = self._width * self.dtype.itemsize
         self._file.seek(self._offset + lo * row_bytes)
-        block = np.fromfile(self._file, dtype=self.dtype, count=(hi - lo) * self.n_cols)
-        if block.size != (hi - lo) * self.n_cols:
+        block = np.fromfile(self._file, dtype=self.dtype, count=(hi - lo) * self._width)
+        if block.size != (hi - lo) * self._width:
             raise ValueError(f"{self.path!r} is truncated: rows {lo}..{hi} could not be read")
-        return block.reshape(hi - lo, self.n_cols).astype(np.float64)
+        block = block.reshape(hi - lo, self._width)
+        if self._cols != list(range(self._width)):  # a subset, or a new order
+            block = block[:, self._cols]
+        return block.astype(np.float64)
 
     def close(self):
         self._file.close()
@@ -68,16 +77,20 @@ class _NpyFile:
 class _MemmapSource:
     """Row blocks of an `np.memmap` (reads go through the page cache)."""
 
-    def __init__(self, mm: np.memmap):
+    def __init__(self, mm: np.memmap, columns=None):
         if mm.ndim not in (1, 2) or mm.dtype.kind not in "fiu":
             raise ValueError(f"`rate` memmap must be numeric (T,) or (T, C), got {mm.shape}")
         self.path = getattr(mm, "filename", "memmap")
-        self.one_d = mm.ndim == 1
         self._mm = mm if mm.ndim == 2 else mm[:, None]
-        self.n_rows, self.n_cols = self._mm.shape
+        self._cols = _column_indices(columns, self._mm.shape[1], self.path)
+        self.one_d = mm.ndim == 1 or (columns is not None and np.ndim(columns) == 0)
+        self.n_rows, self.n_cols = self._mm.shape[0], len(self._cols)
 
     def read(self, lo: int, hi: int) -> np.ndarray:
-        return np.array(self._mm[lo:hi], dtype=np.float64)
+        block = self._mm[lo:hi]
+        if self._cols != list(range(self._mm.shape[1])):
+            block = block[:, self._cols]
+        return np.array(block, dtype=np.float64)
 
     def close(self):
         pass
@@ -112,14 +125,28 @@ class _PhaseFile:
         self._file.close()
 
 
-def _open(rate):
+def _column_indices(columns, width: int, path) -> list[int]:
+    """0-based column indices (an int, or a sequence of them) of a log `width` columns wide."""
+    if columns is None:
+        return list(range(width))
+    cols = [columns] if np.ndim(columns) == 0 else list(columns)
+    bad = [c for c in cols if isinstance(c, bool) or not isinstance(c, (int, np.integer))
+           or not -width <= c < width]
+    if bad or not cols:
+        raise ValueError(f"{path!r}: `columns` must be 0-based indices of its {width} "
+                         f"column(s), got {columns!r}")
+    return [int(c) % width for c in cols]
+
+
+def _open(rate, columns):
     if isinstance(rate, np.memmap):
-        return _MemmapSource(rate)
-    return _NpyFile(rate)
+        return _MemmapSource(rate, columns)
+    return _NpyFile(rate, columns)
 
 
-def streamed_sums(rate, fs, taus, chunk_size, finish):
-    """Out-of-core counterpart of the in-memory path of `allan_variance`."""
+def streamed_sums(rate, fs, taus, chunk_size, finish, columns=None):
+    """Out-of-core counterpart of the in-memory path of `allan_variance`, on `columns` of
+    the log (all by default)."""
     from ._allan import cluster_sizes, first_nonfinite
 
     block = DEFAULT_CHUNK if chunk_size is None else int(chunk_size)
@@ -127,7 +154,7 @@ def streamed_sums(rate, fs, taus, chunk_size, finish):
         raise ValueError(
             f"`chunk_size` must be a positive multiple of {PHASE_BLOCK} samples, got {chunk_size}"
         )
-    source = _open(rate)
+    source = _open(rate, columns)
     phase = None
     try:
         n, c = source.n_rows, source.n_cols

@@ -1,6 +1,7 @@
 """The `gyrojax` command line: `gyrojax demo`, `allan`, `fit`, `fuse`, `tune` and `montecarlo`."""
 
 import argparse
+import math
 import os
 import sys
 import time
@@ -248,10 +249,51 @@ def _params_json(params, unit, names):
     }
 
 
+# A .npy log larger than this as float64 is read out of core (the in-memory path holds a few
+# copies of it); --chunk-size asks for that at any size.
+_IN_MEMORY_BYTES = 1 << 30
+
+
+def _npy_shape(path) -> tuple | None:
+    """The shape of a .npy file from its header, None where it cannot be read (the reader
+    that follows reports why)."""
+    try:
+        return np.load(path, mmap_mode="r", allow_pickle=False).shape
+    except (ValueError, OSError):
+        return None
+
+
+def _log_allan(path, rate, columns, taus, confidence, chunk_size, say):
+    """The Allan variance of a rate log file and its channel names. A .npy is read out of
+    core with `chunk_size`, or when it is larger than _IN_MEMORY_BYTES as float64."""
+    from ._allan import allan_variance
+    from ._allan_kernel import PHASE_BLOCK
+    from ._allan_stream import DEFAULT_CHUNK
+    from ._io import _parse_columns, load_log
+
+    shape = _npy_shape(path) if str(path).endswith(".npy") else None
+    if chunk_size is not None and shape is None:
+        raise ValueError(f"{path}: --chunk-size (out of core) needs a readable .npy file")
+    if chunk_size is not None and (chunk_size < PHASE_BLOCK or chunk_size % PHASE_BLOCK):
+        raise ValueError(f"--chunk-size must be a positive multiple of {PHASE_BLOCK} samples, "
+                         f"got {chunk_size}")
+    if shape is not None and len(shape) in (1, 2) and (
+            chunk_size is not None or 8 * math.prod(shape) > _IN_MEMORY_BYTES):
+        names = [f"col{i}" for i in range(1 if len(shape) == 1 else shape[1])]
+        cols = _parse_columns(columns, names, str(path))
+        say(f"{Path(path).name}: {shape[0]:,} samples x {len(cols)} channel(s), read out of "
+            f"core in chunks of {chunk_size or DEFAULT_CHUNK:,} samples")
+        allan = allan_variance(str(path), rate, taus, confidence=confidence,
+                               chunk_size=chunk_size, columns=None if columns is None else cols)
+        return allan, [names[c] for c in cols]
+    data, names = load_log(path, columns)
+    say(f"{Path(path).name}: {data.shape[0]:,} samples x {data.shape[1]} channel(s) {names}")
+    return allan_variance(data, rate, taus, confidence=confidence), names
+
+
 def _allan(args) -> int:
     from . import units
-    from ._allan import allan_variance
-    from ._io import allan_to_json, load_log, write_json
+    from ._io import allan_to_json, write_json
     from ._plot import plot_allan
 
     say = _Progress(args.quiet)
@@ -263,19 +305,9 @@ def _allan(args) -> int:
         except ValueError:
             raise ValueError(f"--taus must be octave, decade, log, all or comma-separated "
                              f"seconds, got {args.taus!r}") from None
-    if args.chunk_size is not None:
-        if not args.file.endswith(".npy") or args.columns is not None:
-            raise ValueError("--chunk-size (out-of-core) needs a .npy file and no --columns")
-        say(f"reading {args.file} out of core in chunks of {args.chunk_size:,} samples")
-        allan = allan_variance(args.file, args.rate, taus, confidence=args.confidence,
-                               chunk_size=args.chunk_size)
-        names = [f"col{i}" for i in range(allan.n_channels)]
-    else:
-        say(f"reading {args.file}")
-        data, names = load_log(args.file, args.columns)
-        say(f"  {data.shape[0]:,} samples x {data.shape[1]} channel(s) {names}; "
-            "computing the Allan deviation")
-        allan = allan_variance(data, args.rate, taus, confidence=args.confidence)
+    say(f"reading {args.file} and computing the Allan deviation")
+    allan, names = _log_allan(args.file, args.rate, args.columns, taus, args.confidence,
+                              args.chunk_size, say)
     write_json(args.json, allan_to_json(allan, names, args.units))
     say(f"wrote {args.json}")
     if args.plot:
@@ -291,8 +323,7 @@ def _fit(args) -> int:
     from fitting._report import fit_note, kalibr_values, kalibr_yaml
 
     from . import units
-    from ._allan import allan_variance
-    from ._io import atomic_write, json_number, load_log, write_json
+    from ._io import atomic_write, json_number, write_json
     from ._plot import plot_allan
 
     units.rate_factor(args.units)
@@ -304,10 +335,8 @@ def _fit(args) -> int:
     channels, kalibr_files, failures = [], {}, 0
     for path in args.files:
         stem = Path(path).stem
-        data, names = load_log(path, args.columns)
-        bar.step(f"{Path(path).name}: {data.shape[0]:,} x {data.shape[1]} loaded")
-        allan = allan_variance(data, args.rate, "log")
-        del data
+        allan, names = _log_allan(path, args.rate, args.columns, "log", 0.683,
+                                  args.chunk_size, bar.step)
         bar.step(f"{Path(path).name}: Allan deviation, {len(allan.tau)} taus")
         fits = fit_allan(allan, terms=terms, select=not args.no_select, throw=False)
         fits = fits if isinstance(fits, list) else [fits]
@@ -764,6 +793,8 @@ def _parser() -> argparse.ArgumentParser:
     fit.add_argument("--terms", default="Q,N,B,K,R", help="candidate terms (default Q,N,B,K,R)")
     fit.add_argument("--no-select", action="store_true",
                      help="fit exactly --terms instead of selecting the supported ones")
+    fit.add_argument("--chunk-size", type=int, help="read .npy logs out of core in chunks of "
+                     "this many samples (automatic above 1 GiB as float64)")
     fit.add_argument("--quiet", action="store_true")
     fit.set_defaults(func=_fit)
 

@@ -100,8 +100,21 @@ def test_out_of_core_equals_in_memory(tmp_path, rng):
         np.testing.assert_array_equal(streamed.m, in_memory.m)
         np.testing.assert_allclose(streamed.avar, in_memory.avar, rtol=1e-12)
     mm = np.load(path, mmap_mode="r")
-    np.testing.assert_allclose(gj.allan_variance(mm, 400.0, chunk_size=chunk).avar,
-                               gj.allan_variance(x, 400.0).avar, rtol=1e-12)
+    full = gj.allan_variance(x, 400.0).avar
+    np.testing.assert_allclose(gj.allan_variance(mm, 400.0, chunk_size=chunk).avar, full,
+                               rtol=1e-12)
+    # a column read on its own (an int: a single-channel result; a list keeps the axis)
+    ref = gj.allan_variance(x[:, 1], 400.0)
+    for source in (str(path), mm):
+        one = gj.allan_variance(source, 400.0, chunk_size=chunk, columns=1)
+        assert one.avar.shape == ref.avar.shape
+        np.testing.assert_allclose(one.avar, ref.avar, rtol=1e-12)
+        both = gj.allan_variance(source, 400.0, chunk_size=chunk, columns=[-1, 0])
+        np.testing.assert_allclose(both.avar, full[:, ::-1], rtol=1e-12)
+    with pytest.raises(ValueError, match=r"log\.npy.*0-based indices of its 2 column"):
+        gj.allan_variance(str(path), 400.0, columns=[0, 2])
+    with pytest.raises(ValueError, match="index an in-memory array"):
+        gj.allan_variance(x, 400.0, columns=0)
 
 
 @pytest.mark.slow

@@ -76,6 +76,35 @@ def test_allan_on_npy_and_out_of_core(tmp_path):
     assert res.returncode == 0, res.stderr
     ja, jb = json.loads(a.read_text()), json.loads(b.read_text())
     np.testing.assert_allclose(ja["adev"], jb["adev"], rtol=1e-12)
+    # a column picked by name, read out of core, is that column of the in-memory result
+    res = run("allan", str(path), "--rate", "50", "--json", str(b), "--chunk-size", "65536",
+              "--columns", "col1")
+    assert res.returncode == 0, res.stderr
+    jb = json.loads(b.read_text())
+    assert jb["channels"] == ["col1"]
+    np.testing.assert_allclose(jb["adev"], [ja["adev"][1]], rtol=1e-12)
+    res = run("allan", str(path), "--rate", "50", "--json", str(b), "--chunk-size", "1000")
+    assert res.returncode == 2 and "--chunk-size" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_large_npy_logs_are_read_out_of_core(tmp_path, monkeypatch):
+    """Above _IN_MEMORY_BYTES a .npy goes through the out-of-core reader (a 10^9-sample log
+    held in memory as float64, a few copies of it, would not fit), with the same result."""
+    from gyrojax import _cli
+    from gyrojax._allan import allan_variance
+
+    x = np.random.default_rng(2).standard_normal((150_000, 3)).astype(np.float32)
+    path = tmp_path / "log.npy"
+    np.save(path, x)
+    said = []
+    monkeypatch.setattr(_cli, "_IN_MEMORY_BYTES", x.size * 8 - 1)
+    allan, names = _cli._log_allan(path, 100.0, "2,col0", "log", 0.683, None, said.append)
+    assert names == ["col2", "col0"] and "out of core" in said[-1]
+    ref = allan_variance(x[:, [2, 0]].astype(np.float64), 100.0, "log")
+    np.testing.assert_allclose(allan.avar, ref.avar, rtol=1e-12)
+    monkeypatch.setattr(_cli, "_IN_MEMORY_BYTES", x.size * 8)
+    _, names = _cli._log_allan(path, 100.0, None, "log", 0.683, None, said.append)
+    assert names == ["col0", "col1", "col2"] and "out of core" not in said[-1]
 
 
 def test_compiled_programs_are_kept_between_runs(tmp_path):
@@ -165,6 +194,17 @@ def test_fit_writes_json_plots_and_kalibr(tmp_path):
     assert n_si == pytest.approx(0.05 * np.pi / 180, rel=0.02)
     assert "gyroscope_random_walk:" in yaml and "col0" in yaml and "col1" in yaml
     assert "[" in res.stderr  # the progress bar
+    # one axis, read out of core: the same fit as that axis's in memory
+    one = tmp_path / "fit_col1.json"
+    res = run("fit", str(path), "--rate", "100", "--units", "deg/s", "--json", str(one),
+              "--columns", "col1", "--chunk-size", "65536")
+    assert res.returncode == 0, res.stderr
+    (c1,) = json.loads(one.read_text())["channels"]
+    assert c1["name"] == "col1" and c1["terms"] == doc["channels"][1]["terms"]
+    for t in c1["terms"]:  # the AVARs agree to 1e-14, the fitted terms to rounding of that
+        ref = doc["channels"][1]["params"][t]
+        for k in ("value", "low", "high"):
+            assert c1["params"][t][k] == pytest.approx(ref[k], rel=1e-8, abs=0.0), (t, k)
 
 
 def test_fit_bad_file_leaves_no_output(tmp_path):
