@@ -227,6 +227,7 @@ def allan_variance(
     noise="auto",
     chunk_size: int | None = None,
     columns=None,
+    progress=None,
 ) -> AllanVariance:
     """Fully overlapping Allan variance of a rate log (Cho & Kwag 2021, eq. 4).
 
@@ -248,6 +249,8 @@ def allan_variance(
     - `chunk_size`: samples per read for out-of-core input (peak memory is a few times this).
     - `columns`: for out-of-core input, the 0-based columns to read (an int gives a
       single-channel result); default all.
+    - `progress`: for out-of-core input, called with the fraction done (0..1) after every
+      chunk read (a 10^9-sample log takes minutes).
 
     **Returns:**
 
@@ -262,9 +265,9 @@ def allan_variance(
         def finish(*sums):
             return _finish(*sums, noise, confidence)
 
-        return streamed_sums(rate, fs, taus, chunk_size, finish, columns)
-    if columns is not None:
-        raise ValueError("`columns` selects the columns of a .npy path or memmap read out of "
+        return streamed_sums(rate, fs, taus, chunk_size, finish, columns, progress)
+    if columns is not None or progress is not None:
+        raise ValueError("`columns` and `progress` are for a .npy path or memmap read out of "
                          "core; index an in-memory array directly")
     x, one_d = _as_rate_matrix(rate, "rate")
     n = x.shape[0]

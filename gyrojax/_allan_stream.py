@@ -144,9 +144,10 @@ def _open(rate, columns):
     return _NpyFile(rate, columns)
 
 
-def streamed_sums(rate, fs, taus, chunk_size, finish, columns=None):
+def streamed_sums(rate, fs, taus, chunk_size, finish, columns=None, progress=None):
     """Out-of-core counterpart of the in-memory path of `allan_variance`, on `columns` of
-    the log (all by default)."""
+    the log (all by default); `progress(fraction)` is called after every chunk of the three
+    passes."""
     from ._allan import cluster_sizes, first_nonfinite
 
     block = DEFAULT_CHUNK if chunk_size is None else int(chunk_size)
@@ -161,6 +162,12 @@ def streamed_sums(rate, fs, taus, chunk_size, finish, columns=None):
         if n == 0:
             raise ValueError(f"rate log {source.path!r} is empty")
         ms = cluster_sizes(taus, n, fs)
+        n_terms = n + 1 - 2 * ms
+        total = 2 * n + int(n_terms.max())  # samples the three passes walk
+
+        def done(samples):
+            if progress is not None:
+                progress(min(samples / total, 1.0))
 
         # Pass 1: the mean (the same sub-block sums as the in-memory path).
         block_sums = []
@@ -173,6 +180,7 @@ def streamed_sums(rate, fs, taus, chunk_size, finish, columns=None):
                     f"column {where[1]}"
                 )
             block_sums.append(subblock_sums(x))
+            done(lo + x.shape[0])
         mean = exact_mean(np.concatenate(block_sums), n)
 
         # Pass 2: the mean-removed phase, to disk, built exactly as `phase_buffer` does.
@@ -185,8 +193,8 @@ def streamed_sums(rate, fs, taus, chunk_size, finish, columns=None):
             local_phase(x, mean, theta)
             carry = add_carries(theta, carry)
             phase.append(theta)
+            done(n + lo + x.shape[0])
 
-        n_terms = n + 1 - 2 * ms
         small = 2 * ms <= block
         sums = np.zeros((ms.size, c))
         window = block + 2 * int(ms[small].max(initial=0)) + CHUNK
@@ -200,6 +208,7 @@ def streamed_sums(rate, fs, taus, chunk_size, finish, columns=None):
                 d = phase.read(k0 + 2 * m, length) - 2.0 * phase.read(k0 + m, length)
                 d += phase.read(k0, length)
                 sums[i] += np.sum(d * d, axis=0)
+            done(2 * n + k0 + block)
         return finish(sums, ms, n, fs, source.one_d)
     finally:
         source.close()

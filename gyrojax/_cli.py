@@ -24,6 +24,25 @@ class _Progress:
                   flush=True)
 
 
+class _Percent:
+    """The fraction done of one long step, on stderr: redrawn in place on a terminal, every
+    10% otherwise (a log file gets ten lines, not thousands)."""
+
+    def __init__(self, label: str, quiet: bool = False):
+        self.label, self.quiet, self.shown = label, quiet, -1
+        self.start = time.perf_counter()
+        self.tty = sys.stderr.isatty()
+
+    def __call__(self, fraction: float):
+        pct = int(100 * fraction)
+        if self.quiet or pct == self.shown or (not self.tty and pct // 10 == self.shown // 10):
+            return
+        self.shown = pct
+        line = f"  {self.label}: {pct:3d}% ({time.perf_counter() - self.start:.0f} s)"
+        end = "\n" if (not self.tty or pct == 100) else ""
+        print(("\r" if self.tty else "") + line, end=end, file=sys.stderr, flush=True)
+
+
 class _Bar:
     """A progress bar over a known number of steps, on stderr ('\\r'-redrawn on a terminal)."""
 
@@ -263,9 +282,10 @@ def _npy_shape(path) -> tuple | None:
         return None
 
 
-def _log_allan(path, rate, columns, taus, confidence, chunk_size, say):
+def _log_allan(path, rate, columns, taus, confidence, chunk_size, say, quiet=False):
     """The Allan variance of a rate log file and its channel names. A .npy is read out of
-    core with `chunk_size`, or when it is larger than _IN_MEMORY_BYTES as float64."""
+    core with `chunk_size`, or when it is larger than _IN_MEMORY_BYTES as float64 (with the
+    fraction done shown as it goes)."""
     from ._allan import allan_variance
     from ._allan_kernel import PHASE_BLOCK
     from ._allan_stream import DEFAULT_CHUNK
@@ -284,7 +304,8 @@ def _log_allan(path, rate, columns, taus, confidence, chunk_size, say):
         say(f"{Path(path).name}: {shape[0]:,} samples x {len(cols)} channel(s), read out of "
             f"core in chunks of {chunk_size or DEFAULT_CHUNK:,} samples")
         allan = allan_variance(str(path), rate, taus, confidence=confidence,
-                               chunk_size=chunk_size, columns=None if columns is None else cols)
+                               chunk_size=chunk_size, columns=None if columns is None else cols,
+                               progress=_Percent("Allan variance, out of core", quiet))
         return allan, [names[c] for c in cols]
     data, names = load_log(path, columns)
     say(f"{Path(path).name}: {data.shape[0]:,} samples x {data.shape[1]} channel(s) {names}")
@@ -307,7 +328,7 @@ def _allan(args) -> int:
                              f"seconds, got {args.taus!r}") from None
     say(f"reading {args.file} and computing the Allan deviation")
     allan, names = _log_allan(args.file, args.rate, args.columns, taus, args.confidence,
-                              args.chunk_size, say)
+                              args.chunk_size, say, args.quiet)
     write_json(args.json, allan_to_json(allan, names, args.units))
     say(f"wrote {args.json}")
     if args.plot:
@@ -336,7 +357,7 @@ def _fit(args) -> int:
     for path in args.files:
         stem = Path(path).stem
         allan, names = _log_allan(path, args.rate, args.columns, "log", 0.683,
-                                  args.chunk_size, bar.step)
+                                  args.chunk_size, bar.step, args.quiet)
         bar.step(f"{Path(path).name}: Allan deviation, {len(allan.tau)} taus")
         fits = fit_allan(allan, terms=terms, select=not args.no_select, throw=False)
         fits = fits if isinstance(fits, list) else [fits]

@@ -106,7 +106,9 @@ def test_out_of_core_equals_in_memory(tmp_path, rng):
     # a column read on its own (an int: a single-channel result; a list keeps the axis)
     ref = gj.allan_variance(x[:, 1], 400.0)
     for source in (str(path), mm):
-        one = gj.allan_variance(source, 400.0, chunk_size=chunk, columns=1)
+        seen = []
+        one = gj.allan_variance(source, 400.0, chunk_size=chunk, columns=1, progress=seen.append)
+        assert len(seen) > 32 and np.all(np.diff(seen) >= 0) and seen[-1] == 1.0
         assert one.avar.shape == ref.avar.shape
         np.testing.assert_allclose(one.avar, ref.avar, rtol=1e-12)
         both = gj.allan_variance(source, 400.0, chunk_size=chunk, columns=[-1, 0])

@@ -81,7 +81,7 @@ def test_allan_on_npy_and_out_of_core(tmp_path):
               "--columns", "col1")
     assert res.returncode == 0, res.stderr
     jb = json.loads(b.read_text())
-    assert jb["channels"] == ["col1"]
+    assert jb["channels"] == ["col1"] and "out of core: 100%" in res.stderr
     np.testing.assert_allclose(jb["adev"], [ja["adev"][1]], rtol=1e-12)
     res = run("allan", str(path), "--rate", "50", "--json", str(b), "--chunk-size", "1000")
     assert res.returncode == 2 and "--chunk-size" in res.stderr and "Traceback" not in res.stderr
