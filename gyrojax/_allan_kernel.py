@@ -122,21 +122,22 @@ def _run_threads(fn, ranges):
 
 
 def _kernel(theta, ms, n_terms, c_lo, c_hi, covariance: bool):
-    """Partial sums over chunks [c_lo, c_hi) for every m (ms ascending)."""
-    n_ch = theta.shape[1]
-    rows = jnp.arange(CHUNK)
+    """Partial sums over chunks [c_lo, c_hi) for every m (ms ascending), theta channel-major
+    (C, T')."""
+    n_ch = theta.shape[0]
+    cols = jnp.arange(CHUNK)
     acc0 = jnp.zeros((ms.shape[0], n_ch, n_ch) if covariance else (ms.shape[0], n_ch))
 
     def chunk_body(c, acc):
         k0 = c * CHUNK
-        a = lax.dynamic_slice(theta, (k0, 0), (CHUNK, n_ch))
+        a = lax.dynamic_slice(theta, (0, k0), (n_ch, CHUNK))
 
         def tau_body(i, acc):
             m = ms[i]
-            b = lax.dynamic_slice(theta, (k0 + m, 0), (CHUNK, n_ch))
-            cc = lax.dynamic_slice(theta, (k0 + 2 * m, 0), (CHUNK, n_ch))
-            d = jnp.where((k0 + rows < n_terms[i])[:, None], cc - 2.0 * b + a, 0.0)
-            s = d.T @ d if covariance else jnp.sum(d * d, axis=0)
+            b = lax.dynamic_slice(theta, (0, k0 + m), (n_ch, CHUNK))
+            cc = lax.dynamic_slice(theta, (0, k0 + 2 * m), (n_ch, CHUNK))
+            d = jnp.where((k0 + cols < n_terms[i])[None, :], cc - 2.0 * b + a, 0.0)
+            s = d @ d.T if covariance else jnp.sum(d * d, axis=1)
             return acc.at[i].add(s)
 
         # ms ascending means n_terms descending: the taus still valid at k0 are a prefix
@@ -168,7 +169,14 @@ def second_difference_sums(
     cuts = np.searchsorted(cost, cost[-1] * np.arange(1, parts) / parts)
     edges = np.unique(np.concatenate([[0], cuts, [n_chunks]]))
 
-    theta_dev = jax.device_put(theta)
+    # channel-major, so that each channel's chunk is contiguous: sums over the long axis of
+    # (CHUNK, C) slices made two channels 2.8x slower than one
+    if theta.shape[1] == 1:
+        theta_cm = theta.T  # a view, still aligned
+    else:
+        theta_cm = _aligned_empty(theta.shape[::-1])
+        np.copyto(theta_cm, theta.T)
+    theta_dev = jax.device_put(theta_cm)
     ms_dev, nt_dev = jnp.asarray(ms_sorted), jnp.asarray(nt_sorted)
 
     def run(lo, hi):

@@ -113,12 +113,16 @@ class _PhaseFile:
 
     def read(self, lo: int, length: int) -> np.ndarray:
         """Rows lo..lo+length, zero-filled past the end."""
-        out = np.zeros((length, self.n_cols))
         hi = min(lo + length, self.n_rows)
+        got = np.empty((0, self.n_cols))
         if hi > lo:
             self._file.seek(lo * self.n_cols * 8)
             got = np.fromfile(self._file, dtype=np.float64, count=(hi - lo) * self.n_cols)
-            out[: hi - lo] = got.reshape(hi - lo, self.n_cols)
+            got = got.reshape(hi - lo, self.n_cols)
+        if hi - lo == length:
+            return got
+        out = np.zeros((length, self.n_cols))
+        out[: got.shape[0]] = got
         return out
 
     def close(self):
@@ -200,14 +204,19 @@ def streamed_sums(rate, fs, taus, chunk_size, finish, columns=None, progress=Non
         window = block + 2 * int(ms[small].max(initial=0)) + CHUNK
         for k0 in range(0, int(n_terms.max()), block):
             local = np.clip(n_terms - k0, 0, block)
+            theta = phase.read(k0, window)
             if np.any(small & (local > 0)):
-                theta = phase.read(k0, window)
                 sums[small] += second_difference_sums(theta, ms[small], local[small])
+            # the larger clusters from their two shifted windows and this block's start
             for i in np.flatnonzero(~small & (local > 0)):
                 m, length = int(ms[i]), int(local[i])
-                d = phase.read(k0 + 2 * m, length) - 2.0 * phase.read(k0 + m, length)
-                d += phase.read(k0, length)
-                sums[i] += np.sum(d * d, axis=0)
+                d = phase.read(k0 + m, length)
+                d *= -2.0
+                d += phase.read(k0 + 2 * m, length)
+                d += theta[:length]
+                # BLAS: a reduction over the long axis of a (length, C) array adds C numbers
+                # at a time, 2x slower
+                sums[i] += np.diagonal(d.T @ d)
             done(2 * n + k0 + block)
         return finish(sums, ms, n, fs, source.one_d)
     finally:
