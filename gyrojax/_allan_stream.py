@@ -49,6 +49,10 @@ class _NpyFile:
             )
         self.n_rows = shape[0]
         self._width = 1 if len(shape) == 1 else shape[1]
+        if self._width == 0 or 0 < self.n_rows < self._width:
+            self._file.close()
+            raise ValueError(f"{self.path!r}: shape {shape}; a log has one row per sample and "
+                             "one column per channel (transposed?)")
         try:
             self._cols = _column_indices(columns, self._width, self.path)
         except ValueError:

@@ -66,7 +66,13 @@ class _Bar:
 def _save_figure(fig, path):
     from ._io import atomic_write
 
-    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=130, format="png"))
+    fmt = Path(path).suffix.lower().lstrip(".") or "png"
+    if fmt not in fig.canvas.get_supported_filetypes():
+        raise ValueError(f"{path}: cannot write a plot as {fmt!r}; use .png, .pdf or .svg")
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=130, format=fmt))
+
+
+_DEMO_MIN_SECONDS = 120.0  # the shortest the tests run; shorter logs can fail to fit (60 s did)
 
 
 def _demo(args) -> int:
@@ -82,6 +88,9 @@ def _demo(args) -> int:
     out = Path(args.out)
     fs = _paper.SAMPLE_RATE
     duration = _paper.PAPER_DURATION if args.paper_length else args.duration
+    if duration < _DEMO_MIN_SECONDS:
+        raise ValueError(f"--duration must be at least {_DEMO_MIN_SECONDS:g} s (the demo fits "
+                         f"three noise terms to the log), got {duration:g}")
     n = int(round(duration * fs))
     params = _paper.am_gyro_v02("deg/s")
     say(f"simulating two AM-GYRO V02 axes (Cho & Kwag Table 3) at {fs:g} Hz for "
@@ -359,7 +368,10 @@ def _fit(args) -> int:
         allan, names = _log_allan(path, args.rate, args.columns, "log", 0.683,
                                   args.chunk_size, bar.step, args.quiet)
         bar.step(f"{Path(path).name}: Allan deviation, {len(allan.tau)} taus")
-        fits = fit_allan(allan, terms=terms, select=not args.no_select, throw=False)
+        try:
+            fits = fit_allan(allan, terms=terms, select=not args.no_select, throw=False)
+        except ValueError as e:  # e.g. a constant channel: an AVAR of zeros
+            raise ValueError(f"{path}: {e}") from None
         fits = fits if isinstance(fits, list) else [fits]
         bar.step(f"{Path(path).name}: fitted {len(fits)} channel(s)")
         axes, notes, models = {}, [], []
@@ -421,9 +433,11 @@ def _read_gyro_log(path, columns, truth=None):
     return full[:, cols], [all_names[i] for i in cols], full[:, all_names.index(truth)]
 
 
-def _params_from_fit_json(path, n_gyros, unit):
+def _params_from_fit_json(path, n_gyros, unit, gyro_names=None):
     """Per-gyro N and K from a `gyrojax fit` JSON (a dropped K at its upper bound); `n_gyros`
-    None takes every fitted channel."""
+    None takes every fitted channel. With the log's `gyro_names`, fitted channels of the same
+    names are matched to them by name (any order); other names are matched by position, with
+    a note on stderr."""
     import json
 
     from . import units
@@ -434,19 +448,28 @@ def _params_from_fit_json(path, n_gyros, unit):
     try:
         doc = json.loads(Path(path).read_text())
         channels = [c for c in doc["channels"] if c.get("params")]
+        names = [str(c.get("name", i)) for i, c in enumerate(channels)]
         factor = units.rate_factor(doc["unit"]) / units.rate_factor(unit)
         n = [c["params"]["N"]["value"] for c in channels]
         k = [c["params"]["K"]["value"] if c["params"]["K"]["kept"] else c["params"]["K"]["upper"]
              for c in channels]
-    except (OSError, ValueError, KeyError, TypeError) as e:
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
         raise ValueError(f"{path}: not a `gyrojax fit` JSON ({type(e).__name__}: {e})") from None
     if n_gyros is not None and len(channels) != n_gyros:
         raise ValueError(f"{path}: has {len(channels)} fitted channel(s), the log has {n_gyros} "
                          "gyro column(s)")
     for name, vals in (("N", n), ("K", k)):
-        if any(v is None or not v > 0 for v in vals):
+        if any(isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0
+               for v in vals):
             raise ValueError(f"{path}: a channel has no usable {name} ({vals}); refit or pass "
                              "the filter a model by hand")
+    if gyro_names is not None and names != list(gyro_names):
+        if sorted(names) == sorted(gyro_names) and len(set(names)) == len(names):
+            order = [names.index(g) for g in gyro_names]
+            n, k = [n[i] for i in order], [k[i] for i in order]
+        else:
+            print(f"gyrojax: note: {path}'s channels {names} are matched to the log's gyro "
+                  f"columns {list(gyro_names)} by position", file=sys.stderr)
     return NoiseParams(N=np.asarray(n) * factor, K=np.asarray(k) * factor)
 
 
@@ -462,7 +485,7 @@ def _fuse(args) -> int:
     units.rate_factor(args.units)
     data, names, truth = _read_gyro_log(args.file, args.columns, args.truth)
     say(f"{args.file}: {data.shape[0]:,} samples x {data.shape[1]} gyro(s) {names}")
-    params = _params_from_fit_json(args.params, data.shape[1], args.units)
+    params = _params_from_fit_json(args.params, data.shape[1], args.units, names)
     out = Path(args.out)
     if truth is not None:
         res = rx.run_rate_table(data, truth, args.rate, params, q_omega=args.q_omega,
@@ -685,7 +708,7 @@ def _tune(args) -> int:
     data, names, truth = _read_gyro_log(args.file, args.columns, args.truth)
     say(f"{args.file}: {data.shape[0]:,} samples x {data.shape[1]} gyro(s) {names}, truth "
         f"column {args.truth!r}")
-    params = _params_from_fit_json(args.params, data.shape[1], args.units)
+    params = _params_from_fit_json(args.params, data.shape[1], args.units, names)
     res, held, settings = _tune_and_score(
         data, truth, args.rate, params, q_omega=args.q_omega, loss=args.loss,
         holdout=args.holdout, rest_s=args.rest, burn_in_s=args.burn_in,
@@ -773,6 +796,17 @@ def _montecarlo(args) -> int:
     return 0
 
 
+def _number(text: str) -> float:
+    """An option's number: NaN and inf are refused by argparse, naming the option."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+    return value
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="gyrojax", description="Noise characterisation and fusion of MEMS gyroscopes.")
@@ -780,7 +814,7 @@ def _parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser("demo", help="simulate the paper's AM-GYRO V02 axes and analyse them")
     demo.add_argument("--out", default="gyrojax-demo", help="output folder (default %(default)s)")
-    demo.add_argument("--duration", type=float, default=3600.0,
+    demo.add_argument("--duration", type=_number, default=3600.0,
                       help="simulated log length in s (default %(default)s)")
     demo.add_argument("--paper-length", action="store_true",
                       help="simulate the paper's full 6 h 40 min (24 M samples per axis)")
@@ -790,21 +824,21 @@ def _parser() -> argparse.ArgumentParser:
 
     allan = sub.add_parser("allan", help="Allan deviation of a rate log (CSV or .npy)")
     allan.add_argument("file", help="CSV (header optional) or .npy log, one column per channel")
-    allan.add_argument("--rate", type=float, required=True, help="sample rate in Hz")
+    allan.add_argument("--rate", type=_number, required=True, help="sample rate in Hz")
     allan.add_argument("--columns", help="comma-separated column names or 0-based indices")
     allan.add_argument("--units", default="deg/s", help="rate unit of the log (default deg/s)")
     allan.add_argument("--json", required=True, help="output JSON path")
     allan.add_argument("--plot", help="output PNG path")
     allan.add_argument("--taus", default="log", help="octave, decade, log (default), all, or "
                        "comma-separated averaging times in s")
-    allan.add_argument("--confidence", type=float, default=0.683)
+    allan.add_argument("--confidence", type=_number, default=0.683)
     allan.add_argument("--chunk-size", type=int, help="read a .npy out of core in chunks")
     allan.add_argument("--quiet", action="store_true")
     allan.set_defaults(func=_allan)
 
     fit = sub.add_parser("fit", help="Allan deviation and noise-model fit of rate logs")
     fit.add_argument("files", nargs="+", help="CSV or .npy logs, one column per gyro axis")
-    fit.add_argument("--rate", type=float, required=True, help="sample rate in Hz")
+    fit.add_argument("--rate", type=_number, required=True, help="sample rate in Hz")
     fit.add_argument("--units", default="deg/s", help="rate unit of the logs (default deg/s)")
     fit.add_argument("--columns", help="comma-separated column names or 0-based indices")
     fit.add_argument("--json", required=True, help="output JSON with every channel's fit")
@@ -821,15 +855,15 @@ def _parser() -> argparse.ArgumentParser:
 
     fuse = sub.add_parser("fuse", help="Kalman-fuse an array log into one rate")
     fuse.add_argument("file", help="CSV or .npy log, one column per gyro (same axis)")
-    fuse.add_argument("--rate", type=float, required=True, help="sample rate in Hz")
+    fuse.add_argument("--rate", type=_number, required=True, help="sample rate in Hz")
     fuse.add_argument("--params", required=True, help="`gyrojax fit` JSON, one channel per gyro")
     fuse.add_argument("--units", default="deg/s", help="rate unit of the log (default deg/s)")
     fuse.add_argument("--columns", help="comma-separated gyro column names or 0-based indices")
-    fuse.add_argument("--q-omega", type=float, help="rate random-walk PSD [unit^2/s^3] "
+    fuse.add_argument("--q-omega", type=_number, help="rate random-walk PSD [unit^2/s^3] "
                       "(default: from the data)")
     fuse.add_argument("--truth", help="a rate-table truth column: score raw, low-pass and "
                       "Kalman outputs against it")
-    fuse.add_argument("--rest", type=float, default=2.0,
+    fuse.add_argument("--rest", type=_number, default=2.0,
                       help="seconds at rest at the start (offset calibration; with --truth)")
     fuse.add_argument("--out", required=True, help="output folder")
     fuse.add_argument("--quiet", action="store_true")
@@ -838,7 +872,7 @@ def _parser() -> argparse.ArgumentParser:
     tune = sub.add_parser("tune", help="tune the array filter's noise on a rate-table log and "
                           "score it on a held-out part")
     tune.add_argument("file", help="CSV or .npy log: one column per gyro and a truth column")
-    tune.add_argument("--rate", type=float, required=True, help="sample rate in Hz")
+    tune.add_argument("--rate", type=_number, required=True, help="sample rate in Hz")
     tune.add_argument("--truth", required=True, help="the rate-table truth column")
     tune.add_argument("--params", required=True, help="`gyrojax fit` JSON, one channel per gyro")
     tune.add_argument("--out", required=True, help="output folder")
@@ -846,13 +880,13 @@ def _parser() -> argparse.ArgumentParser:
     tune.add_argument("--units", default="deg/s", help="rate unit of the log (default deg/s)")
     tune.add_argument("--loss", choices=("tracking", "nll", "combined"), default="tracking",
                       help="tracking error (default), innovation likelihood, or both")
-    tune.add_argument("--q-omega", type=float, help="start value of the rate random-walk PSD "
+    tune.add_argument("--q-omega", type=_number, help="start value of the rate random-walk PSD "
                       "[unit^2/s^3] (default: from the training part of the data)")
-    tune.add_argument("--rest", type=float, default=2.0, help="seconds at rest at the start "
+    tune.add_argument("--rest", type=_number, default=2.0, help="seconds at rest at the start "
                       "(offset calibration of the baselines; default %(default)s)")
-    tune.add_argument("--burn-in", type=float, help="seconds left out of the tracking loss at "
+    tune.add_argument("--burn-in", type=_number, help="seconds left out of the tracking loss at "
                       "the start (default: --rest)")
-    tune.add_argument("--holdout", type=float, default=0.5, help="fraction of the log, at its "
+    tune.add_argument("--holdout", type=_number, default=0.5, help="fraction of the log, at its "
                       "end, held out for scoring (default %(default)s)")
     tune.add_argument("--max-steps", type=int, default=200, help="BFGS steps at most "
                       "(default %(default)s)")
@@ -868,14 +902,14 @@ def _parser() -> argparse.ArgumentParser:
                     "paper's AM-GYRO V02 X axis, Table 3)")
     mc.add_argument("--channel", type=int, default=0, help="which fitted channel of --params")
     mc.add_argument("--units", default="deg/s", help="rate unit (default deg/s)")
-    mc.add_argument("--rate", type=float, default=100.0, help="sample rate in Hz (default 100)")
-    mc.add_argument("--static", type=float, default=600.0,
+    mc.add_argument("--rate", type=_number, default=100.0, help="sample rate in Hz (default 100)")
+    mc.add_argument("--static", type=_number, default=600.0,
                     help="static log per run [s] (Allan fit of the output; default 600)")
-    mc.add_argument("--rate-table", type=float, default=30.0,
+    mc.add_argument("--rate-table", type=_number, default=30.0,
                     help="rate-table log per run [s] (the paper's profile; default 30)")
-    mc.add_argument("--tune", type=float, default=0.0,
+    mc.add_argument("--tune", type=_number, default=0.0,
                     help="also tune each size's filter on a training log this long [s]")
-    mc.add_argument("--q-omega", type=float, help="rate random-walk PSD [unit^2/s^3] "
+    mc.add_argument("--q-omega", type=_number, help="rate random-walk PSD [unit^2/s^3] "
                     "(default: from the profile)")
     mc.add_argument("--seed", type=int, default=0)
     mc.add_argument("--out", required=True, help="output folder")
@@ -919,14 +953,24 @@ def main(argv=None) -> int:
         print(f"gyrojax: error: --rate must be a positive sample rate in Hz, got {args.rate}",
               file=sys.stderr)
         return 2
+    from ._io import outputs_together
+
     try:
-        return args.func(args)
+        with outputs_together():  # all of a command's files, or none
+            return args.func(args)
     except (ValueError, TypeError, OSError) as e:
         print(f"gyrojax: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("gyrojax: interrupted", file=sys.stderr)
         return 130
+    except Exception as e:
+        from fitting import FitError
+
+        if isinstance(e, FitError):
+            print(f"gyrojax: error: {e}", file=sys.stderr)
+            return 2
+        raise
 
 
 if __name__ == "__main__":

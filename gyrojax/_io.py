@@ -1,9 +1,11 @@
 """Reading rate logs (CSV, .npy) and writing results without leaving half-written files."""
 
+import contextlib
 import json
 import math
 import os
 import tempfile
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -46,7 +48,7 @@ def load_log(path, columns=None) -> tuple[np.ndarray, list[str]]:
     path = os.fspath(path)
     if not os.path.exists(path):
         raise ValueError(f"{path}: no such file")
-    if path.endswith(".npy"):
+    if path.lower().endswith(".npy"):
         try:
             data = np.load(path, allow_pickle=False)
         except (ValueError, OSError) as e:
@@ -54,31 +56,47 @@ def load_log(path, columns=None) -> tuple[np.ndarray, list[str]]:
         if data.ndim not in (1, 2) or data.dtype.kind not in "fiu":
             raise ValueError(f"{path}: expected a numeric (T,) or (T, C) array, got "
                              f"shape {data.shape} dtype {data.dtype}")
+        if data.size == 0:
+            raise ValueError(f"{path}: no data (shape {data.shape})")
         data = data.reshape(data.shape[0], -1)
         names = [f"col{i}" for i in range(data.shape[1])]
         header_rows = 0
     else:
+        if path.lower().endswith(".npz"):
+            raise ValueError(f"{path}: .npz archives are not read; save the log with np.save "
+                             "as a (T, C) .npy")
         with open(path, encoding="utf-8", errors="replace") as f:
             first = f.readline()
         if not first.strip():
-            raise ValueError(f"{path}: the file is empty")
+            raise ValueError(f"{path}: the first line is empty (expected a header or data)")
         delimiter = next((d for d in (",", ";", "\t") if d in first), None)
         tokens = [t.strip() for t in (first.split(delimiter) if delimiter else first.split())]
-        has_header = not all(_is_number(t) for t in tokens)
+        numeric = [_is_number(t) for t in tokens]
+        if any(numeric) and not all(numeric):
+            raise ValueError(f"{path}: line 1 mixes numbers and names ({tokens}): a header "
+                             "line holds only names, a data line only numbers")
+        has_header = not all(numeric)
+        if has_header and len(set(tokens)) < len(tokens):
+            raise ValueError(f"{path}: the header names a column twice ({tokens})")
         names = tokens if has_header else [f"col{i}" for i in range(len(tokens))]
         header_rows = 1 if has_header else 0
         try:
-            data = np.loadtxt(path, delimiter=delimiter, skiprows=header_rows, ndmin=2,
-                              dtype=np.float64)
-        except ValueError as e:
-            raise ValueError(f"{path}: {e} (rows counted from 1, including the header)") from None
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # "input contained no data": checked below
+                data = np.loadtxt(path, delimiter=delimiter, skiprows=header_rows, ndmin=2,
+                                  dtype=np.float64)
+        except ValueError:
+            raise ValueError(_bad_csv_line(path, delimiter, header_rows, names)) from None
+        if data.shape[0] == 0:
+            raise ValueError(f"{path}: no data rows")
         if data.shape[1] != len(names):
             raise ValueError(f"{path}: the header has {len(names)} columns but rows have "
                              f"{data.shape[1]}")
+    if data.shape[1] > data.shape[0]:
+        raise ValueError(f"{path}: {data.shape[0]} rows of {data.shape[1]} columns; a log has "
+                         "one row per sample and one column per channel (transposed?)")
     cols = _parse_columns(columns, names, path)
     data = data[:, cols]
-    if data.shape[0] == 0:
-        raise ValueError(f"{path}: no data rows")
     bad = ~np.isfinite(data)
     if bad.any():
         row, col = np.argwhere(bad)[0]
@@ -89,18 +107,84 @@ def load_log(path, columns=None) -> tuple[np.ndarray, list[str]]:
     return np.ascontiguousarray(data, dtype=np.float64), [names[c] for c in cols]
 
 
+# Inside `outputs_together`: the (temporary, target) pairs written so far and the folders
+# created for them; None outside.
+_held: dict | None = None
+
+
+@contextlib.contextmanager
+def outputs_together():
+    """Hold back every `atomic_write` inside the block as a temporary sibling and rename them
+    all into place when it ends: a command that fails half-way (a bad second file, a plot that
+    cannot be written) leaves none of its outputs, and no folder it created for them."""
+    global _held
+    outer, _held = _held, {"files": [], "dirs": []}
+    held = _held
+    try:
+        yield
+    except BaseException:
+        for tmp, _ in held["files"]:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        for d in reversed(held["dirs"]):
+            try:
+                d.rmdir()  # only if empty: never what was there before
+            except OSError:
+                pass
+        raise
+    finally:
+        _held = outer
+    for tmp, target in held["files"]:
+        os.replace(tmp, target)
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _bad_csv_line(path, delimiter, header_rows: int, names) -> str:
+    """Where a CSV stops being a table of numbers: file line and column of the first cell that
+    is not a number, or of the first row of another width (numpy's own message counts rows in
+    two different ways)."""
+    with open(path, encoding="utf-8", errors="replace") as f:
+        for line_no, line in enumerate(f, start=1):
+            if line_no <= header_rows or not line.strip() or line.lstrip().startswith("#"):
+                continue
+            cells = [c.strip() for c in (line.split(delimiter) if delimiter else line.split())]
+            if len(cells) != len(names):
+                return (f"{path}: line {line_no} has {len(cells)} column(s), the file "
+                        f"{len(names)} ({names})")
+            for j, cell in enumerate(cells):
+                if not _is_number(cell):
+                    return (f"{path}: line {line_no}, column {names[j]!r}: {cell!r} is not a "
+                            "number")
+    return f"{path}: not a table of numbers"
+
+
 def atomic_write(path, write) -> None:
-    """Write a file through a temporary sibling and rename it into place.
+    """Write a file through a temporary sibling and rename it into place (at the end of an
+    enclosing `outputs_together`, if any).
 
     `write(tmp_path)` produces the content; on any error the target is untouched.
     """
     path = Path(path)
+    missing = [d for d in [path.parent, *path.parent.parents] if not d.exists()]
     path.parent.mkdir(parents=True, exist_ok=True)
+    if _held is not None:
+        _held["dirs"] += reversed(missing)  # outermost first
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
     os.close(fd)
     try:
         write(tmp)
-        os.replace(tmp, path)
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp's 0600 would survive the rename
+        if path.is_dir():
+            raise IsADirectoryError(f"{path}: is a folder, cannot write a file there")
+        if _held is not None:
+            _held["files"].append((tmp, path))
+        else:
+            os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)

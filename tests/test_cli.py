@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -161,6 +162,11 @@ def test_missing_file_and_bad_rate(tmp_path):
     assert res.returncode == 2 and "no such file" in res.stderr and "Traceback" not in res.stderr
     res = run("allan", str(tmp_path / "nope.csv"), "--rate", "-5", "--json", "x.json")
     assert res.returncode == 2 and "--rate must be a positive" in res.stderr
+    res = run("demo", "--out", str(tmp_path / "d"), "--duration", "nan")
+    assert res.returncode == 2 and "argument --duration: must be a finite number" in res.stderr
+    res = run("demo", "--out", str(tmp_path / "d"), "--duration", "3")
+    assert res.returncode == 2 and "--duration must be at least" in res.stderr
+    assert not (tmp_path / "d").exists()
 
 
 def test_fit_writes_json_plots_and_kalibr(tmp_path):
@@ -201,10 +207,14 @@ def test_fit_writes_json_plots_and_kalibr(tmp_path):
     assert res.returncode == 0, res.stderr
     (c1,) = json.loads(one.read_text())["channels"]
     assert c1["name"] == "col1" and c1["terms"] == doc["channels"][1]["terms"]
-    for t in c1["terms"]:  # the AVARs agree to 1e-14, the fitted terms to rounding of that
+    # The AVARs agree to ~1e-15; the solver stops within its tolerance (LM rtol 1e-8 on its
+    # steps), which in a weakly determined term moves the values by up to ~1e-6 of them: far
+    # below the intervals, whose width is the scale here.
+    for t in c1["terms"]:
         ref = doc["channels"][1]["params"][t]
+        width = ref["high"] - ref["low"]
         for k in ("value", "low", "high"):
-            assert c1["params"][t][k] == pytest.approx(ref[k], rel=1e-8, abs=0.0), (t, k)
+            assert abs(c1["params"][t][k] - ref[k]) < 1e-4 * width, (t, k)
 
 
 def test_fit_bad_file_leaves_no_output(tmp_path):
@@ -412,3 +422,93 @@ def test_montecarlo_bad_input_exits_cleanly_without_output(tmp_path, args, messa
     assert message in res.stderr
     assert "Traceback" not in res.stderr
     assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "content,message",
+    [
+        ("gx,gy\n1,2\n\n3,abc\n5,6\n", "line 4, column 'gy': 'abc' is not a number"),
+        ("1,2\n3,4\n5\n7,8\n", "line 3 has 1 column(s), the file 2"),
+        ("0.1,abc\n1,2\n3,4\n", "line 1 mixes numbers and names"),
+        ("gx,gx\n1,2\n3,4\n", "the header names a column twice"),
+        ("gx,gy\n", "no data rows"),
+        ("\n1,2\n", "the first line is empty"),
+    ],
+)
+def test_a_bad_csv_is_named_by_its_file_line(tmp_path, content, message):
+    """In process (no CLI start-up): the reader's messages point at the line a user must fix,
+    counted as an editor counts them (blank lines included)."""
+    from gyrojax._io import load_log
+
+    path = tmp_path / "log.csv"
+    path.write_text(content)
+    with pytest.raises(ValueError, match="log.csv: " + message.replace("(", r"\(").replace(
+            ")", r"\)")):
+        load_log(path)
+
+
+def test_a_transposed_or_empty_npy_is_refused(tmp_path):
+    from gyrojax._allan import allan_variance
+    from gyrojax._io import load_log
+
+    path = tmp_path / "log.npy"
+    np.save(path, np.zeros((2, 500)))  # (C, T): 500 channels of 2 samples, were it read
+    for read in (load_log, lambda p: allan_variance(p, 10.0, chunk_size=65536)):
+        with pytest.raises(ValueError, match=r"one row per sample.*transposed\?"):
+            read(str(path))
+    np.save(path, np.zeros((0, 2)))
+    with pytest.raises(ValueError, match="no data"):
+        load_log(path)
+
+
+def test_outputs_are_written_together_or_not_at_all(tmp_path):
+    import stat
+
+    from gyrojax._io import atomic_write, outputs_together
+
+    first, second = tmp_path / "new" / "a.txt", tmp_path / "b.txt"
+    with pytest.raises(RuntimeError):
+        with outputs_together():
+            atomic_write(first, lambda tmp: Path(tmp).write_text("a"))
+            assert not first.exists()  # held back until the block ends
+            raise RuntimeError("the second output failed")
+    assert not (tmp_path / "new").exists() and list(tmp_path.iterdir()) == []
+    with outputs_together():
+        atomic_write(first, lambda tmp: Path(tmp).write_text("a"))
+        atomic_write(second, lambda tmp: Path(tmp).write_text("b"))
+    assert first.read_text() == "a" and second.read_text() == "b"
+    assert stat.S_IMODE(first.stat().st_mode) & stat.S_IRGRP  # not mkstemp's 0600
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["b.txt", "new"]
+
+
+def test_a_failed_plot_leaves_no_json_and_the_plot_format_follows_its_name(tmp_path):
+    path = tmp_path / "log.npy"
+    np.save(path, np.random.default_rng(3).standard_normal((4000, 1)))
+    (tmp_path / "adir").mkdir()
+    out = tmp_path / "a.json"
+    res = run("allan", str(path), "--rate", "100", "--json", str(out), "--plot",
+              str(tmp_path / "adir"))
+    assert res.returncode == 2 and "adir" in res.stderr and "Traceback" not in res.stderr
+    assert not out.exists()
+    res = run("allan", str(path), "--rate", "100", "--json", str(out), "--plot",
+              str(tmp_path / "a.pdf"))
+    assert res.returncode == 0, res.stderr
+    assert (tmp_path / "a.pdf").read_bytes()[:4] == b"%PDF" and out.exists()
+
+
+def test_fit_channels_are_matched_to_the_gyro_columns_by_name(tmp_path, capsys):
+    from gyrojax._cli import _params_from_fit_json
+
+    chans = [{"name": g, "params": {"N": {"value": n, "kept": True},
+                                    "K": {"value": 10 * n, "kept": True}}}
+             for g, n in (("a", 0.01), ("b", 0.1))]
+    fit_json = tmp_path / "fit.json"
+    fit_json.write_text(json.dumps({"unit": "deg/s", "channels": chans}))
+    p = _params_from_fit_json(fit_json, 2, "deg/s", ["b", "a"])
+    np.testing.assert_allclose(p.N, [0.1, 0.01])
+    p = _params_from_fit_json(fit_json, 2, "deg/s", ["g1", "g2"])
+    np.testing.assert_allclose(p.N, [0.01, 0.1])
+    assert "by position" in capsys.readouterr().err
+    fit_json.write_text(json.dumps({"unit": "deg/s", "channels": ["a", "b"]}))  # not fit records
+    with pytest.raises(ValueError, match="not a `gyrojax fit` JSON"):
+        _params_from_fit_json(fit_json, 2, "deg/s")
