@@ -46,7 +46,8 @@ def kalibr_values(fit: AllanFit, unit: str) -> dict:
         note = f"K not resolved by this log: {how}"
     if "N" not in fit.terms:
         note = (note + "; " if note else "") + "N not resolved by this log"
-    return {**k, "note": note}
+    return {**k, "unit": {"gyroscope_noise_density": "rad/s/sqrt(Hz)",
+                          "gyroscope_random_walk": "rad/s^2/sqrt(Hz)"}, "note": note}
 
 
 def kalibr_yaml(source: str, axes: dict, fs: float) -> str:

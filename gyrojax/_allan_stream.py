@@ -184,8 +184,8 @@ def streamed_sums(rate, fs, taus, chunk_size, finish, columns=None, progress=Non
             where = first_nonfinite(x, lo)
             if where is not None:
                 raise ValueError(
-                    f"rate log {source.path!r} contains NaN or inf at row {where[0]}, "
-                    f"column {where[1]}"
+                    f"rate log {source.path!r} contains NaN or inf at data row {where[0] + 1} "
+                    f"(index {where[0]}), column index {where[1]}"
                 )
             block_sums.append(subblock_sums(x))
             done(lo + x.shape[0])

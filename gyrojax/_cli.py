@@ -416,6 +416,15 @@ def _fit(args) -> int:
     return 1 if failures else 0
 
 
+_MIN_FILTER_SAMPLES = 10  # below this the data say nothing of q_omega, nor of the filter
+
+
+def _enough_samples(path, data):
+    if data.shape[0] < _MIN_FILTER_SAMPLES:
+        raise ValueError(f"{path}: {data.shape[0]} sample(s); the filter needs at least "
+                         f"{_MIN_FILTER_SAMPLES}")
+
+
 def _read_gyro_log(path, columns, truth=None):
     """The gyro columns of a log [rate unit], their names, and with `truth` (a column name)
     that column, which is never taken as a gyro; None without it."""
@@ -423,8 +432,10 @@ def _read_gyro_log(path, columns, truth=None):
 
     if truth is None:
         data, names = load_log(path, columns)
+        _enough_samples(path, data)
         return data, names, None
     full, all_names = load_log(path, None)
+    _enough_samples(path, full)
     if truth not in all_names:
         raise ValueError(f"{path}: no column {truth!r} for --truth (columns: {all_names})")
     cols = [i for i in _parse_columns(columns, all_names, path) if all_names[i] != truth]
@@ -754,6 +765,11 @@ def _montecarlo(args) -> int:
     say = _Progress(args.quiet)
     sizes = _number_list(args.sizes, "--sizes", int)
     rhos = _number_list(args.rho, "--rho", float)
+    if args.tune < 0:
+        raise ValueError(f"--tune must be 0 (no tuning) or a training log length in s, got "
+                         f"{args.tune:g}")
+    if args.params is None and args.channel != 0:
+        raise ValueError("--channel picks a channel of --params; give --params too")
     if args.params is not None:
         from . import units
 

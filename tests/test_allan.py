@@ -246,7 +246,8 @@ def test_bad_out_of_core_input(tmp_path):
     x[76_543] = np.nan
     path = tmp_path / "gap.npy"
     np.save(path, x)
-    with pytest.raises(ValueError, match="gap.npy.*row 76543, column 0"):
+    where = r"gap.npy.*data row 76544 \(index 76543\), column index 0"
+    with pytest.raises(ValueError, match=where):
         gj.allan_variance(str(path), 10.0, chunk_size=1 << 16)
     with pytest.raises(ValueError, match="no such file|cannot open"):
         gj.allan_variance(str(tmp_path / "missing.npy"), 10.0)
