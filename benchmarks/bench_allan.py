@@ -5,7 +5,9 @@ Runs in one process on the same data and the same taus:
   reported too),
 - allantools `oadev` on allantools' octave grid (24 taus),
 - allan-variance `compute_avar` on its default log grid (93 taus),
-- numpy `sum` over the log: one read of the data, the bandwidth floor of a pass per tau.
+- numpy `sum` over the log: one read of the data, the bandwidth floor of a pass per tau;
+- a two-axis log: gyrojax in one call against allantools axis by axis, and gyrojax out of core
+  (the same log as a .npy read in chunks) against in memory.
 
 Prints a table with ratios; `--record` appends it to benchmarks/RESULTS.md.
 Usage: python benchmarks/bench_allan.py [--samples N] [--repeats R] [--record]
@@ -17,6 +19,7 @@ import os
 import platform
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -98,6 +101,22 @@ def main():
     rows.append(("allantools oadev", n_oct, t_at, t_ours_oct))
     rows.append(("allan-variance compute_avar", n_log, t_av, t_ours_log))
 
+    # A two-axis log: gyrojax in one call (the kernel reads the phase channel-major), the peer
+    # axis by axis (best of the repeats: the first call compiles); then the same log read out
+    # of core from a .npy.
+    x2 = np.column_stack([x, np.asarray(gj.simulate(jax.random.key(1), p, fs, n)) - 0.2])
+    t_two, two = best(lambda: gj.allan_variance(x2, fs, octave_tau), args.repeats)
+    t_at2, at2 = best(lambda: [allantools.oadev(x2[:, c], rate=fs, data_type="freq",
+                                                taus=octave_tau)[1] for c in range(2)], 1)
+    err_two = float(np.max(np.abs(np.asarray(two.adev) / np.column_stack(at2) - 1)))
+    rows.append(("allantools oadev, 2 axes (one call per axis)", n_oct, t_at2, t_two))
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "log2.npy")
+        np.save(path, x2)
+        t_ooc, ooc = best(lambda: gj.allan_variance(path, fs, octave_tau, chunk_size=1 << 20),
+                          max(1, args.repeats // 2))
+    err_ooc = float(np.max(np.abs(np.asarray(ooc.avar) / np.asarray(two.avar) - 1)))
+
     machine = f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}"
     lines = [
         f"### bench_allan.py: {n:,} samples, {datetime.date.today()}, {machine}, "
@@ -108,7 +127,7 @@ def main():
         "|---|---|---|---|---|---|---|---|",
     ]
     for name, k, t_peer, t_ours in rows:
-        floor = k * t_sum
+        floor = k * t_sum * (2 if "2 axes" in name else 1)
         lines.append(f"| {k} | {name} | {t_peer:.2f} | {t_ours:.3f} | {t_peer / t_ours:.1f}x | "
                      f"{1e3 * t_ours / k:.1f} | {floor:.3f} | {t_ours / floor:.2f} |")
     lines += [
@@ -117,8 +136,11 @@ def main():
         f"- gyrojax cold first call, octave grid (includes compilation): {t_cold:.2f} s",
         f"- gyrojax peak memory added by one call (fresh process): {peak / 2**20:.0f} MiB, "
         f"for a {x.nbytes / 2**20:.0f} MiB log (the float64 phase buffer is one log's worth)",
-        f"- agreement: max |ADEV/allantools - 1| = {err_at:.1e}; median |AVAR/allan-variance - 1|"
-        f" = {err_av:.1e} (allan-variance drops the first term)",
+        f"- agreement: max |ADEV/allantools - 1| = {err_at:.1e} (2 axes: {err_two:.1e}); "
+        f"median |AVAR/allan-variance - 1| = {err_av:.1e} (allan-variance drops the first term)",
+        f"- the 2-axis log out of core (a .npy read in chunks of 2^20 samples, octave grid): "
+        f"{t_ooc:.2f} s against {t_two:.2f} s in memory ({t_ooc / t_two:.1f}x), AVAR equal to "
+        f"{err_ooc:.0e}",
         f"- timings: best of {args.repeats} for gyrojax, one run for each peer",
         "",
     ]
