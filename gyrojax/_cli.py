@@ -357,6 +357,10 @@ def _fit(args) -> int:
     from ._plot import plot_allan
 
     units.rate_factor(args.units)
+    try:
+        units.rate_factor(args.plot_units)
+    except ValueError as e:
+        raise ValueError(f"--plot-units: {e}") from None
     terms = tuple(t.strip() for t in args.terms.split(","))
     for f in args.files:
         if not Path(f).exists():
@@ -765,6 +769,11 @@ def _montecarlo(args) -> int:
     say = _Progress(args.quiet)
     sizes = _number_list(args.sizes, "--sizes", int)
     rhos = _number_list(args.rho, "--rho", float)
+    n_max = max(sizes)
+    for rho in rhos:  # all of them before the first scenario's minutes of work
+        if not -1.0 / max(n_max - 1, 1) < rho < 1.0:
+            raise ValueError(f"--rho {rho:g} does not give a positive definite correlation for "
+                             f"{n_max} gyros: it must lie in ({-1.0 / max(n_max - 1, 1):.4g}, 1)")
     if args.tune < 0:
         raise ValueError(f"--tune must be 0 (no tuning) or a training log length in s, got "
                          f"{args.tune:g}")
@@ -962,6 +971,23 @@ def _use_compilation_cache() -> None:
     warnings.filterwarnings("ignore", message="Error (reading|writing) persistent compilation")
 
 
+def _check_outputs(args):
+    """Output paths that cannot be written are refused before any work (a fit takes minutes)."""
+    for opt, folder in (("out", True), ("kalibr", True), ("json", False),
+                        ("plot", args.func is _fit)):  # fit's --plot is a folder of plots
+        path = getattr(args, opt, None)
+        if path is None:
+            continue
+        path = Path(path)
+        if folder and path.exists() and not path.is_dir():
+            raise ValueError(f"--{opt} {path}: is a file; give a folder")
+        if not folder and path.is_dir():
+            raise ValueError(f"--{opt} {path}: is a folder; give a file name")
+        above = next((a for a in path.parents if a.exists()), None)
+        if above is not None and not above.is_dir():
+            raise ValueError(f"--{opt} {path}: {above} is a file, not a folder")
+
+
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     _use_compilation_cache()
@@ -972,6 +998,7 @@ def main(argv=None) -> int:
     from ._io import outputs_together
 
     try:
+        _check_outputs(args)
         with outputs_together():  # all of a command's files, or none
             return args.func(args)
     except (ValueError, TypeError, OSError) as e:

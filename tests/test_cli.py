@@ -512,3 +512,28 @@ def test_fit_channels_are_matched_to_the_gyro_columns_by_name(tmp_path, capsys):
     fit_json.write_text(json.dumps({"unit": "deg/s", "channels": ["a", "b"]}))  # not fit records
     with pytest.raises(ValueError, match="not a `gyrojax fit` JSON"):
         _params_from_fit_json(fit_json, 2, "deg/s")
+
+
+def test_unwritable_outputs_and_bad_options_are_refused_before_the_work(tmp_path):
+    """A fit or a Monte-Carlo takes minutes: where its outputs cannot go, or an option is
+    invalid, it says so at once, before its first progress line (the data not even read)."""
+    path = tmp_path / "log.npy"
+    np.save(path, np.random.default_rng(4).standard_normal((4000, 1)))
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    cases = [
+        (("fit", str(path), "--rate", "100", "--json", str(tmp_path / "f.json"), "--plot",
+          str(afile)), "--plot"),
+        (("fit", str(path), "--rate", "100", "--json", str(afile / "f.json")),
+         "is a file, not a folder"),
+        (("fit", str(path), "--rate", "100", "--json", str(tmp_path)), "is a folder"),
+        (("fit", str(path), "--rate", "100", "--json", str(tmp_path / "f.json"),
+          "--plot-units", "furlong"), "--plot-units"),
+        (("montecarlo", "--sizes", "1,4", "--runs", "1", "--rho", "0,2", "--out",
+          str(tmp_path / "mc")), "--rho 2"),
+    ]
+    for args, message in cases:
+        res = run(*args)
+        assert res.returncode == 2 and message in res.stderr, (args, res.stderr)
+        assert "Traceback" not in res.stderr and "\n[" not in "\n" + res.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "log.npy"]
