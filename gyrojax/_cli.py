@@ -300,7 +300,7 @@ def _log_allan(path, rate, columns, taus, confidence, chunk_size, say, quiet=Fal
     from ._allan_stream import DEFAULT_CHUNK
     from ._io import _parse_columns, load_log
 
-    shape = _npy_shape(path) if str(path).endswith(".npy") else None
+    shape = _npy_shape(path) if str(path).lower().endswith(".npy") else None
     if chunk_size is not None and shape is None:
         raise ValueError(f"{path}: --chunk-size (out of core) needs a readable .npy file")
     if chunk_size is not None and (chunk_size < PHASE_BLOCK or chunk_size % PHASE_BLOCK):
