@@ -164,6 +164,14 @@ def _nanmean(a):
     return float(np.mean(a)) if a.size else None
 
 
+def check_correlation(rho: float, n_gyros: int, name: str | None = None) -> None:
+    """rho gives a positive definite equicorrelation of n_gyros gyros: -1/(n - 1) < rho < 1."""
+    low = -1.0 / max(n_gyros - 1, 1)
+    if not low < rho < 1.0:
+        raise ValueError(f"{name or f'`rho` = {rho}'} does not give a positive definite "
+                         f"correlation for {n_gyros} gyros: it must lie in ({low:.4g}, 1)")
+
+
 def _equicorrelation(n: int, rho: float) -> np.ndarray:
     return np.full((n, n), rho) + (1.0 - rho) * np.eye(n)
 
@@ -335,9 +343,7 @@ def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
     n_max = sizes[-1]
     if not (isinstance(runs, (int, np.integer)) and runs >= 1):
         raise ValueError(f"`runs` must be a positive integer, got {runs!r}")
-    if not (-1.0 / max(n_max - 1, 1) < rho < 1.0):
-        raise ValueError(f"`rho` = {rho} does not give a positive definite correlation for "
-                         f"{n_max} gyros: it must lie in ({-1.0 / max(n_max - 1, 1):.4g}, 1)")
+    check_correlation(rho, n_max)
     for name, v in (("fs", fs), ("static_seconds", static_seconds),
                     ("rate_seconds", rate_seconds), ("rest_seconds", rest_seconds)):
         if not (np.isfinite(v) and v > 0):

@@ -20,6 +20,7 @@ from ._allan_kernel import (
     second_difference_sums,
     subblock_sums,
 )
+from ._io import check_orientation
 
 DEFAULT_CHUNK = 1 << 20
 
@@ -49,11 +50,9 @@ class _NpyFile:
             )
         self.n_rows = shape[0]
         self._width = 1 if len(shape) == 1 else shape[1]
-        if self._width == 0 or 0 < self.n_rows < self._width:
-            self._file.close()
-            raise ValueError(f"{self.path!r}: shape {shape}; a log has one row per sample and "
-                             "one column per channel (transposed?)")
         try:
+            if self.n_rows:
+                check_orientation(self.path, self.n_rows, self._width)
             self._cols = _column_indices(columns, self._width, self.path)
         except ValueError:
             self._file.close()
@@ -133,6 +132,15 @@ class _PhaseFile:
         self._file.close()
 
 
+def check_chunk_size(chunk_size, name: str = "`chunk_size`") -> int:
+    """The samples per read, a positive multiple of PHASE_BLOCK (the phase's block size)."""
+    block = int(chunk_size)
+    if block < PHASE_BLOCK or block % PHASE_BLOCK:
+        raise ValueError(f"{name} must be a positive multiple of {PHASE_BLOCK} samples, got "
+                         f"{chunk_size}")
+    return block
+
+
 def _column_indices(columns, width: int, path) -> list[int]:
     """0-based column indices (an int, or a sequence of them) of a log `width` columns wide."""
     if columns is None:
@@ -158,11 +166,7 @@ def streamed_sums(rate, fs, taus, chunk_size, finish, columns=None, progress=Non
     passes."""
     from ._allan import cluster_sizes, first_nonfinite
 
-    block = DEFAULT_CHUNK if chunk_size is None else int(chunk_size)
-    if block < PHASE_BLOCK or block % PHASE_BLOCK:
-        raise ValueError(
-            f"`chunk_size` must be a positive multiple of {PHASE_BLOCK} samples, got {chunk_size}"
-        )
+    block = DEFAULT_CHUNK if chunk_size is None else check_chunk_size(chunk_size)
     source = _open(rate, columns)
     phase = None
     try:

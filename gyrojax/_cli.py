@@ -296,16 +296,14 @@ def _log_allan(path, rate, columns, taus, confidence, chunk_size, say, quiet=Fal
     core with `chunk_size`, or when it is larger than _IN_MEMORY_BYTES as float64 (with the
     fraction done shown as it goes)."""
     from ._allan import allan_variance
-    from ._allan_kernel import PHASE_BLOCK
-    from ._allan_stream import DEFAULT_CHUNK
+    from ._allan_stream import DEFAULT_CHUNK, check_chunk_size
     from ._io import _parse_columns, load_log
 
     shape = _npy_shape(path) if str(path).lower().endswith(".npy") else None
     if chunk_size is not None and shape is None:
         raise ValueError(f"{path}: --chunk-size (out of core) needs a readable .npy file")
-    if chunk_size is not None and (chunk_size < PHASE_BLOCK or chunk_size % PHASE_BLOCK):
-        raise ValueError(f"--chunk-size must be a positive multiple of {PHASE_BLOCK} samples, "
-                         f"got {chunk_size}")
+    if chunk_size is not None:
+        check_chunk_size(chunk_size, "--chunk-size")
     if shape is not None and len(shape) in (1, 2) and (
             chunk_size is not None or 8 * math.prod(shape) > _IN_MEMORY_BYTES):
         names = [f"col{i}" for i in range(1 if len(shape) == 1 else shape[1])]
@@ -761,6 +759,7 @@ def _number_list(text, name, kind):
 
 def _montecarlo(args) -> int:
     import fitting  # the command line may use both sides
+    from fitting._montecarlo import check_correlation
 
     from . import _paper
     from ._io import atomic_write, write_json
@@ -769,11 +768,8 @@ def _montecarlo(args) -> int:
     say = _Progress(args.quiet)
     sizes = _number_list(args.sizes, "--sizes", int)
     rhos = _number_list(args.rho, "--rho", float)
-    n_max = max(sizes)
     for rho in rhos:  # all of them before the first scenario's minutes of work
-        if not -1.0 / max(n_max - 1, 1) < rho < 1.0:
-            raise ValueError(f"--rho {rho:g} does not give a positive definite correlation for "
-                             f"{n_max} gyros: it must lie in ({-1.0 / max(n_max - 1, 1):.4g}, 1)")
+        check_correlation(rho, max(sizes), f"--rho {rho:g}")
     if args.tune < 0:
         raise ValueError(f"--tune must be 0 (no tuning) or a training log length in s, got "
                          f"{args.tune:g}")

@@ -31,6 +31,14 @@ def _parse_columns(spec, names: list[str], path: str) -> list[int]:
     return out
 
 
+def check_orientation(path, n_rows: int, n_cols: int) -> None:
+    """A log has one row per sample: more columns than rows (or none) is a transposed or empty
+    array, which read as it is would give many channels of a few samples."""
+    if n_cols == 0 or n_cols > n_rows:
+        raise ValueError(f"{path}: {n_rows} rows of {n_cols} columns; a log has one row per "
+                         "sample and one column per channel (transposed?)")
+
+
 def _is_number(token: str) -> bool:
     try:
         float(token)
@@ -92,9 +100,7 @@ def load_log(path, columns=None) -> tuple[np.ndarray, list[str]]:
         if data.shape[1] != len(names):
             raise ValueError(f"{path}: the header has {len(names)} columns but rows have "
                              f"{data.shape[1]}")
-    if data.shape[1] > data.shape[0]:
-        raise ValueError(f"{path}: {data.shape[0]} rows of {data.shape[1]} columns; a log has "
-                         "one row per sample and one column per channel (transposed?)")
+    check_orientation(path, *data.shape)
     cols = _parse_columns(columns, names, path)
     data = data[:, cols]
     bad = ~np.isfinite(data)
