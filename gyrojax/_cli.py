@@ -505,7 +505,8 @@ def _fuse(args) -> int:
                                 rest_s=args.rest, unit=args.units)
         omega = res.outputs["Kalman filter"]
         q_omega = res.q_omega
-        print(rx.table_markdown(res), file=sys.stderr)
+        if not args.quiet:
+            print(rx.table_markdown(res), file=sys.stderr)
         write_json(out / "rate_table.json", rx.rate_table_json(res))
         _save_figure(rx.plot_rate_table(res), out / "rate_table.png")
     else:

@@ -34,10 +34,14 @@ def edf_overlapping(alpha: np.ndarray, n_phase: int, m: np.ndarray) -> np.ndarra
     m = np.asarray(m, dtype=np.float64)
     alpha = np.broadcast_to(np.asarray(alpha), np.broadcast_shapes(np.shape(alpha), m.shape))
     m = np.broadcast_to(m, alpha.shape)
-    white_pm = (n + 1) * (n - 2 * m) / (2 * (n - m))
-    white_fm = (3 * (n - 1) / (2 * m) - 2 * (n - 2) / n) * (4 * m**2) / (4 * m**2 + 5)
-    flicker_fm = np.where(m == 1, 2 * (n - 2) / (2.3 * n - 4.9), 5 * n**2 / (4 * m * (n + 3 * m)))
-    rw_fm = (n - 2) / (m * (n - 3) ** 2) * ((n - 1) ** 2 - 3 * m * (n - 1) + 4 * m**2)
+    # every formula is evaluated for every tau (np.select picks one): on a 2-sample log the
+    # random-walk one divides by zero where another is picked, and all are clipped below
+    with np.errstate(divide="ignore", invalid="ignore"):
+        white_pm = (n + 1) * (n - 2 * m) / (2 * (n - m))
+        white_fm = (3 * (n - 1) / (2 * m) - 2 * (n - 2) / n) * (4 * m**2) / (4 * m**2 + 5)
+        flicker_fm = np.where(m == 1, 2 * (n - 2) / (2.3 * n - 4.9),
+                              5 * n**2 / (4 * m * (n + 3 * m)))
+        rw_fm = (n - 2) / (m * (n - 3) ** 2) * ((n - 1) ** 2 - 3 * m * (n - 1) + 4 * m**2)
     edf = np.select([alpha == 2, alpha == 0, alpha == -1], [white_pm, white_fm, flicker_fm], rw_fm)
     # The formulas are asymptotic; one AVAR term can never carry more than one degree of
     # freedom per independent cluster pair, nor less than one.

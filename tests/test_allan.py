@@ -2,6 +2,7 @@ import os
 import subprocess
 import sys
 import textwrap
+import warnings
 
 import allantools
 import jax
@@ -155,6 +156,12 @@ def test_edf_matches_sp1065_as_in_allantools():
         ours = edf_overlapping(np.full(ms.shape, alpha), n, ms)
         ref = [allantools.edf_simple(n, m, alpha) for m in ms]
         np.testing.assert_allclose(ours, np.clip(ref, 1, n - 2 * ms), rtol=1e-12)
+    # a 2-sample log (3 phase points, one cluster pair): one degree of freedom, and no numpy
+    # warning from the formulas np.select does not pick
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for alpha in (2, 0, -1, -2):
+            assert edf_overlapping(np.array([alpha]), 3, np.array([1])) == 1.0
 
 
 def test_noise_type_never_turns_whiter_at_long_taus():
