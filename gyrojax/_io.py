@@ -78,7 +78,7 @@ def load_log(path, columns=None) -> tuple[np.ndarray, list[str]]:
         if not first.strip():
             raise ValueError(f"{path}: the first line is empty (expected a header or data)")
         delimiter = next((d for d in (",", ";", "\t") if d in first), None)
-        tokens = [t.strip() for t in (first.split(delimiter) if delimiter else first.split())]
+        tokens = _cells(first, delimiter)
         numeric = [_is_number(t) for t in tokens]
         if any(numeric) and not all(numeric):
             raise ValueError(f"{path}: line 1 mixes numbers and names ({tokens}): a header "
@@ -150,6 +150,11 @@ def _umask() -> int:
     return mask
 
 
+def _cells(line: str, delimiter) -> list[str]:
+    """The stripped cells of one CSV line (`delimiter` None: any run of whitespace)."""
+    return [c.strip() for c in (line.split(delimiter) if delimiter else line.split())]
+
+
 def _bad_csv_line(path, delimiter, header_rows: int, names) -> str:
     """Where a CSV stops being a table of numbers: file line and column of the first cell that
     is not a number, or of the first row of another width (numpy's own message counts rows in
@@ -158,7 +163,7 @@ def _bad_csv_line(path, delimiter, header_rows: int, names) -> str:
         for line_no, line in enumerate(f, start=1):
             if line_no <= header_rows or not line.strip() or line.lstrip().startswith("#"):
                 continue
-            cells = [c.strip() for c in (line.split(delimiter) if delimiter else line.split())]
+            cells = _cells(line, delimiter)
             if len(cells) != len(names):
                 return (f"{path}: line {line_no} has {len(cells)} column(s), the file "
                         f"{len(names)} ({names})")
@@ -176,10 +181,10 @@ def atomic_write(path, write) -> None:
     `write(tmp_path)` produces the content; on any error the target is untouched.
     """
     path = Path(path)
-    missing = [d for d in [path.parent, *path.parent.parents] if not d.exists()]
+    if _held is not None:  # the folders this write creates, outermost first
+        _held["dirs"] += reversed([d for d in [path.parent, *path.parent.parents]
+                                   if not d.exists()])
     path.parent.mkdir(parents=True, exist_ok=True)
-    if _held is not None:
-        _held["dirs"] += reversed(missing)  # outermost first
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
     os.close(fd)
     try:
