@@ -11,7 +11,8 @@ from jaxtyping import Array, Float, Int
 from ._allan_kernel import (
     CHUNK,
     exact_mean,
-    phase_buffer,
+    phase_rows,
+    phase_rows_empty,
     second_difference_sums,
     subblock_sums,
 )
@@ -272,9 +273,14 @@ def allan_variance(
     x, one_d = _as_rate_matrix(rate, "rate")
     n = x.shape[0]
     ms = cluster_sizes(taus, n, fs)
-    theta = phase_buffer(x, exact_mean(subblock_sums(x), n), CHUNK)
-    del x
-    sums = second_difference_sums(theta, ms, n + 1 - 2 * ms)
+    mean = exact_mean(subblock_sums(x), n)
+    # one channel's phase at a time: the channels' sums are independent, and a log of C
+    # channels needs one phase buffer instead of C
+    theta = phase_rows_empty(1, n + 1 + CHUNK)
+    sums = np.empty((ms.size, x.shape[1]))
+    for j in range(x.shape[1]):
+        phase_rows(x[:, j : j + 1], mean[j : j + 1], CHUNK, out=theta)
+        sums[:, j] = second_difference_sums(theta, ms, n + 1 - 2 * ms)[:, 0]
     return _finish(sums, ms, n, fs, one_d, noise, confidence)
 
 
@@ -313,7 +319,7 @@ def allan_covariance(rates, fs: float, taus="log") -> AllanCovariance:
     x, _ = _as_rate_matrix(rates, "rates")
     n = x.shape[0]
     ms = cluster_sizes(taus, n, fs)
-    theta = phase_buffer(x, exact_mean(subblock_sums(x), n), CHUNK)
+    theta = phase_rows(x, exact_mean(subblock_sums(x), n), CHUNK)
     del x
     n_terms = n + 1 - 2 * ms
     sums = second_difference_sums(theta, ms, n_terms, covariance=True)

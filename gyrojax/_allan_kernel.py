@@ -28,6 +28,12 @@ def _aligned_empty(shape, align: int = 64) -> np.ndarray:
     return raw[offset : offset + n].reshape(shape)
 
 
+def phase_rows_empty(n_channels: int, length: int) -> np.ndarray:
+    """An uninitialised channel-major (n_channels, >= length) phase buffer whose every row
+    starts aligned (the row length is rounded up to 8 numbers)."""
+    return _aligned_empty((n_channels, -(-length // 8) * 8))[:, :length]
+
+
 def n_threads() -> int:
     try:
         cores = len(os.sched_getaffinity(0))
@@ -37,8 +43,12 @@ def n_threads() -> int:
 
 
 def subblock_sums(x: np.ndarray) -> np.ndarray:
-    """Column sums of consecutive PHASE_BLOCK-row pieces of `x` (the last may be shorter)."""
-    return np.stack([x[lo : lo + PHASE_BLOCK].sum(axis=0) for lo in range(0, len(x), PHASE_BLOCK)])
+    """Column sums of consecutive PHASE_BLOCK-row pieces of `x` (the last may be shorter).
+
+    Column by column: numpy sums a strided column pairwise, and 6x faster than a sum over
+    axis 0 of a (PHASE_BLOCK, C) piece, which adds rows one after another."""
+    return np.array([[x[lo : lo + PHASE_BLOCK, j].sum() for j in range(x.shape[1])]
+                     for lo in range(0, len(x), PHASE_BLOCK)]).reshape(-1, x.shape[1])
 
 
 def exact_mean(block_sums: np.ndarray, n: int) -> np.ndarray:
@@ -46,12 +56,21 @@ def exact_mean(block_sums: np.ndarray, n: int) -> np.ndarray:
     return np.array([math.fsum(col) for col in np.asarray(block_sums).T]) / n
 
 
-def local_phase(rate: np.ndarray, mean: np.ndarray, out: np.ndarray) -> None:
-    """out = cumsum(rate - mean) restarted at every PHASE_BLOCK rows (the carries come later)."""
+def local_phase(rate: np.ndarray, mean: np.ndarray, out: np.ndarray,
+                channel_major: bool = False) -> None:
+    """out = cumsum(rate - mean) restarted at every PHASE_BLOCK rows (the carries come later).
+
+    `out` is (T, C) like `rate`, or (C, T) with `channel_major`: the sums are sequential
+    either way, so both layouts hold the same numbers."""
     for lo in range(0, len(rate), PHASE_BLOCK):
         hi = min(lo + PHASE_BLOCK, len(rate))
-        np.subtract(rate[lo:hi], mean, out=out[lo:hi])
-        np.cumsum(out[lo:hi], axis=0, out=out[lo:hi])
+        if not channel_major:
+            np.subtract(rate[lo:hi], mean, out=out[lo:hi])
+            np.cumsum(out[lo:hi], axis=0, out=out[lo:hi])
+        else:
+            for j in range(out.shape[0]):  # one contiguous row piece per channel
+                np.subtract(rate[lo:hi, j], mean[j], out=out[j, lo:hi])
+                np.cumsum(out[j, lo:hi], out=out[j, lo:hi])
 
 
 def add_carries(out: np.ndarray, carry: np.ndarray) -> np.ndarray:
@@ -68,32 +87,35 @@ def add_carries(out: np.ndarray, carry: np.ndarray) -> np.ndarray:
     return carry
 
 
-def phase_buffer(rate: np.ndarray, mean: np.ndarray, pad: int) -> np.ndarray:
-    """theta_k = sum_{i<k} (rate_i - mean), k = 0..T, followed by `pad` zero rows.
+def phase_rows(rate: np.ndarray, mean: np.ndarray, pad: int, out=None) -> np.ndarray:
+    """theta_k = sum_{i<k} (rate_i - mean), k = 0..T, followed by `pad` zeros, channel-major:
+    (C, T + 1 + pad) for a (T, C) rate, each row aligned (`out`, if given, is such a buffer
+    from `phase_rows_empty`).
 
     The rate is in the data's unit per sample (no dt): the AVAR is then
     S(m) / (2 m^2 n_terms), free of the sample interval. Block-local cumulative sums run in
-    parallel threads; the carries are added in a second parallel pass.
+    parallel threads; the carries are added in a second parallel pass. The numbers are those
+    the out-of-core path writes row-major (`local_phase`, `add_carries`).
     """
     t, c = rate.shape
-    theta = _aligned_empty((t + 1 + pad, c))
-    theta[0] = 0.0
-    theta[t + 1 :] = 0.0
-    body = theta[1 : t + 1]
+    theta = phase_rows_empty(c, t + 1 + pad) if out is None else out
+    theta[:, 0] = 0.0
+    theta[:, t + 1 :] = 0.0
+    body = theta[:, 1 : t + 1]
     n_blocks = -(-t // PHASE_BLOCK)
     parts = min(n_threads(), n_blocks)
     edges = (np.linspace(0, n_blocks, parts + 1).astype(np.int64) * PHASE_BLOCK).clip(max=t)
     ranges = list(zip(edges[:-1], edges[1:]))
-    _run_threads(lambda lo, hi: local_phase(rate[lo:hi], mean, body[lo:hi]), ranges)
+    _run_threads(lambda lo, hi: local_phase(rate[lo:hi], mean, body[:, lo:hi], True), ranges)
     # carry into each block = sum of the previous blocks' end values, in order
-    ends = body[PHASE_BLOCK - 1 :: PHASE_BLOCK].copy()
+    ends = body[:, PHASE_BLOCK - 1 :: PHASE_BLOCK].T.copy()
     starts = np.zeros((n_blocks, c))
     for j in range(1, n_blocks):
         starts[j] = ends[j - 1] + starts[j - 1]
 
     def add(lo, hi):
         for j in range(lo // PHASE_BLOCK, -(-hi // PHASE_BLOCK)):
-            body[j * PHASE_BLOCK : (j + 1) * PHASE_BLOCK] += starts[j]
+            body[:, j * PHASE_BLOCK : (j + 1) * PHASE_BLOCK] += starts[j][:, None]
 
     _run_threads(add, ranges)
     return theta
@@ -153,7 +175,8 @@ _kernel_jit = jax.jit(_kernel, static_argnames="covariance")
 def second_difference_sums(
     theta: np.ndarray, ms: np.ndarray, n_terms: np.ndarray, covariance: bool = False
 ) -> np.ndarray:
-    """S(m) for every m, from a phase buffer padded with at least CHUNK zero rows.
+    """S(m) for every m, (n_m, C) (or (n_m, C, C) with `covariance`), from a channel-major
+    (C, T') phase buffer padded with at least CHUNK zeros (`phase_rows`).
 
     `n_terms[i]` is the number of valid k for `ms[i]`; it may be smaller than the buffer allows
     (the out-of-core path uses windows of a longer log).
@@ -168,23 +191,24 @@ def second_difference_sums(
     parts = min(n_threads(), n_chunks) if cost[-1] > 64 else 1
     cuts = np.searchsorted(cost, cost[-1] * np.arange(1, parts) / parts)
     edges = np.unique(np.concatenate([[0], cuts, [n_chunks]]))
-
-    # channel-major, so that each channel's chunk is contiguous: sums over the long axis of
-    # (CHUNK, C) slices made two channels 2.8x slower than one
-    if theta.shape[1] == 1:
-        theta_cm = theta.T  # a view, still aligned
-    else:
-        theta_cm = _aligned_empty(theta.shape[::-1])
-        np.copyto(theta_cm, theta.T)
-    theta_dev = jax.device_put(theta_cm)
     ms_dev, nt_dev = jnp.asarray(ms_sorted), jnp.asarray(nt_sorted)
+    ranges = list(zip(edges[:-1], edges[1:]))
 
-    def run(lo, hi):
-        out = _kernel_jit(theta_dev, ms_dev, nt_dev, int(lo), int(hi), covariance)
-        return np.asarray(out.block_until_ready())
+    def sums(rows):
+        theta_dev = jax.device_put(rows)
 
-    partial = _run_threads(run, list(zip(edges[:-1], edges[1:])))
-    total = np.sum(partial, axis=0)
+        def run(lo, hi):
+            out = _kernel_jit(theta_dev, ms_dev, nt_dev, int(lo), int(hi), covariance)
+            return np.asarray(out.block_until_ready())
+
+        return np.sum(_run_threads(run, ranges), axis=0)
+
+    if covariance or theta.shape[0] == 1:
+        total = sums(theta)
+    else:
+        # one channel at a time: on (C, CHUNK) slices the kernel took 2.3x (two channels) to
+        # 4x (three) longer per channel
+        total = np.stack([sums(theta[j : j + 1])[:, 0] for j in range(theta.shape[0])], axis=1)
     result = np.empty_like(total)
     result[order] = total
     return result

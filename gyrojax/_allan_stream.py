@@ -17,6 +17,7 @@ from ._allan_kernel import (
     add_carries,
     exact_mean,
     local_phase,
+    phase_rows_empty,
     second_difference_sums,
     subblock_sums,
 )
@@ -195,7 +196,7 @@ def streamed_sums(rate, fs, taus, chunk_size, finish, columns=None, progress=Non
             done(lo + x.shape[0])
         mean = exact_mean(np.concatenate(block_sums), n)
 
-        # Pass 2: the mean-removed phase, to disk, built exactly as `phase_buffer` does.
+        # Pass 2: the mean-removed phase, to disk, the numbers `phase_rows` makes.
         phase = _PhaseFile(c)
         phase.append(np.zeros((1, c)))
         carry = np.zeros(c)
@@ -210,11 +211,13 @@ def streamed_sums(rate, fs, taus, chunk_size, finish, columns=None, progress=Non
         small = 2 * ms <= block
         sums = np.zeros((ms.size, c))
         window = block + 2 * int(ms[small].max(initial=0)) + CHUNK
+        rows = phase_rows_empty(c, window)  # the kernel reads the window channel-major
         for k0 in range(0, int(n_terms.max()), block):
             local = np.clip(n_terms - k0, 0, block)
             theta = phase.read(k0, window)
             if np.any(small & (local > 0)):
-                sums[small] += second_difference_sums(theta, ms[small], local[small])
+                np.copyto(rows, theta.T)
+                sums[small] += second_difference_sums(rows, ms[small], local[small])
             # the larger clusters from their two shifted windows and this block's start
             for i in np.flatnonzero(~small & (local > 0)):
                 m, length = int(ms[i]), int(local[i])

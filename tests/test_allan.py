@@ -1,3 +1,4 @@
+import math
 import os
 import subprocess
 import sys
@@ -38,6 +39,26 @@ def test_multichannel_equals_each_channel(rng):
                                    rtol=1e-13)
         np.testing.assert_allclose(r.channel(i).ci_high, gj.allan_variance(
             x[:, i], 100.0, "octave").ci_high, rtol=1e-13)
+
+
+def test_channel_major_phase_is_the_out_of_core_phase_bit_for_bit(rng):
+    """The in-memory phase (channel-major, threaded) holds the numbers the out-of-core path
+    writes row-major block by block: the two paths' sums differ only by the windows."""
+    k = _allan_kernel
+    x = 3.0 + rng.standard_normal((3 * k.PHASE_BLOCK + 123, 3))
+    mean = k.exact_mean(k.subblock_sums(x), len(x))
+    rows = k.phase_rows(x, mean, 7)
+    row_major = np.empty_like(x)
+    carry = np.zeros(3)
+    for lo in range(0, len(x), 2 * k.PHASE_BLOCK):  # as if read in 2-block chunks
+        piece = row_major[lo : lo + 2 * k.PHASE_BLOCK]
+        k.local_phase(x[lo : lo + 2 * k.PHASE_BLOCK], mean, piece)
+        carry = k.add_carries(piece, carry)
+    np.testing.assert_array_equal(rows[:, 1 : len(x) + 1], row_major.T)
+    assert np.all(rows[:, 0] == 0.0) and np.all(rows[:, len(x) + 1 :] == 0.0)
+    mid = len(x) // 2  # the phase itself: theta_mid is the sum of the first mid samples
+    np.testing.assert_allclose(rows[:, mid], [math.fsum(c) for c in (x[:mid] - mean).T],
+                               rtol=1e-12)
 
 
 def test_matches_allantools_oadev_on_a_million_samples(rng):
