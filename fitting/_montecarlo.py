@@ -45,6 +45,8 @@ from gyrojax._simulate import _simulate, correlation_factor
 from ._allan_fit import AllanFit, fit_allan
 from ._tune import tune_filter
 
+REST_SECONDS = 2.0  # the rate-table logs' default start at rest [s]
+
 
 class MonteCarloResult(eqx.Module):
     """What `monte_carlo` measured (units: the rate unit u of `params`, seconds).
@@ -296,7 +298,7 @@ def _make_chunk(p_sim, fs, n_static, truth, white_l, rrw_l, flicker, diagonal_r,
 def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
                 sizes=(1, 2, 4, 8, 16), runs: int = 32, rho: float = 0.0,
                 static_seconds: float = 600.0,
-                rate_seconds: float = 30.0, rest_seconds: float = 2.0,
+                rate_seconds: float = 30.0, rest_seconds: float = REST_SECONDS,
                 tune_seconds: float = 0.0, chunk: int | None = None, seed: int = 0,
                 devices=None, unit: str = "u", progress=None) -> MonteCarloResult:
     """Monte-Carlo of the array filter over seeds and array sizes (see the module docstring).

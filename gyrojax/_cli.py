@@ -496,13 +496,19 @@ def _fuse(args) -> int:
 
     say = _Progress(args.quiet)
     units.rate_factor(args.units)
+    if args.rest is not None and args.truth is None:
+        raise ValueError("--rest is the rest period of a rate-table log; it needs --truth")
     data, names, truth = _read_gyro_log(args.file, args.columns, args.truth)
     say(f"{args.file}: {data.shape[0]:,} samples x {data.shape[1]} gyro(s) {names}")
     params = _params_from_fit_json(args.params, data.shape[1], args.units, names)
     out = Path(args.out)
     if truth is not None:
+        rest_s = 2.0 if args.rest is None else args.rest
+        if not 0 < round(rest_s * args.rate) < data.shape[0]:
+            raise ValueError(f"--rest {rest_s:g} s must be at least one sample and shorter "
+                             f"than the log ({data.shape[0] / args.rate:g} s)")
         res = rx.run_rate_table(data, truth, args.rate, params, q_omega=args.q_omega,
-                                rest_s=args.rest, unit=args.units)
+                                rest_s=rest_s, unit=args.units)
         omega = res.outputs["Kalman filter"]
         q_omega = res.q_omega
         if not args.quiet:
@@ -760,7 +766,7 @@ def _number_list(text, name, kind):
 
 def _montecarlo(args) -> int:
     import fitting  # the command line may use both sides
-    from fitting._montecarlo import check_correlation
+    from fitting._montecarlo import REST_SECONDS, check_correlation
 
     from . import _paper
     from ._io import atomic_write, write_json
@@ -774,6 +780,9 @@ def _montecarlo(args) -> int:
     if args.tune < 0:
         raise ValueError(f"--tune must be 0 (no tuning) or a training log length in s, got "
                          f"{args.tune:g}")
+    if args.rate_table <= REST_SECONDS:
+        raise ValueError(f"--rate-table {args.rate_table:g} s must be longer than the "
+                         f"{REST_SECONDS:g} s at rest that start it")
     if args.params is None and args.channel != 0:
         raise ValueError("--channel picks a channel of --params; give --params too")
     if args.params is not None:
@@ -829,6 +838,14 @@ def _number(text: str) -> float:
     return value
 
 
+def _positive(text: str) -> float:
+    """An option's number that must be > 0 (a duration, a PSD), refused by argparse otherwise."""
+    value = _number(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
+    return value
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="gyrojax", description="Noise characterisation and fusion of MEMS gyroscopes.")
@@ -836,9 +853,10 @@ def _parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser("demo", help="simulate the paper's AM-GYRO V02 axes and analyse them")
     demo.add_argument("--out", default="gyrojax-demo", help="output folder (default %(default)s)")
-    demo.add_argument("--duration", type=_number, default=3600.0,
-                      help="simulated log length in s (default %(default)s)")
-    demo.add_argument("--paper-length", action="store_true",
+    length = demo.add_mutually_exclusive_group()
+    length.add_argument("--duration", type=_number, default=3600.0,
+                        help="simulated log length in s (default %(default)s)")
+    length.add_argument("--paper-length", action="store_true",
                       help="simulate the paper's full 6 h 40 min (24 M samples per axis)")
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--quiet", action="store_true", help="no progress messages")
@@ -881,12 +899,13 @@ def _parser() -> argparse.ArgumentParser:
     fuse.add_argument("--params", required=True, help="`gyrojax fit` JSON, one channel per gyro")
     fuse.add_argument("--units", default="deg/s", help="rate unit of the log (default deg/s)")
     fuse.add_argument("--columns", help="comma-separated gyro column names or 0-based indices")
-    fuse.add_argument("--q-omega", type=_number, help="rate random-walk PSD [unit^2/s^3] "
+    fuse.add_argument("--q-omega", type=_positive, help="rate random-walk PSD [unit^2/s^3] "
                       "(default: from the data)")
     fuse.add_argument("--truth", help="a rate-table truth column: score raw, low-pass and "
                       "Kalman outputs against it")
-    fuse.add_argument("--rest", type=_number, default=2.0,
-                      help="seconds at rest at the start (offset calibration; with --truth)")
+    fuse.add_argument("--rest", type=_number,
+                      help="seconds at rest at the start (offset calibration; with --truth; "
+                      "default 2)")
     fuse.add_argument("--out", required=True, help="output folder")
     fuse.add_argument("--quiet", action="store_true")
     fuse.set_defaults(func=_fuse)
@@ -902,7 +921,7 @@ def _parser() -> argparse.ArgumentParser:
     tune.add_argument("--units", default="deg/s", help="rate unit of the log (default deg/s)")
     tune.add_argument("--loss", choices=("tracking", "nll", "combined"), default="tracking",
                       help="tracking error (default), innovation likelihood, or both")
-    tune.add_argument("--q-omega", type=_number, help="start value of the rate random-walk PSD "
+    tune.add_argument("--q-omega", type=_positive, help="start value of the rate random-walk PSD "
                       "[unit^2/s^3] (default: from the training part of the data)")
     tune.add_argument("--rest", type=_number, default=2.0, help="seconds at rest at the start "
                       "(offset calibration of the baselines; default %(default)s)")
@@ -925,13 +944,13 @@ def _parser() -> argparse.ArgumentParser:
     mc.add_argument("--channel", type=int, default=0, help="which fitted channel of --params")
     mc.add_argument("--units", default="deg/s", help="rate unit (default deg/s)")
     mc.add_argument("--rate", type=_number, default=100.0, help="sample rate in Hz (default 100)")
-    mc.add_argument("--static", type=_number, default=600.0,
+    mc.add_argument("--static", type=_positive, default=600.0,
                     help="static log per run [s] (Allan fit of the output; default 600)")
-    mc.add_argument("--rate-table", type=_number, default=30.0,
+    mc.add_argument("--rate-table", type=_positive, default=30.0,
                     help="rate-table log per run [s] (the paper's profile; default 30)")
     mc.add_argument("--tune", type=_number, default=0.0,
                     help="also tune each size's filter on a training log this long [s]")
-    mc.add_argument("--q-omega", type=_number, help="rate random-walk PSD [unit^2/s^3] "
+    mc.add_argument("--q-omega", type=_positive, help="rate random-walk PSD [unit^2/s^3] "
                     "(default: from the profile)")
     mc.add_argument("--seed", type=int, default=0)
     mc.add_argument("--out", required=True, help="output folder")

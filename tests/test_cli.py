@@ -265,6 +265,11 @@ def test_fuse_scores_a_rate_table_log(tmp_path):
     assert gj.GyroArrayModel  # the library the CLI wraps
     for name in ("fused.png", "rate_table.png"):
         assert (out / name).stat().st_size > 10_000
+    res = run("fuse", str(log), "--rate", "200", "--params", str(fit_json), "--truth", "truth",
+              "--rest", "100", "--out", str(tmp_path / "none"))
+    assert res.returncode == 2 and "--rest 100 s must be at least one sample and shorter than " \
+        "the log (12 s)" in res.stderr, res.stderr
+    assert not (tmp_path / "none").exists()
 
 
 def test_fuse_bad_params_exit_cleanly(tmp_path):
@@ -277,6 +282,24 @@ def test_fuse_bad_params_exit_cleanly(tmp_path):
     res = run("fuse", str(log), "--rate", "100", "--params", str(bad), "--out", str(out))
     assert res.returncode == 2 and "1 fitted channel(s), the log has 2" in res.stderr
     assert "Traceback" not in res.stderr and not out.exists()
+
+
+def test_options_that_do_not_go_together_are_refused(tmp_path):
+    """An option the command would ignore, or one out of range, is an error, not a no-op."""
+    log = tmp_path / "log.csv"
+    np.savetxt(log, np.zeros((100, 3)), delimiter=",", header="g1,g2,truth", comments="")
+    cases = [
+        (("demo", "--paper-length", "--duration", "600"), "not allowed with argument"),
+        (("fuse", str(log), "--rate", "100", "--params", "fit.json", "--rest", "1"),
+         "--rest is the rest period of a rate-table log; it needs --truth"),
+        (("fuse", str(log), "--rate", "100", "--params", "fit.json", "--q-omega", "-1"),
+         "argument --q-omega: must be a positive number"),
+    ]
+    for args, message in cases:
+        res = run(*args, "--out", str(tmp_path / "out"), cwd=tmp_path)
+        assert res.returncode == 2 and message in res.stderr, (args, res.stderr)
+        assert "Traceback" not in res.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["log.csv"]
 
 
 def test_tune_scores_the_held_out_part(tmp_path):
@@ -414,6 +437,9 @@ def test_montecarlo_writes_json_table_and_plot(tmp_path):
     (["--runs", "0"], "`runs` must be a positive integer"),
     (["--units", "rad/s"], "pass --params for another unit"),
     (["--params", "nope.json"], "nope.json: no such file"),
+    (["--rate-table", "1"], "--rate-table 1 s must be longer than the 2 s at rest"),
+    (["--static", "-5"], "argument --static: must be a positive number"),
+    (["--q-omega", "0"], "argument --q-omega: must be a positive number"),
 ])
 def test_montecarlo_bad_input_exits_cleanly_without_output(tmp_path, args, message):
     out = tmp_path / "mc"
