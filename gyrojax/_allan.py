@@ -9,8 +9,8 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from ._allan_kernel import (
-    CHUNK,
     exact_mean,
+    padded_length,
     phase_rows,
     phase_rows_empty,
     second_difference_sums,
@@ -276,10 +276,10 @@ def allan_variance(
     mean = exact_mean(subblock_sums(x), n)
     # one channel's phase at a time: the channels' sums are independent, and a log of C
     # channels needs one phase buffer instead of C
-    theta = phase_rows_empty(1, n + 1 + CHUNK)
+    theta = phase_rows_empty(1, padded_length(n))
     sums = np.empty((ms.size, x.shape[1]))
     for j in range(x.shape[1]):
-        phase_rows(x[:, j : j + 1], mean[j : j + 1], CHUNK, out=theta)
+        phase_rows(x[:, j : j + 1], mean[j : j + 1], padded_length(n) - n - 1, out=theta)
         sums[:, j] = second_difference_sums(theta, ms, n + 1 - 2 * ms)[:, 0]
     return _finish(sums, ms, n, fs, one_d, noise, confidence)
 
@@ -319,7 +319,7 @@ def allan_covariance(rates, fs: float, taus="log") -> AllanCovariance:
     x, _ = _as_rate_matrix(rates, "rates")
     n = x.shape[0]
     ms = cluster_sizes(taus, n, fs)
-    theta = phase_rows(x, exact_mean(subblock_sums(x), n), CHUNK)
+    theta = phase_rows(x, exact_mean(subblock_sums(x), n), padded_length(n) - n - 1)
     del x
     n_terms = n + 1 - 2 * ms
     sums = second_difference_sums(theta, ms, n_terms, covariance=True)

@@ -28,6 +28,15 @@ def _aligned_empty(shape, align: int = 64) -> np.ndarray:
     return raw[offset : offset + n].reshape(shape)
 
 
+def padded_length(n_samples: int) -> int:
+    """The phase buffer length for a log of n_samples: theta_0..theta_T, at least CHUNK zeros,
+    rounded up to one of 8 lengths per octave. The kernel is compiled per buffer length, so
+    logs of nearby lengths share one compilation (at most 1/8 more memory)."""
+    need = n_samples + 1 + CHUNK
+    step = 1 << max(need.bit_length() - 4, 0)
+    return -(-need // step) * step
+
+
 def phase_rows_empty(n_channels: int, length: int) -> np.ndarray:
     """An uninitialised channel-major (n_channels, >= length) phase buffer whose every row
     starts aligned (the row length is rounded up to 8 numbers)."""
@@ -191,7 +200,11 @@ def second_difference_sums(
     parts = min(n_threads(), n_chunks) if cost[-1] > 64 else 1
     cuts = np.searchsorted(cost, cost[-1] * np.arange(1, parts) / parts)
     edges = np.unique(np.concatenate([[0], cuts, [n_chunks]]))
-    ms_dev, nt_dev = jnp.asarray(ms_sorted), jnp.asarray(nt_sorted)
+    # taus padded to a multiple of 16 (cluster size repeated, no terms): one compilation
+    # serves tau grids of similar size
+    n_pad = -(-len(ms_sorted) // 16) * 16 - len(ms_sorted)
+    ms_dev = jnp.asarray(np.pad(ms_sorted, (0, n_pad), mode="edge"))
+    nt_dev = jnp.asarray(np.pad(nt_sorted, (0, n_pad)))
     ranges = list(zip(edges[:-1], edges[1:]))
 
     def sums(rows):
@@ -209,6 +222,7 @@ def second_difference_sums(
         # one channel at a time: on (C, CHUNK) slices the kernel took 2.3x (two channels) to
         # 4x (three) longer per channel
         total = np.stack([sums(theta[j : j + 1])[:, 0] for j in range(theta.shape[0])], axis=1)
+    total = total[: len(ms_sorted)]
     result = np.empty_like(total)
     result[order] = total
     return result

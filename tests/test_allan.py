@@ -90,7 +90,11 @@ def test_one_compilation_serves_every_tau(rng):
     before = _allan_kernel._kernel_jit._cache_size()
     gj.allan_variance(x, 50.0, np.arange(101, 141) / 50.0)
     gj.allan_variance(x + 1.0, 50.0, np.arange(3, 43) * 2 / 50.0)
+    # a log a little shorter, and a tau grid a little smaller, share the compilation too
+    short = gj.allan_variance(x[:19_000], 50.0, np.arange(1, 35) / 50.0)
     assert _allan_kernel._kernel_jit._cache_size() == before
+    np.testing.assert_allclose(short.avar, [brute_force_avar(x[:19_000], 50.0, m)
+                                            for m in range(1, 35)], rtol=1e-11)
 
 
 def test_allan_covariance(rng):
