@@ -41,9 +41,16 @@ from jax.scipy.special import digamma, ndtri, polygamma
 from jaxtyping import Array, Float
 
 from gyrojax import AllanVariance, NoiseParams, estimator_covariance, units
+from gyrojax._allan import check_allan
 from gyrojax._confidence import chi2_ppf
 from gyrojax._io import json_number
-from gyrojax._noise import PARAM_UNITS, TERMS, _bias_instability_factor, _discrete_bi_excess
+from gyrojax._noise import (
+    PARAM_UNITS,
+    TERMS,
+    _bias_instability_factor,
+    _discrete_bi_excess,
+    check_fs,
+)
 
 PARAMS = (*TERMS, "f0")
 _LN2 = math.log(2.0)
@@ -786,22 +793,22 @@ def fit_allan(
 
     An `AllanFit`, or a list of them (one per channel) for a multi-channel `allan`.
     """
-    fs = float(allan.fs if fs is None else fs)
-    if not (math.isfinite(fs) and fs > 0):
-        raise ValueError(f"`fs` must be a positive sample rate in Hz, got {fs}")
+    check_allan(allan)
+    fs = check_fs(allan.fs if fs is None else fs)
+    m = np.asarray(allan.tau) * fs
+    if np.any(np.abs(m - np.round(m)) > 1e-6 * m) or np.any(m < 0.5):
+        raise ValueError(f"`fs` = {fs:g} Hz does not match the Allan variance's taus (tau * fs "
+                         f"must be whole cluster sizes; it was computed at {allan.fs:g} Hz)")
+    if isinstance(terms, str) or not isinstance(terms, (tuple, list)):
+        raise TypeError(f"`terms` must be a tuple of names from {TERMS}, got {terms!r}")
     terms = tuple(terms)
     bad = [t for t in terms if t not in TERMS]
     if bad or not terms:
         raise ValueError(f"`terms` must be a non-empty subset of {TERMS}, got {terms}")
-    if not 0 < confidence < 1:
-        raise ValueError(f"`confidence` must lie in (0, 1), got {confidence}")
+    if not isinstance(confidence, (int, float, np.number)) or not 0 < confidence < 1:
+        raise ValueError(f"`confidence` must lie in (0, 1), got {confidence!r}")
     if criterion not in ("bic", "aic"):
         raise ValueError(f"`criterion` must be 'bic' or 'aic', got {criterion!r}")
-    avar = np.asarray(allan.avar)
-    if not np.all(np.isfinite(avar)) or np.any(avar <= 0):
-        bad_i = np.argwhere(~np.isfinite(avar) | (avar <= 0))[0]
-        raise ValueError(f"the Allan variance has a zero, negative or non-finite value at tau "
-                         f"index {int(bad_i[0])}; fit only positive, finite AVARs")
     if select:
         masks = _candidate_masks(terms, fit_f0)
     else:
@@ -815,7 +822,12 @@ def fit_allan(
     if tau_min == "auto":
         skip = filtered_prefix(allan)
     elif tau_min is not None:
+        if not isinstance(tau_min, (int, float, np.number)) or not math.isfinite(tau_min):
+            raise ValueError(f"`tau_min` must be a number of seconds or 'auto', got {tau_min!r}")
         skip = int(np.searchsorted(np.asarray(allan.tau), float(tau_min) * (1 - 1e-9)))
+        if skip >= len(allan.tau):
+            raise ValueError(f"`tau_min` = {tau_min:g} s leaves no taus (the longest is "
+                             f"{float(allan.tau[-1]):g} s)")
     why = "internal filtering" if tau_min == "auto" else "tau_min"
     if skip:
         allan = allan.taus_from(skip)

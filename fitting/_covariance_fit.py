@@ -82,12 +82,25 @@ def fit_allan_covariance(acov: AllanCovariance, fits: list[AllanFit]) -> Covaria
 
     **Returns:** a `CovarianceFit`.
     """
+    if not isinstance(acov, AllanCovariance):
+        raise TypeError(f"`acov` must be an AllanCovariance (`gyrojax.allan_covariance`), got "
+                        f"{type(acov).__name__}")
+    if not isinstance(fits, (list, tuple)):
+        raise TypeError(f"`fits` must be a list of AllanFits, one per gyro, got "
+                        f"{type(fits).__name__}")
     ac = np.asarray(acov.acov)
     n = ac.shape[1]
     if len(fits) != n:
         raise ValueError(f"`fits` has {len(fits)} entries for {n} gyros")
     if any(not isinstance(f, AllanFit) for f in fits):
         raise ValueError("every gyro needs a successful `AllanFit`")
+    if not np.all(np.isfinite(ac)):
+        i = np.argwhere(~np.isfinite(ac))[0]
+        raise ValueError(f"`acov` is not finite at tau index {i[0]}, gyros {i[1]} and {i[2]}")
+    for i, f in enumerate(fits):
+        if not math.isclose(f.fs, acov.fs, rel_tol=1e-9):
+            raise ValueError(f"`fits[{i}]` was fitted at {f.fs:g} Hz, `acov` computed at "
+                             f"{acov.fs:g} Hz: fit the same log at the same rate")
     tau = np.asarray(acov.tau)
     dt = 1.0 / acov.fs
     terms = [t for t in ("Q", "N", "B", "K", "R") if any(t in f.terms for f in fits)]

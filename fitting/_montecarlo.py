@@ -40,12 +40,14 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from gyrojax import GyroArrayModel, NoiseParams, allan_variance, fused_noise, rate_table
 from gyrojax._kalman import _filter_scan, _make_update
+from gyrojax._noise import check_fs, check_params
 from gyrojax._simulate import _simulate, correlation_factor
 
 from ._allan_fit import AllanFit, fit_allan
 from ._tune import tune_filter
 
 REST_SECONDS = 2.0  # the rate-table logs' default start at rest [s]
+_MIN_STATIC_SAMPLES = 1000  # the static log's Allan fit needs a few decades of tau
 
 
 class MonteCarloResult(eqx.Module):
@@ -333,6 +335,7 @@ def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
     if not isinstance(params, NoiseParams) or params.shape != ():
         raise ValueError("`params` must be one gyro's NoiseParams (scalar fields): every gyro "
                          "of the simulated arrays shares it")
+    check_params(params)
     if not (float(params.N) > 0 and float(params.K) > 0):
         raise ValueError(f"`params` needs N > 0 and K > 0 (the filter's model), got N = "
                          f"{float(params.N)}, K = {float(params.K)}")
@@ -346,15 +349,28 @@ def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
     if not (isinstance(runs, (int, np.integer)) and runs >= 1):
         raise ValueError(f"`runs` must be a positive integer, got {runs!r}")
     check_correlation(rho, n_max)
-    for name, v in (("fs", fs), ("static_seconds", static_seconds),
-                    ("rate_seconds", rate_seconds), ("rest_seconds", rest_seconds)):
-        if not (np.isfinite(v) and v > 0):
-            raise ValueError(f"`{name}` must be a positive number, got {v}")
+    fs = check_fs(fs)
+    for name, v in (("static_seconds", static_seconds), ("rate_seconds", rate_seconds),
+                    ("rest_seconds", rest_seconds), ("tune_seconds", tune_seconds)):
+        if not (isinstance(v, (int, float, np.number)) and np.isfinite(v)
+                and (v >= 0 if name == "tune_seconds" else v > 0)):
+            want = "a number >= 0 (0: no tuning)" if name == "tune_seconds" else \
+                "a positive number"
+            raise ValueError(f"`{name}` must be {want}, got {v!r}")
     if rest_seconds >= rate_seconds:
         raise ValueError(f"`rest_seconds` ({rest_seconds}) must be shorter than "
                          f"`rate_seconds` ({rate_seconds})")
+    if 0 < tune_seconds <= rest_seconds:
+        raise ValueError(f"`tune_seconds` ({tune_seconds}) must be longer than "
+                         f"`rest_seconds` ({rest_seconds}), which starts the training log")
+    if static_seconds * fs < _MIN_STATIC_SAMPLES:
+        raise ValueError(f"`static_seconds` ({static_seconds}) must give at least "
+                         f"{_MIN_STATIC_SAMPLES} samples at {fs:g} Hz, for the output's "
+                         "Allan fit")
     devices = list(jax.devices() if devices is None else devices)
     n_dev = len(devices)
+    if n_dev == 0:
+        raise ValueError("`devices` is empty: give at least one JAX device (default: all)")
 
     n_static = int(round(static_seconds * fs))
     rest = int(round(rest_seconds * fs))

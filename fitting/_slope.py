@@ -5,6 +5,7 @@ import math
 import numpy as np
 
 from gyrojax import AllanVariance, NoiseParams
+from gyrojax._allan import check_allan
 
 # term: (ADEV slope on a log-log plot, tau where the line is read, ADEV there per coefficient)
 _READ_OFF = {
@@ -26,6 +27,7 @@ def slope_method(allan: AllanVariance, channel: int = 0) -> NoiseParams:
 
     **Returns:** a `NoiseParams` (f0 = inf) in the data's rate unit and seconds.
     """
+    check_allan(allan)
     ch = allan.channel(channel)
     tau = np.asarray(ch.tau)
     adev = np.asarray(ch.adev)

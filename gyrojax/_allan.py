@@ -17,6 +17,7 @@ from ._allan_kernel import (
     subblock_sums,
 )
 from ._confidence import NOISE_TYPES, chi2_bounds, edf_overlapping, noise_alpha
+from ._noise import check_fs
 from ._precision import require_float64
 
 
@@ -73,9 +74,15 @@ class AllanVariance(eqx.Module):
         unknown, `2 * max(m) + 1` is the shortest log consistent with the curve, hence the most
         conservative).
         """
-        fs = _check_fs(fs)
+        fs = check_fs(fs)
+        if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) \
+                or n_samples < 3:
+            raise ValueError(f"`n_samples` must be the log's length, an int of at least 3, got "
+                             f"{n_samples!r}")
         tau = np.asarray(tau, dtype=np.float64)
         adev = np.asarray(adev, dtype=np.float64)
+        if tau.size == 0:
+            raise ValueError("`tau` is empty: the curve needs at least one point")
         if tau.ndim != 1 or adev.shape[0] != tau.shape[0] or adev.ndim > 2:
             raise ValueError(f"`tau` must be 1-D and `adev` (n_tau,) or (n_tau, C); got "
                              f"{tau.shape} and {adev.shape}")
@@ -106,6 +113,9 @@ class AllanVariance(eqx.Module):
             if i != 0:
                 raise IndexError(f"channel {i} of a single-channel result")
             return self
+        n = self.avar.shape[1]
+        if isinstance(i, bool) or not isinstance(i, (int, np.integer)) or not -n <= i < n:
+            raise IndexError(f"channel {i!r} of a {n}-channel result")  # jax would clamp it
         return self._with(per_point=lambda a: a[:, i])
 
     def taus_from(self, k: int) -> "AllanVariance":
@@ -113,7 +123,7 @@ class AllanVariance(eqx.Module):
         return self._with(per_tau=lambda a: a[k:], per_point=lambda a: a[k:])
 
 
-def cluster_sizes(taus, n_samples: int, fs: float) -> np.ndarray:
+def cluster_sizes(taus, n_samples: int, fs: float, name: str = "`rate`") -> np.ndarray:
     """Cluster sizes m for a named grid or an array of averaging times [s].
 
     Named grids run from m = 1 to m = floor(T / 2), the largest cluster with one term:
@@ -123,7 +133,7 @@ def cluster_sizes(taus, n_samples: int, fs: float) -> np.ndarray:
     """
     m_max = n_samples // 2
     if m_max < 1:
-        raise ValueError(f"`rate` has {n_samples} sample(s); at least 2 are needed")
+        raise ValueError(f"{name} has {n_samples} sample(s); at least 2 are needed")
     if isinstance(taus, str):
         if taus == "octave":
             ms = 2 ** np.arange(int(math.log2(m_max)) + 1)
@@ -141,7 +151,11 @@ def cluster_sizes(taus, n_samples: int, fs: float) -> np.ndarray:
             )
         ms = ms[(ms >= 1) & (ms <= m_max)]
         return np.unique(ms.astype(np.int64))
-    tau = np.atleast_1d(np.asarray(taus, dtype=np.float64))
+    try:
+        tau = np.atleast_1d(np.asarray(taus, dtype=np.float64))
+    except (TypeError, ValueError):
+        raise TypeError(f"`taus` must be a grid name or an array of seconds, got {taus!r}"
+                        ) from None
     if tau.ndim != 1 or tau.size == 0:
         raise ValueError(f"`taus` must be a non-empty 1-D array of seconds, got shape {tau.shape}")
     if not np.all(np.isfinite(tau)):
@@ -156,18 +170,33 @@ def cluster_sizes(taus, n_samples: int, fs: float) -> np.ndarray:
     return np.unique(np.clip(np.rint(tau * fs), 1, m_max).astype(np.int64))
 
 
-def _check_fs(fs) -> float:
-    try:
-        fs = float(fs)
-    except (TypeError, ValueError):
-        raise TypeError(f"`fs` must be a number of Hz, got {fs!r}") from None
-    if not (math.isfinite(fs) and fs > 0):
-        raise ValueError(f"`fs` must be a positive, finite sample rate in Hz, got {fs}")
-    return fs
 
+def check_allan(allan, name: str = "allan") -> None:
+    """Refuse what cannot be fitted: not an AllanVariance, taus not positive and ascending,
+    an AVAR value that is zero, negative or not finite, or an EDF that is not positive
+    (naming the tau index and channel)."""
+    if not isinstance(allan, AllanVariance):
+        raise TypeError(f"`{name}` must be an AllanVariance (from `allan_variance` or "
+                        f"`AllanVariance.from_adev`), got {type(allan).__name__}")
+    tau = np.asarray(allan.tau)
+    if tau.size == 0 or not (np.all(np.isfinite(tau) & (tau > 0)) and np.all(np.diff(tau) > 0)):
+        raise ValueError(f"`{name}.tau` must be positive and ascending, got {tau}")
+    for field, values in (("avar", allan.avar), ("edf", allan.edf)):
+        v = np.asarray(values)
+        bad = ~np.isfinite(v) | (v <= 0)
+        if np.any(bad):
+            where = np.argwhere(bad)[0]
+            at = f"tau index {where[0]} ({tau[where[0]]:g} s)"
+            if v.ndim == 2:
+                at += f", channel {where[1]}"
+            raise ValueError(f"`{name}.{field}` is zero, negative or not finite at {at}; fit "
+                             "only positive, finite values")
 
 def _check_confidence(confidence) -> float:
-    confidence = float(confidence)
+    try:
+        confidence = float(confidence)
+    except (TypeError, ValueError):
+        raise TypeError(f"`confidence` must be a number in (0, 1), got {confidence!r}") from None
     if not 0.0 < confidence < 1.0:
         raise ValueError(f"`confidence` must lie in (0, 1), got {confidence}")
     return confidence
@@ -206,6 +235,9 @@ def _as_rate_matrix(rate, name: str) -> tuple[np.ndarray, bool]:
 def _finish(sums, ms, n_samples, fs, one_d, noise, confidence) -> AllanVariance:
     n_terms = n_samples + 1 - 2 * ms
     avar = sums / (2.0 * ms.astype(np.float64) ** 2 * n_terms)[:, None]
+    if not np.all(np.isfinite(avar)):
+        raise ValueError("the Allan variance overflows float64: the rates are too large (scale "
+                         "them to another unit)")
     tau = ms / fs
     alpha = noise_alpha(noise, tau, avar)
     edf = edf_overlapping(alpha, n_samples + 1, ms[:, None])
@@ -258,7 +290,7 @@ def allan_variance(
     An `AllanVariance` (AVAR in u^2, tau in s).
     """
     require_float64()
-    fs = _check_fs(fs)
+    fs = check_fs(fs)
     confidence = _check_confidence(confidence)
     if isinstance(rate, (str, os.PathLike)) or isinstance(rate, np.memmap):
         from ._allan_stream import streamed_sums
@@ -313,12 +345,12 @@ def allan_covariance(rates, fs: float, taus="log") -> AllanCovariance:
     **Returns:** an `AllanCovariance` with `acov` of shape `(n_tau, n, n)` [u^2].
     """
     require_float64()
-    fs = _check_fs(fs)
+    fs = check_fs(fs)
     if np.ndim(rates) != 2:
         raise ValueError(f"`rates` must have shape (T, n), got {np.shape(rates)}")
     x, _ = _as_rate_matrix(rates, "rates")
     n = x.shape[0]
-    ms = cluster_sizes(taus, n, fs)
+    ms = cluster_sizes(taus, n, fs, "`rates`")
     theta = phase_rows(x, exact_mean(subblock_sums(x), n), padded_length(n) - n - 1)
     del x
     n_terms = n + 1 - 2 * ms

@@ -12,6 +12,8 @@ Units: rates in the log's unit u, time in s. N_i [u/sqrt(Hz)] = [u sqrt(s)], K_i
 q_omega [u^2/s^3] (the rate's random-walk PSD: Var(omega(t + dt) - omega(t)) = q_omega dt).
 """
 
+import math
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -33,8 +35,29 @@ def van_loan(a, g_qc_g, dt):
     return phi, 0.5 * (q + q.T)
 
 
+def _float(value, name: str) -> float:
+    """A finite number, or a clear error naming it."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise TypeError(f"`{name}` must be a number, got {value!r}") from None
+    if not math.isfinite(v):
+        raise ValueError(f"`{name}` must be finite, got {v}")
+    return v
+
+
+def _float_array(value, name: str) -> np.ndarray:
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise TypeError(f"`{name}` must be an array of numbers, got {value!r}") from None
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"`{name}` must be finite, got {a}")
+    return a
+
+
 def _check_correlation(c, n, name):
-    c = np.asarray(c, dtype=np.float64)
+    c = _float_array(c, name)
     if c.shape != (n, n):
         raise ValueError(f"`{name}` must be {n} x {n} (one row per gyro), got shape {c.shape}")
     if not np.allclose(c, c.T, atol=1e-12):
@@ -100,7 +123,11 @@ class GyroArrayModel(eqx.Module):
           period). `x0`, `P0` override it.
         """
         arw, rrw = _noise_arrays(params)
+        if arw.ndim != 1 or arw.shape != rrw.shape:
+            raise ValueError(f"`params` must hold one N and one K per gyro (1-D, equal "
+                             f"lengths), got N {arw.shape} and K {rrw.shape}")
         n = arw.shape[0]
+        q_omega, fs = _float(q_omega, "q_omega"), _float(fs, "fs")
         if n < 1:
             raise ValueError("`params` holds no gyro: the array needs at least one")
         if not np.all(np.isfinite(arw)) or np.any(arw <= 0):
@@ -108,9 +135,9 @@ class GyroArrayModel(eqx.Module):
         if not np.all(np.isfinite(rrw)) or np.any(rrw <= 0):
             raise ValueError(f"every gyro needs a rate random walk K > 0 (its bias must be "
                              f"allowed to drift), got {rrw}")
-        if not (np.isfinite(q_omega) and q_omega > 0):
+        if not q_omega > 0:
             raise ValueError(f"`q_omega` must be a positive PSD [u^2/s^3], got {q_omega}")
-        if not (np.isfinite(fs) and fs > 0):
+        if not fs > 0:
             raise ValueError(f"`fs` must be a positive sample rate in Hz, got {fs}")
         if omega_model not in OMEGA_MODELS:
             raise ValueError(f"`omega_model` must be one of {OMEGA_MODELS}, got {omega_model!r}")
@@ -118,13 +145,20 @@ class GyroArrayModel(eqx.Module):
             raise ValueError("a Gauss-Markov rate needs a finite `tau_omega` > 0 [s]")
         cw = np.eye(n) if corr_white is None else _check_correlation(corr_white, n, "corr_white")
         cb = np.eye(n) if corr_rrw is None else _check_correlation(corr_rrw, n, "corr_rrw")
-        x0 = np.zeros(n + 1) if x0 is None else np.asarray(x0, dtype=np.float64)
+        x0 = np.zeros(n + 1) if x0 is None else _float_array(x0, "x0")
         if P0 is None:
-            P0 = np.diag(np.r_[np.full(n, float(bias_sd) ** 2), float(omega_sd) ** 2])
-        P0 = np.asarray(P0, dtype=np.float64)
+            sds = {"bias_sd": _float(bias_sd, "bias_sd"), "omega_sd": _float(omega_sd, "omega_sd")}
+            for name, sd in sds.items():
+                if not sd > 0:
+                    raise ValueError(f"`{name}` must be a positive prior standard deviation "
+                                     f"[u], got {sd}")
+            P0 = np.diag(np.r_[np.full(n, sds["bias_sd"] ** 2), sds["omega_sd"] ** 2])
+        P0 = _float_array(P0, "P0")
         if x0.shape != (n + 1,) or P0.shape != (n + 1, n + 1):
             raise ValueError(f"`x0` must have shape ({n + 1},) and `P0` ({n + 1}, {n + 1}): "
                              f"the state is [b_1 .. b_{n}, omega]")
+        if not np.allclose(P0, P0.T, rtol=1e-12, atol=0.0):
+            raise ValueError("`P0` must be symmetric")
         if np.linalg.eigvalsh(0.5 * (P0 + P0.T)).min() <= 0:
             raise ValueError("`P0` must be positive definite")
         return cls(N=jnp.asarray(arw), K=jnp.asarray(rrw),

@@ -88,10 +88,14 @@ def noise_alpha(spec, tau, avar) -> np.ndarray:
                 f"got {spec!r}"
             )
         return np.full(np.shape(avar), _NAMED[key], dtype=np.int64)
-    alpha = np.broadcast_to(np.asarray(spec, dtype=np.int64), np.shape(avar))
-    if not np.all(np.isin(alpha, list(NOISE_TYPES))):
+    given = np.asarray(spec)
+    if given.dtype.kind not in "iuf" or not np.all(np.isin(given, list(NOISE_TYPES))):
         raise ValueError(f"`noise` alphas must be among {sorted(NOISE_TYPES)}, got {spec!r}")
-    return alpha
+    try:
+        return np.broadcast_to(given.astype(np.int64), np.shape(avar))
+    except ValueError:
+        raise ValueError(f"`noise` must be one alpha or one per tau (and channel), shape "
+                         f"{np.shape(avar)}; got shape {given.shape}") from None
 
 
 _WH_DF = 1e4  # above this, Wilson-Hilferty is within 1e-6 of the exact quantile

@@ -48,7 +48,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._noise import NoiseParams
+from ._noise import NoiseParams, check_params
 
 _N_LAGS = 513
 _COEF = np.array([1.0, -2.0, 1.0])
@@ -412,6 +412,7 @@ def estimator_covariance(params: NoiseParams, m, n_samples: int, fs: float):
     of freedom 2 E[S]^2 / Var S (n_tau,), and Cov(ln sigma^2_i, ln sigma^2_j) (n_tau, n_tau),
     to first order (delta method).
     """
+    check_params(params)
     m = np.rint(np.asarray(m, dtype=np.float64))
     if np.any(m < 1) or np.any(2 * m > n_samples):
         raise ValueError(f"cluster sizes must lie in [1, {n_samples // 2}], got "

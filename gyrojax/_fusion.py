@@ -28,7 +28,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._array_model import GyroArrayModel
-from ._kalman import FilterResult, _check_inputs, kalman_filter
+from ._kalman import FilterResult, _check_inputs, check_model, kalman_filter
+from ._noise import check_fs
 
 FUSION_METHODS = ("measurement", "weighted", "track")
 
@@ -55,6 +56,7 @@ class FusedNoise(eqx.Module):
 
 def fused_noise(model: GyroArrayModel) -> FusedNoise:
     """The analytic limits of fusing `model`'s gyros (see the module docstring)."""
+    check_model(model)
     _, qc, _, rc = model.continuous()
     n = model.n_gyros
     ones = jnp.ones(n)
@@ -70,7 +72,8 @@ def fused_noise(model: GyroArrayModel) -> FusedNoise:
 
 def optimal_combination(model: GyroArrayModel, z):
     """The minimum-drift fixed combination of the raw rates, c^T z_k per sample [u]."""
-    return jnp.asarray(z) @ fused_noise(model).weights_drift
+    z, _ = _check_inputs(model, z, None)
+    return z @ fused_noise(model).weights_drift
 
 
 def butterworth_sos(order: int, cutoff: float, fs: float) -> np.ndarray:
@@ -78,7 +81,8 @@ def butterworth_sos(order: int, cutoff: float, fs: float) -> np.ndarray:
     bilinear transform with pre-warped cutoff [Hz]; unit gain at DC."""
     if not (isinstance(order, int | np.integer) and order >= 1):
         raise ValueError(f"`order` must be a positive integer, got {order!r}")
-    if not (0.0 < cutoff < fs / 2):
+    fs = check_fs(fs)
+    if not (isinstance(cutoff, (int, float, np.number)) and 0.0 < cutoff < fs / 2):
         raise ValueError(f"`cutoff` must lie in (0, fs/2) = (0, {fs / 2:g}) Hz, got {cutoff}")
     warped = 2.0 * fs * math.tan(math.pi * cutoff / fs)
     k = np.arange(order)
@@ -119,7 +123,14 @@ def _sosfilt(sos, x):
 
 def lowpass(x, cutoff: float, fs: float, order: int = 2):
     """Causal Butterworth low-pass of a 1-D signal [u], started at rest at its first value."""
-    return _sosfilt(jnp.asarray(butterworth_sos(order, cutoff, fs)), jnp.asarray(x, jnp.float64))
+    sos = jnp.asarray(butterworth_sos(order, cutoff, fs))
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim != 1 or x.size == 0:
+        raise ValueError(f"`x` must be a non-empty 1-D signal, got shape {x.shape}")
+    if not np.all(np.isfinite(x)):
+        raise ValueError(f"`x` is not finite at sample {int(np.argmin(np.isfinite(x)))}: a "
+                         "recursive filter would spread it over everything after")
+    return _sosfilt(sos, jnp.asarray(x))
 
 
 def _track_filters(model: GyroArrayModel, z, mask):

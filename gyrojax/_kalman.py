@@ -49,9 +49,21 @@ def _concrete_true(x) -> bool | None:
     return None if isinstance(x, jax.core.Tracer) else bool(x)
 
 
+def check_model(model) -> None:
+    if not isinstance(model, GyroArrayModel):
+        raise TypeError(f"`model` must be a GyroArrayModel (GyroArrayModel.from_noise), got "
+                        f"{type(model).__name__}")
+
+
 def _check_inputs(model: GyroArrayModel, z, mask):
     require_float64()
-    z = jnp.asarray(z)
+    check_model(model)
+    try:
+        z = jnp.asarray(z)
+    except TypeError:
+        raise TypeError(f"`z` must be an array of rates, got {type(z).__name__}") from None
+    if not (jnp.issubdtype(z.dtype, jnp.floating) or jnp.issubdtype(z.dtype, jnp.integer)):
+        raise TypeError(f"`z` must hold real numbers (rates), got dtype {z.dtype}")
     if z.ndim != 2 or z.shape[1] != model.n_gyros:
         raise ValueError(f"`z` must have shape (T, {model.n_gyros}) (one column per gyro), got "
                          f"{z.shape}")
@@ -274,6 +286,8 @@ def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = F
         gain, growth, _ = _steady_state(model)
         if warmup is None:
             warmup = settling_steps(model, gain)
+        elif isinstance(warmup, bool) or not isinstance(warmup, (int, np.integer)) or warmup < 1:
+            raise ValueError(f"`warmup` must be a positive number of samples, got {warmup!r}")
         w = int(min(max(warmup, 1), z.shape[0]))
         xs, omega_var = _steady_scan(f, q, h, r, model.x0, model.P0, z, gain, growth, w,
                                      structured)
@@ -389,6 +403,7 @@ def settling_steps(model: GyroArrayModel, gain=None) -> int:
 
 def steady_state_gain(model: GyroArrayModel):
     """The converged Kalman gain (N+1, N) of `model`, without forming the diverging P."""
+    check_model(model)
     return _steady_state(model)[0]
 
 

@@ -7,6 +7,7 @@ Q [u s], N [u/sqrt(Hz)] = [u s^0.5], B [u], K [u s^-0.5], R [u/s], f0 [Hz].
 import math
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.scipy.special import sici
@@ -29,7 +30,18 @@ PARAM_UNITS = {
 
 
 def _as_f64(x):
-    return jnp.asarray(x, dtype=jnp.float64)
+    try:
+        return jnp.asarray(x, dtype=jnp.float64)
+    except (TypeError, ValueError):
+        raise TypeError(f"NoiseParams fields are numbers or arrays of numbers, got {x!r}") from None
+
+
+def concrete(x):
+    """`x` as a numpy array, or None when it is a tracer (inside jit/vmap)."""
+    try:
+        return np.asarray(x)
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return None
 
 
 class NoiseParams(eqx.Module):
@@ -58,7 +70,13 @@ class NoiseParams(eqx.Module):
     @property
     def shape(self) -> tuple[int, ...]:
         """The broadcast shape of the fields: () for one gyro, (n_gyros,) for an array."""
-        return jnp.broadcast_shapes(*(jnp.shape(getattr(self, f)) for f in FIELDS))
+        shapes = {f: jnp.shape(getattr(self, f)) for f in FIELDS}
+        try:
+            return jnp.broadcast_shapes(*shapes.values())
+        except ValueError:
+            given = ", ".join(f"{f} {s}" for f, s in shapes.items() if s != ())
+            raise ValueError(f"NoiseParams fields have shapes that do not broadcast: {given}"
+                             ) from None
 
     def broadcast(self) -> "NoiseParams":
         """The same parameters with every field broadcast to `self.shape`."""
@@ -71,6 +89,52 @@ class NoiseParams(eqx.Module):
         if p.shape == ():
             return p
         return NoiseParams(**{f: getattr(p, f)[i] for f in FIELDS})
+
+
+def check_params(params, name: str = "params") -> None:
+    """Refuse what no noise model is: a field that is NaN, infinite or negative (f0 may be
+    inf, the plateau), f0 <= 0, or field shapes that do not broadcast. Traced values (inside
+    jit/vmap) are not checked."""
+    if not isinstance(params, NoiseParams):
+        raise TypeError(f"`{name}` must be a NoiseParams, got {type(params).__name__}")
+    params.shape  # noqa: B018  (raises, naming the fields, where shapes do not broadcast)
+    for field in FIELDS:
+        v = concrete(getattr(params, field))
+        if v is None:
+            continue
+        if field == "f0":
+            bad = np.isnan(v) | (v <= 0)
+            want = "positive (inf for the plateau)"
+        else:
+            bad = ~np.isfinite(v) | (v < 0)
+            want = "finite and non-negative"
+        if np.any(bad):
+            raise ValueError(f"`{name}.{field}` must be {want}, got {v}")
+
+
+def _check_positive_array(x, name: str):
+    """A float64 array of positive, finite values (tau, f), or a clear error naming it."""
+    try:
+        a = jnp.asarray(x, dtype=jnp.float64)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be numbers, got {x!r}") from None
+    v = concrete(a)
+    if v is not None and not np.all(np.isfinite(v) & (v > 0)):
+        raise ValueError(f"{name} must be positive and finite, got {v}")
+    return a
+
+
+def check_fs(fs, name: str = "`fs`"):
+    """A positive, finite sample rate [Hz] as a float (a traced one is returned as is)."""
+    if isinstance(fs, jax.core.Tracer):
+        return fs
+    try:
+        value = float(fs)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a number of Hz, got {fs!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a positive, finite sample rate in Hz, got {value}")
+    return value
 
 
 def _bias_instability_factor(x: Array) -> Array:
@@ -158,7 +222,9 @@ def avar_model(
     The AVAR [u^2], shape `tau.shape + params.shape`.
     """
     require_float64()
-    tau = jnp.asarray(tau, dtype=jnp.float64)
+    check_params(params)
+    fs = None if fs is None else check_fs(fs)
+    tau = _check_positive_array(tau, "`tau`")
     p = params.broadcast()
     tau = tau.reshape(tau.shape + (1,) * len(p.shape))
     rrw = p.K**2 * tau / 3.0
@@ -207,8 +273,11 @@ def psd_model(
     The PSD [u^2/Hz], shape `f.shape + params.shape`.
     """
     require_float64()
-    p = params.broadcast()
+    check_params(params)
+    fs = None if fs is None else check_fs(fs)
     f = jnp.abs(jnp.asarray(f, dtype=jnp.float64))
+    _check_positive_array(f, "`|f|` (frequencies, non-zero)")
+    p = params.broadcast()
     f = f.reshape(f.shape + (1,) * len(p.shape))
     if fs is None:
         quant = eqx.error_if(

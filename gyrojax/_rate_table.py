@@ -105,9 +105,17 @@ def rate_table(
         t = np.arange(r.size) / fs
         angle = np.concatenate([[0.0], np.cumsum(0.5 * (r[1:] + r[:-1]) / fs)])
         return RateTable(jnp.asarray(t), jnp.asarray(r), jnp.asarray(angle), fs)
-    if duration is None or not (duration > 0):
-        raise ValueError(f"`duration` must be a positive number of seconds, got {duration}")
+    given = duration
+    try:
+        duration = float(duration)
+    except (TypeError, ValueError):
+        duration = math.nan
+    if not (math.isfinite(duration) and duration > 0):
+        raise ValueError(f"`duration` must be a positive, finite number of seconds, got "
+                         f"{given!r}")
     n = int(round(duration * fs))
+    if n < 1:
+        raise ValueError(f"`duration` = {duration:g} s is shorter than one sample at {fs:g} Hz")
     t = np.arange(n) / fs
     if profile == "constant":
         r, angle = np.full(n, float(rate)), float(rate) * t
@@ -122,6 +130,8 @@ def rate_table(
         angle = angle - amplitude
     else:  # steps
         lv = np.atleast_1d(np.asarray(levels if levels is not None else [0.0, rate], float))
+        if lv.ndim != 1 or lv.size == 0 or not np.all(np.isfinite(lv)):
+            raise ValueError(f"`levels` must be a non-empty list of finite rates, got {levels!r}")
         if dwell <= 0:
             raise ValueError(f"`dwell` must be positive, got {dwell}")
         n_steps = int(math.ceil(duration / dwell)) + 1

@@ -8,16 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray
 
-from ._noise import NoiseParams
+from ._noise import NoiseParams, check_fs, check_params, concrete
 from ._precision import require_float64
-
-
-def _concrete(x):
-    """`x` as a numpy array, or None when it is a tracer (inside jit/vmap)."""
-    try:
-        return np.asarray(x)
-    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
-        return None
 
 
 def correlation_factor(corr, n_gyros: int, name: str) -> Array:
@@ -29,7 +21,7 @@ def correlation_factor(corr, n_gyros: int, name: str) -> Array:
     c = jnp.asarray(corr, dtype=jnp.float64)
     if c.shape != (n_gyros, n_gyros):
         raise ValueError(f"`{name}` must have shape ({n_gyros}, {n_gyros}), got {c.shape}")
-    cn = _concrete(c)
+    cn = concrete(c)
     if cn is not None:
         if not np.all(np.isfinite(cn)):
             raise ValueError(f"`{name}` contains NaN or inf")
@@ -135,25 +127,20 @@ def simulate(
         raise TypeError(f"`n_samples` must be a Python int, got {type(n_samples).__name__}")
     if n_samples < 1:
         raise ValueError(f"`n_samples` must be at least 1, got {n_samples}")
-    fs_c = _concrete(fs)
-    if fs_c is not None and not (np.all(np.isfinite(fs_c)) and np.all(fs_c > 0)):
-        raise ValueError(f"`fs` must be a positive, finite sample rate in Hz, got {fs}")
+    fs = check_fs(fs)
     if int(flicker_pad) < 2:
         raise ValueError(f"`flicker_pad` must be at least 2, got {flicker_pad}")
     shape = params.shape
     if len(shape) > 1:
         raise ValueError(f"`params` fields must be scalars or 1-D (one per gyro), got {shape}")
-    for name in ("Q", "N", "B", "K", "R", "f0"):
-        value = _concrete(getattr(params, name))
-        if value is not None and (np.any(np.isnan(value)) or np.any(value < 0)):
-            raise ValueError(f"`params.{name}` must be non-negative, got {value}")
+    check_params(params)
     n_gyros = 1 if shape == () else shape[0]
     p = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n_gyros,)), params.broadcast())
     white_l = None if white_correlation is None else correlation_factor(
         white_correlation, n_gyros, "white_correlation")
     rrw_l = None if rrw_correlation is None else correlation_factor(
         rrw_correlation, n_gyros, "rrw_correlation")
-    b = _concrete(params.B)
+    b = concrete(params.B)
     flicker = b is None or bool(np.any(b > 0))
     out = _simulate(key, p, jnp.asarray(fs, dtype=jnp.float64), int(n_samples), white_l, rrw_l,
                     flicker, int(flicker_pad))

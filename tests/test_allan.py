@@ -266,6 +266,9 @@ def test_tau_grids():
         (np.ones(100), 10.0, "weekly", ValueError, "`taus` must be"),
         (np.ones((10, 2, 2)), 10.0, "octave", ValueError, r"shape \(T,\) or \(T, C\)"),
         (np.array(["a", "b"]), 10.0, "octave", TypeError, "real numeric"),
+        (np.ones(100), 10.0, ["a", "b"], TypeError, "`taus` must be a grid name"),
+        (np.ones(100) * 1e200 + np.arange(100) * 1e198, 10.0, "octave", ValueError,
+         "overflows float64"),
     ],
 )
 def test_bad_input_is_named(rate, fs, taus, exc, match):
@@ -283,3 +286,25 @@ def test_bad_out_of_core_input(tmp_path):
         gj.allan_variance(str(path), 10.0, chunk_size=1 << 16)
     with pytest.raises(ValueError, match="no such file|cannot open"):
         gj.allan_variance(str(tmp_path / "missing.npy"), 10.0)
+
+
+def test_bad_options_are_named(rng):
+    x = rng.standard_normal((400, 2))
+    av = gj.allan_variance(x, 100.0, "octave")
+    with pytest.raises(IndexError, match="channel 5 of a 2-channel result"):
+        av.channel(5)  # jax would clamp the index to the last channel
+    np.testing.assert_array_equal(av.channel(-1).avar, av.avar[:, 1])
+    with pytest.raises(ValueError, match="`noise` alphas"):
+        gj.allan_variance(x, 100.0, noise=0.5)  # would truncate to 0
+    with pytest.raises(ValueError, match="one alpha or one per tau"):
+        gj.allan_variance(x, 100.0, "octave", noise=[0, 0, 0])  # 8 taus x 2 channels
+    with pytest.raises(TypeError, match="`confidence` must be a number"):
+        gj.allan_variance(x, 100.0, confidence="high")
+    with pytest.raises(ValueError, match="`rates` has 1 sample"):
+        gj.allan_covariance(np.zeros((1, 2)), 100.0)
+    tau, adev = np.asarray(av.tau), np.asarray(av.adev)[:, 0]
+    for n_samples in (-5, float("nan"), 400.5):
+        with pytest.raises(ValueError, match="`n_samples` must be the log's length"):
+            gj.AllanVariance.from_adev(tau, adev, 100.0, n_samples)
+    with pytest.raises(ValueError, match="`tau` is empty"):
+        gj.AllanVariance.from_adev([], [], 100.0, 1000)

@@ -1,5 +1,6 @@
 """The Allan-variance fit against truth, the slope method, and bad input."""
 
+import dataclasses
 from pathlib import Path
 
 import jax
@@ -135,6 +136,29 @@ def test_bad_input():
     with pytest.raises(fitting.FitError, match="too few"):
         fitting.fit_allan(short, terms=("N", "K"), select=False)
     assert isinstance(fitting.fit_allan(short, terms=("N", "K"), select=False, throw=False), str)
+    cases = [
+        (dict(fs=10.0), ValueError, r"`fs` = 10 Hz does not match the Allan variance's taus"),
+        (dict(tau_min=1e6), ValueError, "`tau_min` = 1e\\+06 s leaves no taus"),
+        (dict(tau_min=float("nan")), ValueError, "`tau_min` must be a number"),
+        (dict(confidence="95%"), ValueError, "`confidence` must lie in"),
+        (dict(terms=None), TypeError, "`terms` must be a tuple"),
+    ]
+    for kwargs, exc, match in cases:
+        with pytest.raises(exc, match=match):
+            fitting.fit_allan(av, **kwargs)
+    with pytest.raises(TypeError, match="`allan` must be an AllanVariance"):
+        fitting.fit_allan(np.ones(10))
+    with pytest.raises(TypeError, match="`allan` must be an AllanVariance"):
+        fitting.slope_method(np.ones(10))
+    with pytest.raises(ValueError, match="tau index 3"):
+        fitting.slope_method(zero)  # it used to return NaN or inf coefficients
+    two = gj.allan_variance(np.random.default_rng(1).standard_normal((1000, 2)), FS)
+    nan2 = dataclasses.replace(two, avar=two.avar.at[4, 1].set(np.nan))
+    with pytest.raises(ValueError, match="tau index 4 .*, channel 1"):
+        fitting.fit_allan(nan2)
+    bad_edf = dataclasses.replace(av, edf=av.edf.at[2].set(0.0))
+    with pytest.raises(ValueError, match="`allan.edf` is zero"):
+        fitting.fit_allan(bad_edf)
 
 
 ADIS = Path(__file__).parent / "data" / "adis16448_gyro_adev.csv"
@@ -178,6 +202,20 @@ def test_array_correlations_from_the_allan_covariance():
     np.testing.assert_allclose(cf.rrw_correlation, rk, atol=0.45)
     assert np.linalg.eigvalsh(np.asarray(cf.rrw_cov)).min() >= -1e-15
     np.testing.assert_allclose(np.diagonal(cf.white_cov), np.asarray(cf.N) ** 2)
+    # the covariance of the same log at another rate (its taus 10x longer) is refused: it
+    # used to give a white correlation of -0.131 for -0.013
+    short = x[:20_000]
+    with pytest.raises(ValueError, match=r"`fits\[0\]` was fitted at 100 Hz, `acov` computed "
+                       "at 10 Hz"):
+        fitting.fit_allan_covariance(gj.allan_covariance(short, FS / 10), fits)
+    ac = gj.allan_covariance(short, FS)
+    with pytest.raises(ValueError, match="`acov` is not finite at tau index 2, gyros 0 and 1"):
+        fitting.fit_allan_covariance(dataclasses.replace(ac, acov=ac.acov.at[2, 0, 1].set(
+            np.nan)), fits)
+    with pytest.raises(TypeError, match="`fits` must be a list"):
+        fitting.fit_allan_covariance(ac, fits[0])
+    with pytest.raises(TypeError, match="`acov` must be an AllanCovariance"):
+        fitting.fit_allan_covariance(gj.allan_variance(short, FS), fits)
 
 
 def test_nearest_correlation_repairs_an_invalid_matrix():

@@ -253,6 +253,41 @@ def test_bad_input_is_named():
         gj.butterworth_sos(2, 60.0, FS)
 
 
+def test_bad_model_arguments_and_signals_are_named():
+    p = gj.NoiseParams(N=[0.01, 0.02], K=[1e-3, 2e-3])
+    build = gj.GyroArrayModel.from_noise
+    cases = [
+        (lambda: build(p, FS, 1.0, corr_white=[[1, np.nan], [np.nan, 1]]), ValueError,
+         "`corr_white` must be finite"),
+        (lambda: build(gj.NoiseParams(N=np.ones((2, 2)) * 0.01, K=1e-3), FS, 1.0), ValueError,
+         "one N and one K per gyro"),
+        (lambda: build(p, FS, "auto"), TypeError, "`q_omega` must be a number"),
+        (lambda: build(p, FS, None), TypeError, "`q_omega` must be a number"),
+        (lambda: build(p, FS, 1.0, bias_sd=np.nan), ValueError, "`bias_sd` must be finite"),
+        (lambda: build(p, FS, 1.0, omega_sd=0.0), ValueError, "`omega_sd` must be a positive"),
+        (lambda: build(p, FS, 1.0, x0=[np.nan, 0, 0]), ValueError, "`x0` must be finite"),
+        (lambda: build(p, FS, 1.0, P0=np.diag([np.inf, 1, 1])), ValueError, "`P0` must be finite"),
+        (lambda: build(p, FS, 1.0, P0=[[1, 0.1, 0], [0, 1, 0], [0, 0, 1]]), ValueError,
+         "`P0` must be symmetric"),
+        (lambda: gj.kalman_filter(p, np.zeros((10, 2))), TypeError,
+         "`model` must be a GyroArrayModel"),
+        (lambda: gj.fused_noise(p), TypeError, "`model` must be a GyroArrayModel"),
+        (lambda: gj.kalman_filter(_array(2), np.full((10, 2), "a")), TypeError, "`z` must"),
+        (lambda: gj.kalman_filter(_array(2), np.zeros((10, 2), bool)), TypeError,
+         "real numbers"),
+        (lambda: gj.kalman_filter(_array(2), np.zeros((10, 2)), steady_state=True, warmup=-5),
+         ValueError, "`warmup` must be a positive"),
+        (lambda: gj.optimal_combination(_array(2), np.zeros((10, 3))), ValueError, "shape"),
+        (lambda: gj.lowpass(np.r_[0.0, np.nan, 1.0], 5.0, FS), ValueError,
+         "not finite at sample 1"),
+        (lambda: gj.lowpass(np.zeros(0), 5.0, FS), ValueError, "non-empty 1-D"),
+        (lambda: gj.lowpass(np.zeros(10), 5.0, np.nan), ValueError, "`fs`"),
+    ]
+    for call, exc, match in cases:
+        with pytest.raises(exc, match=match):
+            call()
+
+
 def test_from_allan_fits_uses_the_upper_bound_of_a_dropped_k():
     import fitting
 

@@ -169,3 +169,16 @@ def test_bad_input_is_named():
         fitting.monte_carlo(P, FS, rate_seconds=1.0, rest_seconds=2.0)
     with pytest.raises(ValueError, match="K > 0"):
         fitting.monte_carlo(gj.NoiseParams(N=0.01), FS)
+    cases = [
+        (dict(tune_seconds=float("nan")), "`tune_seconds` must be a number >= 0"),
+        (dict(tune_seconds=-1.0), "`tune_seconds` must be a number >= 0"),
+        (dict(tune_seconds=1.0), "`tune_seconds` .* must be longer than `rest_seconds`"),
+        (dict(static_seconds=1e-9), "`static_seconds` .* must give at least 1000 samples"),
+        (dict(devices=[]), "`devices` is empty"),
+    ]
+    for kwargs, match in cases:
+        with pytest.raises(ValueError, match=match):
+            fitting.monte_carlo(P, FS, **kwargs)
+    for field in ("Q", "R", "B"):
+        with pytest.raises(ValueError, match=f"`params.{field}` must be finite"):
+            fitting.monte_carlo(gj.NoiseParams(N=0.01, K=1e-3, **{field: np.nan}), FS)

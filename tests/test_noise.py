@@ -148,3 +148,32 @@ def test_avar_terms_sum_to_model():
     tau = np.logspace(-2, 3, 7)
     terms = gj.avar_terms(p, tau, fs=100.0)
     np.testing.assert_allclose(sum(terms.values()), gj.avar_model(p, tau, fs=100.0), rtol=1e-13)
+
+
+@pytest.mark.parametrize("call,exc,match", [
+    (lambda: gj.avar_model(gj.NoiseParams(N=np.nan), [1.0]), ValueError,
+     "`params.N` must be finite and non-negative"),
+    (lambda: gj.avar_model(gj.NoiseParams(N=-0.01), [1.0]), ValueError, "`params.N`"),
+    (lambda: gj.avar_model(gj.NoiseParams(B=1.0, f0=-1.0), [1.0]), ValueError,
+     r"`params.f0` must be positive \(inf for the plateau\)"),
+    (lambda: gj.avar_model(gj.NoiseParams(N=1.0), [0.0, 1.0]), ValueError,
+     "`tau` must be positive and finite"),
+    (lambda: gj.avar_model(gj.NoiseParams(N=1.0), [1.0], fs=0.0), ValueError, "`fs`"),
+    (lambda: gj.psd_model(gj.NoiseParams(N=1.0), [0.0]), ValueError, "non-zero"),
+    (lambda: gj.avar_model(gj.NoiseParams(N=[1.0, 2.0], K=[1.0, 2.0, 3.0]), [1.0]), ValueError,
+     r"do not broadcast: N \(2,\), K \(3,\)"),
+    (lambda: gj.NoiseParams(N="abc"), TypeError, "numbers or arrays of numbers"),
+    (lambda: gj.estimator_covariance(gj.NoiseParams(N=np.inf), [1, 10], 4000, 100.0),
+     ValueError, "`params.N`"),
+])
+def test_what_no_noise_model_is_is_refused(call, exc, match):
+    """NaN, infinite or negative coefficients, a non-positive cutoff or tau, and fields of
+    shapes that do not broadcast: an error naming the field, not NaN or a negative AVAR."""
+    with pytest.raises(exc, match=match):
+        call()
+
+
+def test_traced_params_are_not_checked():
+    """Under jit the values are unknown: the checks let tracers through."""
+    f = jax.jit(lambda n: gj.avar_model(gj.NoiseParams(N=n), jnp.array([1.0, 4.0])))
+    np.testing.assert_allclose(f(2.0), [4.0, 1.0])

@@ -46,6 +46,16 @@ def test_steps_hold_each_level():
     assert angle[100] == pytest.approx(1.0) and angle[200] == pytest.approx(-1.0)
 
 
+def test_bad_durations_and_levels_are_refused():
+    for duration in (float("inf"), float("nan"), -1.0, "long"):
+        with pytest.raises(ValueError, match="`duration` must be a positive, finite"):
+            gj.rate_table("constant", 100.0, duration)
+    with pytest.raises(ValueError, match="shorter than one sample"):
+        gj.rate_table("paper", 100.0, 0.001)
+    with pytest.raises(ValueError, match="`levels` must be a non-empty"):
+        gj.rate_table("steps", 100.0, 5.0, levels=[])
+
+
 def test_user_array_and_errors():
     tab = gj.rate_table("array", 10.0, values=[0.0, 1.0, 1.0, 3.0])
     np.testing.assert_allclose(tab.angle, [0.0, 0.05, 0.15, 0.35])

@@ -118,7 +118,7 @@ def test_invalid_correlation_is_rejected(corr, match):
 def test_bad_arguments():
     with pytest.raises(ValueError, match="`fs`"):
         gj.simulate(jax.random.key(0), gj.NoiseParams(N=1.0), -1.0, 100)
-    with pytest.raises(ValueError, match="`params.N` must be non-negative"):
+    with pytest.raises(ValueError, match="`params.N` must be finite and non-negative"):
         gj.simulate(jax.random.key(0), gj.NoiseParams(N=-1.0), 100.0, 100)
     with pytest.raises(TypeError, match="`n_samples`"):
         gj.simulate(jax.random.key(0), gj.NoiseParams(N=1.0), 100.0, 10.5)

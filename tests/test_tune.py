@@ -97,6 +97,17 @@ def test_bad_input():
         tune_filter(model, z, omega, loss="mse")
     with pytest.raises(ValueError, match="200 finite values"):
         tune_filter(model, z, omega[:10])
+    cases = [
+        (dict(rtol=-1.0), "`rtol` must be a positive tolerance"),
+        (dict(atol=float("nan")), "`atol` must be a positive tolerance"),
+        (dict(max_steps=0), "`max_steps` must be a positive int"),
+        (dict(loss="combined", combined_weight=float("nan")), "`combined_weight`"),
+        (dict(burn_in=10.5), "`burn_in` must be a number of samples"),
+        (dict(burn_in="2s"), "`burn_in` must be a number of samples"),
+    ]
+    for kwargs, match in cases:
+        with pytest.raises(ValueError, match=match):
+            tune_filter(model, z, omega, **kwargs)
 
 
 def test_structured_rows_match_whitened_rows():
