@@ -291,6 +291,7 @@ class AllanFit(eqx.Module):
         Standard JSON: an infinite or undefined number is `null` (an unresolved f0 has value
         and high `null`, its lower bound in `low`, and `"resolved": false`).
         """
+        units.rate_factor(unit)  # an unknown unit is an error here too, not a label
         out = {}
         for f in PARAMS:
             out[f] = {"value": json_number(getattr(self.params, f)),

@@ -171,6 +171,8 @@ def _nanmean(a):
 def check_correlation(rho: float, n_gyros: int, name: str | None = None) -> None:
     """rho gives a positive definite equicorrelation of n_gyros gyros: -1/(n - 1) < rho < 1."""
     low = -1.0 / max(n_gyros - 1, 1)
+    if isinstance(rho, bool) or not isinstance(rho, (int, float, np.number)):
+        raise TypeError(f"`rho` must be one number (run a list of them one by one), got {rho!r}")
     if not low < rho < 1.0:
         raise ValueError(f"{name or f'`rho` = {rho}'} does not give a positive definite "
                          f"correlation for {n_gyros} gyros: it must lie in ({low:.4g}, 1)")
@@ -378,7 +380,8 @@ def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
     truth = jnp.concatenate([jnp.zeros(rest), table.rate])
     if q_omega is None:
         q_omega = float(np.var(np.diff(np.asarray(truth))) * fs)
-    if not (np.isfinite(q_omega) and q_omega > 0):
+    if isinstance(q_omega, bool) or not isinstance(q_omega, (int, float, np.number)) \
+            or not (np.isfinite(q_omega) and q_omega > 0):
         raise ValueError(f"`q_omega` must be a positive PSD [u^2/s^3], got {q_omega}")
     arw0, rrw0 = float(params.N), float(params.K)
     models = [_padded_model(n, np.full(n, arw0), np.full(n, rrw0), n_max, fs, q_omega, rho)

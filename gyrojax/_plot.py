@@ -38,6 +38,9 @@ def plot_allan(allan, params=None, *, unit: str = "deg/s", display_unit: str = "
     **Returns:** a matplotlib `Figure` (save it with `fig.savefig(path, dpi=...)`).
     """
     n_ch = allan.n_channels
+    if params is not None and params.shape not in ((), (n_ch,)):
+        raise ValueError(f"`params` has shape {params.shape}: one entry per channel of the "
+                         f"{n_ch}-channel `allan` (or scalars)")
     names = names or [f"channel {i}" for i in range(n_ch)]
     scale = units.convert_rate(1.0, unit, display_unit)
     fig = Figure(figsize=(6.4 * n_ch, 5.0), layout="constrained")

@@ -44,6 +44,8 @@ _DATASHEET_FROM_DEG_S = {
 
 def rate_factor(unit: str) -> float:
     """Radians per second in one `unit`; a clear error names the unknown unit."""
+    if not isinstance(unit, str):
+        raise TypeError(f"a rate unit is a name such as 'deg/s', got {unit!r}")
     try:
         return RATE_UNITS[unit]
     except KeyError:

@@ -146,6 +146,10 @@ def test_bad_input():
     for kwargs, exc, match in cases:
         with pytest.raises(exc, match=match):
             fitting.fit_allan(av, **kwargs)
+    with pytest.raises(ValueError, match="unknown rate unit 'dps'"):
+        fitting.fit_allan(av).to_json("dps")  # as to_datasheet: not written as a label
+    with pytest.raises(ValueError, match="one entry per channel"):
+        gj.plot_allan(av, gj.NoiseParams(N=[0.01, 0.02]))
     with pytest.raises(TypeError, match="`allan` must be an AllanVariance"):
         fitting.fit_allan(np.ones(10))
     with pytest.raises(TypeError, match="`allan` must be an AllanVariance"):

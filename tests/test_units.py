@@ -44,3 +44,5 @@ def test_rate_conversion():
 def test_unknown_unit_is_named():
     with pytest.raises(ValueError, match="unknown rate unit 'furlong/s'"):
         units.to_datasheet(gj.NoiseParams(N=1.0), "furlong/s")
+    with pytest.raises(TypeError, match="a rate unit is a name"):
+        units.convert_params(gj.NoiseParams(N=1.0), ["deg/s"], "rad/s")
