@@ -10,7 +10,7 @@ import math
 
 import jax.numpy as jnp
 
-from ._noise import NoiseParams
+from ._noise import NoiseParams, check_params
 
 # Radians per second in one unit of each supported rate unit.
 RATE_UNITS = {
@@ -96,8 +96,13 @@ def to_kalibr(params: NoiseParams, unit: str) -> dict:
 
 def from_kalibr(gyroscope_noise_density, gyroscope_random_walk, unit: str) -> NoiseParams:
     """Kalibr's SI gyro noise -> `NoiseParams` in `unit` (only N and K are set)."""
-    p = NoiseParams(
-        N=jnp.asarray(gyroscope_noise_density, dtype=jnp.float64),
-        K=jnp.asarray(gyroscope_random_walk, dtype=jnp.float64),
-    )
+    values = {"gyroscope_noise_density": gyroscope_noise_density,
+              "gyroscope_random_walk": gyroscope_random_walk}
+    for name, v in values.items():
+        try:
+            values[name] = jnp.asarray(v, dtype=jnp.float64)
+        except (TypeError, ValueError):
+            raise TypeError(f"`{name}` must be a number [SI], got {v!r}") from None
+    p = NoiseParams(N=values["gyroscope_noise_density"], K=values["gyroscope_random_walk"])
+    check_params(p, "Kalibr values")
     return convert_params(p, "rad/s", unit)

@@ -44,5 +44,9 @@ def test_rate_conversion():
 def test_unknown_unit_is_named():
     with pytest.raises(ValueError, match="unknown rate unit 'furlong/s'"):
         units.to_datasheet(gj.NoiseParams(N=1.0), "furlong/s")
+    with pytest.raises(TypeError, match="`gyroscope_noise_density` must be a number"):
+        units.from_kalibr("a", 1e-5, "rad/s")
+    with pytest.raises(ValueError, match="`Kalibr values.K` must be finite"):
+        units.from_kalibr(1e-4, -1e-5, "rad/s")
     with pytest.raises(TypeError, match="a rate unit is a name"):
         units.convert_params(gj.NoiseParams(N=1.0), ["deg/s"], "rad/s")
