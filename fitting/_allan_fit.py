@@ -42,15 +42,10 @@ from jaxtyping import Array, Float
 
 from gyrojax import AllanVariance, NoiseParams, estimator_covariance, units
 from gyrojax._allan import check_allan
+from gyrojax._args import check_fs, real
 from gyrojax._confidence import chi2_ppf
 from gyrojax._io import json_number
-from gyrojax._noise import (
-    PARAM_UNITS,
-    TERMS,
-    _bias_instability_factor,
-    _discrete_bi_excess,
-    check_fs,
-)
+from gyrojax._noise import PARAM_UNITS, TERMS, _bias_instability_factor, _discrete_bi_excess
 
 PARAMS = (*TERMS, "f0")
 _LN2 = math.log(2.0)
@@ -806,8 +801,7 @@ def fit_allan(
     bad = [t for t in terms if t not in TERMS]
     if bad or not terms:
         raise ValueError(f"`terms` must be a non-empty subset of {TERMS}, got {terms}")
-    if not isinstance(confidence, (int, float, np.number)) or not 0 < confidence < 1:
-        raise ValueError(f"`confidence` must lie in (0, 1), got {confidence!r}")
+    confidence = real(confidence, "confidence", "a number in (0, 1)", lambda v: 0 < v < 1)
     if criterion not in ("bic", "aic"):
         raise ValueError(f"`criterion` must be 'bic' or 'aic', got {criterion!r}")
     if select:
@@ -823,8 +817,7 @@ def fit_allan(
     if tau_min == "auto":
         skip = filtered_prefix(allan)
     elif tau_min is not None:
-        if not isinstance(tau_min, (int, float, np.number)) or not math.isfinite(tau_min):
-            raise ValueError(f"`tau_min` must be a number of seconds or 'auto', got {tau_min!r}")
+        tau_min = real(tau_min, "tau_min", "a number of seconds or 'auto'")
         skip = int(np.searchsorted(np.asarray(allan.tau), float(tau_min) * (1 - 1e-9)))
         if skip >= len(allan.tau):
             raise ValueError(f"`tau_min` = {tau_min:g} s leaves no taus (the longest is "

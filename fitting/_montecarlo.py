@@ -39,8 +39,9 @@ from jax.experimental.multihost_utils import process_allgather
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from gyrojax import GyroArrayModel, NoiseParams, allan_variance, fused_noise, rate_table
+from gyrojax._args import check_fs, real, whole
 from gyrojax._kalman import _filter_scan, _make_update
-from gyrojax._noise import check_fs, check_params
+from gyrojax._noise import check_params
 from gyrojax._simulate import _simulate, correlation_factor
 
 from ._allan_fit import AllanFit, fit_allan
@@ -171,8 +172,7 @@ def _nanmean(a):
 def check_correlation(rho: float, n_gyros: int, name: str | None = None) -> None:
     """rho gives a positive definite equicorrelation of n_gyros gyros: -1/(n - 1) < rho < 1."""
     low = -1.0 / max(n_gyros - 1, 1)
-    if isinstance(rho, bool) or not isinstance(rho, (int, float, np.number)):
-        raise TypeError(f"`rho` must be one number (run a list of them one by one), got {rho!r}")
+    real(rho, "rho", "one number (run a list of them one by one)")
     if not low < rho < 1.0:
         raise ValueError(f"{name or f'`rho` = {rho}'} does not give a positive definite "
                          f"correlation for {n_gyros} gyros: it must lie in ({low:.4g}, 1)")
@@ -348,17 +348,15 @@ def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
     if sizes[0] < 1:
         raise ValueError(f"`sizes` must be positive integers, got {sizes}")
     n_max = sizes[-1]
-    if not (isinstance(runs, (int, np.integer)) and runs >= 1):
-        raise ValueError(f"`runs` must be a positive integer, got {runs!r}")
+    runs = whole(runs, "runs", 1, "a positive integer")
     check_correlation(rho, n_max)
     fs = check_fs(fs)
-    for name, v in (("static_seconds", static_seconds), ("rate_seconds", rate_seconds),
-                    ("rest_seconds", rest_seconds), ("tune_seconds", tune_seconds)):
-        if not (isinstance(v, (int, float, np.number)) and np.isfinite(v)
-                and (v >= 0 if name == "tune_seconds" else v > 0)):
-            want = "a number >= 0 (0: no tuning)" if name == "tune_seconds" else \
-                "a positive number"
-            raise ValueError(f"`{name}` must be {want}, got {v!r}")
+    static_seconds, rate_seconds, rest_seconds = (
+        real(v, name, "a positive number", lambda v: v > 0)
+        for name, v in (("static_seconds", static_seconds), ("rate_seconds", rate_seconds),
+                        ("rest_seconds", rest_seconds)))
+    tune_seconds = real(tune_seconds, "tune_seconds", "a number >= 0 (0: no tuning)",
+                        lambda v: v >= 0)
     if rest_seconds >= rate_seconds:
         raise ValueError(f"`rest_seconds` ({rest_seconds}) must be shorter than "
                          f"`rate_seconds` ({rate_seconds})")
@@ -380,9 +378,7 @@ def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
     truth = jnp.concatenate([jnp.zeros(rest), table.rate])
     if q_omega is None:
         q_omega = float(np.var(np.diff(np.asarray(truth))) * fs)
-    if isinstance(q_omega, bool) or not isinstance(q_omega, (int, float, np.number)) \
-            or not (np.isfinite(q_omega) and q_omega > 0):
-        raise ValueError(f"`q_omega` must be a positive PSD [u^2/s^3], got {q_omega}")
+    q_omega = real(q_omega, "q_omega", "a positive PSD [u^2/s^3]", lambda v: v > 0)
     arw0, rrw0 = float(params.N), float(params.K)
     models = [_padded_model(n, np.full(n, arw0), np.full(n, rrw0), n_max, fs, q_omega, rho)
               for n in sizes]

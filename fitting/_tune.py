@@ -29,6 +29,7 @@ import numpy as np
 import optimistix as optx
 
 from gyrojax import GyroArrayModel
+from gyrojax._args import real, whole
 from gyrojax._kalman import _check_inputs, _mv, _sequential_update, _whitened, check_model
 
 LOSSES = ("tracking", "nll", "combined")
@@ -200,10 +201,9 @@ def _prepare(model, z, omega_true, burn_in, *, needs_truth: bool, what: str):
             raise ValueError(f"`omega_true` must be {t_len} finite values, one per sample")
     else:
         truth = jnp.zeros(t_len)
-    if isinstance(burn_in, bool) or not isinstance(burn_in, (int, np.integer)) \
-            or not 0 <= burn_in < t_len:
-        raise ValueError(f"`burn_in` must be a number of samples in [0, {t_len}), got "
-                         f"{burn_in!r}")
+    what = f"a number of samples in [0, {t_len})"
+    if whole(burn_in, "burn_in", 0, what) >= t_len:
+        raise ValueError(f"`burn_in` must be {what}, got {burn_in!r}")
     chunk = max(int(math.ceil(math.sqrt(t_len))), 1)
     pad = (-t_len) % chunk
     # a tiny weight keeps the burn-in samples in the updates (mask is weight > 0)
@@ -250,16 +250,11 @@ def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking
     if loss not in LOSSES:
         raise ValueError(f"`loss` must be one of {LOSSES}, got {loss!r}")
     check_model(model)
-    for name, v in (("rtol", rtol), ("atol", atol)):
-        if not (isinstance(v, (int, float, np.number)) and math.isfinite(v) and v > 0):
-            raise ValueError(f"`{name}` must be a positive tolerance, got {v!r}")
-    if not (isinstance(combined_weight, (int, float, np.number))
-            and math.isfinite(combined_weight) and combined_weight >= 0):
-        raise ValueError(f"`combined_weight` must be a finite number >= 0, got "
-                         f"{combined_weight!r}")
-    if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) \
-            or max_steps < 1:
-        raise ValueError(f"`max_steps` must be a positive int, got {max_steps!r}")
+    rtol, atol = (real(v, name, "a positive tolerance", lambda v: v > 0)
+                  for name, v in (("rtol", rtol), ("atol", atol)))
+    combined_weight = real(combined_weight, "combined_weight", "a finite number >= 0",
+                           lambda v: v >= 0)
+    max_steps = whole(max_steps, "max_steps", 1, "a positive int")
     data = _prepare(model, z, omega_true, burn_in, needs_truth=loss != "nll", what=loss)
     zp, tp, wp, chunk, n_scored, t_len = data
     theta0 = jnp.log(jnp.asarray(_flat(model)))

@@ -16,8 +16,8 @@ from ._allan_kernel import (
     second_difference_sums,
     subblock_sums,
 )
+from ._args import check_fs, real, whole
 from ._confidence import NOISE_TYPES, chi2_bounds, edf_overlapping, noise_alpha
-from ._noise import check_fs
 from ._precision import require_float64
 
 
@@ -75,10 +75,7 @@ class AllanVariance(eqx.Module):
         conservative).
         """
         fs = check_fs(fs)
-        if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) \
-                or n_samples < 3:
-            raise ValueError(f"`n_samples` must be the log's length, an int of at least 3, got "
-                             f"{n_samples!r}")
+        n_samples = whole(n_samples, "n_samples", 3, "the log's length, an int of at least 3")
         tau = np.asarray(tau, dtype=np.float64)
         adev = np.asarray(adev, dtype=np.float64)
         if tau.size == 0:
@@ -114,7 +111,7 @@ class AllanVariance(eqx.Module):
                 raise IndexError(f"channel {i} of a single-channel result")
             return self
         n = self.avar.shape[1]
-        if isinstance(i, bool) or not isinstance(i, (int, np.integer)) or not -n <= i < n:
+        if whole(i, "i", -n, f"a channel index of the {n}-channel result") >= n:
             raise IndexError(f"channel {i!r} of a {n}-channel result")  # jax would clamp it
         return self._with(per_point=lambda a: a[:, i])
 
@@ -193,13 +190,7 @@ def check_allan(allan, name: str = "allan") -> None:
                              "only positive, finite values")
 
 def _check_confidence(confidence) -> float:
-    try:
-        confidence = float(confidence)
-    except (TypeError, ValueError):
-        raise TypeError(f"`confidence` must be a number in (0, 1), got {confidence!r}") from None
-    if not 0.0 < confidence < 1.0:
-        raise ValueError(f"`confidence` must lie in (0, 1), got {confidence}")
-    return confidence
+    return real(confidence, "confidence", "a number in (0, 1)", lambda v: 0.0 < v < 1.0)
 
 
 def first_nonfinite(block: np.ndarray, row_offset: int = 0) -> tuple[int, int] | None:

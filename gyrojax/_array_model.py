@@ -12,14 +12,13 @@ Units: rates in the log's unit u, time in s. N_i [u/sqrt(Hz)] = [u sqrt(s)], K_i
 q_omega [u^2/s^3] (the rate's random-walk PSD: Var(omega(t + dt) - omega(t)) = q_omega dt).
 """
 
-import math
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ._args import check_fs, real
 from ._noise import NoiseParams
 
 OMEGA_MODELS = ("random_walk", "gauss_markov")
@@ -33,17 +32,6 @@ def van_loan(a, g_qc_g, dt):
     phi = e[n:, n:].T
     q = phi @ e[:n, n:]
     return phi, 0.5 * (q + q.T)
-
-
-def _float(value, name: str) -> float:
-    """A finite number, or a clear error naming it."""
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise TypeError(f"`{name}` must be a number, got {value!r}") from None
-    if not math.isfinite(v):
-        raise ValueError(f"`{name}` must be finite, got {v}")
-    return v
 
 
 def _float_array(value, name: str) -> np.ndarray:
@@ -127,7 +115,8 @@ class GyroArrayModel(eqx.Module):
             raise ValueError(f"`params` must hold one N and one K per gyro (1-D, equal "
                              f"lengths), got N {arw.shape} and K {rrw.shape}")
         n = arw.shape[0]
-        q_omega, fs = _float(q_omega, "q_omega"), _float(fs, "fs")
+        q_omega = real(q_omega, "q_omega", "a positive PSD [u^2/s^3]", lambda v: v > 0)
+        fs = check_fs(fs)
         if n < 1:
             raise ValueError("`params` holds no gyro: the array needs at least one")
         if not np.all(np.isfinite(arw)) or np.any(arw <= 0):
@@ -135,10 +124,6 @@ class GyroArrayModel(eqx.Module):
         if not np.all(np.isfinite(rrw)) or np.any(rrw <= 0):
             raise ValueError(f"every gyro needs a rate random walk K > 0 (its bias must be "
                              f"allowed to drift), got {rrw}")
-        if not q_omega > 0:
-            raise ValueError(f"`q_omega` must be a positive PSD [u^2/s^3], got {q_omega}")
-        if not fs > 0:
-            raise ValueError(f"`fs` must be a positive sample rate in Hz, got {fs}")
         if omega_model not in OMEGA_MODELS:
             raise ValueError(f"`omega_model` must be one of {OMEGA_MODELS}, got {omega_model!r}")
         if omega_model == "gauss_markov" and not (np.isfinite(tau_omega) and tau_omega > 0):
@@ -147,12 +132,10 @@ class GyroArrayModel(eqx.Module):
         cb = np.eye(n) if corr_rrw is None else _check_correlation(corr_rrw, n, "corr_rrw")
         x0 = np.zeros(n + 1) if x0 is None else _float_array(x0, "x0")
         if P0 is None:
-            sds = {"bias_sd": _float(bias_sd, "bias_sd"), "omega_sd": _float(omega_sd, "omega_sd")}
-            for name, sd in sds.items():
-                if not sd > 0:
-                    raise ValueError(f"`{name}` must be a positive prior standard deviation "
-                                     f"[u], got {sd}")
-            P0 = np.diag(np.r_[np.full(n, sds["bias_sd"] ** 2), sds["omega_sd"] ** 2])
+            bias_sd, omega_sd = (real(v, name, "a positive prior standard deviation [u]",
+                                      lambda v: v > 0)
+                                 for name, v in (("bias_sd", bias_sd), ("omega_sd", omega_sd)))
+            P0 = np.diag(np.r_[np.full(n, bias_sd ** 2), omega_sd ** 2])
         P0 = _float_array(P0, "P0")
         if x0.shape != (n + 1,) or P0.shape != (n + 1, n + 1):
             raise ValueError(f"`x0` must have shape ({n + 1},) and `P0` ({n + 1}, {n + 1}): "

@@ -27,9 +27,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._args import check_fs, real
 from ._array_model import GyroArrayModel
 from ._kalman import FilterResult, _check_inputs, check_model, kalman_filter
-from ._noise import check_fs
 
 FUSION_METHODS = ("measurement", "weighted", "track")
 
@@ -82,8 +82,8 @@ def butterworth_sos(order: int, cutoff: float, fs: float) -> np.ndarray:
     if not (isinstance(order, int | np.integer) and order >= 1):
         raise ValueError(f"`order` must be a positive integer, got {order!r}")
     fs = check_fs(fs)
-    if not (isinstance(cutoff, (int, float, np.number)) and 0.0 < cutoff < fs / 2):
-        raise ValueError(f"`cutoff` must lie in (0, fs/2) = (0, {fs / 2:g}) Hz, got {cutoff}")
+    cutoff = real(cutoff, "cutoff", f"in (0, fs/2) = (0, {fs / 2:g}) Hz",
+                  lambda v: 0.0 < v < fs / 2)
     warped = 2.0 * fs * math.tan(math.pi * cutoff / fs)
     k = np.arange(order)
     poles = warped * np.exp(1j * math.pi * (2 * k + order + 1) / (2 * order))
@@ -94,8 +94,8 @@ def butterworth_sos(order: int, cutoff: float, fs: float) -> np.ndarray:
         a = np.array([1.0, -2.0 * p.real, abs(p) ** 2])
         b = np.array([1.0, 2.0, 1.0])
         sections.append(np.r_[b * a.sum() / b.sum(), a])
-    real = [p.real for p in zp if abs(p.imag) <= 1e-14]
-    for p in real:  # the one real pole of an odd order
+    real_poles = [p.real for p in zp if abs(p.imag) <= 1e-14]
+    for p in real_poles:  # the one real pole of an odd order
         a = np.array([1.0, -p, 0.0])
         b = np.array([1.0, 1.0, 0.0])
         sections.append(np.r_[b * a.sum() / b.sum(), a])

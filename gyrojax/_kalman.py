@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ._args import whole
 from ._array_model import GyroArrayModel
 from ._precision import require_float64
 
@@ -286,8 +287,8 @@ def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = F
         gain, growth, _ = _steady_state(model)
         if warmup is None:
             warmup = settling_steps(model, gain)
-        elif isinstance(warmup, bool) or not isinstance(warmup, (int, np.integer)) or warmup < 1:
-            raise ValueError(f"`warmup` must be a positive number of samples, got {warmup!r}")
+        else:
+            warmup = whole(warmup, "warmup", 1, "a positive number of samples")
         w = int(min(max(warmup, 1), z.shape[0]))
         xs, omega_var = _steady_scan(f, q, h, r, model.x0, model.P0, z, gain, growth, w,
                                      structured)

@@ -7,12 +7,12 @@ Q [u s], N [u/sqrt(Hz)] = [u s^0.5], B [u], K [u s^-0.5], R [u/s], f0 [Hz].
 import math
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.scipy.special import sici
 from jaxtyping import Array, ArrayLike, Float
 
+from ._args import check_fs, concrete
 from ._precision import require_float64
 
 TERMS = ("Q", "N", "B", "K", "R")
@@ -34,14 +34,6 @@ def _as_f64(x):
         return jnp.asarray(x, dtype=jnp.float64)
     except (TypeError, ValueError):
         raise TypeError(f"NoiseParams fields are numbers or arrays of numbers, got {x!r}") from None
-
-
-def concrete(x):
-    """`x` as a numpy array, or None when it is a tracer (inside jit/vmap)."""
-    try:
-        return np.asarray(x)
-    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
-        return None
 
 
 class NoiseParams(eqx.Module):
@@ -122,19 +114,6 @@ def _check_positive_array(x, name: str):
     if v is not None and not np.all(np.isfinite(v) & (v > 0)):
         raise ValueError(f"{name} must be positive and finite, got {v}")
     return a
-
-
-def check_fs(fs, name: str = "`fs`"):
-    """A positive, finite sample rate [Hz] as a float (a traced one is returned as is)."""
-    if isinstance(fs, jax.core.Tracer):
-        return fs
-    try:
-        value = float(fs)
-    except (TypeError, ValueError):
-        raise TypeError(f"{name} must be a number of Hz, got {fs!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise ValueError(f"{name} must be a positive, finite sample rate in Hz, got {value}")
-    return value
 
 
 def _bias_instability_factor(x: Array) -> Array:

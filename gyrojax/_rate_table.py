@@ -7,6 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ._args import check_fs, real
+
 PROFILES = ("constant", "paper", "sinusoid", "steps", "array")
 
 
@@ -91,9 +93,7 @@ def rate_table(
     piecewise-linear profiles, analytically for the sinusoid, and by the trapezoidal rule for a
     user array (angle 0 at t = 0).
     """
-    fs = float(fs)
-    if not (math.isfinite(fs) and fs > 0):
-        raise ValueError(f"`fs` must be a positive, finite sample rate in Hz, got {fs}")
+    fs = check_fs(fs)
     if profile not in PROFILES:
         raise ValueError(f"`profile` must be one of {PROFILES}, got {profile!r}")
     if profile == "array":
@@ -105,14 +105,8 @@ def rate_table(
         t = np.arange(r.size) / fs
         angle = np.concatenate([[0.0], np.cumsum(0.5 * (r[1:] + r[:-1]) / fs)])
         return RateTable(jnp.asarray(t), jnp.asarray(r), jnp.asarray(angle), fs)
-    given = duration
-    try:
-        duration = float(duration)
-    except (TypeError, ValueError):
-        duration = math.nan
-    if not (math.isfinite(duration) and duration > 0):
-        raise ValueError(f"`duration` must be a positive, finite number of seconds, got "
-                         f"{given!r}")
+    duration = real(duration, "duration", "a positive, finite number of seconds",
+                    lambda v: v > 0)
     n = int(round(duration * fs))
     if n < 1:
         raise ValueError(f"`duration` = {duration:g} s is shorter than one sample at {fs:g} Hz")

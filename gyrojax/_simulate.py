@@ -8,7 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray
 
-from ._noise import NoiseParams, check_fs, check_params, concrete
+from ._args import check_fs, concrete, whole
+from ._noise import NoiseParams, check_params
 from ._precision import require_float64
 
 
@@ -123,10 +124,7 @@ def simulate(
     The error signal [u], shape `(n_samples,)` or `(n_samples, n_gyros)`.
     """
     require_float64()
-    if not isinstance(n_samples, (int, np.integer)) or isinstance(n_samples, bool):
-        raise TypeError(f"`n_samples` must be a Python int, got {type(n_samples).__name__}")
-    if n_samples < 1:
-        raise ValueError(f"`n_samples` must be at least 1, got {n_samples}")
+    n_samples = whole(n_samples, "n_samples", 1, "a Python int >= 1")
     fs = check_fs(fs)
     if int(flicker_pad) < 2:
         raise ValueError(f"`flicker_pad` must be at least 2, got {flicker_pad}")

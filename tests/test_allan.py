@@ -303,8 +303,8 @@ def test_bad_options_are_named(rng):
     with pytest.raises(ValueError, match="`rates` has 1 sample"):
         gj.allan_covariance(np.zeros((1, 2)), 100.0)
     tau, adev = np.asarray(av.tau), np.asarray(av.adev)[:, 0]
-    for n_samples in (-5, float("nan"), 400.5):
-        with pytest.raises(ValueError, match="`n_samples` must be the log's length"):
+    for n_samples, exc in ((-5, ValueError), (float("nan"), TypeError), (400.5, TypeError)):
+        with pytest.raises(exc, match="`n_samples` must be the log's length"):
             gj.AllanVariance.from_adev(tau, adev, 100.0, n_samples)
     with pytest.raises(ValueError, match="`tau` is empty"):
         gj.AllanVariance.from_adev([], [], 100.0, 1000)

@@ -140,7 +140,8 @@ def test_bad_input():
         (dict(fs=10.0), ValueError, r"`fs` = 10 Hz does not match the Allan variance's taus"),
         (dict(tau_min=1e6), ValueError, "`tau_min` = 1e\\+06 s leaves no taus"),
         (dict(tau_min=float("nan")), ValueError, "`tau_min` must be a number"),
-        (dict(confidence="95%"), ValueError, "`confidence` must lie in"),
+        (dict(confidence="95%"), TypeError, r"`confidence` must be a number in \(0, 1\)"),
+        (dict(confidence=1.5), ValueError, r"`confidence` must be a number in \(0, 1\)"),
         (dict(terms=None), TypeError, "`terms` must be a tuple"),
     ]
     for kwargs, exc, match in cases:

@@ -181,7 +181,7 @@ def test_bad_input_is_named():
             fitting.monte_carlo(P, FS, **kwargs)
     with pytest.raises(TypeError, match="`rho` must be one number"):
         fitting.monte_carlo(P, FS, rho=[0.0, 0.3])
-    with pytest.raises(ValueError, match="`q_omega` must be a positive PSD"):
+    with pytest.raises(TypeError, match="`q_omega` must be a positive PSD"):
         fitting.monte_carlo(P, FS, "auto")
     for field in ("Q", "R", "B"):
         with pytest.raises(ValueError, match=f"`params.{field}` must be finite"):

@@ -47,9 +47,11 @@ def test_steps_hold_each_level():
 
 
 def test_bad_durations_and_levels_are_refused():
-    for duration in (float("inf"), float("nan"), -1.0, "long"):
+    for duration in (float("inf"), float("nan"), -1.0):
         with pytest.raises(ValueError, match="`duration` must be a positive, finite"):
             gj.rate_table("constant", 100.0, duration)
+    with pytest.raises(TypeError, match="`duration` must be a positive, finite"):
+        gj.rate_table("constant", 100.0, "long")
     with pytest.raises(ValueError, match="shorter than one sample"):
         gj.rate_table("paper", 100.0, 0.001)
     with pytest.raises(ValueError, match="`levels` must be a non-empty"):

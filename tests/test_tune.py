@@ -98,15 +98,16 @@ def test_bad_input():
     with pytest.raises(ValueError, match="200 finite values"):
         tune_filter(model, z, omega[:10])
     cases = [
-        (dict(rtol=-1.0), "`rtol` must be a positive tolerance"),
-        (dict(atol=float("nan")), "`atol` must be a positive tolerance"),
-        (dict(max_steps=0), "`max_steps` must be a positive int"),
-        (dict(loss="combined", combined_weight=float("nan")), "`combined_weight`"),
-        (dict(burn_in=10.5), "`burn_in` must be a number of samples"),
-        (dict(burn_in="2s"), "`burn_in` must be a number of samples"),
+        (dict(rtol=-1.0), ValueError, "`rtol` must be a positive tolerance"),
+        (dict(atol=float("nan")), ValueError, "`atol` must be a positive tolerance"),
+        (dict(max_steps=0), ValueError, "`max_steps` must be a positive int"),
+        (dict(loss="combined", combined_weight=float("nan")), ValueError, "`combined_weight`"),
+        (dict(burn_in=10.5), TypeError, "`burn_in` must be a number of samples"),
+        (dict(burn_in="2s"), TypeError, "`burn_in` must be a number of samples"),
+        (dict(burn_in=200), ValueError, r"`burn_in` must be a number of samples in \[0, 200\)"),
     ]
-    for kwargs, match in cases:
-        with pytest.raises(ValueError, match=match):
+    for kwargs, exc, match in cases:
+        with pytest.raises(exc, match=match):
             tune_filter(model, z, omega, **kwargs)
 
 

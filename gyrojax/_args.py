@@ -1,0 +1,49 @@
+"""Checks of scalar arguments shared by the library's public functions.
+
+Each names the argument and says what it must be: a wrong type is a TypeError, a value out of
+range a ValueError, with the same message. Traced values (inside jit/vmap) are not checked.
+"""
+
+import math
+
+import jax
+import numpy as np
+
+
+def concrete(x):
+    """`x` as a numpy array, or None when it is a tracer (inside jit/vmap)."""
+    try:
+        return np.asarray(x)
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return None
+
+
+def real(value, name: str, what: str = "a finite number", ok=None) -> float:
+    """`value` as a finite float for which `ok(value)` holds (bools are not numbers here)."""
+    try:
+        v = None if isinstance(value, bool) else float(value)
+    except (TypeError, ValueError):
+        v = None
+    message = f"`{name}` must be {what}, got {value!r}"
+    if v is None:
+        raise TypeError(message)
+    if not math.isfinite(v) or (ok is not None and not ok(v)):
+        raise ValueError(message)
+    return v
+
+
+def whole(value, name: str, minimum: int, what: str | None = None) -> int:
+    """`value` as an int of at least `minimum` (an integral float or a bool is not one)."""
+    message = f"`{name}` must be {what or f'an int >= {minimum}'}, got {value!r}"
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise TypeError(message)
+    if value < minimum:
+        raise ValueError(message)
+    return int(value)
+
+
+def check_fs(fs, name: str = "fs"):
+    """A positive, finite sample rate [Hz] as a float (a traced one is returned as is)."""
+    if isinstance(fs, jax.core.Tracer):
+        return fs
+    return real(fs, name, "a positive, finite sample rate in Hz", lambda v: v > 0)
