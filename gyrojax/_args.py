@@ -1,7 +1,8 @@
 """Checks of scalar arguments shared by the library's public functions.
 
 Each names the argument and says what it must be: a wrong type is a TypeError, a value out of
-range a ValueError, with the same message. Traced values (inside jit/vmap) are not checked.
+range a ValueError, with the same message. `real` and `whole` take Python or numpy numbers
+(settings, not data); `check_fs` lets a traced rate (inside jit/vmap) through unchecked.
 """
 
 import math
