@@ -8,6 +8,7 @@ range a ValueError, with the same message. `real` and `whole` take Python or num
 import math
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -41,6 +42,19 @@ def whole(value, name: str, minimum: int, what: str | None = None) -> int:
     if value < minimum:
         raise ValueError(message)
     return int(value)
+
+
+def real_array(value, name: str, what: str = "an array of finite numbers", ok=None):
+    """`value` as a float64 JAX array whose values are finite and pass `ok` (elementwise);
+    a traced array is not checked."""
+    try:
+        a = jnp.asarray(value, dtype=jnp.float64)
+    except (TypeError, ValueError):
+        raise TypeError(f"`{name}` must be {what}, got {value!r}") from None
+    v = concrete(a)
+    if v is not None and not (np.all(np.isfinite(v)) and (ok is None or np.all(ok(v)))):
+        raise ValueError(f"`{name}` must be {what}, got {v}")
+    return a
 
 
 def check_fs(fs, name: str = "fs"):

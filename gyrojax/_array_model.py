@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._args import check_fs, real
+from ._args import check_fs, real, real_array
 from ._noise import NoiseParams
 
 OMEGA_MODELS = ("random_walk", "gauss_markov")
@@ -35,13 +35,7 @@ def van_loan(a, g_qc_g, dt):
 
 
 def _float_array(value, name: str) -> np.ndarray:
-    try:
-        a = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise TypeError(f"`{name}` must be an array of numbers, got {value!r}") from None
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"`{name}` must be finite, got {a}")
-    return a
+    return np.asarray(real_array(value, name))
 
 
 def _check_correlation(c, n, name):

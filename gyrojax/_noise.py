@@ -12,7 +12,7 @@ import numpy as np
 from jax.scipy.special import sici
 from jaxtyping import Array, ArrayLike, Float
 
-from ._args import check_fs, concrete
+from ._args import check_fs, concrete, real_array
 from ._precision import require_float64
 
 TERMS = ("Q", "N", "B", "K", "R")
@@ -104,18 +104,6 @@ def check_params(params, name: str = "params") -> None:
             raise ValueError(f"`{name}.{field}` must be {want}, got {v}")
 
 
-def _check_positive_array(x, name: str):
-    """A float64 array of positive, finite values (tau, f), or a clear error naming it."""
-    try:
-        a = jnp.asarray(x, dtype=jnp.float64)
-    except (TypeError, ValueError):
-        raise TypeError(f"{name} must be numbers, got {x!r}") from None
-    v = concrete(a)
-    if v is not None and not np.all(np.isfinite(v) & (v > 0)):
-        raise ValueError(f"{name} must be positive and finite, got {v}")
-    return a
-
-
 def _bias_instability_factor(x: Array) -> Array:
     """The bracket of the cosine-integral BI formula divided by ln 2 (REFERENCE sec. 1).
 
@@ -203,7 +191,7 @@ def avar_model(
     require_float64()
     check_params(params)
     fs = None if fs is None else check_fs(fs)
-    tau = _check_positive_array(tau, "`tau`")
+    tau = real_array(tau, "tau", "positive and finite [s]", lambda v: v > 0)
     p = params.broadcast()
     tau = tau.reshape(tau.shape + (1,) * len(p.shape))
     rrw = p.K**2 * tau / 3.0
@@ -254,8 +242,7 @@ def psd_model(
     require_float64()
     check_params(params)
     fs = None if fs is None else check_fs(fs)
-    f = jnp.abs(jnp.asarray(f, dtype=jnp.float64))
-    _check_positive_array(f, "`|f|` (frequencies, non-zero)")
+    f = jnp.abs(real_array(f, "f", "non-zero and finite [Hz]", lambda v: v != 0))
     p = params.broadcast()
     f = f.reshape(f.shape + (1,) * len(p.shape))
     if fs is None:
