@@ -57,8 +57,8 @@ def load_log(path, columns=None) -> tuple[np.ndarray, list[str]]:
     if not os.path.exists(path):
         raise ValueError(f"{path}: no such file")
     if path.lower().endswith(".npy"):
-        try:
-            data = np.load(path, allow_pickle=False)
+        try:  # mapped: the selected columns are copied out once, a block at a time
+            data = np.load(path, mmap_mode="r", allow_pickle=False)
         except (ValueError, OSError) as e:
             raise ValueError(f"{path}: not a readable .npy file ({e})") from None
         if data.ndim not in (1, 2) or data.dtype.kind not in "fiu":
@@ -102,15 +102,34 @@ def load_log(path, columns=None) -> tuple[np.ndarray, list[str]]:
                              f"{data.shape[1]}")
     check_orientation(path, *data.shape)
     cols = _parse_columns(columns, names, path)
-    data = data[:, cols]
-    bad = ~np.isfinite(data)
-    if bad.any():
-        row, col = np.argwhere(bad)[0]
-        raise ValueError(
-            f"{path}: non-finite value {data[row, col]} at data row {row + 1} "
-            f"(file line {row + 1 + header_rows}), column {names[cols[col]]!r}"
-        )
-    return np.ascontiguousarray(data, dtype=np.float64), [names[c] for c in cols]
+    return _finite_columns(path, data, cols, names, header_rows), [names[c] for c in cols]
+
+
+_BLOCK_ROWS = 1 << 18  # rows selected and checked at a time
+
+
+def _finite_columns(path, data, cols, names, header_rows) -> np.ndarray:
+    """`data[:, cols]` as a C-ordered float64 array, the first non-finite value named by its
+    row and column. Blocks of rows: no full-size temporary (a 2.4e7 x 2 log took 6 s to read
+    with two whole-array copies and a mask, on a machine where touching new memory is slow);
+    an array that already is the result (a CSV's, all columns) is checked, not copied."""
+    whole = cols == list(range(data.shape[1]))
+    same = (whole and not isinstance(data, np.memmap) and data.dtype == np.float64
+            and data.flags.c_contiguous)
+    out = data if same else np.empty((data.shape[0], len(cols)))
+    for lo in range(0, data.shape[0], _BLOCK_ROWS):
+        block = out[lo:lo + _BLOCK_ROWS]
+        if not same:
+            block[...] = data[lo:lo + _BLOCK_ROWS] if whole else data[lo:lo + _BLOCK_ROWS][:, cols]
+        bad = ~np.isfinite(block)
+        if bad.any():
+            row, col = np.argwhere(bad)[0]
+            row += lo
+            raise ValueError(
+                f"{path}: non-finite value {block[row - lo, col]} at data row {row + 1} "
+                f"(file line {row + 1 + header_rows}), column {names[cols[col]]!r}"
+            )
+    return out
 
 
 # Inside `outputs_together`: the (temporary, target) pairs written so far and the folders

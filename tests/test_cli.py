@@ -487,6 +487,26 @@ def test_a_transposed_or_empty_npy_is_refused(tmp_path):
         load_log(path)
 
 
+def test_npy_columns_are_read_block_by_block(tmp_path, monkeypatch):
+    """The reader copies and checks a block of rows at a time: blocks of 1000 rows here, so
+    the selected column, the float32 -> float64 conversion and a NaN's row are checked across
+    block boundaries against numpy on the whole array."""
+    import gyrojax._io as io
+
+    monkeypatch.setattr(io, "_BLOCK_ROWS", 1000)
+    x = np.random.default_rng(0).normal(size=(4321, 3)).astype(np.float32)
+    path = tmp_path / "log.npy"
+    np.save(path, x)
+    data, names = io.load_log(path, "col2,0")
+    assert names == ["col2", "col0"] and data.dtype == np.float64 and data.flags.c_contiguous
+    assert np.array_equal(data, x[:, [2, 0]].astype(np.float64))
+    x[3210, 0] = np.inf
+    np.save(path, x)
+    assert np.array_equal(io.load_log(path, "col1")[0], x[:, [1]].astype(np.float64))
+    with pytest.raises(ValueError, match=r"non-finite value inf at data row 3211 .*'col0'"):
+        io.load_log(path)
+
+
 def test_outputs_are_written_together_or_not_at_all(tmp_path):
     import stat
 
