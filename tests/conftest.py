@@ -1,4 +1,5 @@
 import os
+import shutil
 import tempfile
 
 import jax
@@ -10,8 +11,13 @@ import gyrojax  # noqa: F401  (sets float64 mode, as a user's import would)
 # (fits of equal-length tau grids, filters, simulators) as the tests themselves. Each xdist
 # worker gets its own directory: JAX writes cache entries without a lock, and a worker must
 # never read a half-written entry of another.
-_CACHE = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
-                               tempfile.mkdtemp(prefix="gyrojax-test-jax-cache-"))
+# The process that makes the directory (the xdist controller, or a serial run) removes it
+# at the end; a directory the user named is theirs and stays.
+_OWN_CACHE = None
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _OWN_CACHE = tempfile.mkdtemp(prefix="gyrojax-test-jax-cache-")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _OWN_CACHE
+_CACHE = os.environ["JAX_COMPILATION_CACHE_DIR"]
 if os.environ.get("PYTEST_XDIST_WORKER"):
     _CACHE = os.path.join(_CACHE, os.environ["PYTEST_XDIST_WORKER"])
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
@@ -22,3 +28,8 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs",
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
+
+
+def pytest_sessionfinish(session, exitstatus):
+    if _OWN_CACHE is not None:
+        shutil.rmtree(_OWN_CACHE, ignore_errors=True)
