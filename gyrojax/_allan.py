@@ -322,7 +322,8 @@ class AllanCovariance(eqx.Module):
 
     @property
     def correlation(self) -> Float[Array, " tau gyro gyro"]:
-        """The Allan correlation acov_ij / sqrt(acov_ii acov_jj) at each tau."""
+        """The Allan correlation acov_ij / sqrt(acov_ii acov_jj) at each tau; NaN (undefined)
+        in the row and column of a channel whose Allan variance is 0 there, a constant one."""
         d = jnp.sqrt(jnp.diagonal(self.acov, axis1=1, axis2=2))
         return self.acov / (d[:, :, None] * d[:, None, :])
 
