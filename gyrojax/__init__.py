@@ -14,6 +14,8 @@ from ._allan import allan_variance as allan_variance
 from ._allan import cluster_sizes as cluster_sizes
 from ._array_model import GyroArrayModel as GyroArrayModel
 from ._array_model import van_loan as van_loan
+from ._clock import SampleClock as SampleClock
+from ._clock import sample_clock as sample_clock
 from ._estimator_stats import estimator_covariance as estimator_covariance
 from ._fusion import FUSION_METHODS as FUSION_METHODS
 from ._fusion import FusedNoise as FusedNoise

@@ -291,21 +291,90 @@ def _npy_shape(path) -> tuple | None:
         return None
 
 
-def _log_allan(path, rate, columns, taus, confidence, chunk_size, say, quiet=False):
+def _load_timed(path, rate, columns, args, say, truth=None):
+    """A log's channels (`columns`; never the --time or the `truth` column), their names, the
+    `truth` column (None without one), the rate and, with --time, the timestamps' record (a
+    `SampleClock` as JSON, with the rows used; else None).
+
+    With --time the rate comes from the timestamps (checked against --rate where both are
+    given), and a gap stops with an error, or with --gaps longest cuts the log to its longest
+    stretch without one: a cumsum-based Allan variance, or a filter stepping at a fixed rate,
+    would take the samples on either side of a gap for neighbours."""
+    from ._clock import sample_clock
+    from ._io import _parse_columns, load_log
+
+    timed = getattr(args, "time", None) is not None
+    if not timed and truth is None:
+        data, names = load_log(path, columns)
+        return data, names, None, rate, None
+    full, names = load_log(path, None)
+    skip = {}
+    if timed:
+        time_col = _parse_columns(args.time, names, path)
+        if len(time_col) != 1:
+            raise ValueError(f"{path}: --time names one column, got {args.time!r}")
+        skip[time_col[0]] = "the --time column"
+    if truth is not None:
+        if truth not in names:
+            raise ValueError(f"{path}: no column {truth!r} for --truth (columns: {names})")
+        if names.index(truth) in skip:
+            raise ValueError(f"{path}: --truth and --time name the same column {truth!r}")
+        skip[names.index(truth)] = "the truth column"
+    cols = list(range(len(names))) if columns is None else _parse_columns(columns, names, path)
+    if timed and columns is not None and time_col[0] in cols:
+        raise ValueError(f"{path}: --columns includes the --time column {names[time_col[0]]!r}")
+    cols = [c for c in cols if c not in skip]
+    if not cols:
+        raise ValueError(f"{path}: no {'gyro ' if truth else ''}column besides "
+                         + " and ".join(f"{what} {names[i]!r}" for i, what in skip.items()))
+    lo, hi, record = 0, full.shape[0], None
+    if timed:
+        ti = time_col[0]
+        clock = sample_clock(full[:, ti], rate, time_unit=args.time_unit,
+                             name=f"{path}: --time column {names[ti]!r}")
+        rate = clock.rate
+        if clock.gap_rows:
+            a, b = clock.longest()
+            where = (f"the first {clock.gap_seconds[0]:.3g} s long, before data row "
+                     f"{clock.gap_rows[0] + 1}")
+            if args.gaps == "error":
+                raise ValueError(
+                    f"{path}: {len(clock.gap_rows)} gap(s) in the timestamps ({where}); the "
+                    f"samples on either side of a gap are not {1 / rate:.3g} s apart. --gaps "
+                    f"longest analyses the longest stretch without one: data rows {a + 1}-{b}, "
+                    f"{(b - a) / rate:.6g} s")
+            lo, hi = a, b
+            say(f"{path}: {clock.describe()} ({where}); using data rows {lo + 1}-{hi}, "
+                f"{(hi - lo) / rate:.6g} s, the longest stretch without a gap")
+        else:
+            say(f"{path}: {clock.describe()}")
+        record = {**clock.to_json(), "time_column": names[ti], "rows_used": [lo, hi]}
+    data = np.ascontiguousarray(full[lo:hi][:, cols])
+    truth_values = None if truth is None else full[lo:hi, names.index(truth)]
+    return data, [names[c] for c in cols], truth_values, rate, record
+
+
+def _log_allan(path, rate, columns, taus, confidence, chunk_size, say, quiet=False,
+               args=None):
     """The Allan variance of a rate log file and its channel names. A .npy is read out of
     core with `chunk_size`, or when it is larger than _IN_MEMORY_BYTES as float64 (with the
-    fraction done shown as it goes)."""
+    fraction done shown as it goes). Also returns the --time record (`_load_timed`), or
+    None."""
     from ._allan import allan_variance
     from ._allan_stream import DEFAULT_CHUNK, check_chunk_size
-    from ._io import _parse_columns, load_log
+    from ._io import _parse_columns
 
     shape = _npy_shape(path) if str(path).lower().endswith(".npy") else None
     if chunk_size is not None and shape is None:
         raise ValueError(f"{path}: --chunk-size (out of core) needs a readable .npy file")
     if chunk_size is not None:
         check_chunk_size(chunk_size, "--chunk-size")
-    if shape is not None and len(shape) in (1, 2) and (
-            chunk_size is not None or 8 * math.prod(shape) > _IN_MEMORY_BYTES):
+    out_of_core = shape is not None and len(shape) in (1, 2) and (
+        chunk_size is not None or 8 * math.prod(shape) > _IN_MEMORY_BYTES)
+    if out_of_core and getattr(args, "time", None) is not None:
+        raise ValueError(f"{path}: --time reads the whole log into memory, and this one is read "
+                         "out of core; give --rate and leave out --time")
+    if out_of_core:
         names = [f"col{i}" for i in range(1 if len(shape) == 1 else shape[1])]
         cols = _parse_columns(columns, names, str(path))
         say(f"{Path(path).name}: {shape[0]:,} samples x {len(cols)} channel(s), read out of "
@@ -313,10 +382,10 @@ def _log_allan(path, rate, columns, taus, confidence, chunk_size, say, quiet=Fal
         allan = allan_variance(str(path), rate, taus, confidence=confidence,
                                chunk_size=chunk_size, columns=None if columns is None else cols,
                                progress=_Percent("Allan variance, out of core", quiet))
-        return allan, [names[c] for c in cols]
-    data, names = load_log(path, columns)
+        return allan, [names[c] for c in cols], None
+    data, names, _, rate, record = _load_timed(path, rate, columns, args, say)
     say(f"{Path(path).name}: {data.shape[0]:,} samples x {data.shape[1]} channel(s) {names}")
-    return allan_variance(data, rate, taus, confidence=confidence), names
+    return allan_variance(data, rate, taus, confidence=confidence), names, record
 
 
 def _allan(args) -> int:
@@ -334,9 +403,12 @@ def _allan(args) -> int:
             raise ValueError(f"--taus must be octave, decade, log, all or comma-separated "
                              f"seconds, got {args.taus!r}") from None
     say(f"reading {args.file} and computing the Allan deviation")
-    allan, names = _log_allan(args.file, args.rate, args.columns, taus, args.confidence,
-                              args.chunk_size, say, args.quiet)
-    write_json(args.json, allan_to_json(allan, names, args.units))
+    allan, names, clock = _log_allan(args.file, args.rate, args.columns, taus, args.confidence,
+                                     args.chunk_size, say, args.quiet, args)
+    doc = allan_to_json(allan, names, args.units)
+    if clock is not None:
+        doc["clock"] = clock
+    write_json(args.json, doc)
     say(f"wrote {args.json}")
     if args.plot:
         fig = plot_allan(allan, unit=args.units, display_unit=args.units, names=names,
@@ -367,8 +439,9 @@ def _fit(args) -> int:
     channels, kalibr_files, failures = [], {}, 0
     for path in args.files:
         stem = Path(path).stem
-        allan, names = _log_allan(path, args.rate, args.columns, "log", 0.683,
-                                  args.chunk_size, bar.step, args.quiet)
+        allan, names, clock = _log_allan(path, args.rate, args.columns, "log", 0.683,
+                                         args.chunk_size, bar.step, args.quiet, args)
+        rate = allan.fs
         bar.step(f"{Path(path).name}: Allan deviation, {len(allan.tau)} taus")
         try:
             fits = fit_allan(allan, terms=terms, select=not args.no_select, throw=False)
@@ -378,7 +451,9 @@ def _fit(args) -> int:
         bar.step(f"{Path(path).name}: fitted {len(fits)} channel(s)")
         axes, notes, models = {}, [], []
         for name, fit in zip(names, fits):
-            entry = {"name": name, "file": str(path)}
+            entry = {"name": name, "file": str(path), "fs": rate}
+            if clock is not None:
+                entry["clock"] = clock
             if isinstance(fit, str):
                 failures += 1
                 print(f"gyrojax: {path} column {name!r}: fit failed: {fit}", file=sys.stderr)
@@ -401,14 +476,16 @@ def _fit(args) -> int:
             for i, name in enumerate(names):
                 fig = plot_allan(allan.channel(i), models[i], unit=args.units,
                                  display_unit=args.plot_units, names=[f"{stem}: {name}"],
-                                 model_fs=args.rate, notes=[notes[i]], model_label="fitted model")
+                                 model_fs=rate, notes=[notes[i]], model_label="fitted model")
                 _save_figure(fig, Path(args.plot) / f"{stem}_{name}.png")
         if args.kalibr and axes:
-            text = kalibr_yaml(str(path), axes, args.rate)
+            text = kalibr_yaml(str(path), axes, rate)
             target = Path(args.kalibr) / f"{stem}.imu.yaml"
             atomic_write(target, lambda tmp, text=text: Path(tmp).write_text(text))
             kalibr_files[str(path)] = str(target)
-    write_json(args.json, {"unit": args.units, "fs": args.rate, "channels": channels,
+    rates = {c["fs"] for c in channels}  # one per file with --time: then per channel only
+    write_json(args.json, {"unit": args.units, "fs": rates.pop() if len(rates) == 1 else None,
+                           "channels": channels,
                            "kalibr_files": kalibr_files})
     if not args.quiet:
         for c in channels:
@@ -427,23 +504,14 @@ def _enough_samples(path, data):
                          f"{_MIN_FILTER_SAMPLES}")
 
 
-def _read_gyro_log(path, columns, truth=None):
-    """The gyro columns of a log [rate unit], their names, and with `truth` (a column name)
-    that column, which is never taken as a gyro; None without it."""
-    from ._io import _parse_columns, load_log
-
-    if truth is None:
-        data, names = load_log(path, columns)
-        _enough_samples(path, data)
-        return data, names, None
-    full, all_names = load_log(path, None)
-    _enough_samples(path, full)
-    if truth not in all_names:
-        raise ValueError(f"{path}: no column {truth!r} for --truth (columns: {all_names})")
-    cols = [i for i in _parse_columns(columns, all_names, path) if all_names[i] != truth]
-    if not cols:
-        raise ValueError(f"{path}: no gyro column besides the truth column {truth!r}")
-    return full[:, cols], [all_names[i] for i in cols], full[:, all_names.index(truth)]
+def _read_gyro_log(path, columns, truth, args, say):
+    """The gyro columns of a log [rate unit], their names, with `truth` (a column name) that
+    column, which is never taken as a gyro (None without it), the rate and the --time record
+    (`_load_timed`)."""
+    data, names, truth_values, rate, record = _load_timed(path, args.rate, columns, args, say,
+                                                          truth)
+    _enough_samples(path, data)
+    return data, names, truth_values, rate, record
 
 
 def _params_from_fit_json(path, n_gyros, unit, gyro_names=None):
@@ -498,16 +566,17 @@ def _fuse(args) -> int:
     units.rate_factor(args.units)
     if args.rest is not None and args.truth is None:
         raise ValueError("--rest is the rest period of a rate-table log; it needs --truth")
-    data, names, truth = _read_gyro_log(args.file, args.columns, args.truth)
+    data, names, truth, rate, clock = _read_gyro_log(args.file, args.columns, args.truth, args,
+                                                     say)
     say(f"{args.file}: {data.shape[0]:,} samples x {data.shape[1]} gyro(s) {names}")
     params = _params_from_fit_json(args.params, data.shape[1], args.units, names)
     out = Path(args.out)
     if truth is not None:
         rest_s = 2.0 if args.rest is None else args.rest
-        if not 0 < round(rest_s * args.rate) < data.shape[0]:
+        if not 0 < round(rest_s * rate) < data.shape[0]:
             raise ValueError(f"--rest {rest_s:g} s must be at least one sample and shorter "
-                             f"than the log ({data.shape[0] / args.rate:g} s)")
-        res = rx.run_rate_table(data, truth, args.rate, params, q_omega=args.q_omega,
+                             f"than the log ({data.shape[0] / rate:g} s)")
+        res = rx.run_rate_table(data, truth, rate, params, q_omega=args.q_omega,
                                 rest_s=rest_s, unit=args.units)
         omega = res.outputs["Kalman filter"]
         q_omega = res.q_omega
@@ -518,18 +587,19 @@ def _fuse(args) -> int:
     else:
         q_omega = args.q_omega
         if q_omega is None:
-            q_omega = rx.default_q_omega(data, args.rate, params)
-    model = GyroArrayModel.from_noise(params, args.rate, q_omega)
+            q_omega = rx.default_q_omega(data, rate, params)
+    model = GyroArrayModel.from_noise(params, rate, q_omega)
     res_kf = kalman_filter(model, data)
     omega, sd = np.asarray(res_kf.omega), np.sqrt(np.asarray(res_kf.omega_var))
     fn = fused_noise(model)
-    t = np.arange(data.shape[0]) / args.rate
+    t = np.arange(data.shape[0]) / rate
     table = np.column_stack([t, omega, sd])
     atomic_write(out / "fused.csv", lambda tmp: np.savetxt(
         tmp, table, delimiter=",", header=f"t_s,omega_{args.units},omega_sd_{args.units}",
         comments=""))
     write_json(out / "fused.json", {
-        "file": str(args.file), "unit": args.units, "fs": args.rate, "gyros": names,
+        "file": str(args.file), "unit": args.units, "fs": rate, "gyros": names,
+        **({} if clock is None else {"clock": clock}),
         "q_omega": {"value": q_omega, "unit": f"({args.units})^2/s^3"},
         "fused_noise_prediction": {
             "N": {"value": float(fn.N), "unit": f"{args.units}/sqrt(Hz)"},
@@ -725,12 +795,13 @@ def _tune(args) -> int:
                          f"held out for scoring), got {args.holdout}")
     if args.q_omega is not None and not (np.isfinite(args.q_omega) and args.q_omega > 0):
         raise ValueError(f"--q-omega must be a positive PSD [unit^2/s^3], got {args.q_omega}")
-    data, names, truth = _read_gyro_log(args.file, args.columns, args.truth)
+    data, names, truth, rate, clock = _read_gyro_log(args.file, args.columns, args.truth, args,
+                                                     say)
     say(f"{args.file}: {data.shape[0]:,} samples x {data.shape[1]} gyro(s) {names}, truth "
         f"column {args.truth!r}")
     params = _params_from_fit_json(args.params, data.shape[1], args.units, names)
     res, held, settings = _tune_and_score(
-        data, truth, args.rate, params, q_omega=args.q_omega, loss=args.loss,
+        data, truth, rate, params, q_omega=args.q_omega, loss=args.loss,
         holdout=args.holdout, rest_s=args.rest, burn_in_s=args.burn_in,
         max_steps=args.max_steps, unit=args.units, say=say, verbose=not args.quiet)
     mismatch = ("Where the gyros have noise it lacks (bias instability, quantization, "
@@ -740,7 +811,8 @@ def _tune(args) -> int:
     report, verdict = _tune_report(
         out, "tune", f"Learned noise tuning: {Path(args.file).name}", res, held, settings,
         args.units, mismatch, {"file": str(args.file), "params_file": str(args.params),
-                               "gyros": names, "truth_column": args.truth})
+                               "gyros": names, "truth_column": args.truth,
+                               **({} if clock is None else {"clock": clock})})
     if not args.quiet:
         print(report, file=sys.stderr)
     say(f"wrote {out / 'tune.json'}, {out / 'tune.md'}, {out / 'tune_loss.png'} and "
@@ -846,6 +918,16 @@ def _positive(text: str) -> float:
     return value
 
 
+def _timing_options(cmd) -> None:
+    cmd.add_argument("--time", help="the timestamp column (name or 0-based index): the rate "
+                     "is read from it and the log checked for gaps; never taken as a channel")
+    cmd.add_argument("--time-unit", choices=("s", "ms", "us", "ns"), default="s",
+                     help="unit of --time (default s)")
+    cmd.add_argument("--gaps", choices=("error", "longest"), default="error",
+                     help="what a gap in the timestamps does: stop with an error (default), "
+                     "or analyse the longest stretch without one")
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="gyrojax", description="Noise characterisation and fusion of MEMS gyroscopes.")
@@ -864,7 +946,8 @@ def _parser() -> argparse.ArgumentParser:
 
     allan = sub.add_parser("allan", help="Allan deviation of a rate log (CSV or .npy)")
     allan.add_argument("file", help="CSV (header optional) or .npy log, one column per channel")
-    allan.add_argument("--rate", type=_number, required=True, help="sample rate in Hz")
+    allan.add_argument("--rate", type=_number, help="sample rate in Hz (or --time)")
+    _timing_options(allan)
     allan.add_argument("--columns", help="comma-separated column names or 0-based indices")
     allan.add_argument("--units", default="deg/s", help="rate unit of the log (default deg/s)")
     allan.add_argument("--json", required=True, help="output JSON path")
@@ -878,7 +961,8 @@ def _parser() -> argparse.ArgumentParser:
 
     fit = sub.add_parser("fit", help="Allan deviation and noise-model fit of rate logs")
     fit.add_argument("files", nargs="+", help="CSV or .npy logs, one column per gyro axis")
-    fit.add_argument("--rate", type=_number, required=True, help="sample rate in Hz")
+    fit.add_argument("--rate", type=_number, help="sample rate in Hz (or --time)")
+    _timing_options(fit)
     fit.add_argument("--units", default="deg/s", help="rate unit of the logs (default deg/s)")
     fit.add_argument("--columns", help="comma-separated column names or 0-based indices")
     fit.add_argument("--json", required=True, help="output JSON with every channel's fit")
@@ -895,7 +979,8 @@ def _parser() -> argparse.ArgumentParser:
 
     fuse = sub.add_parser("fuse", help="Kalman-fuse an array log into one rate")
     fuse.add_argument("file", help="CSV or .npy log, one column per gyro (same axis)")
-    fuse.add_argument("--rate", type=_number, required=True, help="sample rate in Hz")
+    fuse.add_argument("--rate", type=_number, help="sample rate in Hz (or --time)")
+    _timing_options(fuse)
     fuse.add_argument("--params", required=True, help="`gyrojax fit` JSON, one channel per gyro")
     fuse.add_argument("--units", default="deg/s", help="rate unit of the log (default deg/s)")
     fuse.add_argument("--columns", help="comma-separated gyro column names or 0-based indices")
@@ -913,7 +998,8 @@ def _parser() -> argparse.ArgumentParser:
     tune = sub.add_parser("tune", help="tune the array filter's noise on a rate-table log and "
                           "score it on a held-out part")
     tune.add_argument("file", help="CSV or .npy log: one column per gyro and a truth column")
-    tune.add_argument("--rate", type=_number, required=True, help="sample rate in Hz")
+    tune.add_argument("--rate", type=_number, help="sample rate in Hz (or --time)")
+    _timing_options(tune)
     tune.add_argument("--truth", required=True, help="the rate-table truth column")
     tune.add_argument("--params", required=True, help="`gyrojax fit` JSON, one channel per gyro")
     tune.add_argument("--out", required=True, help="output folder")
@@ -1007,6 +1093,10 @@ def _check_outputs(args):
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     _use_compilation_cache()
+    if hasattr(args, "time") and args.rate is None and args.time is None:
+        print("gyrojax: error: give the sample rate with --rate, or a timestamp column with "
+              "--time to read it from", file=sys.stderr)
+        return 2
     if getattr(args, "rate", 1.0) is not None and getattr(args, "rate", 1.0) <= 0:
         print(f"gyrojax: error: --rate must be a positive sample rate in Hz, got {args.rate}",
               file=sys.stderr)

@@ -1,5 +1,6 @@
 """The command line, as a user runs it: a subprocess, exit codes, files and messages."""
 
+import argparse
 import json
 import os
 import subprocess
@@ -67,6 +68,75 @@ def test_allan_on_csv_with_header_and_columns(tmp_path):
     assert png.stat().st_size > 10_000
 
 
+def test_timestamps_give_the_rate_and_a_gap_is_caught(tmp_path):
+    """--time: the rate read from the timestamps gives the Allan variance of the other columns
+    at that rate; a gap stops the command before any output, unless --gaps longest, which
+    analyses the longest stretch without one."""
+    import gyrojax as gj
+    from gyrojax._io import load_log
+
+    n = 6000
+    t = 1.7e9 + np.arange(n) / 100.0  # epoch seconds
+    x = np.random.default_rng(3).standard_normal((n, 2))
+    keep = np.ones(n, bool)
+    keep[1500:1520] = False  # 20 samples lost
+    full, gap = tmp_path / "log.csv", tmp_path / "gap.csv"
+    for path, rows in ((full, slice(None)), (gap, keep)):
+        np.savetxt(path, np.column_stack([t, x])[rows], delimiter=",", header="t,gx,gy",
+                   comments="", fmt="%.6f")
+    out = tmp_path / "a.json"
+    res = run("allan", str(full), "--time", "t", "--json", str(out))
+    assert res.returncode == 0, res.stderr
+    assert "timestamps: 100 Hz" in res.stderr and "no gaps" in res.stderr
+    doc = json.loads(out.read_text())
+    data, _ = load_log(full, "gx,gy")
+    ref = gj.allan_variance(data, 100.0, "log")
+    assert doc["channels"] == ["gx", "gy"] and doc["clock"]["gaps"] == []
+    assert doc["fs"] == pytest.approx(100.0, rel=1e-9)  # the printed times' rounding
+    np.testing.assert_allclose(np.array(doc["avar"]).T, np.asarray(ref.avar), rtol=1e-8)
+
+    out = tmp_path / "b.json"
+    res = run("allan", str(gap), "--time", "t", "--json", str(out))
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert ("1 gap(s) in the timestamps (the first 0.21 s long, before data row 1501)"
+            in res.stderr and "--gaps longest" in res.stderr and "rows 1501-5980" in res.stderr)
+    assert not out.exists()
+    res = run("allan", str(gap), "--time", "t", "--gaps", "longest", "--json", str(out))
+    assert res.returncode == 0, res.stderr
+    doc = json.loads(out.read_text())
+    assert doc["clock"]["rows_used"] == [1500, 5980] and doc["n_samples"] == 4480
+    ref = gj.allan_variance(load_log(gap, "gx,gy")[0][1500:], 100.0, "log")
+    np.testing.assert_allclose(np.array(doc["avar"]).T, np.asarray(ref.avar), rtol=1e-8)
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["allan", "{log}", "--json", "{out}"], "give the sample rate with --rate, or a timestamp "
+                                            "column with --time"),
+    (["allan", "{log}", "--time", "t", "--rate", "1000", "--json", "{out}"],
+     "--time column 't': the timestamps give 100 Hz but the rate is 1000 Hz"),
+    (["allan", "{log}", "--time", "t", "--columns", "t,gx", "--json", "{out}"],
+     "--columns includes the --time column 't'"),
+    (["allan", "{log}", "--time", "t,gx", "--json", "{out}"], "--time names one column"),
+    (["fuse", "{log}", "--time", "t", "--truth", "t", "--params", "{out}", "--out", "{dir}"],
+     "--truth and --time name the same column 't'"),
+    (["tune", "{log}", "--time", "t", "--truth", "gx", "--columns", "gx", "--params", "{out}",
+      "--out", "{dir}"], "no gyro column besides the --time column 't' and the truth column"),
+])
+def test_bad_timestamp_options(tmp_path, capsys, args, message):
+    """In process (the messages; start-up is tested above): exit 2, the option named, nothing
+    written."""
+    from gyrojax._cli import main
+
+    log = tmp_path / "log.csv"
+    np.savetxt(log, np.column_stack([np.arange(50) / 100.0, np.ones((50, 2))]), delimiter=",",
+               header="t,gx,gy", comments="")
+    paths = {"log": str(log), "out": str(tmp_path / "out.json"), "dir": str(tmp_path / "o")}
+    assert main([a.format(**paths) for a in args]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["log.csv"]
+
+
 def test_allan_on_npy_and_out_of_core(tmp_path):
     x = np.random.default_rng(1).standard_normal((200_000, 2))
     path = tmp_path / "log.npy"
@@ -99,12 +169,16 @@ def test_large_npy_logs_are_read_out_of_core(tmp_path, monkeypatch):
     np.save(path, x)
     said = []
     monkeypatch.setattr(_cli, "_IN_MEMORY_BYTES", x.size * 8 - 1)
-    allan, names = _cli._log_allan(path, 100.0, "2,col0", "log", 0.683, None, said.append)
-    assert names == ["col2", "col0"] and "out of core" in said[-1]
+    allan, names, clock = _cli._log_allan(path, 100.0, "2,col0", "log", 0.683, None,
+                                          said.append)
+    assert names == ["col2", "col0"] and "out of core" in said[-1] and clock is None
     ref = allan_variance(x[:, [2, 0]].astype(np.float64), 100.0, "log")
     np.testing.assert_allclose(allan.avar, ref.avar, rtol=1e-12)
+    timed = argparse.Namespace(time="col0", time_unit="s", gaps="error")
+    with pytest.raises(ValueError, match="--time reads the whole log into memory"):
+        _cli._log_allan(path, None, None, "log", 0.683, None, said.append, args=timed)
     monkeypatch.setattr(_cli, "_IN_MEMORY_BYTES", x.size * 8)
-    _, names = _cli._log_allan(path, 100.0, None, "log", 0.683, None, said.append)
+    _, names, _ = _cli._log_allan(path, 100.0, None, "log", 0.683, None, said.append)
     assert names == ["col0", "col1", "col2"] and "out of core" not in said[-1]
 
 
