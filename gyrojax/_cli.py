@@ -299,14 +299,16 @@ def _load_timed(path, rate, columns, args, say, truth=None):
     With --time the rate comes from the timestamps (checked against --rate where both are
     given), and a gap stops with an error, or with --gaps longest cuts the log to its longest
     stretch without one: a cumsum-based Allan variance, or a filter stepping at a fixed rate,
-    would take the samples on either side of a gap for neighbours."""
+    would take the samples on either side of a gap for neighbours. With --gaps fill (`fuse`)
+    the gaps are filled with masked samples (`_filled`), returned as the last value, the
+    mask (None otherwise)."""
     from ._clock import sample_clock
     from ._io import _parse_columns, load_log
 
     timed = getattr(args, "time", None) is not None
     if not timed and truth is None:
         data, names = load_log(path, columns)
-        return data, names, None, rate, None
+        return data, names, None, rate, None, None
     full, names = load_log(path, None)
     skip = {}
     if timed:
@@ -337,6 +339,12 @@ def _load_timed(path, rate, columns, args, say, truth=None):
             a, b = clock.longest()
             where = (f"the first {clock.gap_seconds[0]:.3g} s long, before data row "
                      f"{clock.gap_rows[0] + 1}")
+            if args.gaps == "fill":
+                if truth is not None:
+                    raise ValueError(f"{path}: --gaps fill does not go with --truth: the "
+                                     "rate-table scores need every sample (--gaps longest)")
+                return _filled(full[:, cols], [names[c] for c in cols], clock, say, path,
+                               {**clock.to_json(), "time_column": names[ti]}, where)
             if args.gaps == "error":
                 raise ValueError(
                     f"{path}: {len(clock.gap_rows)} gap(s) in the timestamps ({where}); the "
@@ -351,7 +359,24 @@ def _load_timed(path, rate, columns, args, say, truth=None):
         record = {**clock.to_json(), "time_column": names[ti], "rows_used": [lo, hi]}
     data = np.ascontiguousarray(full[lo:hi][:, cols])
     truth_values = None if truth is None else full[lo:hi, names.index(truth)]
-    return data, [names[c] for c in cols], truth_values, rate, record
+    return data, [names[c] for c in cols], truth_values, rate, record, None
+
+
+def _filled(data, names, clock, say, path, record, where):
+    """`data` placed on a uniform grid at `clock.rate`, each gap's missing samples zeros
+    under a False mask (the filter predicts through them): each interval that is not a gap
+    is one step, a gap as many as it spans."""
+    steps = np.ones(data.shape[0] - 1, np.int64)
+    steps[np.asarray(clock.gap_rows) - 1] = [max(round(g * clock.rate), 2)
+                                             for g in clock.gap_seconds]
+    slots = np.concatenate([[0], np.cumsum(steps)])
+    filled = np.zeros((slots[-1] + 1, data.shape[1]))
+    filled[slots] = data
+    mask = np.zeros(filled.shape, bool)
+    mask[slots] = True
+    added = filled.shape[0] - data.shape[0]
+    say(f"{path}: {clock.describe()} ({where}); {added:,} masked sample(s) fill the gaps")
+    return filled, names, None, clock.rate, {**record, "filled_samples": added}, mask
 
 
 def _log_allan(path, rate, columns, taus, confidence, chunk_size, say, quiet=False,
@@ -383,7 +408,7 @@ def _log_allan(path, rate, columns, taus, confidence, chunk_size, say, quiet=Fal
                                chunk_size=chunk_size, columns=None if columns is None else cols,
                                progress=_Percent("Allan variance, out of core", quiet))
         return allan, [names[c] for c in cols], None
-    data, names, _, rate, record = _load_timed(path, rate, columns, args, say)
+    data, names, _, rate, record, _ = _load_timed(path, rate, columns, args, say)
     say(f"{Path(path).name}: {data.shape[0]:,} samples x {data.shape[1]} channel(s) {names}")
     return allan_variance(data, rate, taus, confidence=confidence), names, record
 
@@ -506,12 +531,12 @@ def _enough_samples(path, data):
 
 def _read_gyro_log(path, columns, truth, args, say):
     """The gyro columns of a log [rate unit], their names, with `truth` (a column name) that
-    column, which is never taken as a gyro (None without it), the rate and the --time record
-    (`_load_timed`)."""
-    data, names, truth_values, rate, record = _load_timed(path, args.rate, columns, args, say,
-                                                          truth)
+    column, which is never taken as a gyro (None without it), the rate, the --time record
+    and the mask of the samples present (None unless --gaps fill; see `_load_timed`)."""
+    data, names, truth_values, rate, record, mask = _load_timed(path, args.rate, columns, args,
+                                                                say, truth)
     _enough_samples(path, data)
-    return data, names, truth_values, rate, record
+    return data, names, truth_values, rate, record, mask
 
 
 def _params_from_fit_json(path, n_gyros, unit, gyro_names=None):
@@ -554,6 +579,15 @@ def _params_from_fit_json(path, n_gyros, unit, gyro_names=None):
     return NoiseParams(N=np.asarray(n) * factor, K=np.asarray(k) * factor)
 
 
+def _longest_present(mask) -> slice:
+    """The longest run of rows in which every gyro is present."""
+    full = np.concatenate([[False], mask.all(axis=1), [False]])
+    edges = np.flatnonzero(np.diff(full.astype(np.int8)))
+    starts, stops = edges[::2], edges[1::2]
+    k = int(np.argmax(stops - starts))
+    return slice(int(starts[k]), int(stops[k]))
+
+
 def _fuse(args) -> int:
     from . import _rate_experiment as rx
     from . import units
@@ -566,8 +600,8 @@ def _fuse(args) -> int:
     units.rate_factor(args.units)
     if args.rest is not None and args.truth is None:
         raise ValueError("--rest is the rest period of a rate-table log; it needs --truth")
-    data, names, truth, rate, clock = _read_gyro_log(args.file, args.columns, args.truth, args,
-                                                     say)
+    data, names, truth, rate, clock, mask = _read_gyro_log(args.file, args.columns,
+                                                           args.truth, args, say)
     say(f"{args.file}: {data.shape[0]:,} samples x {data.shape[1]} gyro(s) {names}")
     params = _params_from_fit_json(args.params, data.shape[1], args.units, names)
     out = Path(args.out)
@@ -586,10 +620,11 @@ def _fuse(args) -> int:
         _save_figure(rx.plot_rate_table(res), out / "rate_table.png")
     else:
         q_omega = args.q_omega
-        if q_omega is None:
-            q_omega = rx.default_q_omega(data, rate, params)
+        if q_omega is None:  # from the longest stretch where every gyro is present
+            q_omega = rx.default_q_omega(data if mask is None else data[_longest_present(mask)],
+                                         rate, params)
     model = GyroArrayModel.from_noise(params, rate, q_omega)
-    res_kf = kalman_filter(model, data)
+    res_kf = kalman_filter(model, data, mask)
     omega, sd = np.asarray(res_kf.omega), np.sqrt(np.asarray(res_kf.omega_var))
     fn = fused_noise(model)
     t = np.arange(data.shape[0]) / rate
@@ -609,8 +644,9 @@ def _fuse(args) -> int:
 
     fig = Figure(figsize=(10, 4), layout="constrained")
     ax = fig.subplots()
+    shown = data if mask is None else np.where(mask, data, np.nan)  # gaps left blank
     for i, nm in enumerate(names):
-        ax.plot(t, data[:, i], lw=0.4, alpha=0.6, label=f"raw {nm}")
+        ax.plot(t, shown[:, i], lw=0.4, alpha=0.6, label=f"raw {nm}")
     ax.plot(t, omega, "k", lw=0.8, label="Kalman filter")
     ax.set_xlabel("time [s]")
     ax.set_ylabel(f"rate [{args.units}]")
@@ -795,8 +831,8 @@ def _tune(args) -> int:
                          f"held out for scoring), got {args.holdout}")
     if args.q_omega is not None and not (np.isfinite(args.q_omega) and args.q_omega > 0):
         raise ValueError(f"--q-omega must be a positive PSD [unit^2/s^3], got {args.q_omega}")
-    data, names, truth, rate, clock = _read_gyro_log(args.file, args.columns, args.truth, args,
-                                                     say)
+    data, names, truth, rate, clock, _ = _read_gyro_log(args.file, args.columns, args.truth,
+                                                        args, say)
     say(f"{args.file}: {data.shape[0]:,} samples x {data.shape[1]} gyro(s) {names}, truth "
         f"column {args.truth!r}")
     params = _params_from_fit_json(args.params, data.shape[1], args.units, names)
@@ -918,14 +954,17 @@ def _positive(text: str) -> float:
     return value
 
 
-def _timing_options(cmd) -> None:
+def _timing_options(cmd, fill: bool = False) -> None:
     cmd.add_argument("--time", help="the timestamp column (name or 0-based index): the rate "
                      "is read from it and the log checked for gaps; never taken as a channel")
     cmd.add_argument("--time-unit", choices=("s", "ms", "us", "ns"), default="s",
                      help="unit of --time (default s)")
-    cmd.add_argument("--gaps", choices=("error", "longest"), default="error",
+    cmd.add_argument("--gaps", choices=("error", "longest", "fill") if fill else (
+        "error", "longest"), default="error",
                      help="what a gap in the timestamps does: stop with an error (default), "
-                     "or analyse the longest stretch without one")
+                     "analyse the longest stretch without one" + (
+                         ", or fill it with masked samples the filter steps through"
+                         if fill else ""))
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -980,7 +1019,7 @@ def _parser() -> argparse.ArgumentParser:
     fuse = sub.add_parser("fuse", help="Kalman-fuse an array log into one rate")
     fuse.add_argument("file", help="CSV or .npy log, one column per gyro (same axis)")
     fuse.add_argument("--rate", type=_number, help="sample rate in Hz (or --time)")
-    _timing_options(fuse)
+    _timing_options(fuse, fill=True)
     fuse.add_argument("--params", required=True, help="`gyrojax fit` JSON, one channel per gyro")
     fuse.add_argument("--units", default="deg/s", help="rate unit of the log (default deg/s)")
     fuse.add_argument("--columns", help="comma-separated gyro column names or 0-based indices")

@@ -346,6 +346,37 @@ def test_fuse_scores_a_rate_table_log(tmp_path):
     assert not (tmp_path / "none").exists()
 
 
+def test_fuse_fills_a_gap_with_masked_samples(tmp_path):
+    """fuse --time --gaps fill: the samples that follow a gap land on their own slots of the
+    uniform grid, and the fused rate is the masked filter's on the log with those slots
+    missing (computed here from the log before its rows were dropped)."""
+    import gyrojax as gj
+
+    log, fit_json, z, truth, params = _rate_table_files(tmp_path, 6.0, 200.0)
+    n = len(truth)
+    t = 1.7e9 + np.arange(n) / 200.0 + np.random.default_rng(4).normal(0.0, 2e-5, n)
+    keep = np.ones(n, bool)
+    keep[300:340] = keep[700] = False  # a 0.2 s gap and a single lost sample
+    gap_log = tmp_path / "gap.csv"
+    np.savetxt(gap_log, np.column_stack([t, z])[keep], delimiter=",", header="t,g1,g2",
+               comments="", fmt=["%.7f", "%.17g", "%.17g"])
+    out = tmp_path / "fused"
+    res = run("fuse", str(gap_log), "--time", "t", "--gaps", "fill", "--params",
+              str(fit_json), "--q-omega", "10", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    assert "41 masked sample(s) fill the gaps" in res.stderr
+    fused = np.loadtxt(out / "fused.csv", delimiter=",", skiprows=1)
+    doc = json.loads((out / "fused.json").read_text())
+    assert fused.shape == (n, 3) and doc["clock"]["filled_samples"] == 41
+    model = gj.GyroArrayModel.from_noise(gj.NoiseParams(N=params.N, K=params.K), doc["fs"],
+                                         10.0)
+    mask = np.repeat(keep[:, None], 2, axis=1)
+    ref = gj.kalman_filter(model, np.where(mask, z, 0.0), mask)
+    np.testing.assert_allclose(fused[:, 1], ref.omega, rtol=0, atol=1e-9 * np.std(ref.omega))
+    # through the gap the rate is predicted: its variance grows
+    assert np.all(np.diff(fused[300:340, 2]) > 0)
+
+
 def test_fuse_bad_params_exit_cleanly(tmp_path):
     log = tmp_path / "log.csv"
     np.savetxt(log, np.zeros((100, 2)), delimiter=",")
