@@ -317,11 +317,16 @@ def _load_timed(path, rate, columns, args, say, truth=None):
             raise ValueError(f"{path}: --time names one column, got {args.time!r}")
         skip[time_col[0]] = "the --time column"
     if truth is not None:
-        if truth not in names:
-            raise ValueError(f"{path}: no column {truth!r} for --truth (columns: {names})")
-        if names.index(truth) in skip:
+        try:
+            truth_col = _parse_columns(truth, names, path)
+        except ValueError:
+            raise ValueError(f"{path}: no column {truth!r} for --truth (columns: {names}; a "
+                             "name or a 0-based index)") from None
+        if len(truth_col) != 1:
+            raise ValueError(f"{path}: --truth names one column, got {truth!r}")
+        if truth_col[0] in skip:
             raise ValueError(f"{path}: --truth and --time name the same column {truth!r}")
-        skip[names.index(truth)] = "the truth column"
+        skip[truth_col[0]] = "the truth column"
     cols = list(range(len(names))) if columns is None else _parse_columns(columns, names, path)
     if timed and columns is not None and time_col[0] in cols:
         raise ValueError(f"{path}: --columns includes the --time column {names[time_col[0]]!r}")
@@ -358,7 +363,7 @@ def _load_timed(path, rate, columns, args, say, truth=None):
             say(f"{path}: {clock.describe()}")
         record = {**clock.to_json(), "time_column": names[ti], "rows_used": [lo, hi]}
     data = np.ascontiguousarray(full[lo:hi][:, cols])
-    truth_values = None if truth is None else full[lo:hi, names.index(truth)]
+    truth_values = None if truth is None else full[lo:hi, truth_col[0]]
     return data, [names[c] for c in cols], truth_values, rate, record, None
 
 
@@ -443,27 +448,72 @@ def _allan(args) -> int:
     return 0
 
 
+def _output_stems(files) -> list[str]:
+    """One output name per file: its stem, or where stems collide, the stem with as many of
+    its folders in front as tell the files apart (d1/imu.csv, d2/imu.csv -> d1_imu, d2_imu),
+    then its extension (imu.csv, imu.npy -> imu_csv, imu_npy). The same file twice is an
+    error: its outputs would overwrite each other."""
+    paths = [Path(f).resolve() for f in files]
+    first = {}
+    for f, p in zip(files, paths):
+        if p in first:
+            raise ValueError(f"{f}: given twice (also as {first[p]})")
+        first[p] = f
+
+    def name(p, depth, ext):
+        parts = [*p.parts[len(p.parts) - 1 - depth:-1], p.stem]
+        return "_".join(parts + ([p.suffix.lstrip(".")] if ext and p.suffix else []))
+
+    stems = [p.stem for p in paths]
+    for stem in set(stems):
+        group = [i for i, st in enumerate(stems) if st == stem]
+        if len(group) == 1:
+            continue
+        deepest = max(len(paths[i].parts) for i in group)
+        for ext in (False, True):
+            tried = [[name(paths[i], d, ext) for i in group] for d in range(deepest)]
+            unique = next((t for t in tried if len(set(t)) == len(t)), None)
+            if unique is not None:
+                break
+        for i, new in zip(group, unique):
+            stems[i] = new
+    if len(set(stems)) < len(stems):
+        raise ValueError(f"the files' output names collide ({stems}); rename the files")
+    return stems
+
+
 def _fit(args) -> int:
     from fitting import fit_allan
     from fitting._report import fit_note, kalibr_values, kalibr_yaml
 
     from . import units
     from ._io import atomic_write, json_number, write_json
+    from ._noise import TERMS
     from ._plot import plot_allan
 
     units.rate_factor(args.units)
+    if args.plot_units is not None and args.plot is None:
+        raise ValueError("--plot-units sets the unit of the plots; give --plot too")
+    plot_units = args.plot_units or "deg/h"
     try:
-        units.rate_factor(args.plot_units)
+        units.rate_factor(plot_units)
     except ValueError as e:
         raise ValueError(f"--plot-units: {e}") from None
     terms = tuple(t.strip() for t in args.terms.split(","))
+    if not terms or any(t not in TERMS for t in terms):  # before the first file's Allan variance
+        raise ValueError(f"--terms must be comma-separated names from {','.join(TERMS)}, got "
+                         f"{args.terms!r}")
     for f in args.files:
         if not Path(f).exists():
             raise ValueError(f"{f}: no such file")
+    stems = _output_stems(args.files)
+    if (args.plot or args.kalibr) and stems != [Path(f).stem for f in args.files]:
+        print("gyrojax: note: files share a name; their plots and Kalibr files are named "
+              + ", ".join(f"{f} -> {st}" for f, st in zip(args.files, stems)
+                          if Path(f).stem != st), file=sys.stderr)
     bar = _Bar(3 * len(args.files), args.quiet)
     channels, kalibr_files, failures = [], {}, 0
-    for path in args.files:
-        stem = Path(path).stem
+    for path, stem in zip(args.files, stems):
         allan, names, clock = _log_allan(path, args.rate, args.columns, "log", 0.683,
                                          args.chunk_size, bar.step, args.quiet, args)
         rate = allan.fs
@@ -500,7 +550,7 @@ def _fit(args) -> int:
         if args.plot:
             for i, name in enumerate(names):
                 fig = plot_allan(allan.channel(i), models[i], unit=args.units,
-                                 display_unit=args.plot_units, names=[f"{stem}: {name}"],
+                                 display_unit=plot_units, names=[f"{stem}: {name}"],
                                  model_fs=rate, notes=[notes[i]], model_label="fitted model")
                 _save_figure(fig, Path(args.plot) / f"{stem}_{name}.png")
         if args.kalibr and axes:
@@ -553,14 +603,27 @@ def _params_from_fit_json(path, n_gyros, unit, gyro_names=None):
         raise ValueError(f"{path}: no such file (--params: a `gyrojax fit` JSON)")
     try:
         doc = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path}: not readable as JSON ({e})") from None
+    if not (isinstance(doc, dict) and isinstance(doc.get("channels"), list)
+            and all(isinstance(c, dict) for c in doc["channels"])):
+        other = next((f" (it is `gyrojax {cmd}`'s output)" for cmd, key in (
+            ("allan", "adev"), ("tune", "tuning"), ("fuse", "fused_noise_prediction"),
+            ("montecarlo", "sizes")) if isinstance(doc, dict) and key in doc), "")
+        raise ValueError(f"{path}: not a `gyrojax fit` JSON{other}: --params takes the file "
+                         "`gyrojax fit --json` writes, with a 'channels' list of fits")
+    try:
         channels = [c for c in doc["channels"] if c.get("params")]
         names = [str(c.get("name", i)) for i, c in enumerate(channels)]
         factor = units.rate_factor(doc["unit"]) / units.rate_factor(unit)
         n = [c["params"]["N"]["value"] for c in channels]
         k = [c["params"]["K"]["value"] if c["params"]["K"]["kept"] else c["params"]["K"]["upper"]
              for c in channels]
-    except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
-        raise ValueError(f"{path}: not a `gyrojax fit` JSON ({type(e).__name__}: {e})") from None
+    except (ValueError, KeyError, TypeError, AttributeError) as e:
+        what = f"no {e}" if isinstance(e, KeyError) else str(e)
+        raise ValueError(f"{path}: not a `gyrojax fit` JSON: a fitted channel's record is "
+                         f"incomplete ({what}; expected 'unit' and, per channel, 'params' with "
+                         "N and K)") from None
     if n_gyros is not None and len(channels) != n_gyros:
         raise ValueError(f"{path}: has {len(channels)} fitted channel(s), the log has {n_gyros} "
                          "gyro column(s)")
@@ -610,6 +673,7 @@ def _fuse(args) -> int:
         if not 0 < round(rest_s * rate) < data.shape[0]:
             raise ValueError(f"--rest {rest_s:g} s must be at least one sample and shorter "
                              f"than the log ({data.shape[0] / rate:g} s)")
+        _check_at_rest(truth, round(rest_s * rate), rest_s, args.units)
         res = rx.run_rate_table(data, truth, rate, params, q_omega=args.q_omega,
                                 rest_s=rest_s, unit=args.units)
         omega = res.outputs["Kalman filter"]
@@ -662,6 +726,20 @@ NOT_WORSE_TOL = 0.01  # "not worse": held-out RMSE at most 1% above the Allan-de
 ALLAN_KF, TUNED_KF = "Kalman filter, Allan-derived", "Kalman filter, tuned"
 
 
+def _check_at_rest(truth, skip, rest_s, unit):
+    """The --rest period is where the raw gyros' offsets are read (and the baselines' scores
+    depend on them): the truth must be at rest there, within 1% of its largest rate."""
+    truth = np.asarray(truth)
+    top = float(np.max(np.abs(truth)))
+    moving = np.abs(truth[:skip]) > 0.01 * top
+    if moving.any():
+        raise ValueError(
+            f"the truth column moves during the first --rest {rest_s:g} s (from data row "
+            f"{int(np.argmax(moving)) + 1}, up to {float(np.max(np.abs(truth[:skip]))):.3g} "
+            f"{unit}): that is where the raw gyros' offsets are read. Start the log at rest, "
+            "or give a --rest that ends before the motion")
+
+
 def _tune_and_score(z, truth, fs, params, *, q_omega, loss, holdout, rest_s, burn_in_s,
                     max_steps, unit, say, verbose):
     """Tune the Allan-derived filter on the first (1 - holdout) of a rate-table log and score
@@ -679,6 +757,7 @@ def _tune_and_score(z, truth, fs, params, *, q_omega, loss, holdout, rest_s, bur
         raise ValueError(f"--rest {rest_s} s ({skip} samples) must be at least one sample and "
                          f"shorter than the training part ({n_train} samples, "
                          f"{n_train / fs:g} s)")
+    _check_at_rest(truth, skip, rest_s, unit)
     if not 0 <= burn < n_train:
         raise ValueError(f"--burn-in {burn_in_s} s ({burn} samples) must lie in [0, "
                          f"{n_train / fs:g} s), the training part")
@@ -1006,7 +1085,7 @@ def _parser() -> argparse.ArgumentParser:
     fit.add_argument("--columns", help="comma-separated column names or 0-based indices")
     fit.add_argument("--json", required=True, help="output JSON with every channel's fit")
     fit.add_argument("--plot", help="folder for one PNG per channel")
-    fit.add_argument("--plot-units", default="deg/h", help="y-axis unit of the plots")
+    fit.add_argument("--plot-units", help="y-axis unit of the plots (default deg/h)")
     fit.add_argument("--kalibr", help="folder for one Kalibr <stem>.imu.yaml per file")
     fit.add_argument("--terms", default="Q,N,B,K,R", help="candidate terms (default Q,N,B,K,R)")
     fit.add_argument("--no-select", action="store_true",

@@ -28,6 +28,9 @@ def _parse_columns(spec, names: list[str], path: str) -> list[int]:
                 f"{path}: column {item!r} not found; the file has columns {names} "
                 f"(give names or 0-based indices)"
             )
+        if out[-1] in out[:-1]:  # a gyro fused with itself, two channels of one name
+            raise ValueError(f"{path}: column {names[out[-1]]!r} is selected twice "
+                             f"({spec!r})")
     return out
 
 

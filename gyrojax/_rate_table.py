@@ -76,6 +76,7 @@ def rate_table(
     levels=None,
     dwell: float = 1.0,
     values=None,
+    rest: float = 0.0,
 ) -> RateTable:
     """True-rate profile of a rate table, on the grid t_k = k / fs.
 
@@ -86,6 +87,8 @@ def rate_table(
       (peak `rate`, `frequency` [Hz]), `"steps"` (rate `levels`, each held `dwell` s, repeated),
       or `"array"` (the rate samples `values`).
     - `fs`: sample rate [Hz]; `duration`: length [s] (not for `"array"`).
+    - `rest`: seconds at rest (rate 0) that start the `duration`, the profile running after
+      them: a rate-table log starts at rest, where the gyros' offsets are read.
 
     **Returns:**
 
@@ -99,6 +102,8 @@ def rate_table(
     if profile == "array":
         if values is None:
             raise ValueError("profile 'array' needs `values`")
+        if rest:
+            raise ValueError("`rest` is for the generated profiles; start `values` with zeros")
         r = np.asarray(values, dtype=np.float64)
         if r.ndim != 1 or r.size == 0 or not np.all(np.isfinite(r)):
             raise ValueError("`values` must be a non-empty 1-D array of finite rates")
@@ -107,9 +112,15 @@ def rate_table(
         return RateTable(jnp.asarray(t), jnp.asarray(r), jnp.asarray(angle), fs)
     duration = real(duration, "duration", "a positive, finite number of seconds",
                     lambda v: v > 0)
-    n = int(round(duration * fs))
-    if n < 1:
+    rest = real(rest, "rest", "a number of seconds >= 0", lambda v: v >= 0)
+    n_all = int(round(duration * fs))
+    if n_all < 1:
         raise ValueError(f"`duration` = {duration:g} s is shorter than one sample at {fs:g} Hz")
+    n_rest = int(round(rest * fs))
+    if n_rest >= n_all:
+        raise ValueError(f"`rest` = {rest:g} s leaves no time for the profile in `duration` = "
+                         f"{duration:g} s")
+    n, duration = n_all - n_rest, duration - n_rest / fs
     t = np.arange(n) / fs
     if profile == "constant":
         r, angle = np.full(n, float(rate)), float(rate) * t
@@ -135,4 +146,7 @@ def rate_table(
         knot_t = np.append(knot_t, n_steps * dwell)
         knot_rate = np.repeat(seq, 2)
         r, angle = _piecewise_linear(knot_t, knot_rate, t)
-    return RateTable(jnp.asarray(t), jnp.asarray(r), jnp.asarray(angle), fs)
+    if n_rest:  # at rest, at the profile's starting angle
+        r = np.concatenate([np.zeros(n_rest), r])
+        angle = np.concatenate([np.full(n_rest, angle[0]), angle])
+    return RateTable(jnp.asarray(np.arange(n_all) / fs), jnp.asarray(r), jnp.asarray(angle), fs)

@@ -121,6 +121,14 @@ def test_timestamps_give_the_rate_and_a_gap_is_caught(tmp_path):
      "--truth and --time name the same column 't'"),
     (["tune", "{log}", "--time", "t", "--truth", "gx", "--columns", "gx", "--params", "{out}",
       "--out", "{dir}"], "no gyro column besides the --time column 't' and the truth column"),
+    (["allan", "{log}", "--rate", "100", "--columns", "gx,1", "--json", "{out}"],
+     "column 'gx' is selected twice ('gx,1')"),
+    (["fuse", "{log}", "--rate", "100", "--truth", "3", "--params", "{out}", "--out", "{dir}"],
+     "no column '3' for --truth (columns: ['t', 'gx', 'gy']; a name or a 0-based index)"),
+    (["fit", "{log}", "--rate", "100", "--json", "{out}", "--plot-units", "rad/s"],
+     "--plot-units sets the unit of the plots; give --plot too"),
+    (["fit", "{log}", "--rate", "100", "--json", "{out}", "--terms", "N,X"],
+     "--terms must be comma-separated names from Q,N,B,K,R, got 'N,X'"),
 ])
 def test_bad_timestamp_options(tmp_path, capsys, args, message):
     """In process (the messages; start-up is tested above): exit 2, the option named, nothing
@@ -291,6 +299,33 @@ def test_fit_writes_json_plots_and_kalibr(tmp_path):
             assert abs(c1["params"][t][k] - ref[k]) < 1e-4 * width, (t, k)
 
 
+def test_files_of_one_name_get_outputs_of_their_own(tmp_path, capsys):
+    """Plots and Kalibr files are named after each file's stem: where stems collide the
+    folders, then the extension, tell them apart, and the same file twice is refused."""
+    from gyrojax._cli import _output_stems, main
+
+    a, b = tmp_path / "d1" / "imu.csv", tmp_path / "d2" / "imu.csv"
+    assert _output_stems([a, b, tmp_path / "x.csv"]) == ["d1_imu", "d2_imu", "x"]
+    assert _output_stems([a, a.with_suffix(".npy")]) == ["imu_csv", "imu_npy"]
+    assert _output_stems([a, a.with_suffix(".npy"), b]) == ["d1_imu_csv", "d1_imu_npy",
+                                                            "d2_imu_csv"]
+    with pytest.raises(ValueError, match="given twice"):
+        _output_stems([a, tmp_path / "d2" / ".." / "d1" / "imu.csv"])
+    # end to end (in process; a one-term fit): two logs of one name, two sets of outputs
+    rng = np.random.default_rng(5)
+    for path in (a, b):
+        path.parent.mkdir()
+        np.savetxt(path, rng.standard_normal((4096, 1)), header="gx", comments="")
+    out, k, plots = tmp_path / "f.json", tmp_path / "k", tmp_path / "p"
+    assert main(["fit", str(a), str(b), "--rate", "100", "--terms", "N", "--no-select",
+                 "--json", str(out), "--kalibr", str(k), "--plot", str(plots), "--quiet"]) == 0
+    assert "d1/imu.csv -> d1_imu" in capsys.readouterr().err
+    assert sorted(p.name for p in k.iterdir()) == ["d1_imu.imu.yaml", "d2_imu.imu.yaml"]
+    assert sorted(p.name for p in plots.iterdir()) == ["d1_imu_gx.png", "d2_imu_gx.png"]
+    assert sorted(json.loads(out.read_text())["kalibr_files"].values()) == [
+        str(k / "d1_imu.imu.yaml"), str(k / "d2_imu.imu.yaml")]
+
+
 def test_fit_bad_file_leaves_no_output(tmp_path):
     bad = tmp_path / "bad.csv"
     bad.write_text("gx\n1\nnan\n")
@@ -375,6 +410,26 @@ def test_fuse_fills_a_gap_with_masked_samples(tmp_path):
     np.testing.assert_allclose(fused[:, 1], ref.omega, rtol=0, atol=1e-9 * np.std(ref.omega))
     # through the gap the rate is predicted: its variance grows
     assert np.all(np.diff(fused[300:340, 2]) > 0)
+
+
+@pytest.mark.parametrize("command", ["fuse", "tune"])
+def test_a_truth_that_moves_during_the_rest_period_is_refused(tmp_path, capsys, command):
+    """The raw gyros' offsets are read over --rest: a log whose table already turns there
+    (the public rate_table starts moving at once unless given `rest`) would score every
+    baseline against a wrong offset. The truth is given by its 0-based index here."""
+    import gyrojax as gj
+    from gyrojax._cli import main
+
+    log, fit_json, z, truth, params = _rate_table_files(tmp_path, 6.0, 200.0)
+    moving = gj.rate_table("paper", 200.0, 6.0).rate
+    np.savetxt(log, np.column_stack([moving, z]), delimiter=",", header="truth,g1,g2",
+               comments="")
+    out = tmp_path / "out"
+    assert main([command, str(log), "--rate", "200", "--params", str(fit_json), "--truth",
+                 "0", "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "the truth column moves during the first --rest 2 s (from data row 2" in err
+    assert not out.exists()
 
 
 def test_fuse_bad_params_exit_cleanly(tmp_path):

@@ -67,3 +67,22 @@ def test_user_array_and_errors():
         gj.rate_table("constant", 0.0, 1.0)
     with pytest.raises(ValueError, match="`values`"):
         gj.rate_table("array", 10.0, values=[1.0, np.nan])
+
+
+@pytest.mark.parametrize("profile", ["paper", "sinusoid", "steps", "constant"])
+def test_rest_starts_the_log_and_the_profile_follows(profile):
+    """`rest` s at rate 0 and the profile's starting angle, then the profile itself, sample
+    for sample as without rest, the total length still `duration`."""
+    plain = gj.rate_table(profile, 200.0, 18.0)
+    rested = gj.rate_table(profile, 200.0, 20.0, rest=2.0)
+    assert rested.rate.shape == (4000,) and float(rested.t[-1]) == pytest.approx(3999 / 200.0)
+    np.testing.assert_array_equal(rested.rate[:400], 0.0)
+    np.testing.assert_array_equal(rested.angle[:400], plain.angle[0])
+    np.testing.assert_array_equal(rested.rate[400:], plain.rate)
+    np.testing.assert_array_equal(rested.angle[400:], plain.angle)
+    with pytest.raises(ValueError, match="leaves no time for the profile"):
+        gj.rate_table(profile, 200.0, 2.0, rest=2.0)
+    with pytest.raises(ValueError, match="`rest` must be a number of seconds >= 0"):
+        gj.rate_table(profile, 200.0, 20.0, rest=-1.0)
+    with pytest.raises(ValueError, match="start `values` with zeros"):
+        gj.rate_table("array", 200.0, values=[0.0, 1.0], rest=1.0)
