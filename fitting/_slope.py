@@ -2,6 +2,8 @@
 
 import math
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from gyrojax import AllanVariance, NoiseParams
@@ -16,7 +18,7 @@ _READ_OFF = {
 }
 
 
-def slope_method(allan: AllanVariance, channel: int = 0) -> NoiseParams:
+def slope_method(allan: AllanVariance, channel: int | None = None) -> NoiseParams:
     """Noise coefficients read off the ADEV curve the way most tools and the paper do.
 
     For each of Q, N, K, R: the tau where the local log-log slope is closest to the term's slope
@@ -25,10 +27,23 @@ def slope_method(allan: AllanVariance, channel: int = 0) -> NoiseParams:
     term gets a value whether the data support it or not, the method's known weakness; it is the
     baseline and an initial guess, not an estimate with an uncertainty.
 
-    **Returns:** a `NoiseParams` (f0 = inf) in the data's rate unit and seconds.
+    **Arguments:** `allan`, an `AllanVariance`; `channel`, one of its channels (default: every
+    channel).
+
+    **Returns:** a `NoiseParams` (f0 = inf) in the data's rate unit and seconds: scalars for
+    one channel, one entry per channel otherwise.
     """
     check_allan(allan)
-    ch = allan.channel(channel)
+    if channel is None:
+        if allan.n_channels == 1:
+            return _read_off(allan.channel(0))
+        each = [_read_off(allan.channel(i)) for i in range(allan.n_channels)]
+        return jax.tree.map(lambda *a: jnp.stack(a), *each)
+    return _read_off(allan.channel(channel))
+
+
+def _read_off(ch: AllanVariance) -> NoiseParams:
+    """`slope_method` on one channel."""
     tau = np.asarray(ch.tau)
     adev = np.asarray(ch.adev)
     lt, la = np.log(tau), np.log(adev)

@@ -308,6 +308,8 @@ def _load_timed(path, rate, columns, args, say, truth=None):
     timed = getattr(args, "time", None) is not None
     if not timed and truth is None:
         data, names = load_log(path, columns)
+        if columns is None:
+            _refuse_time_column(path, data, names)
         return data, names, None, rate, None, None
     full, names = load_log(path, None)
     skip = {}
@@ -331,6 +333,8 @@ def _load_timed(path, rate, columns, args, say, truth=None):
     if timed and columns is not None and time_col[0] in cols:
         raise ValueError(f"{path}: --columns includes the --time column {names[time_col[0]]!r}")
     cols = [c for c in cols if c not in skip]
+    if not timed and columns is None:
+        _refuse_time_column(path, full[:, cols], [names[c] for c in cols])
     if not cols:
         raise ValueError(f"{path}: no {'gyro ' if truth else ''}column besides "
                          + " and ".join(f"{what} {names[i]!r}" for i, what in skip.items()))
@@ -365,6 +369,23 @@ def _load_timed(path, rate, columns, args, say, truth=None):
     data = np.ascontiguousarray(full[lo:hi][:, cols])
     truth_values = None if truth is None else full[lo:hi, truth_col[0]]
     return data, [names[c] for c in cols], truth_values, rate, record, None
+
+
+_TIME_NAMES = ("t", "time", "times", "timestamp", "timestamps", "stamp", "sec", "secs",
+               "seconds")
+
+
+def _refuse_time_column(path, data, names) -> None:
+    """A column named like time whose values only increase is a timestamp column: taken for
+    a gyro it would be analysed as a rate ramp, without a word."""
+    for i, name in enumerate(names):
+        base = name.strip().lower().split("[")[0].split("(")[0].strip(" _")
+        if base in _TIME_NAMES or base.startswith(("time", "t_")):
+            if data.shape[0] > 1 and np.all(np.diff(data[:, i]) > 0):
+                raise ValueError(
+                    f"{path}: column {name!r} looks like timestamps (named so, and it only "
+                    f"increases): give --time {name} to read the rate from it, or --columns to "
+                    "pick the channels")
 
 
 def _filled(data, names, clock, say, path, record, where):
@@ -687,6 +708,10 @@ def _fuse(args) -> int:
         if q_omega is None:  # from the longest stretch where every gyro is present
             q_omega = rx.default_q_omega(data if mask is None else data[_longest_present(mask)],
                                          rate, params)
+            if q_omega <= rx.Q_OMEGA_FLOOR:
+                print(f"gyrojax: note: the log shows no motion beyond the gyros' white noise, so "
+                      f"q_omega is {q_omega:g} ({args.units})^2/s^3 and the fused rate barely "
+                      "moves; give --q-omega for a log with motion", file=sys.stderr)
     model = GyroArrayModel.from_noise(params, rate, q_omega)
     res_kf = kalman_filter(model, data, mask)
     omega, sd = np.asarray(res_kf.omega), np.sqrt(np.asarray(res_kf.omega_var))
@@ -718,7 +743,9 @@ def _fuse(args) -> int:
     ax.legend(fontsize=8)
     ax.set_title(f"{Path(args.file).name}: fused rate")
     _save_figure(fig, out / "fused.png")
-    say(f"wrote {out / 'fused.csv'}, {out / 'fused.json'} and {out / 'fused.png'}")
+    written = ["fused.csv", "fused.json", "fused.png"] + (
+        ["rate_table.json", "rate_table.png"] if truth is not None else [])
+    say(f"wrote {', '.join(str(out / w) for w in written[:-1])} and {out / written[-1]}")
     return 0
 
 

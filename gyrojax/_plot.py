@@ -1,11 +1,13 @@
 """Report-ready figures (matplotlib's Agg canvas: no windows, no global pyplot state)."""
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from . import units
-from ._noise import avar_model, avar_terms
+from ._noise import NoiseParams, avar_model, avar_terms
 
 _TERM_STYLE = {
     "Q": ("quantization", "tab:purple"),
@@ -21,6 +23,22 @@ def _term_label(term: str, params_ds) -> str:
     return f"{_TERM_STYLE[term][0]}: {term} = {value:.3g} {units.DATASHEET_UNITS[term]}"
 
 
+def _model_params(params):
+    """A `NoiseParams` from `plot_allan`'s `params`: one, a fit (anything with a `.params`, as
+    `fitting.AllanFit`), or a list of either, one per channel (stacked)."""
+    if params is None or isinstance(params, NoiseParams):
+        return params
+    if isinstance(getattr(params, "params", None), NoiseParams):
+        return params.params
+    if isinstance(params, (list, tuple)) and params:
+        each = [_model_params(p) for p in params]
+        if all(isinstance(p, NoiseParams) and p.shape == () for p in each):
+            return jax.tree.map(lambda *a: jnp.stack(a), *each)
+    raise TypeError(f"`params` must be a NoiseParams (one entry per channel), a fit (e.g. "
+                    f"fitting.AllanFit) or a list of them, one per channel; got "
+                    f"{type(params).__name__}")
+
+
 def plot_allan(allan, params=None, *, unit: str = "deg/s", display_unit: str = "deg/h",
                names=None, title: str | None = None, model_fs: float | None = None,
                notes=None, model_label: str = "model") -> Figure:
@@ -29,7 +47,8 @@ def plot_allan(allan, params=None, *, unit: str = "deg/s", display_unit: str = "
     **Arguments:**
 
     - `allan`: an `AllanVariance` in `unit`.
-    - `params`: a `NoiseParams` in `unit` (one entry per channel) to draw as the model and its
+    - `params`: a `NoiseParams` in `unit` (one entry per channel), a fit
+      (`fitting.AllanFit`) or a list of fits (one per channel), drawn as the model and its
       term lines, labelled in datasheet units.
     - `display_unit`: the rate unit of the y axis.
     - `names`: channel names; `title`: figure title; `model_fs`: draw the discrete-time model.
@@ -38,6 +57,7 @@ def plot_allan(allan, params=None, *, unit: str = "deg/s", display_unit: str = "
     **Returns:** a matplotlib `Figure` (save it with `fig.savefig(path, dpi=...)`).
     """
     n_ch = allan.n_channels
+    params = _model_params(params)
     if params is not None and params.shape not in ((), (n_ch,)):
         raise ValueError(f"`params` has shape {params.shape}: one entry per channel of the "
                          f"{n_ch}-channel `allan` (or scalars)")

@@ -23,6 +23,7 @@ from ._kalman import kalman_filter
 from ._noise import NoiseParams
 
 LPF_ORDERS = (1, 2, 3, 4)
+Q_OMEGA_FLOOR = 1e-12  # [u^2/s^3]: where the data show no motion beyond the white noise
 
 
 def q_omega_from_data(z, fs: float, model_white_var: float) -> float:
@@ -30,7 +31,7 @@ def q_omega_from_data(z, fs: float, model_white_var: float) -> float:
     is q_omega dt plus twice the average's white variance, which the model knows."""
     zbar = np.mean(np.asarray(z), axis=1)
     inc = np.var(np.diff(zbar)) - 2.0 * model_white_var
-    return float(max(inc * fs, 1e-12))
+    return float(max(inc * fs, Q_OMEGA_FLOOR))
 
 
 def default_q_omega(z, fs: float, params: NoiseParams) -> float:
@@ -46,6 +47,14 @@ def score(estimate, truth, fs: float, skip: int = 0) -> dict:
     e = np.asarray(estimate, dtype=np.float64)[skip:] - np.asarray(truth)[skip:]
     return {"rmse": float(np.sqrt(np.mean(e * e))), "max_error": float(np.max(np.abs(e))),
             "angle_drift": float(np.sum(e) / fs)}
+
+
+def _lowpass_name(order, cutoff, cutoffs) -> str:
+    """The low-pass baseline's label; a cutoff at the top of the searched ones says that any
+    filtering cost more (its lag at the table's reversals) than the noise it removed."""
+    edge = ", the highest searched: its lag costs more than it removes" if (
+        cutoff >= cutoffs[-1]) else ""
+    return f"low-pass (order {order}, {cutoff:.3g} Hz{edge})"
 
 
 def lowpass_study(x, truth, fs: float, skip: int, orders=LPF_ORDERS, n_cutoffs: int = 24):
@@ -98,8 +107,7 @@ def run_rate_table(z, truth, fs: float, params: NoiseParams, *, q_omega: float |
     outputs = {f"raw gyro {i + 1}": zc[:, i] for i in range(z.shape[1])}
     outputs["average"] = avg
     outputs["min-drift combination"] = np.asarray(optimal_combination(model, zc))
-    outputs[f"low-pass (order {order}, {cutoff:.3g} Hz)"] = np.asarray(lowpass(avg, cutoff, fs,
-                                                                               order))
+    outputs[_lowpass_name(order, cutoff, cutoffs)] = np.asarray(lowpass(avg, cutoff, fs, order))
     outputs["Kalman filter"] = np.asarray(kalman_filter(model, z).omega)
     outputs["Kalman, weighted-measurement fusion"] = np.asarray(fuse(model, z, "weighted").omega)
     outputs["Kalman, track-to-track fusion"] = np.asarray(fuse(model, z, "track").omega)
@@ -155,11 +163,10 @@ def run_holdout(z, truth, fs: float, models: dict, n_train: int, *, rest_s: floa
                          f"< log ({t_len} samples)")
     zc = z - z[:skip].mean(axis=0)
     avg = zc.mean(axis=1)
-    order, cutoff, _, _ = lowpass_study(avg[:n_train], truth[:n_train], fs, skip)
+    order, cutoff, cutoffs, _ = lowpass_study(avg[:n_train], truth[:n_train], fs, skip)
     outputs = {f"raw gyro {i + 1}": zc[:, i] for i in range(z.shape[1])}
     outputs["average"] = avg
-    outputs[f"low-pass (order {order}, {cutoff:.3g} Hz)"] = np.asarray(lowpass(avg, cutoff, fs,
-                                                                               order))
+    outputs[_lowpass_name(order, cutoff, cutoffs)] = np.asarray(lowpass(avg, cutoff, fs, order))
     for name, model in models.items():
         outputs[name] = np.asarray(kalman_filter(model, z).omega)
     held = {k: score(v[n_train:], truth[n_train:], fs) for k, v in outputs.items()}
@@ -302,7 +309,9 @@ def plot_rate_table(res: RateTableResult, window_s: float = 6.0):
         ax.set_ylabel(f"rate [{u}]")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="upper right")
-    fig.suptitle(f"Rate-table test: two gyros in series, q_omega = {res.q_omega:.3g} {u}^2/s^3")
+    n = res.raw.shape[1]
+    fig.suptitle(f"Rate-table test: {n} gyro{'s' if n > 1 else ''} in series, q_omega = "
+                 f"{res.q_omega:.3g} ({u})^2/s^3")
     return fig
 
 
@@ -317,6 +326,7 @@ def rate_table_json(res: RateTableResult) -> dict:
                 "units": {"rmse": res.unit, "max_error": res.unit,
                           "angle_drift": angle_unit(res.unit)}} for k, v in res.scores.items()},
             "lowpass_study": {"order": order, "cutoff_hz": cutoff,
+                              "at_highest_cutoff": bool(cutoff >= cutoffs[-1]),
                               "cutoffs_hz": [float(c) for c in cutoffs],
                               "rmse": {str(o): [float(x) for x in row]
                                        for o, row in zip(LPF_ORDERS, table)}},

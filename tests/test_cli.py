@@ -129,6 +129,8 @@ def test_timestamps_give_the_rate_and_a_gap_is_caught(tmp_path):
      "--plot-units sets the unit of the plots; give --plot too"),
     (["fit", "{log}", "--rate", "100", "--json", "{out}", "--terms", "N,X"],
      "--terms must be comma-separated names from Q,N,B,K,R, got 'N,X'"),
+    (["allan", "{log}", "--rate", "100", "--json", "{out}"],
+     "column 't' looks like timestamps (named so, and it only increases): give --time t"),
 ])
 def test_bad_timestamp_options(tmp_path, capsys, args, message):
     """In process (the messages; start-up is tested above): exit 2, the option named, nothing
@@ -369,6 +371,10 @@ def test_fuse_scores_a_rate_table_log(tmp_path):
     assert fused.shape == (len(truth), 3)
     scores = json.loads((out / "rate_table.json").read_text())["scores"]
     assert scores["Kalman filter"]["rmse"] < scores["raw gyro 1"]["rmse"]
+    lp = json.loads((out / "rate_table.json").read_text())["lowpass_study"]
+    assert lp["at_highest_cutoff"] == (lp["cutoff_hz"] >= max(lp["cutoffs_hz"]))
+    assert any(("highest searched" in k) == lp["at_highest_cutoff"] for k in scores
+               if k.startswith("low-pass"))
     doc = json.loads((out / "fused.json").read_text())
     assert doc["fused_noise_prediction"]["N"]["unit"] == "deg/s/sqrt(Hz)"
     assert gj.GyroArrayModel  # the library the CLI wraps
@@ -430,6 +436,20 @@ def test_a_truth_that_moves_during_the_rest_period_is_refused(tmp_path, capsys, 
     err = capsys.readouterr().err
     assert "the truth column moves during the first --rest 2 s (from data row 2" in err
     assert not out.exists()
+
+
+def test_fuse_says_when_a_static_log_leaves_q_omega_at_its_floor(tmp_path, capsys):
+    from gyrojax._cli import main
+
+    log, fit_json, z, truth, params = _rate_table_files(tmp_path, 6.0, 200.0)
+    static = tmp_path / "static.csv"  # constant: its increments have less than the white part
+    np.savetxt(static, np.full((1200, 2), [0.1, -0.2]), delimiter=",", header="g1,g2",
+               comments="")
+    assert main(["fuse", str(static), "--rate", "200", "--params", str(fit_json), "--out",
+                 str(tmp_path / "out"), "--quiet"]) == 0
+    assert "shows no motion beyond the gyros' white noise" in capsys.readouterr().err
+    doc = json.loads((tmp_path / "out" / "fused.json").read_text())
+    assert doc["q_omega"]["value"] == 1e-12
 
 
 def test_fuse_bad_params_exit_cleanly(tmp_path):

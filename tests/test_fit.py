@@ -158,6 +158,17 @@ def test_bad_input():
     with pytest.raises(ValueError, match="tau index 3"):
         fitting.slope_method(zero)  # it used to return NaN or inf coefficients
     two = gj.allan_variance(np.random.default_rng(1).standard_normal((1000, 2)), FS)
+    # every channel by default (it used to read channel 0 alone), each as on its own
+    both = fitting.slope_method(two)
+    assert both.shape == (2,)
+    for c in range(2):
+        one = fitting.slope_method(two, c)
+        assert float(both.N[c]) == float(one.N) == float(fitting.slope_method(two.channel(c)).N)
+    fits = fitting.fit_allan(two)
+    gj.plot_allan(two, fits)  # a list of fits, one per channel, and one fit for one channel
+    gj.plot_allan(two.channel(1), fits[1])
+    with pytest.raises(TypeError, match=r"a fit \(e.g. fitting.AllanFit\) or a list of them"):
+        gj.plot_allan(two, "fits")
     nan2 = dataclasses.replace(two, avar=two.avar.at[4, 1].set(np.nan))
     with pytest.raises(ValueError, match="tau index 4 .*, channel 1"):
         fitting.fit_allan(nan2)
