@@ -7,6 +7,7 @@ import sys
 import time
 import warnings
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -291,84 +292,104 @@ def _npy_shape(path) -> tuple | None:
         return None
 
 
-def _load_timed(path, rate, columns, args, say, truth=None):
+class _Log(NamedTuple):
+    """A log as the commands read it (`_load_timed`)."""
+
+    data: np.ndarray  # (T, C) channels [rate unit]
+    names: list
+    truth: np.ndarray | None  # the --truth column, or None
+    rate: float  # [Hz]
+    clock: dict | None  # the --time record (a SampleClock as JSON, the rows used), or None
+    mask: np.ndarray | None  # samples present, with --gaps fill; else None
+    first_row: int  # the file's 0-based data row of data[0]
+
+
+def _load_timed(path, rate, columns, args, say, truth=None) -> _Log:
     """A log's channels (`columns`; never the --time or the `truth` column), their names, the
-    `truth` column (None without one), the rate and, with --time, the timestamps' record (a
-    `SampleClock` as JSON, with the rows used; else None).
+    `truth` column and the rate; only the columns used are read and checked.
 
     With --time the rate comes from the timestamps (checked against --rate where both are
     given), and a gap stops with an error, or with --gaps longest cuts the log to its longest
     stretch without one: a cumsum-based Allan variance, or a filter stepping at a fixed rate,
     would take the samples on either side of a gap for neighbours. With --gaps fill (`fuse`)
-    the gaps are filled with masked samples (`_filled`), returned as the last value, the
-    mask (None otherwise)."""
-    from ._clock import sample_clock
-    from ._io import _parse_columns, load_log
+    the gaps are filled with masked samples (`_filled`)."""
+    from ._clock import TIME_UNITS, sample_clock
+    from ._io import _parse_columns, read_columns
 
     timed = getattr(args, "time", None) is not None
-    if not timed and truth is None:
-        data, names = load_log(path, columns)
-        if columns is None:
-            _refuse_time_column(path, data, names)
-        return data, names, None, rate, None, None
-    full, names = load_log(path, None)
-    skip = {}
-    if timed:
-        time_col = _parse_columns(args.time, names, path)
-        if len(time_col) != 1:
-            raise ValueError(f"{path}: --time names one column, got {args.time!r}")
-        skip[time_col[0]] = "the --time column"
-    if truth is not None:
-        try:
-            truth_col = _parse_columns(truth, names, path)
-        except ValueError:
-            raise ValueError(f"{path}: no column {truth!r} for --truth (columns: {names}; a "
-                             "name or a 0-based index)") from None
-        if len(truth_col) != 1:
-            raise ValueError(f"{path}: --truth names one column, got {truth!r}")
-        if truth_col[0] in skip:
-            raise ValueError(f"{path}: --truth and --time name the same column {truth!r}")
-        skip[truth_col[0]] = "the truth column"
-    cols = list(range(len(names))) if columns is None else _parse_columns(columns, names, path)
-    if timed and columns is not None and time_col[0] in cols:
-        raise ValueError(f"{path}: --columns includes the --time column {names[time_col[0]]!r}")
-    cols = [c for c in cols if c not in skip]
-    if not timed and columns is None:
-        _refuse_time_column(path, full[:, cols], [names[c] for c in cols])
-    if not cols:
-        raise ValueError(f"{path}: no {'gyro ' if truth else ''}column besides "
-                         + " and ".join(f"{what} {names[i]!r}" for i, what in skip.items()))
-    lo, hi, record = 0, full.shape[0], None
-    if timed:
-        ti = time_col[0]
-        clock = sample_clock(full[:, ti], rate, time_unit=args.time_unit,
-                             name=f"{path}: --time column {names[ti]!r}")
-        rate = clock.rate
-        if clock.gap_rows:
-            a, b = clock.longest()
-            where = (f"the first {clock.gap_seconds[0]:.3g} s long, before data row "
-                     f"{clock.gap_rows[0] + 1}")
-            if args.gaps == "fill":
-                if truth is not None:
-                    raise ValueError(f"{path}: --gaps fill does not go with --truth: the "
-                                     "rate-table scores need every sample (--gaps longest)")
-                return _filled(full[:, cols], [names[c] for c in cols], clock, say, path,
-                               {**clock.to_json(), "time_column": names[ti]}, where)
-            if args.gaps == "error":
-                raise ValueError(
-                    f"{path}: {len(clock.gap_rows)} gap(s) in the timestamps ({where}); the "
-                    f"samples on either side of a gap are not {1 / rate:.3g} s apart. --gaps "
-                    f"longest analyses the longest stretch without one: data rows {a + 1}-{b}, "
-                    f"{(b - a) / rate:.6g} s")
-            lo, hi = a, b
-            say(f"{path}: {clock.describe()} ({where}); using data rows {lo + 1}-{hi}, "
-                f"{(hi - lo) / rate:.6g} s, the longest stretch without a gap")
-        else:
-            say(f"{path}: {clock.describe()}")
-        record = {**clock.to_json(), "time_column": names[ti], "rows_used": [lo, hi]}
-    data = np.ascontiguousarray(full[lo:hi][:, cols])
-    truth_values = None if truth is None else full[lo:hi, truth_col[0]]
-    return data, [names[c] for c in cols], truth_values, rate, record, None
+    roles = {}  # role -> the file's column index
+
+    def pick(names):
+        skip = {}
+        if timed:
+            time_col = _parse_columns(args.time, names, path)
+            if len(time_col) != 1:
+                raise ValueError(f"{path}: --time names one column, got {args.time!r}")
+            skip[time_col[0]] = "the --time column"
+            roles["time"] = time_col[0]
+        if truth is not None:
+            try:
+                truth_col = _parse_columns(truth, names, path)
+            except ValueError:
+                raise ValueError(f"{path}: no column {truth!r} for --truth (columns: {names}; "
+                                 "a name or a 0-based index)") from None
+            if len(truth_col) != 1:
+                raise ValueError(f"{path}: --truth names one column, got {truth!r}")
+            if truth_col[0] in skip:
+                raise ValueError(f"{path}: --truth and --time name the same column {truth!r}")
+            skip[truth_col[0]] = "the truth column"
+            roles["truth"] = truth_col[0]
+        cols = list(range(len(names))) if columns is None else _parse_columns(columns, names,
+                                                                                path)
+        if timed and columns is not None and roles["time"] in cols:
+            raise ValueError(f"{path}: --columns includes the --time column "
+                             f"{names[roles['time']]!r}")
+        cols = [c for c in cols if c not in skip]
+        if not cols:
+            raise ValueError(f"{path}: no {'gyro ' if truth else ''}column besides "
+                             + " and ".join(f"{what} {names[i]!r}" for i, what in skip.items()))
+        roles["channels"] = cols
+        return [*skip, *cols]
+
+    full, picked = read_columns(path, pick)
+    n_aux = len(roles) - 1  # time and truth lead, in that order
+    data, names = full[:, n_aux:], picked[n_aux:]
+    if columns is None:
+        _refuse_time_column(path, data, names)
+    truth_values = full[:, n_aux - 1] if truth is not None else None
+    if not timed:
+        return _Log(np.ascontiguousarray(data), names, truth_values, rate, None, None, 0)
+    time_name = picked[0]
+    clock = sample_clock(full[:, 0], rate, time_unit=args.time_unit,
+                         name=f"{path}: --time column {time_name!r}")
+    rate = clock.rate
+    start_s = lambda row: (full[row, 0] - full[0, 0]) * TIME_UNITS[args.time_unit]  # noqa: E731
+    record = {**clock.to_json(), "time_column": time_name}
+    lo, hi = 0, full.shape[0]
+    if clock.gap_rows:
+        a, b = clock.longest()
+        where = (f"the first {clock.gap_seconds[0]:.3g} s long, before data row "
+                 f"{clock.gap_rows[0] + 1}")
+        if args.gaps == "fill":
+            if truth is not None:
+                raise ValueError(f"{path}: --gaps fill does not go with --truth: the "
+                                 "rate-table scores need every sample (--gaps longest)")
+            return _filled(data, names, clock, say, path,
+                           {**record, "rows_used": [0, hi], "start_s": 0.0}, where)
+        if args.gaps == "error":
+            raise ValueError(
+                f"{path}: {len(clock.gap_rows)} gap(s) in the timestamps ({where}); the "
+                f"samples on either side of a gap are not {1 / rate:.3g} s apart. --gaps "
+                f"longest analyses the longest stretch without one: data rows {a + 1}-{b}, "
+                f"{(b - a) / rate:.6g} s")
+        lo, hi = a, b
+        say(f"{path}: {clock.describe()} ({where}); using data rows {lo + 1}-{hi}, "
+            f"{(hi - lo) / rate:.6g} s, the longest stretch without a gap")
+    else:
+        say(f"{path}: {clock.describe()}")
+    record.update(rows_used=[lo, hi], start_s=float(start_s(lo)))
+    return _Log(np.ascontiguousarray(data[lo:hi]), names,
+                None if truth_values is None else truth_values[lo:hi], rate, record, None, lo)
 
 
 _TIME_NAMES = ("t", "time", "times", "timestamp", "timestamps", "stamp", "sec", "secs",
@@ -402,7 +423,7 @@ def _filled(data, names, clock, say, path, record, where):
     mask[slots] = True
     added = filled.shape[0] - data.shape[0]
     say(f"{path}: {clock.describe()} ({where}); {added:,} masked sample(s) fill the gaps")
-    return filled, names, None, clock.rate, {**record, "filled_samples": added}, mask
+    return _Log(filled, names, None, clock.rate, {**record, "filled_samples": added}, mask, 0)
 
 
 def _log_allan(path, rate, columns, taus, confidence, chunk_size, say, quiet=False,
@@ -434,9 +455,10 @@ def _log_allan(path, rate, columns, taus, confidence, chunk_size, say, quiet=Fal
                                chunk_size=chunk_size, columns=None if columns is None else cols,
                                progress=_Percent("Allan variance, out of core", quiet))
         return allan, [names[c] for c in cols], None
-    data, names, _, rate, record, _ = _load_timed(path, rate, columns, args, say)
-    say(f"{Path(path).name}: {data.shape[0]:,} samples x {data.shape[1]} channel(s) {names}")
-    return allan_variance(data, rate, taus, confidence=confidence), names, record
+    log = _load_timed(path, rate, columns, args, say)
+    say(f"{Path(path).name}: {log.data.shape[0]:,} samples x {log.data.shape[1]} channel(s) "
+        f"{log.names}")
+    return allan_variance(log.data, log.rate, taus, confidence=confidence), log.names, log.clock
 
 
 def _allan(args) -> int:
@@ -481,8 +503,9 @@ def _output_stems(files) -> list[str]:
             raise ValueError(f"{f}: given twice (also as {first[p]})")
         first[p] = f
 
-    def name(p, depth, ext):
-        parts = [*p.parts[len(p.parts) - 1 - depth:-1], p.stem]
+    def name(p, depth, ext):  # the folders below the root (an absolute name would escape)
+        folders = p.parent.parts[1:]
+        parts = [*folders[len(folders) - depth:], p.stem] if depth else [p.stem]
         return "_".join(parts + ([p.suffix.lstrip(".")] if ext and p.suffix else []))
 
     stems = [p.stem for p in paths]
@@ -490,7 +513,7 @@ def _output_stems(files) -> list[str]:
         group = [i for i, st in enumerate(stems) if st == stem]
         if len(group) == 1:
             continue
-        deepest = max(len(paths[i].parts) for i in group)
+        deepest = max(len(paths[i].parent.parts) for i in group)
         for ext in (False, True):
             tried = [[name(paths[i], d, ext) for i in group] for d in range(deepest)]
             unique = next((t for t in tried if len(set(t)) == len(t)), None)
@@ -600,14 +623,12 @@ def _enough_samples(path, data):
                          f"{_MIN_FILTER_SAMPLES}")
 
 
-def _read_gyro_log(path, columns, truth, args, say):
-    """The gyro columns of a log [rate unit], their names, with `truth` (a column name) that
-    column, which is never taken as a gyro (None without it), the rate, the --time record
-    and the mask of the samples present (None unless --gaps fill; see `_load_timed`)."""
-    data, names, truth_values, rate, record, mask = _load_timed(path, args.rate, columns, args,
-                                                                say, truth)
-    _enough_samples(path, data)
-    return data, names, truth_values, rate, record, mask
+def _read_gyro_log(path, columns, truth, args, say) -> _Log:
+    """The gyro columns of a log (`_load_timed`), with `truth` (a column) that column, which
+    is never taken as a gyro; at least _MIN_FILTER_SAMPLES of them."""
+    log = _load_timed(path, args.rate, columns, args, say, truth)
+    _enough_samples(path, log.data)
+    return log
 
 
 def _params_from_fit_json(path, n_gyros, unit, gyro_names=None):
@@ -633,6 +654,12 @@ def _params_from_fit_json(path, n_gyros, unit, gyro_names=None):
             ("montecarlo", "sizes")) if isinstance(doc, dict) and key in doc), "")
         raise ValueError(f"{path}: not a `gyrojax fit` JSON{other}: --params takes the file "
                          "`gyrojax fit --json` writes, with a 'channels' list of fits")
+    if "unit" not in doc:
+        raise ValueError(f"{path}: not a `gyrojax fit` JSON: it has no 'unit'")
+    try:
+        units.rate_factor(doc["unit"])
+    except (ValueError, TypeError) as e:
+        raise ValueError(f"{path}: its 'unit': {e}") from None
     try:
         channels = [c for c in doc["channels"] if c.get("params")]
         names = [str(c.get("name", i)) for i, c in enumerate(channels)]
@@ -684,8 +711,8 @@ def _fuse(args) -> int:
     units.rate_factor(args.units)
     if args.rest is not None and args.truth is None:
         raise ValueError("--rest is the rest period of a rate-table log; it needs --truth")
-    data, names, truth, rate, clock, mask = _read_gyro_log(args.file, args.columns,
-                                                           args.truth, args, say)
+    log = _read_gyro_log(args.file, args.columns, args.truth, args, say)
+    data, names, truth, rate, clock, mask = log[:6]
     say(f"{args.file}: {data.shape[0]:,} samples x {data.shape[1]} gyro(s) {names}")
     params = _params_from_fit_json(args.params, data.shape[1], args.units, names)
     out = Path(args.out)
@@ -694,14 +721,15 @@ def _fuse(args) -> int:
         if not 0 < round(rest_s * rate) < data.shape[0]:
             raise ValueError(f"--rest {rest_s:g} s must be at least one sample and shorter "
                              f"than the log ({data.shape[0] / rate:g} s)")
-        _check_at_rest(truth, round(rest_s * rate), rest_s, args.units)
+        _check_at_rest(truth, round(rest_s * rate), rest_s, args.units, log.first_row)
         res = rx.run_rate_table(data, truth, rate, params, q_omega=args.q_omega,
                                 rest_s=rest_s, unit=args.units)
         omega = res.outputs["Kalman filter"]
         q_omega = res.q_omega
         if not args.quiet:
             print(rx.table_markdown(res), file=sys.stderr)
-        write_json(out / "rate_table.json", rx.rate_table_json(res))
+        write_json(out / "rate_table.json", {**rx.rate_table_json(res),
+                                              **({} if clock is None else {"clock": clock})})
         _save_figure(rx.plot_rate_table(res), out / "rate_table.png")
     else:
         q_omega = args.q_omega
@@ -716,7 +744,8 @@ def _fuse(args) -> int:
     res_kf = kalman_filter(model, data, mask)
     omega, sd = np.asarray(res_kf.omega), np.sqrt(np.asarray(res_kf.omega_var))
     fn = fused_noise(model)
-    t = np.arange(data.shape[0]) / rate
+    # from the log's first sample: with --gaps longest the stretch starts later
+    t = (0.0 if clock is None else clock["start_s"]) + np.arange(data.shape[0]) / rate
     table = np.column_stack([t, omega, sd])
     atomic_write(out / "fused.csv", lambda tmp: np.savetxt(
         tmp, table, delimiter=",", header=f"t_s,omega_{args.units},omega_sd_{args.units}",
@@ -753,22 +782,24 @@ NOT_WORSE_TOL = 0.01  # "not worse": held-out RMSE at most 1% above the Allan-de
 ALLAN_KF, TUNED_KF = "Kalman filter, Allan-derived", "Kalman filter, tuned"
 
 
-def _check_at_rest(truth, skip, rest_s, unit):
+def _check_at_rest(truth, skip, rest_s, unit, first_row=0):
     """The --rest period is where the raw gyros' offsets are read (and the baselines' scores
-    depend on them): the truth must be at rest there, within 1% of its largest rate."""
+    depend on them): the truth must be at rest there, within 1% of its largest rate.
+    `first_row`: the file's data row of truth[0] (with --gaps longest)."""
     truth = np.asarray(truth)
     top = float(np.max(np.abs(truth)))
     moving = np.abs(truth[:skip]) > 0.01 * top
     if moving.any():
         raise ValueError(
             f"the truth column moves during the first --rest {rest_s:g} s (from data row "
-            f"{int(np.argmax(moving)) + 1}, up to {float(np.max(np.abs(truth[:skip]))):.3g} "
+            f"{first_row + int(np.argmax(moving)) + 1}, up to "
+            f"{float(np.max(np.abs(truth[:skip]))):.3g} "
             f"{unit}): that is where the raw gyros' offsets are read. Start the log at rest, "
             "or give a --rest that ends before the motion")
 
 
 def _tune_and_score(z, truth, fs, params, *, q_omega, loss, holdout, rest_s, burn_in_s,
-                    max_steps, unit, say, verbose):
+                    max_steps, unit, say, verbose, first_row=0):
     """Tune the Allan-derived filter on the first (1 - holdout) of a rate-table log and score
     it, the tuned filter and the baselines on the held-out rest. Validates before any work."""
     from fitting import tune_filter
@@ -784,7 +815,7 @@ def _tune_and_score(z, truth, fs, params, *, q_omega, loss, holdout, rest_s, bur
         raise ValueError(f"--rest {rest_s} s ({skip} samples) must be at least one sample and "
                          f"shorter than the training part ({n_train} samples, "
                          f"{n_train / fs:g} s)")
-    _check_at_rest(truth, skip, rest_s, unit)
+    _check_at_rest(truth, skip, rest_s, unit, first_row)
     if not 0 <= burn < n_train:
         raise ValueError(f"--burn-in {burn_in_s} s ({burn} samples) must lie in [0, "
                          f"{n_train / fs:g} s), the training part")
@@ -937,15 +968,16 @@ def _tune(args) -> int:
                          f"held out for scoring), got {args.holdout}")
     if args.q_omega is not None and not (np.isfinite(args.q_omega) and args.q_omega > 0):
         raise ValueError(f"--q-omega must be a positive PSD [unit^2/s^3], got {args.q_omega}")
-    data, names, truth, rate, clock, _ = _read_gyro_log(args.file, args.columns, args.truth,
-                                                        args, say)
+    log = _read_gyro_log(args.file, args.columns, args.truth, args, say)
+    data, names, truth, rate, clock = log[:5]
     say(f"{args.file}: {data.shape[0]:,} samples x {data.shape[1]} gyro(s) {names}, truth "
         f"column {args.truth!r}")
     params = _params_from_fit_json(args.params, data.shape[1], args.units, names)
     res, held, settings = _tune_and_score(
         data, truth, rate, params, q_omega=args.q_omega, loss=args.loss,
         holdout=args.holdout, rest_s=args.rest, burn_in_s=args.burn_in,
-        max_steps=args.max_steps, unit=args.units, say=say, verbose=not args.quiet)
+        max_steps=args.max_steps, unit=args.units, say=say, verbose=not args.quiet,
+        first_row=log.first_row)
     mismatch = ("Where the gyros have noise it lacks (bias instability, quantization, "
                 "temperature drift; a K the fit dropped enters at its upper bound), the "
                 "Allan values are not the filter's best setting.")
@@ -1063,10 +1095,10 @@ def _positive(text: str) -> float:
 def _timing_options(cmd, fill: bool = False) -> None:
     cmd.add_argument("--time", help="the timestamp column (name or 0-based index): the rate "
                      "is read from it and the log checked for gaps; never taken as a channel")
-    cmd.add_argument("--time-unit", choices=("s", "ms", "us", "ns"), default="s",
+    cmd.add_argument("--time-unit", choices=("s", "ms", "us", "ns"),
                      help="unit of --time (default s)")
     cmd.add_argument("--gaps", choices=("error", "longest", "fill") if fill else (
-        "error", "longest"), default="error",
+        "error", "longest"),
                      help="what a gap in the timestamps does: stop with an error (default), "
                      "analyse the longest stretch without one" + (
                          ", or fill it with masked samples the filter steps through"
@@ -1238,10 +1270,17 @@ def _check_outputs(args):
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     _use_compilation_cache()
-    if hasattr(args, "time") and args.rate is None and args.time is None:
-        print("gyrojax: error: give the sample rate with --rate, or a timestamp column with "
-              "--time to read it from", file=sys.stderr)
-        return 2
+    if hasattr(args, "time"):
+        if args.rate is None and args.time is None:
+            print("gyrojax: error: give the sample rate with --rate, or a timestamp column "
+                  "with --time to read it from", file=sys.stderr)
+            return 2
+        given = [o for o, v in (("--time-unit", args.time_unit), ("--gaps", args.gaps)) if v]
+        if given and args.time is None:
+            print(f"gyrojax: error: {' and '.join(given)} set how --time is read; give --time "
+                  "too", file=sys.stderr)
+            return 2
+        args.time_unit, args.gaps = args.time_unit or "s", args.gaps or "error"
     if getattr(args, "rate", 1.0) is not None and getattr(args, "rate", 1.0) <= 0:
         print(f"gyrojax: error: --rate must be a positive sample rate in Hz, got {args.rate}",
               file=sys.stderr)

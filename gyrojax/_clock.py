@@ -12,6 +12,9 @@ TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
 # Largest relative difference allowed between a declared rate and the timestamps' own: clock
 # drift between a sensor and its logger is ppm to 0.1%; a wrong unit or rate is far beyond.
 RATE_TOLERANCE = 0.02
+# Most intervals that may be gaps: dropouts are rare, while a logger that stamps samples in
+# batches makes every k-th interval long (and the short ones give a rate k times too high).
+MAX_GAP_FRACTION = 0.01
 
 
 class SampleClock(eqx.Module):
@@ -101,21 +104,29 @@ def sample_clock(t, rate=None, *, time_unit: str = "s", gap: float = 1.5,
     bad = np.flatnonzero(~np.isfinite(t)) if t.dtype.kind == "f" else []
     if len(bad):
         raise ValueError(f"{name}: non-finite timestamp {t[bad[0]]} at data row {bad[0] + 1}")
+    if t.dtype.kind == "u":  # differences of unsigned integers would wrap round
+        t = t.astype(np.int64)
     # differences before scaling: epoch nanoseconds keep their resolution
     dt = np.diff(t).astype(np.float64) * TIME_UNITS[time_unit]
     back = np.flatnonzero(dt <= 0)
     if len(back):
         i = back[0]
         raise ValueError(
-            f"{name}: timestamps must increase, but data row {i + 2} has {t[i + 1]:.12g} "
-            f"after {t[i]:.12g} (a logger that stamps batches of samples repeats times: give "
-            "the rate and leave the timestamps out)")
+            f"{name}: timestamps must increase, but data row {i + 2} has {t[i + 1].item()!r} "
+            f"after {t[i].item()!r} (a logger that stamps batches of samples repeats times: "
+            "give the rate and leave the timestamps out)")
     median_rate = 1.0 / float(np.median(dt))
     if rate is not None:
         rate = real(rate, "rate", "a positive rate [Hz]", lambda v: v > 0)
         _check_rate(median_rate, rate, time_unit, name)
     nominal = 1.0 / (rate if rate is not None else median_rate)
     is_gap = dt > gap * nominal
+    if np.mean(is_gap) > MAX_GAP_FRACTION:
+        raise ValueError(
+            f"{name}: {int(np.sum(is_gap)):,} of the {dt.size:,} intervals are longer than "
+            f"{gap:g} x the nominal {_seconds(nominal)}: the timestamps are uneven (a logger "
+            "stamping samples in batches?), not a log with a few dropouts. If the samples "
+            "themselves are evenly spaced, give the rate and leave the timestamps out")
     kept = dt[~is_gap]
     measured = kept.size / float(np.sum(kept))
     if rate is not None:

@@ -57,6 +57,13 @@ def load_log(path, columns=None) -> tuple[np.ndarray, list[str]]:
     and `.npy` files of shape (T,) or (T, C). Errors name the file, row and column.
     """
     path = os.fspath(path)
+    return read_columns(path, lambda names: _parse_columns(columns, names, path))
+
+
+def read_columns(path, pick) -> tuple[np.ndarray, list[str]]:
+    """`load_log` with the columns chosen by `pick(names) -> indices` once the file's column
+    names are known: only those are converted and checked for non-finite values."""
+    path = os.fspath(path)
     if not os.path.exists(path):
         raise ValueError(f"{path}: no such file")
     if path.lower().endswith(".npy"):
@@ -104,7 +111,7 @@ def load_log(path, columns=None) -> tuple[np.ndarray, list[str]]:
             raise ValueError(f"{path}: the header has {len(names)} columns but rows have "
                              f"{data.shape[1]}")
     check_orientation(path, *data.shape)
-    cols = _parse_columns(columns, names, path)
+    cols = list(pick(names))
     return _finite_columns(path, data, cols, names, header_rows), [names[c] for c in cols]
 
 

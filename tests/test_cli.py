@@ -109,6 +109,39 @@ def test_timestamps_give_the_rate_and_a_gap_is_caught(tmp_path):
     np.testing.assert_allclose(np.array(doc["avar"]).T, np.asarray(ref.avar), rtol=1e-8)
 
 
+def test_with_time_only_the_columns_used_are_read_and_a_second_clock_is_no_gyro(tmp_path,
+                                                                                capsys):
+    """--time reads the time and the picked columns: a NaN in another column (a temperature
+    sensor that dropped out) does not stop it, as it would not without --time. A second
+    column of timestamps is refused as a channel, --time or not."""
+    from gyrojax._cli import _check_at_rest, main
+
+    n = 3000
+    t = np.arange(n) / 100.0
+    x = np.random.default_rng(6).standard_normal((n, 2))
+    temp = np.full(n, 25.0)
+    temp[17] = np.nan
+    log = tmp_path / "log.csv"
+    np.savetxt(log, np.column_stack([t, x, temp]), delimiter=",", header="t,gx,gy,temp",
+               comments="")
+    out = tmp_path / "a.json"
+    assert main(["allan", str(log), "--time", "t", "--columns", "gx,gy", "--json", str(out),
+                 "--quiet"]) == 0
+    assert json.loads(out.read_text())["channels"] == ["gx", "gy"]
+    assert main(["allan", str(log), "--time", "t", "--json", str(out), "--quiet"]) == 2
+    assert "non-finite value nan at data row 18 (file line 19), column 'temp'" in \
+        capsys.readouterr().err
+    two = tmp_path / "two.csv"
+    np.savetxt(two, np.column_stack([t, t + 1e9, x]), delimiter=",",
+               header="t,timestamp_host,gx,gy", comments="")
+    assert main(["allan", str(two), "--time", "t", "--json", str(out), "--quiet"]) == 2
+    assert "column 'timestamp_host' looks like timestamps" in capsys.readouterr().err
+    # with --gaps longest the stretch starts later: the rows named are the file's
+    truth = np.r_[np.zeros(150), np.ones(100)]
+    with pytest.raises(ValueError, match=r"from data row 651, up to 1 deg/s"):
+        _check_at_rest(truth, 200, 2.0, "deg/s", first_row=500)
+
+
 @pytest.mark.parametrize(("args", "message"), [
     (["allan", "{log}", "--json", "{out}"], "give the sample rate with --rate, or a timestamp "
                                             "column with --time"),
@@ -131,6 +164,10 @@ def test_timestamps_give_the_rate_and_a_gap_is_caught(tmp_path):
      "--terms must be comma-separated names from Q,N,B,K,R, got 'N,X'"),
     (["allan", "{log}", "--rate", "100", "--json", "{out}"],
      "column 't' looks like timestamps (named so, and it only increases): give --time t"),
+    (["allan", "{log}", "--rate", "100", "--columns", "gx", "--gaps", "longest", "--json",
+      "{out}"], "--gaps set how --time is read; give --time too"),
+    (["fuse", "{log}", "--rate", "100", "--columns", "gx", "--time-unit", "ms", "--params",
+      "{out}", "--out", "{dir}"], "--time-unit set how --time is read; give --time too"),
 ])
 def test_bad_timestamp_options(tmp_path, capsys, args, message):
     """In process (the messages; start-up is tested above): exit 2, the option named, nothing
@@ -313,6 +350,8 @@ def test_files_of_one_name_get_outputs_of_their_own(tmp_path, capsys):
                                                             "d2_imu_csv"]
     with pytest.raises(ValueError, match="given twice"):
         _output_stems([a, tmp_path / "d2" / ".." / "d1" / "imu.csv"])
+    # folders only, never the root: an absolute name would write outside --plot / --kalibr
+    assert _output_stems(["/tmp/imu.csv", "/tmp/tmp/imu.csv"]) == ["tmp_imu", "tmp_tmp_imu"]
     # end to end (in process; a one-term fit): two logs of one name, two sets of outputs
     rng = np.random.default_rng(5)
     for path in (a, b):
@@ -737,6 +776,12 @@ def test_fit_channels_are_matched_to_the_gyro_columns_by_name(tmp_path, capsys):
     assert "by position" in capsys.readouterr().err
     fit_json.write_text(json.dumps({"unit": "deg/s", "channels": ["a", "b"]}))  # not fit records
     with pytest.raises(ValueError, match="not a `gyrojax fit` JSON"):
+        _params_from_fit_json(fit_json, 2, "deg/s")
+    fit_json.write_text(json.dumps({"unit": "furlong/s", "channels": chans}))
+    with pytest.raises(ValueError, match="fit.json: its 'unit': unknown rate unit 'furlong/s'"):
+        _params_from_fit_json(fit_json, 2, "deg/s")
+    fit_json.write_text(json.dumps({"channels": chans}))
+    with pytest.raises(ValueError, match="fit.json: not a `gyrojax fit` JSON: it has no 'unit'"):
         _params_from_fit_json(fit_json, 2, "deg/s")
 
 

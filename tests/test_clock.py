@@ -11,16 +11,17 @@ import gyrojax as gj
 def test_rate_and_jitter_of_jittered_timestamps():
     """Uniform sampling at 200 Hz stamped with white jitter of sd s: the measured rate is
     (T - 1) / (t_last - t_first), off by (e_last - e_first) / duration, sd sqrt(2) s /
-    duration; each interval deviates by e_(i+1) - e_i, rms sqrt(2) s, whose sample rms has
-    relative sd 1/sqrt(2 (T - 1)) (about 0.5% here; the intervals' correlation changes that
-    little). Tolerances: 5 of those sds."""
+    duration; each interval deviates by e_(i+1) - e_i, rms sqrt(2) s. Neighbouring intervals
+    correlate by -1/2 (an MA(1) series), so the sample variance has relative sd
+    sqrt(2 (1 + 2/4) / (T - 1)) and the rms half that, sqrt(3 / (4 (T - 1))) (0.6% here).
+    Tolerances: 5 of those sds."""
     n, fs, s = 20_000, 200.0, 1e-4
     t = 1.7e9 + np.arange(n) / fs + np.random.default_rng(0).normal(0.0, s, n)
     clock = gj.sample_clock(t)
     duration = (n - 1) / fs
     assert abs(clock.measured_rate / fs - 1) < 5 * math.sqrt(2) * s / duration
     assert clock.rate == clock.measured_rate
-    assert clock.jitter == pytest.approx(math.sqrt(2) * s, rel=5 / math.sqrt(2 * (n - 1)))
+    assert clock.jitter == pytest.approx(math.sqrt(2) * s, rel=5 * math.sqrt(3 / (4 * (n - 1))))
     assert clock.gap_rows == () and clock.segments == [(0, n)] and clock.missing == 0
     assert "no gaps" in clock.describe()
     # a declared rate within 2% is kept as the rate; the measured one is reported beside it
@@ -67,6 +68,15 @@ def test_integer_epoch_nanoseconds_keep_their_resolution():
     (np.arange(100) * 1.0, {"time_unit": "min"}, r"time unit must be one of"),
     (np.arange(100) * 1.0, {"gap": 1.0}, r"`gap` must be a factor above 1"),
     (np.ones((3, 2)), {}, r"one numeric column of timestamps"),
+    # unsigned integers: the difference 15 - 20 must not wrap round to a 4e9 gap
+    (np.array([0, 10, 20, 15, 30], np.uint32), {"time_unit": "ms"}, r"data row 4 has 15 after 20"),
+    # epoch nanoseconds printed in full, not as 1.7e+18 after 1.7e+18
+    (np.int64(1_700_000_000_000_000_000) + np.array([0, 10, 10, 20]), {"time_unit": "ns"},
+     r"data row 3 has 1700000000000000010 after 1700000000000000010"),
+    # stamped in pairs: the short intervals alone would give a rate 100x too high
+    ((np.arange(2001) // 2) * 0.01 + (np.arange(2001) % 2) * 1e-4, {},
+     r"1,000 of the 2,000 intervals are longer .* uneven \(a logger stamping samples in "
+     r"batches\?\)"),
 ])
 def test_bad_timestamps_are_named(t, kwargs, match):
     with pytest.raises(ValueError, match=match):
