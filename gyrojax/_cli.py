@@ -531,7 +531,7 @@ def _fit(args) -> int:
     from fitting._report import fit_note, kalibr_values, kalibr_yaml
 
     from . import units
-    from ._io import atomic_write, json_number, write_json
+    from ._io import _parse_columns, atomic_write, column_names, json_number, write_json
     from ._noise import TERMS
     from ._plot import plot_allan
 
@@ -547,9 +547,11 @@ def _fit(args) -> int:
     if not terms or any(t not in TERMS for t in terms):  # before the first file's Allan variance
         raise ValueError(f"--terms must be comma-separated names from {','.join(TERMS)}, got "
                          f"{args.terms!r}")
-    for f in args.files:
-        if not Path(f).exists():
-            raise ValueError(f"{f}: no such file")
+    for f in args.files:  # every file's column options, before the first file's minutes
+        names = column_names(f)
+        for value in (args.columns, args.time):
+            if value is not None:
+                _parse_columns(value, names, f)
     stems = _output_stems(args.files)
     if (args.plot or args.kalibr) and stems != [Path(f).stem for f in args.files]:
         print("gyrojax: note: files share a name; their plots and Kalibr files are named "

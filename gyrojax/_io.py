@@ -60,6 +60,44 @@ def load_log(path, columns=None) -> tuple[np.ndarray, list[str]]:
     return read_columns(path, lambda names: _parse_columns(columns, names, path))
 
 
+def _csv_header(path) -> tuple[list[str], str | None, int]:
+    """A CSV's column names (col0, col1, ... without a header line), delimiter and number of
+    header lines, from its first line."""
+    if path.lower().endswith(".npz"):
+        raise ValueError(f"{path}: .npz archives are not read; save the log with np.save "
+                         "as a (T, C) .npy")
+    with open(path, encoding="utf-8", errors="replace") as f:
+        first = f.readline()
+    if not first.strip():
+        raise ValueError(f"{path}: the first line is empty (expected a header or data)")
+    delimiter = next((d for d in (",", ";", "\t") if d in first), None)
+    tokens = _cells(first, delimiter)
+    numeric = [_is_number(t) for t in tokens]
+    if any(numeric) and not all(numeric):
+        raise ValueError(f"{path}: line 1 mixes numbers and names ({tokens}): a header "
+                         "line holds only names, a data line only numbers")
+    has_header = not all(numeric)
+    if has_header and len(set(tokens)) < len(tokens):
+        raise ValueError(f"{path}: the header names a column twice ({tokens})")
+    names = tokens if has_header else [f"col{i}" for i in range(len(tokens))]
+    return names, delimiter, 1 if has_header else 0
+
+
+def column_names(path) -> list[str]:
+    """A log's column names from its header alone (a `.npy`'s shape, a CSV's first line):
+    a batch checks its column options against every file before the first one's work."""
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise ValueError(f"{path}: no such file")
+    if not path.lower().endswith(".npy"):
+        return _csv_header(path)[0]
+    try:
+        shape = np.load(path, mmap_mode="r", allow_pickle=False).shape
+    except (ValueError, OSError) as e:
+        raise ValueError(f"{path}: not a readable .npy file ({e})") from None
+    return [f"col{i}" for i in range(1 if len(shape) == 1 else int(np.prod(shape[1:])))]
+
+
 def read_columns(path, pick) -> tuple[np.ndarray, list[str]]:
     """`load_log` with the columns chosen by `pick(names) -> indices` once the file's column
     names are known: only those are converted and checked for non-finite values."""
@@ -80,24 +118,7 @@ def read_columns(path, pick) -> tuple[np.ndarray, list[str]]:
         names = [f"col{i}" for i in range(data.shape[1])]
         header_rows = 0
     else:
-        if path.lower().endswith(".npz"):
-            raise ValueError(f"{path}: .npz archives are not read; save the log with np.save "
-                             "as a (T, C) .npy")
-        with open(path, encoding="utf-8", errors="replace") as f:
-            first = f.readline()
-        if not first.strip():
-            raise ValueError(f"{path}: the first line is empty (expected a header or data)")
-        delimiter = next((d for d in (",", ";", "\t") if d in first), None)
-        tokens = _cells(first, delimiter)
-        numeric = [_is_number(t) for t in tokens]
-        if any(numeric) and not all(numeric):
-            raise ValueError(f"{path}: line 1 mixes numbers and names ({tokens}): a header "
-                             "line holds only names, a data line only numbers")
-        has_header = not all(numeric)
-        if has_header and len(set(tokens)) < len(tokens):
-            raise ValueError(f"{path}: the header names a column twice ({tokens})")
-        names = tokens if has_header else [f"col{i}" for i in range(len(tokens))]
-        header_rows = 1 if has_header else 0
+        names, delimiter, header_rows = _csv_header(path)
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # "input contained no data": checked below

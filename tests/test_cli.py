@@ -367,6 +367,22 @@ def test_files_of_one_name_get_outputs_of_their_own(tmp_path, capsys):
         str(k / "d1_imu.imu.yaml"), str(k / "d2_imu.imu.yaml")]
 
 
+def test_fit_checks_every_files_columns_before_the_first_fit(tmp_path, capsys):
+    """A batch stops at once, naming the file, when a later file lacks a picked column, not
+    after the earlier files' Allan variances and fits."""
+    from gyrojax._cli import main
+
+    first, second = tmp_path / "a.csv", tmp_path / "b.csv"
+    np.savetxt(first, np.random.default_rng(7).standard_normal((4096, 2)), delimiter=",",
+               header="gx,gy", comments="")
+    second.write_text("gx,gz\n1,2\n3,4\n")
+    assert main(["fit", str(first), str(second), "--rate", "100", "--columns", "gx,gy",
+                 "--json", str(tmp_path / "f.json")]) == 2
+    err = capsys.readouterr().err
+    assert "b.csv: column 'gy' not found; the file has columns ['gx', 'gz']" in err
+    assert "Allan deviation" not in err and not (tmp_path / "f.json").exists()
+
+
 def test_fit_bad_file_leaves_no_output(tmp_path):
     bad = tmp_path / "bad.csv"
     bad.write_text("gx\n1\nnan\n")
