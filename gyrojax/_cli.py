@@ -292,6 +292,9 @@ def _npy_shape(path) -> tuple | None:
         return None
 
 
+_JITTER_NOTE = 0.05  # rms interval jitter, as a fraction of 1/rate, that earns a note
+
+
 class _Log(NamedTuple):
     """A log as the commands read it (`_load_timed`)."""
 
@@ -363,6 +366,11 @@ def _load_timed(path, rate, columns, args, say, truth=None) -> _Log:
     clock = sample_clock(full[:, 0], rate, time_unit=args.time_unit,
                          name=f"{path}: --time column {time_name!r}")
     rate = clock.rate
+    if clock.jitter * rate > _JITTER_NOTE:
+        print(f"gyrojax: note: {path}: the sample intervals jitter by "
+              f"{100 * clock.jitter * rate:.0f}% of 1/rate (rms); if the samples themselves are "
+              "that uneven, not only their stamps, the shortest taus of the Allan variance "
+              "are not reliable", file=sys.stderr)
     start_s = lambda row: (full[row, 0] - full[0, 0]) * TIME_UNITS[args.time_unit]  # noqa: E731
     record = {**clock.to_json(), "time_column": time_name}
     lo, hi = 0, full.shape[0]

@@ -128,6 +128,13 @@ def test_with_time_only_the_columns_used_are_read_and_a_second_clock_is_no_gyro(
     assert main(["allan", str(log), "--time", "t", "--columns", "gx,gy", "--json", str(out),
                  "--quiet"]) == 0
     assert json.loads(out.read_text())["channels"] == ["gx", "gy"]
+    assert "jitter" not in capsys.readouterr().err
+    jittery = tmp_path / "jittery.csv"  # intervals jittered by 10% rms (+-0.16%: "10%")
+    noisy_t = t + np.random.default_rng(8).normal(0.0, 0.1 / 100.0 / np.sqrt(2), n)
+    np.savetxt(jittery, np.column_stack([noisy_t, x]), delimiter=",", header="t,gx,gy",
+               comments="")
+    assert main(["allan", str(jittery), "--time", "t", "--json", str(out), "--quiet"]) == 0
+    assert "the sample intervals jitter by 10% of 1/rate (rms)" in capsys.readouterr().err
     assert main(["allan", str(log), "--time", "t", "--json", str(out), "--quiet"]) == 2
     assert "non-finite value nan at data row 18 (file line 19), column 'temp'" in \
         capsys.readouterr().err
