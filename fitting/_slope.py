@@ -2,8 +2,6 @@
 
 import math
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from gyrojax import AllanVariance, NoiseParams
@@ -37,8 +35,8 @@ def slope_method(allan: AllanVariance, channel: int | None = None) -> NoiseParam
     if channel is None:
         if allan.n_channels == 1:
             return _read_off(allan.channel(0))
-        each = [_read_off(allan.channel(i)) for i in range(allan.n_channels)]
-        return jax.tree.map(lambda *a: jnp.stack(a), *each)
+        return NoiseParams.stack([_read_off(allan.channel(i))
+                                  for i in range(allan.n_channels)])
     return _read_off(allan.channel(channel))
 
 

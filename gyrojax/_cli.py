@@ -248,7 +248,7 @@ def _demo_fit(allan, names, out, duration, say):
         {"name": a, "terms": list(auto[a].terms), "status": auto[a].status,
          "params": auto[a].to_json("deg/s"),
          "paper_model": paper_model[a].to_json("deg/s")} for a in names]})
-    fig = plot_allan(allan, _stack_params(paper_model, names), unit="deg/s",
+    fig = plot_allan(allan, [paper_model[a] for a in names], unit="deg/s",
                      display_unit="deg/h", model_fs=allan.fs, model_label="fitted N+B+K model",
                      names=[f"AM-GYRO V02, {a} axis (simulated)" for a in names],
                      notes=[fit_note(paper_model[a], "deg/s") for a in names],
@@ -256,14 +256,6 @@ def _demo_fit(allan, names, out, duration, say):
     _save_figure(fig, out / "fit.png")
     say(f"wrote {out / 'fit.png'}, {out / 'fit.json'} and {out / 'table3.md'}")
     return paper_model
-
-
-def _stack_params(fits, names):
-    """One NoiseParams with an entry per axis, from per-axis fits."""
-    from ._noise import FIELDS, NoiseParams
-
-    return NoiseParams(**{f: np.array([float(getattr(fits[a].params, f)) for a in names])
-                          for f in FIELDS})
 
 
 def _params_json(params, unit, names):
@@ -442,7 +434,7 @@ def _log_allan(path, rate, columns, taus, confidence, chunk_size, say, quiet=Fal
     None."""
     from ._allan import allan_variance
     from ._allan_stream import DEFAULT_CHUNK, check_chunk_size
-    from ._io import _parse_columns
+    from ._io import _parse_columns, column_names
 
     shape = _npy_shape(path) if str(path).lower().endswith(".npy") else None
     if chunk_size is not None and shape is None:
@@ -455,7 +447,7 @@ def _log_allan(path, rate, columns, taus, confidence, chunk_size, say, quiet=Fal
         raise ValueError(f"{path}: --time reads the whole log into memory, and this one is read "
                          "out of core; give --rate and leave out --time")
     if out_of_core:
-        names = [f"col{i}" for i in range(1 if len(shape) == 1 else shape[1])]
+        names = column_names(path)
         cols = _parse_columns(columns, names, str(path))
         say(f"{Path(path).name}: {shape[0]:,} samples x {len(cols)} channel(s), read out of "
             f"core in chunks of {chunk_size or DEFAULT_CHUNK:,} samples")

@@ -95,6 +95,11 @@ def column_names(path) -> list[str]:
         shape = np.load(path, mmap_mode="r", allow_pickle=False).shape
     except (ValueError, OSError) as e:
         raise ValueError(f"{path}: not a readable .npy file ({e})") from None
+    return _npy_names(shape)
+
+
+def _npy_names(shape) -> list[str]:
+    """col0, col1, ...: a (T,) or (T, C) array's columns."""
     return [f"col{i}" for i in range(1 if len(shape) == 1 else int(np.prod(shape[1:])))]
 
 
@@ -115,7 +120,7 @@ def read_columns(path, pick) -> tuple[np.ndarray, list[str]]:
         if data.size == 0:
             raise ValueError(f"{path}: no data (shape {data.shape})")
         data = data.reshape(data.shape[0], -1)
-        names = [f"col{i}" for i in range(data.shape[1])]
+        names = _npy_names(data.shape)
         header_rows = 0
     else:
         names, delimiter, header_rows = _csv_header(path)

@@ -82,6 +82,12 @@ class NoiseParams(eqx.Module):
             return p
         return NoiseParams(**{f: getattr(p, f)[i] for f in FIELDS})
 
+    @staticmethod
+    def stack(each) -> "NoiseParams":
+        """One `NoiseParams` with an entry per element of `each` (one gyro's each), field by
+        field: the inverse of `select`."""
+        return NoiseParams(**{f: jnp.stack([getattr(p, f) for p in each]) for f in FIELDS})
+
 
 def check_params(params, name: str = "params") -> None:
     """Refuse what no noise model is: a field that is NaN, infinite or negative (f0 may be

@@ -1,7 +1,5 @@
 """Report-ready figures (matplotlib's Agg canvas: no windows, no global pyplot state)."""
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
@@ -33,7 +31,7 @@ def _model_params(params):
     if isinstance(params, (list, tuple)) and params:
         each = [_model_params(p) for p in params]
         if all(isinstance(p, NoiseParams) and p.shape == () for p in each):
-            return jax.tree.map(lambda *a: jnp.stack(a), *each)
+            return NoiseParams.stack(each)
     raise TypeError(f"`params` must be a NoiseParams (one entry per channel), a fit (e.g. "
                     f"fitting.AllanFit) or a list of them, one per channel; got "
                     f"{type(params).__name__}")
