@@ -126,6 +126,10 @@ def test_vector_params_and_vmap_agree():
     np.testing.assert_allclose(batch, mapped, rtol=1e-14)
     for i in range(3):
         np.testing.assert_allclose(batch[:, i], gj.avar_model(p.select(i), tau, fs=100.0))
+    # stack is select's inverse, field by field (B broadcast to one entry per gyro)
+    again = gj.NoiseParams.stack([p.select(i) for i in range(3)])
+    for f in ("Q", "N", "B", "K", "R", "f0"):
+        np.testing.assert_array_equal(getattr(again, f), getattr(p.broadcast(), f))
 
 
 def test_psd_model_terms():
