@@ -297,6 +297,7 @@ class _Log(NamedTuple):
     clock: dict | None  # the --time record (a SampleClock as JSON, the rows used), or None
     mask: np.ndarray | None  # samples present, with --gaps fill; else None
     first_row: int  # the file's 0-based data row of data[0]
+    truth_name: str | None = None  # the --truth column's name (the option may be an index)
 
 
 def _load_timed(path, rate, columns, args, say, truth=None) -> _Log:
@@ -352,8 +353,10 @@ def _load_timed(path, rate, columns, args, say, truth=None) -> _Log:
     if columns is None:
         _refuse_time_column(path, data, names)
     truth_values = full[:, n_aux - 1] if truth is not None else None
+    truth_name = picked[n_aux - 1] if truth is not None else None
     if not timed:
-        return _Log(np.ascontiguousarray(data), names, truth_values, rate, None, None, 0)
+        return _Log(np.ascontiguousarray(data), names, truth_values, rate, None, None, 0,
+                    truth_name)
     time_name = picked[0]
     clock = sample_clock(full[:, 0], rate, time_unit=args.time_unit,
                          name=f"{path}: --time column {time_name!r}")
@@ -389,7 +392,8 @@ def _load_timed(path, rate, columns, args, say, truth=None) -> _Log:
         say(f"{path}: {clock.describe()}")
     record.update(rows_used=[lo, hi], start_s=float(start_s(lo)))
     return _Log(np.ascontiguousarray(data[lo:hi]), names,
-                None if truth_values is None else truth_values[lo:hi], rate, record, None, lo)
+                None if truth_values is None else truth_values[lo:hi], rate, record, None, lo,
+                truth_name)
 
 
 _TIME_NAMES = ("t", "time", "times", "timestamp", "timestamps", "stamp", "sec", "secs",
@@ -973,7 +977,7 @@ def _tune(args) -> int:
     log = _read_gyro_log(args.file, args.columns, args.truth, args, say)
     data, names, truth, rate, clock = log[:5]
     say(f"{args.file}: {data.shape[0]:,} samples x {data.shape[1]} gyro(s) {names}, truth "
-        f"column {args.truth!r}")
+        f"column {log.truth_name!r}")
     params = _params_from_fit_json(args.params, data.shape[1], args.units, names)
     res, held, settings = _tune_and_score(
         data, truth, rate, params, q_omega=args.q_omega, loss=args.loss,
@@ -987,7 +991,7 @@ def _tune(args) -> int:
     report, verdict = _tune_report(
         out, "tune", f"Learned noise tuning: {Path(args.file).name}", res, held, settings,
         args.units, mismatch, {"file": str(args.file), "params_file": str(args.params),
-                               "gyros": names, "truth_column": args.truth,
+                               "gyros": names, "truth_column": log.truth_name,
                                **({} if clock is None else {"clock": clock})})
     if not args.quiet:
         print(report, file=sys.stderr)

@@ -562,11 +562,12 @@ def test_tune_scores_the_held_out_part(tmp_path):
     fs, rest = 200.0, 400
     log, fit_json, z, truth, params = _rate_table_files(tmp_path, 100.0, fs)
     out = tmp_path / "tuned"
-    res = run("tune", str(log), "--rate", "200", "--truth", "truth", "--params", str(fit_json),
-              "--out", str(out))
+    res = run("tune", str(log), "--rate", "200", "--truth", "0", "--params", str(fit_json),
+              "--out", str(out))  # the truth column by its index: recorded by its name
     assert res.returncode == 0, res.stderr
     assert "evaluation" in res.stderr and "Traceback" not in res.stderr  # the loss progress
     doc = json.loads((out / "tune.json").read_text())
+    assert doc["truth_column"] == "truth" and "truth column 'truth'" in res.stderr
     tune = doc["tuning"]
     assert tune["status"] == "success" and tune["loss"] == "tracking"
     p = tune["params"]
