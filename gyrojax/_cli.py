@@ -3,6 +3,7 @@
 import argparse
 import math
 import os
+import shlex
 import sys
 import time
 import warnings
@@ -300,6 +301,102 @@ class _Log(NamedTuple):
     truth_name: str | None = None  # the --truth column's name (the option may be an index)
 
 
+def _column_roles(path, names, columns, args, truth=None) -> dict:
+    """The file's column index of each role: "time" (--time), "truth" (`truth`) and
+    "channels" (`columns`, or every other column); errors name the file and the column."""
+    from ._io import _parse_columns
+
+    timed = getattr(args, "time", None) is not None
+    roles = {}
+    skip = {}
+    if timed:
+        time_col = _parse_columns(args.time, names, path)
+        if len(time_col) != 1:
+            raise ValueError(f"{path}: --time names one column, got {args.time!r}")
+        skip[time_col[0]] = "the --time column"
+        roles["time"] = time_col[0]
+    if truth is not None:
+        try:
+            truth_col = _parse_columns(truth, names, path)
+        except ValueError:
+            raise ValueError(f"{path}: no column {truth!r} for --truth (columns: {names}; "
+                             "a name or a 0-based index)") from None
+        if len(truth_col) != 1:
+            raise ValueError(f"{path}: --truth names one column, got {truth!r}")
+        if truth_col[0] in skip:
+            raise ValueError(f"{path}: --truth and --time name the same column {truth!r}")
+        skip[truth_col[0]] = "the truth column"
+        roles["truth"] = truth_col[0]
+    cols = list(range(len(names))) if columns is None else _parse_columns(columns, names,
+                                                                            path)
+    if timed and columns is not None and roles["time"] in cols:
+        raise ValueError(f"{path}: --columns includes the --time column "
+                         f"{names[roles['time']]!r}")
+    cols = [c for c in cols if c not in skip]
+    if not cols:
+        raise ValueError(f"{path}: no {'gyro ' if truth else ''}column besides "
+                         + " and ".join(f"{what} {names[i]!r}" for i, what in skip.items()))
+    roles["channels"] = cols
+    return roles
+
+
+def _header_units(path, names, roles, args) -> None:
+    """The units the header gives (in brackets: 'w_x [rad s^-1]', '#timestamp [ns]') for the
+    columns used, against --units and --time-unit. A header unit fills in an option not given
+    (with a note); one that contradicts it, or a channel the header calls an acceleration, a
+    temperature, raw counts or a time, is an error: analysed as a rate in --units it would give
+    numbers off by the unit's factor, without a word. The first file to give a unit sets it
+    for the files after it."""
+    from .units import header_unit
+
+    used = roles["channels"] + ([roles["truth"]] if "truth" in roles else [])
+    rates = {}
+    for i in used:
+        kind, unit = header_unit(names[i]) or (None, None)
+        if kind == "rate":
+            rates.setdefault(unit, names[i])
+        elif kind == "time":
+            raise ValueError(
+                f"{path}: column {names[i]!r} holds times ({unit}) by its header, not an angular "
+                f"rate: give --time {shlex.quote(names[i])} to read the rate from it, or "
+                "--columns to pick the gyro columns")
+        elif kind is not None:
+            raise ValueError(
+                f"{path}: column {names[i]!r} holds {kind} ({unit}) by its header, not an "
+                "angular rate; pick the gyro columns with --columns")
+    if len(rates) > 1:
+        raise ValueError(f"{path}: the headers of the columns used give different rate units ("
+                         + ", ".join(f"{n!r}: {u}" for u, n in rates.items())
+                         + "); convert them to one unit first")
+    if "time" in roles:
+        kind, unit = header_unit(names[roles["time"]]) or (None, None)
+        if kind not in (None, "time"):
+            raise ValueError(f"{path}: the --time column {names[roles['time']]!r} holds {kind} "
+                             f"({unit}) by its header, not timestamps")
+        if kind == "time":
+            _adopt(args, "time_unit", unit, names[roles["time"]], path)
+    if rates:
+        (unit, name), = rates.items()
+        _adopt(args, "units", unit, name, path)
+
+
+def _adopt(args, option, unit, column, path) -> None:
+    """Take a header's `unit` for `option` (--units or --time-unit) where neither the command
+    line nor an earlier file has set it; an error where it disagrees."""
+    flag = "--" + option.replace("_", "-")
+    source = getattr(args, option + "_source", flag)
+    if source is None:
+        setattr(args, option, unit)
+        setattr(args, option + "_source", f"the header of {path}")
+        if not getattr(args, "quiet", False):
+            print(f"gyrojax: note: {flag} {unit}, from {path}'s header ({column!r})",
+                  file=sys.stderr)
+    elif getattr(args, option) != unit:
+        raise ValueError(f"{path}: the header gives column {column!r} in {unit}, but "
+                         f"{source} says {getattr(args, option)}; give {flag} {unit} (or "
+                         "convert the column)")
+
+
 def _load_timed(path, rate, columns, args, say, truth=None) -> _Log:
     """A log's channels (`columns`; never the --time or the `truth` column), their names, the
     `truth` column and the rate; only the columns used are read and checked.
@@ -310,42 +407,15 @@ def _load_timed(path, rate, columns, args, say, truth=None) -> _Log:
     would take the samples on either side of a gap for neighbours. With --gaps fill (`fuse`)
     the gaps are filled with masked samples (`_filled`)."""
     from ._clock import TIME_UNITS, sample_clock
-    from ._io import _parse_columns, read_columns
+    from ._io import exact_integer_column, read_columns
 
     timed = getattr(args, "time", None) is not None
-    roles = {}  # role -> the file's column index
+    roles = {}
 
     def pick(names):
-        skip = {}
-        if timed:
-            time_col = _parse_columns(args.time, names, path)
-            if len(time_col) != 1:
-                raise ValueError(f"{path}: --time names one column, got {args.time!r}")
-            skip[time_col[0]] = "the --time column"
-            roles["time"] = time_col[0]
-        if truth is not None:
-            try:
-                truth_col = _parse_columns(truth, names, path)
-            except ValueError:
-                raise ValueError(f"{path}: no column {truth!r} for --truth (columns: {names}; "
-                                 "a name or a 0-based index)") from None
-            if len(truth_col) != 1:
-                raise ValueError(f"{path}: --truth names one column, got {truth!r}")
-            if truth_col[0] in skip:
-                raise ValueError(f"{path}: --truth and --time name the same column {truth!r}")
-            skip[truth_col[0]] = "the truth column"
-            roles["truth"] = truth_col[0]
-        cols = list(range(len(names))) if columns is None else _parse_columns(columns, names,
-                                                                                path)
-        if timed and columns is not None and roles["time"] in cols:
-            raise ValueError(f"{path}: --columns includes the --time column "
-                             f"{names[roles['time']]!r}")
-        cols = [c for c in cols if c not in skip]
-        if not cols:
-            raise ValueError(f"{path}: no {'gyro ' if truth else ''}column besides "
-                             + " and ".join(f"{what} {names[i]!r}" for i, what in skip.items()))
-        roles["channels"] = cols
-        return [*skip, *cols]
+        roles.update(_column_roles(path, names, columns, args, truth))
+        _header_units(path, names, roles, args)
+        return [roles[r] for r in ("time", "truth") if r in roles] + roles["channels"]
 
     full, picked = read_columns(path, pick)
     n_aux = len(roles) - 1  # time and truth lead, in that order
@@ -358,7 +428,8 @@ def _load_timed(path, rate, columns, args, say, truth=None) -> _Log:
         return _Log(np.ascontiguousarray(data), names, truth_values, rate, None, None, 0,
                     truth_name)
     time_name = picked[0]
-    clock = sample_clock(full[:, 0], rate, time_unit=args.time_unit,
+    stamps = exact_integer_column(path, roles["time"], full[:, 0])
+    clock = sample_clock(stamps, rate, time_unit=args.time_unit,
                          name=f"{path}: --time column {time_name!r}")
     rate = clock.rate
     if clock.jitter * rate > _JITTER_NOTE:
@@ -366,7 +437,7 @@ def _load_timed(path, rate, columns, args, say, truth=None) -> _Log:
               f"{100 * clock.jitter * rate:.0f}% of 1/rate (rms); if the samples themselves are "
               "that uneven, not only their stamps, the shortest taus of the Allan variance "
               "are not reliable", file=sys.stderr)
-    start_s = lambda row: (full[row, 0] - full[0, 0]) * TIME_UNITS[args.time_unit]  # noqa: E731
+    start_s = lambda row: float(stamps[row] - stamps[0]) * TIME_UNITS[args.time_unit]  # noqa: E731
     record = {**clock.to_json(), "time_column": time_name}
     lo, hi = 0, full.shape[0]
     if clock.gap_rows:
@@ -403,14 +474,16 @@ _TIME_NAMES = ("t", "time", "times", "timestamp", "timestamps", "stamp", "sec", 
 def _refuse_time_column(path, data, names) -> None:
     """A column named like time whose values only increase is a timestamp column: taken for
     a gyro it would be analysed as a rate ramp, without a word."""
+    from .units import split_header_unit
+
     for i, name in enumerate(names):
-        base = name.strip().lower().split("[")[0].split("(")[0].strip(" _")
+        base = split_header_unit(name)[0].lower()
         if base in _TIME_NAMES or base.startswith(("time", "t_")):
             if data.shape[0] > 1 and np.all(np.diff(data[:, i]) > 0):
                 raise ValueError(
                     f"{path}: column {name!r} looks like timestamps (named so, and it only "
-                    f"increases): give --time {name} to read the rate from it, or --columns to "
-                    "pick the channels")
+                    f"increases): give --time {shlex.quote(name)} to read the rate from it, or "
+                    "--columns to pick the channels")
 
 
 def _filled(data, names, clock, say, path, record, where):
@@ -530,12 +603,25 @@ def _output_stems(files) -> list[str]:
     return stems
 
 
+def _file_parts(names) -> list[str]:
+    """Channel names as parts of file names: the header's unit and characters a file name
+    should not hold left out ('w_x [rad/s]' -> 'w_x': a '/' would make a folder), numbered
+    where that leaves two alike."""
+    import re
+
+    from .units import split_header_unit
+
+    parts = [re.sub(r"[^\w.-]+", "_", split_header_unit(n)[0]).strip("_") or "channel"
+             for n in names]
+    return [f"{p}_{i}" if parts.count(p) > 1 else p for i, p in enumerate(parts)]
+
+
 def _fit(args) -> int:
     from fitting import fit_allan
     from fitting._report import fit_note, kalibr_values, kalibr_yaml
 
     from . import units
-    from ._io import _parse_columns, atomic_write, column_names, json_number, write_json
+    from ._io import atomic_write, column_names, json_number, write_json
     from ._noise import TERMS
     from ._plot import plot_allan
 
@@ -551,17 +637,16 @@ def _fit(args) -> int:
     if not terms or any(t not in TERMS for t in terms):  # before the first file's Allan variance
         raise ValueError(f"--terms must be comma-separated names from {','.join(TERMS)}, got "
                          f"{args.terms!r}")
-    for f in args.files:  # every file's column options, before the first file's minutes
+    for f in args.files:  # every file's columns and units, before the first file's minutes
         names = column_names(f)
-        for value in (args.columns, args.time):
-            if value is not None:
-                _parse_columns(value, names, f)
+        _header_units(f, names, _column_roles(f, names, args.columns, args), args)
     stems = _output_stems(args.files)
     if (args.plot or args.kalibr) and stems != [Path(f).stem for f in args.files]:
         print("gyrojax: note: files share a name; their plots and Kalibr files are named "
               + ", ".join(f"{f} -> {st}" for f, st in zip(args.files, stems)
                           if Path(f).stem != st), file=sys.stderr)
-    bar = _Bar(3 * len(args.files), args.quiet)
+    # per file: reading (and its timestamps), the Allan deviation, the fit
+    bar = _Bar((3 + (args.time is not None)) * len(args.files), args.quiet)
     channels, kalibr_files, failures = [], {}, 0
     for path, stem in zip(args.files, stems):
         allan, names, clock = _log_allan(path, args.rate, args.columns, "log", 0.683,
@@ -598,11 +683,11 @@ def _fit(args) -> int:
                 models.append(fit.params)
             channels.append(entry)
         if args.plot:
-            for i, name in enumerate(names):
+            for i, (name, part) in enumerate(zip(names, _file_parts(names))):
                 fig = plot_allan(allan.channel(i), models[i], unit=args.units,
                                  display_unit=plot_units, names=[f"{stem}: {name}"],
                                  model_fs=rate, notes=[notes[i]], model_label="fitted model")
-                _save_figure(fig, Path(args.plot) / f"{stem}_{name}.png")
+                _save_figure(fig, Path(args.plot) / f"{stem}_{part}.png")
         if args.kalibr and axes:
             text = kalibr_yaml(str(path), axes, rate)
             target = Path(args.kalibr) / f"{stem}.imu.yaml"
@@ -1102,13 +1187,18 @@ def _timing_options(cmd, fill: bool = False) -> None:
     cmd.add_argument("--time", help="the timestamp column (name or 0-based index): the rate "
                      "is read from it and the log checked for gaps; never taken as a channel")
     cmd.add_argument("--time-unit", choices=("s", "ms", "us", "ns"),
-                     help="unit of --time (default s)")
+                     help="unit of --time (default: the unit its header gives in brackets, "
+                     "e.g. '#timestamp [ns]', else s)")
     cmd.add_argument("--gaps", choices=("error", "longest", "fill") if fill else (
         "error", "longest"),
                      help="what a gap in the timestamps does: stop with an error (default), "
                      "analyse the longest stretch without one" + (
                          ", or fill it with masked samples the filter steps through"
                          if fill else ""))
+
+
+_UNITS_HELP = ("rate unit of the log: rad/s, mrad/s, deg/s, deg/h, rad/h, rpm (default: the "
+               "unit the column headers give in brackets, e.g. 'gx [rad/s]', else deg/s)")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -1132,7 +1222,7 @@ def _parser() -> argparse.ArgumentParser:
     allan.add_argument("--rate", type=_number, help="sample rate in Hz (or --time)")
     _timing_options(allan)
     allan.add_argument("--columns", help="comma-separated column names or 0-based indices")
-    allan.add_argument("--units", default="deg/s", help="rate unit of the log (default deg/s)")
+    allan.add_argument("--units", help=_UNITS_HELP)
     allan.add_argument("--json", required=True, help="output JSON path")
     allan.add_argument("--plot", help="output PNG path")
     allan.add_argument("--taus", default="log", help="octave, decade, log (default), all, or "
@@ -1146,7 +1236,7 @@ def _parser() -> argparse.ArgumentParser:
     fit.add_argument("files", nargs="+", help="CSV or .npy logs, one column per gyro axis")
     fit.add_argument("--rate", type=_number, help="sample rate in Hz (or --time)")
     _timing_options(fit)
-    fit.add_argument("--units", default="deg/s", help="rate unit of the logs (default deg/s)")
+    fit.add_argument("--units", help=_UNITS_HELP)
     fit.add_argument("--columns", help="comma-separated column names or 0-based indices")
     fit.add_argument("--json", required=True, help="output JSON with every channel's fit")
     fit.add_argument("--plot", help="folder for one PNG per channel")
@@ -1165,7 +1255,7 @@ def _parser() -> argparse.ArgumentParser:
     fuse.add_argument("--rate", type=_number, help="sample rate in Hz (or --time)")
     _timing_options(fuse, fill=True)
     fuse.add_argument("--params", required=True, help="`gyrojax fit` JSON, one channel per gyro")
-    fuse.add_argument("--units", default="deg/s", help="rate unit of the log (default deg/s)")
+    fuse.add_argument("--units", help=_UNITS_HELP)
     fuse.add_argument("--columns", help="comma-separated gyro column names or 0-based indices")
     fuse.add_argument("--q-omega", type=_positive, help="rate random-walk PSD [unit^2/s^3] "
                       "(default: from the data)")
@@ -1187,7 +1277,7 @@ def _parser() -> argparse.ArgumentParser:
     tune.add_argument("--params", required=True, help="`gyrojax fit` JSON, one channel per gyro")
     tune.add_argument("--out", required=True, help="output folder")
     tune.add_argument("--columns", help="comma-separated gyro column names or 0-based indices")
-    tune.add_argument("--units", default="deg/s", help="rate unit of the log (default deg/s)")
+    tune.add_argument("--units", help=_UNITS_HELP)
     tune.add_argument("--loss", choices=("tracking", "nll", "combined"), default="tracking",
                       help="tracking error (default), innovation likelihood, or both")
     tune.add_argument("--q-omega", type=_positive, help="start value of the rate random-walk PSD "
@@ -1286,7 +1376,11 @@ def main(argv=None) -> int:
             print(f"gyrojax: error: {' and '.join(given)} set how --time is read; give --time "
                   "too", file=sys.stderr)
             return 2
+        args.time_unit_source = "--time-unit" if args.time_unit else None  # or a header
         args.time_unit, args.gaps = args.time_unit or "s", args.gaps or "error"
+    if hasattr(args, "units"):
+        args.units_source = "--units" if args.units is not None else None  # or a header
+        args.units = args.units or "deg/s"
     if getattr(args, "rate", 1.0) is not None and getattr(args, "rate", 1.0) <= 0:
         print(f"gyrojax: error: --rate must be a positive sample rate in Hz, got {args.rate}",
               file=sys.stderr)

@@ -12,15 +12,22 @@ import numpy as np
 
 
 def _parse_columns(spec, names: list[str], path: str) -> list[int]:
-    """Column selection: names or 0-based indices, a list or a comma-separated string."""
+    """Column selection: names or 0-based indices, a list or a comma-separated string. A name
+    may leave out the unit its header gives in brackets and a leading '#' ('w_x' for
+    'w_x [rad s^-1]', 'timestamp' for '#timestamp [ns]') where that leaves it unique."""
+    from .units import split_header_unit
+
     if spec is None:
         return list(range(len(names)))
     items = spec.split(",") if isinstance(spec, str) else list(spec)
+    bare = [split_header_unit(n)[0] for n in names]
     out = []
     for item in items:
         item = str(item).strip()
         if item in names:
             out.append(names.index(item))
+        elif bare.count(item) == 1:
+            out.append(bare.index(item))
         elif item.lstrip("-").isdigit() and -len(names) <= int(item) < len(names):
             out.append(int(item) % len(names))
         else:
@@ -139,6 +146,22 @@ def read_columns(path, pick) -> tuple[np.ndarray, list[str]]:
     check_orientation(path, *data.shape)
     cols = list(pick(names))
     return _finite_columns(path, data, cols, names, header_rows), [names[c] for c in cols]
+
+
+def exact_integer_column(path, column: int, values: np.ndarray) -> np.ndarray:
+    """A CSV column of integers beyond float64's exact range (epoch nanoseconds, ~1.4e18, are
+    read to the nearest 256 ns) read again as int64, exactly; `values` (the float64 reading)
+    where it needs no rereading or holds other than integers."""
+    path = os.fspath(path)
+    if path.lower().endswith(".npy") or not np.abs(values).max() >= 2.0**53:
+        return values
+    _, delimiter, header_rows = _csv_header(path)
+    try:
+        exact = np.loadtxt(path, delimiter=delimiter, skiprows=header_rows, usecols=column,
+                           dtype=np.int64, ndmin=1)
+    except (ValueError, OverflowError):  # decimals or exponents: the floats are what there is
+        return values
+    return exact if exact.shape == values.shape else values
 
 
 _BLOCK_ROWS = 1 << 18  # rows selected and checked at a time

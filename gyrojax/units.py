@@ -106,3 +106,67 @@ def from_kalibr(gyroscope_noise_density, gyroscope_random_walk, unit: str) -> No
     p = NoiseParams(N=values["gyroscope_noise_density"], K=values["gyroscope_random_walk"])
     check_params(p, "Kalibr values")
     return convert_params(p, "rad/s", unit)
+
+
+# Units a log's column header may give in brackets, after `_normalise_unit`. Rate units map to
+# their `RATE_UNITS` name, times to `_clock.TIME_UNITS`'; the rest only say what a column is
+# not: an angular rate.
+_HEADER_RATES = {
+    "rad/s": "rad/s", "mrad/s": "mrad/s", "deg/s": "deg/s", "dps": "deg/s",
+    "deg/h": "deg/h", "dph": "deg/h", "rad/h": "rad/h", "rpm": "rpm",
+}
+_HEADER_TIMES = {"s": "s", "ms": "ms", "us": "us", "µs": "us", "ns": "ns"}
+_HEADER_OTHER = {
+    "acceleration": ("m/s^2", "m/s2", "m/s²", "g", "mg", "ug", "µg", "ft/s^2", "gal"),
+    "angle": ("deg", "rad", "mrad", "arcsec", "arcmin"),
+    "temperature": ("degc", "c", "k", "degf"),
+    "magnetic field": ("t", "ut", "µt", "nt", "gauss", "mgauss"),
+    "raw sensor counts": ("lsb", "count", "counts", "raw", "adc", "digits"),
+}
+
+
+def _normalise_unit(text: str) -> str:
+    """'rad s^-1', 'rad*s^-1', '°/sec', 'deg/hr', 'm s^-2' -> 'rad/s', 'deg/s', 'deg/h',
+    'm/s^2': lower case, no spaces, negative powers as divisions."""
+    import re
+
+    t = text.strip().lower().replace("°", "deg").replace("⁻¹", "^-1").replace("⁻²", "^-2")
+    t = re.sub(r"\bdeg(rees?|s)?\b", "deg", t)
+    t = re.sub(r"\bsec(onds?|s)?\b", "s", t)
+    t = re.sub(r"\b(hr|hour|hours)\b", "h", t)
+    t = re.sub(r"[\s*.·]*\b([sh])\^?-1\b", r"/\1", t)
+    t = re.sub(r"[\s*.·]*\bs\^?-2\b", "/s^2", t)
+    return re.sub(r"\s+", "", t)
+
+
+def split_header_unit(name: str) -> tuple[str, str | None]:
+    """A column header's bare name and the unit it gives in trailing brackets:
+    '#timestamp [ns]' -> ('timestamp', 'ns'), 'w_RS_S_x [rad s^-1]' -> ('w_RS_S_x',
+    'rad s^-1'), 'gx (deg/s)' -> ('gx', 'deg/s'), 'gx' -> ('gx', None). A leading '#' (the
+    comment mark of EuRoC-style headers) is not part of the name."""
+    s = name.strip().lstrip("#").strip()
+    for opening, closing in ("[]", "()", "{}"):
+        if s.endswith(closing) and opening in s:
+            cut = s.rindex(opening)
+            if cut > 0:
+                return s[:cut].strip(" _-"), s[cut + 1:-1].strip()
+    return s, None
+
+
+def header_unit(name: str) -> tuple[str, str] | None:
+    """What a column's header says its unit is: ("rate", a `RATE_UNITS` name), ("time", one of
+    s, ms, us, ns), or (what else it measures, the unit as written) for accelerations, angles,
+    temperatures, magnetic fields and raw counts; None where the header gives no unit this
+    knows (an index in brackets, say)."""
+    written = split_header_unit(name)[1]
+    if not written:
+        return None
+    unit = _normalise_unit(written)
+    if unit in _HEADER_RATES:
+        return "rate", _HEADER_RATES[unit]
+    if unit in _HEADER_TIMES:
+        return "time", _HEADER_TIMES[unit]
+    for kind, known in _HEADER_OTHER.items():
+        if unit in known:
+            return kind, written
+    return None

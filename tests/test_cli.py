@@ -149,6 +149,66 @@ def test_with_time_only_the_columns_used_are_read_and_a_second_clock_is_no_gyro(
         _check_at_rest(truth, 200, 2.0, "deg/s", first_row=500)
 
 
+def _euroc_log(path, n=3000, gyro_unit="rad s^-1"):
+    """A log in the EuRoC dataset's layout: '#timestamp [ns]' (epoch nanoseconds, beyond
+    float64's exact integers), gyro and accelerometer columns with their units in brackets."""
+    t = 1403636579758555392 + 5_000_000 * np.arange(n, dtype=np.int64)  # 200 Hz
+    x = np.random.default_rng(3).standard_normal((n, 3))
+    head = f"#timestamp [ns],w_RS_S_x [{gyro_unit}],w_RS_S_y [{gyro_unit}],a_RS_S_x [m s^-2]"
+    rows = [f"{ti},{a:.9f},{b:.9f},{c:.9f}" for ti, (a, b, c) in zip(t, x)]
+    path.write_text("\n".join([head, *rows]) + "\n")
+    return x
+
+
+def test_header_units_and_a_nanosecond_time_column_are_read(tmp_path, capsys):
+    """Units in the header's brackets fill in --units and --time-unit (with a note) and
+    contradict them with an error; a channel the header calls a time or an acceleration is
+    refused; bare names select columns; epoch nanoseconds are read exactly (as float64 they
+    would jitter by ~100 ns)."""
+    import gyrojax as gj
+    from gyrojax._cli import main
+
+    log, out = tmp_path / "imu.csv", tmp_path / "a.json"
+    x = _euroc_log(log)
+    assert main(["allan", str(log), "--time", "timestamp", "--columns", "w_RS_S_x,w_RS_S_y",
+                 "--json", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "--time-unit ns, from" in err and "--units rad/s, from" in err
+    doc = json.loads(out.read_text())
+    assert doc["unit"]["adev"] == "rad/s" and doc["clock"]["jitter_rms"]["value"] == 0.0
+    assert doc["clock"]["rate"]["value"] == pytest.approx(200.0, rel=1e-12)
+    ref = gj.allan_variance(np.round(x[:, :2], 9), 200.0, "log")
+    np.testing.assert_allclose(np.array(doc["avar"]).T, np.asarray(ref.avar), rtol=1e-9)
+    refused = [
+        (["--rate", "200"], "column '#timestamp [ns]' holds times (ns) by its header, not an "
+                            "angular rate: give --time '#timestamp [ns]'"),
+        (["--time", "0"], "column 'a_RS_S_x [m s^-2]' holds acceleration (m s^-2) by its header"),
+        (["--time", "0", "--columns", "1", "--units", "deg/s"],
+         "the header gives column 'w_RS_S_x [rad s^-1]' in rad/s, but --units says deg/s"),
+        (["--time", "0", "--columns", "1", "--time-unit", "us"],
+         "the header gives column '#timestamp [ns]' in ns, but --time-unit says us"),
+    ]
+    for extra, message in refused:
+        assert main(["allan", str(log), *extra, "--json", str(out), "--quiet"]) == 2
+        assert message in capsys.readouterr().err
+    # a batch whose files' headers disagree stops before the first file's work
+    other = tmp_path / "other.csv"
+    _euroc_log(other, gyro_unit="deg/s")
+    fit_json = tmp_path / "fit.json"
+    assert main(["fit", str(log), str(other), "--time", "timestamp", "--columns", "1,2",
+                 "--json", str(fit_json), "--quiet"]) == 2
+    assert (f"the header gives column 'w_RS_S_x [deg/s]' in deg/s, but the header of {log} "
+            "says rad/s") in capsys.readouterr().err
+    assert not fit_json.exists()
+
+
+def test_channel_names_become_safe_file_names():
+    from gyrojax._cli import _file_parts
+
+    assert _file_parts(["gx [deg/s]", "gx (rad/s)", "a b/c", "#"]) == ["gx_0", "gx_1", "a_b_c",
+                                                                      "channel"]
+
+
 @pytest.mark.parametrize(("args", "message"), [
     (["allan", "{log}", "--json", "{out}"], "give the sample rate with --rate, or a timestamp "
                                             "column with --time"),

@@ -50,3 +50,27 @@ def test_unknown_unit_is_named():
         units.from_kalibr(1e-4, -1e-5, "rad/s")
     with pytest.raises(TypeError, match="a rate unit is a name"):
         units.convert_params(gj.NoiseParams(N=1.0), ["deg/s"], "rad/s")
+
+
+@pytest.mark.parametrize(("name", "bare", "read"), [
+    ("#timestamp [ns]", "timestamp", ("time", "ns")),
+    ("w_RS_S_x [rad s^-1]", "w_RS_S_x", ("rate", "rad/s")),
+    ("gx (deg/s)", "gx", ("rate", "deg/s")),
+    ("gz [°/sec]", "gz", ("rate", "deg/s")),
+    ("gx [deg/hr]", "gx", ("rate", "deg/h")),
+    ("gx [rad*s^-1]", "gx", ("rate", "rad/s")),
+    ("gx [dps]", "gx", ("rate", "deg/s")),
+    ("time (us)", "time", ("time", "us")),
+    ("a_RS_S_x [m s^-2]", "a_RS_S_x", ("acceleration", "m s^-2")),
+    ("ax [m/s²]", "ax", ("acceleration", "m/s²")),
+    ("temp [°C]", "temp", ("temperature", "°C")),
+    ("gx [LSB]", "gx", ("raw sensor counts", "LSB")),
+    ("angle [deg]", "angle", ("angle", "deg")),
+    ("gyro (1)", "gyro", None),  # an index, not a unit
+    ("gx", "gx", None),
+])
+def test_header_units(name, bare, read):
+    from gyrojax.units import header_unit, split_header_unit
+
+    assert split_header_unit(name)[0] == bare
+    assert header_unit(name) == read
