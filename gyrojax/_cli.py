@@ -468,7 +468,7 @@ def _load_timed(path, rate, columns, args, say, truth=None) -> _Log:
 
 
 _TIME_NAMES = ("t", "time", "times", "timestamp", "timestamps", "stamp", "sec", "secs",
-               "seconds")
+               "seconds", "millis", "micros", "epoch")
 
 
 def _refuse_time_column(path, data, names) -> None:

@@ -7,6 +7,7 @@ import os
 import tempfile
 import warnings
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -60,34 +61,67 @@ def _is_number(token: str) -> bool:
 def load_log(path, columns=None) -> tuple[np.ndarray, list[str]]:
     """A rate log as a `(T, C)` float64 array and its column names.
 
-    CSV files (comma, semicolon, tab or whitespace separated, with or without a header line)
-    and `.npy` files of shape (T,) or (T, C). Errors name the file, row and column.
+    CSV files (comma, semicolon, tab or whitespace separated, with or without a header line;
+    see `_csv_header` for the exports read as they come) and `.npy` files of shape (T,) or
+    (T, C). Errors name the file, row and column.
     """
     path = os.fspath(path)
     return read_columns(path, lambda names: _parse_columns(columns, names, path))
 
 
-def _csv_header(path) -> tuple[list[str], str | None, int]:
-    """A CSV's column names (col0, col1, ... without a header line), delimiter and number of
-    header lines, from its first line."""
+class _CsvLayout(NamedTuple):
+    names: list[str]  # col0, col1, ... without a header line
+    delimiter: str | None  # None: any run of whitespace
+    header_rows: int  # lines before the first data line
+    width: int  # cells per line, with the empty ones a trailing delimiter leaves
+
+
+def _csv_header(path) -> _CsvLayout:
+    """How a CSV is laid out, from its first lines. Spreadsheet and dataset exports are read
+    as they come: a UTF-8 byte-order mark, a delimiter ending every line (one empty cell more),
+    and '#' lines before the data, of which the last is the header where it names every column
+    (EuRoC's '#timestamp [ns],w_RS_S_x [rad s^-1],...'; else they are comments)."""
     if path.lower().endswith(".npz"):
         raise ValueError(f"{path}: .npz archives are not read; save the log with np.save "
                          "as a (T, C) .npy")
-    with open(path, encoding="utf-8", errors="replace") as f:
+    comments = []
+    with open(path, encoding="utf-8-sig", errors="replace") as f:
         first = f.readline()
+        while first.lstrip().startswith("#") and len(comments) < _MAX_COMMENT_LINES:
+            comments.append(first)
+            first = f.readline()
+        second = f.readline()  # the first data line, where `first` is a header
     if not first.strip():
-        raise ValueError(f"{path}: the first line is empty (expected a header or data)")
+        where = "the first line" if not comments else f"line {len(comments) + 1}"
+        raise ValueError(f"{path}: {where} is empty (expected a header or data)")
     delimiter = next((d for d in (",", ";", "\t") if d in first), None)
     tokens = _cells(first, delimiter)
+    width = len(tokens)
+    while len(tokens) > 1 and tokens[-1] == "" and delimiter is not None:
+        tokens.pop()
     numeric = [_is_number(t) for t in tokens]
     if any(numeric) and not all(numeric):
-        raise ValueError(f"{path}: line 1 mixes numbers and names ({tokens}): a header "
-                         "line holds only names, a data line only numbers")
-    has_header = not all(numeric)
-    if has_header and len(set(tokens)) < len(tokens):
-        raise ValueError(f"{path}: the header names a column twice ({tokens})")
-    names = tokens if has_header else [f"col{i}" for i in range(len(tokens))]
-    return names, delimiter, 1 if has_header else 0
+        raise ValueError(f"{path}: line {len(comments) + 1} mixes numbers and names ({tokens}): "
+                         "a header line holds only names, a data line only numbers")
+    header, header_rows = (tokens, len(comments) + 1) if not all(numeric) else (None,
+                                                                                len(comments))
+    if header is None and comments:
+        last = _cells(comments[-1], delimiter)
+        while len(last) > 1 and last[-1] == "" and delimiter is not None:
+            last.pop()
+        if len(last) == len(tokens) and not any(_is_number(t) for t in last):
+            header = last
+    if header is not None and len(set(header)) < len(header):
+        raise ValueError(f"{path}: the header names a column twice ({header})")
+    names = header if header is not None else [f"col{i}" for i in range(len(tokens))]
+    if header_rows > len(comments) and second.strip():  # the data's width, not the header's
+        cells = _cells(second, delimiter)
+        if len(cells) == len(names) + 1 and cells[-1] == "" and delimiter is not None:
+            width = len(cells)
+    return _CsvLayout(names, delimiter, header_rows, width)
+
+
+_MAX_COMMENT_LINES = 1000  # '#' lines looked through for the data's start
 
 
 def column_names(path) -> list[str]:
@@ -130,14 +164,16 @@ def read_columns(path, pick) -> tuple[np.ndarray, list[str]]:
         names = _npy_names(data.shape)
         header_rows = 0
     else:
-        names, delimiter, header_rows = _csv_header(path)
+        layout = _csv_header(path)
+        names, delimiter, header_rows = layout.names, layout.delimiter, layout.header_rows
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # "input contained no data": checked below
                 data = np.loadtxt(path, delimiter=delimiter, skiprows=header_rows, ndmin=2,
-                                  dtype=np.float64)
+                                  dtype=np.float64, encoding="utf-8-sig",
+                                  usecols=_used_columns(layout))
         except ValueError:
-            raise ValueError(_bad_csv_line(path, delimiter, header_rows, names)) from None
+            raise ValueError(_bad_csv_line(path, layout)) from None
         if data.shape[0] == 0:
             raise ValueError(f"{path}: no data rows")
         if data.shape[1] != len(names):
@@ -155,10 +191,10 @@ def exact_integer_column(path, column: int, values: np.ndarray) -> np.ndarray:
     path = os.fspath(path)
     if path.lower().endswith(".npy") or not np.abs(values).max() >= 2.0**53:
         return values
-    _, delimiter, header_rows = _csv_header(path)
+    layout = _csv_header(path)
     try:
-        exact = np.loadtxt(path, delimiter=delimiter, skiprows=header_rows, usecols=column,
-                           dtype=np.int64, ndmin=1)
+        exact = np.loadtxt(path, delimiter=layout.delimiter, skiprows=layout.header_rows,
+                           usecols=column, dtype=np.int64, ndmin=1, encoding="utf-8-sig")
     except (ValueError, OverflowError):  # decimals or exponents: the floats are what there is
         return values
     return exact if exact.shape == values.shape else values
@@ -233,22 +269,32 @@ def _cells(line: str, delimiter) -> list[str]:
     return [c.strip() for c in (line.split(delimiter) if delimiter else line.split())]
 
 
-def _bad_csv_line(path, delimiter, header_rows: int, names) -> str:
+def _used_columns(layout: _CsvLayout):
+    """loadtxt's `usecols`: the named columns where a trailing delimiter adds an empty one."""
+    return range(len(layout.names)) if layout.width > len(layout.names) else None
+
+
+def _bad_csv_line(path, layout: _CsvLayout) -> str:
     """Where a CSV stops being a table of numbers: file line and column of the first cell that
     is not a number, or of the first row of another width (numpy's own message counts rows in
     two different ways)."""
-    with open(path, encoding="utf-8", errors="replace") as f:
+    names = layout.names
+    with open(path, encoding="utf-8-sig", errors="replace") as f:
         for line_no, line in enumerate(f, start=1):
-            if line_no <= header_rows or not line.strip() or line.lstrip().startswith("#"):
+            if (line_no <= layout.header_rows or not line.strip()
+                    or line.lstrip().startswith("#")):
                 continue
-            cells = _cells(line, delimiter)
-            if len(cells) != len(names):
+            cells = _cells(line, layout.delimiter)
+            if len(cells) != layout.width:
                 return (f"{path}: line {line_no} has {len(cells)} column(s), the file "
-                        f"{len(names)} ({names})")
-            for j, cell in enumerate(cells):
+                        f"{layout.width} ({names})")
+            for j, cell in enumerate(cells[:len(names)]):
                 if not _is_number(cell):
+                    hint = (" (a decimal comma? write the file with decimal points)"
+                            if layout.delimiter == ";" and _is_number(cell.replace(",", "."))
+                            else "")
                     return (f"{path}: line {line_no}, column {names[j]!r}: {cell!r} is not a "
-                            "number")
+                            f"number{hint}")
     return f"{path}: not a table of numbers"
 
 

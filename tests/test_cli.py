@@ -762,6 +762,7 @@ def test_montecarlo_bad_input_exits_cleanly_without_output(tmp_path, args, messa
         ("gx,gx\n1,2\n3,4\n", "the header names a column twice"),
         ("gx,gy\n", "no data rows"),
         ("\n1,2\n", "the first line is empty"),
+        ("t;gx\n0,01;1,5\n", "line 2, column 't': '0,01' is not a number (a decimal comma"),
     ],
 )
 def test_a_bad_csv_is_named_by_its_file_line(tmp_path, content, message):
@@ -774,6 +775,24 @@ def test_a_bad_csv_is_named_by_its_file_line(tmp_path, content, message):
     with pytest.raises(ValueError, match="log.csv: " + message.replace("(", r"\(").replace(
             ")", r"\)")):
         load_log(path)
+
+
+@pytest.mark.parametrize(("content", "names"), [
+    ("\ufeffgx,gy\r\n1,2\r\n3,4\r\n", ["gx", "gy"]),  # a spreadsheet's byte-order mark, CRLF
+    ("\ufeff1,2\n3,4\n", ["col0", "col1"]),
+    ("gx,gy,\n1,2,\n3,4,\n", ["gx", "gy"]),  # every line ends with the delimiter
+    ("gx,gy\n1,2,\n3,4,\n", ["gx", "gy"]),
+    ("# logged by rig 3, 2026\n# gyro board v2\ngx,gy\n1,2\n3,4\n", ["gx", "gy"]),
+    ("#t [s],gx [deg/s]\n1,2\n3,4\n", ["#t [s]", "gx [deg/s]"]),  # EuRoC: '#' header
+    ("# free text\n1,2\n3,4\n", ["col0", "col1"]),
+])
+def test_csv_exports_are_read_as_they_come(tmp_path, content, names):
+    from gyrojax._io import load_log
+
+    path = tmp_path / "log.csv"
+    path.write_text(content, encoding="utf-8")
+    data, got = load_log(path)
+    assert got == names and np.array_equal(data, [[1.0, 2.0], [3.0, 4.0]])
 
 
 def test_a_transposed_or_empty_npy_is_refused(tmp_path):
