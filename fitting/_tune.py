@@ -39,7 +39,8 @@ class TuneResult(eqx.Module):
     """Outcome of `tune_filter`.
 
     - `model`: the tuned `GyroArrayModel`; `start`: the model it started from.
-    - `loss_history`: the loss at every evaluation (line-search trials included).
+    - `loss_history` (also `history`): the loss at every evaluation (line-search trials
+      included).
     - `status`: the solver's result ("success" or why not); `steps`: iterations taken.
     - `identifiable`: per parameter name (N_i, K_i, q_omega), whether the data constrain it.
     - `ratios`: the scale-free quantities K_i^2/N_1^2, N_i^2/N_1^2, q_omega/N_1^2, tuned and
@@ -58,6 +59,11 @@ class TuneResult(eqx.Module):
     stderr_log: dict = eqx.field(static=True)
     ratios: dict = eqx.field(static=True)
     seconds: float = eqx.field(static=True)
+
+    @property
+    def history(self) -> jax.Array:
+        """`loss_history`: the loss at every evaluation."""
+        return self.loss_history
 
     def comparison(self, unit: str = "u") -> str:
         """A Markdown table: start (Allan-derived) vs tuned, per parameter, with units (rates

@@ -1151,6 +1151,11 @@ def _montecarlo(args) -> int:
                                             "unit": f"{args.units}/sqrt(Hz)"},
                     "K": {"value": float(params.K), "unit": f"{args.units}/s/sqrt(Hz)"}},
            "scenarios": [r.to_json() for r in results]}
+    first = doc["scenarios"][0]["sizes"]  # the first --rho's, at the top level as a summary
+    doc = {"sizes": [row["n_gyros"] for row in first],
+           "fused_N": [row["arw_fit_median"]["value"] for row in first],
+           "predicted_N": [row["arw_predicted"]["value"] for row in first],
+           "N_unit": f"{args.units}/sqrt(Hz)", "summary_rho": rhos[0], **doc}
     md = "\n\n".join([f"# Monte-Carlo over array sizes\n\nGyro: {source}."]
                      + [r.table_markdown() for r in results]) + "\n"
     fig = fitting.plot_monte_carlo(results)

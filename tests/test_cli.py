@@ -723,6 +723,10 @@ def test_montecarlo_writes_json_table_and_plot(tmp_path):
     assert doc["gyro"]["N"] == {"value": pytest.approx(0.6 / 3600), "unit": "deg/s/sqrt(Hz)"}
     (scenario,) = doc["scenarios"]
     assert scenario["rho"] == 0.2 and [s["n_gyros"] for s in scenario["sizes"]] == [1, 2]
+    # the top-level summary: measured and predicted fused ARW per size, the first --rho's
+    assert doc["sizes"] == [1, 2] and doc["N_unit"] == "deg/s/sqrt(Hz)"
+    assert doc["predicted_N"] == [s["arw_predicted"]["value"] for s in scenario["sizes"]]
+    assert doc["fused_N"] == [s["arw_fit_median"]["value"] for s in scenario["sizes"]]
     two = scenario["sizes"][1]
     assert two["arw_predicted"]["unit"] == "deg/s/sqrt(Hz)"
     # with rho = 0.2 the white floor of 2 gyros is sqrt((1 + rho) / 2) of one gyro's

@@ -58,7 +58,8 @@ def test_nll_tuning_recovers_the_model_it_was_simulated_from():
         gj.NoiseParams(N=np.asarray(true.N) * np.array([1 / 3, 3.0]),
                        K=np.asarray(true.K) * 10), FS, q_omega=1e-2)
     res = tune_filter(start, z, loss="nll")
-    assert res.status == "success"
+    assert res.status == "success" and isinstance(res.model, gj.GyroArrayModel)
+    assert res.history is res.loss_history and res.history.shape[0] > 1
     tuned = np.r_[res.model.N, res.model.K, res.model.q_omega]
     truth = np.r_[true.N, true.K, true.q_omega]
     for name, a, b in zip(res.names, tuned, truth):
