@@ -431,6 +431,8 @@ def _load_timed(path, rate, columns, args, say, truth=None) -> _Log:
     stamps = exact_integer_column(path, roles["time"], full[:, 0])
     clock = sample_clock(stamps, rate, time_unit=args.time_unit,
                          name=f"{path}: --time column {time_name!r}")
+    if rate is None and args.time_unit_source is None:
+        _check_plausible_rate(path, time_name, clock.rate)
     rate = clock.rate
     if clock.jitter * rate > _JITTER_NOTE:
         print(f"gyrojax: note: {path}: the sample intervals jitter by "
@@ -469,6 +471,28 @@ def _load_timed(path, rate, columns, args, say, truth=None) -> _Log:
 
 _TIME_NAMES = ("t", "time", "times", "timestamp", "timestamps", "stamp", "sec", "secs",
                "seconds", "millis", "micros", "epoch")
+
+
+_PLAUSIBLE_HZ = (1.0, 1e5)  # gyro logs: 1 Hz (averaged) to 100 kHz
+
+
+def _check_plausible_rate(path, column, rate) -> None:
+    """Timestamps read in seconds only because nothing said otherwise (no --time-unit, no
+    unit in the header) that give a rate no gyro log has are in another unit: microseconds
+    since boot (PX4, ArduPilot) read as seconds give 250 Hz as 0.00025 Hz, and every tau with
+    them."""
+    from ._clock import TIME_UNITS
+
+    lo, hi = _PLAUSIBLE_HZ
+    if lo <= rate <= hi:
+        return
+    options = {u: rate / f for u, f in TIME_UNITS.items()}
+    likely = [u for u, r in options.items() if lo <= r <= hi and u != "s"]
+    raise ValueError(
+        f"{path}: the --time column {column!r} read in seconds gives {rate:.4g} Hz, a rate no "
+        "gyro log has; in " + ", ".join(f"{u}: {r:.4g} Hz" for u, r in options.items() if u != "s")
+        + ". Give --time-unit " + (likely[0] if likely else "UNIT")
+        + " (or --time-unit s if seconds are right)")
 
 
 def _refuse_time_column(path, data, names) -> None:

@@ -200,6 +200,16 @@ def test_header_units_and_a_nanosecond_time_column_are_read(tmp_path, capsys):
     assert (f"the header gives column 'w_RS_S_x [deg/s]' in deg/s, but the header of {log} "
             "says rad/s") in capsys.readouterr().err
     assert not fit_json.exists()
+    # microseconds since boot (PX4's `timestamp`), no unit given anywhere: not 0.00025 Hz
+    px4 = tmp_path / "sensor_combined_0.csv"
+    np.savetxt(px4, np.column_stack([4000 * np.arange(3000), x[:, :2]]), delimiter=",",
+               header="timestamp,gyro_rad[0],gyro_rad[1]", comments="", fmt="%.9g")
+    assert main(["allan", str(px4), "--time", "timestamp", "--json", str(out), "--quiet"]) == 2
+    assert ("read in seconds gives 0.00025 Hz, a rate no gyro log has; in ms: 0.25 Hz, us: "
+            "250 Hz, ns: 2.5e+05 Hz. Give --time-unit us") in capsys.readouterr().err
+    assert main(["allan", str(px4), "--time", "timestamp", "--time-unit", "us", "--json",
+                 str(out), "--quiet"]) == 0
+    assert json.loads(out.read_text())["channels"] == ["gyro_rad[0]", "gyro_rad[1]"]
 
 
 def test_channel_names_become_safe_file_names():
