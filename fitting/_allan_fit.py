@@ -414,7 +414,11 @@ def _whitening(cov_ln: np.ndarray, edf: np.ndarray) -> tuple[np.ndarray, float]:
     would weigh the data by the model's own error.
     """
     sd = np.sqrt(np.diagonal(cov_ln))
-    ev, vec = np.linalg.eigh(cov_ln / np.outer(sd, sd))
+    with np.errstate(invalid="ignore", divide="ignore"):  # a noiseless ramp: sd 0, no fit
+        corr_model = cov_ln / np.outer(sd, sd)
+    if not np.all(np.isfinite(corr_model)):
+        return np.full(cov_ln.shape, np.nan), np.inf
+    ev, vec = np.linalg.eigh(corr_model)
     ev = np.maximum(ev, _EIG_FLOOR)
     corr = (vec * ev) @ vec.T
     # ln det of the covariance of the whitened log residuals' scale: the floored correlation
@@ -563,7 +567,10 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
     fits = []
     for c in range(n_ch):
         if not np.isfinite(chi2[c]):
-            fits.append(FitError(f"channel {c}: no candidate model converged"))
+            slope = np.diff(np.log(avar[c])) / np.diff(np.log(tau))
+            why = (": its Allan variance rises as tau^2 at every tau, a ramp without noise (a "
+                   "time or counter column?)" if np.allclose(slope, 2.0, atol=1e-6) else "")
+            fits.append(FitError(f"channel {c}: no candidate model converged{why}"))
             continue
         mask = all_masks_np[best[c]]
         active = mask > 0.5

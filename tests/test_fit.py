@@ -136,6 +136,9 @@ def test_bad_input():
     with pytest.raises(fitting.FitError, match="too few"):
         fitting.fit_allan(short, terms=("N", "K"), select=False)
     assert isinstance(fitting.fit_allan(short, terms=("N", "K"), select=False, throw=False), str)
+    ramp = gj.allan_variance(np.arange(20_000) / FS, FS)  # a time column taken for a rate
+    with pytest.raises(fitting.FitError, match="rises as tau\\^2 at every tau, a ramp without"):
+        fitting.fit_allan(ramp)
     cases = [
         (dict(fs=10.0), ValueError, r"`fs` = 10 Hz does not match the Allan variance's taus"),
         (dict(tau_min=1e6), ValueError, "`tau_min` = 1e\\+06 s leaves no taus"),
