@@ -73,7 +73,7 @@ class _CsvLayout(NamedTuple):
     names: list[str]  # col0, col1, ... without a header line
     delimiter: str | None  # None: any run of whitespace
     header_rows: int  # lines before the first data line
-    width: int  # cells per line, with the empty ones a trailing delimiter leaves
+    data_width: int  # cells on the first data line, without those a trailing delimiter leaves
 
 
 def _csv_header(path) -> _CsvLayout:
@@ -95,30 +95,34 @@ def _csv_header(path) -> _CsvLayout:
         where = "the first line" if not comments else f"line {len(comments) + 1}"
         raise ValueError(f"{path}: {where} is empty (expected a header or data)")
     delimiter = next((d for d in (",", ";", "\t") if d in first), None)
-    tokens = _cells(first, delimiter)
-    width = len(tokens)
-    while len(tokens) > 1 and tokens[-1] == "" and delimiter is not None:
-        tokens.pop()
+    tokens = _data_cells(first, delimiter)
     numeric = [_is_number(t) for t in tokens]
     if any(numeric) and not all(numeric):
         raise ValueError(f"{path}: line {len(comments) + 1} mixes numbers and names ({tokens}): "
                          "a header line holds only names, a data line only numbers")
     header, header_rows = (tokens, len(comments) + 1) if not all(numeric) else (None,
                                                                                 len(comments))
-    if header is None and comments:
-        last = _cells(comments[-1], delimiter)
-        while len(last) > 1 and last[-1] == "" and delimiter is not None:
-            last.pop()
-        if len(last) == len(tokens) and not any(_is_number(t) for t in last):
-            header = last
+    if header is None and comments:  # '#t [s],gx' (EuRoC) or '# t gx' (the '#' a cell alone)
+        for line in (comments[-1], comments[-1].lstrip()[1:]):
+            last = _data_cells(line, delimiter)
+            if len(last) == len(tokens) and not any(_is_number(t) for t in last):
+                header = last
+                break
     if header is not None and len(set(header)) < len(header):
         raise ValueError(f"{path}: the header names a column twice ({header})")
     names = header if header is not None else [f"col{i}" for i in range(len(tokens))]
+    data_width = len(tokens)
     if header_rows > len(comments) and second.strip():  # the data's width, not the header's
-        cells = _cells(second, delimiter)
-        if len(cells) == len(names) + 1 and cells[-1] == "" and delimiter is not None:
-            width = len(cells)
-    return _CsvLayout(names, delimiter, header_rows, width)
+        data_width = len(_data_cells(second, delimiter))
+    return _CsvLayout(names, delimiter, header_rows, data_width)
+
+
+def _data_cells(line: str, delimiter) -> list[str]:
+    """A line's cells without the empty one a trailing delimiter leaves."""
+    cells = _cells(line, delimiter)
+    while len(cells) > 1 and cells[-1] == "" and delimiter is not None:
+        cells.pop()
+    return cells
 
 
 _MAX_COMMENT_LINES = 1000  # '#' lines looked through for the data's start
@@ -163,22 +167,26 @@ def read_columns(path, pick) -> tuple[np.ndarray, list[str]]:
         data = data.reshape(data.shape[0], -1)
         names = _npy_names(data.shape)
         header_rows = 0
-    else:
+    else:  # only the picked columns are parsed: a text column elsewhere (ROS's frame_id) is fine
         layout = _csv_header(path)
-        names, delimiter, header_rows = layout.names, layout.delimiter, layout.header_rows
+        names, header_rows = layout.names, layout.header_rows
+        if layout.data_width != len(names):
+            raise ValueError(f"{path}: the header has {len(names)} columns but rows have "
+                             f"{layout.data_width}")
+        cols = list(pick(names))
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # "input contained no data": checked below
-                data = np.loadtxt(path, delimiter=delimiter, skiprows=header_rows, ndmin=2,
-                                  dtype=np.float64, encoding="utf-8-sig",
-                                  usecols=_used_columns(layout))
+                data = np.loadtxt(path, delimiter=layout.delimiter, skiprows=header_rows,
+                                  ndmin=2, dtype=np.float64, encoding="utf-8-sig", usecols=cols)
         except ValueError:
-            raise ValueError(_bad_csv_line(path, layout)) from None
+            raise ValueError(_bad_csv_line(path, layout, cols)) from None
         if data.shape[0] == 0:
             raise ValueError(f"{path}: no data rows")
-        if data.shape[1] != len(names):
-            raise ValueError(f"{path}: the header has {len(names)} columns but rows have "
-                             f"{data.shape[1]}")
+        check_orientation(path, data.shape[0], len(names))
+        picked = [names[c] for c in cols]
+        return (_finite_columns(path, data, list(range(len(cols))), picked, header_rows),
+                picked)
     check_orientation(path, *data.shape)
     cols = list(pick(names))
     return _finite_columns(path, data, cols, names, header_rows), [names[c] for c in cols]
@@ -269,12 +277,7 @@ def _cells(line: str, delimiter) -> list[str]:
     return [c.strip() for c in (line.split(delimiter) if delimiter else line.split())]
 
 
-def _used_columns(layout: _CsvLayout):
-    """loadtxt's `usecols`: the named columns where a trailing delimiter adds an empty one."""
-    return range(len(layout.names)) if layout.width > len(layout.names) else None
-
-
-def _bad_csv_line(path, layout: _CsvLayout) -> str:
+def _bad_csv_line(path, layout: _CsvLayout, cols) -> str:
     """Where a CSV stops being a table of numbers: file line and column of the first cell that
     is not a number, or of the first row of another width (numpy's own message counts rows in
     two different ways)."""
@@ -284,15 +287,18 @@ def _bad_csv_line(path, layout: _CsvLayout) -> str:
             if (line_no <= layout.header_rows or not line.strip()
                     or line.lstrip().startswith("#")):
                 continue
-            cells = _cells(line, layout.delimiter)
-            if len(cells) != layout.width:
+            cells = _data_cells(line, layout.delimiter)
+            if len(cells) != len(names):
                 return (f"{path}: line {line_no} has {len(cells)} column(s), the file "
-                        f"{layout.width} ({names})")
-            for j, cell in enumerate(cells[:len(names)]):
+                        f"{len(names)} ({names})")
+            for j in cols:
+                cell = cells[j]
                 if not _is_number(cell):
                     hint = (" (a decimal comma? write the file with decimal points)"
                             if layout.delimiter == ";" and _is_number(cell.replace(",", "."))
                             else "")
+                    if not hint and not _is_number(cell.replace(",", ".")):
+                        hint = " (columns of text are read only when selected: leave it out)"
                     return (f"{path}: line {line_no}, column {names[j]!r}: {cell!r} is not a "
                             f"number{hint}")
     return f"{path}: not a table of numbers"

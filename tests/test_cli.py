@@ -799,6 +799,7 @@ def test_a_bad_csv_is_named_by_its_file_line(tmp_path, content, message):
     ("# logged by rig 3, 2026\n# gyro board v2\ngx,gy\n1,2\n3,4\n", ["gx", "gy"]),
     ("#t [s],gx [deg/s]\n1,2\n3,4\n", ["#t [s]", "gx [deg/s]"]),  # EuRoC: '#' header
     ("# free text\n1,2\n3,4\n", ["col0", "col1"]),
+    ("# rig 3\n# gx gy\n1 2\n3 4\n", ["gx", "gy"]),  # whitespace: '#' a cell of its own
 ])
 def test_csv_exports_are_read_as_they_come(tmp_path, content, names):
     from gyrojax._io import load_log
@@ -807,6 +808,20 @@ def test_csv_exports_are_read_as_they_come(tmp_path, content, names):
     path.write_text(content, encoding="utf-8")
     data, got = load_log(path)
     assert got == names and np.array_equal(data, [[1.0, 2.0], [3.0, 4.0]])
+
+
+def test_text_columns_not_selected_are_not_parsed(tmp_path):
+    """A ROS `rostopic echo -p` export: frame_id is text; selecting around it reads the rest."""
+    from gyrojax._io import load_log
+
+    path = tmp_path / "imu.csv"
+    rows = "".join(f"{i},imu_link,0.{i}\n" for i in range(1, 9))
+    path.write_text("%time,field.header.frame_id,field.angular_velocity.x\n" + rows)
+    data, names = load_log(path, "0,2")
+    assert names == ["%time", "field.angular_velocity.x"] and data[2, 1] == 0.3
+    with pytest.raises(ValueError, match="line 2, column 'field.header.frame_id': 'imu_link' "
+                                         "is not a number \\(columns of text are read only"):
+        load_log(path)
 
 
 def test_a_transposed_or_empty_npy_is_refused(tmp_path):
