@@ -32,7 +32,9 @@ def fit_note(fit: AllanFit, unit: str) -> str:
 def kalibr_values(fit: AllanFit, unit: str) -> dict:
     """Kalibr N and K of one axis [SI]. An unresolved K is replaced by its upper bound
     (`fit.upper.K`; failing that, sqrt(3 AVAR(tau_max) / tau_max), the largest rate random walk
-    the longest tau allows): a filter tuned with K = 0 would trust its bias forever."""
+    the longest tau allows): a filter tuned with K = 0 would trust its bias forever. An
+    unresolved N likewise (failing its bound, sqrt(AVAR(tau_min) tau_min)): Kalibr divides by
+    the noise density."""
     k = fit.to_kalibr(unit)
     note = ""
     if "K" not in fit.terms:
@@ -44,8 +46,15 @@ def kalibr_values(fit: AllanFit, unit: str) -> dict:
             how = "the largest value the longest tau allows"
         k["gyroscope_random_walk"] = float(units.convert_rate(k_bound, unit, "rad/s"))
         note = f"K not resolved by this log: {how}"
-    if "N" not in fit.terms:
-        note = (note + "; " if note else "") + "N not resolved by this log"
+    if "N" not in fit.terms:  # Kalibr divides by it: an unresolved N enters at its bound too
+        n_bound = float(fit.upper.N)
+        how = "its upper confidence bound"
+        if not np.isfinite(n_bound):
+            tau, avar = float(fit.tau[0]), float(fit.avar[0])
+            n_bound = math.sqrt(avar * tau)
+            how = "the largest value the shortest tau allows"
+        k["gyroscope_noise_density"] = float(units.convert_rate(n_bound, unit, "rad/s"))
+        note = (note + "; " if note else "") + f"N not resolved by this log: {how}"
     return {**k, "unit": {"gyroscope_noise_density": "rad/s/sqrt(Hz)",
                           "gyroscope_random_walk": "rad/s^2/sqrt(Hz)"}, "note": note}
 

@@ -341,57 +341,107 @@ def _column_roles(path, names, columns, args, truth=None) -> dict:
 
 
 def _header_units(path, names, roles, args) -> None:
-    """The units the header gives (in brackets: 'w_x [rad s^-1]', '#timestamp [ns]') for the
-    columns used, against --units and --time-unit. A header unit fills in an option not given
-    (with a note); one that contradicts it, or a channel the header calls an acceleration, a
-    temperature, raw counts or a time, is an error: analysed as a rate in --units it would give
-    numbers off by the unit's factor, without a word. The first file to give a unit sets it
-    for the files after it."""
-    from .units import header_unit
+    """The units the columns used give, against --units and --time-unit: in brackets in the
+    header ('w_x [rad s^-1]', '#timestamp [ns]'), or by a common log's naming convention
+    (ROS's `angular_velocity`, PX4's `gyro_rad[0]`, ArduPilot's `TimeUS`; `units.name_unit`).
+    A unit fills in an option not given (with a note). A bracketed unit that contradicts the
+    option, or a channel the header calls an acceleration, a temperature, raw counts or a
+    time, is an error: analysed as a rate in --units it would give numbers off by the unit's
+    factor, without a word; a name's convention is weaker evidence, so a contradiction is a
+    note, and so is a channel named like another sensor that --columns picked (one picked by
+    default is refused). The first file to give a unit sets it for the files after it."""
+    from .units import header_unit, name_unit
 
     used = roles["channels"] + ([roles["truth"]] if "truth" in roles else [])
-    rates = {}
+    picked = getattr(args, "columns", None) is not None
+    rates, named, refused = {}, {}, []
     for i in used:
         kind, unit = header_unit(names[i]) or (None, None)
+        strong = kind is not None
+        if not strong:
+            kind, unit = name_unit(names[i]) or (None, None)
         if kind == "rate":
-            rates.setdefault(unit, names[i])
-        elif kind == "time":
+            (rates if strong else named).setdefault(unit, names[i])
+            continue
+        if kind is None:
+            continue
+        if kind == "unknown":
+            _note(args, f"{path}: column {names[i]!r} gives a unit gyrojax does not know "
+                        f"({unit}); it is read in --units ({args.units})")
+            continue
+        what = "times" if kind == "time" else kind
+        by = f"in {unit} by its header" if strong else "by its name"
+        if picked or i == roles.get("truth"):
+            _note(args, f"{path}: column {names[i]!r} holds {what} {by}, not an angular rate; "
+                        f"it is analysed as one, in {args.units}, as the options ask")
+        elif kind == "time" and strong:
             raise ValueError(
-                f"{path}: column {names[i]!r} holds times ({unit}) by its header, not an angular "
-                f"rate: give --time {shlex.quote(names[i])} to read the rate from it, or "
-                "--columns to pick the gyro columns")
-        elif kind is not None:
-            raise ValueError(
-                f"{path}: column {names[i]!r} holds {kind} ({unit}) by its header, not an "
-                "angular rate; pick the gyro columns with --columns")
+                f"{path}: column {names[i]!r} holds times ({unit}) by its header, not an "
+                f"angular rate: give --time {shlex.quote(names[i])} to read the rate from it, "
+                "or --columns to pick the gyro columns")
+        else:
+            refused.append(f"{names[i]!r} ({what} {by})")
+    if refused:
+        raise ValueError(f"{path}: not angular rates: " + ", ".join(refused[:6])
+                         + (f" and {len(refused) - 6} more" if len(refused) > 6 else "")
+                         + "; pick the gyro columns with --columns")
     if len(rates) > 1:
         raise ValueError(f"{path}: the headers of the columns used give different rate units ("
                          + ", ".join(f"{n!r}: {u}" for u, n in rates.items())
                          + "); convert them to one unit first")
     if "time" in roles:
-        kind, unit = header_unit(names[roles["time"]]) or (None, None)
+        name = names[roles["time"]]
+        kind, unit = header_unit(name) or (None, None)
+        if kind == "unknown":
+            _note(args, f"{path}: the --time column {name!r} gives a unit gyrojax does not "
+                        f"know ({unit}); it is read in --time-unit ({args.time_unit})")
+            kind = None
         if kind not in (None, "time"):
-            raise ValueError(f"{path}: the --time column {names[roles['time']]!r} holds {kind} "
+            raise ValueError(f"{path}: the --time column {name!r} holds {kind} "
                              f"({unit}) by its header, not timestamps")
         if kind == "time":
-            _adopt(args, "time_unit", unit, names[roles["time"]], path)
+            _adopt(args, "time_unit", unit, name, path)
+        elif (name_unit(name) or (None,))[0] == "time":
+            _adopt(args, "time_unit", name_unit(name)[1], name, path, by_name=True)
     if rates:
         (unit, name), = rates.items()
         _adopt(args, "units", unit, name, path)
+    elif len(named) == 1:
+        (unit, name), = named.items()
+        _adopt(args, "units", unit, name, path, by_name=True)
 
 
-def _adopt(args, option, unit, column, path) -> None:
-    """Take a header's `unit` for `option` (--units or --time-unit) where neither the command
-    line nor an earlier file has set it; an error where it disagrees."""
+def _note(args, message) -> None:
+    if not getattr(args, "quiet", False):
+        print(f"gyrojax: note: {message}", file=sys.stderr)
+
+
+def _note_default_units(args) -> None:
+    """Once per command: the rates are read in deg/s because nothing said otherwise (a rad/s
+    log read so gives a Kalibr file 57x too small)."""
+    if getattr(args, "units_source", "") is None and not getattr(args, "_default_noted", False):
+        args._default_noted = True
+        _note(args, "reading the rates as deg/s, the default: neither --units nor the columns "
+                    "say their unit")
+
+
+def _adopt(args, option, unit, column, path, by_name: bool = False) -> None:
+    """Take a column's `unit` for `option` (--units or --time-unit) where neither the command
+    line nor an earlier file has set it. Where it disagrees: an error for a header's unit, a
+    note for a name's (`by_name`)."""
     flag = "--" + option.replace("_", "-")
     source = getattr(args, option + "_source", flag)
+    given = f"the name of {path}'s column" if by_name else f"the header of {path}"
     if source is None:
         setattr(args, option, unit)
-        setattr(args, option + "_source", f"the header of {path}")
-        if not getattr(args, "quiet", False):
-            print(f"gyrojax: note: {flag} {unit}, from {path}'s header ({column!r})",
-                  file=sys.stderr)
-    elif getattr(args, option) != unit:
+        setattr(args, option + "_source", given)
+        _note(args, f"{flag} {unit}, from {given} {column!r}")
+    elif getattr(args, option) == unit:
+        return
+    elif by_name:
+        _note(args, f"{path}: column {column!r} is named like {unit}, but {source} says "
+                    f"{getattr(args, option)}; the latter is used")
+    else:
         raise ValueError(f"{path}: the header gives column {column!r} in {unit}, but "
                          f"{source} says {getattr(args, option)}; give {flag} {unit} (or "
                          "convert the column)")
@@ -418,6 +468,7 @@ def _load_timed(path, rate, columns, args, say, truth=None) -> _Log:
         return [roles[r] for r in ("time", "truth") if r in roles] + roles["channels"]
 
     full, picked = read_columns(path, pick)
+    _note_default_units(args)
     n_aux = len(roles) - 1  # time and truth lead, in that order
     data, names = full[:, n_aux:], picked[n_aux:]
     if columns is None:
@@ -431,8 +482,9 @@ def _load_timed(path, rate, columns, args, say, truth=None) -> _Log:
     stamps = exact_integer_column(path, roles["time"], full[:, 0])
     clock = sample_clock(stamps, rate, time_unit=args.time_unit,
                          name=f"{path}: --time column {time_name!r}")
-    if rate is None and args.time_unit_source is None:
-        _check_plausible_rate(path, time_name, clock.rate)
+    if rate is None:
+        _check_plausible_rate(path, time_name, clock.rate, args.time_unit,
+                              args.time_unit_source)
     rate = clock.rate
     if clock.jitter * rate > _JITTER_NOTE:
         print(f"gyrojax: note: {path}: the sample intervals jitter by "
@@ -476,38 +528,43 @@ _TIME_NAMES = ("t", "time", "times", "timestamp", "timestamps", "stamp", "sec", 
 _PLAUSIBLE_HZ = (1.0, 1e5)  # gyro logs: 1 Hz (averaged) to 100 kHz
 
 
-def _check_plausible_rate(path, column, rate) -> None:
-    """Timestamps read in seconds only because nothing said otherwise (no --time-unit, no
-    unit in the header) that give a rate no gyro log has are in another unit: microseconds
-    since boot (PX4, ArduPilot) read as seconds give 250 Hz as 0.00025 Hz, and every tau with
-    them."""
+def _check_plausible_rate(path, column, rate, unit, source) -> None:
+    """Timestamps that give a rate no gyro log has are in another unit than they were read
+    in: microseconds since boot (PX4, ArduPilot) read as seconds give 250 Hz as 0.00025 Hz,
+    and every tau with them. A rate that is right all the same is accepted when --rate says
+    so too (and the timestamps agree with it)."""
     from ._clock import TIME_UNITS
 
     lo, hi = _PLAUSIBLE_HZ
     if lo <= rate <= hi:
         return
-    options = {u: rate / f for u, f in TIME_UNITS.items()}
-    likely = [u for u, r in options.items() if lo <= r <= hi and u != "s"]
+    options = {u: rate * TIME_UNITS[unit] / f for u, f in TIME_UNITS.items()}
+    likely = [u for u, r in options.items() if lo <= r <= hi and u != unit]
+    read = f"read in {unit}" + (f" ({source})" if source else "")
     raise ValueError(
-        f"{path}: the --time column {column!r} read in seconds gives {rate:.4g} Hz, a rate no "
-        "gyro log has; in " + ", ".join(f"{u}: {r:.4g} Hz" for u, r in options.items() if u != "s")
+        f"{path}: the --time column {column!r} {read} gives {rate:.4g} Hz, a rate no gyro log "
+        "has; in " + ", ".join(f"{u}: {r:.4g} Hz" for u, r in options.items() if u != unit)
         + ". Give --time-unit " + (likely[0] if likely else "UNIT")
-        + " (or --time-unit s if seconds are right)")
+        + f" (or, if {rate:.4g} Hz is right, --rate {rate:.4g} as well)")
 
 
 def _refuse_time_column(path, data, names) -> None:
-    """A column named like time whose values only increase is a timestamp column: taken for
-    a gyro it would be analysed as a rate ramp, without a word."""
+    """A column whose values only increase (named like time, or over 50 samples or more) is a
+    timestamp or counter column: taken for a gyro it would be analysed as a rate ramp,
+    without a word."""
     from .units import split_header_unit
 
     for i, name in enumerate(names):
         base = split_header_unit(name)[0].lower()
-        if base in _TIME_NAMES or base.startswith(("time", "t_")):
-            if data.shape[0] > 1 and np.all(np.diff(data[:, i]) > 0):
-                raise ValueError(
-                    f"{path}: column {name!r} looks like timestamps (named so, and it only "
-                    f"increases): give --time {shlex.quote(name)} to read the rate from it, or "
-                    "--columns to pick the channels")
+        named = base in _TIME_NAMES or base.startswith(("time", "t_"))
+        # a gyro's noise makes a run of 50 samples that only increase all but impossible
+        if (named and data.shape[0] > 1 or data.shape[0] >= 50) and np.all(
+                np.diff(data[:, i]) > 0):
+            why = "named so, and it only increases" if named else "it only increases"
+            raise ValueError(
+                f"{path}: column {name!r} looks like timestamps or a counter ({why}): give "
+                f"--time {shlex.quote(name)} to read the rate from it, or --columns to pick "
+                "the channels")
 
 
 def _filled(data, names, clock, say, path, record, where):
@@ -548,6 +605,7 @@ def _log_allan(path, rate, columns, taus, confidence, chunk_size, say, quiet=Fal
         raise ValueError(f"{path}: --time reads the whole log into memory, and this one is read "
                          "out of core; give --rate and leave out --time")
     if out_of_core:
+        _note_default_units(args)
         names = column_names(path)
         cols = _parse_columns(columns, names, str(path))
         say(f"{Path(path).name}: {shape[0]:,} samples x {len(cols)} channel(s), read out of "
@@ -579,6 +637,10 @@ def _allan(args) -> int:
     say(f"reading {args.file} and computing the Allan deviation")
     allan, names, clock = _log_allan(args.file, args.rate, args.columns, taus, args.confidence,
                                      args.chunk_size, say, args.quiet, args)
+    for i in np.flatnonzero(np.all(np.asarray(allan.avar).reshape(len(allan.tau), -1) == 0,
+                                   axis=0)):
+        _note(args, f"{args.file}: column {names[i]!r} is constant: its Allan deviation is 0 at "
+                    "every tau")
     doc = allan_to_json(allan, names, args.units)
     if clock is not None:
         doc["clock"] = clock
@@ -628,16 +690,66 @@ def _output_stems(files) -> list[str]:
 
 
 def _file_parts(names) -> list[str]:
-    """Channel names as parts of file names: the header's unit and characters a file name
-    should not hold left out ('w_x [rad/s]' -> 'w_x': a '/' would make a folder), numbered
-    where that leaves two alike."""
+    """Channel names as parts of file names: a unit the header gives and characters a file
+    name should not hold left out ('w_x [rad/s]' -> 'w_x': a '/' would make a folder;
+    'gyro_rad[2]' -> 'gyro_rad_2'), numbered where that leaves two alike."""
     import re
 
-    from .units import split_header_unit
+    from .units import header_unit, split_header_unit
 
-    parts = [re.sub(r"[^\w.-]+", "_", split_header_unit(n)[0]).strip("_") or "channel"
-             for n in names]
-    return [f"{p}_{i}" if parts.count(p) > 1 else p for i, p in enumerate(parts)]
+    parts = [re.sub(r"[^\w.-]+", "_", split_header_unit(n)[0] if header_unit(n) else n)
+             .strip("_") or "channel" for n in names]
+    out = []
+    for i, p in enumerate(parts):
+        name = f"{p}_{i}" if parts.count(p) > 1 else p
+        while name in out or (name != p and name in parts):
+            name += "_"
+        out.append(name)
+    return out
+
+
+def _batch_units(args) -> None:
+    """`_header_units` for every file of a `fit` batch, before any work: each file's columns
+    are checked, and a unit the columns give (where --units or --time-unit is not given) is
+    taken only where every file gives the same one. Files that give different units, or
+    some a unit and others none, are an error: one file's header must not decide another's
+    unit."""
+    import copy
+
+    from ._io import column_names
+
+    found = {"units": {}, "time_unit": {}}  # option -> file -> (unit, where)
+    for f in args.files:
+        names = column_names(f)
+        probe = copy.copy(args)
+        probe.quiet = True  # the notes come once, below
+        _header_units(f, names, _column_roles(f, names, args.columns, args), probe)
+        for option in found:
+            if getattr(args, option + "_source") is None and getattr(probe, option + "_source"):
+                found[option][f] = getattr(probe, option), getattr(probe, option + "_source")
+    for option, per_file in found.items():
+        if not per_file:
+            continue
+        flag = "--" + option.replace("_", "-")
+        given = {u for u, _ in per_file.values()}
+        if len(given) > 1:
+            raise ValueError(f"the files' columns give different {flag}: "
+                             + ", ".join(f"{f}: {u}" for f, (u, _) in per_file.items())
+                             + "; fit them in separate runs")
+        (unit,) = given
+        silent = [f for f in args.files if f not in per_file]
+        if silent:
+            raise ValueError(f"{next(iter(per_file))}'s columns give {flag} {unit}, but "
+                             f"{', '.join(silent)} say(s) nothing of it: give {flag} {unit} if "
+                             "it holds for every file, or fit them in separate runs")
+        setattr(args, option, unit)
+        setattr(args, option + "_source", "the columns of every file")
+        _, where = next(iter(per_file.values()))
+        _note(args, f"{flag} {unit}, from {where}" + (
+            f" (and the other {len(per_file) - 1} file(s))" if len(per_file) > 1 else ""))
+
+
+_MIN_FIT_SAMPLES = 100
 
 
 def _fit(args) -> int:
@@ -645,7 +757,7 @@ def _fit(args) -> int:
     from fitting._report import fit_note, kalibr_values, kalibr_yaml
 
     from . import units
-    from ._io import atomic_write, column_names, json_number, write_json
+    from ._io import atomic_write, json_number, write_json
     from ._noise import TERMS
     from ._plot import plot_allan
 
@@ -661,9 +773,7 @@ def _fit(args) -> int:
     if not terms or any(t not in TERMS for t in terms):  # before the first file's Allan variance
         raise ValueError(f"--terms must be comma-separated names from {','.join(TERMS)}, got "
                          f"{args.terms!r}")
-    for f in args.files:  # every file's columns and units, before the first file's minutes
-        names = column_names(f)
-        _header_units(f, names, _column_roles(f, names, args.columns, args), args)
+    _batch_units(args)  # every file's columns and units, before the first file's minutes
     stems = _output_stems(args.files)
     if (args.plot or args.kalibr) and stems != [Path(f).stem for f in args.files]:
         print("gyrojax: note: files share a name; their plots and Kalibr files are named "
@@ -676,6 +786,13 @@ def _fit(args) -> int:
         allan, names, clock = _log_allan(path, args.rate, args.columns, "log", 0.683,
                                          args.chunk_size, bar.step, args.quiet, args)
         rate = allan.fs
+        if allan.n_samples < _MIN_FIT_SAMPLES:
+            raise ValueError(f"{path}: {allan.n_samples} samples are too few to fit a noise "
+                             f"model (at least {_MIN_FIT_SAMPLES}; a useful fit takes thousands)")
+        for i in np.flatnonzero(np.all(np.asarray(allan.avar).reshape(len(allan.tau), -1) == 0,
+                                       axis=0)):
+            raise ValueError(f"{path}: column {names[i]!r} is constant: it has no noise to fit; "
+                             "leave it out with --columns")
         bar.step(f"{Path(path).name}: Allan deviation, {len(allan.tau)} taus")
         try:
             fits = fit_allan(allan, terms=terms, select=not args.no_select, throw=False)
@@ -755,6 +872,7 @@ def _params_from_fit_json(path, n_gyros, unit, gyro_names=None):
 
     from . import units
     from ._noise import NoiseParams
+    from .units import split_header_unit
 
     if not Path(path).is_file():
         raise ValueError(f"{path}: no such file (--params: a `gyrojax fit` JSON)")
@@ -796,8 +914,11 @@ def _params_from_fit_json(path, n_gyros, unit, gyro_names=None):
             raise ValueError(f"{path}: a channel has no usable {name} ({vals}); refit or pass "
                              "the filter a model by hand")
     if gyro_names is not None and names != list(gyro_names):
-        if sorted(names) == sorted(gyro_names) and len(set(names)) == len(names):
-            order = [names.index(g) for g in gyro_names]
+        bare = [split_header_unit(g)[0] for g in names]
+        log_bare = [split_header_unit(g)[0] for g in gyro_names]
+        if sorted(bare) == sorted(log_bare) and len(set(bare)) == len(bare):
+            # the same gyros, by name ('g1' fitted, 'g1 [deg/s]' in the log is the same one)
+            order = [bare.index(g) for g in log_bare]
             n, k = [n[i] for i in order], [k[i] for i in order]
         else:
             print(f"gyrojax: note: {path}'s channels {names} are matched to the log's gyro "
@@ -1226,8 +1347,9 @@ def _timing_options(cmd, fill: bool = False) -> None:
                          if fill else ""))
 
 
-_UNITS_HELP = ("rate unit of the log: rad/s, mrad/s, deg/s, deg/h, rad/h, rpm (default: the "
-               "unit the column headers give in brackets, e.g. 'gx [rad/s]', else deg/s)")
+_UNITS_HELP = ("rate unit of the log: rad/s, mrad/s, urad/s, deg/s, mdeg/s, deg/min, deg/h, "
+               "rad/h, rpm, rps (default: the unit the column headers give in brackets, e.g. "
+               "'gx [rad/s]', or a common log's naming convention, else deg/s)")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -1375,24 +1497,34 @@ def _use_compilation_cache() -> None:
     warnings.filterwarnings("ignore", message="Error (reading|writing) persistent compilation")
 
 
+_IMAGE_SUFFIXES = (".png", ".pdf", ".svg")
+
+
 def _check_outputs(args):
     """Output paths that cannot be written are refused before any work (a fit takes minutes)."""
     for opt, folder in (("out", True), ("kalibr", True), ("json", False),
                         ("plot", args.func is _fit)):  # fit's --plot is a folder of plots
-        path = getattr(args, opt, None)
-        if path is None:
+        raw = getattr(args, opt, None)
+        if raw is None:
             continue
-        path = Path(path)
+        path = Path(raw)
         if folder and path.exists() and not path.is_dir():
             raise ValueError(f"--{opt} {path}: is a file; give a folder")
-        if not folder and path.is_dir():
-            raise ValueError(f"--{opt} {path}: is a folder; give a file name")
+        if folder and path.suffix.lower() in _IMAGE_SUFFIXES and not path.exists():
+            raise ValueError(f"--{opt} {raw}: names a folder (one plot per channel goes into "
+                             "it), not an image file; give a folder name")
+        if not folder and (path.is_dir() or raw.endswith(("/", os.sep))):
+            raise ValueError(f"--{opt} {raw}: is a folder; give a file name")
+        if opt == "plot" and not folder and path.suffix.lower() not in _IMAGE_SUFFIXES:
+            raise ValueError(f"--plot {raw}: give a file name ending in .png, .pdf or .svg")
         above = next((a for a in path.parents if a.exists()), None)
         if above is not None and not above.is_dir():
             raise ValueError(f"--{opt} {path}: {above} is a file, not a folder")
 
 
 def main(argv=None) -> int:
+    from .units import canonical_rate_unit
+
     args = _parser().parse_args(argv)
     _use_compilation_cache()
     if hasattr(args, "time"):
@@ -1410,6 +1542,13 @@ def main(argv=None) -> int:
     if hasattr(args, "units"):
         args.units_source = "--units" if args.units is not None else None  # or a header
         args.units = args.units or "deg/s"
+    for opt in ("units", "plot_units"):  # 'rad/sec', 'dps', 'deg/hr' as RATE_UNITS names them
+        if getattr(args, opt, None) is not None:
+            try:
+                setattr(args, opt, canonical_rate_unit(getattr(args, opt)))
+            except ValueError as e:
+                print(f"gyrojax: error: --{opt.replace('_', '-')}: {e}", file=sys.stderr)
+                return 2
     if getattr(args, "rate", 1.0) is not None and getattr(args, "rate", 1.0) <= 0:
         print(f"gyrojax: error: --rate must be a positive sample rate in Hz, got {args.rate}",
               file=sys.stderr)

@@ -27,8 +27,8 @@ def _parse_columns(spec, names: list[str], path: str) -> list[int]:
         item = str(item).strip()
         if item in names:
             out.append(names.index(item))
-        elif bare.count(item) == 1:
-            out.append(bare.index(item))
+        elif bare.count(item.lstrip("#").strip()) == 1:  # '#timestamp' too
+            out.append(bare.index(item.lstrip("#").strip()))
         elif item.lstrip("-").isdigit() and -len(names) <= int(item) < len(names):
             out.append(int(item) % len(names))
         else:
@@ -84,24 +84,35 @@ def _csv_header(path) -> _CsvLayout:
     if path.lower().endswith(".npz"):
         raise ValueError(f"{path}: .npz archives are not read; save the log with np.save "
                          "as a (T, C) .npy")
-    comments = []
+    comments, lines_read, first, second = [], 0, "", ""
     with open(path, encoding="utf-8-sig", errors="replace") as f:
-        first = f.readline()
-        while first.lstrip().startswith("#") and len(comments) < _MAX_COMMENT_LINES:
-            comments.append(first)
-            first = f.readline()
-        second = f.readline()  # the first data line, where `first` is a header
-    if not first.strip():
-        where = "the first line" if not comments else f"line {len(comments) + 1}"
-        raise ValueError(f"{path}: {where} is empty (expected a header or data)")
-    delimiter = next((d for d in (",", ";", "\t") if d in first), None)
+        for line in f:  # blank lines are skipped, as the reader skips them
+            lines_read += 1
+            if not line.strip():
+                continue
+            if not first and line.lstrip().startswith("#"):
+                comments.append(line)
+                comment_rows = lines_read
+                if len(comments) > _MAX_COMMENT_LINES:
+                    break
+            elif not first:
+                first, first_row = line, lines_read
+            else:
+                second = line  # the first data line, where `first` is a header
+                break
+    if not first:
+        raise ValueError(f"{path}: no data rows" if comments else f"{path}: the file is empty")
+    delimiter = _delimiter(first, second)
     tokens = _data_cells(first, delimiter)
     numeric = [_is_number(t) for t in tokens]
+    if not any(numeric) and all(_is_number(t.replace(",", ".")) for t in tokens):
+        raise ValueError(f"{path}: line {first_row} holds numbers with decimal commas "
+                         f"({tokens}); write the file with decimal points")
     if any(numeric) and not all(numeric):
-        raise ValueError(f"{path}: line {len(comments) + 1} mixes numbers and names ({tokens}): "
+        raise ValueError(f"{path}: line {first_row} mixes numbers and names ({tokens}): "
                          "a header line holds only names, a data line only numbers")
-    header, header_rows = (tokens, len(comments) + 1) if not all(numeric) else (None,
-                                                                                len(comments))
+    header, header_rows = ((tokens, first_row) if not all(numeric)
+                           else (None, comment_rows if comments else 0))
     if header is None and comments:  # '#t [s],gx' (EuRoC) or '# t gx' (the '#' a cell alone)
         for line in (comments[-1], comments[-1].lstrip()[1:]):
             last = _data_cells(line, delimiter)
@@ -112,9 +123,20 @@ def _csv_header(path) -> _CsvLayout:
         raise ValueError(f"{path}: the header names a column twice ({header})")
     names = header if header is not None else [f"col{i}" for i in range(len(tokens))]
     data_width = len(tokens)
-    if header_rows > len(comments) and second.strip():  # the data's width, not the header's
+    if header is tokens:  # the data's width, not the header's
+        if not second:
+            raise ValueError(f"{path}: no data rows")
         data_width = len(_data_cells(second, delimiter))
     return _CsvLayout(names, delimiter, header_rows, data_width)
+
+
+def _delimiter(first: str, second: str) -> str | None:
+    """Tab, semicolon or comma, whichever splits the first two lines alike (a semicolon file
+    with decimal commas has commas too; a tab file may have one in a column's name); None:
+    any run of whitespace."""
+    present = [d for d in ("\t", ";", ",") if d in first]
+    alike = [d for d in present if not second or first.count(d) == second.count(d)]
+    return (alike or present or [None])[0]
 
 
 def _data_cells(line: str, delimiter) -> list[str]:
@@ -193,12 +215,20 @@ def read_columns(path, pick) -> tuple[np.ndarray, list[str]]:
 
 
 def exact_integer_column(path, column: int, values: np.ndarray) -> np.ndarray:
-    """A CSV column of integers beyond float64's exact range (epoch nanoseconds, ~1.4e18, are
-    read to the nearest 256 ns) read again as int64, exactly; `values` (the float64 reading)
-    where it needs no rereading or holds other than integers."""
+    """A column of integers beyond float64's exact range (epoch nanoseconds, ~1.4e18, are
+    read to the nearest 256 ns) read again as int64, exactly (from a CSV's text, or a `.npy`
+    of integers as stored); `values` (the float64 reading) where it needs no rereading or
+    holds other than integers."""
     path = os.fspath(path)
-    if path.lower().endswith(".npy") or not np.abs(values).max() >= 2.0**53:
+    if not np.abs(values).max() >= 2.0**53:
         return values
+    if path.lower().endswith(".npy"):  # an integer array's own column, as stored
+        data = np.load(path, mmap_mode="r", allow_pickle=False)
+        if data.dtype.kind not in "iu":
+            return values
+        column_values = data.reshape(data.shape[0], -1)[:, column]
+        return np.asarray(column_values, dtype=np.int64 if data.dtype.kind == "i" or
+                          column_values.max() < 2**63 else np.uint64)
     layout = _csv_header(path)
     try:
         exact = np.loadtxt(path, delimiter=layout.delimiter, skiprows=layout.header_rows,
@@ -282,11 +312,13 @@ def _bad_csv_line(path, layout: _CsvLayout, cols) -> str:
     is not a number, or of the first row of another width (numpy's own message counts rows in
     two different ways)."""
     names = layout.names
+    first_data = None
     with open(path, encoding="utf-8-sig", errors="replace") as f:
         for line_no, line in enumerate(f, start=1):
             if (line_no <= layout.header_rows or not line.strip()
                     or line.lstrip().startswith("#")):
                 continue
+            first_data = first_data or line_no
             cells = _data_cells(line, layout.delimiter)
             if len(cells) != len(names):
                 return (f"{path}: line {line_no} has {len(cells)} column(s), the file "
@@ -297,7 +329,7 @@ def _bad_csv_line(path, layout: _CsvLayout, cols) -> str:
                     hint = (" (a decimal comma? write the file with decimal points)"
                             if layout.delimiter == ";" and _is_number(cell.replace(",", "."))
                             else "")
-                    if not hint and not _is_number(cell.replace(",", ".")):
+                    if not hint and line_no == first_data:  # a column of text, likely
                         hint = " (columns of text are read only when selected: leave it out)"
                     return (f"{path}: line {line_no}, column {names[j]!r}: {cell!r} is not a "
                             f"number{hint}")

@@ -20,6 +20,10 @@ RATE_UNITS = {
     "deg/h": math.pi / 180.0 / 3600.0,
     "rad/h": 1.0 / 3600.0,
     "rpm": 2.0 * math.pi / 60.0,
+    "urad/s": 1e-6,
+    "mdeg/s": 1e-3 * math.pi / 180.0,  # ST's mdps
+    "deg/min": math.pi / 180.0 / 60.0,
+    "rps": 2.0 * math.pi,  # revolutions per second
 }
 
 # Units of each field after `to_datasheet`.
@@ -112,15 +116,16 @@ def from_kalibr(gyroscope_noise_density, gyroscope_random_walk, unit: str) -> No
 # their `RATE_UNITS` name, times to `_clock.TIME_UNITS`'; the rest only say what a column is
 # not: an angular rate.
 _HEADER_RATES = {
-    "rad/s": "rad/s", "mrad/s": "mrad/s", "deg/s": "deg/s", "dps": "deg/s",
-    "deg/h": "deg/h", "dph": "deg/h", "rad/h": "rad/h", "rpm": "rpm",
+    **{u: u for u in RATE_UNITS}, "dps": "deg/s", "dph": "deg/h", "mdps": "mdeg/s",
+    "rev/s": "rps", "rev/min": "rpm", "r/min": "rpm",
 }
-_HEADER_TIMES = {"s": "s", "ms": "ms", "us": "us", "µs": "us", "ns": "ns"}
+_HEADER_TIMES = {"s": "s", "ms": "ms", "us": "us", "ns": "ns"}
 _HEADER_OTHER = {
-    "acceleration": ("m/s^2", "m/s2", "m/s²", "g", "mg", "ug", "µg", "ft/s^2", "gal"),
+    "acceleration": ("m/s^2", "m/s2", "m/s²", "g", "mg", "ug", "ft/s^2", "gal"),
+    "angular acceleration": ("rad/s^2", "deg/s^2", "rad/s2", "deg/s2", "rad/s²", "deg/s²"),
     "angle": ("deg", "rad", "mrad", "arcsec", "arcmin"),
     "temperature": ("degc", "c", "k", "degf"),
-    "magnetic field": ("t", "ut", "µt", "nt", "gauss", "mgauss"),
+    "magnetic field": ("t", "ut", "nt", "gauss", "mgauss"),
     "raw sensor counts": ("lsb", "count", "counts", "raw", "adc", "digits"),
 }
 
@@ -131,6 +136,7 @@ def _normalise_unit(text: str) -> str:
     import re
 
     t = text.strip().lower().replace("°", "deg").replace("⁻¹", "^-1").replace("⁻²", "^-2")
+    t = t.replace("\u00b5", "u").replace("\u03bc", "u")  # micro sign and Greek mu
     t = re.sub(r"\bdeg(rees?|s)?\b", "deg", t)
     t = re.sub(r"\bsec(onds?|s)?\b", "s", t)
     t = re.sub(r"\b(hr|hour|hours)\b", "h", t)
@@ -144,24 +150,34 @@ def split_header_unit(name: str) -> tuple[str, str | None]:
     '#timestamp [ns]' -> ('timestamp', 'ns'), 'w_RS_S_x [rad s^-1]' -> ('w_RS_S_x',
     'rad s^-1'), 'gx (deg/s)' -> ('gx', 'deg/s'), 'gx' -> ('gx', None). A leading '#' (the
     comment mark of EuRoC-style headers) is not part of the name."""
+    bare, unit, _ = _split_brackets(name)
+    return bare, unit
+
+
+def _split_brackets(name: str) -> tuple[str, str | None, str | None]:
+    """`split_header_unit` and the kind of bracket, '[', '(' or '{' (None without one)."""
     s = name.strip().lstrip("#").strip()
     for opening, closing in ("[]", "()", "{}"):
         if s.endswith(closing) and opening in s:
             cut = s.rindex(opening)
             if cut > 0:
-                return s[:cut].strip(" _-"), s[cut + 1:-1].strip()
-    return s, None
+                return s[:cut].strip(" _-"), s[cut + 1:-1].strip(), opening
+    return s, None, None
 
 
 def header_unit(name: str) -> tuple[str, str] | None:
     """What a column's header says its unit is: ("rate", a `RATE_UNITS` name), ("time", one of
     s, ms, us, ns), or (what else it measures, the unit as written) for accelerations, angles,
     temperatures, magnetic fields and raw counts; None where the header gives no unit this
-    knows (an index in brackets, say)."""
-    written = split_header_unit(name)[1]
+    knows (an index in brackets, say), and ("unknown", the unit as written) where the brackets
+    hold what looks like a unit this does not know ('[mm/s]', '[rad s^-3]'). One letter in
+    round or curly brackets is an argument, not a unit (`w(t)`, `x(k)`), except '(s)'."""
+    _, written, bracket = _split_brackets(name)
     if not written:
         return None
     unit = _normalise_unit(written)
+    if bracket != "[" and len(unit) == 1 and unit != "s":
+        return None
     if unit in _HEADER_RATES:
         return "rate", _HEADER_RATES[unit]
     if unit in _HEADER_TIMES:
@@ -169,4 +185,61 @@ def header_unit(name: str) -> tuple[str, str] | None:
     for kind, known in _HEADER_OTHER.items():
         if unit in known:
             return kind, written
+    if "/" in unit or "^" in unit:
+        return "unknown", written
     return None
+
+
+def _name_tokens(name: str) -> list[str]:
+    """'gyro_rad[0]' -> ['gyro', 'rad', '0'], 'TimeUS' -> ['time', 'us'], 'AccX' -> ['acc',
+    'x'], 'field.angular_velocity.x' -> ['field', 'angular', 'velocity', 'x']."""
+    import re
+
+    camel = re.sub(r"(?<=[a-z])(?=[A-Z])", " ", name)
+    return [t for t in re.split(r"[^A-Za-z0-9]+", camel.lower()) if t]
+
+
+_NAME_TIME_UNITS = {
+    "us": "us", "usec": "us", "micros": "us", "microseconds": "us",
+    "ms": "ms", "msec": "ms", "millis": "ms", "milliseconds": "ms",
+    "ns": "ns", "nsec": "ns", "nanos": "ns", "nanoseconds": "ns",
+}
+_NAME_SENSORS = {
+    "acc": "acceleration", "accel": "acceleration", "accelerometer": "acceleration",
+    "acceleration": "acceleration", "mag": "magnetic field", "magnetometer": "magnetic field",
+    "temp": "temperature", "temperature": "temperature", "baro": "pressure",
+    "pressure": "pressure", "orientation": "orientation", "quat": "orientation",
+    "quaternion": "orientation", "angle": "angle",
+}
+
+
+def name_unit(name: str) -> tuple[str, str] | None:
+    """What a column's *name* says, by the conventions of common logs, where its header gives
+    no bracketed unit: ("rate", "rad/s") for ROS's `angular_velocity` (sensor_msgs/Imu, rad/s
+    by definition) and names with a `rad` part (PX4's `gyro_rad[0]`), ("rate", "deg/s") for a
+    `dps` or `deg` part; ("time", unit) for a last part us/ms/ns (ArduPilot's `TimeUS`,
+    `t_ms`, `millis`); (what else it measures, the name) for accelerometer, magnetometer,
+    temperature, pressure, orientation and angle columns (`AccX`, `accelerometer_m_s2[0]`,
+    `field.linear_acceleration.x`); else None."""
+    tokens = _name_tokens(split_header_unit(name)[0])
+    if not tokens:
+        return None
+    sensor = next((_NAME_SENSORS[t] for t in tokens if t in _NAME_SENSORS), None)
+    if sensor is not None:
+        return sensor, name
+    if "angular" in tokens and "velocity" in tokens or "rad" in tokens or "rads" in tokens:
+        return "rate", "rad/s"
+    if "dps" in tokens or "deg" in tokens or "degps" in tokens:
+        return "rate", "deg/s"
+    if tokens[-1] in _NAME_TIME_UNITS:
+        return "time", _NAME_TIME_UNITS[tokens[-1]]
+    return None
+
+
+def canonical_rate_unit(unit: str) -> str:
+    """A rate unit as `RATE_UNITS` names it, from the ways people write it ('rad/sec',
+    'deg/hr', 'dps', '°/s'); an unknown unit is an error listing the known ones."""
+    if isinstance(unit, str) and unit not in RATE_UNITS:
+        unit = _HEADER_RATES.get(_normalise_unit(unit), unit)
+    rate_factor(unit)
+    return unit

@@ -122,7 +122,7 @@ def test_with_time_only_the_columns_used_are_read_and_a_second_clock_is_no_gyro(
     temp = np.full(n, 25.0)
     temp[17] = np.nan
     log = tmp_path / "log.csv"
-    np.savetxt(log, np.column_stack([t, x, temp]), delimiter=",", header="t,gx,gy,temp",
+    np.savetxt(log, np.column_stack([t, x, temp]), delimiter=",", header="t,gx,gy,aux",
                comments="")
     out = tmp_path / "a.json"
     assert main(["allan", str(log), "--time", "t", "--columns", "gx,gy", "--json", str(out),
@@ -136,7 +136,7 @@ def test_with_time_only_the_columns_used_are_read_and_a_second_clock_is_no_gyro(
     assert main(["allan", str(jittery), "--time", "t", "--json", str(out), "--quiet"]) == 0
     assert "the sample intervals jitter by 10% of 1/rate (rms)" in capsys.readouterr().err
     assert main(["allan", str(log), "--time", "t", "--json", str(out), "--quiet"]) == 2
-    assert "non-finite value nan at data row 18 (file line 19), column 'temp'" in \
+    assert "non-finite value nan at data row 18 (file line 19), column 'aux'" in \
         capsys.readouterr().err
     two = tmp_path / "two.csv"
     np.savetxt(two, np.column_stack([t, t + 1e9, x]), delimiter=",",
@@ -182,7 +182,8 @@ def test_header_units_and_a_nanosecond_time_column_are_read(tmp_path, capsys):
     refused = [
         (["--rate", "200"], "column '#timestamp [ns]' holds times (ns) by its header, not an "
                             "angular rate: give --time '#timestamp [ns]'"),
-        (["--time", "0"], "column 'a_RS_S_x [m s^-2]' holds acceleration (m s^-2) by its header"),
+        (["--time", "0"], "not angular rates: 'a_RS_S_x [m s^-2]' (acceleration in m s^-2 by "
+                          "its header); pick the gyro columns with --columns"),
         (["--time", "0", "--columns", "1", "--units", "deg/s"],
          "the header gives column 'w_RS_S_x [rad s^-1]' in rad/s, but --units says deg/s"),
         (["--time", "0", "--columns", "1", "--time-unit", "us"],
@@ -197,19 +198,117 @@ def test_header_units_and_a_nanosecond_time_column_are_read(tmp_path, capsys):
     fit_json = tmp_path / "fit.json"
     assert main(["fit", str(log), str(other), "--time", "timestamp", "--columns", "1,2",
                  "--json", str(fit_json), "--quiet"]) == 2
-    assert (f"the header gives column 'w_RS_S_x [deg/s]' in deg/s, but the header of {log} "
-            "says rad/s") in capsys.readouterr().err
+    assert (f"the files' columns give different --units: {log}: rad/s, {other}: deg/s; fit "
+            "them in separate runs") in capsys.readouterr().err
     assert not fit_json.exists()
+    # and one file's header does not decide another's unit
+    plain = tmp_path / "plain.csv"
+    np.savetxt(plain, np.column_stack([np.arange(3000) / 200.0, x[:, :2]]), delimiter=",",
+               header="t,gx,gy", comments="")
+    assert main(["fit", str(plain), str(log), "--time", "0", "--columns", "1,2", "--json",
+                 str(fit_json), "--quiet"]) == 2
+    assert (f"{log}'s columns give --units rad/s, but {plain} say(s) nothing of it: give "
+            "--units rad/s if it holds for every file") in capsys.readouterr().err
     # microseconds since boot (PX4's `timestamp`), no unit given anywhere: not 0.00025 Hz
     px4 = tmp_path / "sensor_combined_0.csv"
     np.savetxt(px4, np.column_stack([4000 * np.arange(3000), x[:, :2]]), delimiter=",",
                header="timestamp,gyro_rad[0],gyro_rad[1]", comments="", fmt="%.9g")
     assert main(["allan", str(px4), "--time", "timestamp", "--json", str(out), "--quiet"]) == 2
-    assert ("read in seconds gives 0.00025 Hz, a rate no gyro log has; in ms: 0.25 Hz, us: "
+    assert ("read in s gives 0.00025 Hz, a rate no gyro log has; in ms: 0.25 Hz, us: "
             "250 Hz, ns: 2.5e+05 Hz. Give --time-unit us") in capsys.readouterr().err
     assert main(["allan", str(px4), "--time", "timestamp", "--time-unit", "us", "--json",
                  str(out), "--quiet"]) == 0
     assert json.loads(out.read_text())["channels"] == ["gyro_rad[0]", "gyro_rad[1]"]
+
+
+def test_common_log_conventions(tmp_path, capsys):
+    """What PX4, ArduPilot and ROS logs say by their column names alone: rad/s for PX4's
+    `gyro_rad[i]` and ROS's `angular_velocity`, us for ArduPilot's `TimeUS`; accelerometer,
+    counter and constant columns are not taken for gyros unnoticed."""
+    from gyrojax._cli import main
+
+    n = 3000
+    x = np.random.default_rng(4).normal(0.0, 0.003, (n, 3))
+    out = tmp_path / "a.json"
+
+    def log(name, header, columns):
+        path = tmp_path / name
+        np.savetxt(path, np.column_stack(columns), delimiter=",", header=header, comments="",
+                   fmt="%.10g")
+        return str(path)
+
+    def allan(*args):
+        code = main(["allan", *args, "--json", str(out)])
+        return code, capsys.readouterr().err
+
+    px4 = log("px4.csv", "timestamp,gyro_rad[0],gyro_rad[1],accelerometer_m_s2[0]",
+              [4000 * np.arange(n), x])
+    code, err = allan(px4, "--time", "timestamp", "--time-unit", "us")
+    assert code == 2 and "not angular rates: 'accelerometer_m_s2[0]' (acceleration by its " \
+        "name); pick the gyro columns with --columns" in err
+    code, err = allan(px4, "--time", "timestamp", "--time-unit", "us", "--columns",
+                      "gyro_rad[0],gyro_rad[1]")
+    assert code == 0 and "--units rad/s, from the name of" in err
+    assert json.loads(out.read_text())["unit"]["adev"] == "rad/s"
+    code, err = allan(px4, "--time", "timestamp", "--time-unit", "us", "--columns", "1,3")
+    assert code == 0 and "holds acceleration by its name, not an angular rate; it is " \
+        "analysed as one" in err
+    ardu = log("ardu.csv", "TimeUS,GyrX,GyrY", [2500 * np.arange(n), x[:, :2]])
+    code, err = allan(ardu, "--time", "TimeUS")
+    assert code == 0 and "--time-unit us, from the name of" in err
+    assert "reading the rates as deg/s, the default" in err
+    assert json.loads(out.read_text())["clock"]["rate"]["value"] == pytest.approx(400.0)
+    code, err = allan(ardu, "--time", "TimeUS", "--time-unit", "ms")
+    assert code == 2 and "is named like us, but --time-unit says ms" in err
+    assert "read in ms (--time-unit) gives 0.4 Hz, a rate no gyro log has" in err
+    assert "if 0.4 Hz is right, --rate 0.4 as well" in err
+    assert allan(ardu, "--time", "TimeUS", "--time-unit", "ms", "--rate", "0.4")[0] == 0
+    ros = log("ros.csv", "%time,field.angular_velocity.x,field.linear_acceleration.x",
+              [1e9 * np.arange(n) / 200, x[:, :2]])
+    code, err = allan(ros, "--time", "%time", "--time-unit", "ns", "--columns", "1")
+    assert code == 0 and "--units rad/s, from the name of" in err
+    counter = log("counter.csv", "idx,gx,flag,w(t)", [np.arange(n), x[:, :1], np.ones(n),
+                                                     x[:, 1:2]])
+    code, err = allan(counter, "--rate", "100")
+    assert code == 2 and "column 'idx' looks like timestamps or a counter (it only " \
+        "increases)" in err
+    code, err = allan(counter, "--rate", "100", "--columns", "gx,flag,w(t)", "--units",
+                      "rad/sec")
+    assert code == 0 and "column 'flag' is constant: its Allan deviation is 0" in err
+    doc = json.loads(out.read_text())
+    assert doc["unit"]["adev"] == "rad/s" and doc["channels"] == ["gx", "flag", "w(t)"]
+    odd = log("odd.csv", "gx [mm/s],gy", [x[:, :2]])
+    code, err = allan(odd, "--rate", "100", "--units", "deg/s")
+    assert code == 0 and "column 'gx [mm/s]' gives a unit gyrojax does not know (mm/s)" in err
+
+
+def test_outputs_named_for_the_wrong_kind_are_refused(tmp_path, capsys):
+    from gyrojax._cli import main
+
+    log = tmp_path / "log.csv"
+    np.savetxt(log, np.random.default_rng(0).normal(size=(3000, 2)), delimiter=",",
+               header="gx,gy", comments="")
+    for args, message in [
+        (["allan", "--plot", str(tmp_path / "plot")], "give a file name ending in .png"),
+        (["allan", "--plot", str(tmp_path / "plots") + "/"], "is a folder; give a file name"),
+        (["fit", "--plot", str(tmp_path / "fit.png")], "names a folder (one plot per channel"),
+    ]:
+        cmd, *rest = args
+        assert main([cmd, str(log), "--rate", "100", "--json", str(tmp_path / "o.json"),
+                     *rest]) == 2
+        assert message in capsys.readouterr().err
+    short = tmp_path / "short.csv"
+    np.savetxt(short, np.ones((50, 1)) + np.arange(50)[:, None] % 2, header="gx", comments="")
+    assert main(["fit", str(short), "--rate", "100", "--json", str(tmp_path / "o.json")]) == 2
+    assert "50 samples are too few to fit a noise model (at least 100" in \
+        capsys.readouterr().err
+    flat = tmp_path / "flat.csv"
+    np.savetxt(flat, np.column_stack([np.random.default_rng(1).normal(size=3000),
+                                      np.zeros(3000)]), delimiter=",", header="gx,I",
+               comments="")
+    assert main(["fit", str(flat), "--rate", "100", "--json", str(tmp_path / "o.json")]) == 2
+    assert "column 'I' is constant: it has no noise to fit" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["flat.csv", "log.csv", "short.csv"]
 
 
 def test_channel_names_become_safe_file_names():
@@ -217,6 +316,10 @@ def test_channel_names_become_safe_file_names():
 
     assert _file_parts(["gx [deg/s]", "gx (rad/s)", "a b/c", "#"]) == ["gx_0", "gx_1", "a_b_c",
                                                                       "channel"]
+    # a bracket that is no unit stays; numbering never makes a name another already has
+    assert _file_parts(["gyro_rad[2]", "gyro_rad[0]"]) == ["gyro_rad_2", "gyro_rad_0"]
+    parts = _file_parts(["gx[0]", "gx[1]", "gx_1"])
+    assert len(set(parts)) == 3
 
 
 @pytest.mark.parametrize(("args", "message"), [
@@ -240,7 +343,8 @@ def test_channel_names_become_safe_file_names():
     (["fit", "{log}", "--rate", "100", "--json", "{out}", "--terms", "N,X"],
      "--terms must be comma-separated names from Q,N,B,K,R, got 'N,X'"),
     (["allan", "{log}", "--rate", "100", "--json", "{out}"],
-     "column 't' looks like timestamps (named so, and it only increases): give --time t"),
+     "column 't' looks like timestamps or a counter (named so, and it only increases): give "
+     "--time t"),
     (["allan", "{log}", "--rate", "100", "--columns", "gx", "--gaps", "longest", "--json",
       "{out}"], "--gaps set how --time is read; give --time too"),
     (["fuse", "{log}", "--rate", "100", "--columns", "gx", "--time-unit", "ms", "--params",
@@ -775,7 +879,8 @@ def test_montecarlo_bad_input_exits_cleanly_without_output(tmp_path, args, messa
         ("0.1,abc\n1,2\n3,4\n", "line 1 mixes numbers and names"),
         ("gx,gx\n1,2\n3,4\n", "the header names a column twice"),
         ("gx,gy\n", "no data rows"),
-        ("\n1,2\n", "the first line is empty"),
+        ("\n\n", "the file is empty"),
+        ("#t [s],gx [deg/s]\n\n", "no data rows"),
         ("t;gx\n0,01;1,5\n", "line 2, column 't': '0,01' is not a number (a decimal comma"),
     ],
 )
@@ -800,6 +905,10 @@ def test_a_bad_csv_is_named_by_its_file_line(tmp_path, content, message):
     ("#t [s],gx [deg/s]\n1,2\n3,4\n", ["#t [s]", "gx [deg/s]"]),  # EuRoC: '#' header
     ("# free text\n1,2\n3,4\n", ["col0", "col1"]),
     ("# rig 3\n# gx gy\n1 2\n3 4\n", ["gx", "gy"]),  # whitespace: '#' a cell of its own
+    ("\n#gx,gy\n\n1,2\n\n3,4\n", ["#gx", "gy"]),  # blank lines anywhere
+    ("t;gx\n1;2\n3;4\n", ["t", "gx"]),
+    ("1;2\n3;4\n", ["col0", "col1"]),
+    ("gx\tgy, raw\n1\t2\n3\t4\n", ["gx", "gy, raw"]),  # a comma inside a tab file's name
 ])
 def test_csv_exports_are_read_as_they_come(tmp_path, content, names):
     from gyrojax._io import load_log

@@ -355,3 +355,23 @@ def test_fit_is_the_pick_under_its_own_weights(monkeypatch):
         start[5] = theta[5] if mask[5] > 0.5 else tangent[5]
         c2 = float(F._fit_holding(jnp.asarray(start), jnp.zeros(6), jnp.asarray(other), y, w, d))
         assert bic <= c2 + other.sum() * penalty, (F.TERMS + ("f0",))[i]
+
+
+def test_kalibr_values_never_write_a_zero_noise_density():
+    """Kalibr divides by the noise density: an unresolved N enters at its upper bound, or,
+    without one, at the largest white noise the shortest tau allows, sqrt(AVAR tau)."""
+    from types import SimpleNamespace
+
+    from fitting._report import kalibr_values
+
+    def fit(n_upper):
+        return SimpleNamespace(
+            terms=("K",), upper=gj.NoiseParams(N=n_upper, K=1e-3), tau=np.array([0.01, 1.0]),
+            avar=np.array([4e-4, 1e-6]),
+            to_kalibr=lambda u: {"gyroscope_noise_density": 0.0, "gyroscope_random_walk": 1.0})
+
+    k = kalibr_values(fit(np.nan), "deg/s")
+    assert k["gyroscope_noise_density"] == pytest.approx(np.sqrt(4e-4 * 0.01) * np.pi / 180)
+    assert "N not resolved by this log: the largest value the shortest tau allows" in k["note"]
+    k = kalibr_values(fit(0.5), "deg/s")
+    assert k["gyroscope_noise_density"] == pytest.approx(0.5 * np.pi / 180)

@@ -74,3 +74,37 @@ def test_header_units(name, bare, read):
 
     assert split_header_unit(name)[0] == bare
     assert header_unit(name) == read
+
+
+def test_the_cli_help_lists_every_rate_unit():
+    from gyrojax._cli import _UNITS_HELP
+
+    assert all(u in _UNITS_HELP for u in units.RATE_UNITS)
+
+
+@pytest.mark.parametrize(("name", "read"), [
+    ("gyro_rad[0]", ("rate", "rad/s")),  # PX4 sensor_combined
+    ("field.angular_velocity.x", ("rate", "rad/s")),  # ROS sensor_msgs/Imu
+    ("gx_dps", ("rate", "deg/s")),
+    ("TimeUS", ("time", "us")),  # ArduPilot
+    ("t_ms", ("time", "ms")),
+    ("millis", ("time", "ms")),
+    ("AccX", ("acceleration", "AccX")),
+    ("field.linear_acceleration.x", ("acceleration", "field.linear_acceleration.x")),
+    ("temp", ("temperature", "temp")),
+    ("angle_deg", ("angle", "angle_deg")),
+    ("gx", None), ("GyrX", None), ("radius", None), ("status", None),
+])
+def test_name_units(name, read):
+    assert units.name_unit(name) == read
+
+
+def test_rate_unit_spellings():
+    for written, unit in [("rad/sec", "rad/s"), ("dps", "deg/s"), ("deg/hr", "deg/h"),
+                          ("°/s", "deg/s"), ("mdps", "mdeg/s"), ("µrad/s", "urad/s")]:
+        assert units.canonical_rate_unit(written) == unit
+    with pytest.raises(ValueError, match="unknown rate unit 'furlong/s'"):
+        units.canonical_rate_unit("furlong/s")
+    # the new units convert like the others: 1000 mdps = 1 deg/s, 1 rps = 360 deg/s
+    assert units.convert_rate(1000.0, "mdeg/s", "deg/s") == pytest.approx(1.0)
+    assert units.convert_rate(1.0, "rps", "deg/s") == pytest.approx(360.0)
