@@ -354,7 +354,7 @@ def _header_units(path, names, roles, args) -> None:
 
     used = roles["channels"] + ([roles["truth"]] if "truth" in roles else [])
     picked = getattr(args, "columns", None) is not None
-    rates, named, refused = {}, {}, []
+    rates, named, refused, analysed = {}, {}, [], []
     for i in used:
         kind, unit = header_unit(names[i]) or (None, None)
         strong = kind is not None
@@ -372,8 +372,8 @@ def _header_units(path, names, roles, args) -> None:
         what = "times" if kind == "time" else kind
         by = f"in {unit} by its header" if strong else "by its name"
         if picked or i == roles.get("truth"):
-            _note(args, f"{path}: column {names[i]!r} holds {what} {by}, not an angular rate; "
-                        f"it is analysed as one, in {args.units}, as the options ask")
+            analysed.append(f"{path}: column {names[i]!r} holds {what} {by}, not an angular "
+                            "rate; it is analysed as one, in {units}, as the options ask")
         elif kind == "time" and strong:
             raise ValueError(
                 f"{path}: column {names[i]!r} holds times ({unit}) by its header, not an "
@@ -389,6 +389,10 @@ def _header_units(path, names, roles, args) -> None:
         raise ValueError(f"{path}: the headers of the columns used give different rate units ("
                          + ", ".join(f"{n!r}: {u}" for u, n in rates.items())
                          + "); convert them to one unit first")
+    if not rates and len(named) > 1 and args.units_source is None:
+        raise ValueError(f"{path}: the names of the columns used suggest different rate units ("
+                         + ", ".join(f"{n!r}: {u}" for u, n in named.items())
+                         + "); give --units, or pick the columns of one unit with --columns")
     if "time" in roles:
         name = names[roles["time"]]
         kind, unit = header_unit(name) or (None, None)
@@ -401,14 +405,17 @@ def _header_units(path, names, roles, args) -> None:
                              f"({unit}) by its header, not timestamps")
         if kind == "time":
             _adopt(args, "time_unit", unit, name, path)
-        elif (name_unit(name) or (None,))[0] == "time":
-            _adopt(args, "time_unit", name_unit(name)[1], name, path, by_name=True)
+        elif name_unit(name, time_column=True):
+            _adopt(args, "time_unit", name_unit(name, time_column=True)[1], name, path,
+                   by_name=True)
     if rates:
         (unit, name), = rates.items()
         _adopt(args, "units", unit, name, path)
     elif len(named) == 1:
         (unit, name), = named.items()
         _adopt(args, "units", unit, name, path, by_name=True)
+    for message in analysed:  # after the unit is settled
+        _note(args, message.format(units=args.units))
 
 
 def _note(args, message) -> None:
@@ -431,11 +438,12 @@ def _adopt(args, option, unit, column, path, by_name: bool = False) -> None:
     note for a name's (`by_name`)."""
     flag = "--" + option.replace("_", "-")
     source = getattr(args, option + "_source", flag)
-    given = f"the name of {path}'s column" if by_name else f"the header of {path}"
+    given = (f"the name of {path}'s column {column!r}" if by_name
+             else f"the header of {path} ({column!r})")
     if source is None:
         setattr(args, option, unit)
         setattr(args, option + "_source", given)
-        _note(args, f"{flag} {unit}, from {given} {column!r}")
+        _note(args, f"{flag} {unit}, from {given}")
     elif getattr(args, option) == unit:
         return
     elif by_name:
@@ -484,7 +492,8 @@ def _load_timed(path, rate, columns, args, say, truth=None) -> _Log:
                          name=f"{path}: --time column {time_name!r}")
     if rate is None:
         _check_plausible_rate(path, time_name, clock.rate, args.time_unit,
-                              args.time_unit_source)
+                              args.time_unit_source,
+                              bool(np.all(np.asarray(stamps) == np.round(stamps))), args)
     rate = clock.rate
     if clock.jitter * rate > _JITTER_NOTE:
         print(f"gyrojax: note: {path}: the sample intervals jitter by "
@@ -528,7 +537,7 @@ _TIME_NAMES = ("t", "time", "times", "timestamp", "timestamps", "stamp", "sec", 
 _PLAUSIBLE_HZ = (1.0, 1e5)  # gyro logs: 1 Hz (averaged) to 100 kHz
 
 
-def _check_plausible_rate(path, column, rate, unit, source) -> None:
+def _check_plausible_rate(path, column, rate, unit, source, integer, args) -> None:
     """Timestamps that give a rate no gyro log has are in another unit than they were read
     in: microseconds since boot (PX4, ArduPilot) read as seconds give 250 Hz as 0.00025 Hz,
     and every tau with them. A rate that is right all the same is accepted when --rate says
@@ -536,16 +545,23 @@ def _check_plausible_rate(path, column, rate, unit, source) -> None:
     from ._clock import TIME_UNITS
 
     lo, hi = _PLAUSIBLE_HZ
-    if lo <= rate <= hi:
-        return
     options = {u: rate * TIME_UNITS[unit] / f for u, f in TIME_UNITS.items()}
-    likely = [u for u, r in options.items() if lo <= r <= hi and u != unit]
+    likely = [u for u, r in options.items() if lo <= r < hi and u != unit]
+    if lo <= rate < hi:
+        if source is None and integer and likely:  # integer stamps, the unit defaulted
+            _note(args, f"{path}: the --time column {column!r} read in s gives {rate:.4g} Hz; "
+                        f"in {likely[0]} it would give {options[likely[0]]:.4g} Hz: give "
+                        "--time-unit if seconds are wrong")
+        return
     read = f"read in {unit}" + (f" ({source})" if source else "")
+    fix = ("; the header's unit looks wrong: correct it, or give --rate and leave --time out"
+           if source and source.startswith("the header") else
+           ". Give --time-unit " + (likely[0] if likely else "UNIT")
+           + f" (or, if {rate:.4g} Hz is right, --rate {rate:.4g} as well)")
     raise ValueError(
         f"{path}: the --time column {column!r} {read} gives {rate:.4g} Hz, a rate no gyro log "
         "has; in " + ", ".join(f"{u}: {r:.4g} Hz" for u, r in options.items() if u != unit)
-        + ". Give --time-unit " + (likely[0] if likely else "UNIT")
-        + f" (or, if {rate:.4g} Hz is right, --rate {rate:.4g} as well)")
+        + fix)
 
 
 def _refuse_time_column(path, data, names) -> None:
@@ -689,16 +705,22 @@ def _output_stems(files) -> list[str]:
     return stems
 
 
+def _unit_free(name: str) -> str:
+    """A column's name without the unit its header gives ('gx [deg/s]' -> 'gx'); brackets
+    holding anything else stay ('gyro_rad[0]')."""
+    from .units import header_unit, split_header_unit
+
+    return split_header_unit(name)[0] if header_unit(name) else name
+
+
 def _file_parts(names) -> list[str]:
     """Channel names as parts of file names: a unit the header gives and characters a file
     name should not hold left out ('w_x [rad/s]' -> 'w_x': a '/' would make a folder;
     'gyro_rad[2]' -> 'gyro_rad_2'), numbered where that leaves two alike."""
     import re
 
-    from .units import header_unit, split_header_unit
 
-    parts = [re.sub(r"[^\w.-]+", "_", split_header_unit(n)[0] if header_unit(n) else n)
-             .strip("_") or "channel" for n in names]
+    parts = [re.sub(r"[^\w.-]+", "_", _unit_free(n)).strip("_") or "channel" for n in names]
     out = []
     for i, p in enumerate(parts):
         name = f"{p}_{i}" if parts.count(p) > 1 else p
@@ -872,7 +894,6 @@ def _params_from_fit_json(path, n_gyros, unit, gyro_names=None):
 
     from . import units
     from ._noise import NoiseParams
-    from .units import split_header_unit
 
     if not Path(path).is_file():
         raise ValueError(f"{path}: no such file (--params: a `gyrojax fit` JSON)")
@@ -914,10 +935,10 @@ def _params_from_fit_json(path, n_gyros, unit, gyro_names=None):
             raise ValueError(f"{path}: a channel has no usable {name} ({vals}); refit or pass "
                              "the filter a model by hand")
     if gyro_names is not None and names != list(gyro_names):
-        bare = [split_header_unit(g)[0] for g in names]
-        log_bare = [split_header_unit(g)[0] for g in gyro_names]
+        bare, log_bare = names, list(gyro_names)
+        if sorted(bare) != sorted(log_bare):  # 'g1' fitted is 'g1 [deg/s]' in the log
+            bare, log_bare = [_unit_free(g) for g in names], [_unit_free(g) for g in gyro_names]
         if sorted(bare) == sorted(log_bare) and len(set(bare)) == len(bare):
-            # the same gyros, by name ('g1' fitted, 'g1 [deg/s]' in the log is the same one)
             order = [bare.index(g) for g in log_bare]
             n, k = [n[i] for i in order], [k[i] for i in order]
         else:

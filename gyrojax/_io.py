@@ -200,7 +200,8 @@ def read_columns(path, pick) -> tuple[np.ndarray, list[str]]:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # "input contained no data": checked below
                 data = np.loadtxt(path, delimiter=layout.delimiter, skiprows=header_rows,
-                                  ndmin=2, dtype=np.float64, encoding="utf-8-sig", usecols=cols)
+                                  ndmin=2, dtype=np.float64, encoding="utf-8-sig", usecols=cols,
+                                  quotechar='"')
         except ValueError:
             raise ValueError(_bad_csv_line(path, layout, cols)) from None
         if data.shape[0] == 0:
@@ -304,7 +305,8 @@ def _umask() -> int:
 
 def _cells(line: str, delimiter) -> list[str]:
     """The stripped cells of one CSV line (`delimiter` None: any run of whitespace)."""
-    return [c.strip() for c in (line.split(delimiter) if delimiter else line.split())]
+    cells = [c.strip() for c in (line.split(delimiter) if delimiter else line.split())]
+    return [c[1:-1].strip() if len(c) > 1 and c[0] == c[-1] == '"' else c for c in cells]
 
 
 def _bad_csv_line(path, layout: _CsvLayout, cols) -> str:

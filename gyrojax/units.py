@@ -209,30 +209,71 @@ _NAME_SENSORS = {
     "acceleration": "acceleration", "mag": "magnetic field", "magnetometer": "magnetic field",
     "temp": "temperature", "temperature": "temperature", "baro": "pressure",
     "pressure": "pressure", "orientation": "orientation", "quat": "orientation",
-    "quaternion": "orientation", "angle": "angle",
+    "quaternion": "orientation", "angle": "angle", "tmp": "temperature", "accl": "acceleration",
 }
 
 
-def name_unit(name: str) -> tuple[str, str] | None:
+_GYRO_TOKENS = {"gyro", "gyr", "gyroscope", "gyros", "rate", "rates", "omega", "angvel", "gx",
+                "gy", "gz", "wx", "wy", "wz"}
+_PER = {"s": "s", "sec": "s", "ps": "s", "h": "h", "hr": "h", "hour": "h", "ph": "h",
+        "min": "min", "pm": "min"}
+_SHORT_SENSORS = {  # whole names: ax, ay, az (accelerometer), mx (magnetometer), ...
+    **dict.fromkeys(("ax", "ay", "az", "accx", "accy", "accz"), "acceleration"),
+    **dict.fromkeys(("mx", "my", "mz", "magx", "magy", "magz"), "magnetic field"),
+}
+
+
+def name_unit(name: str, time_column: bool = False) -> tuple[str, str] | None:
     """What a column's *name* says, by the conventions of common logs, where its header gives
-    no bracketed unit: ("rate", "rad/s") for ROS's `angular_velocity` (sensor_msgs/Imu, rad/s
-    by definition) and names with a `rad` part (PX4's `gyro_rad[0]`), ("rate", "deg/s") for a
-    `dps` or `deg` part; ("time", unit) for a last part us/ms/ns (ArduPilot's `TimeUS`,
-    `t_ms`, `millis`); (what else it measures, the name) for accelerometer, magnetometer,
-    temperature, pressure, orientation and angle columns (`AccX`, `accelerometer_m_s2[0]`,
-    `field.linear_acceleration.x`); else None."""
+    no bracketed unit:
+
+    - ("rate", unit) for ROS's `angular_velocity` (sensor_msgs/Imu: rad/s by definition), a
+      `rad` or `deg` part followed by a time base (`gx_rad_s`, `gyro_x_deg_h`,
+      `rad_per_hour`: rad/s, deg/h, rad/h), `dps`/`dph`, and PX4's `gyro_rad[0]` (a gyro's
+      `rad`: rad/s);
+    - ("angle", name) for a `deg` or `rad` part without one (`roll_deg`);
+    - (what else it measures, the name) for accelerometer, magnetometer, temperature,
+      pressure, orientation, angle and raw-count columns (`AccX`, `ax`, `Tmp`,
+      `accelerometer_m_s2[0]`, `field.linear_acceleration.x`, `gyro_raw_x`), unless a part
+      says gyro or rate (`angle_rate_x`, `gx_temp_comp`, `gyro_mag`);
+    - with `time_column`, ("time", unit) for a last part us/ms/ns (ArduPilot's `TimeUS`,
+      `t_ms`, `millis`);
+    - else None."""
     tokens = _name_tokens(split_header_unit(name)[0])
     if not tokens:
         return None
-    sensor = next((_NAME_SENSORS[t] for t in tokens if t in _NAME_SENSORS), None)
-    if sensor is not None:
-        return sensor, name
-    if "angular" in tokens and "velocity" in tokens or "rad" in tokens or "rads" in tokens:
+    if time_column:
+        return ("time", _NAME_TIME_UNITS[tokens[-1]]) if tokens[-1] in _NAME_TIME_UNITS else None
+    gyro = any(t in _GYRO_TOKENS or t.startswith("gyr") for t in tokens)
+    if "angular" in tokens and "velocity" in tokens:
         return "rate", "rad/s"
-    if "dps" in tokens or "deg" in tokens or "degps" in tokens:
+    if "dps" in tokens:
         return "rate", "deg/s"
-    if tokens[-1] in _NAME_TIME_UNITS:
-        return "time", _NAME_TIME_UNITS[tokens[-1]]
+    if "dph" in tokens:
+        return "rate", "deg/h"
+    for angle in ("rad", "deg", "rads", "degs"):
+        if angle in tokens:
+            after = [t for t in tokens[tokens.index(angle) + 1:] if t != "per"]
+            base = _PER.get(after[0]) if after else ("s" if angle.endswith("s") else None)
+            unit = f"{angle.rstrip('s')}/{base}" if base else None
+            if unit in RATE_UNITS:
+                return "rate", unit
+            if base is None and gyro:  # PX4's gyro_rad: rad/s
+                return "rate", f"{angle.rstrip('s')}/s"
+            if base is None:
+                return "angle", name
+            return None  # a time base gyrojax has no unit for (rad/min)
+    if not gyro:
+        whole = "".join(tokens)
+        if whole in _SHORT_SENSORS:
+            return _SHORT_SENSORS[whole], name
+        if tokens[0] == "ac" and len(tokens) == 2 and tokens[1] in ("x", "y", "z"):  # MPU-6050
+            return "acceleration", name
+        sensor = next((_NAME_SENSORS[t] for t in tokens if t in _NAME_SENSORS), None)
+        if sensor is not None:
+            return sensor, name
+    if any(t in ("raw", "lsb", "counts", "adc") for t in tokens):
+        return "raw sensor counts", name
     return None
 
 

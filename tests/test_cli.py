@@ -277,6 +277,12 @@ def test_common_log_conventions(tmp_path, capsys):
     assert code == 0 and "column 'flag' is constant: its Allan deviation is 0" in err
     doc = json.loads(out.read_text())
     assert doc["unit"]["adev"] == "rad/s" and doc["channels"] == ["gx", "flag", "w(t)"]
+    # integer stamps 0, 1, 2 read as seconds: 1 Hz, or 1 kHz in ms; a note says so
+    code, err = allan(log("ms1k.csv", "time,gx", [np.arange(n), x[:, 0]]), "--time", "time")
+    assert code == 0 and "read in s gives 1 Hz; in ms it would give 1000 Hz" in err
+    code, err = allan(log("mixed.csv", "t,gx_rad_s,gy_deg_s", [np.arange(n) / 100, x[:, :2]]),
+                      "--time", "t")
+    assert code == 2 and "the names of the columns used suggest different rate units" in err
     odd = log("odd.csv", "gx [mm/s],gy", [x[:, :2]])
     code, err = allan(odd, "--rate", "100", "--units", "deg/s")
     assert code == 0 and "column 'gx [mm/s]' gives a unit gyrojax does not know (mm/s)" in err
@@ -909,6 +915,7 @@ def test_a_bad_csv_is_named_by_its_file_line(tmp_path, content, message):
     ("t;gx\n1;2\n3;4\n", ["t", "gx"]),
     ("1;2\n3;4\n", ["col0", "col1"]),
     ("gx\tgy, raw\n1\t2\n3\t4\n", ["gx", "gy, raw"]),  # a comma inside a tab file's name
+    ('"gx","gy"\n"1","2"\n3,4\n', ["gx", "gy"]),  # quoted cells
 ])
 def test_csv_exports_are_read_as_they_come(tmp_path, content, names):
     from gyrojax._io import load_log
@@ -1015,6 +1022,15 @@ def test_fit_channels_are_matched_to_the_gyro_columns_by_name(tmp_path, capsys):
     p = _params_from_fit_json(fit_json, 2, "deg/s", ["g1", "g2"])
     np.testing.assert_allclose(p.N, [0.01, 0.1])
     assert "by position" in capsys.readouterr().err
+    # a unit the log's header adds does not hide the name; an index in brackets is the name
+    p = _params_from_fit_json(fit_json, 2, "deg/s", ["b [deg/s]", "a [deg/s]"])
+    np.testing.assert_allclose(p.N, [0.1, 0.01])
+    for c, g in zip(chans, ("gyro_rad[0]", "gyro_rad[1]")):
+        c["name"] = g
+    fit_json.write_text(json.dumps({"unit": "deg/s", "channels": chans}))
+    p = _params_from_fit_json(fit_json, 2, "deg/s", ["gyro_rad[1]", "gyro_rad[0]"])
+    np.testing.assert_allclose(p.N, [0.1, 0.01])
+    assert "by position" not in capsys.readouterr().err
     fit_json.write_text(json.dumps({"unit": "deg/s", "channels": ["a", "b"]}))  # not fit records
     with pytest.raises(ValueError, match="not a `gyrojax fit` JSON"):
         _params_from_fit_json(fit_json, 2, "deg/s")

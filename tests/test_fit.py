@@ -136,7 +136,8 @@ def test_bad_input():
     with pytest.raises(fitting.FitError, match="too few"):
         fitting.fit_allan(short, terms=("N", "K"), select=False)
     assert isinstance(fitting.fit_allan(short, terms=("N", "K"), select=False, throw=False), str)
-    ramp = gj.allan_variance(np.arange(20_000) / FS, FS)  # a time column taken for a rate
+    # a time column taken for a rate; the length of the other fits here (their compiled shapes)
+    ramp = gj.allan_variance(np.arange(1 << 19) / FS, FS)
     with pytest.raises(fitting.FitError, match="rises as tau\\^2 at every tau, a ramp without"):
         fitting.fit_allan(ramp)
     cases = [

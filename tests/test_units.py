@@ -86,10 +86,14 @@ def test_the_cli_help_lists_every_rate_unit():
     ("gyro_rad[0]", ("rate", "rad/s")),  # PX4 sensor_combined
     ("field.angular_velocity.x", ("rate", "rad/s")),  # ROS sensor_msgs/Imu
     ("gx_dps", ("rate", "deg/s")),
-    ("TimeUS", ("time", "us")),  # ArduPilot
-    ("t_ms", ("time", "ms")),
-    ("millis", ("time", "ms")),
-    ("AccX", ("acceleration", "AccX")),
+    ("gyro_x_deg_h", ("rate", "deg/h")), ("gx_deg_per_hr", ("rate", "deg/h")),
+    ("rad_per_hour", ("rate", "rad/h")), ("gyro_x_deg_min", ("rate", "deg/min")),
+    ("roll_deg", ("angle", "roll_deg")),  # an angle: no time base, no gyro part
+    ("AccX", ("acceleration", "AccX")), ("ax", ("acceleration", "ax")),
+    ("AcX", ("acceleration", "AcX")), ("Tmp", ("temperature", "Tmp")),  # MPU-6050 sketches
+    ("gyro_raw_x", ("raw sensor counts", "gyro_raw_x")),
+    ("angle_rate_x", None), ("gx_temp_comp", None), ("gyro_mag", None),  # gyros all the same
+    ("NS", None), ("TimeUS", None),  # time units are read from the --time column's name only
     ("field.linear_acceleration.x", ("acceleration", "field.linear_acceleration.x")),
     ("temp", ("temperature", "temp")),
     ("angle_deg", ("angle", "angle_deg")),
@@ -97,6 +101,12 @@ def test_the_cli_help_lists_every_rate_unit():
 ])
 def test_name_units(name, read):
     assert units.name_unit(name) == read
+
+
+def test_time_column_name_units():
+    for name, unit in [("TimeUS", "us"), ("t_ms", "ms"), ("millis", "ms"), ("time_ns", "ns")]:
+        assert units.name_unit(name, time_column=True) == ("time", unit)
+    assert units.name_unit("timestamp", time_column=True) is None
 
 
 def test_rate_unit_spellings():
