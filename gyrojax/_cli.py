@@ -419,7 +419,9 @@ def _header_units(path, names, roles, args) -> None:
 
 
 def _note(args, message) -> None:
-    if not getattr(args, "quiet", False):
+    """A note on stderr: printed with --quiet too (that silences progress, not findings);
+    not by a `_batch_units` probe, whose notes come once, after it."""
+    if not getattr(args, "_probe", False):
         print(f"gyrojax: note: {message}", file=sys.stderr)
 
 
@@ -496,10 +498,9 @@ def _load_timed(path, rate, columns, args, say, truth=None) -> _Log:
                               bool(np.all(np.asarray(stamps) == np.round(stamps))), args)
     rate = clock.rate
     if clock.jitter * rate > _JITTER_NOTE:
-        print(f"gyrojax: note: {path}: the sample intervals jitter by "
-              f"{100 * clock.jitter * rate:.0f}% of 1/rate (rms); if the samples themselves are "
-              "that uneven, not only their stamps, the shortest taus of the Allan variance "
-              "are not reliable", file=sys.stderr)
+        _note(args, f"{path}: the sample intervals jitter by {100 * clock.jitter * rate:.0f}% "
+                    "of 1/rate (rms); if the samples themselves are that uneven, not only their "
+                    "stamps, the shortest taus of the Allan variance are not reliable")
     start_s = lambda row: float(stamps[row] - stamps[0]) * TIME_UNITS[args.time_unit]  # noqa: E731
     record = {**clock.to_json(), "time_column": time_name}
     lo, hi = 0, full.shape[0]
@@ -744,7 +745,7 @@ def _batch_units(args) -> None:
     for f in args.files:
         names = column_names(f)
         probe = copy.copy(args)
-        probe.quiet = True  # the notes come once, below
+        probe._probe = True  # the notes come once, below
         _header_units(f, names, _column_roles(f, names, args.columns, args), probe)
         for option in found:
             if getattr(args, option + "_source") is None and getattr(probe, option + "_source"):
@@ -798,9 +799,9 @@ def _fit(args) -> int:
     _batch_units(args)  # every file's columns and units, before the first file's minutes
     stems = _output_stems(args.files)
     if (args.plot or args.kalibr) and stems != [Path(f).stem for f in args.files]:
-        print("gyrojax: note: files share a name; their plots and Kalibr files are named "
+        _note(args, "files share a name; their plots and Kalibr files are named "
               + ", ".join(f"{f} -> {st}" for f, st in zip(args.files, stems)
-                          if Path(f).stem != st), file=sys.stderr)
+                          if Path(f).stem != st))
     # per file: reading (and its timestamps), the Allan deviation, the fit
     bar = _Bar((3 + (args.time is not None)) * len(args.files), args.quiet)
     channels, kalibr_files, failures = [], {}, 0
@@ -942,8 +943,8 @@ def _params_from_fit_json(path, n_gyros, unit, gyro_names=None):
             order = [bare.index(g) for g in log_bare]
             n, k = [n[i] for i in order], [k[i] for i in order]
         else:
-            print(f"gyrojax: note: {path}'s channels {names} are matched to the log's gyro "
-                  f"columns {list(gyro_names)} by position", file=sys.stderr)
+            _note(None, f"{path}'s channels {names} are matched to the log's gyro columns "
+                        f"{list(gyro_names)} by position")
     return NoiseParams(N=np.asarray(n) * factor, K=np.asarray(k) * factor)
 
 
@@ -994,9 +995,9 @@ def _fuse(args) -> int:
             q_omega = rx.default_q_omega(data if mask is None else data[_longest_present(mask)],
                                          rate, params)
             if q_omega <= rx.Q_OMEGA_FLOOR:
-                print(f"gyrojax: note: the log shows no motion beyond the gyros' white noise, so "
-                      f"q_omega is {q_omega:g} ({args.units})^2/s^3 and the fused rate barely "
-                      "moves; give --q-omega for a log with motion", file=sys.stderr)
+                _note(args, f"the log shows no motion beyond the gyros' white noise, so q_omega "
+                            f"is {q_omega:g} ({args.units})^2/s^3 and the fused rate barely "
+                            "moves; give --q-omega for a log with motion")
     model = GyroArrayModel.from_noise(params, rate, q_omega)
     res_kf = kalman_filter(model, data, mask)
     omega, sd = np.asarray(res_kf.omega), np.sqrt(np.asarray(res_kf.omega_var))
