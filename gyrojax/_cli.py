@@ -345,11 +345,11 @@ def _header_units(path, names, roles, args) -> None:
     header ('w_x [rad s^-1]', '#timestamp [ns]'), or by a common log's naming convention
     (ROS's `angular_velocity`, PX4's `gyro_rad[0]`, ArduPilot's `TimeUS`; `units.name_unit`).
     A unit fills in an option not given (with a note). A bracketed unit that contradicts the
-    option, or a channel the header calls an acceleration, a temperature, raw counts or a
-    time, is an error: analysed as a rate in --units it would give numbers off by the unit's
-    factor, without a word; a name's convention is weaker evidence, so a contradiction is a
-    note, and so is a channel named like another sensor that --columns picked (one picked by
-    default is refused). The first file to give a unit sets it for the files after it."""
+    option is an error: analysed in --units the data would be off by the units' factor,
+    without a word; a name's convention is weaker evidence, so a contradiction is a note. A
+    channel picked by default whose header or name says it is not a rate (an acceleration, a
+    temperature, raw counts, a time) is refused; one that --columns or --truth picks gets a
+    note. A `fit` batch settles the units of all its files first (`_batch_units`)."""
     from .units import header_unit, name_unit
 
     used = roles["channels"] + ([roles["truth"]] if "truth" in roles else [])
@@ -405,9 +405,8 @@ def _header_units(path, names, roles, args) -> None:
                              f"({unit}) by its header, not timestamps")
         if kind == "time":
             _adopt(args, "time_unit", unit, name, path)
-        elif name_unit(name, time_column=True):
-            _adopt(args, "time_unit", name_unit(name, time_column=True)[1], name, path,
-                   by_name=True)
+        elif (by_name := name_unit(name, time_column=True)) is not None:
+            _adopt(args, "time_unit", by_name[1], name, path, by_name=True)
     if rates:
         (unit, name), = rates.items()
         _adopt(args, "units", unit, name, path)
@@ -637,13 +636,17 @@ def _log_allan(path, rate, columns, taus, confidence, chunk_size, say, quiet=Fal
     return allan_variance(log.data, log.rate, taus, confidence=confidence), log.names, log.clock
 
 
+def _constant_channels(allan) -> list[int]:
+    """The channels whose Allan variance is 0 at every tau: constant columns."""
+    avar = np.asarray(allan.avar).reshape(len(allan.tau), -1)
+    return np.flatnonzero(np.all(avar == 0, axis=0)).tolist()
+
+
 def _allan(args) -> int:
-    from . import units
     from ._io import allan_to_json, write_json
     from ._plot import plot_allan
 
     say = _Progress(args.quiet)
-    units.rate_factor(args.units)  # reject an unknown unit before any work
     taus = args.taus
     if taus not in ("octave", "decade", "log", "all"):
         try:
@@ -654,8 +657,7 @@ def _allan(args) -> int:
     say(f"reading {args.file} and computing the Allan deviation")
     allan, names, clock = _log_allan(args.file, args.rate, args.columns, taus, args.confidence,
                                      args.chunk_size, say, args.quiet, args)
-    for i in np.flatnonzero(np.all(np.asarray(allan.avar).reshape(len(allan.tau), -1) == 0,
-                                   axis=0)):
+    for i in _constant_channels(allan):
         _note(args, f"{args.file}: column {names[i]!r} is constant: its Allan deviation is 0 at "
                     "every tau")
     doc = allan_to_json(allan, names, args.units)
@@ -720,7 +722,6 @@ def _file_parts(names) -> list[str]:
     'gyro_rad[2]' -> 'gyro_rad_2'), numbered where that leaves two alike."""
     import re
 
-
     parts = [re.sub(r"[^\w.-]+", "_", _unit_free(n)).strip("_") or "channel" for n in names]
     out = []
     for i, p in enumerate(parts):
@@ -779,19 +780,13 @@ def _fit(args) -> int:
     from fitting import fit_allan
     from fitting._report import fit_note, kalibr_values, kalibr_yaml
 
-    from . import units
     from ._io import atomic_write, json_number, write_json
     from ._noise import TERMS
     from ._plot import plot_allan
 
-    units.rate_factor(args.units)
     if args.plot_units is not None and args.plot is None:
         raise ValueError("--plot-units sets the unit of the plots; give --plot too")
     plot_units = args.plot_units or "deg/h"
-    try:
-        units.rate_factor(plot_units)
-    except ValueError as e:
-        raise ValueError(f"--plot-units: {e}") from None
     terms = tuple(t.strip() for t in args.terms.split(","))
     if not terms or any(t not in TERMS for t in terms):  # before the first file's Allan variance
         raise ValueError(f"--terms must be comma-separated names from {','.join(TERMS)}, got "
@@ -812,8 +807,7 @@ def _fit(args) -> int:
         if allan.n_samples < _MIN_FIT_SAMPLES:
             raise ValueError(f"{path}: {allan.n_samples} samples are too few to fit a noise "
                              f"model (at least {_MIN_FIT_SAMPLES}; a useful fit takes thousands)")
-        for i in np.flatnonzero(np.all(np.asarray(allan.avar).reshape(len(allan.tau), -1) == 0,
-                                       axis=0)):
+        for i in _constant_channels(allan):
             raise ValueError(f"{path}: column {names[i]!r} is constant: it has no noise to fit; "
                              "leave it out with --columns")
         bar.step(f"{Path(path).name}: Allan deviation, {len(allan.tau)} taus")
@@ -959,14 +953,12 @@ def _longest_present(mask) -> slice:
 
 def _fuse(args) -> int:
     from . import _rate_experiment as rx
-    from . import units
     from ._array_model import GyroArrayModel
     from ._fusion import fused_noise
     from ._io import atomic_write, write_json
     from ._kalman import kalman_filter
 
     say = _Progress(args.quiet)
-    units.rate_factor(args.units)
     if args.rest is not None and args.truth is None:
         raise ValueError("--rest is the rest period of a rate-table log; it needs --truth")
     log = _read_gyro_log(args.file, args.columns, args.truth, args, say)
@@ -1217,10 +1209,8 @@ def _tune_report(out, stem, title, res, held, settings, unit, mismatch, meta, ex
 
 
 def _tune(args) -> int:
-    from . import units
 
     say = _Progress(args.quiet)
-    units.rate_factor(args.units)
     if not 0 < args.holdout < 1:  # before reading anything
         raise ValueError(f"--holdout must lie strictly between 0 and 1 (the fraction of the log "
                          f"held out for scoring), got {args.holdout}")
@@ -1290,9 +1280,6 @@ def _montecarlo(args) -> int:
     if args.params is None and args.channel != 0:
         raise ValueError("--channel picks a channel of --params; give --params too")
     if args.params is not None:
-        from . import units
-
-        units.rate_factor(args.units)
         every = _params_from_fit_json(args.params, None, args.units)
         if not 0 <= args.channel < every.N.shape[0]:
             raise ValueError(f"{args.params}: no channel {args.channel} (it has "
@@ -1545,8 +1532,6 @@ def _check_outputs(args):
 
 
 def main(argv=None) -> int:
-    from .units import canonical_rate_unit
-
     args = _parser().parse_args(argv)
     _use_compilation_cache()
     if hasattr(args, "time"):
@@ -1566,6 +1551,8 @@ def main(argv=None) -> int:
         args.units = args.units or "deg/s"
     for opt in ("units", "plot_units"):  # 'rad/sec', 'dps', 'deg/hr' as RATE_UNITS names them
         if getattr(args, opt, None) is not None:
+            from .units import canonical_rate_unit
+
             try:
                 setattr(args, opt, canonical_rate_unit(getattr(args, opt)))
             except ValueError as e:

@@ -199,9 +199,7 @@ def read_columns(path, pick) -> tuple[np.ndarray, list[str]]:
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # "input contained no data": checked below
-                data = np.loadtxt(path, delimiter=layout.delimiter, skiprows=header_rows,
-                                  ndmin=2, dtype=np.float64, encoding="utf-8-sig", usecols=cols,
-                                  quotechar='"')
+                data = _read_csv(path, layout, cols, np.float64, ndmin=2)
         except ValueError:
             raise ValueError(_bad_csv_line(path, layout, cols)) from None
         if data.shape[0] == 0:
@@ -213,6 +211,13 @@ def read_columns(path, pick) -> tuple[np.ndarray, list[str]]:
     check_orientation(path, *data.shape)
     cols = list(pick(names))
     return _finite_columns(path, data, cols, names, header_rows), [names[c] for c in cols]
+
+
+def _read_csv(path, layout: _CsvLayout, usecols, dtype, ndmin: int) -> np.ndarray:
+    """The `usecols` columns of a CSV laid out as `layout` says (BOM, quotes, header lines)."""
+    return np.loadtxt(path, delimiter=layout.delimiter, skiprows=layout.header_rows,
+                      usecols=usecols, dtype=dtype, ndmin=ndmin, encoding="utf-8-sig",
+                      quotechar='"')
 
 
 def exact_integer_column(path, column: int, values: np.ndarray) -> np.ndarray:
@@ -230,10 +235,8 @@ def exact_integer_column(path, column: int, values: np.ndarray) -> np.ndarray:
         column_values = data.reshape(data.shape[0], -1)[:, column]
         return np.asarray(column_values, dtype=np.int64 if data.dtype.kind == "i" or
                           column_values.max() < 2**63 else np.uint64)
-    layout = _csv_header(path)
     try:
-        exact = np.loadtxt(path, delimiter=layout.delimiter, skiprows=layout.header_rows,
-                           usecols=column, dtype=np.int64, ndmin=1, encoding="utf-8-sig")
+        exact = _read_csv(path, _csv_header(path), column, np.int64, ndmin=1)
     except (ValueError, OverflowError):  # decimals or exponents: the floats are what there is
         return values
     return exact if exact.shape == values.shape else values
