@@ -29,7 +29,14 @@ import numpy as np
 
 from ._args import check_fs, real
 from ._array_model import GyroArrayModel
-from ._kalman import FilterResult, _check_inputs, check_model, kalman_filter
+from ._kalman import (
+    FilterResult,
+    _check_inputs,
+    check_at_rest,
+    check_model,
+    kalman_filter,
+    pin_rate,
+)
 
 FUSION_METHODS = ("measurement", "weighted", "track")
 
@@ -133,7 +140,7 @@ def lowpass(x, cutoff: float, fs: float, order: int = 2):
     return _sosfilt(sos, jnp.asarray(x))
 
 
-def _track_filters(model: GyroArrayModel, z, mask):
+def _track_filters(model: GyroArrayModel, z, mask, at_rest=None):
     """A [b_i, omega] filter per gyro (vmapped), then variance-weighted fusion of the rates."""
     n = model.n_gyros
     idx = np.arange(n)
@@ -145,46 +152,54 @@ def _track_filters(model: GyroArrayModel, z, mask):
             x0=jnp.stack([model.x0[i], model.x0[n]]),
             P0=jnp.array([[model.P0[i, i], model.P0[i, n]], [model.P0[n, i], model.P0[n, n]]]),
             tau_omega=model.tau_omega, fs=model.fs, omega_model=model.omega_model)
-        return kalman_filter(sub, z[:, i:i + 1], mask[:, i:i + 1])
+        return kalman_filter(sub, z[:, i:i + 1], mask[:, i:i + 1], at_rest=at_rest)
 
     res = [local(i) for i in idx]
-    w = jnp.stack([1.0 / r.omega_var for r in res], axis=1)
+    var = jnp.stack([r.omega_var for r in res], axis=1)
+    pinned = jnp.any(var == 0.0, axis=1)  # at rest every local rate is 0, with variance 0
+    w = 1.0 / jnp.where(pinned[:, None], 1.0, var)
     omega = jnp.sum(w * jnp.stack([r.omega for r in res], axis=1), axis=1) / w.sum(axis=1)
     bias = jnp.stack([r.bias[:, 0] for r in res], axis=1)
-    return FilterResult(omega=omega, omega_var=1.0 / w.sum(axis=1), bias=bias)
+    return FilterResult(omega=jnp.where(pinned, 0.0, omega),
+                        omega_var=jnp.where(pinned, 0.0, 1.0 / w.sum(axis=1)), bias=bias)
 
 
 @eqx.filter_jit
-def _information_scan(f, q, h, r, x0, p0, z):
+def _information_scan(f, q, h, r, x0, p0, z, at_rest):
     info = h.T @ jnp.linalg.solve(r, h)
     n1 = f.shape[0]
 
-    def step(carry, zk):
+    def step(carry, inp):
         x, p = carry
+        zk, rest_k = inp
         # combined first: one information vector and matrix for all gyros
         y_meas = h.T @ jnp.linalg.solve(r, zk)
         y_prior = jnp.linalg.solve(p, x)
         ppost = jnp.linalg.inv(jnp.linalg.inv(p) + info)
         ppost = 0.5 * (ppost + ppost.T)
-        x = ppost @ (y_prior + y_meas)
+        x, ppost = pin_rate(ppost @ (y_prior + y_meas), ppost, rest_k)
         return (f @ x, f @ ppost @ f.T + q), (x, ppost[n1 - 1, n1 - 1])
 
-    _, out = jax.lax.scan(step, (x0, p0), z)
+    _, out = jax.lax.scan(step, (x0, p0), (z, at_rest))
     return out
 
 
-def fuse(model: GyroArrayModel, z, method: str = "measurement", mask=None) -> FilterResult:
-    """Fuse an array log by one of `FUSION_METHODS` (see the module docstring)."""
+def fuse(model: GyroArrayModel, z, method: str = "measurement", mask=None, *,
+         at_rest=None) -> FilterResult:
+    """Fuse an array log by one of `FUSION_METHODS` (see the module docstring); `mask` and
+    `at_rest` (the zero-rate update) as in `kalman_filter`."""
     if method not in FUSION_METHODS:
         raise ValueError(f"`method` must be one of {FUSION_METHODS}, got {method!r}")
     if method == "measurement":
-        return kalman_filter(model, z, mask)
+        return kalman_filter(model, z, mask, at_rest=at_rest)
     zc, m = _check_inputs(model, z, mask)
+    at_rest = check_at_rest(at_rest, zc.shape[0])
     if method == "track":
-        return _track_filters(model, zc, m)
+        return _track_filters(model, zc, m, at_rest)
     if mask is not None:
         raise ValueError("the weighted-measurement variant takes no mask")
     f, q, h, r = model.discrete()
-    xs, pw = _information_scan(f, q, h, r, model.x0, model.P0, zc)
+    rest = jnp.zeros(zc.shape[0], bool) if at_rest is None else at_rest
+    xs, pw = _information_scan(f, q, h, r, model.x0, model.P0, zc, rest)
     n = model.n_gyros
     return FilterResult(omega=xs[:, n], omega_var=pw, bias=xs[:, :n])

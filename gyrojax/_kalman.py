@@ -225,9 +225,68 @@ def _make_update(h, r, joint: bool, diagonal_r: bool):
     return update
 
 
+def check_at_rest(at_rest, t_len: int):
+    """`at_rest` as a (T,) boolean array (None stays None), or a clear error."""
+    if at_rest is None:
+        return None
+    try:
+        flags = jnp.asarray(at_rest)
+    except TypeError:
+        raise TypeError(f"`at_rest` must be an array of booleans, got "
+                        f"{type(at_rest).__name__}") from None
+    if flags.shape != (t_len,) or flags.dtype != jnp.bool_:
+        raise ValueError(f"`at_rest` must be a boolean array of shape ({t_len},) (one flag per "
+                         f"sample, True where the rate is known to be 0), got {flags.dtype} "
+                         f"{flags.shape}")
+    return flags
+
+
+def _rest_end(at_rest) -> int:
+    """One past the last sample at rest (0 without any): where the fixed gain may take over."""
+    if at_rest is None:
+        return 0
+    if isinstance(at_rest, jax.core.Tracer):
+        raise ValueError("`steady_state=True` needs concrete `at_rest` flags (not traced "
+                         "under jit or vmap) to place its warm-up after the rest")
+    idx = np.flatnonzero(np.asarray(at_rest))
+    return int(idx[-1]) + 1 if idx.size else 0
+
+
+def pin_rate(x, p, at_rest):
+    """Condition the filtered state on omega = 0 exactly where `at_rest` (a zero-rate update):
+    a noise-free measurement of the last state entry, in Joseph form (I - g e^T) P (I - g e^T)^T,
+    which is P - g P[n] here. Unchanged where `at_rest` is False or the rate's variance is
+    already 0. Conditioning on z_k and then on omega = 0 is conditioning on both, in any order;
+    after the gyros' update P is positive definite, so the information form can go first."""
+    n = x.shape[0] - 1
+    g, keep = rest_gain(p, at_rest)
+    return jnp.where(keep, x - g * x[n], 0.0), pinned_covariance(p, at_rest, keep)
+
+
+def rest_gain(p, at_rest):
+    """`pin_rate`'s gain g = P e / (e^T P e) (0 where not at rest), and the state entries it
+    leaves free (all but the rate where at rest): x <- x - g x[n], then the rate entry set 0."""
+    n = p.shape[0] - 1
+    return p[n] * _inverse_rate_variance(p, at_rest), ~(at_rest & (jnp.arange(n + 1) == n))
+
+
+def _inverse_rate_variance(p, at_rest):
+    pww = p[-1, -1]
+    ok = at_rest & (pww > 0)
+    return jnp.where(ok, 1.0 / jnp.where(ok, pww, 1.0), 0.0)
+
+
+def pinned_covariance(p, at_rest, keep):
+    """P - P e e^T P / (e^T P e), written so it stays exactly symmetric, with the rate's row
+    and column exactly 0 (rounding would leave +-eps there)."""
+    pw = p[-1]
+    p = p - (pw[:, None] * pw[None, :]) * _inverse_rate_variance(p, at_rest)
+    return jnp.where(keep[:, None] & keep[None, :], p, 0.0)
+
+
 @eqx.filter_jit
 def _filter_scan(f, q, h, r, x0, p0, z, mask, joint: bool, full: bool,
-                 diagonal_r: bool = False):
+                 diagonal_r: bool = False, at_rest=None):
     update = _make_update(h, r, joint, diagonal_r)
     fd = jnp.diagonal(f)  # the model's F is diagonal: predict elementwise
     ff = jnp.outer(fd, fd)
@@ -236,12 +295,15 @@ def _filter_scan(f, q, h, r, x0, p0, z, mask, joint: bool, full: bool,
     def run(pick):
         def step(carry, inp):
             x, p = carry
-            zk, mk = inp
+            zk, mk = inp[:2]
             x, p = update(x, p, zk, mk)
+            if at_rest is not None:
+                x, p = pin_rate(x, p, inp[2])
             xn, pn = fd * x, ff * p + q
             return (xn, pn), ((x, p) if pick is None else pick(xn, pn))
 
-        return jax.lax.scan(step, (x0, p0), (z, mask))[1]
+        inputs = (z, mask) if at_rest is None else (z, mask, at_rest)
+        return jax.lax.scan(step, (x0, p0), inputs)[1]
 
     if full:
         return run(None)
@@ -254,7 +316,8 @@ def _filter_scan(f, q, h, r, x0, p0, z, mask, joint: bool, full: bool,
 
 
 def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = False,
-                  warmup: int | None = None, full: bool = False) -> FilterResult:
+                  warmup: int | None = None, full: bool = False,
+                  at_rest=None) -> FilterResult:
     """Fuse an array log into one rate with the Kalman filter of `model`.
 
     **Arguments:**
@@ -270,8 +333,15 @@ def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = F
       unobservable common mode, and a fixed-gain filter started cold would keep that error.
       After the warm-up `omega_var` grows linearly at the common-mode rate.
     - `full`: also return the full state mean and covariance per step.
+    - `at_rest`: optional (T,) booleans, True where the true rate is known to be 0 (the rest
+      period that starts a rate-table log, or a vehicle standing still): a zero-rate update
+      there conditions the state on omega = 0 exactly (`pin_rate`), so every gyro's bias is
+      read over the whole rest, not from the prior of the first sample alone. The filtered
+      rate is 0 there, with variance 0. With `steady_state`, the warm-up runs on past the
+      last rest sample.
     """
     z, mask = _check_inputs(model, z, mask)
+    at_rest = check_at_rest(at_rest, z.shape[0])
     f, q, h, r = model.discrete()
     n = model.n_gyros
     # traced values (under jit / vmap) take the general paths, which are right for any input
@@ -285,17 +355,21 @@ def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = F
             raise ValueError("`steady_state=True` assumes every gyro at every step; use the "
                              "full filter with a mask")
         gain, growth, _ = _steady_state(model)
-        if warmup is None:
-            warmup = settling_steps(model, gain)
-        else:
+        if warmup is not None:
             warmup = whole(warmup, "warmup", 1, "a positive number of samples")
-        w = int(min(max(warmup, 1), z.shape[0]))
+        # the gain settles again after a rest, so the default warm-up starts where it ends
+        end_rest = _rest_end(at_rest)
+        w = max(end_rest + settling_steps(model, gain) if warmup is None else warmup,
+                end_rest, 1)
+        w = int(min(w, z.shape[0]))
+        head = None if at_rest is None else at_rest[:w]
         xs, omega_var = _steady_scan(f, q, h, r, model.x0, model.P0, z, gain, growth, w,
-                                     structured)
+                                     structured, head)
         return FilterResult(omega=xs[:, n], omega_var=omega_var, bias=xs[:, :n],
                             mean=xs if full else None, gain=gain)
     joint = correlated and not all_present
-    out = _filter_scan(f, q, h, r, model.x0, model.P0, z, mask, joint, full, structured)
+    out = _filter_scan(f, q, h, r, model.x0, model.P0, z, mask, joint, full, structured,
+                       at_rest)
     if full:
         xs, ps = out
         return FilterResult(omega=xs[:, n], omega_var=ps[:, n, n], bias=xs[:, :n], mean=xs,
@@ -305,12 +379,14 @@ def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = F
 
 
 @eqx.filter_jit
-def _steady_scan(f, q, h, r, x0, p0, z, gain, growth, warmup: int, structured: bool):
-    """The full filter over the first `warmup` samples, then the fixed-gain recursion from
-    its state; one compiled function, so the two parts and their joins fuse."""
+def _steady_scan(f, q, h, r, x0, p0, z, gain, growth, warmup: int, structured: bool,
+                 at_rest=None):
+    """The full filter over the first `warmup` samples (with the rest updates `at_rest`
+    (warmup,), if any), then the fixed-gain recursion from its state; one compiled function,
+    so the two parts and their joins fuse."""
     mask = jnp.ones((warmup, z.shape[1]), dtype=bool)
     xs_head, pw_head = _filter_scan(f, q, h, r, x0, p0, z[:warmup], mask, False, False,
-                                    structured)
+                                    structured, at_rest)
     xs_tail = _fixed_gain_scan(f, h, gain, jnp.diagonal(f) * xs_head[-1], z[warmup:])
     k = jnp.arange(1, z.shape[0] - warmup + 1, dtype=z.dtype)
     return (jnp.concatenate([xs_head, xs_tail]),
@@ -424,10 +500,12 @@ def _smoother_scan(f, q, xs, ps):
     return jnp.concatenate([xsm, xs[-1:]]), jnp.concatenate([psm, ps[-1:]])
 
 
-def rts_smoother(model: GyroArrayModel, z, mask=None, *, full: bool = False) -> FilterResult:
+def rts_smoother(model: GyroArrayModel, z, mask=None, *, full: bool = False,
+                 at_rest=None) -> FilterResult:
     """Rauch-Tung-Striebel smoothing of an offline log: the filter forward, then the backward
-    pass; each estimate uses the whole log."""
-    res = kalman_filter(model, z, mask, full=True)
+    pass; each estimate uses the whole log. `at_rest` as in `kalman_filter` (a zero-rate
+    update is a measurement like the others, so the backward pass is unchanged)."""
+    res = kalman_filter(model, z, mask, full=True, at_rest=at_rest)
     f, q, _, _ = model.discrete()
     xs, ps = _smoother_scan(f, q, res.mean, res.cov)
     n = model.n_gyros

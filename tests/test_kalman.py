@@ -31,18 +31,24 @@ def _log(model, t, seed=0):
     return x[:, n], x @ h.T + v
 
 
-def _numpy_filter(model, z, mask=None):
-    """Textbook covariance-form Kalman filter on the same discrete matrices."""
+def _numpy_filter(model, z, mask=None, at_rest=None):
+    """Textbook covariance-form Kalman filter on the same discrete matrices. A sample at rest
+    adds the row e_n^T (the rate) to H, measuring 0 with no noise, in one joint update."""
     f, q, h, r = (np.asarray(a) for a in model.discrete())
+    n = z.shape[1]
     x, p = np.asarray(model.x0).copy(), np.asarray(model.P0).copy()
     xs, ps = [], []
     for k in range(len(z)):
-        keep = np.ones(z.shape[1], bool) if mask is None else mask[k]
-        if keep.any():
-            hk, rk = h[keep], r[np.ix_(keep, keep)]
+        keep = np.ones(n, bool) if mask is None else mask[k]
+        hk, rk, zk = h[keep], r[np.ix_(keep, keep)], z[k, keep]
+        if at_rest is not None and at_rest[k]:
+            hk = np.vstack([hk, np.eye(n + 1)[n]])
+            rk = np.pad(rk, ((0, 1), (0, 1)))
+            zk = np.r_[zk, 0.0]
+        if len(zk):
             s = hk @ p @ hk.T + rk
             gain = p @ hk.T @ np.linalg.inv(s)
-            x = x + gain @ (z[k, keep] - hk @ x)
+            x = x + gain @ (zk - hk @ x)
             p = p - gain @ hk @ p
         xs.append(x.copy())
         ps.append(p.copy())
@@ -97,6 +103,74 @@ def test_masked_samples_contribute_nothing(corr):
     np.testing.assert_allclose(res.omega, xs[:, 3], atol=1e-9 * np.std(xs[:, 3]))
 
 
+def _rest_flags(t):
+    """At rest over the first 300 samples and again for 100 in the middle."""
+    k = np.arange(t)
+    return (k < 300) | ((k >= 1200) & (k < 1300))
+
+
+@pytest.mark.parametrize("n, corr, masked", [(2, False, False), (3, False, False),
+                                             (3, True, False), (3, True, True)])
+def test_zero_rate_update_equals_an_independent_filter(n, corr, masked):
+    """`at_rest`: the filter conditioned on omega = 0 there equals the numpy filter with a
+    noise-free rate row stacked into those updates (1e-9 of the spread, as without rest);
+    the entry-wise update (N = 2), the array form (N = 3), whitened rows and the joint
+    update with a mask all take it. At rest the rate is exactly 0 with variance 0."""
+    m = _array(n, corr)
+    _, z = _log(m, 2000, seed=11)
+    flags = _rest_flags(len(z))
+    mask = np.random.default_rng(4).random(z.shape) > 0.2 if masked else None
+    res = gj.kalman_filter(m, z, mask, at_rest=flags, full=True)
+    xs, ps = _numpy_filter(m, z, mask, flags)
+    omega = np.asarray(res.omega)
+    assert np.all(omega[flags] == 0.0) and np.all(np.asarray(res.omega_var)[flags] == 0.0)
+    assert np.max(np.abs(omega - xs[:, n])) < 1e-9 * np.std(xs[:, n])
+    assert np.max(np.abs(np.asarray(res.bias) - xs[:, :n])) < 1e-9 * np.std(xs[:, :n])
+    np.testing.assert_allclose(res.omega_var[~flags], ps[~flags, n, n], rtol=1e-9)
+    cov = np.asarray(res.cov)
+    np.testing.assert_array_equal(cov, np.swapaxes(cov, 1, 2))
+    assert np.linalg.eigvalsh(cov[~flags]).min() > 0
+    # the fast output path (no full state) gives the same rate and variance
+    lean = gj.kalman_filter(m, z, mask, at_rest=flags)
+    np.testing.assert_allclose(lean.omega, omega, rtol=0, atol=1e-12 * np.std(omega))
+    np.testing.assert_allclose(lean.omega_var, res.omega_var, rtol=1e-12, atol=0)
+
+
+def test_zero_rate_update_variance_is_honest_and_smaller():
+    """Arrays simulated from the model, at rest for their first 2 s (omega = 0 exactly
+    there, then its random walk): 3 s after the rest, over 400 independent logs, the rate
+    error of the filter with the zero-rate update has the variance it reports (mean of
+    e^2 / omega_var is chi-square(400) / 400: 99.9% interval [0.78, 1.25]). Without the
+    update the filter lets the rate wander over the rest, which it did not: it over-states
+    its variance (measured 0.74-0.78 over three seeds) and its actual error is larger
+    (measured 1.34-1.62x in mean square; asserted above 1.07x, 4 bootstrap standard errors
+    (0.085) below the 1.41x of this seed)."""
+    m = gj.GyroArrayModel.from_noise(gj.NoiseParams(N=np.array([0.01, 0.02]),
+                                                    K=np.array([1e-3, 2e-3])), FS, 1e-2)
+    t, rest, runs = 600, 200, 400
+    flags = np.arange(t) < rest
+    f, q, h, r = (np.asarray(a) for a in m.discrete())
+    rng = np.random.default_rng(12)
+    x0 = rng.normal(0, np.sqrt(np.diag(np.asarray(m.P0))), size=(runs, 3))
+    x0[:, 2] = 0.0
+    walk = rng.multivariate_normal(np.zeros(3), q, size=(runs, t))
+    walk[:, :rest, 2] = 0.0  # the rate holds still over the rest
+    x = x0[:, None, :] + np.cumsum(walk, axis=1)
+    z = x @ h.T + rng.multivariate_normal(np.zeros(2), r, size=(runs, t))
+    k = rest + 300
+    ratios = {}
+    for pinned in (False, True):
+        run = jax.jit(jax.vmap(lambda zz, p=pinned: gj.kalman_filter(
+            m, zz, at_rest=flags if p else None)))
+        res = run(z)
+        e = np.asarray(res.omega)[:, k] - x[:, k, 2]
+        var = np.asarray(res.omega_var)[:, k]
+        ratios[pinned] = (np.mean(e ** 2 / var), np.mean(e ** 2))
+    assert 0.78 < ratios[True][0] < 1.25, ratios
+    assert ratios[False][0] < 1.0, ratios
+    assert ratios[False][1] > 1.07 * ratios[True][1], ratios
+
+
 def test_padding_gyros_with_a_mask_equals_the_smaller_array():
     """A 2-gyro array padded to 4 with masked columns gives the 2-gyro filter's rate."""
     p2 = gj.NoiseParams(N=np.array([0.01, 0.02]), K=np.array([1e-3, 2e-3]))
@@ -132,6 +206,24 @@ def test_steady_state_gain_and_growth_match_the_full_filter():
     np.testing.assert_allclose(np.diff(np.asarray(ss.omega_var))[-1], growth, rtol=1e-6)
 
 
+def test_steady_state_warm_up_runs_past_the_rest():
+    """With `at_rest`, the full filter runs over the rest and the settling after it; the
+    fixed-gain recursion then follows the full filter with the same zero-rate update."""
+    m = _array(3)
+    _, z = _log(m, 40000, seed=3)
+    flags = np.arange(40000) < 3000
+    full = gj.kalman_filter(m, z, at_rest=flags)
+    ss = gj.kalman_filter(m, z, steady_state=True, at_rest=flags)
+    w = 3000 + gj.settling_steps(m)
+    assert w < 40000
+    np.testing.assert_array_equal(np.asarray(ss.omega)[:w], np.asarray(full.omega)[:w])
+    dev = np.abs(np.asarray(ss.omega) - np.asarray(full.omega))[w:]
+    assert dev.max() < 1e-9 * np.std(np.asarray(full.omega))
+    # a warm-up given shorter than the rest still covers it
+    short = gj.kalman_filter(m, z[:5000], steady_state=True, at_rest=flags[:5000], warmup=10)
+    assert np.all(np.asarray(short.omega)[:3000] == 0.0)
+
+
 def test_gauss_markov_rate_has_a_steady_state():
     """With a decaying rate the full state is observable: the gain from scipy's DARE solver."""
     import scipy.linalg
@@ -144,11 +236,14 @@ def test_gauss_markov_rate_has_a_steady_state():
     np.testing.assert_allclose(gj.steady_state_gain(m), k_ref, rtol=1e-8, atol=1e-14)
 
 
-def test_smoother_equals_the_dense_gaussian_posterior():
+@pytest.mark.parametrize("rest", [False, True])
+def test_smoother_equals_the_dense_gaussian_posterior(rest):
     """On a short log the RTS smoother's rate equals the posterior mean from the full joint
-    Gaussian of states and measurements (one linear solve)."""
+    Gaussian of states and measurements (one linear solve); with `at_rest`, the rate at those
+    samples enters as a measurement of 0 without noise."""
     m = _array(2)
     _, z = _log(m, 60, seed=5)
+    flags = (np.arange(60) < 15) | (np.arange(60) == 40) if rest else np.zeros(60, bool)
     f, q, h, r = (np.asarray(a) for a in m.discrete())
     t, n1 = z.shape[0], 3
     # x_k = x0 + sum_{j<k} w_j: the joint covariance of the stacked states
@@ -158,18 +253,37 @@ def test_smoother_equals_the_dense_gaussian_posterior():
         for j in range(t):
             cov_x[i * n1:(i + 1) * n1, j * n1:(j + 1) * n1] = p0 + min(i, j) * q
     hb = np.kron(np.eye(t), h)
-    s = hb @ cov_x @ hb.T + np.kron(np.eye(t), r)
-    mean = np.tile(x0, t) + cov_x @ hb.T @ np.linalg.solve(s, z.ravel() - hb @ np.tile(x0, t))
-    sm = gj.rts_smoother(m, z)
+    rb = np.kron(np.eye(t), r)
+    obs = z.ravel()
+    rate_rows = np.eye(t * n1)[np.flatnonzero(flags) * n1 + 2]
+    hb = np.vstack([hb, rate_rows])
+    rb = np.pad(rb, ((0, len(rate_rows)), (0, len(rate_rows))))
+    obs = np.r_[obs, np.zeros(len(rate_rows))]
+    s = hb @ cov_x @ hb.T + rb
+    mean = np.tile(x0, t) + cov_x @ hb.T @ np.linalg.solve(s, obs - hb @ np.tile(x0, t))
+    sm = gj.rts_smoother(m, z, at_rest=flags if rest else None)
     np.testing.assert_allclose(sm.omega, mean.reshape(t, n1)[:, 2], rtol=1e-7, atol=1e-10)
+    if rest:
+        assert np.all(np.asarray(sm.omega)[flags] == 0.0)
 
 
-def test_fusion_variants():
+@pytest.mark.parametrize("rest", [False, True])
+def test_fusion_variants(rest):
     """Stacked and weighted-measurement fusion coincide; track-to-track fusion does not and
-    is worse on the rate."""
+    is worse on the rate. All three take the zero-rate update: 0 at rest, with variance 0."""
     m = _array(3)
     omega, z = _log(m, 6000, seed=6)
-    a, b, c = (gj.fuse(m, z, meth) for meth in gj.FUSION_METHODS)
+    flags = None
+    if rest:  # the simulated rate held at 0 over the first 500 samples
+        flags = np.arange(6000) < 500
+        z = z - omega[:, None] + np.where(flags, 0.0, omega - omega[500])[:, None]
+        omega = np.where(flags, 0.0, omega - omega[500])
+    a, b, c = (gj.fuse(m, z, meth, at_rest=flags) for meth in gj.FUSION_METHODS)
+    if rest:
+        for res in (a, b, c):
+            assert np.all(np.asarray(res.omega)[flags] == 0.0)
+            assert np.all(np.asarray(res.omega_var)[flags] == 0.0)
+            assert np.all(np.isfinite(np.asarray(res.omega)))
     np.testing.assert_allclose(a.omega, b.omega, atol=1e-9 * np.std(omega))
     np.testing.assert_allclose(a.omega_var, b.omega_var, rtol=1e-8)
     err_a = np.sqrt(np.mean((np.asarray(a.omega) - omega)[1000:] ** 2))
@@ -251,6 +365,12 @@ def test_bad_input_is_named():
         gj.kalman_filter(m, z, np.ones((10, 2), bool), steady_state=True)
     with pytest.raises(ValueError, match="cutoff"):
         gj.butterworth_sos(2, 60.0, FS)
+    for flags in (np.ones(9, bool), np.ones(10), np.ones((10, 2), bool)):
+        with pytest.raises(ValueError, match=r"`at_rest` must be a boolean array of shape "
+                                             r"\(10,\)"):
+            gj.kalman_filter(m, np.zeros((10, 2)), at_rest=flags)
+    with pytest.raises(ValueError, match="`at_rest`"):
+        gj.fuse(m, np.zeros((10, 2)), "track", at_rest=np.ones(3, bool))
 
 
 def test_bad_model_arguments_and_signals_are_named():
