@@ -40,7 +40,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from gyrojax import GyroArrayModel, NoiseParams, allan_variance, fused_noise, rate_table
 from gyrojax._args import check_fs, real, whole
-from gyrojax._kalman import _filter_scan, _make_update
+from gyrojax._kalman import _filter_scan, _make_update, pinned_covariance, rest_gain
 from gyrojax._noise import check_params
 from gyrojax._simulate import _simulate, correlation_factor
 
@@ -210,14 +210,15 @@ def _tracking_time(model: GyroArrayModel) -> float:
     return math.sqrt(float(fused_noise(model).N) ** 2 / float(model.q_omega))
 
 
-def padded_filter(model: GyroArrayModel, z, mask_row, diagonal_r: bool):
+def padded_filter(model: GyroArrayModel, z, mask_row, diagonal_r: bool, at_rest=None):
     """The fused rate of a padded model (`_padded_model`) on one log z (T, n_max), gyros
-    where `mask_row` is False left out: the per-run reference for `shared_gain_rates`.
-    `diagonal_r` (uncorrelated white noise) takes the filter's structured H rows, about 2x
-    faster under `vmap` than the whitened dense rows."""
+    where `mask_row` is False left out, with the zero-rate update where `at_rest` (T,): the
+    per-run reference for `shared_gain_rates`. `diagonal_r` (uncorrelated white noise) takes
+    the filter's structured H rows, about 2x faster under `vmap` than the whitened rows."""
     f, q, h, r = model.discrete()
     mask = jnp.broadcast_to(mask_row, z.shape)
-    xs, _ = _filter_scan(f, q, h, r, model.x0, model.P0, z, mask, False, False, diagonal_r)
+    xs, _ = _filter_scan(f, q, h, r, model.x0, model.P0, z, mask, False, False, diagonal_r,
+                         at_rest)
     return xs[:, -1]
 
 
@@ -225,14 +226,15 @@ _BLOCK = 256  # time steps whose gains are held at once: sizes x _BLOCK x (N+1) 
 
 
 def shared_gain_rates(model: GyroArrayModel, z, mask_row, diagonal_r: bool,
-                      block: int = _BLOCK):
+                      block: int = _BLOCK, at_rest=None):
     """`padded_filter` on many logs at once, time-major: z (T, n_max, runs) -> rates (T, runs).
 
-    The filter's covariance and gains depend on the model and the mask, not on the data, so
-    the runs share them: the covariance recursion runs once, a block of steps at a time, and
-    each run carries only its mean, x <- F (x + K_k (z_k - H x)), the runs side by side as
-    the columns of one matrix. K_k is the derivative of `padded_filter`'s own update with
-    respect to z_k (the update is linear in z), so this is the same filter, to rounding."""
+    The filter's covariance and gains depend on the model, the mask and the rest flags, not
+    on the data, so the runs share them: the covariance recursion runs once, a block of steps
+    at a time, and each run carries only its mean, x <- F (x + K_k (z_k - H x)), the runs side
+    by side as the columns of one matrix. K_k is the derivative of `padded_filter`'s own
+    update with respect to z_k (the update is linear in z), so this is the same filter, to
+    rounding. Where `at_rest` (T,), the zero-rate update follows: x <- x - g_k x[n]."""
     f, q, h, r = model.discrete()
     n_steps, n, n_runs = z.shape
     update = _make_update(h, r, False, diagonal_r)
@@ -241,29 +243,43 @@ def shared_gain_rates(model: GyroArrayModel, z, mask_row, diagonal_r: bool,
     x_zero, z_zero = jnp.zeros(n + 1), jnp.zeros(n)
     present = mask_row[:, None]
 
-    def covariance_step(p, _):
+    def covariance_step(p, rest_k):
         gain, p_post = jax.jacfwd(lambda zk: update(x_zero, p, zk, mask_row), has_aux=True)(
             z_zero)
-        return ff * p_post + q, gain
+        if at_rest is None:
+            return ff * p_post + q, gain
+        g, keep = rest_gain(p_post, rest_k)
+        p_post = pinned_covariance(p_post, rest_k, keep)
+        return ff * p_post + q, (gain, g, keep)
 
     def mean_step(x, inp):  # x (n + 1, runs); H = [I | 1]
-        gain, zk = inp
-        xn = fd[:, None] * (x + gain @ (jnp.where(present, zk, 0.0) - x[:n] - x[n:]))
+        gains, zk = inp
+        gain = gains if at_rest is None else gains[0]
+        x = x + gain @ (jnp.where(present, zk, 0.0) - x[:n] - x[n:])
+        if at_rest is not None:
+            _, g, keep = gains
+            x = jnp.where(keep[:, None], x - g[:, None] * x[n][None, :], 0.0)
+        xn = fd[:, None] * x
         return xn, xn[n]  # read from the new carry (see _filter_scan), F undone outside
 
-    def block_step(carry, zb):
+    n_blocks = -(-n_steps // block)
+    padded = n_blocks * block
+
+    def block_step(carry, inp):
         p, x = carry
-        p, gains = jax.lax.scan(covariance_step, p, None, length=block)
+        zb, rest_b = inp
+        p, gains = jax.lax.scan(covariance_step, p, rest_b)
         x, omega = jax.lax.scan(mean_step, x, (gains, zb))
         return (p, x), omega
 
-    n_blocks = -(-n_steps // block)
     # the last block padded with zero samples, whose rates are dropped
-    zb = jnp.pad(z, ((0, n_blocks * block - n_steps), (0, 0), (0, 0)))
+    zb = jnp.pad(z, ((0, padded - n_steps), (0, 0), (0, 0)))
     zb = zb.reshape(n_blocks, block, n, n_runs)
+    rest = jnp.zeros(padded, bool) if at_rest is None else jnp.pad(at_rest,
+                                                                    (0, padded - n_steps))
     x0 = jnp.broadcast_to(model.x0[:, None], (n + 1, n_runs))
-    _, omega = jax.lax.scan(block_step, (model.P0, x0), zb)
-    return omega.reshape(n_blocks * block, n_runs)[:n_steps] / fd[n]
+    _, omega = jax.lax.scan(block_step, (model.P0, x0), (zb, rest.reshape(n_blocks, block)))
+    return omega.reshape(padded, n_runs)[:n_steps] / fd[n]
 
 
 def _make_chunk(p_sim, fs, n_static, truth, white_l, rrw_l, flicker, diagonal_r, rest, *,
@@ -277,6 +293,10 @@ def _make_chunk(p_sim, fs, n_static, truth, white_l, rrw_l, flicker, diagonal_r,
                                        flicker, 2)
         return static, z
 
+    # the filters know the rate-table log's rest (a zero-rate update); the static logs are
+    # filtered without one, as their output's Allan variance is the fused noise to measure
+    table_rest = (jnp.arange(truth.shape[0]) < rest) if rest > 0 else None
+
     def rmse(est):  # (T, runs) -> (runs,)
         e = (est - truth[:, None])[rest:]
         return jnp.sqrt(jnp.mean(e * e, axis=0))
@@ -286,12 +306,12 @@ def _make_chunk(p_sim, fs, n_static, truth, white_l, rrw_l, flicker, diagonal_r,
         static, z = jax.vmap(simulate, out_axes=-1)(keys)
 
         def per_size(model, tuned_model, mask_row):
-            def rates(m, logs):
-                return shared_gain_rates(m, logs, mask_row, diagonal_r)
+            def rates(m, logs, flags=None):
+                return shared_gain_rates(m, logs, mask_row, diagonal_r, at_rest=flags)
 
-            rmse_allan = rmse(rates(model, z))
+            rmse_allan = rmse(rates(model, z, table_rest))
             return (rates(model, static), rmse_allan,
-                    rmse(rates(tuned_model, z)) if tuned else rmse_allan)
+                    rmse(rates(tuned_model, z, table_rest)) if tuned else rmse_allan)
 
         out_static, ra, rt = jax.vmap(per_size)(models, tuned, masks)  # sizes first
         return (out_static.transpose(2, 0, 1), ra.T, rt.T, rmse(z[:, 0]))
@@ -405,7 +425,7 @@ def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
                                                           K=np.full(n, rrw0)),
                                               fs, q_omega, corr_white=c, corr_rrw=c)
             res = tune_filter(start, train_truth[:, None] + np.asarray(noise), train_truth,
-                              burn_in=rest)
+                              burn_in=rest, at_rest=np.arange(n_train) < rest)
             tm = res.model
             tuned_q[j] = float(tm.q_omega)
             tuned_k[j] = float(np.mean(np.asarray(tm.K))) / rrw0

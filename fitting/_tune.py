@@ -30,9 +30,24 @@ import optimistix as optx
 
 from gyrojax import GyroArrayModel
 from gyrojax._args import real, whole
-from gyrojax._kalman import _check_inputs, _mv, _sequential_update, _whitened, check_model
+from gyrojax._kalman import (
+    _check_inputs,
+    _mv,
+    _sequential_update,
+    _whitened,
+    check_at_rest,
+    check_model,
+    pin_rate,
+)
 
 LOSSES = ("tracking", "nll", "combined")
+# A weak log-normal prior centred on the start values [per ln-unit^2 of the loss BFGS sees,
+# the tracking MSE over its start value or the NLL per sample]: where the data leave the loss
+# flatter than this (a direction they do not constrain), a parameter stays at its start, the
+# Allan-derived value, instead of wandering to an arbitrary one (measured with the zero-rate
+# update on 100 s logs: q_omega x 9e5 and K_2 x 1e-6, for a loss 1e-4 lower), and BFGS
+# converges. Identifiability is judged on the loss without it.
+PRIOR_WEIGHT = 1e-6
 
 
 class TuneResult(eqx.Module):
@@ -148,10 +163,12 @@ def _with_theta(model: GyroArrayModel, theta):
     return eqx.tree_at(lambda m: (m.N, m.K, m.q_omega), model, (v[:n], v[n:2 * n], v[2 * n]))
 
 
-def _loss_parts(model: GyroArrayModel, z, truth, weight, chunk: int, structured: bool = False):
+def _loss_parts(model: GyroArrayModel, z, truth, weight, chunk: int, structured: bool = False,
+                rest=None):
     """(sum of weighted squared rate errors, sum of innovation NLL) over the log, by a
-    checkpointed two-level scan. z, truth, weight are padded to a multiple of `chunk`
-    (padding has weight 0 and is masked out of the updates). `structured` (uncorrelated white
+    checkpointed two-level scan. z, truth, weight (and the zero-rate flags `rest`, if any)
+    are padded to a multiple of `chunk` (padding has weight 0 and is masked out of the
+    updates). The NLL is that of the gyros given the rest. `structured` (uncorrelated white
     noise only) reads H = [I | 1] directly with R's diagonal instead of whitened dense rows:
     the same filter, with a value and gradient 1.5x (tracking) to 2.4x (NLL) faster at N = 2
     (`benchmarks/bench_tuning.py`), as in `kalman_filter`."""
@@ -168,10 +185,12 @@ def _loss_parts(model: GyroArrayModel, z, truth, weight, chunk: int, structured:
 
     def step(carry, inp):
         x, p, sq, nll = carry
-        zk, tk, wk = inp
+        zk, tk, wk = inp[:3]
         mk = jnp.broadcast_to(wk > 0, (n,))
         zw = zk if structured else _mv(li, zk)
         x, p, nll_k = _sequential_update(x, p, zw, mk, hw, r_rows)
+        if rest is not None:
+            x, p = pin_rate(x, p, inp[3])
         err = x[n] - tk
         sq = sq + wk * err * err
         nll = nll + jnp.where(wk > 0, nll_k + log_det_r, 0.0)
@@ -189,16 +208,20 @@ def _loss_parts(model: GyroArrayModel, z, truth, weight, chunk: int, structured:
 
     shape = (-1, chunk)
     inputs = (z.reshape(*shape, n), truth.reshape(shape), weight.reshape(shape))
+    if rest is not None:
+        inputs = (*inputs, rest.reshape(shape))
     zero = jnp.zeros((), z.dtype)
     (_, _, sq, nll), _ = jax.lax.scan(block, (model.x0, model.P0, zero, zero), inputs)
     return sq, nll
 
 
-def _prepare(model, z, omega_true, burn_in, *, needs_truth: bool, what: str):
-    """The log, truth and weights padded to a multiple of the checkpoint chunk (about
-    sqrt(T)), with the chunk, the number of scored samples and T."""
+def _prepare(model, z, omega_true, burn_in, *, needs_truth: bool, what: str, at_rest=None):
+    """The log, truth, weights and zero-rate flags (None without `at_rest`) padded to a
+    multiple of the checkpoint chunk (about sqrt(T)), with the chunk, the number of scored
+    samples and T."""
     zc, _ = _check_inputs(model, z, None)
     t_len = zc.shape[0]
+    at_rest = check_at_rest(at_rest, t_len)
     if omega_true is not None or needs_truth:
         if omega_true is None:
             raise ValueError(f"loss={what!r} needs `omega_true`, the rate table's true rate")
@@ -217,18 +240,21 @@ def _prepare(model, z, omega_true, burn_in, *, needs_truth: bool, what: str):
     zp = jnp.concatenate([zc, jnp.zeros((pad, zc.shape[1]))])
     tp = jnp.concatenate([truth, jnp.zeros(pad)])
     wp = jnp.concatenate([weight, jnp.zeros(pad)])
-    return zp, tp, wp, chunk, float(t_len - burn_in), t_len
+    rp = None if at_rest is None else jnp.concatenate([at_rest, jnp.zeros(pad, bool)])
+    return zp, tp, wp, rp, chunk, float(t_len - burn_in), t_len
 
 
-def filter_losses(model: GyroArrayModel, z, omega_true=None, *, burn_in: int = 0) -> dict:
+def filter_losses(model: GyroArrayModel, z, omega_true=None, *, burn_in: int = 0,
+                  at_rest=None) -> dict:
     """The two losses `tune_filter` minimises, for one model: `{"tracking": MSE of the fused
     rate against `omega_true` after `burn_in` samples [u^2] (NaN without a truth), "nll": the
     innovation negative log-likelihood per sample (sum of ln s + e^2 / s over the rows, s in
-    u^2: -2 ln L / T up to a constant)}`. For exploring loss landscapes."""
-    zp, tp, wp, chunk, n_scored, t_len = _prepare(model, z, omega_true, burn_in,
-                                                  needs_truth=False, what="tracking")
+    u^2: -2 ln L / T up to a constant)}`, with the filter's zero-rate update where `at_rest`
+    (as in `kalman_filter`). For exploring loss landscapes."""
+    zp, tp, wp, rp, chunk, n_scored, t_len = _prepare(
+        model, z, omega_true, burn_in, needs_truth=False, what="tracking", at_rest=at_rest)
     structured = bool(np.array_equal(np.asarray(model.corr_white), np.eye(model.n_gyros)))
-    sq, nll = _loss_parts_jit(model, zp, tp, wp, chunk, structured)
+    sq, nll = _loss_parts_jit(model, zp, tp, wp, chunk, structured, rp)
     return {"tracking": float(sq) / n_scored if omega_true is not None else float("nan"),
             "nll": float(nll) / t_len}
 
@@ -237,8 +263,9 @@ _loss_parts_jit = eqx.filter_jit(_loss_parts)
 
 
 def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking", *,
-                burn_in: int = 0, combined_weight: float = 1.0, max_steps: int = 200,
-                rtol: float = 1e-7, atol: float = 1e-9, verbose: bool = False) -> TuneResult:
+                burn_in: int = 0, at_rest=None, combined_weight: float = 1.0,
+                max_steps: int = 200, rtol: float = 1e-7, atol: float = 1e-9,
+                verbose: bool = False) -> TuneResult:
     """Refine `model`'s N_i, K_i and q_omega by BFGS (optimistix) through the Kalman filter.
 
     **Arguments:**
@@ -249,6 +276,13 @@ def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking
     - `loss`: "tracking" (mean squared rate error after `burn_in` samples; fixes ratios only,
       so N_1 is held), "nll" (innovation negative log-likelihood per sample; no truth needed,
       fixes the scale), or "combined" (nll + `combined_weight` x tracking / its start value).
+    - `at_rest`: optional (T,) booleans where the table is known to be at rest: the filter
+      takes its zero-rate update there (as `kalman_filter`), in the loss as in use.
+
+    BFGS minimises the loss plus a weak log-normal prior centred on the start,
+    `PRIOR_WEIGHT` x sum (ln value - ln start)^2: directions the log does not constrain stay
+    at their start values instead of drifting along the flat loss. `history` and the
+    identifiability analysis use the loss alone.
     - `verbose`: print the loss as it goes (on stderr).
     """
     import sys
@@ -261,8 +295,9 @@ def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking
     combined_weight = real(combined_weight, "combined_weight", "a finite number >= 0",
                            lambda v: v >= 0)
     max_steps = whole(max_steps, "max_steps", 1, "a positive int")
-    data = _prepare(model, z, omega_true, burn_in, needs_truth=loss != "nll", what=loss)
-    zp, tp, wp, chunk, n_scored, t_len = data
+    data = _prepare(model, z, omega_true, burn_in, needs_truth=loss != "nll", what=loss,
+                    at_rest=at_rest)
+    zp, tp, wp, rp, chunk, n_scored, t_len = data
     theta0 = jnp.log(jnp.asarray(_flat(model)))
     n = model.n_gyros
     free = np.ones(2 * n + 1, bool)
@@ -276,7 +311,7 @@ def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking
 
     def parts(phi):
         sq, nll = _loss_parts(_with_theta(model, full_theta(phi)), zp, tp, wp, chunk,
-                              structured)
+                              structured, rp)
         return sq / n_scored, nll / t_len
 
     # The tracking loss is optimised relative to its start value: in the log's own units it
@@ -292,6 +327,8 @@ def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking
             print(f"  evaluation {len(history):4d}: loss {float(v):.8g}", file=sys.stderr,
                   flush=True)
 
+    phi0 = theta0[free_idx]
+
     def objective(phi, _):
         mse, nll = parts(phi)
         value = {"tracking": mse, "nll": nll,
@@ -299,8 +336,11 @@ def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking
         jax.debug.callback(record, value)  # the loss as documented (MSE in u^2 for tracking)
         return value / mse0 if loss == "tracking" else value
 
+    def penalised(phi, args):
+        return objective(phi, args) + PRIOR_WEIGHT * jnp.sum((phi - phi0) ** 2)
+
     t0 = time.perf_counter()
-    sol = optx.minimise(objective, optx.BFGS(rtol=rtol, atol=atol), theta0[free_idx],
+    sol = optx.minimise(penalised, optx.BFGS(rtol=rtol, atol=atol), theta0[free_idx],
                         max_steps=max_steps, throw=False)
     phi = sol.value
     hess = np.asarray(jax.jit(jax.hessian(lambda p: objective(p, None)))(phi))

@@ -159,7 +159,8 @@ def _demo_tune(fits, names, out, seed, say, duration: float = 200.0, max_steps: 
     z2, truth2, _ = rx.simulate_paper_rate_table(jax.random.key(seed + 3), duration=duration,
                                                  fs=fs)
     skip = int(round(2.0 * fs))
-    fresh = {name: rx.score(kalman_filter(model, z2).omega, truth2, fs, skip)
+    fresh = {name: rx.score(kalman_filter(model, z2, at_rest=rx.at_rest(len(z2), skip)).omega,
+                            truth2, fs, skip)
              for name, model in ((ALLAN_KF, res.start), (TUNED_KF, res.model))}
     ratio = fresh[TUNED_KF]["rmse"] / fresh[ALLAN_KF]["rmse"]
     extra = ("## The same filters on an independent log\n\n"
@@ -959,19 +960,28 @@ def _fuse(args) -> int:
     from ._kalman import kalman_filter
 
     say = _Progress(args.quiet)
-    if args.rest is not None and args.truth is None:
-        raise ValueError("--rest is the rest period of a rate-table log; it needs --truth")
     log = _read_gyro_log(args.file, args.columns, args.truth, args, say)
     data, names, truth, rate, clock, mask = log[:6]
     say(f"{args.file}: {data.shape[0]:,} samples x {data.shape[1]} gyro(s) {names}")
     params = _params_from_fit_json(args.params, data.shape[1], args.units, names)
     out = Path(args.out)
-    if truth is not None:
-        rest_s = 2.0 if args.rest is None else args.rest
-        if not 0 < round(rest_s * rate) < data.shape[0]:
+    rest_s = 2.0 if args.rest is None and truth is not None else args.rest
+    at_rest = None
+    if rest_s is not None:
+        n_rest = round(rest_s * rate)
+        if not 0 < n_rest < data.shape[0]:
             raise ValueError(f"--rest {rest_s:g} s must be at least one sample and shorter "
                              f"than the log ({data.shape[0] / rate:g} s)")
-        _check_at_rest(truth, round(rest_s * rate), rest_s, args.units, log.first_row)
+        if mask is not None and not mask[:n_rest].any():
+            raise ValueError(f"--rest {rest_s:g} s: no gyro has a sample there (with --gaps "
+                             "the rest must lie in the part that is read)")
+        at_rest = rx.at_rest(data.shape[0], n_rest)
+        if truth is not None:
+            _check_at_rest(truth, n_rest, rest_s, args.units, log.first_row)
+        else:
+            _check_still(args, data[:n_rest] if mask is None else np.where(
+                mask[:n_rest], data[:n_rest], np.nan), params, rate, rest_s)
+    if truth is not None:
         res = rx.run_rate_table(data, truth, rate, params, q_omega=args.q_omega,
                                 rest_s=rest_s, unit=args.units)
         omega = res.outputs["Kalman filter"]
@@ -991,7 +1001,7 @@ def _fuse(args) -> int:
                             f"is {q_omega:g} ({args.units})^2/s^3 and the fused rate barely "
                             "moves; give --q-omega for a log with motion")
     model = GyroArrayModel.from_noise(params, rate, q_omega)
-    res_kf = kalman_filter(model, data, mask)
+    res_kf = kalman_filter(model, data, mask, at_rest=at_rest)
     omega, sd = np.asarray(res_kf.omega), np.sqrt(np.asarray(res_kf.omega_var))
     fn = fused_noise(model)
     # from the log's first sample: with --gaps longest the stretch starts later
@@ -1004,6 +1014,8 @@ def _fuse(args) -> int:
         "file": str(args.file), "unit": args.units, "fs": rate, "gyros": names,
         **({} if clock is None else {"clock": clock}),
         "q_omega": {"value": q_omega, "unit": f"({args.units})^2/s^3"},
+        "rest": {"seconds": rest_s if rest_s is not None else 0.0,
+                 "zero_rate_update": rest_s is not None},
         "fused_noise_prediction": {
             "N": {"value": float(fn.N), "unit": f"{args.units}/sqrt(Hz)"},
             "K": {"value": float(fn.K), "unit": f"{args.units}/s/sqrt(Hz)"},
@@ -1032,10 +1044,30 @@ NOT_WORSE_TOL = 0.01  # "not worse": held-out RMSE at most 1% above the Allan-de
 ALLAN_KF, TUNED_KF = "Kalman filter, Allan-derived", "Kalman filter, tuned"
 
 
+def _check_still(args, z_rest, params, rate, rest_s):
+    """Without a truth, --rest is taken on trust; a note where the gyros' average varies over
+    it 3x more (rms) than their white noise explains, as it would if the log moved there."""
+    from ._array_model import GyroArrayModel
+
+    rows = np.isfinite(z_rest).any(axis=1)  # with --gaps, the samples some gyro has
+    if rows.sum() < 50:
+        return
+    white = np.asarray(GyroArrayModel.from_noise(params, rate, q_omega=1.0).N) ** 2 * rate
+    avg = np.nanmean(z_rest[rows], axis=1)
+    expected = float(np.sqrt(np.mean(white) / z_rest.shape[1]))
+    seen = float(np.nanstd(avg))
+    if seen > 3.0 * expected:
+        _note(args, f"over --rest {rest_s:g} s the gyros' average varies by {seen:.3g} "
+                    f"{args.units} rms, {seen / expected:.1f}x what their white noise explains "
+                    f"({expected:.3g} {args.units}): if the log moves there, the zero-rate "
+                    "update reads the motion as bias")
+
+
 def _check_at_rest(truth, skip, rest_s, unit, first_row=0):
-    """The --rest period is where the raw gyros' offsets are read (and the baselines' scores
-    depend on them): the truth must be at rest there, within 1% of its largest rate.
-    `first_row`: the file's data row of truth[0] (with --gaps longest)."""
+    """The --rest period is where the raw gyros' offsets are read and the filters take their
+    zero-rate update (the baselines' and the filters' scores depend on it): the truth must be
+    at rest there, within 1% of its largest rate. `first_row`: the file's data row of
+    truth[0] (with --gaps longest)."""
     truth = np.asarray(truth)
     top = float(np.max(np.abs(truth)))
     moving = np.abs(truth[:skip]) > 0.01 * top
@@ -1044,8 +1076,8 @@ def _check_at_rest(truth, skip, rest_s, unit, first_row=0):
             f"the truth column moves during the first --rest {rest_s:g} s (from data row "
             f"{first_row + int(np.argmax(moving)) + 1}, up to "
             f"{float(np.max(np.abs(truth[:skip]))):.3g} "
-            f"{unit}): that is where the raw gyros' offsets are read. Start the log at rest, "
-            "or give a --rest that ends before the motion")
+            f"{unit}): that is where the raw gyros' offsets are read and the filter's biases "
+            "pinned. Start the log at rest, or give a --rest that ends before the motion")
 
 
 def _tune_and_score(z, truth, fs, params, *, q_omega, loss, holdout, rest_s, burn_in_s,
@@ -1082,7 +1114,7 @@ def _tune_and_score(z, truth, fs, params, *, q_omega, loss, holdout, rest_s, bur
     say(f"tuning on {n_train:,} samples ({n_train / fs:g} s; loss {loss!r}, burn-in "
         f"{burn / fs:g} s), q_omega start {q_omega:.4g} ({unit})^2/s^3, {q_source}")
     res = tune_filter(start, z[:n_train], truth[:n_train], loss, burn_in=burn,
-                      max_steps=max_steps, verbose=verbose)
+                      at_rest=rx.at_rest(n_train, skip), max_steps=max_steps, verbose=verbose)
     say(f"  {_short_status(res.status)} after {res.steps} BFGS steps "
         f"({len(res.loss_history)} loss evaluations) in {res.seconds:.1f} s; scoring on the "
         f"held-out {t_len - n_train:,} samples")
@@ -1149,11 +1181,11 @@ def _tune_notes(res, held, mismatch: str) -> list:
             f"start of the log: mean rate error {mean[ALLAN_KF]:+.3g} {held.unit} (Allan-derived) "
             f"and {mean[TUNED_KF]:+.3g} {held.unit} (tuned), against RMSEs of "
             f"{held.scores[ALLAN_KF]['rmse']:.3g} and {held.scores[TUNED_KF]['rmse']:.3g}. The "
-            "common mode of the biases (all up, the rate down) is unobservable, and with a "
-            "q_omega this large the prior that the log starts at rest holds only for the first "
-            "samples: the error their noise leaves persists, in the training and the held-out "
-            "part alike. A held-out gain that comes from a smaller carried offset does not show "
-            "that the tuned values carry over to another log.")
+            "common mode of the biases (all up, the rate down) is unobservable once the table "
+            "moves: the error the zero-rate update over the rest period leaves in it persists, "
+            "in the training and the held-out part alike (a longer --rest makes it smaller). "
+            "A held-out gain that comes from a smaller carried offset does not show that the "
+            "tuned values carry over to another log.")
     weak = [k for k in res.names if not res.identifiable[k] and not res._held(k)]
     if weak:
         notes.append(f"Not constrained by this log (flat directions of the loss): "
@@ -1422,8 +1454,9 @@ def _parser() -> argparse.ArgumentParser:
     fuse.add_argument("--truth", help="a rate-table truth column: score raw, low-pass and "
                       "Kalman outputs against it")
     fuse.add_argument("--rest", type=_number,
-                      help="seconds at rest at the start (offset calibration; with --truth; "
-                      "default 2)")
+                      help="seconds at rest at the start: the filter's zero-rate update there, "
+                      "and the baselines' offset calibration with --truth (default: 2 with "
+                      "--truth, else none)")
     fuse.add_argument("--out", required=True, help="output folder")
     fuse.add_argument("--quiet", action="store_true")
     fuse.set_defaults(func=_fuse)
@@ -1443,7 +1476,8 @@ def _parser() -> argparse.ArgumentParser:
     tune.add_argument("--q-omega", type=_positive, help="start value of the rate random-walk PSD "
                       "[unit^2/s^3] (default: from the training part of the data)")
     tune.add_argument("--rest", type=_number, default=2.0, help="seconds at rest at the start "
-                      "(offset calibration of the baselines; default %(default)s)")
+                      "(the filters' zero-rate update and the baselines' offset calibration; "
+                      "default %(default)s)")
     tune.add_argument("--burn-in", type=_number, help="seconds left out of the tracking loss at "
                       "the start (default: --rest)")
     tune.add_argument("--holdout", type=_number, default=0.5, help="fraction of the log, at its "

@@ -6,7 +6,8 @@ the plain average, the minimum-drift combination, a causal Butterworth low-pass 
 did), and the array Kalman filter built from the Allan-derived N and K, in its three fusion
 variants (stacked measurements; weighted measurements, which coincides; track-to-track).
 The filter is not tuned on the truth; `q_omega`, the one knob without an Allan counterpart,
-comes from the data (`q_omega_from_data`).
+comes from the data (`q_omega_from_data`). Where the baselines subtract each gyro's mean over
+the rest period that starts the log, the filters get a zero-rate update over it instead.
 
 `run_holdout` scores filters that were tuned on the first part of a log (`fitting.tune_filter`)
 on the held-out rest, against the same baselines, with everything the baselines pick from the
@@ -40,6 +41,12 @@ def default_q_omega(z, fs: float, params: NoiseParams) -> float:
     z = np.asarray(z)
     probe = GyroArrayModel.from_noise(params, fs, q_omega=1.0)
     return q_omega_from_data(z, fs, float(np.mean(np.asarray(probe.N) ** 2) * fs / z.shape[1]))
+
+
+def at_rest(t_len: int, n_rest: int) -> np.ndarray:
+    """The filters' zero-rate flags for a log of `t_len` samples that starts with `n_rest` at
+    rest (`kalman_filter`'s `at_rest`)."""
+    return np.arange(t_len) < n_rest
 
 
 def score(estimate, truth, fs: float, skip: int = 0) -> dict:
@@ -89,8 +96,9 @@ def run_rate_table(z, truth, fs: float, params: NoiseParams, *, q_omega: float |
 
     `params` carries each gyro's N and K (the Allan-derived values). The log starts with
     `rest_s` seconds at rest: the baselines have each gyro's mean over it subtracted (the usual
-    offset calibration), the filter gets the raw log and estimates the biases itself, and the
-    scores start after it.
+    offset calibration), the filters get the raw log and estimate the biases themselves, with
+    a zero-rate update over the rest (`kalman_filter`'s `at_rest`), and the scores start
+    after it.
     """
     z = np.asarray(z, dtype=np.float64)
     truth = np.asarray(truth, dtype=np.float64)
@@ -108,9 +116,11 @@ def run_rate_table(z, truth, fs: float, params: NoiseParams, *, q_omega: float |
     outputs["average"] = avg
     outputs["min-drift combination"] = np.asarray(optimal_combination(model, zc))
     outputs[_lowpass_name(order, cutoff, cutoffs)] = np.asarray(lowpass(avg, cutoff, fs, order))
-    outputs["Kalman filter"] = np.asarray(kalman_filter(model, z).omega)
-    outputs["Kalman, weighted-measurement fusion"] = np.asarray(fuse(model, z, "weighted").omega)
-    outputs["Kalman, track-to-track fusion"] = np.asarray(fuse(model, z, "track").omega)
+    rest = at_rest(z.shape[0], skip)
+    outputs["Kalman filter"] = np.asarray(kalman_filter(model, z, at_rest=rest).omega)
+    for method, name in (("weighted", "weighted-measurement"), ("track", "track-to-track")):
+        outputs[f"Kalman, {name} fusion"] = np.asarray(fuse(model, z, method,
+                                                            at_rest=rest).omega)
     scores = {k: score(v, truth, fs, skip) for k, v in outputs.items()}
     fn = fused_noise(model)
     fused = {"N": float(fn.N), "K": float(fn.K), "drift_growth": float(fn.drift_growth)}
@@ -145,7 +155,8 @@ def run_holdout(z, truth, fs: float, models: dict, n_train: int, *, rest_s: floa
     - `models`: name -> `GyroArrayModel` (e.g. the Allan-derived one and the tuned one).
     - `n_train`: samples of the training part, where the filters were tuned.
     - `rest_s`: seconds at rest at the start: the baselines' offsets are each gyro's mean
-      over it (as `run_rate_table`), and the training part is scored after it.
+      over it and the filters take a zero-rate update over it (as `run_rate_table`), and the
+      training part is scored after it.
 
     Whatever is picked against the truth is picked on the training part only: the low-pass
     order and cutoff (`lowpass_study`), like the tuning of the filters. Every output runs over
@@ -167,8 +178,9 @@ def run_holdout(z, truth, fs: float, models: dict, n_train: int, *, rest_s: floa
     outputs = {f"raw gyro {i + 1}": zc[:, i] for i in range(z.shape[1])}
     outputs["average"] = avg
     outputs[_lowpass_name(order, cutoff, cutoffs)] = np.asarray(lowpass(avg, cutoff, fs, order))
+    rest = at_rest(t_len, skip)
     for name, model in models.items():
-        outputs[name] = np.asarray(kalman_filter(model, z).omega)
+        outputs[name] = np.asarray(kalman_filter(model, z, at_rest=rest).omega)
     held = {k: score(v[n_train:], truth[n_train:], fs) for k, v in outputs.items()}
     train = {k: score(v[:n_train], truth[:n_train], fs, skip) for k, v in outputs.items()}
     return HoldoutResult(t=np.arange(t_len) / fs, truth=truth, outputs=outputs, scores=held,

@@ -612,7 +612,10 @@ def test_fuse_scores_a_rate_table_log(tmp_path):
     fused = np.loadtxt(out / "fused.csv", delimiter=",", skiprows=1)
     assert fused.shape == (len(truth), 3)
     scores = json.loads((out / "rate_table.json").read_text())["scores"]
-    assert scores["Kalman filter"]["rmse"] < scores["raw gyro 1"]["rmse"]
+    # with the zero-rate update over the rest the filter beats both gyros (the better one
+    # by 4%: its white noise is 3.4x the other's, so the fused floor is 0.96x its own)
+    assert scores["Kalman filter"]["rmse"] < min(scores["raw gyro 1"]["rmse"],
+                                                 scores["raw gyro 2"]["rmse"])
     lp = json.loads((out / "rate_table.json").read_text())["lowpass_study"]
     assert lp["at_highest_cutoff"] == (lp["cutoff_hz"] >= max(lp["cutoffs_hz"]))
     assert any(("highest searched" in k) == lp["at_highest_cutoff"] for k in scores
@@ -658,6 +661,38 @@ def test_fuse_fills_a_gap_with_masked_samples(tmp_path):
     np.testing.assert_allclose(fused[:, 1], ref.omega, rtol=0, atol=1e-9 * np.std(ref.omega))
     # through the gap the rate is predicted: its variance grows
     assert np.all(np.diff(fused[300:340, 2]) > 0)
+
+
+def test_fuse_rest_without_truth_is_a_zero_rate_update(tmp_path, capsys):
+    """`fuse --rest S` without a truth: the filter takes its zero-rate update over the first
+    S seconds (the fused rate equals `kalman_filter(..., at_rest=...)` on the same log, and is
+    0 there), and fused.json says so. A log that moves during the declared rest earns a note:
+    over the paper profile's first second the average varies far beyond the white noise."""
+    import gyrojax as gj
+    from gyrojax._cli import main
+
+    log, fit_json, z, truth, params = _rate_table_files(tmp_path, 6.0, 200.0)
+    static = tmp_path / "static.csv"
+    np.savetxt(static, z, delimiter=",", header="g1,g2", comments="")
+    out = tmp_path / "out"
+    assert main(["fuse", str(static), "--rate", "200", "--params", str(fit_json), "--q-omega",
+                 "10", "--rest", "2", "--out", str(out), "--quiet"]) == 0
+    assert "the zero-rate update reads the motion" not in capsys.readouterr().err
+    fused = np.loadtxt(out / "fused.csv", delimiter=",", skiprows=1)
+    model = gj.GyroArrayModel.from_noise(gj.NoiseParams(N=params.N, K=params.K), 200.0, 10.0)
+    flags = np.arange(len(z)) < 400
+    ref = np.asarray(gj.kalman_filter(model, z, at_rest=flags).omega)
+    np.testing.assert_allclose(fused[:, 1], ref, rtol=0, atol=1e-9 * np.std(ref))
+    assert np.all(fused[:400, 1:] == 0.0)
+    assert json.loads((out / "fused.json").read_text())["rest"] == {
+        "seconds": 2.0, "zero_rate_update": True}
+    moving = tmp_path / "moving.csv"
+    table = gj.rate_table("paper", 200.0, 6.0).rate
+    np.savetxt(moving, z + np.asarray(table)[:, None], delimiter=",", header="g1,g2",
+               comments="")
+    assert main(["fuse", str(moving), "--rate", "200", "--params", str(fit_json), "--rest",
+                 "1", "--out", str(tmp_path / "out2"), "--quiet"]) == 0
+    assert "the zero-rate update reads the motion as bias" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("command", ["fuse", "tune"])
@@ -712,8 +747,6 @@ def test_options_that_do_not_go_together_are_refused(tmp_path):
     np.savetxt(log, np.zeros((100, 3)), delimiter=",", header="g1,g2,truth", comments="")
     cases = [
         (("demo", "--paper-length", "--duration", "600"), "not allowed with argument"),
-        (("fuse", str(log), "--rate", "100", "--params", "fit.json", "--rest", "1"),
-         "--rest is the rest period of a rate-table log; it needs --truth"),
         (("fuse", str(log), "--rate", "100", "--params", "fit.json", "--q-omega", "-1"),
          "argument --q-omega: must be a positive number"),
     ]
@@ -732,10 +765,9 @@ def test_tune_scores_the_held_out_part(tmp_path):
     from the JSON's numbers through `kalman_filter` (to 1e-9); the training-part MSE of the
     tuned filter is one of tune_filter's own loss evaluations and no larger than the start's
     (BFGS only accepts descent). On the held-out part the tuned filter must be within 1% of
-    the Allan-derived one: measured over seeds 0-5 at this size the ratio was 0.79-0.998,
-    within 0.01 of the training-part ratio, as both parts share the constant offset the
-    filter carries from the first samples (see the README); it is not a claim that the tuned
-    values carry over to another log.
+    the Allan-derived one: measured over seeds 0-5 at this size (both filters with the
+    zero-rate update over the rest) the ratio was 0.99994-1.00077: the Allan-derived filter
+    is already at the tracking optimum here, and tuning moves only what the log barely sees.
     """
     import gyrojax as gj
 
@@ -771,7 +803,8 @@ def test_tune_scores_the_held_out_part(tmp_path):
             gj.NoiseParams(N=np.array([p["N_1"][which], p["N_2"][which]]),
                            K=np.array([p["K_1"][which], p["K_2"][which]])), fs,
             p["q_omega"][which])
-        e = np.asarray(gj.kalman_filter(model, z).omega) - truth
+        flags = np.arange(len(truth)) < rest  # the zero-rate update over --rest
+        e = np.asarray(gj.kalman_filter(model, z, at_rest=flags).omega) - truth
         assert held[name]["rmse"] == pytest.approx(np.sqrt(np.mean(e[n_train:] ** 2)), rel=1e-9)
         assert held[name]["max_error"] == pytest.approx(np.abs(e[n_train:]).max(), rel=1e-9)
         assert train[name]["rmse"] == pytest.approx(np.sqrt(np.mean(e[rest:n_train] ** 2)),

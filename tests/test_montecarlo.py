@@ -37,22 +37,26 @@ def test_padded_filter_equals_the_smaller_array(rho):
     np.testing.assert_allclose(np.asarray(pw), np.asarray(ref.omega_var), rtol=1e-9)
 
 
-@pytest.mark.parametrize("rho", [0.0, 0.3])
-def test_shared_gains_equal_the_filter_of_each_run(rho):
+@pytest.mark.parametrize("rho, rest", [(0.0, 0), (0.3, 0), (0.3, 1100)])
+def test_shared_gains_equal_the_filter_of_each_run(rho, rest):
     """`shared_gain_rates` (the covariance recursion once for all runs, a block of steps at a
     time, each run carrying only its mean) is the filter of each run: equal to
     `kalman_filter` on the unpadded array, run by run, to rounding (1e-11 of the rate's
-    spread), over block joins and a part-filled last block."""
+    spread), over block joins and a part-filled last block; with a zero-rate update over a
+    rest that ends in the second block too."""
     n, n_max, runs, steps = 3, 5, 4, 2500
     c = np.full((n, n), rho) + (1 - rho) * np.eye(n)
     small = gj.GyroArrayModel.from_noise(gj.NoiseParams(N=np.full(n, 0.01), K=np.full(n, 1e-3)),
                                          FS, 1.0, corr_white=c, corr_rrw=c)
     big = _padded_model(n, np.full(n, 0.01), np.full(n, 1e-3), n_max, FS, 1.0, rho)
     z = np.random.default_rng(1).normal(size=(runs, steps, n_max)) * 0.1
+    flags = np.arange(steps) < rest if rest else None
     out = np.asarray(shared_gain_rates(big, z.transpose(1, 2, 0), np.arange(n_max) < n,
-                                       rho == 0.0, block=1024))
+                                       rho == 0.0, block=1024, at_rest=flags))
+    if rest:
+        assert np.all(out[:rest] == 0.0) and np.all(out[rest:] != 0.0)
     for i in range(runs):
-        ref = np.asarray(gj.kalman_filter(small, z[i, :, :n]).omega)
+        ref = np.asarray(gj.kalman_filter(small, z[i, :, :n], at_rest=flags).omega)
         np.testing.assert_allclose(out[:, i], ref, rtol=0, atol=1e-11 * np.std(ref))
 
 
@@ -86,15 +90,16 @@ def test_compiled_chunk_equals_the_filter_run_by_run():
     def rmse(e):
         return np.sqrt(np.mean(np.asarray(e)[rest:] ** 2))
 
-    by_size = jax.jit(jax.vmap(lambda m, mr, x: padded_filter(m, x, mr, False),
-                               in_axes=(0, 0, None)))
+    by_size = jax.jit(jax.vmap(lambda m, mr, x, flags: padded_filter(m, x, mr, False, flags),
+                               in_axes=(0, 0, None, None)))
+    table_rest = np.arange(truth.shape[0]) < rest  # the rate-table logs' zero-rate update
     for r, key in enumerate(keys):
         k_static, k_rate = jax.random.split(key)
         static = _simulate(k_static, p_sim, fs, n_static, lchol, lchol, False, 2)
         z = truth[:, None] + _simulate(k_rate, p_sim, fs, truth.shape[0], lchol, lchol, False, 2)
         assert rr[r] == pytest.approx(rmse(z[:, 0] - truth), rel=1e-12)
-        ref_static = np.asarray(by_size(_stack(models), jnp.asarray(masks), static))
-        ref_rate = np.asarray(by_size(_stack(models), jnp.asarray(masks), z))
+        ref_static = np.asarray(by_size(_stack(models), jnp.asarray(masks), static, None))
+        ref_rate = np.asarray(by_size(_stack(models), jnp.asarray(masks), z, table_rest))
         for s in range(len(sizes)):
             np.testing.assert_allclose(out_static[r, s], ref_static[s], rtol=0,
                                        atol=1e-11 * np.std(ref_static[s]))

@@ -23,11 +23,12 @@ def _simulated(t, seed=0, q_omega=1e-1):
     return true, z, x[:, 2]
 
 
-@pytest.mark.parametrize("structured", [False, True])
-def test_gradients_match_finite_differences(structured):
+@pytest.mark.parametrize("structured, rest", [(False, False), (True, False), (True, True)])
+def test_gradients_match_finite_differences(structured, rest):
     """Reverse mode through the checkpointed scan against central differences in float64:
     relative 1e-5 (the differences' own truncation error at step 1e-5 is ~1e-10), for the
-    whitened dense rows and for the structured H = [I | 1] rows."""
+    whitened dense rows and for the structured H = [I | 1] rows, and through the zero-rate
+    update of a rest period."""
     import jax
     import jax.numpy as jnp
 
@@ -35,10 +36,11 @@ def test_gradients_match_finite_differences(structured):
     chunk = 50
     theta = jnp.log(jnp.r_[model.N, model.K, model.q_omega]) + 0.3
     w = jnp.ones(len(omega))
+    flags = jnp.arange(len(omega)) < 300 if rest else None
 
     def loss(th, which):
         sq, nll = _loss_parts(_with_theta(model, th), jnp.asarray(z), jnp.asarray(omega), w,
-                              chunk, structured)
+                              chunk, structured, flags)
         return sq if which == 0 else nll
 
     for which in (0, 1):
@@ -106,6 +108,8 @@ def test_bad_input():
         (dict(burn_in=10.5), TypeError, "`burn_in` must be a number of samples"),
         (dict(burn_in="2s"), TypeError, "`burn_in` must be a number of samples"),
         (dict(burn_in=200), ValueError, r"`burn_in` must be a number of samples in \[0, 200\)"),
+        (dict(at_rest=np.ones(20, bool)), ValueError, r"`at_rest` must be a boolean array of "
+                                                      r"shape \(200,\)"),
     ]
     for kwargs, exc, match in cases:
         with pytest.raises(exc, match=match):
@@ -124,26 +128,35 @@ def test_structured_rows_match_whitened_rows():
     np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-10)
 
 
-def test_filter_losses_match_kalman_filter():
+@pytest.mark.parametrize("rest", [False, True])
+def test_filter_losses_match_kalman_filter(rest):
     """`filter_losses` against a direct evaluation: the tracking MSE from `kalman_filter`'s
-    rate, the NLL from the innovations of a plain numpy filter on the same matrices."""
+    rate, the NLL from the innovations of a plain numpy filter on the same matrices; with a
+    rest period, that filter conditions on omega = 0 there after each update (the NLL of the
+    gyros given the rest)."""
     rng = np.random.default_rng(3)
     p = gj.NoiseParams(N=np.array([0.01, 0.02]), K=np.array([1e-3, 2e-3]))
     model = gj.GyroArrayModel.from_noise(p, 100.0, q_omega=0.5)
     t = 500
     truth = np.cumsum(rng.normal(0, 0.07, t))
+    flags = np.arange(t) < (80 if rest else 0)
+    truth = np.where(flags, 0.0, truth)
     z = truth[:, None] + rng.normal(0, 0.1, (t, 2))
-    got = fitting.filter_losses(model, z, truth, burn_in=50)
-    omega = np.asarray(gj.kalman_filter(model, z).omega)
+    at_rest = flags if rest else None
+    got = fitting.filter_losses(model, z, truth, burn_in=50, at_rest=at_rest)
+    omega = np.asarray(gj.kalman_filter(model, z, at_rest=at_rest).omega)
     np.testing.assert_allclose(got["tracking"], np.mean((omega - truth)[50:] ** 2), rtol=1e-10)
     f, q, h, r = (np.asarray(a) for a in model.discrete())
     x, pc, nll = np.asarray(model.x0), np.asarray(model.P0), 0.0
-    for zk in z:
+    for zk, still in zip(z, flags):
         s = h @ pc @ h.T + r
         e = zk - h @ x
         nll += np.linalg.slogdet(s)[1] + e @ np.linalg.solve(s, e)
         k = pc @ h.T @ np.linalg.inv(s)
         x, pc = x + k @ e, (np.eye(3) - k @ h) @ pc
+        if still:  # condition on the rate's entry being 0
+            g = pc[:, 2] / pc[2, 2]
+            x, pc = x - g * x[2], pc - np.outer(g, pc[2])
         x, pc = f @ x, f @ pc @ f.T + q
     np.testing.assert_allclose(got["nll"], nll / t, rtol=1e-9)
     assert np.isnan(fitting.filter_losses(model, z)["tracking"])
