@@ -302,6 +302,18 @@ class _Log(NamedTuple):
     truth_name: str | None = None  # the --truth column's name (the option may be an index)
 
 
+def _one_instance(path, instances) -> None:
+    """An ArduPilot IMU log with several IMUs logs their rows interleaved, told apart only by
+    the instance column I: analysed together they would be one channel switching between
+    gyros (and their biases) every row."""
+    found = np.unique(instances)
+    if found.size > 1:
+        listed = ", ".join(f"{v:g}" for v in found[:8]) + (", ..." if found.size > 8 else "")
+        raise ValueError(f"{path}: the rows interleave ArduPilot IMU instances {listed} "
+                         "(column 'I'): keep one instance's rows, e.g. mavlogdump.py --types "
+                         "IMU --condition 'IMU.I==0' --format csv")
+
+
 def _column_roles(path, names, columns, args, truth=None) -> dict:
     """The file's column index of each role: "time" (--time), "truth" (`truth`) and
     "channels" (`columns`, or every other column); errors name the file and the column."""
@@ -351,7 +363,7 @@ def _header_units(path, names, roles, args) -> None:
     channel picked by default whose header or name says it is not a rate (an acceleration, a
     temperature, raw counts, a time) is refused; one that --columns or --truth picks gets a
     note. A `fit` batch settles the units of all its files first (`_batch_units`)."""
-    from .units import header_unit, name_unit
+    from .units import ardupilot_field, header_unit, name_unit
 
     used = roles["channels"] + ([roles["truth"]] if "truth" in roles else [])
     picked = getattr(args, "columns", None) is not None
@@ -361,6 +373,9 @@ def _header_units(path, names, roles, args) -> None:
         strong = kind is not None
         if not strong:
             kind, unit = name_unit(names[i]) or (None, None)
+        ardupilot = not strong and kind is None and ardupilot_field(names[i], names)
+        if ardupilot:
+            kind, unit = ardupilot, names[i]
         if kind == "rate":
             (rates if strong else named).setdefault(unit, names[i])
             continue
@@ -371,7 +386,8 @@ def _header_units(path, names, roles, args) -> None:
                         f"({unit}); it is read in --units ({args.units})")
             continue
         what = "times" if kind == "time" else kind
-        by = f"in {unit} by its header" if strong else "by its name"
+        by = (f"in {unit} by its header" if strong else "in ArduPilot's IMU message"
+              if ardupilot else "by its name")
         if picked or i == roles.get("truth"):
             analysed.append(f"{path}: column {names[i]!r} holds {what} {by}, not an angular "
                             "rate; it is analysed as one, in {units}, as the options ask")
@@ -468,16 +484,24 @@ def _load_timed(path, rate, columns, args, say, truth=None) -> _Log:
     the gaps are filled with masked samples (`_filled`)."""
     from ._clock import TIME_UNITS, sample_clock
     from ._io import exact_integer_column, read_columns
+    from .units import ardupilot_field
 
     timed = getattr(args, "time", None) is not None
     roles = {}
 
+    instance = []  # ArduPilot's IMU instance column, read to check the rows are one IMU's
+
     def pick(names):
         roles.update(_column_roles(path, names, columns, args, truth))
         _header_units(path, names, roles, args)
-        return [roles[r] for r in ("time", "truth") if r in roles] + roles["channels"]
+        if ardupilot_field("I", names) and "I" in names:
+            instance.append(names.index("I"))
+        return [roles[r] for r in ("time", "truth") if r in roles] + roles["channels"] + instance
 
     full, picked = read_columns(path, pick)
+    if instance:
+        _one_instance(path, full[:, -1])
+        full, picked = full[:, :-1], picked[:-1]
     _note_default_units(args)
     n_aux = len(roles) - 1  # time and truth lead, in that order
     data, names = full[:, n_aux:], picked[n_aux:]

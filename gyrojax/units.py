@@ -223,14 +223,30 @@ _SHORT_SENSORS = {  # whole names: ax, ay, az (accelerometer), mx (magnetometer)
 }
 
 
+ARDUPILOT_GYRO = ("GyrX", "GyrY", "GyrZ")
+ARDUPILOT_IMU_FIELDS = {  # ArduPilot's IMU message besides TimeUS, GyrX..Z and AccX..Z
+    "I": "IMU instance numbers", "EG": "gyro error counts", "EA": "accelerometer error counts",
+    "T": "temperatures", "GH": "gyro health flags", "AH": "accelerometer health flags",
+    "GHz": "gyro sample rates", "AHz": "accelerometer sample rates"}
+
+
+def ardupilot_field(name: str, names) -> str | None:
+    """What column `name` holds where the columns `names` are an ArduPilot IMU message
+    (`GyrX`, `GyrY`, `GyrZ` among them, as `mavlogdump.py --format csv` writes them): one of
+    `ARDUPILOT_IMU_FIELDS` ('T' is the IMU's temperature there), else None."""
+    if not set(ARDUPILOT_GYRO) <= set(names):
+        return None
+    return ARDUPILOT_IMU_FIELDS.get(name)
+
+
 def name_unit(name: str, time_column: bool = False) -> tuple[str, str] | None:
     """What a column's *name* says, by the conventions of common logs, where its header gives
     no bracketed unit:
 
     - ("rate", unit) for ROS's `angular_velocity` (sensor_msgs/Imu: rad/s by definition), a
       `rad` or `deg` part followed by a time base (`gx_rad_s`, `gyro_x_deg_h`,
-      `rad_per_hour`: rad/s, deg/h, rad/h), `dps`/`dph`, and PX4's `gyro_rad[0]` (a gyro's
-      `rad`: rad/s);
+      `rad_per_hour`: rad/s, deg/h, rad/h), `dps`/`dph`, PX4's `gyro_rad[0]` (a gyro's
+      `rad`: rad/s) and ArduPilot's `GyrX`, `GyrY`, `GyrZ` (IMU and GYR messages: rad/s);
     - ("angle", name) for a `deg` or `rad` part without one (`roll_deg`);
     - (what else it measures, the name) for accelerometer, magnetometer, temperature,
       pressure, orientation, angle and raw-count columns (`AccX`, `ax`, `Tmp`,
@@ -245,6 +261,8 @@ def name_unit(name: str, time_column: bool = False) -> tuple[str, str] | None:
     if time_column:
         return ("time", _NAME_TIME_UNITS[tokens[-1]]) if tokens[-1] in _NAME_TIME_UNITS else None
     gyro = any(t in _GYRO_TOKENS or t.startswith("gyr") for t in tokens)
+    if name in ARDUPILOT_GYRO:
+        return "rate", "rad/s"
     if "angular" in tokens and "velocity" in tokens:
         return "rate", "rad/s"
     if "dps" in tokens:

@@ -221,6 +221,47 @@ def test_header_units_and_a_nanosecond_time_column_are_read(tmp_path, capsys):
     assert json.loads(out.read_text())["channels"] == ["gyro_rad[0]", "gyro_rad[1]"]
 
 
+def test_an_ardupilot_imu_export_is_read_as_one_imu(tmp_path, capsys):
+    """`mavlogdump.py --types IMU --format csv`: picked by default, every IMU field that is
+    not a gyro is refused by name (T is its temperature there); the gyros are rad/s and
+    TimeUS microseconds; rows of several interleaved IMU instances are refused, naming them,
+    with or without --columns."""
+    from gyrojax._cli import main
+
+    n = 3000
+    header = ("timestamp,TimeUS,I,GyrX,GyrY,GyrZ,AccX,AccY,AccZ,EG,EA,T,GH,AH,GHz,AHz")
+    rng = np.random.default_rng(5)
+    t_us = 2500 * np.arange(n)
+    cols = [1.7e9 + t_us / 1e6, t_us, np.zeros(n), rng.normal(0, 0.003, (n, 3)),
+            rng.normal(0, 0.05, (n, 2)), np.full(n, -9.8), np.zeros((n, 2)), np.full(n, 41.5),
+            np.ones((n, 2)), np.full((n, 2), 400.0)]
+    path = tmp_path / "imu.csv"
+    np.savetxt(path, np.column_stack(cols), delimiter=",", header=header, comments="",
+               fmt="%.10g")
+    out = tmp_path / "a.json"
+
+    def allan(*args):
+        code = main(["allan", str(path), "--time", "TimeUS", *args, "--json", str(out)])
+        return code, capsys.readouterr().err
+
+    code, err = allan()
+    assert code == 2 and "'I' (IMU instance numbers in ArduPilot's IMU message)" in err
+    assert "'EG' (gyro error counts in ArduPilot's IMU message)" in err and "'AccX'" in err
+    assert "and 5 more; pick the gyro columns with --columns" in err
+    code, err = allan("--columns", "GyrX,GyrY,GyrZ")
+    assert code == 0, err
+    doc = json.loads(out.read_text())
+    assert doc["unit"]["adev"] == "rad/s" and doc["clock"]["rate"]["value"] == pytest.approx(400)
+    cols[2] = np.arange(n) % 3  # three IMUs, their rows interleaved
+    np.savetxt(path, np.column_stack(cols), delimiter=",", header=header, comments="",
+               fmt="%.10g")
+    out.unlink()
+    code, err = allan("--columns", "GyrX,GyrY,GyrZ")
+    assert code == 2 and "the rows interleave ArduPilot IMU instances 0, 1, 2 (column 'I')" \
+        in err and "Traceback" not in err
+    assert not out.exists()
+
+
 def test_common_log_conventions(tmp_path, capsys):
     """What PX4, ArduPilot and ROS logs say by their column names alone: rad/s for PX4's
     `gyro_rad[i]` and ROS's `angular_velocity`, us for ArduPilot's `TimeUS`; accelerometer,
@@ -256,7 +297,7 @@ def test_common_log_conventions(tmp_path, capsys):
     ardu = log("ardu.csv", "TimeUS,GyrX,GyrY", [2500 * np.arange(n), x[:, :2]])
     code, err = allan(ardu, "--time", "TimeUS")
     assert code == 0 and "--time-unit us, from the name of" in err
-    assert "reading the rates as deg/s, the default" in err
+    assert "--units rad/s, from the name of" in err  # ArduPilot logs its gyros in rad/s
     assert json.loads(out.read_text())["clock"]["rate"]["value"] == pytest.approx(400.0)
     code, err = allan(ardu, "--time", "TimeUS", "--time-unit", "ms")
     assert code == 2 and "is named like us, but --time-unit says ms" in err

@@ -97,10 +97,22 @@ def test_the_cli_help_lists_every_rate_unit():
     ("field.linear_acceleration.x", ("acceleration", "field.linear_acceleration.x")),
     ("temp", ("temperature", "temp")),
     ("angle_deg", ("angle", "angle_deg")),
-    ("gx", None), ("GyrX", None), ("radius", None), ("status", None),
+    ("gx", None), ("radius", None), ("status", None),
+    ("GyrX", ("rate", "rad/s")), ("GyrZ", ("rate", "rad/s")),  # ArduPilot IMU / GYR
 ])
 def test_name_units(name, read):
     assert units.name_unit(name) == read
+
+
+def test_ardupilot_imu_fields_are_read_only_in_its_layout():
+    """'T' is a temperature in ArduPilot's IMU message (GyrX, GyrY, GyrZ alongside), and
+    nothing in a file without them (a time column may be called t)."""
+    imu = ["timestamp", "TimeUS", "I", "GyrX", "GyrY", "GyrZ", "AccX", "AccY", "AccZ", "EG",
+           "EA", "T", "GH", "AH", "GHz", "AHz"]
+    assert units.ardupilot_field("T", imu) == "temperatures"
+    assert units.ardupilot_field("I", imu) == "IMU instance numbers"
+    assert units.ardupilot_field("GyrX", imu) is None
+    assert units.ardupilot_field("T", ["T", "gx", "gy"]) is None
 
 
 def test_time_column_name_units():
