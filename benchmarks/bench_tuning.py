@@ -74,7 +74,7 @@ def main():
 
     import gyrojax as gj
     from fitting import tune_filter
-    from fitting._tune import _flat, _loss_parts, _with_theta
+    from fitting._tune import PRIOR_WEIGHT, _flat, _loss_parts, _with_theta
     from gyrojax import _rate_experiment as rx
 
     fs = 1000.0
@@ -157,8 +157,11 @@ def main():
         jax.debug.callback(lambda x: count.append(float(x)), v)
         return v
 
+    def penalised(phi, args):  # tune_filter's weak prior centred on the start, as it uses
+        return objective(phi, args) + PRIOR_WEIGHT * jnp.sum((phi - theta[1:]) ** 2)
+
     t0 = time.perf_counter()
-    sol = optx.minimise(objective, optx.BFGS(rtol=1e-7, atol=1e-9), theta[1:], max_steps=200,
+    sol = optx.minimise(penalised, optx.BFGS(rtol=1e-7, atol=1e-9), theta[1:], max_steps=200,
                         throw=False)
     n_eval = len(count)
     jax.block_until_ready(jax.jit(jax.hessian(lambda p: objective(p, None)))(sol.value))
