@@ -425,7 +425,7 @@ def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
                                                           K=np.full(n, rrw0)),
                                               fs, q_omega, corr_white=c, corr_rrw=c)
             res = tune_filter(start, train_truth[:, None] + np.asarray(noise), train_truth,
-                              burn_in=rest, at_rest=np.arange(n_train) < rest)
+                              burn_in=rest, at_rest=np.arange(train_truth.size) < rest)
             tm = res.model
             tuned_q[j] = float(tm.q_omega)
             tuned_k[j] = float(np.mean(np.asarray(tm.K))) / rrw0

@@ -992,13 +992,20 @@ def _fuse(args) -> int:
     rest_s = 2.0 if args.rest is None and truth is not None else args.rest
     at_rest = None
     if rest_s is not None:
-        n_rest = round(rest_s * rate)
+        # the rest starts the file: with --gaps longest the part read may start later
+        start_s = 0.0 if clock is None else clock["start_s"]
+        n_rest = round((rest_s - start_s) * rate)
+        if start_s > 0 and n_rest <= 0:
+            raise ValueError(f"--rest {rest_s:g} s ends before the part of the log that is "
+                             f"read: the longest stretch without a gap starts {start_s:g} s "
+                             f"after the first sample (data row {log.first_row + 1}), and the "
+                             "rest is counted from the first sample")
         if not 0 < n_rest < data.shape[0]:
             raise ValueError(f"--rest {rest_s:g} s must be at least one sample and shorter "
                              f"than the log ({data.shape[0] / rate:g} s)")
-        if mask is not None and not mask[:n_rest].any():
-            raise ValueError(f"--rest {rest_s:g} s: no gyro has a sample there (with --gaps "
-                             "the rest must lie in the part that is read)")
+        if start_s > 0:
+            _note(args, f"the part read starts {start_s:g} s into the log (--gaps longest): "
+                        f"its first {n_rest / rate:g} s are what is left of --rest {rest_s:g} s")
         at_rest = rx.at_rest(data.shape[0], n_rest)
         if truth is not None:
             _check_at_rest(truth, n_rest, rest_s, args.units, log.first_row)
@@ -1007,7 +1014,7 @@ def _fuse(args) -> int:
                 mask[:n_rest], data[:n_rest], np.nan), params, rate, rest_s)
     if truth is not None:
         res = rx.run_rate_table(data, truth, rate, params, q_omega=args.q_omega,
-                                rest_s=rest_s, unit=args.units)
+                                rest_s=n_rest / rate, unit=args.units)
         omega = res.outputs["Kalman filter"]
         q_omega = res.q_omega
         if not args.quiet:

@@ -337,8 +337,8 @@ def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = F
       period that starts a rate-table log, or a vehicle standing still): a zero-rate update
       there conditions the state on omega = 0 exactly (`pin_rate`), so every gyro's bias is
       read over the whole rest, not from the prior of the first sample alone. The filtered
-      rate is 0 there, with variance 0. With `steady_state`, the warm-up runs on past the
-      last rest sample.
+      rate is 0 there, with variance 0. With `steady_state`, the warm-up is counted from
+      the sample after the last one at rest.
     """
     z, mask = _check_inputs(model, z, mask)
     at_rest = check_at_rest(at_rest, z.shape[0])
@@ -357,10 +357,9 @@ def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = F
         gain, growth, _ = _steady_state(model)
         if warmup is not None:
             warmup = whole(warmup, "warmup", 1, "a positive number of samples")
-        # the gain settles again after a rest, so the default warm-up starts where it ends
+        # the gain settles again after a rest, so the warm-up is counted from where it ends
         end_rest = _rest_end(at_rest)
-        w = max(end_rest + settling_steps(model, gain) if warmup is None else warmup,
-                end_rest, 1)
+        w = max(end_rest + (settling_steps(model, gain) if warmup is None else warmup), 1)
         w = int(min(w, z.shape[0]))
         head = None if at_rest is None else at_rest[:w]
         xs, omega_var = _steady_scan(f, q, h, r, model.x0, model.P0, z, gain, growth, w,

@@ -736,6 +736,37 @@ def test_fuse_rest_without_truth_is_a_zero_rate_update(tmp_path, capsys):
     assert "the zero-rate update reads the motion as bias" in capsys.readouterr().err
 
 
+def test_fuse_rest_is_counted_from_the_file_start_when_gaps_cut_the_log(tmp_path, capsys):
+    """With --gaps longest the part read may start after a gap; --rest S still means the
+    first S s of the file. A rest that ends before that part is refused (read from the part's
+    own start it would pin a moving log); one that reaches into it covers what is left, with
+    a note. Log: at rest for 3 s, a 0.5 s gap at 1 s, then 5 deg/s from 3 s on."""
+    from gyrojax._cli import main
+
+    log, fit_json, z, truth, params = _rate_table_files(tmp_path, 6.0, 200.0)
+    n = 1200
+    t = np.arange(n) / 200.0
+    rate = np.where(t >= 3.0, 5.0, 0.0)
+    keep = (t < 1.0) | (t >= 1.5)
+    noise = (z - truth[:, None])[:n]  # the simulated gyros' noise and offsets
+    data = noise + rate[:, None]
+    path = tmp_path / "cut.csv"
+    np.savetxt(path, np.column_stack([t, data])[keep], delimiter=",", header="t,g1,g2",
+               comments="", fmt="%.10g")
+    base = ["fuse", str(path), "--time", "t", "--gaps", "longest", "--params", str(fit_json),
+            "--q-omega", "10", "--quiet"]
+    assert main([*base, "--rest", "1.2", "--out", str(tmp_path / "a")]) == 2
+    err = capsys.readouterr().err
+    assert "--rest 1.2 s ends before the part of the log that is read: the longest stretch " \
+           "without a gap starts 1.5 s after the first sample" in err
+    assert not (tmp_path / "a").exists()
+    assert main([*base, "--rest", "2.5", "--out", str(tmp_path / "b")]) == 0
+    assert "its first 1 s are what is left of --rest 2.5 s" in capsys.readouterr().err
+    fused = np.loadtxt(tmp_path / "b" / "fused.csv", delimiter=",", skiprows=1)
+    assert np.all(fused[:200, 1] == 0.0) and fused[200, 1] != 0.0  # 1 s pinned, 200 Hz
+    assert abs(np.mean(fused[-200:, 1]) - 5.0) < 0.05  # the moving part is not read as bias
+
+
 @pytest.mark.parametrize("command", ["fuse", "tune"])
 def test_a_truth_that_moves_during_the_rest_period_is_refused(tmp_path, capsys, command):
     """The raw gyros' offsets are read over --rest: a log whose table already turns there

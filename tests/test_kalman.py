@@ -207,8 +207,9 @@ def test_steady_state_gain_and_growth_match_the_full_filter():
 
 
 def test_steady_state_warm_up_runs_past_the_rest():
-    """With `at_rest`, the full filter runs over the rest and the settling after it; the
-    fixed-gain recursion then follows the full filter with the same zero-rate update."""
+    """With `at_rest`, the full filter runs over the rest and the settling after it (an
+    explicit `warmup` is counted from the rest's end); the fixed-gain recursion then follows
+    the full filter with the same zero-rate update."""
     m = _array(3)
     _, z = _log(m, 40000, seed=3)
     flags = np.arange(40000) < 3000
@@ -219,9 +220,10 @@ def test_steady_state_warm_up_runs_past_the_rest():
     np.testing.assert_array_equal(np.asarray(ss.omega)[:w], np.asarray(full.omega)[:w])
     dev = np.abs(np.asarray(ss.omega) - np.asarray(full.omega))[w:]
     assert dev.max() < 1e-9 * np.std(np.asarray(full.omega))
-    # a warm-up given shorter than the rest still covers it
-    short = gj.kalman_filter(m, z[:5000], steady_state=True, at_rest=flags[:5000], warmup=10)
-    assert np.all(np.asarray(short.omega)[:3000] == 0.0)
+    # a warm-up given is counted from the end of the rest: the same filter as the default
+    given = gj.kalman_filter(m, z, steady_state=True, at_rest=flags,
+                             warmup=gj.settling_steps(m))
+    np.testing.assert_array_equal(np.asarray(given.omega), np.asarray(ss.omega))
 
 
 def test_gauss_markov_rate_has_a_steady_state():
