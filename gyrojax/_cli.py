@@ -992,20 +992,10 @@ def _fuse(args) -> int:
     rest_s = 2.0 if args.rest is None and truth is not None else args.rest
     at_rest = None
     if rest_s is not None:
-        # the rest starts the file: with --gaps longest the part read may start later
-        start_s = 0.0 if clock is None else clock["start_s"]
-        n_rest = round((rest_s - start_s) * rate)
-        if start_s > 0 and n_rest <= 0:
-            raise ValueError(f"--rest {rest_s:g} s ends before the part of the log that is "
-                             f"read: the longest stretch without a gap starts {start_s:g} s "
-                             f"after the first sample (data row {log.first_row + 1}), and the "
-                             "rest is counted from the first sample")
+        n_rest = _rest_in_part_read(args, rest_s, rate, clock, log.first_row)
         if not 0 < n_rest < data.shape[0]:
             raise ValueError(f"--rest {rest_s:g} s must be at least one sample and shorter "
                              f"than the log ({data.shape[0] / rate:g} s)")
-        if start_s > 0:
-            _note(args, f"the part read starts {start_s:g} s into the log (--gaps longest): "
-                        f"its first {n_rest / rate:g} s are what is left of --rest {rest_s:g} s")
         at_rest = rx.at_rest(data.shape[0], n_rest)
         if truth is not None:
             _check_at_rest(truth, n_rest, rest_s, args.units, log.first_row)
@@ -1073,6 +1063,23 @@ def _fuse(args) -> int:
 
 NOT_WORSE_TOL = 0.01  # "not worse": held-out RMSE at most 1% above the Allan-derived filter's
 ALLAN_KF, TUNED_KF = "Kalman filter, Allan-derived", "Kalman filter, tuned"
+
+
+def _rest_in_part_read(args, rest_s, rate, clock, first_row) -> int:
+    """The samples of --rest (the file's first `rest_s` seconds) in the part read: with
+    --gaps longest that part may start later, and counted from its own start the rest would
+    pin a stretch that may be moving. A rest that ends before it is an error."""
+    start_s = 0.0 if clock is None else clock["start_s"]
+    n_rest = round((rest_s - start_s) * rate)
+    if start_s > 0 and n_rest <= 0:
+        raise ValueError(f"--rest {rest_s:g} s ends before the part of the log that is read: "
+                         f"the longest stretch without a gap starts {start_s:g} s after the "
+                         f"first sample (data row {first_row + 1}), and the rest is counted "
+                         "from the first sample")
+    if start_s > 0:
+        _note(args, f"the part read starts {start_s:g} s into the log (--gaps longest): its "
+                    f"first {n_rest / rate:g} s are what is left of --rest {rest_s:g} s")
+    return n_rest
 
 
 def _check_still(args, z_rest, params, rate, rest_s):
@@ -1284,9 +1291,10 @@ def _tune(args) -> int:
     say(f"{args.file}: {data.shape[0]:,} samples x {data.shape[1]} gyro(s) {names}, truth "
         f"column {log.truth_name!r}")
     params = _params_from_fit_json(args.params, data.shape[1], args.units, names)
+    rest_s = _rest_in_part_read(args, args.rest, rate, clock, log.first_row) / rate
     res, held, settings = _tune_and_score(
         data, truth, rate, params, q_omega=args.q_omega, loss=args.loss,
-        holdout=args.holdout, rest_s=args.rest, burn_in_s=args.burn_in,
+        holdout=args.holdout, rest_s=rest_s, burn_in_s=args.burn_in,
         max_steps=args.max_steps, unit=args.units, say=say, verbose=not args.quiet,
         first_row=log.first_row)
     mismatch = ("Where the gyros have noise it lacks (bias instability, quantization, "
