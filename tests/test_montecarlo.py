@@ -122,8 +122,13 @@ def test_monte_carlo_improvement_follows_fused_noise():
     tol = 4 * imp["arw_se"] + 0.02 * imp["arw_pred"]
     assert np.all(np.abs(imp["arw"] - imp["arw_pred"]) <= tol), (imp["arw"], imp["arw_pred"])
     np.testing.assert_allclose(imp["arw_pred"], np.sqrt([1, 2, 4]), rtol=1e-9)
-    # rate table: averaging noise-dominated gyros helps (white sd 0.1 per sample here)
-    assert np.mean(res.rmse_allan[:, 2]) < np.mean(res.rmse_allan[:, 0])
+    # rate table: the filter's q_omega (from the profile's increments) is large enough that
+    # it follows the gyros sample by sample, so its error is the fused white noise and the
+    # RMSE improves as the white floor does; with the zero-rate update over the rest no run
+    # keeps an offset of its own (measured 1.436 +- 0.023 and 2.000 +- 0.036 here). The same
+    # tolerance as the ARW's: 4 standard errors plus 2%.
+    tol = 4 * imp["rmse_allan_se"] + 0.02 * imp["arw_pred"]
+    assert np.all(np.abs(imp["rmse_allan"] - imp["arw_pred"]) <= tol), imp["rmse_allan"]
     assert np.all(np.isnan(res.rmse_tuned))  # no tuning asked
     doc = res.to_json()
     json.dumps(doc)
