@@ -1119,9 +1119,11 @@ def _check_at_rest(truth, skip, rest_s, unit, first_row=0):
 
 
 def _tune_and_score(z, truth, fs, params, *, q_omega, loss, holdout, rest_s, burn_in_s,
-                    max_steps, unit, say, verbose, first_row=0):
+                    max_steps, unit, say, verbose, first_row=0, start_s=0.0):
     """Tune the Allan-derived filter on the first (1 - holdout) of a rate-table log and score
-    it, the tuned filter and the baselines on the held-out rest. Validates before any work."""
+    it, the tuned filter and the baselines on the held-out rest. Validates before any work.
+    `rest_s` and `burn_in_s` count from the file's first sample; the part read (`z`) starts
+    `start_s` after it (with --gaps longest)."""
     from fitting import tune_filter
 
     from . import _rate_experiment as rx
@@ -1129,12 +1131,12 @@ def _tune_and_score(z, truth, fs, params, *, q_omega, loss, holdout, rest_s, bur
 
     t_len = z.shape[0]
     n_train = int(round((1.0 - holdout) * t_len))
-    skip = int(round(rest_s * fs))
-    burn = skip if burn_in_s is None else int(round(burn_in_s * fs))
+    skip = int(round((rest_s - start_s) * fs))
+    burn = skip if burn_in_s is None else max(int(round((burn_in_s - start_s) * fs)), 0)
     if not 0 < skip < n_train:
-        raise ValueError(f"--rest {rest_s} s ({skip} samples) must be at least one sample and "
-                         f"shorter than the training part ({n_train} samples, "
-                         f"{n_train / fs:g} s)")
+        raise ValueError(f"--rest {rest_s:g} s ({skip} samples in the part read) must be at "
+                         f"least one sample and shorter than the training part ({n_train} "
+                         f"samples, {n_train / fs:g} s)")
     _check_at_rest(truth, skip, rest_s, unit, first_row)
     if not 0 <= burn < n_train:
         raise ValueError(f"--burn-in {burn_in_s} s ({burn} samples) must lie in [0, "
@@ -1158,7 +1160,8 @@ def _tune_and_score(z, truth, fs, params, *, q_omega, loss, holdout, rest_s, bur
         f"held-out {t_len - n_train:,} samples")
     held = rx.run_holdout(z, truth, fs, {ALLAN_KF: start, TUNED_KF: res.model}, n_train,
                           rest_s=rest_s, unit=unit)
-    settings = {"loss": loss, "holdout": holdout, "rest_s": rest_s, "burn_in_s": burn / fs,
+    settings = {"loss": loss, "holdout": holdout, "rest_s": rest_s,
+                "rest_in_part_read_s": skip / fs, "burn_in_s": burn / fs,
                 "q_omega_start": {"value": q_omega, "unit": f"({unit})^2/s^3",
                                   "source": q_source}}
     return res, held, settings
@@ -1291,10 +1294,11 @@ def _tune(args) -> int:
     say(f"{args.file}: {data.shape[0]:,} samples x {data.shape[1]} gyro(s) {names}, truth "
         f"column {log.truth_name!r}")
     params = _params_from_fit_json(args.params, data.shape[1], args.units, names)
-    rest_s = _rest_in_part_read(args, args.rest, rate, clock, log.first_row) / rate
+    _rest_in_part_read(args, args.rest, rate, clock, log.first_row)  # refused or noted
     res, held, settings = _tune_and_score(
         data, truth, rate, params, q_omega=args.q_omega, loss=args.loss,
-        holdout=args.holdout, rest_s=rest_s, burn_in_s=args.burn_in,
+        holdout=args.holdout, rest_s=args.rest, burn_in_s=args.burn_in,
+        start_s=0.0 if clock is None else clock["start_s"],
         max_steps=args.max_steps, unit=args.units, say=say, verbose=not args.quiet,
         first_row=log.first_row)
     mismatch = ("Where the gyros have noise it lacks (bias instability, quantization, "

@@ -765,6 +765,16 @@ def test_fuse_rest_is_counted_from_the_file_start_when_gaps_cut_the_log(tmp_path
     fused = np.loadtxt(tmp_path / "b" / "fused.csv", delimiter=",", skiprows=1)
     assert np.all(fused[:200, 1] == 0.0) and fused[200, 1] != 0.0  # 1 s pinned, 200 Hz
     assert abs(np.mean(fused[-200:, 1]) - 5.0) < 0.05  # the moving part is not read as bias
+    # tune counts --rest the same way (refused before any tuning)
+    with_truth = tmp_path / "cut_truth.csv"
+    np.savetxt(with_truth, np.column_stack([t, rate, data])[keep], delimiter=",",
+               header="t,truth,g1,g2", comments="", fmt="%.10g")
+    assert main(["tune", str(with_truth), "--time", "t", "--gaps", "longest", "--truth",
+                 "truth", "--params", str(fit_json), "--rest", "1.2", "--out",
+                 str(tmp_path / "c"), "--quiet"]) == 2
+    assert "--rest 1.2 s ends before the part of the log that is read" in \
+        capsys.readouterr().err
+    assert not (tmp_path / "c").exists()
 
 
 @pytest.mark.parametrize("command", ["fuse", "tune"])
@@ -907,7 +917,8 @@ def test_tune_scores_the_held_out_part(tmp_path):
         ("nan", [], "non-finite value nan at data row 3 (file line 4), column 'truth'"),
         (None, ["--holdout", "1.5"], "--holdout must lie strictly between 0 and 1"),
         (None, ["--holdout", "0"], "--holdout must lie strictly between 0 and 1"),
-        (None, ["--rest", "30"], "--rest 30.0 s (3000 samples) must be at least one sample"),
+        (None, ["--rest", "30"], "--rest 30 s (3000 samples in the part read) must be at "
+                                 "least one sample"),
         (None, ["--params", "nope.json"], "nope.json: no such file"),
     ],
 )
