@@ -317,7 +317,8 @@ def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking
     # The tracking loss is optimised relative to its start value: in the log's own units it
     # can be ~1e-7 (deg/s, MEMS noise), and BFGS's first step (the raw gradient, from an
     # identity Hessian) would then be below its y tolerance and stop it at once.
-    mse0 = float(parts(theta0[free_idx])[0]) if loss != "nll" else 1.0
+    phi0 = theta0[free_idx]  # the start: the free parameters' Allan-derived values
+    mse0 = float(parts(phi0)[0]) if loss != "nll" else 1.0
     mse0 = mse0 if mse0 > 0 else 1.0
     history = []
 
@@ -326,8 +327,6 @@ def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking
         if verbose:
             print(f"  evaluation {len(history):4d}: loss {float(v):.8g}", file=sys.stderr,
                   flush=True)
-
-    phi0 = theta0[free_idx]
 
     def objective(phi, _):
         mse, nll = parts(phi)
@@ -340,7 +339,7 @@ def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking
         return objective(phi, args) + PRIOR_WEIGHT * jnp.sum((phi - phi0) ** 2)
 
     t0 = time.perf_counter()
-    sol = optx.minimise(penalised, optx.BFGS(rtol=rtol, atol=atol), theta0[free_idx],
+    sol = optx.minimise(penalised, optx.BFGS(rtol=rtol, atol=atol), phi0,
                         max_steps=max_steps, throw=False)
     phi = sol.value
     hess = np.asarray(jax.jit(jax.hessian(lambda p: objective(p, None)))(phi))
