@@ -268,17 +268,17 @@ def shared_gain_rates(model: GyroArrayModel, z, mask_row, diagonal_r: bool,
     def block_step(carry, inp):
         p, x = carry
         zb, rest_b = inp
-        p, gains = jax.lax.scan(covariance_step, p, rest_b)
+        p, gains = jax.lax.scan(covariance_step, p, rest_b, length=block)
         x, omega = jax.lax.scan(mean_step, x, (gains, zb))
         return (p, x), omega
 
     # the last block padded with zero samples, whose rates are dropped
     zb = jnp.pad(z, ((0, padded - n_steps), (0, 0), (0, 0)))
     zb = zb.reshape(n_blocks, block, n, n_runs)
-    rest = jnp.zeros(padded, bool) if at_rest is None else jnp.pad(at_rest,
-                                                                    (0, padded - n_steps))
+    rest = None if at_rest is None else jnp.pad(at_rest, (0, padded - n_steps)).reshape(
+        n_blocks, block)
     x0 = jnp.broadcast_to(model.x0[:, None], (n + 1, n_runs))
-    _, omega = jax.lax.scan(block_step, (model.P0, x0), (zb, rest.reshape(n_blocks, block)))
+    _, omega = jax.lax.scan(block_step, (model.P0, x0), (zb, rest))
     return omega.reshape(padded, n_runs)[:n_steps] / fd[n]
 
 

@@ -177,7 +177,9 @@ def _information_scan(f, q, h, r, x0, p0, z, at_rest):
         y_prior = jnp.linalg.solve(p, x)
         ppost = jnp.linalg.inv(jnp.linalg.inv(p) + info)
         ppost = 0.5 * (ppost + ppost.T)
-        x, ppost = pin_rate(ppost @ (y_prior + y_meas), ppost, rest_k)
+        x = ppost @ (y_prior + y_meas)
+        if at_rest is not None:
+            x, ppost = pin_rate(x, ppost, rest_k)
         return (f @ x, f @ ppost @ f.T + q), (x, ppost[n1 - 1, n1 - 1])
 
     _, out = jax.lax.scan(step, (x0, p0), (z, at_rest))
@@ -199,7 +201,6 @@ def fuse(model: GyroArrayModel, z, method: str = "measurement", mask=None, *,
     if mask is not None:
         raise ValueError("the weighted-measurement variant takes no mask")
     f, q, h, r = model.discrete()
-    rest = jnp.zeros(zc.shape[0], bool) if at_rest is None else at_rest
-    xs, pw = _information_scan(f, q, h, r, model.x0, model.P0, zc, rest)
+    xs, pw = _information_scan(f, q, h, r, model.x0, model.P0, zc, at_rest)
     n = model.n_gyros
     return FilterResult(omega=xs[:, n], omega_var=pw, bias=xs[:, :n])
