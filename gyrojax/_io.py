@@ -4,6 +4,7 @@ import contextlib
 import json
 import math
 import os
+import re
 import tempfile
 import warnings
 from pathlib import Path
@@ -79,8 +80,9 @@ class _CsvLayout(NamedTuple):
 def _csv_header(path) -> _CsvLayout:
     """How a CSV is laid out, from its first lines. Spreadsheet and dataset exports are read
     as they come: a UTF-8 byte-order mark, a delimiter ending every line (one empty cell more),
-    and '#' lines before the data, of which the last is the header where it names every column
-    (EuRoC's '#timestamp [ns],w_RS_S_x [rad s^-1],...'; else they are comments)."""
+    and comment lines ('#', '%' or '//') before the data, of which the last is the header where
+    it names every column (EuRoC's '#timestamp [ns],w_RS_S_x [rad s^-1],...', ROS's
+    '%time,field.header.frame_id,...'; else they are comments)."""
     if path.lower().endswith(".npz"):
         raise ValueError(f"{path}: .npz archives are not read; save the log with np.save "
                          "as a (T, C) .npy")
@@ -90,7 +92,7 @@ def _csv_header(path) -> _CsvLayout:
             lines_read += 1
             if not line.strip():
                 continue
-            if not first and line.lstrip().startswith("#"):
+            if not first and _comment_mark(line):
                 comments.append(line)
                 comment_rows = lines_read
                 if len(comments) > _MAX_COMMENT_LINES:
@@ -108,17 +110,21 @@ def _csv_header(path) -> _CsvLayout:
     if not any(numeric) and all(_is_number(t.replace(",", ".")) for t in tokens):
         raise ValueError(f"{path}: line {first_row} holds numbers with decimal commas "
                          f"({tokens}); write the file with decimal points")
-    if any(numeric) and not all(numeric):
-        raise ValueError(f"{path}: line {first_row} mixes numbers and names ({tokens}): "
-                         "a header line holds only names, a data line only numbers")
-    header, header_rows = ((tokens, first_row) if not all(numeric)
-                           else (None, comment_rows if comments else 0))
-    if header is None and comments:  # '#t [s],gx' (EuRoC) or '# t gx' (the '#' a cell alone)
-        for line in (comments[-1], comments[-1].lstrip()[1:]):
+    header = None
+    if comments and any(numeric):  # '#t [s],gx' (EuRoC) or '# t gx' (the '#' a cell alone)
+        last_comment = comments[-1].lstrip()
+        for line in (last_comment, last_comment[len(_comment_mark(last_comment)):]):
             last = _data_cells(line, delimiter)
             if len(last) == len(tokens) and not any(_is_number(t) for t in last):
-                header = last
+                header = last  # the data may hold a column of text (ROS's frame_id)
                 break
+    if header is None and any(numeric) and not all(numeric):
+        raise ValueError(f"{path}: line {first_row} mixes numbers and names ({tokens}): "
+                         "a header line holds only names, a data line only numbers")
+    if header is None and not any(numeric):
+        header, header_rows = tokens, first_row
+    else:
+        header_rows = comment_rows if comments else 0
     if header is not None and len(set(header)) < len(header):
         raise ValueError(f"{path}: the header names a column twice ({header})")
     names = header if header is not None else [f"col{i}" for i in range(len(tokens))]
@@ -127,7 +133,21 @@ def _csv_header(path) -> _CsvLayout:
         if not second:
             raise ValueError(f"{path}: no data rows")
         data_width = len(_data_cells(second, delimiter))
+        if data_width != len(names):  # a title line above the header, likely
+            raise ValueError(
+                f"{path}: line {first_row} reads as the header, {len(names)} names ({names}), "
+                f"but the data rows have {data_width} columns; a comment line before the "
+                "header must start with '#', '%' or '//'")
     return _CsvLayout(names, delimiter, header_rows, data_width)
+
+
+_COMMENT_MARKS = ("#", "%", "//")
+
+
+def _comment_mark(line: str) -> str:
+    """The mark a comment line starts with ('#', '%' or '//'), '' for any other line."""
+    stripped = line.lstrip()
+    return next((m for m in _COMMENT_MARKS if stripped.startswith(m)), "")
 
 
 def _delimiter(first: str, second: str) -> str | None:
@@ -306,9 +326,15 @@ def _umask() -> int:
     return mask
 
 
+# a whitespace-separated cell, with the bracketed unit that may follow it ('gx [deg/s]')
+_SPACED_CELL = re.compile(r"\S+(?:\s+\[[^\]]*\])?")
+
+
 def _cells(line: str, delimiter) -> list[str]:
-    """The stripped cells of one CSV line (`delimiter` None: any run of whitespace)."""
-    cells = [c.strip() for c in (line.split(delimiter) if delimiter else line.split())]
+    """The stripped cells of one CSV line (`delimiter` None: any run of whitespace, a
+    bracketed unit kept with its name: EuRoC's header written with spaces)."""
+    cells = [c.strip() for c in (line.split(delimiter) if delimiter
+                                 else _SPACED_CELL.findall(line))]
     return [c[1:-1].strip() if len(c) > 1 and c[0] == c[-1] == '"' else c for c in cells]
 
 

@@ -3,6 +3,7 @@
 import argparse
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -1004,6 +1005,9 @@ def test_montecarlo_bad_input_exits_cleanly_without_output(tmp_path, args, messa
         ("\n\n", "the file is empty"),
         ("#t [s],gx [deg/s]\n\n", "no data rows"),
         ("t;gx\n0,01;1,5\n", "line 2, column 't': '0,01' is not a number (a decimal comma"),
+        ("Logged 2026-12-01, rig 3, 100 Hz\ngx,gy\n1,2\n", "line 1 reads as the header, 3 "
+         "names (['Logged 2026-12-01', 'rig 3', '100 Hz']), but the data rows have 2 columns; "
+         "a comment line before the header must start with '#', '%' or '//'"),
     ],
 )
 def test_a_bad_csv_is_named_by_its_file_line(tmp_path, content, message):
@@ -1013,8 +1017,7 @@ def test_a_bad_csv_is_named_by_its_file_line(tmp_path, content, message):
 
     path = tmp_path / "log.csv"
     path.write_text(content)
-    with pytest.raises(ValueError, match="log.csv: " + message.replace("(", r"\(").replace(
-            ")", r"\)")):
+    with pytest.raises(ValueError, match=re.escape("log.csv: " + message)):
         load_log(path)
 
 
@@ -1032,6 +1035,11 @@ def test_a_bad_csv_is_named_by_its_file_line(tmp_path, content, message):
     ("1;2\n3;4\n", ["col0", "col1"]),
     ("gx\tgy, raw\n1\t2\n3\t4\n", ["gx", "gy, raw"]),  # a comma inside a tab file's name
     ('"gx","gy"\n"1","2"\n3,4\n', ["gx", "gy"]),  # quoted cells
+    ("% exported by logger v1\n% 100 Hz\ngx,gy\n1,2\n3,4\n", ["gx", "gy"]),  # MATLAB-style
+    ("// rig 3\ngx,gy\n1,2\n3,4\n", ["gx", "gy"]),
+    ("%t,gx\n1,2\n3,4\n", ["%t", "gx"]),  # ROS's '%time,...'
+    # EuRoC's header written with spaces: a bracketed unit stays with its name
+    ("#timestamp [ns] w_x [rad s^-1]\n1 2\n3 4\n", ["#timestamp [ns]", "w_x [rad s^-1]"]),
 ])
 def test_csv_exports_are_read_as_they_come(tmp_path, content, names):
     from gyrojax._io import load_log
