@@ -15,8 +15,9 @@ import numpy as np
 
 def _parse_columns(spec, names: list[str], path: str) -> list[int]:
     """Column selection: names or 0-based indices, a list or a comma-separated string. A name
-    may leave out the unit its header gives in brackets and a leading '#' ('w_x' for
-    'w_x [rad s^-1]', 'timestamp' for '#timestamp [ns]') where that leaves it unique."""
+    may leave out the unit its header gives in brackets and a leading '#' or '%' ('w_x' for
+    'w_x [rad s^-1]', 'timestamp' for '#timestamp [ns]', 'time' for ROS's '%time') where that
+    leaves it unique."""
     from .units import split_header_unit
 
     if spec is None:
@@ -28,8 +29,8 @@ def _parse_columns(spec, names: list[str], path: str) -> list[int]:
         item = str(item).strip()
         if item in names:
             out.append(names.index(item))
-        elif bare.count(item.lstrip("#").strip()) == 1:  # '#timestamp' too
-            out.append(bare.index(item.lstrip("#").strip()))
+        elif bare.count(item.lstrip("#%").strip()) == 1:  # '#timestamp' too
+            out.append(bare.index(item.lstrip("#%").strip()))
         elif item.lstrip("-").isdigit() and -len(names) <= int(item) < len(names):
             out.append(int(item) % len(names))
         else:

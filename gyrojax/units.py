@@ -148,15 +148,15 @@ def _normalise_unit(text: str) -> str:
 def split_header_unit(name: str) -> tuple[str, str | None]:
     """A column header's bare name and the unit it gives in trailing brackets:
     '#timestamp [ns]' -> ('timestamp', 'ns'), 'w_RS_S_x [rad s^-1]' -> ('w_RS_S_x',
-    'rad s^-1'), 'gx (deg/s)' -> ('gx', 'deg/s'), 'gx' -> ('gx', None). A leading '#' (the
-    comment mark of EuRoC-style headers) is not part of the name."""
+    'rad s^-1'), 'gx (deg/s)' -> ('gx', 'deg/s'), 'gx' -> ('gx', None). A leading '#' or '%'
+    (the comment mark of EuRoC and ROS headers) is not part of the name."""
     bare, unit, _ = _split_brackets(name)
     return bare, unit
 
 
 def _split_brackets(name: str) -> tuple[str, str | None, str | None]:
     """`split_header_unit` and the kind of bracket, '[', '(' or '{' (None without one)."""
-    s = name.strip().lstrip("#").strip()
+    s = name.strip().lstrip("#%").strip()
     for opening, closing in ("[]", "()", "{}"):
         if s.endswith(closing) and opening in s:
             cut = s.rindex(opening)

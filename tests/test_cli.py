@@ -1059,6 +1059,7 @@ def test_text_columns_not_selected_are_not_parsed(tmp_path):
     path.write_text("%time,field.header.frame_id,field.angular_velocity.x\n" + rows)
     data, names = load_log(path, "0,2")
     assert names == ["%time", "field.angular_velocity.x"] and data[2, 1] == 0.3
+    assert load_log(path, "time,field.angular_velocity.x")[1] == names  # '%' a comment mark
     with pytest.raises(ValueError, match="line 2, column 'field.header.frame_id': 'imu_link' "
                                          "is not a number \\(columns of text are read only"):
         load_log(path)
