@@ -5,6 +5,7 @@ import math
 import os
 import shlex
 import sys
+import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -1588,6 +1589,8 @@ _IMAGE_SUFFIXES = (".png", ".pdf", ".svg")
 
 def _check_outputs(args):
     """Output paths that cannot be written are refused before any work (a fit takes minutes)."""
+    from ._io import _special
+
     for opt, folder in (("out", True), ("kalibr", True), ("json", False),
                         ("plot", args.func is _fit)):  # fit's --plot is a folder of plots
         raw = getattr(args, opt, None)
@@ -1606,6 +1609,14 @@ def _check_outputs(args):
         above = next((a for a in path.parents if a.exists()), None)
         if above is not None and not above.is_dir():
             raise ValueError(f"--{opt} {path}: {above} is a file, not a folder")
+        if above is not None and not _special(path):
+            try:  # a read-only folder is found now, not after the work
+                tempfile.TemporaryFile(dir=os.path.realpath(
+                    path if folder and path.is_dir() else above)).close()
+            except OSError as e:
+                raise ValueError(f"--{opt} {raw}: cannot write in "
+                                 f"{path if folder and path.is_dir() else above} "
+                                 f"({e.strerror or e})") from None
 
 
 def main(argv=None) -> int:
@@ -1641,12 +1652,15 @@ def main(argv=None) -> int:
         return 2
     from ._io import outputs_together
 
+    held = {"files": []}
     try:
         _check_outputs(args)
-        with outputs_together():  # all of a command's files, or none
+        with outputs_together() as held:  # all of a command's files, or none
             return args.func(args)
     except (ValueError, TypeError, OSError) as e:
         print(f"gyrojax: error: {e}", file=sys.stderr)
+        if held["files"]:  # a 'wrote ...' line above named a file that was not kept
+            print("gyrojax: no output was written", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("gyrojax: interrupted", file=sys.stderr)

@@ -5,6 +5,8 @@ import json
 import math
 import os
 import re
+import shutil
+import stat
 import tempfile
 import warnings
 from pathlib import Path
@@ -304,7 +306,7 @@ def outputs_together():
     outer, _held = _held, {"files": [], "dirs": []}
     held = _held
     try:
-        yield
+        yield held
     except BaseException:
         for tmp, _ in held["files"]:
             if os.path.exists(tmp):
@@ -318,6 +320,24 @@ def outputs_together():
     finally:
         _held = outer
     for tmp, target in held["files"]:
+        _put_in_place(tmp, target)
+
+
+def _special(path: Path) -> bool:
+    """A FIFO or a device (`--json /dev/stdout`): written into, never replaced."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return False
+    return not (stat.S_ISREG(mode) or stat.S_ISDIR(mode))
+
+
+def _put_in_place(tmp, target: Path) -> None:
+    if _special(target):
+        with open(tmp, "rb") as src, open(target, "wb") as dst:
+            shutil.copyfileobj(src, dst)
+        os.unlink(tmp)
+    else:
         os.replace(tmp, target)
 
 
@@ -372,14 +392,23 @@ def atomic_write(path, write) -> None:
     """Write a file through a temporary sibling and rename it into place (at the end of an
     enclosing `outputs_together`, if any).
 
-    `write(tmp_path)` produces the content; on any error the target is untouched.
+    `write(tmp_path)` produces the content; on any error the target is untouched. A symbolic
+    link's target is what gets replaced (the link stays); a FIFO or a device is written into
+    at the end, from a temporary in the system's temporary folder.
     """
-    path = Path(path)
-    if _held is not None:  # the folders this write creates, outermost first
+    shown = path
+    special = _special(Path(path))  # stat follows links: /dev/stdout -> a pipe or terminal
+    path = Path(path) if special else Path(os.path.realpath(path))
+    if _held is not None and not special:  # the folders this write creates, outermost first
         _held["dirs"] += reversed([d for d in [path.parent, *path.parent.parents]
                                    if not d.exists()])
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
+    try:
+        if not special:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=None if special else path.parent,
+                                   prefix=f".{path.name}.", suffix=path.suffix)
+    except OSError as e:
+        raise OSError(f"{shown}: cannot write there ({e.strerror or e})") from None
     os.close(fd)
     try:
         write(tmp)
@@ -389,7 +418,7 @@ def atomic_write(path, write) -> None:
         if _held is not None:
             _held["files"].append((tmp, path))
         else:
-            os.replace(tmp, path)
+            _put_in_place(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)

@@ -1119,6 +1119,42 @@ def test_outputs_are_written_together_or_not_at_all(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["b.txt", "new"]
 
 
+def test_outputs_through_a_link_or_into_a_fifo_keep_what_the_path_is(tmp_path):
+    """A symbolic link's target is replaced, not the link; a FIFO (or /dev/stdout) is written
+    into, not replaced by a regular file; a folder that cannot be written is refused first."""
+    import threading
+
+    from gyrojax._cli import _check_outputs, _fit
+    from gyrojax._io import atomic_write, outputs_together
+
+    (tmp_path / "real").mkdir()
+    target, link = tmp_path / "real" / "t.json", tmp_path / "link.json"
+    target.write_text("old")
+    link.symlink_to(target)
+    with outputs_together():
+        atomic_write(link, lambda tmp: Path(tmp).write_text("new"))
+    assert link.is_symlink() and target.read_text() == "new"
+    fifo = tmp_path / "out.fifo"
+    os.mkfifo(fifo)
+    got = []
+    reader = threading.Thread(target=lambda: got.append(fifo.read_text()))
+    reader.start()
+    atomic_write(fifo, lambda tmp: Path(tmp).write_text("streamed"))
+    reader.join(10)
+    assert got == ["streamed"] and stat_is_fifo(fifo) and list(tmp_path.glob(".out*")) == []
+    if Path("/proc/self").is_dir():  # Linux's /proc: no new files there, even for root
+        args = argparse.Namespace(func=_fit, out=None, kalibr=None, plot="/proc/gj/plots",
+                                  json=str(tmp_path / "fit.json"))
+        with pytest.raises(ValueError, match="--plot /proc/gj/plots: cannot write in /proc"):
+            _check_outputs(args)
+
+
+def stat_is_fifo(path) -> bool:
+    import stat
+
+    return stat.S_ISFIFO(os.stat(path).st_mode)
+
+
 def test_a_failed_plot_leaves_no_json_and_the_plot_format_follows_its_name(tmp_path):
     path = tmp_path / "log.npy"
     np.save(path, np.random.default_rng(3).standard_normal((4000, 1)))
