@@ -906,11 +906,13 @@ def _read_gyro_log(path, columns, truth, args, say) -> _Log:
     return log
 
 
-def _params_from_fit_json(path, n_gyros, unit, gyro_names=None):
+def _params_from_fit_json(path, n_gyros, unit, gyro_names=None, sampled=None):
     """Per-gyro N and K from a `gyrojax fit` JSON (a dropped K at its upper bound); `n_gyros`
     None takes every fitted channel. With the log's `gyro_names`, fitted channels of the same
     names are matched to them by name (any order); other names are matched by position, with
-    a note on stderr."""
+    a note on stderr, unless a name is at another position in the log (a slip, such as the
+    fit's first gyro given as --truth). `sampled`, a dict, receives per gyro (in the log's
+    order) the rate each was fitted at, 'fs' [Hz], and its quantization 'Q' [unit s]."""
     import json
 
     from . import units
@@ -942,6 +944,8 @@ def _params_from_fit_json(path, n_gyros, unit, gyro_names=None):
         n = [c["params"]["N"]["value"] for c in channels]
         k = [c["params"]["K"]["value"] if c["params"]["K"]["kept"] else c["params"]["K"]["upper"]
              for c in channels]
+        fs = [c.get("fs") for c in channels]
+        q = [(c["params"].get("Q") or {}).get("value") or 0.0 for c in channels]
     except (ValueError, KeyError, TypeError, AttributeError) as e:
         what = f"no {e}" if isinstance(e, KeyError) else str(e)
         raise ValueError(f"{path}: not a `gyrojax fit` JSON: a fitted channel's record is "
@@ -961,11 +965,55 @@ def _params_from_fit_json(path, n_gyros, unit, gyro_names=None):
             bare, log_bare = [_unit_free(g) for g in names], [_unit_free(g) for g in gyro_names]
         if sorted(bare) == sorted(log_bare) and len(set(bare)) == len(bare):
             order = [bare.index(g) for g in log_bare]
-            n, k = [n[i] for i in order], [k[i] for i in order]
+            n, k, fs, q = ([v[i] for i in order] for v in (n, k, fs, q))
         else:
+            moved = [g for i, g in enumerate(log_bare) if g in bare and bare.index(g) != i]
+            if moved:
+                raise ValueError(
+                    f"{path}'s channels are {names}, the log's gyro columns {list(gyro_names)}: "
+                    f"{moved[0]!r} is fitted channel {bare.index(moved[0]) + 1} but log gyro "
+                    f"{log_bare.index(moved[0]) + 1}, so matching them by position would give "
+                    "gyros each other's noise; check --columns and --truth")
             _note(None, f"{path}'s channels {names} are matched to the log's gyro columns "
                         f"{list(gyro_names)} by position")
+    if sampled is not None:
+        sampled.update(fs=fs, Q=[v * factor if isinstance(v, (int, float)) else 0.0
+                                 for v in q])
     return NoiseParams(N=np.asarray(n) * factor, K=np.asarray(k) * factor)
+
+
+_NOISE_MISMATCH = 2.0  # the log's sample-to-sample noise against the fit's, as an ADEV ratio
+
+
+def _check_params_match_log(args, data, mask, rate, names, params, sampled) -> None:
+    """Notes where --params looks like another sensor's or another rate's: the fit's sample
+    rate differs from the log's, or a gyro's Allan deviation at 1/rate, read from its
+    sample-to-sample differences (a median, which motion hardly moves), is off the fitted
+    model's sqrt(N^2 fs + 3 Q^2 fs^2) by more than 2x. The filter weighs the gyros by N: with
+    another sensor's N it can follow the rate far worse than a raw gyro, without an error."""
+    fitted = {f for f in sampled["fs"] if isinstance(f, (int, float))}
+    if fitted and any(abs(f / rate - 1.0) > 0.01 for f in fitted):
+        _note(args, f"{args.params} was fitted at {', '.join(f'{f:g}' for f in sorted(fitted))} "
+                    f"Hz, this log is read at {rate:g} Hz: if they are one sensor, --rate (or "
+                    "the --time column's unit) is wrong for one of them")
+    for i, name in enumerate(names):
+        z = data[:, i] if mask is None else np.where(mask[:, i], data[:, i], np.nan)
+        d = np.diff(z)
+        d = d[np.isfinite(d)]
+        if d.size < 100:
+            continue
+        spread = 1.4826 * np.median(np.abs(d - np.median(d)))  # sd of a Gaussian's
+        if not spread > 0:  # quantized counts: half the differences are 0
+            continue
+        seen = spread / math.sqrt(2.0)
+        n_i, q_i = float(params.N[i]), sampled["Q"][i]
+        model = math.sqrt(n_i**2 * rate + 3.0 * q_i**2 * rate**2)
+        if not 1 / _NOISE_MISMATCH <= seen / model <= _NOISE_MISMATCH:
+            _note(args, f"gyro {name!r}: its Allan deviation at 1/rate, from the log's "
+                        f"sample-to-sample differences, is {seen:.3g} {args.units}, "
+                        f"{seen / model:.2g}x what {args.params} predicts ({model:.3g}, N = "
+                        f"{n_i:.3g} {args.units}/sqrt(Hz)): is the fit from this sensor, in "
+                        "these units, at this rate? The filter weighs the gyros by N")
 
 
 def _longest_present(mask) -> slice:
@@ -988,7 +1036,9 @@ def _fuse(args) -> int:
     log = _read_gyro_log(args.file, args.columns, args.truth, args, say)
     data, names, truth, rate, clock, mask = log[:6]
     say(f"{args.file}: {data.shape[0]:,} samples x {data.shape[1]} gyro(s) {names}")
-    params = _params_from_fit_json(args.params, data.shape[1], args.units, names)
+    sampled = {}
+    params = _params_from_fit_json(args.params, data.shape[1], args.units, names, sampled)
+    _check_params_match_log(args, data, mask, rate, names, params, sampled)
     out = Path(args.out)
     rest_s = 2.0 if args.rest is None and truth is not None else args.rest
     at_rest = None
@@ -1179,8 +1229,9 @@ def _short_status(status: str) -> str:
 def _verdict(held):
     a, b = held.scores[ALLAN_KF]["rmse"], held.scores[TUNED_KF]["rmse"]
     ratio = b / a
-    word = ("better" if ratio < 1 else "not worse (within 1%)" if ratio <= 1 + NOT_WORSE_TOL
-            else "worse")
+    # a difference under the tolerance either way is no difference, not "better"
+    word = ("better" if ratio < 1 - NOT_WORSE_TOL else "worse" if ratio > 1 + NOT_WORSE_TOL
+            else f"neither better nor worse (within {NOT_WORSE_TOL:.0%})")
     return {"allan_rmse": a, "tuned_rmse": b, "tuned_over_allan": ratio,
             "tolerance": NOT_WORSE_TOL, "not_worse": bool(ratio <= 1 + NOT_WORSE_TOL),
             "word": word, "unit": held.unit}
@@ -1294,7 +1345,9 @@ def _tune(args) -> int:
     data, names, truth, rate, clock = log[:5]
     say(f"{args.file}: {data.shape[0]:,} samples x {data.shape[1]} gyro(s) {names}, truth "
         f"column {log.truth_name!r}")
-    params = _params_from_fit_json(args.params, data.shape[1], args.units, names)
+    sampled = {}
+    params = _params_from_fit_json(args.params, data.shape[1], args.units, names, sampled)
+    _check_params_match_log(args, data, None, rate, names, params, sampled)
     _rest_in_part_read(args, args.rest, rate, clock, log.first_row)  # refused or noted
     res, held, settings = _tune_and_score(
         data, truth, rate, params, q_omega=args.q_omega, loss=args.loss,

@@ -664,6 +664,7 @@ def test_fuse_scores_a_rate_table_log(tmp_path):
                if k.startswith("low-pass"))
     doc = json.loads((out / "fused.json").read_text())
     assert doc["fused_noise_prediction"]["N"]["unit"] == "deg/s/sqrt(Hz)"
+    assert "Allan deviation at 1/rate" not in res.stderr  # the fit is this log's sensor's
     assert gj.GyroArrayModel  # the library the CLI wraps
     for name in ("fused.png", "rate_table.png"):
         assert (out / name).stat().st_size > 10_000
@@ -672,6 +673,31 @@ def test_fuse_scores_a_rate_table_log(tmp_path):
     assert res.returncode == 2 and "--rest 100 s must be at least one sample and shorter than " \
         "the log (12 s)" in res.stderr, res.stderr
     assert not (tmp_path / "none").exists()
+
+
+def test_fuse_says_when_params_look_like_another_sensor_or_rate(tmp_path, capsys):
+    """A fit whose N is 10x the log's noise, or that was made at another rate, gets a note
+    (the filter would weigh the gyros wrongly, silently); a fitted channel that is another
+    gyro's in the log (the fit's g1 given as --truth) is refused, not matched by position."""
+    from gyrojax._cli import main
+
+    log, fit_json, *_ = _rate_table_files(tmp_path, 12.0, 200.0)
+    doc = json.loads(fit_json.read_text())
+    for c in doc["channels"]:
+        c["params"]["N"]["value"] *= 10.0
+        c["fs"] = 400.0
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps(doc))
+    assert main(["fuse", str(log), "--rate", "200", "--params", str(other), "--truth", "truth",
+                 "--out", str(tmp_path / "f1"), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "other.json was fitted at 400 Hz, this log is read at 200 Hz" in err
+    # the log's noise is 1.1x the right fit's (the simulation's bias instability): 0.11x here
+    assert re.search(r"gyro 'g1': its Allan deviation at 1/rate.* 0\.1[01]x what", err), err
+    assert main(["fuse", str(log), "--rate", "200", "--params", str(fit_json), "--truth", "g1",
+                 "--columns", "g2,truth", "--out", str(tmp_path / "f2"), "--quiet"]) == 2
+    assert "'g2' is fitted channel 2 but log gyro 1" in capsys.readouterr().err
+    assert not (tmp_path / "f2").exists()
 
 
 def test_fuse_fills_a_gap_with_masked_samples(tmp_path):
