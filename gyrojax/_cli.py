@@ -1499,7 +1499,8 @@ def _parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", default="gyrojax-demo", help="output folder (default %(default)s)")
     length = demo.add_mutually_exclusive_group()
     length.add_argument("--duration", type=_number, default=3600.0,
-                        help="simulated log length in s (default %(default)s)")
+                        help="simulated static log length in s (default %(default)s); the "
+                        "tuning log is 200 s, or this where shorter")
     length.add_argument("--paper-length", action="store_true",
                       help="simulate the paper's full 6 h 40 min (24 M samples per axis)")
     demo.add_argument("--seed", type=int, default=0)

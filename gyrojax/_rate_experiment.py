@@ -295,6 +295,8 @@ def plot_rate_table(res: RateTableResult, window_s: float = 6.0):
     sl = slice(start, start + int(window_s * fs))
     t = res.t[sl]
     lpf_name = next(k for k in res.outputs if k.startswith("low-pass"))
+    # the legend keeps the order and cutoff; the table says why a cutoff is at the edge
+    lpf_label = lpf_name.split(", the highest")[0] + (")" if ", the highest" in lpf_name else "")
     kf = res.outputs["Kalman filter"]
     ax = axs[0, 0]
     for i in range(res.raw.shape[1]):
@@ -307,20 +309,24 @@ def plot_rate_table(res: RateTableResult, window_s: float = 6.0):
     ax.plot(t, res.truth[sl], "k--", lw=1, label="true rate")
     ax.set_title("Kalman filter vs raw")
     ax = axs[1, 0]
-    ax.plot(t, res.outputs[lpf_name][sl], lw=1, label=lpf_name)
+    ax.plot(t, res.outputs[lpf_name][sl], lw=1, label=lpf_label)
     ax.plot(t, kf[sl], lw=1, label="Kalman filter")
     ax.plot(t, res.truth[sl], "k--", lw=1, label="true rate")
     ax.set_title("Kalman filter vs low-pass filter")
     ax = axs[1, 1]
     for name in ("raw gyro 1", "average", lpf_name, "Kalman filter"):
         ax.plot(t, res.outputs[name][sl] - res.truth[sl], lw=0.7,
-                label=f"{name}: RMSE {res.scores[name]['rmse']:.3g} {u}")
+                label=f"{lpf_label if name == lpf_name else name}: RMSE "
+                      f"{res.scores[name]['rmse']:.3g} {u}")
     ax.set_title("Error against the true rate")
     for ax in axs.ravel():
         ax.set_xlabel("time [s]")
         ax.set_ylabel(f"rate [{u}]")
         ax.grid(alpha=0.3)
+    for ax in axs[0]:
         ax.legend(fontsize=7, loc="upper right")
+    for ax in axs[1]:  # below the axes: the errors' spikes and the swing fill the plot area
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncols=2)
     n = res.raw.shape[1]
     fig.suptitle(f"Rate-table test: {n} gyro{'s' if n > 1 else ''} in series, q_omega = "
                  f"{res.q_omega:.3g} ({u})^2/s^3")
