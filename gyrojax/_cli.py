@@ -680,9 +680,27 @@ def _allan(args) -> int:
         except ValueError:
             raise ValueError(f"--taus must be octave, decade, log, all or comma-separated "
                              f"seconds, got {args.taus!r}") from None
+        if not np.all(np.isfinite(taus) & (taus > 0)):
+            raise ValueError(f"--taus: every tau must be a positive number of seconds, got "
+                             f"{args.taus!r}")
+    if not 0 < args.confidence < 1:  # before the log is read
+        raise ValueError(f"--confidence is the intervals' level as a fraction in (0, 1), "
+                         f"0.95 for 95%; got {args.confidence:g}")
     say(f"reading {args.file} and computing the Allan deviation")
-    allan, names, clock = _log_allan(args.file, args.rate, args.columns, taus, args.confidence,
-                                     args.chunk_size, say, args.quiet, args)
+    try:
+        allan, names, clock = _log_allan(args.file, args.rate, args.columns, taus,
+                                         args.confidence, args.chunk_size, say, args.quiet, args)
+    except ValueError as e:  # the library names its argument; the user gave the option
+        if str(e).startswith("`taus`"):
+            raise ValueError("--taus" + str(e)[len("`taus`"):]) from None
+        raise
+    if isinstance(taus, np.ndarray):  # whole cluster sizes: say where that moved a tau
+        used = np.asarray(allan.tau)
+        asked = np.unique(taus)  # (the same size as `used` where no tau merged or repeated)
+        if used.size != taus.size or np.any(np.abs(used / asked - 1) > 0.01):
+            _note(args, f"--taus {args.taus}: computed at tau = "
+                        f"{', '.join(f'{t:g}' for t in used)} s, whole multiples of the "
+                        f"sample interval {1 / allan.fs:g} s, in increasing order, each once")
     for i in _constant_channels(allan):
         _note(args, f"{args.file}: column {names[i]!r} is constant: its Allan deviation is 0 at "
                     "every tau")
@@ -1033,6 +1051,7 @@ def _fuse(args) -> int:
     from ._kalman import kalman_filter
 
     say = _Progress(args.quiet)
+    _params_from_fit_json(args.params, None, args.units)  # a bad --params before a long read
     log = _read_gyro_log(args.file, args.columns, args.truth, args, say)
     data, names, truth, rate, clock, mask = log[:6]
     say(f"{args.file}: {data.shape[0]:,} samples x {data.shape[1]} gyro(s) {names}")
@@ -1341,6 +1360,7 @@ def _tune(args) -> int:
                          f"held out for scoring), got {args.holdout}")
     if args.q_omega is not None and not (np.isfinite(args.q_omega) and args.q_omega > 0):
         raise ValueError(f"--q-omega must be a positive PSD [unit^2/s^3], got {args.q_omega}")
+    _params_from_fit_json(args.params, None, args.units)  # a bad --params before a long read
     log = _read_gyro_log(args.file, args.columns, args.truth, args, say)
     data, names, truth, rate, clock = log[:5]
     say(f"{args.file}: {data.shape[0]:,} samples x {data.shape[1]} gyro(s) {names}, truth "
@@ -1397,6 +1417,9 @@ def _montecarlo(args) -> int:
 
     say = _Progress(args.quiet)
     sizes = _number_list(args.sizes, "--sizes", int)
+    if min(sizes) < 1:
+        raise ValueError(f"--sizes: array sizes are numbers of gyros, 1 or more; got "
+                         f"{args.sizes}")
     rhos = _number_list(args.rho, "--rho", float)
     for rho in rhos:  # all of them before the first scenario's minutes of work
         check_correlation(rho, max(sizes), f"--rho {rho:g}")

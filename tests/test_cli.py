@@ -413,6 +413,32 @@ def test_bad_timestamp_options(tmp_path, capsys, args, message):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["log.csv"]
 
 
+def test_allan_says_how_it_took_the_taus_and_checks_options_first(tmp_path, capsys):
+    """--taus are whole cluster sizes: a tau moved, merged or repeated is said; a --confidence
+    given in percent and a --sizes of 0 are refused by option name before any work."""
+    from gyrojax._cli import main
+
+    path = tmp_path / "log.npy"
+    np.save(path, np.random.default_rng(4).standard_normal((4000, 1)))
+    out = tmp_path / "a.json"
+    assert main(["allan", str(path), "--rate", "100", "--json", str(out), "--taus",
+                 "0.1,1,10", "--quiet"]) == 0
+    assert "computed at tau" not in capsys.readouterr().err
+    assert main(["allan", str(path), "--rate", "100", "--json", str(out), "--taus",
+                 "0.0123,1,1", "--quiet"]) == 0
+    assert "--taus 0.0123,1,1: computed at tau = 0.01, 1 s" in capsys.readouterr().err
+    assert json.loads(out.read_text())["tau"] == [0.01, 1.0]
+    for args, message in ((["allan", str(path), "--rate", "100", "--json", str(out),
+                            "--confidence", "95"], "--confidence is the intervals' level as a "
+                           "fraction in (0, 1), 0.95 for 95%; got 95"),
+                          (["allan", str(path), "--rate", "100", "--json", str(out), "--taus",
+                            "0.001"], "--taus has 1 value(s) outside"),
+                          (["montecarlo", "--sizes", "0,2", "--out", str(tmp_path / "mc")],
+                           "--sizes: array sizes are numbers of gyros, 1 or more; got 0,2")):
+        assert main(args) == 2
+        assert message in capsys.readouterr().err
+
+
 def test_allan_on_npy_and_out_of_core(tmp_path):
     x = np.random.default_rng(1).standard_normal((200_000, 2))
     path = tmp_path / "log.npy"
