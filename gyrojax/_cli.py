@@ -362,13 +362,16 @@ def _header_units(path, names, roles, args) -> None:
     option is an error: analysed in --units the data would be off by the units' factor,
     without a word; a name's convention is weaker evidence, so a contradiction is a note. A
     channel picked by default whose header or name says it is not a rate (an acceleration, a
-    temperature, raw counts, a time) is refused; one that --columns or --truth picks gets a
-    note. A `fit` batch settles the units of all its files first (`_batch_units`)."""
+    temperature, raw counts, a time) is refused, unless every other column picked by default
+    is a rate by its header or name: then those are the gyro columns (an IMU export with its
+    accelerometer, EuRoC's or ArduPilot's), with a note. One that --columns or --truth picks
+    gets a note. A `fit` batch settles the units of all its files first (`_batch_units`)."""
     from .units import ardupilot_field, header_unit, name_unit
 
     used = roles["channels"] + ([roles["truth"]] if "truth" in roles else [])
     picked = getattr(args, "columns", None) is not None
     rates, named, refused, analysed = {}, {}, [], []
+    rate_columns, refused_columns = [], []
     for i in used:
         kind, unit = header_unit(names[i]) or (None, None)
         strong = kind is not None
@@ -379,6 +382,7 @@ def _header_units(path, names, roles, args) -> None:
             kind, unit = ardupilot, names[i]
         if kind == "rate":
             (rates if strong else named).setdefault(unit, names[i])
+            rate_columns.append(i)
             continue
         if kind is None:
             continue
@@ -399,6 +403,19 @@ def _header_units(path, names, roles, args) -> None:
                 "or --columns to pick the gyro columns")
         else:
             refused.append(f"{names[i]!r} ({what} {by})")
+            refused_columns.append(i)
+    gyros = [i for i in roles["channels"] if i in rate_columns]
+    # mavlogdump's float 'timestamp' beside TimeUS: left out too (`_refuse_time_column` would)
+    timelike = {i for i in roles["channels"] if _time_named(names[i])} - set(rate_columns)
+    if refused and gyros and not picked and set(roles["channels"]) <= (
+            set(rate_columns) | set(refused_columns) | timelike):
+        roles["channels"] = gyros  # an IMU export: its rate columns are the gyros
+        left = refused + [f"{names[i]!r} (times by its name)" for i in sorted(timelike)]
+        _note(args, f"{path}: reading the angular-rate columns "
+                    f"{[names[i] for i in gyros]} as the gyros, leaving out "
+                    f"{', '.join(left[:4])}{' and more' if len(left) > 4 else ''}; "
+                    "--columns picks others")
+        refused = []
     if refused:
         raise ValueError(f"{path}: not angular rates: " + ", ".join(refused[:6])
                          + (f" and {len(refused) - 6} more" if len(refused) > 6 else "")
@@ -590,15 +607,20 @@ def _check_plausible_rate(path, column, rate, unit, source, integer, args) -> No
         + fix)
 
 
+def _time_named(name: str) -> bool:
+    """Named like a time column: t, time..., timestamp, t_... (a bracketed unit aside)."""
+    from .units import split_header_unit
+
+    base = split_header_unit(name)[0].lower()
+    return base in _TIME_NAMES or base.startswith(("time", "t_"))
+
+
 def _refuse_time_column(path, data, names) -> None:
     """A column whose values only increase (named like time, or over 50 samples or more) is a
     timestamp or counter column: taken for a gyro it would be analysed as a rate ramp,
     without a word."""
-    from .units import split_header_unit
-
     for i, name in enumerate(names):
-        base = split_header_unit(name)[0].lower()
-        named = base in _TIME_NAMES or base.startswith(("time", "t_"))
+        named = _time_named(name)
         # a gyro's noise makes a run of 50 samples that only increase all but impossible
         if (named and data.shape[0] > 1 or data.shape[0] >= 50) and np.all(
                 np.diff(data[:, i]) > 0):

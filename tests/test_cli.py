@@ -164,8 +164,8 @@ def _euroc_log(path, n=3000, gyro_unit="rad s^-1"):
 def test_header_units_and_a_nanosecond_time_column_are_read(tmp_path, capsys):
     """Units in the header's brackets fill in --units and --time-unit (with a note) and
     contradict them with an error; a channel the header calls a time or an acceleration is
-    refused; bare names select columns; epoch nanoseconds are read exactly (as float64 they
-    would jitter by ~100 ns)."""
+    left out where the others are rates by their headers, refused where not; bare names select
+    columns; epoch nanoseconds are read exactly (as float64 they would jitter by ~100 ns)."""
     import gyrojax as gj
     from gyrojax._cli import main
 
@@ -180,11 +180,21 @@ def test_header_units_and_a_nanosecond_time_column_are_read(tmp_path, capsys):
     assert doc["clock"]["rate"]["value"] == pytest.approx(200.0, rel=1e-12)
     ref = gj.allan_variance(np.round(x[:, :2], 9), 200.0, "log")
     np.testing.assert_allclose(np.array(doc["avar"]).T, np.asarray(ref.avar), rtol=1e-9)
+    assert main(["allan", str(log), "--time", "0", "--json", str(out), "--quiet"]) == 0
+    assert ("reading the angular-rate columns ['w_RS_S_x [rad s^-1]', 'w_RS_S_y [rad s^-1]'] "
+            "as the gyros, leaving out 'a_RS_S_x [m s^-2]' (acceleration in m s^-2 by its "
+            "header)") in capsys.readouterr().err
+    np.testing.assert_allclose(np.array(json.loads(out.read_text())["avar"]).T,
+                               np.asarray(ref.avar), rtol=1e-9)
+    mixed = tmp_path / "mixed.csv"  # 'gx' says nothing of its unit: no guessing which is a gyro
+    np.savetxt(mixed, np.column_stack([np.arange(300) / 200.0, x[:300, :2]]), delimiter=",",
+               header="t [s],gx,a_x [m s^-2]", comments="")
+    assert main(["allan", str(mixed), "--time", "0", "--json", str(out), "--quiet"]) == 2
+    assert ("not angular rates: 'a_x [m s^-2]' (acceleration in m s^-2 by its header); pick "
+            "the gyro columns with --columns") in capsys.readouterr().err
     refused = [
         (["--rate", "200"], "column '#timestamp [ns]' holds times (ns) by its header, not an "
                             "angular rate: give --time '#timestamp [ns]'"),
-        (["--time", "0"], "not angular rates: 'a_RS_S_x [m s^-2]' (acceleration in m s^-2 by "
-                          "its header); pick the gyro columns with --columns"),
         (["--time", "0", "--columns", "1", "--units", "deg/s"],
          "the header gives column 'w_RS_S_x [rad s^-1]' in rad/s, but --units says deg/s"),
         (["--time", "0", "--columns", "1", "--time-unit", "us"],
@@ -223,8 +233,8 @@ def test_header_units_and_a_nanosecond_time_column_are_read(tmp_path, capsys):
 
 
 def test_an_ardupilot_imu_export_is_read_as_one_imu(tmp_path, capsys):
-    """`mavlogdump.py --types IMU --format csv`: picked by default, every IMU field that is
-    not a gyro is refused by name (T is its temperature there); the gyros are rad/s and
+    """`mavlogdump.py --types IMU --format csv`: by default the gyros are read and every other
+    IMU field is left out by name (T is its temperature there); the gyros are rad/s and
     TimeUS microseconds; rows of several interleaved IMU instances are refused, naming them,
     with or without --columns."""
     from gyrojax._cli import main
@@ -245,10 +255,11 @@ def test_an_ardupilot_imu_export_is_read_as_one_imu(tmp_path, capsys):
         code = main(["allan", str(path), "--time", "TimeUS", *args, "--json", str(out)])
         return code, capsys.readouterr().err
 
-    code, err = allan()
-    assert code == 2 and "'I' (IMU instance numbers in ArduPilot's IMU message)" in err
-    assert "'EG' (gyro error counts in ArduPilot's IMU message)" in err and "'AccX'" in err
-    assert "and 5 more; pick the gyro columns with --columns" in err
+    code, err = allan()  # every field but the gyros' is left out, by name
+    assert code == 0 and ("reading the angular-rate columns ['GyrX', 'GyrY', 'GyrZ'] as the "
+                          "gyros, leaving out 'I' (IMU instance numbers in ArduPilot's IMU "
+                          "message), 'AccX' (acceleration by its name)") in err, err
+    assert json.loads(out.read_text())["channels"] == ["GyrX", "GyrY", "GyrZ"]
     code, err = allan("--columns", "GyrX,GyrY,GyrZ")
     assert code == 0, err
     doc = json.loads(out.read_text())
@@ -378,13 +389,13 @@ def test_channel_names_become_safe_file_names():
     (["allan", "{log}", "--time", "t", "--columns", "t,gx", "--json", "{out}"],
      "--columns includes the --time column 't'"),
     (["allan", "{log}", "--time", "t,gx", "--json", "{out}"], "--time names one column"),
-    (["fuse", "{log}", "--time", "t", "--truth", "t", "--params", "{out}", "--out", "{dir}"],
+    (["fuse", "{log}", "--time", "t", "--truth", "t", "--params", "{params}", "--out", "{dir}"],
      "--truth and --time name the same column 't'"),
-    (["tune", "{log}", "--time", "t", "--truth", "gx", "--columns", "gx", "--params", "{out}",
+    (["tune", "{log}", "--time", "t", "--truth", "gx", "--columns", "gx", "--params", "{params}",
       "--out", "{dir}"], "no gyro column besides the --time column 't' and the truth column"),
     (["allan", "{log}", "--rate", "100", "--columns", "gx,1", "--json", "{out}"],
      "column 'gx' is selected twice ('gx,1')"),
-    (["fuse", "{log}", "--rate", "100", "--truth", "3", "--params", "{out}", "--out", "{dir}"],
+    (["fuse", "{log}", "--rate", "100", "--truth", "3", "--params", "{params}", "--out", "{dir}"],
      "no column '3' for --truth (columns: ['t', 'gx', 'gy']; a name or a 0-based index)"),
     (["fit", "{log}", "--rate", "100", "--json", "{out}", "--plot-units", "rad/s"],
      "--plot-units sets the unit of the plots; give --plot too"),
@@ -396,7 +407,7 @@ def test_channel_names_become_safe_file_names():
     (["allan", "{log}", "--rate", "100", "--columns", "gx", "--gaps", "longest", "--json",
       "{out}"], "--gaps set how --time is read; give --time too"),
     (["fuse", "{log}", "--rate", "100", "--columns", "gx", "--time-unit", "ms", "--params",
-      "{out}", "--out", "{dir}"], "--time-unit set how --time is read; give --time too"),
+      "{params}", "--out", "{dir}"], "--time-unit set how --time is read; give --time too"),
 ])
 def test_bad_timestamp_options(tmp_path, capsys, args, message):
     """In process (the messages; start-up is tested above): exit 2, the option named, nothing
@@ -406,11 +417,16 @@ def test_bad_timestamp_options(tmp_path, capsys, args, message):
     log = tmp_path / "log.csv"
     np.savetxt(log, np.column_stack([np.arange(50) / 100.0, np.ones((50, 2))]), delimiter=",",
                header="t,gx,gy", comments="")
-    paths = {"log": str(log), "out": str(tmp_path / "out.json"), "dir": str(tmp_path / "o")}
+    params = tmp_path / "fit.json"  # a usable --params: the errors are the log options'
+    chan = {"params": {"N": {"value": 0.01}, "K": {"value": 1e-3, "kept": True}}}
+    params.write_text(json.dumps({"unit": "deg/s", "channels": [{**chan, "name": "gx"},
+                                                                {**chan, "name": "gy"}]}))
+    paths = {"log": str(log), "out": str(tmp_path / "out.json"), "dir": str(tmp_path / "o"),
+             "params": str(params)}
     assert main([a.format(**paths) for a in args]) == 2
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["log.csv"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fit.json", "log.csv"]
 
 
 def test_allan_says_how_it_took_the_taus_and_checks_options_first(tmp_path, capsys):
