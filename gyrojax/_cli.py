@@ -991,9 +991,20 @@ def _params_from_fit_json(path, n_gyros, unit, gyro_names=None, sampled=None):
         raise ValueError(f"{path}: not a `gyrojax fit` JSON: a fitted channel's record is "
                          f"incomplete ({what}; expected 'unit' and, per channel, 'params' with "
                          "N and K)") from None
+    if n_gyros is not None and len(channels) > n_gyros and gyro_names is not None:
+        # a 3-axis fit for a log of its x axes: the log's gyros picked out of it by name
+        bare, log_bare = [_unit_free(g) for g in names], [_unit_free(g) for g in gyro_names]
+        if all(bare.count(g) == 1 for g in log_bare):
+            pick = [bare.index(g) for g in log_bare]
+            _note(None, f"{path}: using its channels {[names[i] for i in pick]} (of {names}) "
+                        "for the log's gyros, by name")
+            names, n, k, fs, q = ([v[i] for i in pick] for v in (names, n, k, fs, q))
+            channels = [channels[i] for i in pick]
     if n_gyros is not None and len(channels) != n_gyros:
         raise ValueError(f"{path}: has {len(channels)} fitted channel(s), the log has {n_gyros} "
-                         "gyro column(s)")
+                         "gyro column(s)" + (
+                             f" ({list(gyro_names)}, not all of them among its {names})"
+                             if gyro_names is not None and len(channels) > n_gyros else ""))
     for name, vals in (("N", n), ("K", k)):
         if any(isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0
                for v in vals):

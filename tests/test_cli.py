@@ -1248,6 +1248,13 @@ def test_fit_channels_are_matched_to_the_gyro_columns_by_name(tmp_path, capsys):
     fit_json.write_text(json.dumps({"unit": "deg/s", "channels": chans}))
     p = _params_from_fit_json(fit_json, 2, "deg/s", ["b", "a"])
     np.testing.assert_allclose(p.N, [0.1, 0.01])
+    p = _params_from_fit_json(fit_json, 1, "deg/s", ["b [deg/s]"])  # part of a fit, by name
+    np.testing.assert_allclose(p.N, [0.1])
+    assert "using its channels ['b'] (of ['a', 'b']) for the log's gyros" in \
+        capsys.readouterr().err
+    with pytest.raises(ValueError, match=r"has 2 fitted channel\(s\), the log has 1 gyro "
+                                         r"column\(s\) \(\['c'\], not all of them among"):
+        _params_from_fit_json(fit_json, 1, "deg/s", ["c"])
     p = _params_from_fit_json(fit_json, 2, "deg/s", ["g1", "g2"])
     np.testing.assert_allclose(p.N, [0.01, 0.1])
     assert "by position" in capsys.readouterr().err
