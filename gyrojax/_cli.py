@@ -1094,11 +1094,15 @@ def _fuse(args) -> int:
     out = Path(args.out)
     rest_s = 2.0 if args.rest is None and truth is not None else args.rest
     at_rest = None
-    if rest_s is not None:
+    if rest_s == 0:
+        if truth is not None:
+            _note(args, _NO_REST)
+        n_rest = 0
+    elif rest_s is not None:
         n_rest = _rest_in_part_read(args, rest_s, rate, clock, log.first_row)
         if not 0 < n_rest < data.shape[0]:
             raise ValueError(f"--rest {rest_s:g} s must be at least one sample and shorter "
-                             f"than the log ({data.shape[0] / rate:g} s)")
+                             f"than the log ({data.shape[0] / rate:g} s), or 0 (no rest)")
         at_rest = rx.at_rest(data.shape[0], n_rest)
         if truth is not None:
             _check_at_rest(truth, n_rest, rest_s, args.units, log.first_row)
@@ -1124,7 +1128,8 @@ def _fuse(args) -> int:
                 _note(args, f"the log shows no motion beyond the gyros' white noise, so q_omega "
                             f"is {q_omega:g} ({args.units})^2/s^3 and the fused rate barely "
                             "moves; give --q-omega for a log with motion")
-    model = GyroArrayModel.from_noise(params, rate, q_omega)
+    # --rest 0: the first sample's rate is unknown
+    model = GyroArrayModel.from_noise(params, rate, q_omega, **rx.rate_prior(rest_s != 0))
     res_kf = kalman_filter(model, data, mask, at_rest=at_rest)
     omega, sd = np.asarray(res_kf.omega), np.sqrt(np.asarray(res_kf.omega_var))
     fn = fused_noise(model)
@@ -1139,7 +1144,7 @@ def _fuse(args) -> int:
         **({} if clock is None else {"clock": clock}),
         "q_omega": {"value": q_omega, "unit": f"({args.units})^2/s^3"},
         "rest": {"seconds": rest_s if rest_s is not None else 0.0,
-                 "zero_rate_update": rest_s is not None},
+                 "zero_rate_update": bool(rest_s)},
         "fused_noise_prediction": {
             "N": {"value": float(fn.N), "unit": f"{args.units}/sqrt(Hz)"},
             "K": {"value": float(fn.K), "unit": f"{args.units}/s/sqrt(Hz)"},
@@ -1165,6 +1170,10 @@ def _fuse(args) -> int:
 
 
 NOT_WORSE_TOL = 0.01  # "not worse": held-out RMSE at most 1% above the Allan-derived filter's
+_NO_REST = ("--rest 0: the log has no rest period, so the raw gyros and the baselines keep "
+            "their offsets (nothing to calibrate them on), the filters have no zero-rate "
+            "update and take the first sample's rate as unknown, and the scores start at the "
+            "first sample")
 ALLAN_KF, TUNED_KF = "Kalman filter, Allan-derived", "Kalman filter, tuned"
 
 
@@ -1172,6 +1181,8 @@ def _rest_in_part_read(args, rest_s, rate, clock, first_row) -> int:
     """The samples of --rest (the file's first `rest_s` seconds) in the part read: with
     --gaps longest that part may start later, and counted from its own start the rest would
     pin a stretch that may be moving. A rest that ends before it is an error."""
+    if rest_s == 0:  # no rest: nothing to count, nothing to pin
+        return 0
     start_s = 0.0 if clock is None else clock["start_s"]
     n_rest = round((rest_s - start_s) * rate)
     if start_s > 0 and n_rest <= 0:
@@ -1234,12 +1245,12 @@ def _tune_and_score(z, truth, fs, params, *, q_omega, loss, holdout, rest_s, bur
 
     t_len = z.shape[0]
     n_train = int(round((1.0 - holdout) * t_len))
-    skip = int(round((rest_s - start_s) * fs))
+    skip = 0 if rest_s == 0 else int(round((rest_s - start_s) * fs))
     burn = skip if burn_in_s is None else max(int(round((burn_in_s - start_s) * fs)), 0)
-    if not 0 < skip < n_train:
+    if not (0 < skip or rest_s == 0) or not skip < n_train:
         raise ValueError(f"--rest {rest_s:g} s ({skip} samples in the part read) must be at "
                          f"least one sample and shorter than the training part ({n_train} "
-                         f"samples, {n_train / fs:g} s)")
+                         f"samples, {n_train / fs:g} s), or 0 (no rest)")
     _check_at_rest(truth, skip, rest_s, unit, first_row)
     if not 0 <= burn < n_train:
         raise ValueError(f"--burn-in {burn_in_s} s ({burn} samples) must lie in [0, "
@@ -1253,16 +1264,18 @@ def _tune_and_score(z, truth, fs, params, *, q_omega, loss, holdout, rest_s, bur
         q_source = "estimated from the training part of the log (`q_omega_from_data`)"
     else:
         q_source = "given (--q-omega)"
-    start = GyroArrayModel.from_noise(params, fs, q_omega)
+    start = GyroArrayModel.from_noise(params, fs, q_omega, **rx.rate_prior(skip > 0))
     say(f"tuning on {n_train:,} samples ({n_train / fs:g} s; loss {loss!r}, burn-in "
         f"{burn / fs:g} s), q_omega start {q_omega:.4g} ({unit})^2/s^3, {q_source}")
     res = tune_filter(start, z[:n_train], truth[:n_train], loss, burn_in=burn,
-                      at_rest=rx.at_rest(n_train, skip), max_steps=max_steps, verbose=verbose)
+                      at_rest=rx.at_rest(n_train, skip) if skip else None,
+                      max_steps=max_steps, verbose=verbose)
     say(f"  {_short_status(res.status)} after {res.steps} BFGS steps "
         f"({len(res.loss_history)} loss evaluations) in {res.seconds:.1f} s; scoring on the "
         f"held-out {t_len - n_train:,} samples")
+    # the rest in the part read (with --gaps longest it starts `start_s` into the file)
     held = rx.run_holdout(z, truth, fs, {ALLAN_KF: start, TUNED_KF: res.model}, n_train,
-                          rest_s=rest_s, unit=unit)
+                          rest_s=skip / fs, unit=unit)
     settings = {"loss": loss, "holdout": holdout, "rest_s": rest_s,
                 "rest_in_part_read_s": skip / fs, "burn_in_s": burn / fs,
                 "q_omega_start": {"value": q_omega, "unit": f"({unit})^2/s^3",
@@ -1402,6 +1415,8 @@ def _tune(args) -> int:
     params = _params_from_fit_json(args.params, data.shape[1], args.units, names, sampled)
     _check_params_match_log(args, data, None, rate, names, params, sampled)
     _rest_in_part_read(args, args.rest, rate, clock, log.first_row)  # refused or noted
+    if args.rest == 0:
+        _note(args, _NO_REST)
     res, held, settings = _tune_and_score(
         data, truth, rate, params, q_omega=args.q_omega, loss=args.loss,
         holdout=args.holdout, rest_s=args.rest, burn_in_s=args.burn_in,

@@ -24,7 +24,16 @@ from ._kalman import kalman_filter
 from ._noise import NoiseParams
 
 LPF_ORDERS = (1, 2, 3, 4)
+# [u]: a log without a rest starts at an unknown rate; next to the biases' default prior
+# (bias_sd = 10 u) this hands the first samples' common value to the rate, not to the biases,
+# where the unobservable common mode would keep it as a constant error
+NO_REST_OMEGA_SD = 1e3
 Q_OMEGA_FLOOR = 1e-12  # [u^2/s^3]: where the data show no motion beyond the white noise
+
+
+def rate_prior(has_rest: bool) -> dict:
+    """`GyroArrayModel.from_noise`'s prior for a log with or without a rest at its start."""
+    return {} if has_rest else {"omega_sd": NO_REST_OMEGA_SD}
 
 
 def q_omega_from_data(z, fs: float, model_white_var: float) -> float:
@@ -98,25 +107,27 @@ def run_rate_table(z, truth, fs: float, params: NoiseParams, *, q_omega: float |
     `rest_s` seconds at rest: the baselines have each gyro's mean over it subtracted (the usual
     offset calibration), the filters get the raw log and estimate the biases themselves, with
     a zero-rate update over the rest (`kalman_filter`'s `at_rest`), and the scores start
-    after it.
+    after it. `rest_s` = 0 is a log without a rest: no offset calibration, no zero-rate
+    update, the filters' prior rate unknown (`NO_REST_OMEGA_SD`), every output scored from
+    the first sample (each carries the gyros' offsets).
     """
     z = np.asarray(z, dtype=np.float64)
     truth = np.asarray(truth, dtype=np.float64)
     skip = int(round(rest_s * fs))
-    if not 0 < skip < z.shape[0]:
+    if not (0 < skip or rest_s == 0) or not skip < z.shape[0]:
         raise ValueError(f"`rest_s` = {rest_s} s must be shorter than the log and at least "
-                         "one sample")
+                         "one sample (or 0: no rest)")
     if q_omega is None:
         q_omega = default_q_omega(z, fs, params)
-    model = GyroArrayModel.from_noise(params, fs, q_omega=q_omega)
-    zc = z - z[:skip].mean(axis=0)
+    model = GyroArrayModel.from_noise(params, fs, q_omega=q_omega, **rate_prior(skip > 0))
+    zc = z - z[:skip].mean(axis=0) if skip else z
     avg = zc.mean(axis=1)
     order, cutoff, cutoffs, table = lowpass_study(avg, truth, fs, skip)
     outputs = {f"raw gyro {i + 1}": zc[:, i] for i in range(z.shape[1])}
     outputs["average"] = avg
     outputs["min-drift combination"] = np.asarray(optimal_combination(model, zc))
     outputs[_lowpass_name(order, cutoff, cutoffs)] = np.asarray(lowpass(avg, cutoff, fs, order))
-    rest = at_rest(z.shape[0], skip)
+    rest = at_rest(z.shape[0], skip) if skip else None
     outputs["Kalman filter"] = np.asarray(kalman_filter(model, z, at_rest=rest).omega)
     for method, name in (("weighted", "weighted-measurement"), ("track", "track-to-track")):
         outputs[f"Kalman, {name} fusion"] = np.asarray(fuse(model, z, method,
@@ -156,7 +167,7 @@ def run_holdout(z, truth, fs: float, models: dict, n_train: int, *, rest_s: floa
     - `n_train`: samples of the training part, where the filters were tuned.
     - `rest_s`: seconds at rest at the start: the baselines' offsets are each gyro's mean
       over it and the filters take a zero-rate update over it (as `run_rate_table`), and the
-      training part is scored after it.
+      training part is scored after it; 0: no rest (as `run_rate_table`).
 
     Whatever is picked against the truth is picked on the training part only: the low-pass
     order and cutoff (`lowpass_study`), like the tuning of the filters. Every output runs over
@@ -169,16 +180,16 @@ def run_holdout(z, truth, fs: float, models: dict, n_train: int, *, rest_s: floa
     truth = np.asarray(truth, dtype=np.float64)
     t_len = z.shape[0]
     skip = int(round(rest_s * fs))
-    if not 0 < skip < n_train < t_len:
-        raise ValueError(f"need 0 < rest ({skip} samples) < training part ({n_train} samples) "
-                         f"< log ({t_len} samples)")
-    zc = z - z[:skip].mean(axis=0)
+    if not (0 < skip or rest_s == 0) or not skip < n_train < t_len:
+        raise ValueError(f"need 0 < rest ({skip} samples; or exactly 0) < training part "
+                         f"({n_train} samples) < log ({t_len} samples)")
+    zc = z - z[:skip].mean(axis=0) if skip else z
     avg = zc.mean(axis=1)
     order, cutoff, cutoffs, _ = lowpass_study(avg[:n_train], truth[:n_train], fs, skip)
     outputs = {f"raw gyro {i + 1}": zc[:, i] for i in range(z.shape[1])}
     outputs["average"] = avg
     outputs[_lowpass_name(order, cutoff, cutoffs)] = np.asarray(lowpass(avg, cutoff, fs, order))
-    rest = at_rest(t_len, skip)
+    rest = at_rest(t_len, skip) if skip else None
     for name, model in models.items():
         outputs[name] = np.asarray(kalman_filter(model, z, at_rest=rest).omega)
     held = {k: score(v[n_train:], truth[n_train:], fs) for k, v in outputs.items()}

@@ -296,9 +296,10 @@ def test_common_log_conventions(tmp_path, capsys):
 
     px4 = log("px4.csv", "timestamp,gyro_rad[0],gyro_rad[1],accelerometer_m_s2[0]",
               [4000 * np.arange(n), x])
-    code, err = allan(px4, "--time", "timestamp", "--time-unit", "us")
-    assert code == 2 and "not angular rates: 'accelerometer_m_s2[0]' (acceleration by its " \
-        "name); pick the gyro columns with --columns" in err
+    code, err = allan(px4, "--time", "timestamp", "--time-unit", "us")  # the gyros, by name
+    assert code == 0 and "reading the angular-rate columns ['gyro_rad[0]', 'gyro_rad[1]'] as " \
+        "the gyros, leaving out 'accelerometer_m_s2[0]' (acceleration by its name)" in err
+    assert json.loads(out.read_text())["channels"] == ["gyro_rad[0]", "gyro_rad[1]"]
     code, err = allan(px4, "--time", "timestamp", "--time-unit", "us", "--columns",
                       "gyro_rad[0],gyro_rad[1]")
     assert code == 0 and "--units rad/s, from the name of" in err
@@ -740,6 +741,36 @@ def test_fuse_says_when_params_look_like_another_sensor_or_rate(tmp_path, capsys
                  "--columns", "g2,truth", "--out", str(tmp_path / "f2"), "--quiet"]) == 2
     assert "'g2' is fitted channel 2 but log gyro 1" in capsys.readouterr().err
     assert not (tmp_path / "f2").exists()
+
+
+def test_fuse_and_tune_score_a_log_that_starts_moving_with_rest_0(tmp_path, capsys):
+    """--rest 0: no offsets to calibrate, no zero-rate update, the first sample's rate unknown
+    to the filter. With the at-rest prior instead, the filter took the table's 30 deg/s at the
+    first sample for a common bias and kept it (RMSE 30 deg/s); now it carries the gyros'
+    offsets as the average does (0.35 and -0.21 deg/s here: the average's error is 0.07)."""
+    from gyrojax._cli import main
+
+    log, fit_json, *_ = _rate_table_files(tmp_path, 12.0, 200.0)
+    moving = tmp_path / "moving.csv"
+    data = np.loadtxt(log, delimiter=",", skiprows=1)[500:]  # the rest cut off
+    np.savetxt(moving, data, delimiter=",", header="truth,g1,g2", comments="")
+    common = ["--rate", "200", "--params", str(fit_json), "--truth", "truth", "--quiet"]
+    assert main(["fuse", str(moving), *common, "--out", str(tmp_path / "f")]) == 2
+    assert "the truth column moves during the first --rest 2 s" in capsys.readouterr().err
+    assert main(["fuse", str(moving), *common, "--rest", "0", "--out", str(tmp_path / "f")]) == 0
+    assert "--rest 0: the log has no rest period" in capsys.readouterr().err
+    scores = json.loads((tmp_path / "f" / "rate_table.json").read_text())["scores"]
+    assert scores["Kalman filter"]["rmse"] < 1.1 * scores["average"]["rmse"] < 0.1
+    assert json.loads((tmp_path / "f" / "fused.json").read_text())["rest"] == {
+        "seconds": 0.0, "zero_rate_update": False}
+    # three BFGS steps: not converged (exit 1), the outputs written all the same
+    assert main(["tune", str(moving), *common, "--rest", "0", "--max-steps", "3", "--out",
+                 str(tmp_path / "t")]) == 1
+    assert "tuning did not converge" in capsys.readouterr().err
+    doc = json.loads((tmp_path / "t" / "tune.json").read_text())
+    assert doc["rest_s"] == 0 and doc["scores"]["training_part_s"][0] == 0.0
+    held = doc["scores"]["held_out"]
+    assert held["Kalman filter, Allan-derived"]["rmse"] < 1.1 * held["average"]["rmse"]
 
 
 def test_fuse_fills_a_gap_with_masked_samples(tmp_path):
