@@ -875,6 +875,14 @@ def test_fuse_rest_is_counted_from_the_file_start_when_gaps_cut_the_log(tmp_path
     assert "--rest 1.2 s ends before the part of the log that is read" in \
         capsys.readouterr().err
     assert not (tmp_path / "c").exists()
+    # --rest 2.5: 1 s of the part read pinned in the scores too, not 2.5 s (the table moves
+    # from 3 s on: pinned there the Allan-derived filter's training-part RMSE was ~4 deg/s)
+    assert main(["tune", str(with_truth), "--time", "t", "--gaps", "longest", "--truth",
+                 "truth", "--params", str(fit_json), "--rest", "2.5", "--q-omega", "10",
+                 "--max-steps", "2", "--out", str(tmp_path / "d"), "--quiet"]) in (0, 1)
+    doc = json.loads((tmp_path / "d" / "tune.json").read_text())
+    assert doc["rest_in_part_read_s"] == 1.0 and doc["scores"]["training_part_s"][0] == 1.0
+    assert doc["scores"]["training_part"]["Kalman filter, Allan-derived"]["rmse"] < 0.5
 
 
 @pytest.mark.parametrize("command", ["fuse", "tune"])
