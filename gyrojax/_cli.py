@@ -346,6 +346,9 @@ def _column_roles(path, names, columns, args, truth=None) -> dict:
     if timed and columns is not None and roles["time"] in cols:
         raise ValueError(f"{path}: --columns includes the --time column "
                          f"{names[roles['time']]!r}")
+    if truth is not None and columns is not None and roles["truth"] in cols:
+        raise ValueError(f"{path}: --columns includes the --truth column "
+                         f"{names[roles['truth']]!r}: the truth is scored against, not fused")
     cols = [c for c in cols if c not in skip]
     if not cols:
         raise ValueError(f"{path}: no {'gyro ' if truth else ''}column besides "

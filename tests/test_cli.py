@@ -393,7 +393,8 @@ def test_channel_names_become_safe_file_names():
     (["fuse", "{log}", "--time", "t", "--truth", "t", "--params", "{params}", "--out", "{dir}"],
      "--truth and --time name the same column 't'"),
     (["tune", "{log}", "--time", "t", "--truth", "gx", "--columns", "gx", "--params", "{params}",
-      "--out", "{dir}"], "no gyro column besides the --time column 't' and the truth column"),
+      "--out", "{dir}"], "--columns includes the --truth column 'gx': the truth is scored "
+                         "against, not fused"),
     (["allan", "{log}", "--rate", "100", "--columns", "gx,1", "--json", "{out}"],
      "column 'gx' is selected twice ('gx,1')"),
     (["fuse", "{log}", "--rate", "100", "--truth", "3", "--params", "{params}", "--out", "{dir}"],
