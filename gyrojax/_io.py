@@ -362,9 +362,10 @@ def _cells(line: str, delimiter) -> list[str]:
 def _bad_csv_line(path, layout: _CsvLayout, cols) -> str:
     """Where a CSV stops being a table of numbers: file line and column of the first cell that
     is not a number, or of the first row of another width (numpy's own message counts rows in
-    two different ways)."""
+    two different ways). A NaN or inf cell before it is named too: fixing one line at a time,
+    a user should not meet the earlier one only on the next run."""
     names = layout.names
-    first_data = None
+    first_data, earlier = None, ""
     with open(path, encoding="utf-8-sig", errors="replace") as f:
         for line_no, line in enumerate(f, start=1):
             if (line_no <= layout.header_rows or not line.strip()
@@ -374,9 +375,11 @@ def _bad_csv_line(path, layout: _CsvLayout, cols) -> str:
             cells = _data_cells(line, layout.delimiter)
             if len(cells) != len(names):
                 return (f"{path}: line {line_no} has {len(cells)} column(s), the file "
-                        f"{len(names)} ({names})")
+                        f"{len(names)} ({names}){earlier}")
             for j in cols:
                 cell = cells[j]
+                if not earlier and _is_number(cell) and not math.isfinite(float(cell)):
+                    earlier = f"; line {line_no}, column {names[j]!r} before it holds {cell!r}"
                 if not _is_number(cell):
                     hint = (" (a decimal comma? write the file with decimal points)"
                             if layout.delimiter == ";" and _is_number(cell.replace(",", "."))
@@ -384,7 +387,7 @@ def _bad_csv_line(path, layout: _CsvLayout, cols) -> str:
                     if not hint and line_no == first_data:  # a column of text, likely
                         hint = " (columns of text are read only when selected: leave it out)"
                     return (f"{path}: line {line_no}, column {names[j]!r}: {cell!r} is not a "
-                            f"number{hint}")
+                            f"number{hint}{earlier}")
     return f"{path}: not a table of numbers"
 
 

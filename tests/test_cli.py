@@ -1106,6 +1106,8 @@ def test_montecarlo_bad_input_exits_cleanly_without_output(tmp_path, args, messa
     "content,message",
     [
         ("gx,gy\n1,2\n\n3,abc\n5,6\n", "line 4, column 'gy': 'abc' is not a number"),
+        ("gx,gy\n1,nan\n,3\n", "line 3, column 'gx': '' is not a number; line 2, column 'gy' "
+         "before it holds 'nan'"),
         ("1,2\n3,4\n5\n7,8\n", "line 3 has 1 column(s), the file 2"),
         ("0.1,abc\n1,2\n3,4\n", "line 1 mixes numbers and names"),
         ("gx,gx\n1,2\n3,4\n", "the header names a column twice"),
