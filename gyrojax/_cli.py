@@ -1577,7 +1577,7 @@ def _parser() -> argparse.ArgumentParser:
                         "tuning log is 200 s, or this where shorter")
     length.add_argument("--paper-length", action="store_true",
                       help="simulate the paper's full 6 h 40 min (24 M samples per axis)")
-    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     demo.add_argument("--quiet", action="store_true", help="no progress messages")
     demo.set_defaults(func=_demo)
 
@@ -1593,7 +1593,8 @@ def _parser() -> argparse.ArgumentParser:
                        "comma-separated averaging times in s")
     allan.add_argument("--confidence", type=_number, default=0.683)
     allan.add_argument("--chunk-size", type=int, help="read a .npy out of core in chunks")
-    allan.add_argument("--quiet", action="store_true")
+    allan.add_argument("--quiet", action="store_true",
+                    help="no progress on stderr (notes and errors stay)")
     allan.set_defaults(func=_allan)
 
     fit = sub.add_parser("fit", help="Allan deviation and noise-model fit of rate logs")
@@ -1611,7 +1612,8 @@ def _parser() -> argparse.ArgumentParser:
                      help="fit exactly --terms instead of selecting the supported ones")
     fit.add_argument("--chunk-size", type=int, help="read .npy logs out of core in chunks of "
                      "this many samples (automatic above 1 GiB as float64)")
-    fit.add_argument("--quiet", action="store_true")
+    fit.add_argument("--quiet", action="store_true",
+                    help="no progress on stderr (notes and errors stay)")
     fit.set_defaults(func=_fit)
 
     fuse = sub.add_parser("fuse", help="Kalman-fuse an array log into one rate")
@@ -1630,7 +1632,8 @@ def _parser() -> argparse.ArgumentParser:
                       "and the baselines' offset calibration with --truth (default: 2 with "
                       "--truth, else none)")
     fuse.add_argument("--out", required=True, help="output folder")
-    fuse.add_argument("--quiet", action="store_true")
+    fuse.add_argument("--quiet", action="store_true",
+                    help="no progress on stderr (notes and errors stay)")
     fuse.set_defaults(func=_fuse)
 
     tune = sub.add_parser("tune", help="tune the array filter's noise on a rate-table log and "
@@ -1661,12 +1664,13 @@ def _parser() -> argparse.ArgumentParser:
 
     mc = sub.add_parser("montecarlo", help="Monte-Carlo of the array filter over array sizes")
     mc.add_argument("--sizes", default="1,2,4,8,16", help="array sizes (default %(default)s)")
-    mc.add_argument("--runs", type=int, default=32, help="simulated arrays per size")
+    mc.add_argument("--runs", type=int, default=32, help="simulated arrays per size (default 32)")
     mc.add_argument("--rho", default="0", help="comma-separated correlations between gyros "
                     "(white noise and random walk), one scenario each (default 0)")
     mc.add_argument("--params", help="`gyrojax fit` JSON: the gyro to simulate (default: the "
                     "paper's AM-GYRO V02 X axis, Table 3)")
-    mc.add_argument("--channel", type=int, default=0, help="which fitted channel of --params")
+    mc.add_argument("--channel", type=int, default=0,
+                    help="which fitted channel of --params (0-based; default 0)")
     mc.add_argument("--units", default="deg/s", help="rate unit (default deg/s)")
     mc.add_argument("--rate", type=_number, default=100.0, help="sample rate in Hz (default 100)")
     mc.add_argument("--static", type=_positive, default=600.0,
@@ -1674,12 +1678,13 @@ def _parser() -> argparse.ArgumentParser:
     mc.add_argument("--rate-table", type=_positive, default=30.0,
                     help="rate-table log per run [s] (the paper's profile; default 30)")
     mc.add_argument("--tune", type=_number, default=0.0,
-                    help="also tune each size's filter on a training log this long [s]")
+                    help="also tune each size's filter on a training log this long [s] "
+                    "(default 0: no tuning)")
     mc.add_argument("--q-omega", type=_positive, help="rate random-walk PSD [unit^2/s^3] "
                     "(default: from the profile)")
-    mc.add_argument("--seed", type=int, default=0)
+    mc.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     mc.add_argument("--out", required=True, help="output folder")
-    mc.add_argument("--quiet", action="store_true")
+    mc.add_argument("--quiet", action="store_true", help="no progress on stderr (notes stay)")
     mc.set_defaults(func=_montecarlo)
     return parser
 
