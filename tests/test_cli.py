@@ -19,6 +19,13 @@ def run(*args, cwd=None):
                           text=True, env=ENV, cwd=cwd)
 
 
+def test_python_m_gyrojax_is_the_command_line():
+    res = subprocess.run([sys.executable, "-m", "gyrojax", "montecarlo", "--help"],
+                         capture_output=True, text=True, env=ENV)
+    assert res.returncode == 0 and "usage: gyrojax montecarlo" in res.stdout
+    assert "simulated arrays per size (default 32)" in res.stdout
+
+
 def test_demo_writes_plot_and_json(tmp_path):
     out = tmp_path / "demo"
     res = run("demo", "--out", str(out), "--duration", "120")
