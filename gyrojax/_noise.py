@@ -36,6 +36,10 @@ def _as_f64(x):
         raise TypeError(f"NoiseParams fields are numbers or arrays of numbers, got {x!r}") from None
 
 
+def _g4(x) -> str:
+    return f"{x:.4g}"
+
+
 class NoiseParams(eqx.Module):
     """Coefficients of the gyro noise model, in the data's rate unit `u` and seconds.
 
@@ -58,6 +62,16 @@ class NoiseParams(eqx.Module):
     K: Float[Array, " *gyro"] = eqx.field(default=0.0, converter=_as_f64)
     R: Float[Array, " *gyro"] = eqx.field(default=0.0, converter=_as_f64)
     f0: Float[Array, " *gyro"] = eqx.field(default=math.inf, converter=_as_f64)
+
+    def __repr__(self) -> str:
+        """The values (equinox's own repr shows only `f64[]`), shapes alone under a trace."""
+        values = [concrete(getattr(self, f)) for f in FIELDS]
+        if any(v is None for v in values):
+            return super().__repr__()
+        shown = [f"{f}={v.item():.4g}" if v.ndim == 0 else
+                 f"{f}={np.array2string(v, separator=', ', formatter={'float_kind': _g4})}"
+                 for f, v in zip(FIELDS, values)]
+        return f"NoiseParams({', '.join(shown)})"
 
     @property
     def shape(self) -> tuple[int, ...]:

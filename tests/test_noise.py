@@ -181,3 +181,13 @@ def test_traced_params_are_not_checked():
     """Under jit the values are unknown: the checks let tracers through."""
     f = jax.jit(lambda n: gj.avar_model(gj.NoiseParams(N=n), jnp.array([1.0, 4.0])))
     np.testing.assert_allclose(f(2.0), [4.0, 1.0])
+
+
+def test_noise_params_print_their_values():
+    """A notebook's `print(params)` shows numbers (equinox's repr shows only f64[]), and under
+    a trace, where there are none, the shapes."""
+    p = gj.NoiseParams(N=np.array([0.01, 0.0234567]), K=2e-5)
+    assert repr(p) == "NoiseParams(Q=0, N=[0.01, 0.02346], B=0, K=2e-05, R=0, f0=inf)"
+    seen = []
+    jax.jit(lambda q: seen.append(repr(q)) or q.N)(p)
+    assert seen == ["NoiseParams(Q=f64[], N=f64[2], B=f64[], K=f64[], R=f64[], f0=f64[])"]
