@@ -1743,12 +1743,11 @@ def _check_outputs(args):
         if above is not None and not above.is_dir():
             raise ValueError(f"--{opt} {path}: {above} is a file, not a folder")
         if above is not None and not _special(path):
+            written_in = path if folder and path.is_dir() else above
             try:  # a read-only folder is found now, not after the work
-                tempfile.TemporaryFile(dir=os.path.realpath(
-                    path if folder and path.is_dir() else above)).close()
+                tempfile.TemporaryFile(dir=os.path.realpath(written_in)).close()
             except OSError as e:
-                raise ValueError(f"--{opt} {raw}: cannot write in "
-                                 f"{path if folder and path.is_dir() else above} "
+                raise ValueError(f"--{opt} {raw}: cannot write in {written_in} "
                                  f"({e.strerror or e})") from None
 
 
