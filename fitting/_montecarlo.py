@@ -42,6 +42,7 @@ from gyrojax import GyroArrayModel, NoiseParams, allan_variance, fused_noise, ra
 from gyrojax._args import check_fs, real, whole
 from gyrojax._kalman import _filter_scan, _make_update, pinned_covariance, rest_gain
 from gyrojax._noise import check_params
+from gyrojax._rate_experiment import at_rest as rest_flags
 from gyrojax._simulate import _simulate, correlation_factor
 
 from ._allan_fit import AllanFit, fit_allan
@@ -295,7 +296,7 @@ def _make_chunk(p_sim, fs, n_static, truth, white_l, rrw_l, flicker, diagonal_r,
 
     # the filters know the rate-table log's rest (a zero-rate update); the static logs are
     # filtered without one, as their output's Allan variance is the fused noise to measure
-    table_rest = (jnp.arange(truth.shape[0]) < rest) if rest > 0 else None
+    table_rest = rest_flags(truth.shape[0], rest)
 
     def rmse(est):  # (T, runs) -> (runs,)
         e = (est - truth[:, None])[rest:]
@@ -425,7 +426,7 @@ def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
                                                           K=np.full(n, rrw0)),
                                               fs, q_omega, corr_white=c, corr_rrw=c)
             res = tune_filter(start, train_truth[:, None] + np.asarray(noise), train_truth,
-                              burn_in=rest, at_rest=np.arange(train_truth.size) < rest)
+                              burn_in=rest, at_rest=rest_flags(train_truth.size, rest))
             tm = res.model
             tuned_q[j] = float(tm.q_omega)
             tuned_k[j] = float(np.mean(np.asarray(tm.K))) / rrw0

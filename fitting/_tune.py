@@ -278,12 +278,12 @@ def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking
       fixes the scale), or "combined" (nll + `combined_weight` x tracking / its start value).
     - `at_rest`: optional (T,) booleans where the table is known to be at rest: the filter
       takes its zero-rate update there (as `kalman_filter`), in the loss as in use.
+    - `verbose`: print the loss as it goes (on stderr).
 
     BFGS minimises the loss plus a weak log-normal prior centred on the start,
     `PRIOR_WEIGHT` x sum (ln value - ln start)^2: directions the log does not constrain stay
     at their start values instead of drifting along the flat loss. `history` and the
     identifiability analysis use the loss alone.
-    - `verbose`: print the loss as it goes (on stderr).
     """
     import sys
 

@@ -1271,7 +1271,7 @@ def _tune_and_score(z, truth, fs, params, *, q_omega, loss, holdout, rest_s, bur
     say(f"tuning on {n_train:,} samples ({n_train / fs:g} s; loss {loss!r}, burn-in "
         f"{burn / fs:g} s), q_omega start {q_omega:.4g} ({unit})^2/s^3, {q_source}")
     res = tune_filter(start, z[:n_train], truth[:n_train], loss, burn_in=burn,
-                      at_rest=rx.at_rest(n_train, skip) if skip else None,
+                      at_rest=rx.at_rest(n_train, skip),
                       max_steps=max_steps, verbose=verbose)
     say(f"  {_short_status(res.status)} after {res.steps} BFGS steps "
         f"({len(res.loss_history)} loss evaluations) in {res.seconds:.1f} s; scoring on the "

@@ -52,10 +52,16 @@ def default_q_omega(z, fs: float, params: NoiseParams) -> float:
     return q_omega_from_data(z, fs, float(np.mean(np.asarray(probe.N) ** 2) * fs / z.shape[1]))
 
 
-def at_rest(t_len: int, n_rest: int) -> np.ndarray:
+def at_rest(t_len: int, n_rest: int) -> np.ndarray | None:
     """The filters' zero-rate flags for a log of `t_len` samples that starts with `n_rest` at
-    rest (`kalman_filter`'s `at_rest`)."""
-    return np.arange(t_len) < n_rest
+    rest (`kalman_filter`'s `at_rest`); None without a rest (no zero-rate update)."""
+    return np.arange(t_len) < n_rest if n_rest > 0 else None
+
+
+def _offsets_removed(z, skip: int):
+    """The baselines' offset calibration: each gyro's mean over the rest subtracted (nothing
+    to calibrate on without one)."""
+    return z - z[:skip].mean(axis=0) if skip else z
 
 
 def score(estimate, truth, fs: float, skip: int = 0) -> dict:
@@ -120,14 +126,14 @@ def run_rate_table(z, truth, fs: float, params: NoiseParams, *, q_omega: float |
     if q_omega is None:
         q_omega = default_q_omega(z, fs, params)
     model = GyroArrayModel.from_noise(params, fs, q_omega=q_omega, **rate_prior(skip > 0))
-    zc = z - z[:skip].mean(axis=0) if skip else z
+    zc = _offsets_removed(z, skip)
     avg = zc.mean(axis=1)
     order, cutoff, cutoffs, table = lowpass_study(avg, truth, fs, skip)
     outputs = {f"raw gyro {i + 1}": zc[:, i] for i in range(z.shape[1])}
     outputs["average"] = avg
     outputs["min-drift combination"] = np.asarray(optimal_combination(model, zc))
     outputs[_lowpass_name(order, cutoff, cutoffs)] = np.asarray(lowpass(avg, cutoff, fs, order))
-    rest = at_rest(z.shape[0], skip) if skip else None
+    rest = at_rest(z.shape[0], skip)
     outputs["Kalman filter"] = np.asarray(kalman_filter(model, z, at_rest=rest).omega)
     for method, name in (("weighted", "weighted-measurement"), ("track", "track-to-track")):
         outputs[f"Kalman, {name} fusion"] = np.asarray(fuse(model, z, method,
@@ -183,13 +189,13 @@ def run_holdout(z, truth, fs: float, models: dict, n_train: int, *, rest_s: floa
     if not (0 < skip or rest_s == 0) or not skip < n_train < t_len:
         raise ValueError(f"need 0 < rest ({skip} samples; or exactly 0) < training part "
                          f"({n_train} samples) < log ({t_len} samples)")
-    zc = z - z[:skip].mean(axis=0) if skip else z
+    zc = _offsets_removed(z, skip)
     avg = zc.mean(axis=1)
     order, cutoff, cutoffs, _ = lowpass_study(avg[:n_train], truth[:n_train], fs, skip)
     outputs = {f"raw gyro {i + 1}": zc[:, i] for i in range(z.shape[1])}
     outputs["average"] = avg
     outputs[_lowpass_name(order, cutoff, cutoffs)] = np.asarray(lowpass(avg, cutoff, fs, order))
-    rest = at_rest(t_len, skip) if skip else None
+    rest = at_rest(t_len, skip)
     for name, model in models.items():
         outputs[name] = np.asarray(kalman_filter(model, z, at_rest=rest).omega)
     held = {k: score(v[n_train:], truth[n_train:], fs) for k, v in outputs.items()}
