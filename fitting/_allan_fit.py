@@ -29,6 +29,7 @@ independent) could weigh the long taus wrongly for every candidate and drop a tr
 """
 
 import dataclasses
+import functools
 import itertools
 import math
 
@@ -171,7 +172,13 @@ def _solve_one(start, anchor, mask, y, w, d: _Design):
     r = _fit_residuals(theta, mask, y, w, d)
     jac = jax.jacfwd(lambda t: _fit_residuals(t, mask, y, w, d))(theta)
     ok = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(r))
-    return theta, jnp.sum(r * r), r, jac, ok, sol.result == optx.RESULTS.max_steps_reached
+    return theta, jnp.sum(r * r), r, jac, ok, _at_step_limit(sol)
+
+
+def _at_step_limit(sol) -> Array:
+    # not RESULTS.max_steps_reached, which optimistix inherits from lineax (a linear solve's):
+    # it never matched, so no solve was continued and every one at the limit was discarded
+    return sol.result == optx.RESULTS.nonlinear_max_steps_reached
 
 
 def _continue_passes(out, anchor, problem, solve, n_more):
@@ -308,6 +315,8 @@ def _interval(theta, cov, active, z):
 # profile points either side of the estimate, in units of the Wald half-width z * sd: dense
 # where a quadratic profile crosses (at 1), sparse out to where a term is nearly unresolved
 _PROFILE_STEPS = np.array([0.25, 0.5, 0.75, 0.9, 1.0, 1.1, 1.25, 1.5, 2.0, 3.0, 5.0, 8.0])
+_REFINE = 6  # profile points added inside a wide gap where the crossing fell
+_PROFILE_SD_CAP = 1.0  # ln units: the grid then reaches a factor e^(8 z) = 6e6 either side
 
 
 def _profile_intervals(theta, cov, mask, y, w, d, chi2, dof, z):
@@ -324,48 +333,90 @@ def _profile_intervals(theta, cov, mask, y, w, d, chi2, dof, z):
     kept = [i for i in range(5) if active[i]]
     if not kept:
         return lo, hi
-    half = z * np.sqrt(np.clip(np.diagonal(cov), 1e-12, None))
-    offsets = np.concatenate([-_PROFILE_STEPS[::-1], _PROFILE_STEPS])
-    thetas, holds = [], []
-    for i in kept:
-        hold = np.zeros(6)
-        hold[i] = 1.0
-        for o in offsets:
+    # a term that collapsed towards 0 is flat in ln value (sd in the hundreds): its grid is
+    # spaced as if its sd were _PROFILE_SD_CAP, or every point would lie beyond exp's range
+    half = z * np.clip(np.sqrt(np.clip(np.diagonal(cov), 0.0, None)), 1e-6, _PROFILE_SD_CAP)
+
+    def profile(points):  # [(term, signed offset in half-widths)] -> excess chi^2 at each
+        thetas, holds = [], []
+        for i, o in points:
             t0 = theta.copy()
             t0[i] += o * half[i]
             thetas.append(t0)
-            holds.append(hold)
-    prof = _profile_batch(thetas, holds, [mask] * len(thetas), y, w, d)
+            holds.append(np.eye(6)[i])
+        row = _profile_batch(thetas, holds, [mask] * len(thetas), y, w, d) - chi2
+        return np.where(np.isfinite(row), row, np.inf)
+
     crit = z * z * max(1.0, chi2 / dof)
-    n = len(_PROFILE_STEPS)
-    for row, i in zip(prof.reshape(len(kept), -1), kept):
-        excess = np.where(np.isfinite(row), row - chi2, np.inf)
-        for side, sign, bounds in ((excess[:n][::-1], -1.0, lo), (excess[n:], 1.0, hi)):
-            step = _first_crossing(side, _PROFILE_STEPS, crit, origin=0.0)
-            if step is None:
-                bounds[i] = -np.inf if sign < 0 else theta[i] + _PROFILE_STEPS[-1] * half[i]
-            else:
-                bounds[i] = theta[i] + sign * step * half[i]
+    sides = [(i, sign) for i in kept for sign in (-1.0, 1.0)]
+    excess = profile([(i, sign * s) for i, sign in sides for s in _PROFILE_STEPS])
+    grids = {side: (_PROFILE_STEPS, e) for side, e in zip(sides, excess.reshape(len(sides), -1))}
+    # a crossing in one of the grid's wide gaps (a steep, far from quadratic profile: a term
+    # seen in the last few taus, or one that collapsed) is placed again from _REFINE points
+    # inside the gap
+    gaps = {}
+    for side, (steps, e) in grids.items():
+        cross = np.flatnonzero(e > crit)
+        if cross.size and np.isfinite(e[cross[0]]):
+            s0 = 0.0 if cross[0] == 0 else steps[cross[0] - 1]
+            if steps[cross[0]] - s0 > 0.2:
+                gaps[side] = np.linspace(s0, steps[cross[0]], _REFINE + 2)[1:-1]
+    if gaps:
+        fine = profile([(i, sign * s) for (i, sign), pts in gaps.items() for s in pts])
+        for k, (side, pts) in enumerate(gaps.items()):
+            steps, e = grids[side]
+            order = np.argsort(np.concatenate([steps, pts]))
+            grids[side] = (np.concatenate([steps, pts])[order],
+                           np.concatenate([e, fine[k * _REFINE:(k + 1) * _REFINE]])[order])
+    for (i, sign), (steps, e) in grids.items():
+        bounds = lo if sign < 0 else hi
+        step = _first_crossing(e, steps, crit, origin=0.0)
+        if step is None:
+            bounds[i] = -np.inf if sign < 0 else theta[i] + steps[-1] * half[i]
+        else:
+            bounds[i] = theta[i] + sign * step * half[i]
     return lo, hi
 
 
 def _first_crossing(excess, steps, crit, origin):
     """Where a profile's excess chi-square (at increasing `steps`) first rises above `crit`,
-    interpolated linearly from the step before, or from `origin` (excess 0 there) when the
-    first step already crosses; None when it never does."""
+    interpolated from the step before, or from `origin` (excess 0 there) when the first step
+    already crosses; None when it never does. The interpolation is linear in sqrt(excess),
+    the signed-root profile, which is exact for a quadratic profile; linear in the excess
+    itself, a steeply convex one (a collapsed term's, rising 0.9 -> 53 over 2 ln units)
+    put the bound 0.4 ln units short. A step whose refit failed (excess inf) counts as
+    crossed at that step itself: no evidence puts the bound closer."""
     bad = np.flatnonzero(excess > crit)
     if bad.size == 0:
         return None
     j = bad[0]
+    if not np.isfinite(excess[j]):
+        return steps[j]
     s0, e0 = (origin, 0.0) if j == 0 else (steps[j - 1], max(excess[j - 1], 0.0))
-    return s0 + (steps[j] - s0) * (crit - e0) / (excess[j] - e0)
+    r0, r1 = math.sqrt(e0), math.sqrt(excess[j])
+    return s0 + (steps[j] - s0) * (math.sqrt(crit) - r0) / (r1 - r0)
 
 
 # channels x (candidates x starts): one compile fits every channel and every candidate
 _solve_nested = eqx.filter_jit(jax.vmap(jax.vmap(_solve_one, in_axes=(0, 0, 0, None, None,
                                                                       None)),
                                         in_axes=(0, 0, None, 0, 0, None)))
-_solve_flat = eqx.filter_jit(jax.vmap(_solve_one, in_axes=(0, 0, 0, 0, 0, None)))
+
+
+@eqx.filter_jit
+@functools.partial(jax.vmap, in_axes=(0, 0, 0, 0, None))
+def _residuals_and_jacobian(theta, mask, y, w, d: _Design):
+    return (_fit_residuals(theta, mask, y, w, d),
+            jax.jacfwd(lambda t: _fit_residuals(t, mask, y, w, d))(theta))
+
+
+def _solve_flat(start, anchor, mask, y, w, d):
+    """Further passes of `_solve_one` for a batch of problems: the held-term pass with
+    nothing held (one compiled solver for these and every profile), then the residuals and
+    Jacobian."""
+    theta, chi2, ok, more = _profile(start, anchor, jnp.zeros_like(start), mask, y, w, d)
+    r, jac = _residuals_and_jacobian(theta, mask, y, w, d)
+    return theta, chi2, r, jac, ok, more
 
 
 def _solve_all(theta0, masks, y, w, d):
@@ -681,13 +732,14 @@ def _upper_bounds(theta, mask, requested, y, w, d, chi2, dof, z, start, high) ->
 
 def _holding_pass(start, anchor, hold, mask, y, w, d):
     """One pass of the fit with the coordinates where `hold` is 1 held at anchor's values:
-    (last iterate, chi^2, stopped at the step limit)."""
+    (last iterate, chi^2, converged, stopped at the step limit)."""
     def res(t, args):
         return _residuals(jnp.where(hold > 0.5, anchor, t), (mask, anchor, y, w, d))
 
     sol = optx.least_squares(res, _SOLVER, start, max_steps=_STEPS, throw=False)
     r = _fit_residuals(jnp.where(hold > 0.5, anchor, sol.value), mask, y, w, d)
-    return sol.value, jnp.sum(r * r), sol.result == optx.RESULTS.max_steps_reached
+    ok = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(r))
+    return sol.value, jnp.sum(r * r), ok, _at_step_limit(sol)
 
 
 def _fit_holding(theta0, hold, mask, y, w, d):
@@ -696,34 +748,38 @@ def _fit_holding(theta0, hold, mask, y, w, d):
     the fit itself goes through `_profile_batch`)."""
     start = theta0
     for _ in range(_PASSES):
-        start, chi2, more = _holding_pass(start, theta0, hold, mask, y, w, d)
+        start, chi2, _, more = _holding_pass(start, theta0, hold, mask, y, w, d)
         if not bool(more):
             break
     return chi2
 
 
-_profile = eqx.filter_jit(jax.vmap(_holding_pass, in_axes=(0, 0, 0, 0, None, None, None)))
+# every problem its own weights: one compiled solver for the profiles and for the fit's
+# continued passes (which mix channels)
+_profile = eqx.filter_jit(jax.vmap(_holding_pass, in_axes=(0, 0, 0, 0, 0, 0, None)))
 
 
 def _profile_batch(thetas, holds, masks, y, w, d) -> np.ndarray:
     """What `_fit_holding` gives, for a list of problems, in batches of _FLAT_BATCH (the
     last padded by repeating the first problem, dropped after), so that every profile of a
     fit shares one compiled shape (two sizes cost 4 s more compiling); the first pass on all,
-    further ones on the problems still running."""
+    further ones on the problems still running. `y` and `w` are one channel's, or lists
+    with one per problem."""
     n = len(thetas)
     pad = (-n) % _FLAT_BATCH
-    thetas, holds, masks = (np.array(list(a) + [a[0]] * pad) for a in (thetas, holds, masks))
-    parts = [_profile(*(jnp.asarray(a[lo:lo + _FLAT_BATCH]) for a in (thetas, thetas, holds,
-                                                                       masks)), y, w, d)
+    if np.ndim(y) == 2:
+        y, w = [y] * n, [w] * n
+    per = [np.array(list(a) + [a[0]] * pad) for a in (thetas, holds, masks, y, w)]
+    parts = [_profile(*(jnp.asarray(a[lo:lo + _FLAT_BATCH]) for a in (per[0], *per)), d)
              for lo in range(0, n + pad, _FLAT_BATCH)]
     out = [np.concatenate([np.asarray(p[k]) for p in parts]) for k in range(len(parts[0]))]
     out[-1][n:] = False  # the padding is never continued
 
     def problem(key):
         (i,) = key
-        return jnp.asarray(holds[i]), jnp.asarray(masks[i]), y, w, d
+        return (*(jnp.asarray(a[i]) for a in per[1:]), d)
 
-    return _continue_passes(out, thetas, problem, _profile, _PASSES - 1)[1][:n]
+    return _continue_passes(out, per[0], problem, _profile, _PASSES - 1)[1][:n]
 
 
 def _f0_lower_bound(theta, mask, y, w, d, chi2_plateau, confidence, tau, fs):

@@ -64,6 +64,41 @@ def test_forced_terms_are_all_fitted(arw_rrw_log):
     assert fit.terms == ("N", "B", "K")
 
 
+def test_forced_terms_the_log_lacks_collapse_under_a_likelihood_ratio_bound(arw_rrw_log,
+                                                                           monkeypatch):
+    """Forced terms the log has none of (quantization and a ramp on white noise plus a random
+    walk) converge near 0, each with an upper bound where its profile chi-square is z^2 above
+    the fit's, to within 5% in value (such a profile is steep: its chi-square rises by 1 to
+    50 per unit of ln value). Such a term
+    drifts to 0 along a flat direction: its solves used to stop at the step limit and be
+    discarded ("no candidate model converged"), and a collapsed term's bound was its
+    estimate."""
+    _, av = arw_rrw_log
+    seen = []
+    original = F._profile_intervals
+
+    def spy(theta, cov, mask, y, w, d, chi2, dof, z):
+        lo, hi = original(theta, cov, mask, y, w, d, chi2, dof, z)
+        seen.append((theta, mask, y, w, d, chi2, max(1.0, chi2 / dof) * z * z, hi))
+        return lo, hi
+
+    monkeypatch.setattr(F, "_profile_intervals", spy)
+    fit = fitting.fit_allan(av.channel(0), terms=("Q", "N", "K", "R"), select=False)
+    assert fit.status == "success" and fit.terms == ("Q", "N", "K", "R")
+    (theta, mask, y, w, d, chi2, crit, hi), = seen
+    for name in ("Q", "R"):
+        i = F.TERMS.index(name)
+        assert float(getattr(fit.ci_low, name)) == 0.0
+        assert float(getattr(fit.params, name)) < float(getattr(fit.ci_high, name)) < np.inf
+        excess = []
+        for end in (hi[i] - 0.05, hi[i] + 0.05):
+            t0 = theta.copy()
+            t0[i] = end
+            excess.append(float(F._fit_holding(jnp.asarray(t0), jnp.asarray(np.eye(6)[i]),
+                                               jnp.asarray(mask), y, w, d)) - chi2)
+        assert excess[0] < crit < excess[1], (name, excess, crit)
+
+
 def test_residual_gradients_match_finite_differences():
     tau = jnp.logspace(-2, 3, 30)
     d = F._design(tau, FS, True)
