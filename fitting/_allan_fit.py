@@ -763,13 +763,11 @@ def _profile_batch(thetas, holds, masks, y, w, d) -> np.ndarray:
     """What `_fit_holding` gives, for a list of problems, in batches of _FLAT_BATCH (the
     last padded by repeating the first problem, dropped after), so that every profile of a
     fit shares one compiled shape (two sizes cost 4 s more compiling); the first pass on all,
-    further ones on the problems still running. `y` and `w` are one channel's, or lists
-    with one per problem."""
+    further ones on the problems still running. All share one channel's `y` and `w` (the
+    solver takes them per problem, as the fit's continued passes mix channels)."""
     n = len(thetas)
     pad = (-n) % _FLAT_BATCH
-    if np.ndim(y) == 2:
-        y, w = [y] * n, [w] * n
-    per = [np.array(list(a) + [a[0]] * pad) for a in (thetas, holds, masks, y, w)]
+    per = [np.array(list(a) + [a[0]] * pad) for a in (thetas, holds, masks, [y] * n, [w] * n)]
     parts = [_profile(*(jnp.asarray(a[lo:lo + _FLAT_BATCH]) for a in (per[0], *per)), d)
              for lo in range(0, n + pad, _FLAT_BATCH)]
     out = [np.concatenate([np.asarray(p[k]) for p in parts]) for k in range(len(parts[0]))]
