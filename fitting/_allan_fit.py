@@ -29,7 +29,6 @@ independent) could weigh the long taus wrongly for every candidate and drop a tr
 """
 
 import dataclasses
-import functools
 import itertools
 import math
 
@@ -163,14 +162,18 @@ _PASSES = 4
 _FLAT_BATCH = 64
 
 
+def _residuals_and_jacobian(theta, mask, y, w, d: _Design):
+    return (_fit_residuals(theta, mask, y, w, d),
+            jax.jacfwd(lambda t: _fit_residuals(t, mask, y, w, d))(theta))
+
+
 def _solve_one(start, anchor, mask, y, w, d: _Design):
     """One pass from `start` (the weak prior centred on `anchor`): the solution, chi^2,
     residuals, Jacobian, converged, and whether it stopped at the step limit."""
     sol = optx.least_squares(_residuals, _SOLVER, start, args=(mask, anchor, y, w, d),
                              max_steps=_STEPS, throw=False)
     theta = sol.value
-    r = _fit_residuals(theta, mask, y, w, d)
-    jac = jax.jacfwd(lambda t: _fit_residuals(t, mask, y, w, d))(theta)
+    r, jac = _residuals_and_jacobian(theta, mask, y, w, d)
     ok = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(r))
     return theta, jnp.sum(r * r), r, jac, ok, _at_step_limit(sol)
 
@@ -402,12 +405,8 @@ _solve_nested = eqx.filter_jit(jax.vmap(jax.vmap(_solve_one, in_axes=(0, 0, 0, N
                                                                       None)),
                                         in_axes=(0, 0, None, 0, 0, None)))
 
-
-@eqx.filter_jit
-@functools.partial(jax.vmap, in_axes=(0, 0, 0, 0, None))
-def _residuals_and_jacobian(theta, mask, y, w, d: _Design):
-    return (_fit_residuals(theta, mask, y, w, d),
-            jax.jacfwd(lambda t: _fit_residuals(t, mask, y, w, d))(theta))
+_residuals_and_jacobians = eqx.filter_jit(jax.vmap(_residuals_and_jacobian,
+                                                   in_axes=(0, 0, 0, 0, None)))
 
 
 def _solve_flat(start, anchor, mask, y, w, d):
@@ -415,7 +414,7 @@ def _solve_flat(start, anchor, mask, y, w, d):
     nothing held (one compiled solver for these and every profile), then the residuals and
     Jacobian."""
     theta, chi2, ok, more = _profile(start, anchor, jnp.zeros_like(start), mask, y, w, d)
-    r, jac = _residuals_and_jacobian(theta, mask, y, w, d)
+    r, jac = _residuals_and_jacobians(theta, mask, y, w, d)
     return theta, chi2, r, jac, ok, more
 
 
