@@ -174,14 +174,15 @@ def _solve_one(start, anchor, mask, y, w, d: _Design):
                              max_steps=_STEPS, throw=False)
     theta = sol.value
     r, jac = _residuals_and_jacobian(theta, mask, y, w, d)
+    return theta, jnp.sum(r * r), r, jac, *_outcome(sol, r)
+
+
+def _outcome(sol, r) -> tuple[Array, Array]:
+    """(converged with finite residuals, stopped at the step limit) of one solve."""
     ok = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(r))
-    return theta, jnp.sum(r * r), r, jac, ok, _at_step_limit(sol)
-
-
-def _at_step_limit(sol) -> Array:
     # not RESULTS.max_steps_reached, which optimistix inherits from lineax (a linear solve's):
     # it never matched, so no solve was continued and every one at the limit was discarded
-    return sol.result == optx.RESULTS.nonlinear_max_steps_reached
+    return ok, sol.result == optx.RESULTS.nonlinear_max_steps_reached
 
 
 def _continue_passes(out, anchor, problem, solve, n_more):
@@ -737,8 +738,7 @@ def _holding_pass(start, anchor, hold, mask, y, w, d):
 
     sol = optx.least_squares(res, _SOLVER, start, max_steps=_STEPS, throw=False)
     r = _fit_residuals(jnp.where(hold > 0.5, anchor, sol.value), mask, y, w, d)
-    ok = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(r))
-    return sol.value, jnp.sum(r * r), ok, _at_step_limit(sol)
+    return sol.value, jnp.sum(r * r), *_outcome(sol, r)
 
 
 def _fit_holding(theta0, hold, mask, y, w, d):
