@@ -21,7 +21,7 @@ _CACHE = os.environ["JAX_COMPILATION_CACHE_DIR"]
 if os.environ.get("PYTEST_XDIST_WORKER"):
     _CACHE = os.path.join(_CACHE, os.environ["PYTEST_XDIST_WORKER"])
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
-os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs",
                   float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
