@@ -132,26 +132,17 @@ def _log_avar(theta, mask, d: _Design):
     return jnp.log(avar)
 
 
-@jax.jit
-def _observations(ln_avar, edf):
-    """y of the residuals: (ln avar, bias, sd) per tau, from the measured ln AVAR and the EDF.
+def _fit_residuals(theta, mask, y, w, d: _Design):
+    """Whitened residuals of ln AVAR. y = (ln avar, edf) per tau; w whitens their correlation.
 
     ln of a chi^2_nu / nu variable has mean psi(nu/2) - ln(nu/2) and variance psi'(nu/2): at
     the long taus (few degrees of freedom) the log-AVAR is biased low (by 0.37 at nu = 3), not
-    just noisier, and leaving that out biases the long-tau terms (K, R) low. Both depend on the
-    data alone, so they are computed here once: inside the solvers' loops, psi and psi' cost
-    more than the model itself.
+    just noisier, and leaving that out biases the long-tau terms (K, R) low.
     """
-    half = 0.5 * edf
+    half = 0.5 * y[1]
     bias = digamma(half) - jnp.log(half)
     sd = jnp.sqrt(polygamma(1, half))
-    return jnp.stack([ln_avar, bias, sd], axis=-2)
-
-
-def _fit_residuals(theta, mask, y, w, d: _Design):
-    """Whitened residuals of ln AVAR. y = `_observations(ln avar, edf)`, (3, n_tau); w whitens
-    the estimates' correlation."""
-    return w @ ((_log_avar(theta, mask, d) + y[1] - y[0]) / y[2])
+    return w @ ((_log_avar(theta, mask, d) + bias - y[0]) / sd)
 
 
 def _residuals(theta, args):
@@ -492,7 +483,7 @@ def _bucket(n_tau: int) -> int:
 
 
 def _pad_y(y, n_pad):
-    """(..., 3, n_tau) -> (..., 3, n_pad), the last tau's values repeated (kept finite; their
+    """(..., 2, n_tau) -> (..., 2, n_pad), the last tau's values repeated (kept finite; their
     weight is zero)."""
     return np.pad(y, [(0, 0)] * (y.ndim - 1) + [(0, n_pad - y.shape[-1])], mode="edge")
 
@@ -532,7 +523,7 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
         return dict(best=best, bic=bic, theta=theta, chi2=chi2, ok=ok, r=r, jac=jac)
 
     # Stage 1: each tau on its own, with the EDF of the measured curve's noise type.
-    y = jnp.asarray(_pad_y(np.asarray(_observations(np.log(avar), edf)), n_pad))  # (C, 3, n_pad)
+    y = jnp.asarray(_pad_y(np.stack([np.log(avar), edf], axis=1), n_pad))  # (C, 2, n_pad)
     w_diag = jnp.asarray(_pad_w(np.broadcast_to(np.eye(n_tau), (n_ch, n_tau, n_tau)), n_pad))
     first = run(w_diag, y, theta0)
     all_masks_np = np.asarray(all_masks)
@@ -576,7 +567,7 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
             _, edf_model, cov_ln = estimator_covariance(p1, tau * fs, allan.n_samples, fs)
             w_c, logdet = _whitening(np.asarray(cov_ln), np.asarray(edf_model))
             weights[c] = (_pad_w(w_c, n_pad),
-                          _pad_y(np.asarray(_observations(np.log(avar[c]), edf_model)), n_pad),
+                          _pad_y(np.stack([np.log(avar[c]), np.asarray(edf_model)]), n_pad),
                           logdet)
         w_gls, y_gls, logdet = zip(*weights)
         for c in range(n_ch):

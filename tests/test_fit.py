@@ -105,7 +105,7 @@ def test_residual_gradients_match_finite_differences():
     mask = jnp.ones(6)
     theta = jnp.log(jnp.array([1e-4, 0.02, 3e-3, 1e-4, 1e-6, 0.3]))
     ln_avar = F._log_avar(theta, mask, d) + 0.01 * jnp.sin(jnp.arange(30.0))
-    y = F._observations(ln_avar, jnp.geomspace(1e5, 2.0, 30))  # from ln AVAR and EDF per tau
+    y = jnp.stack([ln_avar, jnp.geomspace(1e5, 2.0, 30)])  # (ln AVAR, EDF) per tau
     w = jnp.eye(30)
     args = (mask, theta, y, w, d)
     jac = jax.jacfwd(F._residuals)(theta, args)
