@@ -1,11 +1,14 @@
 """Report-ready figures (matplotlib's Agg canvas: no windows, no global pyplot state)."""
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
 
 from . import units
 from ._noise import NoiseParams, avar_model, avar_terms
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 _TERM_STYLE = {
     "Q": ("quantization", "tab:purple"),
@@ -39,7 +42,7 @@ def _model_params(params):
 
 def plot_allan(allan, params=None, *, unit: str = "deg/s", display_unit: str = "deg/h",
                names=None, title: str | None = None, model_fs: float | None = None,
-               notes=None, model_label: str = "model") -> Figure:
+               notes=None, model_label: str = "model") -> "Figure":
     """Log-log Allan deviation per channel with confidence bars, and optionally a noise model.
 
     **Arguments:**
@@ -61,6 +64,11 @@ def plot_allan(allan, params=None, *, unit: str = "deg/s", display_unit: str = "
                          f"{n_ch}-channel `allan` (or scalars)")
     names = names or [f"channel {i}" for i in range(n_ch)]
     scale = units.convert_rate(1.0, unit, display_unit)
+    # imported here, as the other figures do: matplotlib adds 0.35 s to `import gyrojax`,
+    # which every CLI call and every run that never plots would pay
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
     fig = Figure(figsize=(6.4 * n_ch, 5.0), layout="constrained")
     FigureCanvasAgg(fig)
     axes = fig.subplots(1, n_ch, squeeze=False)[0]
