@@ -1,8 +1,11 @@
 """Speed of the array Kalman filter against dynamax and filterpy on identical matrices and data.
 
-For N = 2 and N = 16 gyros and T steps (default 10^6): our full filter, our steady-state
-filter, dynamax `lgssm_filter`, filterpy's `KalmanFilter` (on the first 10^4 steps: it runs at
-tens of microseconds per step), and a bare fixed-gain `lax.scan` recursion as the floor. All
+For N = 2 and N = 16 gyros and T steps (default 10^6): our full filter (as it runs by
+default: the covariance recursion until its gain settles in float64, then that gain; the row
+says at which step it switched), the same filter with the recursion run to every step
+(`converged_gain=False`), our steady-state filter, dynamax `lgssm_filter`, filterpy's
+`KalmanFilter` (on the first 10^4 steps: it runs at tens of microseconds per step), and a bare
+fixed-gain `lax.scan` recursion as the floor. All
 JAX timings are the second call (compiled), blocked until ready. Then a vmapped batch: 1000
 arrays x 10^4 steps through one compiled filter, against a Python loop over dynamax.
 The full filter's rate is checked against dynamax's on the same data before timing.
@@ -86,6 +89,11 @@ def main():
         theirs = np.asarray(dyn_filter(z[:check])[:, n])
         agree = np.max(np.abs(ours - theirs)) / np.std(theirs)
         t_full = _time(lambda zz: gj.kalman_filter(model, zz).omega, z)
+        switched = int(gj.kalman_filter(model, z).converged_at)
+        t_every = _time(lambda zz: gj.kalman_filter(model, zz, converged_gain=False).omega, z)
+        every = np.asarray(gj.kalman_filter(model, z, converged_gain=False).omega)
+        default = np.asarray(gj.kalman_filter(model, z).omega)
+        agree_switch = np.max(np.abs(default - every)) / np.std(every)
         t_ss = _time(lambda zz: gj.kalman_filter(model, zz, steady_state=True).omega, z)
         t_dyn = _time(dyn_filter, z)
         gain = gj.steady_state_gain(model)
@@ -110,7 +118,9 @@ def main():
             kf.predict()
         t_fp = (time.perf_counter() - t0) / len(zn) * args.steps
         per = 1e6 / args.steps
-        for name, t in (("gyrojax kalman_filter (full)", t_full),
+        for name, t in ((f"gyrojax kalman_filter (full; gain reused from step {switched:,})",
+                         t_full),
+                        ("gyrojax kalman_filter (full, the recursion at every step)", t_every),
                         ("gyrojax kalman_filter (steady_state=True)", t_ss),
                         ("dynamax lgssm_filter", t_dyn),
                         ("filterpy KalmanFilter (10^4 steps)", t_fp),
@@ -118,6 +128,8 @@ def main():
             lines.append(f"| {n} | {name} | {t * per:.3f} | {t_dyn / t:.1f}x | "
                          f"{t / t_bare:.2f} |")
         lines.append(f"| {n} | (full filter's rate vs dynamax's, max / sd) | {agree:.1e} | | |")
+        lines.append(f"| {n} | (reused gain vs the recursion at every step, max / sd) | "
+                     f"{agree_switch:.1e} | | |")
         print(f"N = {n} done", flush=True)
 
     # a vmapped batch of arrays through one compiled filter vs a Python loop over dynamax

@@ -15,13 +15,19 @@ Joseph form) with the masked rows removed.
 The common mode [1_N; -1] is unobservable: P grows along it without bound while the gain
 converges. `steady_state_gain` gets the converged gain from the observable part alone (see its
 docstring), and `kalman_filter(..., steady_state=True)` runs the fixed-gain recursion.
+
+The covariance recursion does not depend on the data, and without a mask the model is the same
+at every step, so its gain settles in float64 after some tens of the filter's time constants.
+The full filter checks it every 1024 steps and, once a whole chunk no longer changes it, stops
+the recursion and reuses the gain (`_converging_scan`): the same numbers as the recursion run
+to the end, at the cost of the fixed-gain step (0.6 against 12 us/step at N = 16).
 """
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, Float, Int
 
 from ._args import whole
 from ._array_model import GyroArrayModel
@@ -35,6 +41,9 @@ class FilterResult(eqx.Module):
     - `bias` (T, N) [u]: each gyro's estimated bias.
     - `mean` (T, N+1), `cov` (T, N+1, N+1): the full state, only with `full=True`.
     - `gain`: the steady-state gain (N+1, N) with `steady_state=True`, else None.
+    - `converged_at`: the sample from which the full filter reused its converged gain
+      (`kalman_filter`'s `converged_gain`; T where the gain never settled); None where the
+      recursion was not checked (a mask, `full=True`, a log of 16,384 samples or fewer).
     """
 
     omega: Float[Array, " T"]
@@ -43,6 +52,7 @@ class FilterResult(eqx.Module):
     mean: Float[Array, "T n1"] | None = None
     cov: Float[Array, "T n1 n1"] | None = None
     gain: Float[Array, "n1 n"] | None = None
+    converged_at: Int[Array, ""] | None = None
 
 
 def _concrete_true(x) -> bool | None:
@@ -315,9 +325,96 @@ def _filter_scan(f, q, h, r, x0, p0, z, mask, joint: bool, full: bool,
     return xs / fd, (pw - q[n, n]) / fd[n] ** 2
 
 
+_CHUNK = 1024  # steps between `_converging_scan`'s checks of the gain
+# Shorter logs run the recursion to the end: the gain seldom settles in fewer steps (18,432 at
+# a 10 s bias time constant and 100 Hz), and compiling the check costs more than it saves.
+_MIN_CHUNKS = 16
+# A chunk that changes the gain by less (relative, largest entry) ends the recursion: a few
+# units in the last place, where the recursion settles in float64 (measured 1e-16 to 5e-16
+# between chunks at N = 2 to 16), so nothing is left for it to converge.
+_GAIN_TOL = 4e-15
+
+
+@eqx.filter_jit
+def _converging_scan(f, q, h, r, x0, p0, z, diagonal_r: bool, at_rest=None, rest_end=0):
+    """`_filter_scan` without a mask, the covariance recursion stopped once the gain has
+    converged: same outputs, to rounding, at the fixed-gain cost per step after that.
+
+    The log runs in chunks of `_CHUNK` steps. A chunk either runs the full filter and then
+    compares its gain (the update's derivative with respect to z_k: the update is linear in z)
+    with the previous chunk's, or, once a chunk changed the gain by less than `_GAIN_TOL`
+    relative and no rest update follows (`rest_end`: one past the last sample at rest), runs
+    x <- F (x + K (z_k - H x)) with that gain (the sample it starts at is returned; T where
+    the recursion ran to the end). Nothing else of P is output except the rate's
+    variance, which from then on grows by the last full chunk's mean increment per step (the
+    unobservable common mode's growth; 0 for a Gauss-Markov rate, whose P converges)."""
+    update = _make_update(h, r, False, diagonal_r)
+    fd = jnp.diagonal(f)
+    ff = jnp.outer(fd, fd)
+    n_steps, n = z.shape
+    n_chunks = -(-n_steps // _CHUNK)
+    pad = n_chunks * _CHUNK - n_steps
+    zc = jnp.pad(z, ((0, pad), (0, 0))).reshape(n_chunks, _CHUNK, n)
+    flags = jnp.zeros(n_steps, bool) if at_rest is None else at_rest
+    rc = jnp.pad(flags, (0, pad)).reshape(n_chunks, _CHUNK)
+    present = jnp.ones(n, bool)
+    x_zero, z_zero = jnp.zeros(n + 1), jnp.zeros(n)
+    steps = jnp.arange(1, _CHUNK + 1, dtype=z.dtype)
+
+    def gain_of(p):
+        return jax.jacfwd(lambda zk: update(x_zero, p, zk, present)[0])(z_zero)
+
+    def full_chunk(c, zk, rest_k, chunk_end):
+        x, p, gain, _, pww, _, _ = c
+        p_start = p[n, n]
+
+        def step(carry, inp):
+            x, p = carry
+            x, p = update(x, p, inp[0], present)
+            if at_rest is not None:
+                x, p = pin_rate(x, p, inp[1])
+            xn, pn = fd * x, ff * p + q
+            return (xn, pn), jnp.concatenate([xn, pn[n, n][None]])
+
+        (x, p), out = jax.lax.scan(step, (x, p), (zk, rest_k))
+        new_gain = gain_of(p)
+        change = jnp.max(jnp.abs(new_gain - gain)) / jnp.max(jnp.abs(new_gain))
+        done = (change < _GAIN_TOL) & (chunk_end >= rest_end)
+        return (x, p, new_gain, done, p[n, n], (p[n, n] - p_start) / _CHUNK, chunk_end), out
+
+    def fixed_chunk(c, zk, rest_k, chunk_end):
+        x, p, gain, done, pww, growth, at = c
+        a = jnp.eye(n + 1) - gain @ h
+
+        def step(x, zk):
+            xn = fd * (_mv(a, x) + _mv(gain, zk))
+            return xn, xn
+
+        x, xs = jax.lax.scan(step, x, zk)
+        out = jnp.concatenate([xs, (pww + steps * growth)[:, None]], axis=1)
+        return (x, p, gain, done, pww + _CHUNK * growth, growth, at), out
+
+    def chunk(c, inp):
+        i, zk, rest_k = inp
+        end = (i + 1) * _CHUNK
+        return jax.lax.cond(c[3], fixed_chunk, full_chunk, c, zk, rest_k, end)
+
+    gain0 = jnp.full((n + 1, n), jnp.inf)
+    carry = (x0, p0, gain0, jnp.asarray(False), p0[n, n], jnp.zeros((), z.dtype),
+             jnp.asarray(n_steps))
+    last, out = jax.lax.scan(chunk, carry, (jnp.arange(n_chunks), zc, rc))
+    out = out.reshape(n_chunks * _CHUNK, n + 2)[:n_steps]
+    xs, pw = out[:, :n + 1], out[:, n + 1]
+    return xs / fd, (pw - q[n, n]) / fd[n] ** 2, jnp.minimum(last[6], n_steps)
+
+
+def _traced(tree) -> bool:
+    return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(tree))
+
+
 def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = False,
                   warmup: int | None = None, full: bool = False,
-                  at_rest=None) -> FilterResult:
+                  at_rest=None, converged_gain: bool = True) -> FilterResult:
     """Fuse an array log into one rate with the Kalman filter of `model`.
 
     **Arguments:**
@@ -339,6 +436,13 @@ def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = F
       read over the whole rest, not from the prior of the first sample alone. The filtered
       rate is 0 there, with variance 0. With `steady_state`, the warm-up is counted from
       the sample after the last one at rest.
+    - `converged_gain`: on a log of more than 16,384 samples without a mask (every gyro at
+      every step), once the gain has converged (a chunk of 1024 steps changes it by less than
+      4e-15 relative: the recursion has settled in float64) and no sample at rest follows,
+      the remaining steps reuse it. The outputs are the full recursion's to rounding (4e-11
+      of the rate's spread or less over 10^6 steps), at the fixed-gain cost per step;
+      `converged_at` says where it switched. False runs the covariance recursion to the end,
+      as `full=True` and a mask always do.
     """
     z, mask = _check_inputs(model, z, mask)
     at_rest = check_at_rest(at_rest, z.shape[0])
@@ -367,6 +471,11 @@ def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = F
         return FilterResult(omega=xs[:, n], omega_var=omega_var, bias=xs[:, :n],
                             mean=xs if full else None, gain=gain)
     joint = correlated and not all_present
+    if (converged_gain and all_present and not full and z.shape[0] > _MIN_CHUNKS * _CHUNK
+            and not _traced(model) and not _traced(at_rest)):
+        xs, pw, at = _converging_scan(f, q, h, r, model.x0, model.P0, z, structured,
+                                      at_rest, jnp.asarray(_rest_end(at_rest)))
+        return FilterResult(omega=xs[:, n], omega_var=pw, bias=xs[:, :n], converged_at=at)
     out = _filter_scan(f, q, h, r, model.x0, model.P0, z, mask, joint, full, structured,
                        at_rest)
     if full:

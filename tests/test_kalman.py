@@ -186,6 +186,38 @@ def test_padding_gyros_with_a_mask_equals_the_smaller_array():
                                gj.kalman_filter(m2, z).omega, rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.parametrize("case", ["uncorrelated", "correlated", "gauss_markov", "rest"])
+def test_converged_gain_equals_the_recursion_to_the_end(case):
+    """`converged_gain` (the default without a mask): once a 1024-step chunk changes the gain
+    by less than 4e-15, the filter reuses it. Against the covariance recursion run to every
+    step (`converged_gain=False`, itself checked against the numpy filter above): the rate and
+    biases to 1e-11 of the rate's spread (measured 1e-13 to 5e-12; the Gauss-Markov rate
+    converges slowest, so least exactly), the rate's variance to 1e-10 relative (it keeps
+    growing along the common mode, or settles for a Gauss-Markov rate). The switch must have
+    happened, and with a rest in the middle of the log only after it."""
+    # long enough for the switch (the Gauss-Markov case converges slowest); not whole chunks
+    t = {"gauss_markov": 400_001, "correlated": 60_001}.get(case, 30_001)
+    if case == "gauss_markov":
+        p = gj.NoiseParams(N=np.array([0.01, 0.02]), K=np.array([1e-3, 2e-3]))
+        m = gj.GyroArrayModel.from_noise(p, FS, 1e-2, omega_model="gauss_markov",
+                                         tau_omega=2.0)
+    else:
+        m = _array(2 if case == "rest" else 3, corr=case == "correlated")
+    _, z = _log(m, t, seed=5)
+    flags = (np.arange(t) >= 15_000) & (np.arange(t) < 15_500) if case == "rest" else None
+    ref = gj.kalman_filter(m, z, at_rest=flags, converged_gain=False)
+    res = gj.kalman_filter(m, z, at_rest=flags)
+    at = int(res.converged_at)
+    assert (15_500 if case == "rest" else 0) < at < t
+    spread = np.std(np.asarray(ref.omega))
+    assert np.max(np.abs(np.asarray(res.omega) - np.asarray(ref.omega))) < 1e-11 * spread
+    assert np.max(np.abs(np.asarray(res.bias) - np.asarray(ref.bias))) < 1e-11 * spread
+    np.testing.assert_allclose(res.omega_var, ref.omega_var, rtol=1e-10, atol=0)
+    # before the switch the two are the same recursion, to rounding
+    before = np.abs(np.asarray(res.omega) - np.asarray(ref.omega))[:at]
+    assert before.max() < 1e-13 * spread
+
+
 def test_steady_state_gain_and_growth_match_the_full_filter():
     m = _array(3)
     _, z = _log(m, 40000, seed=3)
