@@ -224,6 +224,11 @@ def padded_filter(model: GyroArrayModel, z, mask_row, diagonal_r: bool, at_rest=
 
 
 _BLOCK = 256  # time steps whose gains are held at once: sizes x _BLOCK x (N+1) x N floats
+# Up to this many gyros the covariance recursion's scalar updates are unrolled into its step:
+# vmapped over sizes, that measured 20% faster for 8 gyros (0.32 against 0.40 s for
+# bench_montecarlo.py's 256 runs x 4 sizes), where a lone filter runs faster with a scan
+# over the rows beyond 4 (`gyrojax._kalman._SMALL`).
+_UNROLLED_ROWS = 8
 
 
 def shared_gain_rates(model: GyroArrayModel, z, mask_row, diagonal_r: bool,
@@ -238,7 +243,7 @@ def shared_gain_rates(model: GyroArrayModel, z, mask_row, diagonal_r: bool,
     rounding. Where `at_rest` (T,), the zero-rate update follows: x <- x - g_k x[n]."""
     f, q, h, r = model.discrete()
     n_steps, n, n_runs = z.shape
-    update = _make_update(h, r, False, diagonal_r)
+    update = _make_update(h, r, False, diagonal_r, _UNROLLED_ROWS)
     fd = jnp.diagonal(f)
     ff = jnp.outer(fd, fd)
     x_zero, z_zero = jnp.zeros(n + 1), jnp.zeros(n)

@@ -147,11 +147,12 @@ def _scalar_update(x, p, z, m, h, r_diag):
     return jnp.stack(xs), p_new, nll
 
 
-def _sequential_update(x, p, z, m, h, r_diag):
+def _sequential_update(x, p, z, m, h, r_diag, unrolled: int = _SMALL):
     """Scalar Joseph-form updates, one per measurement row; rows with m False are skipped.
     Also returns the step's innovation negative log-likelihood sum(ln s + e^2 / s) (without
     the 2 pi constant): exact for the joint update, as the rows are processed in sequence.
-    `h` None means the array's own H = [I | 1] (row i reads x_i + x_N), without products."""
+    `h` None means the array's own H = [I | 1] (row i reads x_i + x_N), without products.
+    Up to `unrolled` rows the updates are unrolled into the step; beyond, a scan over rows."""
     n_rows = z.shape[0]
     if n_rows <= _SCALAR:
         return _scalar_update(x, p, z, m, h, r_diag)
@@ -177,7 +178,7 @@ def _sequential_update(x, p, z, m, h, r_diag):
         return x, p, nll + jnp.where(mi, jnp.log(s) + e * e / s, 0.0)
 
     nll = jnp.zeros((), x.dtype)
-    if n_rows <= _SMALL:  # unrolled: XLA fuses the whole step
+    if n_rows <= unrolled:  # unrolled: XLA fuses the whole step
         for i in range(n_rows):
             x, p, nll = one(x, p, nll, i, None if h is None else h[i], z[i], r_diag[i], m[i])
     else:
@@ -215,7 +216,7 @@ def _whitened(h, r):
     return li @ h, li
 
 
-def _make_update(h, r, joint: bool, diagonal_r: bool):
+def _make_update(h, r, joint: bool, diagonal_r: bool, unrolled: int = _SMALL):
     """The filter's measurement update (x, p, z_k, mask_k) -> (x, p) for the three cases
     (see the module docstring)."""
     if joint:
@@ -225,13 +226,13 @@ def _make_update(h, r, joint: bool, diagonal_r: bool):
         r_diag = jnp.diagonal(r)
 
         def update(x, p, zk, mk):
-            return _sequential_update(x, p, zk, mk, None, r_diag)[:2]
+            return _sequential_update(x, p, zk, mk, None, r_diag, unrolled)[:2]
     else:
         hw, li = _whitened(h, r)
         ones = jnp.ones(h.shape[0])
 
         def update(x, p, zk, mk):
-            return _sequential_update(x, p, _mv(li, zk), mk, hw, ones)[:2]
+            return _sequential_update(x, p, _mv(li, zk), mk, hw, ones, unrolled)[:2]
     return update
 
 
