@@ -341,7 +341,8 @@ def _converging_scan(f, q, h, r, x0, p0, z, diagonal_r: bool, at_rest=None, rest
     """`_filter_scan` without a mask, the covariance recursion stopped once the gain has
     converged: same outputs, to rounding, at the fixed-gain cost per step after that.
 
-    The log runs in chunks of `_CHUNK` steps. A chunk either runs the full filter and then
+    The log runs in chunks of `_CHUNK` steps (the last one shorter), each sliced from z in
+    the loop, so the log is never copied. A chunk either runs the full filter and then
     compares its gain (the update's derivative with respect to z_k: the update is linear in z)
     with the previous chunk's, or, once a chunk changed the gain by less than `_GAIN_TOL`
     relative and no rest update follows (`rest_end`: one past the last sample at rest), runs
@@ -353,14 +354,8 @@ def _converging_scan(f, q, h, r, x0, p0, z, diagonal_r: bool, at_rest=None, rest
     fd = jnp.diagonal(f)
     ff = jnp.outer(fd, fd)
     n_steps, n = z.shape
-    n_chunks = -(-n_steps // _CHUNK)
-    pad = n_chunks * _CHUNK - n_steps
-    zc = jnp.pad(z, ((0, pad), (0, 0))).reshape(n_chunks, _CHUNK, n)
-    flags = jnp.zeros(n_steps, bool) if at_rest is None else at_rest
-    rc = jnp.pad(flags, (0, pad)).reshape(n_chunks, _CHUNK)
     present = jnp.ones(n, bool)
     x_zero, z_zero = jnp.zeros(n + 1), jnp.zeros(n)
-    steps = jnp.arange(1, _CHUNK + 1, dtype=z.dtype)
 
     def gain_of(p):
         return jax.jacfwd(lambda zk: update(x_zero, p, zk, present)[0])(z_zero)
@@ -381,7 +376,8 @@ def _converging_scan(f, q, h, r, x0, p0, z, diagonal_r: bool, at_rest=None, rest
         new_gain = gain_of(p)
         change = jnp.max(jnp.abs(new_gain - gain)) / jnp.max(jnp.abs(new_gain))
         done = (change < _GAIN_TOL) & (chunk_end >= rest_end)
-        return (x, p, new_gain, done, p[n, n], (p[n, n] - p_start) / _CHUNK, chunk_end), out
+        growth = (p[n, n] - p_start) / zk.shape[0]
+        return (x, p, new_gain, done, p[n, n], growth, chunk_end), out
 
     def fixed_chunk(c, zk, rest_k, chunk_end):
         x, p, gain, done, pww, growth, at = c
@@ -392,21 +388,34 @@ def _converging_scan(f, q, h, r, x0, p0, z, diagonal_r: bool, at_rest=None, rest
             return xn, xn
 
         x, xs = jax.lax.scan(step, x, zk)
+        steps = jnp.arange(1, zk.shape[0] + 1, dtype=z.dtype)
         out = jnp.concatenate([xs, (pww + steps * growth)[:, None]], axis=1)
-        return (x, p, gain, done, pww + _CHUNK * growth, growth, at), out
+        return (x, p, gain, done, pww + zk.shape[0] * growth, growth, at), out
 
-    def chunk(c, inp):
-        i, zk, rest_k = inp
-        end = (i + 1) * _CHUNK
-        return jax.lax.cond(c[3], fixed_chunk, full_chunk, c, zk, rest_k, end)
+    def run(c, start, length):
+        zk = jax.lax.dynamic_slice_in_dim(z, start, length)
+        rk = None if at_rest is None else jax.lax.dynamic_slice_in_dim(at_rest, start, length)
+        return jax.lax.cond(c[3], fixed_chunk, full_chunk, c, zk, rk, start + length)
 
     gain0 = jnp.full((n + 1, n), jnp.inf)
     carry = (x0, p0, gain0, jnp.asarray(False), p0[n, n], jnp.zeros((), z.dtype),
              jnp.asarray(n_steps))
-    last, out = jax.lax.scan(chunk, carry, (jnp.arange(n_chunks), zc, rc))
-    out = out.reshape(n_chunks * _CHUNK, n + 2)[:n_steps]
+    n_full, tail = divmod(n_steps, _CHUNK)
+
+    def into(start, length):  # each chunk's output written in place into one (T, n + 2) buffer
+        def body(i, state):
+            c, buf = state
+            c, out = run(c, start(i), length)
+            return c, jax.lax.dynamic_update_slice_in_dim(buf, out, start(i), 0)
+        return body
+
+    state = (carry, jnp.zeros((n_steps, n + 2), z.dtype))
+    state = jax.lax.fori_loop(0, n_full, into(lambda i: i * _CHUNK, _CHUNK), state)
+    if tail:
+        state = into(lambda i: n_full * _CHUNK, tail)(0, state)
+    carry, out = state
     xs, pw = out[:, :n + 1], out[:, n + 1]
-    return xs / fd, (pw - q[n, n]) / fd[n] ** 2, jnp.minimum(last[6], n_steps)
+    return xs / fd, (pw - q[n, n]) / fd[n] ** 2, jnp.minimum(carry[6], n_steps)
 
 
 def _traced(tree) -> bool:
