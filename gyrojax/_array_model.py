@@ -158,13 +158,20 @@ class GyroArrayModel(eqx.Module):
 
     def discrete(self):
         """Discrete (F, Q, H, R) at dt = 1/fs: exact (Van Loan); R = R_c fs."""
-        a, qc, h, r = self.continuous()
-        dt = 1.0 / self.fs
-        if self.omega_model == "random_walk":
-            f, q = jnp.eye(a.shape[0]), qc * dt  # Van Loan's result for A = 0, exactly
-        else:
-            f, q = van_loan(a, qc, dt)
-        return f, q, h, r * self.fs
+        return _discrete(self)
+
+
+# compiled: op by op, the few small matrices took 5.6 ms a call, more than the fixed-gain
+# filter's whole 10^5-step run
+@eqx.filter_jit
+def _discrete(model: GyroArrayModel):
+    a, qc, h, r = model.continuous()
+    dt = 1.0 / model.fs
+    if model.omega_model == "random_walk":
+        f, q = jnp.eye(a.shape[0]), qc * dt  # Van Loan's result for A = 0, exactly
+    else:
+        f, q = van_loan(a, qc, dt)
+    return f, q, h, r * model.fs
 
 
 def _is_fit(obj) -> bool:

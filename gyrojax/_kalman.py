@@ -81,22 +81,26 @@ def _check_inputs(model: GyroArrayModel, z, mask):
     if z.shape[0] < 1:
         raise ValueError("`z` has no samples")
     if mask is None:
-        bad = ~jnp.isfinite(z)
-        if _concrete_true(jnp.any(bad)):
-            r, c = np.argwhere(np.asarray(bad))[0]
+        if _concrete_true(_any_nonfinite(z)):
+            r, c = np.argwhere(~np.isfinite(np.asarray(z)))[0]
             raise ValueError(f"`z` is not finite at row {r}, column {c}; pass `mask` (False "
                              "there) to skip missing samples")
-        mask = jnp.ones(z.shape, dtype=bool)
-    else:
-        mask = jnp.asarray(mask)
-        if mask.shape != z.shape or mask.dtype != jnp.bool_:
-            raise ValueError(f"`mask` must be a boolean array of shape {z.shape}, got "
-                             f"{mask.dtype} {mask.shape}")
-        bad = mask & ~jnp.isfinite(z)
-        if _concrete_true(jnp.any(bad)):
-            r, c = np.argwhere(np.asarray(bad))[0]
-            raise ValueError(f"`z` is not finite at row {r}, column {c}, where `mask` is True")
+        # every sample present: z itself (no masked copy) and a mask of ones
+        return z.astype(jnp.float64), jnp.ones(z.shape, dtype=bool)
+    mask = jnp.asarray(mask)
+    if mask.shape != z.shape or mask.dtype != jnp.bool_:
+        raise ValueError(f"`mask` must be a boolean array of shape {z.shape}, got "
+                         f"{mask.dtype} {mask.shape}")
+    bad = mask & ~jnp.isfinite(z)
+    if _concrete_true(jnp.any(bad)):
+        r, c = np.argwhere(np.asarray(bad))[0]
+        raise ValueError(f"`z` is not finite at row {r}, column {c}, where `mask` is True")
     return jnp.where(mask, z, 0.0).astype(jnp.float64), mask
+
+
+@jax.jit
+def _any_nonfinite(z):  # one fused pass over the log
+    return jnp.any(~jnp.isfinite(z))
 
 
 def _mv(a, x):
@@ -415,7 +419,7 @@ def _converging_scan(f, q, h, r, x0, p0, z, diagonal_r: bool, at_rest=None, rest
         state = into(lambda i: n_full * _CHUNK, tail)(0, state)
     carry, out = state
     xs, pw = out[:, :n + 1], out[:, n + 1]
-    return xs / fd, (pw - q[n, n]) / fd[n] ** 2, jnp.minimum(carry[6], n_steps)
+    return (*_fields(xs / fd, (pw - q[n, n]) / fd[n] ** 2), jnp.minimum(carry[6], n_steps))
 
 
 def _traced(tree) -> bool:
@@ -454,13 +458,14 @@ def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = F
       `converged_at` says where it switched. False runs the covariance recursion to the end,
       as `full=True` and a mask always do.
     """
+    all_present = mask is None
     z, mask = _check_inputs(model, z, mask)
     at_rest = check_at_rest(at_rest, z.shape[0])
     f, q, h, r = model.discrete()
     n = model.n_gyros
     # traced values (under jit / vmap) take the general paths, which are right for any input
     correlated = _concrete_true(jnp.all(model.corr_white == jnp.eye(n))) is not True
-    all_present = _concrete_true(jnp.all(mask)) is True
+    all_present = all_present or _concrete_true(jnp.all(mask)) is True
     # H = [I | 1] read directly for a few uncorrelated gyros; beyond, whitened dense rows
     # measured faster (9.4 against 11.4 us/step at N = 16)
     structured = not correlated and n <= _SMALL
@@ -476,24 +481,36 @@ def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = F
         w = max(end_rest + (settling_steps(model, gain) if warmup is None else warmup), 1)
         w = int(min(w, z.shape[0]))
         head = None if at_rest is None else at_rest[:w]
-        xs, omega_var = _steady_scan(f, q, h, r, model.x0, model.P0, z, gain, growth, w,
-                                     structured, head)
-        return FilterResult(omega=xs[:, n], omega_var=omega_var, bias=xs[:, :n],
-                            mean=xs if full else None, gain=gain)
+        omega, omega_var, bias = _steady_scan(f, q, h, r, model.x0, model.P0, z, gain,
+                                              growth, w, structured, head)
+        mean = jnp.concatenate([bias, omega[:, None]], axis=1) if full else None
+        return FilterResult(omega=omega, omega_var=omega_var, bias=bias, mean=mean, gain=gain)
     joint = correlated and not all_present
     if (converged_gain and all_present and not full and z.shape[0] > _MIN_CHUNKS * _CHUNK
             and not _traced(model) and not _traced(at_rest)):
-        xs, pw, at = _converging_scan(f, q, h, r, model.x0, model.P0, z, structured,
-                                      at_rest, jnp.asarray(_rest_end(at_rest)))
-        return FilterResult(omega=xs[:, n], omega_var=pw, bias=xs[:, :n], converged_at=at)
-    out = _filter_scan(f, q, h, r, model.x0, model.P0, z, mask, joint, full, structured,
-                       at_rest)
+        omega, pw, bias, at = _converging_scan(f, q, h, r, model.x0, model.P0, z, structured,
+                                               at_rest, jnp.asarray(_rest_end(at_rest)))
+        return FilterResult(omega=omega, omega_var=pw, bias=bias, converged_at=at)
     if full:
-        xs, ps = out
+        xs, ps = _filter_scan(f, q, h, r, model.x0, model.P0, z, mask, joint, True,
+                              structured, at_rest)
         return FilterResult(omega=xs[:, n], omega_var=ps[:, n, n], bias=xs[:, :n], mean=xs,
                             cov=ps)
-    xs, pw = out
-    return FilterResult(omega=xs[:, n], omega_var=pw, bias=xs[:, :n])
+    omega, pw, bias = _filtered_fields(f, q, h, r, model.x0, model.P0, z, mask, joint,
+                                       structured, at_rest)
+    return FilterResult(omega=omega, omega_var=pw, bias=bias)
+
+
+def _fields(xs, pw):
+    """(omega, omega_var, bias) from the stacked state: sliced inside the compiled function,
+    where it fuses with the step that wrote xs (outside, each slice was another pass)."""
+    return xs[:, -1], pw, xs[:, :-1]
+
+
+@eqx.filter_jit
+def _filtered_fields(f, q, h, r, x0, p0, z, mask, joint: bool, diagonal_r: bool, at_rest):
+    return _fields(*_filter_scan(f, q, h, r, x0, p0, z, mask, joint, False, diagonal_r,
+                                 at_rest))
 
 
 @eqx.filter_jit
@@ -507,8 +524,8 @@ def _steady_scan(f, q, h, r, x0, p0, z, gain, growth, warmup: int, structured: b
                                     structured, at_rest)
     xs_tail = _fixed_gain_scan(f, h, gain, jnp.diagonal(f) * xs_head[-1], z[warmup:])
     k = jnp.arange(1, z.shape[0] - warmup + 1, dtype=z.dtype)
-    return (jnp.concatenate([xs_head, xs_tail]),
-            jnp.concatenate([pw_head, pw_head[-1] + k * growth]))
+    return _fields(jnp.concatenate([xs_head, xs_tail]),
+                   jnp.concatenate([pw_head, pw_head[-1] + k * growth]))
 
 
 @jax.jit
@@ -587,9 +604,9 @@ def _steady_state(model: GyroArrayModel):
 def settling_steps(model: GyroArrayModel, gain=None) -> int:
     """Ten times the slowest time constant [samples] of the steady-state filter's observable
     error dynamics (I - K H) F; the unobservable common mode (eigenvalue 1) is left out."""
-    f, _, h, _ = model.discrete()
-    gain = steady_state_gain(model) if gain is None else gain
-    lam = np.abs(np.linalg.eigvals(np.asarray((jnp.eye(f.shape[0]) - gain @ h) @ f)))
+    f, _, h, _ = (np.asarray(m) for m in model.discrete())
+    gain = np.asarray(steady_state_gain(model) if gain is None else gain)
+    lam = np.abs(np.linalg.eigvals((np.eye(f.shape[0]) - gain @ h) @ f))
     lam = lam[lam < 1.0 - 1e-12]
     if lam.size == 0:
         return 1
