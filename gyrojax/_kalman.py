@@ -464,7 +464,7 @@ def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = F
     f, q, h, r = model.discrete()
     n = model.n_gyros
     # traced values (under jit / vmap) take the general paths, which are right for any input
-    correlated = _concrete_true(jnp.all(model.corr_white == jnp.eye(n))) is not True
+    correlated = _traced(model.corr_white) or not np.array_equal(model.corr_white, np.eye(n))
     all_present = all_present or _concrete_true(jnp.all(mask)) is True
     # H = [I | 1] read directly for a few uncorrelated gyros; beyond, whitened dense rows
     # measured faster (9.4 against 11.4 us/step at N = 16)
