@@ -308,13 +308,10 @@ def _filter_scan(f, q, h, r, x0, p0, z, mask, joint: bool, full: bool,
     n = h.shape[0]
 
     def run(pick):
+        filter_step = _filter_step(update, fd, ff, q)
+
         def step(carry, inp):
-            x, p = carry
-            zk, mk = inp[:2]
-            x, p = update(x, p, zk, mk)
-            if at_rest is not None:
-                x, p = pin_rate(x, p, inp[2])
-            xn, pn = fd * x, ff * p + q
+            (x, p), (xn, pn) = filter_step(*carry, *inp)
             return (xn, pn), ((x, p) if pick is None else pick(xn, pn))
 
         inputs = (z, mask) if at_rest is None else (z, mask, at_rest)
@@ -328,6 +325,25 @@ def _filter_scan(f, q, h, r, x0, p0, z, mask, joint: bool, full: bool,
     out = run(lambda xn, pn: jnp.concatenate([xn, pn[n, n][None]]))
     xs, pw = out[:, :n + 1], out[:, n + 1]
     return xs / fd, (pw - q[n, n]) / fd[n] ** 2
+
+
+def _filter_step(update, fd, ff, q):
+    """One step of the filter: (x, p, z_k, mask_k[, at_rest_k]) -> the filtered (x, p) and
+    the predicted (F x, F P F^T + Q) (F diagonal)."""
+    def step(x, p, zk, mk, rest_k=None):
+        x, p = update(x, p, zk, mk)
+        if rest_k is not None:
+            x, p = pin_rate(x, p, rest_k)
+        return (x, p), (fd * x, ff * p + q)
+    return step
+
+
+def _fixed_gain_step(fd, a, gain):
+    """x <- F ((I - K H) x + K z_k), output the new carry (see `_filter_scan`)."""
+    def step(x, zk):
+        xn = fd * (_mv(a, x) + _mv(gain, zk))
+        return xn, xn
+    return step
 
 
 _CHUNK = 1024  # steps between `_converging_scan`'s checks of the gain
@@ -367,13 +383,10 @@ def _converging_scan(f, q, h, r, x0, p0, z, diagonal_r: bool, at_rest=None, rest
     def full_chunk(c, zk, rest_k, chunk_end):
         x, p, gain, _, pww, _, _ = c
         p_start = p[n, n]
+        filter_step = _filter_step(update, fd, ff, q)
 
         def step(carry, inp):
-            x, p = carry
-            x, p = update(x, p, inp[0], present)
-            if at_rest is not None:
-                x, p = pin_rate(x, p, inp[1])
-            xn, pn = fd * x, ff * p + q
+            _, (xn, pn) = filter_step(*carry, inp[0], present, inp[1])
             return (xn, pn), jnp.concatenate([xn, pn[n, n][None]])
 
         (x, p), out = jax.lax.scan(step, (x, p), (zk, rest_k))
@@ -385,13 +398,7 @@ def _converging_scan(f, q, h, r, x0, p0, z, diagonal_r: bool, at_rest=None, rest
 
     def fixed_chunk(c, zk, rest_k, chunk_end):
         x, p, gain, done, pww, growth, at = c
-        a = jnp.eye(n + 1) - gain @ h
-
-        def step(x, zk):
-            xn = fd * (_mv(a, x) + _mv(gain, zk))
-            return xn, xn
-
-        x, xs = jax.lax.scan(step, x, zk)
+        x, xs = jax.lax.scan(_fixed_gain_step(fd, jnp.eye(n + 1) - gain @ h, gain), x, zk)
         steps = jnp.arange(1, zk.shape[0] + 1, dtype=z.dtype)
         out = jnp.concatenate([xs, (pww + steps * growth)[:, None]], axis=1)
         return (x, p, gain, done, pww + zk.shape[0] * growth, growth, at), out
@@ -530,14 +537,8 @@ def _steady_scan(f, q, h, r, x0, p0, z, gain, growth, warmup: int, structured: b
 
 @jax.jit
 def _fixed_gain_scan(f, h, gain, x0, z):
-    a = jnp.eye(f.shape[0]) - gain @ h
     fd = jnp.diagonal(f)
-
-    def step(x, zk):
-        xn = fd * (_mv(a, x) + _mv(gain, zk))
-        return xn, xn  # output the carry (see _filter_scan)
-
-    _, xs = jax.lax.scan(step, x0, z)
+    _, xs = jax.lax.scan(_fixed_gain_step(fd, jnp.eye(f.shape[0]) - gain @ h, gain), x0, z)
     return xs / fd
 
 
