@@ -449,7 +449,8 @@ def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = F
       the fixed-gain recursion with `steady_state_gain(model)` from its state (no mask). The
       warm-up is needed: the full filter's early, large gains are what pin the biases and the
       unobservable common mode, and a fixed-gain filter started cold would keep that error.
-      After the warm-up `omega_var` grows linearly at the common-mode rate.
+      After the warm-up `omega_var` grows linearly at the common-mode rate. Under `jit` or
+      `vmap` pass `warmup`: the default is read from the model's values.
     - `full`: also return the full state mean and covariance per step.
     - `at_rest`: optional (T,) booleans, True where the true rate is known to be 0 (the rest
       period that starts a rate-table log, or a vehicle standing still): a zero-rate update
@@ -483,6 +484,10 @@ def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = F
         gain, growth, _ = _steady_state(model)
         if warmup is not None:
             warmup = whole(warmup, "warmup", 1, "a positive number of samples")
+        elif _traced(gain):
+            raise ValueError("`steady_state=True` under jit or vmap needs `warmup` (samples): "
+                             "the default warm-up, settling_steps(model), is read from the "
+                             "model's values, which are not known while tracing")
         # the gain settles again after a rest, so the warm-up is counted from where it ends
         end_rest = _rest_end(at_rest)
         w = max(end_rest + (settling_steps(model, gain) if warmup is None else warmup), 1)

@@ -258,6 +258,19 @@ def test_steady_state_warm_up_runs_past_the_rest():
     np.testing.assert_array_equal(np.asarray(given.omega), np.asarray(ss.omega))
 
 
+def test_steady_state_under_jit_takes_an_explicit_warm_up():
+    """Under jit the default warm-up (read from the model's values) is unknown: a clear
+    error names `warmup`; given one, the traced call is the eager one (to rounding: XLA
+    fuses the compiled whole differently)."""
+    m = _array(2)
+    _, z = _log(m, 5000, seed=4)
+    with pytest.raises(ValueError, match="warmup"):
+        jax.jit(lambda zz: gj.kalman_filter(m, zz, steady_state=True).omega)(z)
+    traced = jax.jit(lambda zz: gj.kalman_filter(m, zz, steady_state=True, warmup=1000).omega)
+    eager = np.asarray(gj.kalman_filter(m, z, steady_state=True, warmup=1000).omega)
+    np.testing.assert_allclose(np.asarray(traced(z)), eager, rtol=0, atol=1e-12 * np.std(eager))
+
+
 def test_gauss_markov_rate_has_a_steady_state():
     """With a decaying rate the full state is observable: the gain from scipy's DARE solver."""
     import scipy.linalg
