@@ -102,19 +102,13 @@ def _params_from_theta(theta, mask) -> NoiseParams:
                        R=jnp.where(on[4], v[4], 0.0), f0=jnp.where(on[5], v[5], jnp.inf))
 
 
-def _log_avar(theta, mask, d: _Design):
-    """ln of the model AVAR (the same formulas as `gyrojax.avar_model`, with the discrete
-    flicker correction read from a precomputed table instead of integrated per call)."""
-    v = jnp.exp(theta)
-    on = mask > 0.5
-    q2, n2, b2, k2, r2 = (jnp.where(on[i], v[i] ** 2, 0.0) for i in range(5))
-    tau = d.tau
-    rrw = tau / 3.0 + (d.dt**2 / (6.0 * tau) if d.discrete else 0.0)
+def _bracket(theta5, on5, d: _Design):
+    """The bias-instability bracket of `_log_avar` per tau (1 on the plateau) as a function of
+    theta5 = ln f0, with f0 fitted where `on5`."""
     if d.discrete:
-        f0 = jnp.where(on[5], v[5], jnp.inf)
+        f0 = jnp.where(on5, jnp.exp(theta5), jnp.inf)
         u0 = jnp.pi * jnp.minimum(f0, 0.5 / d.dt) * d.dt
         lu = jnp.log(u0)
-        # below the table the correction falls as u0^4 (and is negligible there)
         # linear interpolation on the uniform ln(u0) grid: one index for every tau's row
         h = d.log_u[1] - d.log_u[0]
         pos = jnp.clip((lu - d.log_u[0]) / h, 0.0, _N_U - 1.0)
@@ -122,14 +116,50 @@ def _log_avar(theta, mask, d: _Design):
         frac = pos - lower
         i = lower.astype(jnp.int32)
         table = d.excess[:, i] * (1.0 - frac) + d.excess[:, i + 1] * frac
+        # below the table the correction falls as u0^4 (and is negligible there)
         table = table * jnp.exp(4.0 * jnp.minimum(lu - d.log_u[0], 0.0))
-        bracket = _bias_instability_factor(d.m * u0) + table / _LN2
-    else:
-        x = jnp.pi * jnp.where(on[5], v[5], 1.0) * tau
-        bracket = jnp.where(on[5], _bias_instability_factor(x), 1.0)
-    avar = (3.0 * q2 / tau**2 + n2 / tau + (2.0 * _LN2 / jnp.pi) * b2 * bracket + k2 * rrw
-            + r2 * tau**2 / 2.0)
-    return jnp.log(avar)
+        return _bias_instability_factor(d.m * u0) + table / _LN2
+    x = jnp.pi * jnp.where(on5, jnp.exp(theta5), 1.0) * d.tau
+    return jnp.where(on5, _bias_instability_factor(x), 1.0)
+
+
+def _avar_terms(theta, mask, d: _Design, bracket):
+    """The five terms of the model AVAR per tau, (5, n_tau), 0 where a term is off."""
+    on = mask > 0.5
+    q2, n2, b2, k2, r2 = (jnp.where(on[i], jnp.exp(2.0 * theta[i]), 0.0) for i in range(5))
+    tau = d.tau
+    rrw = tau / 3.0 + (d.dt**2 / (6.0 * tau) if d.discrete else 0.0)
+    return jnp.stack([3.0 * q2 / tau**2, n2 / tau, (2.0 * _LN2 / jnp.pi) * b2 * bracket,
+                      k2 * rrw, r2 * tau**2 / 2.0])
+
+
+@jax.custom_jvp
+def _log_avar(theta, mask, d: _Design):
+    """ln of the model AVAR (the same formulas as `gyrojax.avar_model`, with the discrete
+    flicker correction read from a precomputed table instead of integrated per call).
+
+    Differentiable in theta (not in mask or d), by the analytic Jacobian of `_log_avar_jvp`.
+    """
+    return jnp.log(jnp.sum(_avar_terms(theta, mask, d, _bracket(theta[5], mask[5] > 0.5, d)),
+                           axis=0))
+
+
+@_log_avar.defjvp
+def _log_avar_jvp(primals, tangents):
+    """Each term is exp(2 theta_i) times a function of tau (and of f0 for B), so its column of
+    d ln AVAR / d theta is 2 term_i / AVAR, and f0's comes from one JVP of the bracket. The
+    Jacobian is built once from the primal values: automatic forward mode, batched over six
+    tangents, took 5x the cost of the model itself, and every Levenberg-Marquardt step
+    materialises it."""
+    theta, mask, d = primals
+    on5 = mask[5] > 0.5
+    bracket, d_bracket = jax.jvp(lambda t5: _bracket(t5, on5, d), (theta[5],),
+                                 (jnp.ones_like(theta[5]),))
+    terms = _avar_terms(theta, mask, d, bracket)
+    avar = jnp.sum(terms, axis=0)
+    b_coeff = (2.0 * _LN2 / jnp.pi) * jnp.where(mask[2] > 0.5, jnp.exp(2.0 * theta[2]), 0.0)
+    jac = jnp.concatenate([2.0 * terms, (b_coeff * d_bracket)[None]]) / avar  # (6, n_tau)
+    return jnp.log(avar), tangents[0] @ jac
 
 
 def _fit_residuals(theta, mask, y, w, d: _Design):

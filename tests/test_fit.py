@@ -99,23 +99,34 @@ def test_forced_terms_the_log_lacks_collapse_under_a_likelihood_ratio_bound(arw_
         assert excess[0] < crit < excess[1], (name, excess, crit)
 
 
-def test_residual_gradients_match_finite_differences():
+@pytest.mark.parametrize("discrete, f0, on", [
+    (True, 0.3, "111111"),  # every term, f0 fitted
+    (True, 0.3, "110100"),  # the plateau off: f0 and B carry no weight
+    (True, 0.3, "011110"),  # B on its plateau
+    (True, 80.0, "011101"),  # f0 above Nyquist (fs / 2 = 50 Hz): the cutoff is clamped there
+    (True, 1e-6, "011101"),  # below the flicker correction's table
+    (False, 0.3, "111111"),  # the continuous-time formulas
+])
+def test_residual_gradients_match_finite_differences(discrete, f0, on):
+    """The model's hand-written Jacobian (`_log_avar_jvp`) against central differences, in
+    every branch of the bias-instability bracket."""
     tau = jnp.logspace(-2, 3, 30)
-    d = F._design(tau, FS, True)
-    mask = jnp.ones(6)
-    theta = jnp.log(jnp.array([1e-4, 0.02, 3e-3, 1e-4, 1e-6, 0.3]))
+    d = F._design(tau, FS, discrete)
+    mask = jnp.array([float(c) for c in on])
+    theta = jnp.log(jnp.array([1e-4, 0.02, 3e-3, 1e-4, 1e-6, f0]))
     ln_avar = F._log_avar(theta, mask, d) + 0.01 * jnp.sin(jnp.arange(30.0))
     y = jnp.stack([ln_avar, jnp.geomspace(1e5, 2.0, 30)])  # (ln AVAR, EDF) per tau
     w = jnp.eye(30)
     args = (mask, theta, y, w, d)
     jac = jax.jacfwd(F._residuals)(theta, args)
+    np.testing.assert_allclose(jax.jacrev(F._residuals)(theta, args), jac, rtol=1e-12, atol=0)
     for k in range(6):
         h = 1e-6
         e = jnp.zeros(6).at[k].set(h)
         fd = (F._residuals(theta + e, args) - F._residuals(theta - e, args)) / (2 * h)
         # the residuals are weighted up to 1 / sd ~ 300; central differences at h = 1e-6 then
         # carry a rounding error of ~1e-8 absolute, so the bound is relative to the column
-        np.testing.assert_allclose(jac[:, k], fd, rtol=1e-6, atol=1e-6 * np.abs(fd).max())
+        np.testing.assert_allclose(jac[:, k], fd, rtol=1e-6, atol=1e-6 * np.abs(fd).max() + 1e-9)
 
 
 def test_fit_model_equals_avar_model():
