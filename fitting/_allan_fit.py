@@ -215,24 +215,62 @@ def _outcome(sol, r) -> tuple[Array, Array]:
     return ok, sol.result == optx.RESULTS.nonlinear_max_steps_reached
 
 
+# A term whose removal changes chi^2 by less than this has vanished from the fit: far below
+# any decision the fit makes with chi^2 (a term's BIC penalty is ln n_tau >= 2, an interval's
+# critical value z^2 >= 1).
+_VANISHED = 1e-3
+
+
+def _has_vanished_term(theta, hold, mask, y, w, d: _Design):
+    """Whether a fitted (on, not held) term no longer matters: turning it off changes chi^2
+    by less than _VANISHED. Such a solve is a smaller model's with a term drifting to 0
+    along a flat direction, held only by the weak prior; Levenberg-Marquardt's damping makes
+    that drift last hundreds of steps and can never end it."""
+    r = _fit_residuals(theta, mask, y, w, d)
+    chi2 = jnp.sum(r * r)
+
+    def change_without(i):
+        r_i = _fit_residuals(theta, mask.at[i].set(0.0), y, w, d)
+        return jnp.abs(jnp.sum(r_i * r_i) - chi2)
+
+    free = (mask[:5] > 0.5) & (hold[:5] < 0.5)
+    return jnp.any(free & (jax.vmap(change_without)(jnp.arange(5)) < _VANISHED))
+
+
+_has_vanished_terms = eqx.filter_jit(jax.vmap(_has_vanished_term,
+                                              in_axes=(0, 0, 0, 0, 0, None)))
+
+
+def _batches(idx):
+    """`idx` (rows of index tuples) in batches of _FLAT_BATCH: (rows, padded key), the last
+    batch padded by repeating its first row, so that every batch has one compiled shape."""
+    for lo in range(0, len(idx), _FLAT_BATCH):
+        rows = idx[lo:lo + _FLAT_BATCH]
+        pad = np.concatenate([rows, np.repeat(rows[:1], _FLAT_BATCH - len(rows), 0)])
+        yield rows, tuple(pad.T)
+
+
 def _continue_passes(out, anchor, problem, solve, n_more):
     """Run further passes on the problems of `out` (arrays whose leading axes index them,
     last iterate first, the step-limit flag last) that stopped at the step limit, in
-    batches of _FLAT_BATCH (padded by repeating the first). `problem(key)` gives the per-
-    problem arguments after (start, anchor) for `key`, a tuple of index arrays (one per
-    leading axis); `solve` is the vmapped pass."""
+    batches of _FLAT_BATCH. `problem(key)` gives the per-problem arguments after (start,
+    anchor), (hold, mask, y, w, d), for `key`, a tuple of index arrays (one per leading
+    axis); `solve` is the vmapped pass. A problem with a vanished term is not continued: it
+    stays unconverged, its chi^2 the last pass's (in the fit, the smaller model without that
+    term stands for it; a profile's chi^2 is then within _VANISHED of its limit in that
+    term)."""
     more = out[-1]
     for _ in range(n_more):
+        for rows, key in _batches(np.argwhere(more)):
+            stop = np.asarray(_has_vanished_terms(jnp.asarray(out[0][key]), *problem(key)))
+            more[tuple(rows.T)] &= ~stop[:len(rows)]
         todo = np.argwhere(more)
         if todo.size == 0:
             break
-        for lo in range(0, len(todo), _FLAT_BATCH):
-            idx = todo[lo:lo + _FLAT_BATCH]
-            pad = np.concatenate([idx, np.repeat(idx[:1], _FLAT_BATCH - len(idx), 0)])
-            key = tuple(pad.T)
+        for rows, key in _batches(todo):
             res = solve(jnp.asarray(out[0][key]), jnp.asarray(anchor[key]), *problem(key))
             for a, v in zip(out, res):
-                a[tuple(idx.T)] = np.asarray(v)[:len(idx)]
+                a[tuple(rows.T)] = np.asarray(v)[:len(rows)]
         more = out[-1]
     return out
 
@@ -440,11 +478,11 @@ _residuals_and_jacobians = eqx.filter_jit(jax.vmap(_residuals_and_jacobian,
                                                    in_axes=(0, 0, 0, 0, None)))
 
 
-def _solve_flat(start, anchor, mask, y, w, d):
-    """Further passes of `_solve_one` for a batch of problems: the held-term pass with
-    nothing held (one compiled solver for these and every profile), then the residuals and
+def _solve_flat(start, anchor, hold, mask, y, w, d):
+    """Further passes of `_solve_one` for a batch of problems: the held-term pass (with
+    nothing held: one compiled solver for these and every profile), then the residuals and
     Jacobian."""
-    theta, chi2, ok, more = _profile(start, anchor, jnp.zeros_like(start), mask, y, w, d)
+    theta, chi2, ok, more = _profile(start, anchor, hold, mask, y, w, d)
     r, jac = _residuals_and_jacobians(theta, mask, y, w, d)
     return theta, chi2, r, jac, ok, more
 
@@ -458,7 +496,7 @@ def _solve_all(theta0, masks, y, w, d):
 
     def problem(key):
         c, j = key
-        return jnp.asarray(masks_np[j]), y[c], w[c], d
+        return jnp.zeros((len(j), 6)), jnp.asarray(masks_np[j]), y[c], w[c], d
 
     return _continue_passes(out, anchor, problem, _solve_flat, _PASSES - 1)[:5]
 
