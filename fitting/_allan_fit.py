@@ -182,7 +182,10 @@ def _residuals(theta, args):
     return jnp.concatenate([_fit_residuals(theta, mask, y, w, d), prior, barrier[None]])
 
 
-_SOLVER = optx.LevenbergMarquardt(rtol=1e-8, atol=1e-8)
+# Tolerances of 1e-6 on the step in ln parameters and on the residuals: fits match those at
+# 1e-8 to 1e-7 relative (in benchmark logs of all three scenarios, and chi^2 to 1e-5), far
+# inside their statistical error, with a quarter fewer steps (median 39 against 54).
+_SOLVER = optx.LevenbergMarquardt(rtol=1e-6, atol=1e-6)
 # Levenberg-Marquardt steps per pass, and passes. Under vmap a batch of solves runs until its
 # slowest member stops, and the slowest (a term drifting to 0 along a flat direction) take
 # 4-8x the median's ~50 steps: so every solve gets one pass, and only the few still running
