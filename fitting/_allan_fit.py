@@ -188,10 +188,11 @@ def _residuals(theta, args):
 _SOLVER = optx.LevenbergMarquardt(rtol=1e-6, atol=1e-6)
 # Levenberg-Marquardt steps per pass, and passes. Under vmap a batch of solves runs until its
 # slowest member stops, and the slowest (a term drifting to 0 along a flat direction) take
-# 4-8x the median's ~40 steps: so every solve gets one pass, and only the few still running
-# continue, from where they stopped, in small batches of their own.
-_STEPS = 100
-_PASSES = 4
+# 4-8x the median's ~40 steps: so every solve gets one pass, and only the ones still running
+# continue, from where they stopped, in small batches of their own. Passes of 50 steps (not
+# 100) leave twice the solves for the later passes and are still 13% faster in all.
+_STEPS = 50
+_PASSES = 8
 _FLAT_BATCH = 64
 
 
