@@ -229,7 +229,7 @@ def _has_vanished_term(theta, hold, mask, y, w, d: _Design):
     """Whether a fitted (on, not held) term no longer matters: turning it off changes chi^2
     by less than _VANISHED. Such a solve is a smaller model's with a term drifting to 0
     along a flat direction, held only by the weak prior; Levenberg-Marquardt's damping makes
-    that drift last hundreds of steps and can never end it."""
+    that drift last hundreds of steps."""
     r = _fit_residuals(theta, mask, y, w, d)
     chi2 = jnp.sum(r * r)
 
@@ -260,9 +260,8 @@ def _continue_passes(out, anchor, problem, solve, n_more):
     batches of _FLAT_BATCH. `problem(key)` gives the per-problem arguments after (start,
     anchor), (hold, mask, y, w, d), for `key`, a tuple of index arrays (one per leading
     axis); `solve` is the vmapped pass. A problem with a vanished term is not continued: it
-    stays unconverged, its chi^2 the last pass's (in the fit, the smaller model without that
-    term stands for it; a profile's chi^2 is then within _VANISHED of its limit in that
-    term)."""
+    stays unconverged with the last pass's values (in the fit, the smaller model without that
+    term stands for it; a profile point keeps that pass's chi^2)."""
     more = out[-1]
     for _ in range(n_more):
         for rows, key in _batches(np.argwhere(more)):

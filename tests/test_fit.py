@@ -129,6 +129,22 @@ def test_residual_gradients_match_finite_differences(discrete, f0, on):
         np.testing.assert_allclose(jac[:, k], fd, rtol=1e-6, atol=1e-6 * np.abs(fd).max() + 1e-9)
 
 
+def test_a_vanished_term_is_recognised():
+    """A term that changes chi^2 by under _VANISHED when turned off is vanished; a supported
+    one, or a held one, is not."""
+    tau = jnp.logspace(-2, 3, 30)
+    d = F._design(tau, FS, True)
+    mask = jnp.array([1.0, 1.0, 0.0, 1.0, 0.0, 0.0])  # Q + N + K
+    truth = jnp.log(jnp.array([1e-4, 0.02, 1.0, 1e-4, 1.0, 1.0]))
+    y = jnp.stack([F._log_avar(truth, mask, d), jnp.geomspace(1e5, 2.0, 30)])
+    w = jnp.eye(30)
+    no_hold = jnp.zeros(6)
+    assert not bool(F._has_vanished_term(truth, no_hold, mask, y, w, d))
+    faded = truth.at[0].set(jnp.log(1e-12))  # Q a 10^-8 of itself: nothing left of it
+    assert bool(F._has_vanished_term(faded, no_hold, mask, y, w, d))
+    assert not bool(F._has_vanished_term(faded, no_hold.at[0].set(1.0), mask, y, w, d))
+
+
 def test_fit_model_equals_avar_model():
     """The fit's table-based discrete model is gyrojax.avar_model to 1e-6."""
     tau = np.unique(np.rint(np.logspace(0, 5, 40))) / FS
