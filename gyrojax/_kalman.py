@@ -466,14 +466,16 @@ def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = F
       `converged_at` says where it switched. False runs the covariance recursion to the end,
       as `full=True` and a mask always do.
     """
-    all_present = mask is None
+    given = mask
     z, mask = _check_inputs(model, z, mask)
+    # "every sample present" is read from the mask as given (and checked): under jit, a
+    # concrete all-True mask is still known to be one, while what jit derives from it is traced
+    all_present = given is None or (not _traced(given) and bool(np.all(np.asarray(given))))
     at_rest = check_at_rest(at_rest, z.shape[0])
     f, q, h, r = model.discrete()
     n = model.n_gyros
     # traced values (under jit / vmap) take the general paths, which are right for any input
     correlated = _traced(model.corr_white) or not np.array_equal(model.corr_white, np.eye(n))
-    all_present = all_present or _concrete_true(jnp.all(mask)) is True
     # H = [I | 1] read directly for a few uncorrelated gyros; beyond, whitened dense rows
     # measured faster (9.4 against 11.4 us/step at N = 16)
     structured = not correlated and n <= _SMALL

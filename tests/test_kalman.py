@@ -269,6 +269,12 @@ def test_steady_state_under_jit_takes_an_explicit_warm_up():
     traced = jax.jit(lambda zz: gj.kalman_filter(m, zz, steady_state=True, warmup=1000).omega)
     eager = np.asarray(gj.kalman_filter(m, z, steady_state=True, warmup=1000).omega)
     np.testing.assert_allclose(np.asarray(traced(z)), eager, rtol=0, atol=1e-12 * np.std(eager))
+    # a concrete all-True mask is every sample present under jit too (it used to be read as
+    # a traced mask there: the masked path, and steady_state refused it)
+    ones = np.ones(z.shape, dtype=bool)
+    masked = jax.jit(lambda zz: gj.kalman_filter(m, zz, ones, steady_state=True,
+                                                 warmup=1000).omega)
+    np.testing.assert_allclose(np.asarray(masked(z)), eager, rtol=0, atol=1e-12 * np.std(eager))
 
 
 def test_gauss_markov_rate_has_a_steady_state():
