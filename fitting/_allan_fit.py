@@ -201,16 +201,6 @@ def _residuals_and_jacobian(theta, mask, y, w, d: _Design):
             jax.jacfwd(lambda t: _fit_residuals(t, mask, y, w, d))(theta))
 
 
-def _solve_one(start, anchor, mask, y, w, d: _Design):
-    """One pass from `start` (the weak prior centred on `anchor`): the solution, chi^2,
-    residuals, Jacobian, converged, and whether it stopped at the step limit."""
-    sol = optx.least_squares(_residuals, _SOLVER, start, args=(mask, anchor, y, w, d),
-                             max_steps=_STEPS, throw=False)
-    theta = sol.value
-    r, jac = _residuals_and_jacobian(theta, mask, y, w, d)
-    return theta, jnp.sum(r * r), r, jac, *_outcome(sol, r)
-
-
 def _outcome(sol, r) -> tuple[Array, Array]:
     """(converged with finite residuals, stopped at the step limit) of one solve."""
     ok = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(r))
@@ -254,19 +244,22 @@ def _batches(idx):
         yield rows, tuple(pad.T)
 
 
-def _continue_passes(out, anchor, problem, solve, n_more):
+def _continue_passes(out, anchor, problem, solve, n_more, solved=True):
     """Run further passes on the problems of `out` (arrays whose leading axes index them,
     last iterate first, the step-limit flag last) that stopped at the step limit, in
     batches of _FLAT_BATCH. `problem(key)` gives the per-problem arguments after (start,
     anchor), (hold, mask, y, w, d), for `key`, a tuple of index arrays (one per leading
     axis); `solve` is the vmapped pass. A problem with a vanished term is not continued: it
     stays unconverged with the last pass's values (in the fit, the smaller model without that
-    term stands for it; a profile point keeps that pass's chi^2)."""
+    term stands for it; a profile point keeps that pass's chi^2). `solved=False`: `out`
+    holds the starts, every one still to be solved, and none is checked before its first
+    pass."""
     more = out[-1]
-    for _ in range(n_more):
-        for rows, key in _batches(np.argwhere(more)):
-            stop = np.asarray(_has_vanished_terms(jnp.asarray(out[0][key]), *problem(key)))
-            more[tuple(rows.T)] &= ~stop[:len(rows)]
+    for k in range(n_more):
+        if solved or k:
+            for rows, key in _batches(np.argwhere(more)):
+                stop = np.asarray(_has_vanished_terms(jnp.asarray(out[0][key]), *problem(key)))
+                more[tuple(rows.T)] &= ~stop[:len(rows)]
         todo = np.argwhere(more)
         if todo.size == 0:
             break
@@ -472,19 +465,13 @@ def _first_crossing(excess, steps, crit, origin):
     return s0 + (steps[j] - s0) * (math.sqrt(crit) - r0) / (r1 - r0)
 
 
-# channels x (candidates x starts): one compile fits every channel and every candidate
-_solve_nested = eqx.filter_jit(jax.vmap(jax.vmap(_solve_one, in_axes=(0, 0, 0, None, None,
-                                                                      None)),
-                                        in_axes=(0, 0, None, 0, 0, None)))
-
 _residuals_and_jacobians = eqx.filter_jit(jax.vmap(_residuals_and_jacobian,
                                                    in_axes=(0, 0, 0, 0, None)))
 
 
 def _solve_flat(start, anchor, hold, mask, y, w, d):
-    """Further passes of `_solve_one` for a batch of problems: the held-term pass (with
-    nothing held: one compiled solver for these and every profile), then the residuals and
-    Jacobian."""
+    """One pass for a batch of problems: the held-term pass (with nothing held: one compiled
+    solver for the fit and every profile), then the residuals and Jacobian."""
     theta, chi2, ok, more = _profile(start, anchor, hold, mask, y, w, d)
     r, jac = _residuals_and_jacobians(theta, mask, y, w, d)
     return theta, chi2, r, jac, ok, more
@@ -492,16 +479,22 @@ def _solve_flat(start, anchor, hold, mask, y, w, d):
 
 def _solve_all(theta0, masks, y, w, d):
     """Every channel (y, w) x every problem (theta0 row, mask) from theta0, to convergence or
-    _PASSES passes: (theta, chi2, r, jac, ok) as numpy arrays, channels first."""
+    _PASSES passes, in batches of _FLAT_BATCH that mix channels: one compiled solver shape
+    for any number of channels (a (channels x problems) vmap compiled anew, 10-15 s, for
+    every channel count). (theta, chi2, r, jac, ok) as numpy arrays, channels first."""
     anchor = np.asarray(theta0)
-    out = [np.array(a) for a in _solve_nested(theta0, theta0, masks, y, w, d)]
+    n_ch, n_prob = anchor.shape[:2]
+    n_pad = y.shape[-1]
+    out = [anchor.copy(), np.full((n_ch, n_prob), np.inf), np.zeros((n_ch, n_prob, n_pad)),
+           np.zeros((n_ch, n_prob, n_pad, 6)), np.zeros((n_ch, n_prob), bool),
+           np.ones((n_ch, n_prob), bool)]
     masks_np = np.asarray(masks)
 
     def problem(key):
         c, j = key
         return jnp.zeros((len(j), 6)), jnp.asarray(masks_np[j]), y[c], w[c], d
 
-    return _continue_passes(out, anchor, problem, _solve_flat, _PASSES - 1)[:5]
+    return _continue_passes(out, anchor, problem, _solve_flat, _PASSES, solved=False)[:5]
 
 
 def _better_start(chi2, ok, nc):
