@@ -8,7 +8,10 @@ says at which step it switched), the same filter with the recursion run to every
 fixed-gain `lax.scan` recursion as the floor. All
 JAX timings are the second call (compiled), blocked until ready. Then a vmapped batch: 1000
 arrays x 10^4 steps through one compiled filter, against a Python loop over dynamax.
-The full filter's rate is checked against dynamax's on the same data before timing.
+Before timing, on the first 20,000 steps, our full filter's rate and dynamax's are compared
+with an extended-precision (long double) Joseph-form filter, `tests/helpers.py`'s reference:
+how close each float64 filter gets. (dynamax's `psd_solve` adds 1e-9 to the innovation
+covariance's diagonal, which is 1e-7 of R here, and its rate is off by about that.)
 
 Usage: python benchmarks/bench_kalman.py [--steps 1000000] [--record]
 """
@@ -17,10 +20,14 @@ import argparse
 import datetime
 import os
 import platform
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from helpers import extended_precision_filter  # noqa: E402
 
 
 def _time(f, *args, repeat=1):
@@ -87,7 +94,9 @@ def main():
         check = 20_000
         ours = np.asarray(gj.kalman_filter(model, z[:check]).omega)
         theirs = np.asarray(dyn_filter(z[:check])[:, n])
-        agree = np.max(np.abs(ours - theirs)) / np.std(theirs)
+        exact = extended_precision_filter(model, np.asarray(z[:check]))[:, n]
+        agree = np.max(np.abs(ours - exact)) / np.std(exact)
+        agree_dyn = np.max(np.abs(theirs - exact)) / np.std(exact)
         t_full = _time(lambda zz: gj.kalman_filter(model, zz).omega, z)
         switched = int(gj.kalman_filter(model, z).converged_at)
         t_every = _time(lambda zz: gj.kalman_filter(model, zz, converged_gain=False).omega, z)
@@ -127,7 +136,10 @@ def main():
                         ("bare fixed-gain lax.scan", t_bare)):
             lines.append(f"| {n} | {name} | {t * per:.3f} | {t_dyn / t:.1f}x | "
                          f"{t / t_bare:.2f} |")
-        lines.append(f"| {n} | (full filter's rate vs dynamax's, max / sd) | {agree:.1e} | | |")
+        lines.append(f"| {n} | (full filter's rate vs an extended-precision filter, max / sd) | "
+                     f"{agree:.1e} | | |")
+        lines.append(f"| {n} | (dynamax's rate vs the extended-precision filter, max / sd) | "
+                     f"{agree_dyn:.1e} | | |")
         lines.append(f"| {n} | (reused gain vs the recursion at every step, max / sd) | "
                      f"{agree_switch:.1e} | | |")
         print(f"N = {n} done", flush=True)

@@ -79,10 +79,11 @@ def _lowpass_name(order, cutoff, cutoffs) -> str:
     return f"low-pass (order {order}, {cutoff:.3g} Hz{edge})"
 
 
-def lowpass_study(x, truth, fs: float, skip: int, orders=LPF_ORDERS, n_cutoffs: int = 24):
-    """RMSE of a Butterworth low-pass of `x` over orders and cutoffs; the best (order, cutoff)
-    and the table of RMSEs (orders x cutoffs)."""
-    cutoffs = np.geomspace(0.2, min(200.0, 0.45 * fs), n_cutoffs)
+def lowpass_study(x, truth, fs: float, skip: int, orders=LPF_ORDERS, n_cutoffs: int = 28):
+    """RMSE of a Butterworth low-pass of `x` over orders and cutoffs from 0.2 Hz to 0.45 fs
+    (as high as a digital low-pass goes: at the top it barely filters); the best (order,
+    cutoff) and the table of RMSEs (orders x cutoffs)."""
+    cutoffs = np.geomspace(0.2, 0.45 * fs, n_cutoffs)
     table = np.array([[score(lowpass(x, fc, fs, o), truth, fs, skip)["rmse"] for fc in cutoffs]
                       for o in orders])
     i, j = np.unravel_index(np.argmin(table), table.shape)

@@ -28,3 +28,33 @@ def sampled_random_walk_avar(m: int, k_rrw: float, dt: float) -> float:
     k = 1
     d = theta_coef[k + 2 * m] - 2.0 * theta_coef[k + m] + theta_coef[k]
     return float(d @ d) / (2.0 * (m * dt) ** 2)
+
+
+def extended_precision_filter(model, z: np.ndarray) -> np.ndarray:
+    """Filtered means (T, N + 1) of a textbook Kalman filter (Joseph-form covariance) on the
+    model's discrete matrices in numpy's extended precision (80-bit long double on x86-64:
+    rounding 1e-19, four digits below float64's), the reference that shows how close a
+    float64 filter gets. numpy's solvers stop at float64, so the gain comes from a Gauss-Jordan
+    elimination written out."""
+    ld = np.longdouble
+    f, q, h, r = (np.asarray(a).astype(ld) for a in model.discrete())
+    n = z.shape[1]
+    x, p = np.asarray(model.x0).astype(ld), np.asarray(model.P0).astype(ld)
+    eye = np.eye(n + 1, dtype=ld)
+    xs = np.empty((len(z), n + 1), ld)
+    for k, zk in enumerate(np.asarray(z).astype(ld)):
+        s, hp = h @ p @ h.T + r, h @ p
+        for i in range(n):  # S^-1 H P = K^T
+            hp[i] /= s[i, i]
+            s[i] /= s[i, i]
+            col = s[:, i].copy()
+            col[i] = 0
+            hp -= np.outer(col, hp[i])
+            s -= np.outer(col, s[i])
+        gain = hp.T
+        x = x + gain @ (zk - h @ x)
+        a = eye - gain @ h
+        p = a @ p @ a.T + gain @ r @ gain.T
+        xs[k] = x
+        x, p = f @ x, f @ p @ f.T + q
+    return xs.astype(np.float64)

@@ -5,6 +5,7 @@ import jax
 import numpy as np
 import pytest
 import scipy.signal
+from helpers import extended_precision_filter
 
 import gyrojax as gj
 
@@ -88,6 +89,23 @@ def test_filter_equals_an_independent_filter(corr):
     cov = np.asarray(res.cov)
     np.testing.assert_array_equal(cov, np.swapaxes(cov, 1, 2))  # exactly symmetric
     assert np.linalg.eigvalsh(cov).min() > 0
+
+
+@pytest.mark.parametrize("n, corr", [(2, False), (3, True)])
+def test_filter_matches_an_extended_precision_filter_on_a_long_log(n, corr):
+    """20,000 steps, where the common mode's variance has grown 20,000-fold: the rate and the
+    biases within 1e-11 of their spread of a long-double Joseph-form filter (measured 1e-13
+    to 4e-13; the issue asks 1e-9), with the gain reused once it settles and without. The
+    uncorrelated pair switches to its settled gain at step 18,432; the correlated triple's
+    gain is still settling at the end."""
+    m = _array(n, corr)
+    _, z = _log(m, 20_000, seed=5)
+    ref = extended_precision_filter(m, z)
+    for res in (gj.kalman_filter(m, z), gj.kalman_filter(m, z, converged_gain=False)):
+        assert np.max(np.abs(np.asarray(res.omega) - ref[:, n])) < 1e-11 * np.std(ref[:, n])
+        assert np.max(np.abs(np.asarray(res.bias) - ref[:, :n])) < 1e-11 * np.std(ref[:, :n])
+    switched = int(gj.kalman_filter(m, z).converged_at) < len(z)
+    assert switched != corr
 
 
 @pytest.mark.parametrize("corr", [False, True])
@@ -358,12 +376,16 @@ def test_fused_noise_closed_forms():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("n,rho", [(1, 0.0), (2, 0.0), (4, 0.0), (8, 0.0), (4, -0.25),
-                                   (4, 0.5)])
-def test_filter_output_allan_variance_matches_fused_noise(n, rho):
+@pytest.mark.parametrize("n, rho, steady", [
+    (1, 0.0, True), (2, 0.0, True), (4, 0.0, True), (8, 0.0, True),
+    (2, -0.5, True), (4, -0.25, True), (4, 0.5, True), (8, -0.1, True), (8, 0.4, True),
+    (2, -0.5, False), (4, 0.5, False), (8, 0.0, False)])
+def test_filter_output_allan_variance_matches_fused_noise(n, rho, steady):
     """A static array (omega = 0): the fused rate's AVAR is the fused white floor N_f^2 / tau
-    plus the common-mode walk growth tau / 3, past the filter's settling. Each tau's truth
-    must lie in its 99.9% chi-square interval (6 taus: a false failure under 1%)."""
+    plus the common-mode walk growth tau / 3, past the filter's settling, for the
+    steady-state filter and the full one, uncorrelated and correlated gyros (white-noise
+    correlation rho, random-walk rho / 2). Each tau's truth must lie in its 99.9% chi-square
+    interval (6 taus: a false failure under 1% per case)."""
     fs, t = 100.0, 1 << 19
     p = gj.NoiseParams(N=np.full(n, 0.02), K=np.full(n, 2e-3))
     cw = np.full((n, n), rho) + (1 - rho) * np.eye(n)
@@ -373,7 +395,7 @@ def test_filter_output_allan_variance_matches_fused_noise(n, rho):
     f, q, h, r = (np.asarray(a) for a in m.discrete())
     bias = np.cumsum(rng.multivariate_normal(np.zeros(n), q[:n, :n], size=t), axis=0)
     z = bias + rng.multivariate_normal(np.zeros(n), r, size=t)
-    out = np.asarray(gj.kalman_filter(m, z, steady_state=True).omega)
+    out = np.asarray(gj.kalman_filter(m, z, steady_state=steady).omega)
     fn = gj.fused_noise(m)
     w = gj.settling_steps(m)
     taus = np.geomspace(max(20 * w / 10, 1.0) / fs, t / fs / 20, 6)
