@@ -141,7 +141,8 @@ def lowpass(x, cutoff: float, fs: float, order: int = 2):
 
 
 def _track_filters(model: GyroArrayModel, z, mask, at_rest=None):
-    """A [b_i, omega] filter per gyro (vmapped), then variance-weighted fusion of the rates."""
+    """A [b_i, omega] filter per gyro, then variance-weighted fusion of the rates. The gyros
+    run one after another (the 2-state filter compiles once for all of them)."""
     n = model.n_gyros
     idx = np.arange(n)
 

@@ -121,6 +121,38 @@ def test_masked_samples_contribute_nothing(corr):
     np.testing.assert_allclose(res.omega, xs[:, 3], atol=1e-9 * np.std(xs[:, 3]))
 
 
+def test_masked_filter_under_vmap_equals_each_call():
+    """`kalman_filter` with a mask, vmapped over logs and masks: each lane is that log's own
+    call (padding arrays of different sizes into one compiled function relies on it)."""
+    m = _array(3)
+    logs = np.stack([_log(m, 800, seed=s)[1] for s in (20, 21, 22)])
+    masks = np.ones(logs.shape, bool)
+    masks[1, :, 2] = False  # a two-gyro array padded to three
+    masks[2, 300:500, 0] = False  # a gyro out for a while
+    lanes = jax.vmap(lambda z, k: gj.kalman_filter(m, z, k).omega)(logs, masks)
+    for z, k, lane in zip(logs, masks, np.asarray(lanes)):
+        np.testing.assert_allclose(lane, np.asarray(gj.kalman_filter(m, z, k).omega),
+                                   rtol=0, atol=1e-12 * np.std(lane))
+
+
+def test_optimal_combination_is_the_minimum_drift_weighting():
+    """c = Q_b^-1 1 / (1^T Q_b^-1 1) (correlated random walks): weights summing to 1, and the
+    combined rate's drift density c^T Q_b c is the floor 1 / (1^T Q_b^-1 1), below any other
+    unit-sum weighting tried."""
+    m = _array(3, corr=True)
+    _, q, _, _ = (np.asarray(a) for a in m.discrete())
+    qb = q[:3, :3]
+    c = np.linalg.solve(qb, np.ones(3))
+    c /= c.sum()
+    z = np.random.default_rng(7).normal(size=(50, 3))
+    np.testing.assert_allclose(gj.optimal_combination(m, z), z @ c, rtol=1e-12)
+    floor = c @ qb @ c
+    np.testing.assert_allclose(floor, 1.0 / (np.ones(3) @ np.linalg.solve(qb, np.ones(3))),
+                               rtol=1e-12)
+    for other in (np.full(3, 1 / 3), np.array([0.5, 0.3, 0.2]), c + np.array([0.01, -0.01, 0])):
+        assert other @ qb @ other > floor
+
+
 def _rest_flags(t):
     """At rest over the first 300 samples and again for 100 in the middle."""
     k = np.arange(t)
@@ -477,6 +509,17 @@ def test_bad_model_arguments_and_signals_are_named():
         (lambda: gj.kalman_filter(_array(2), np.zeros((10, 2)), steady_state=True, warmup=-5),
          ValueError, "`warmup` must be a positive"),
         (lambda: gj.optimal_combination(_array(2), np.zeros((10, 3))), ValueError, "shape"),
+        (lambda: build(p, FS, 1.0, corr_white=[[1, 0.3], [0.2, 1]]), ValueError,
+         "`corr_white` must be symmetric"),
+        (lambda: build(p, FS, 1.0, corr_rrw=[[2, 0.3], [0.3, 2]]), ValueError,
+         "`corr_rrw` must have a unit diagonal"),
+        (lambda: build(p, FS, -1.0), ValueError, "`q_omega` must be a positive PSD"),
+        (lambda: gj.kalman_filter(_array(2), np.zeros((10, 2)), np.ones((9, 2), bool)),
+         ValueError, r"`mask` must be a boolean array of shape \(10, 2\)"),
+        (lambda: gj.kalman_filter(_array(2), np.zeros((10, 2)), np.ones((10, 2))), ValueError,
+         "`mask` must be a boolean array"),
+        (lambda: gj.kalman_filter(_array(2), np.zeros((10, 2)), at_rest=np.ones(9, bool)),
+         ValueError, r"`at_rest` must be a boolean array of shape \(10,\)"),
         (lambda: gj.lowpass(np.r_[0.0, np.nan, 1.0], 5.0, FS), ValueError,
          "not finite at sample 1"),
         (lambda: gj.lowpass(np.zeros(0), 5.0, FS), ValueError, "non-empty 1-D"),
