@@ -66,10 +66,9 @@ def main():
 
     # time-major, runs last, as monte_carlo simulates them
     z_time = jax.block_until_ready(jnp.transpose(z, (1, 2, 0)))
-    shared = jax.jit(lambda zz: jax.vmap(
-        lambda m, mr: shared_gain_rates(m, zz, mr, True))(stacked, masks))
+    shared = jax.jit(lambda zz: shared_gain_rates(stacked, zz, sizes, True))
     t_shared = _best(lambda: shared(z_time))
-    out_shared = np.asarray(shared(z_time)).transpose(2, 0, 1)  # (runs, sizes, T)
+    out_shared = np.asarray(shared(z_time)).transpose(2, 1, 0)  # (runs, sizes, T)
     ours = jax.jit(jax.vmap(lambda zz: jax.vmap(
         lambda m, mr: padded_filter(m, zz, mr, True))(stacked, masks)))
     t_ours = _best(lambda: ours(z))

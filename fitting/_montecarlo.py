@@ -4,9 +4,9 @@ Each run draws one static log and one rate-table log of `max(sizes)` gyros (equi
 white noise and random walks, correlation `rho`). Every array size N uses the first N columns of
 the same draws (common random numbers: the size-to-size differences are not swamped by run-to-
 run noise), padded to the largest size with the filter's mask, so one compiled function covers
-all sizes and runs (`vmap` over sizes). The runs of one size share its model and mask, so they
-also share the filter's covariance recursion (`shared_gain_rates`): it runs once per size, and
-each run carries only its mean.
+all sizes and runs. The runs of one size share its model and mask, so they also share the
+filter's covariance recursion (`shared_gain_rates`): it runs once per size (padded and masked,
+vmapped over sizes), and each run carries only its mean, over its own size's rows.
 
 Per run and size:
 - the static output's Allan variance, fitted (`fit_allan`, terms N and K, above the filter's
@@ -231,67 +231,95 @@ _BLOCK = 256  # time steps whose gains are held at once: sizes x _BLOCK x (N+1) 
 _UNROLLED_ROWS = 8
 
 
-def shared_gain_rates(model: GyroArrayModel, z, mask_row, diagonal_r: bool,
+def shared_gain_rates(models: GyroArrayModel, z, sizes, diagonal_r: bool,
                       block: int = _BLOCK, at_rest=None):
-    """`padded_filter` on many logs at once, time-major: z (T, n_max, runs) -> rates (T, runs).
+    """`padded_filter` on many logs at once, for every size, time-major: `models` the padded
+    models stacked (`_stack`, one per size), z (T, n_max, runs) -> rates (T, sizes, runs).
+    `sizes` (static): each model's gyro count, the first that many columns of z.
 
     The filter's covariance and gains depend on the model, the mask and the rest flags, not
-    on the data, so the runs share them: the covariance recursion runs once, a block of steps
-    at a time, and each run carries only its mean, x <- F (x + K_k (z_k - H x)), the runs side
-    by side as the columns of one matrix. K_k is the derivative of `padded_filter`'s own
-    update with respect to z_k (the update is linear in z), so this is the same filter, to
-    rounding. Where `at_rest` (T,), the zero-rate update follows: x <- x - g_k x[n]."""
-    f, q, h, r = model.discrete()
+    on the data, so the runs share them: the covariance recursion runs once per size (padded
+    and masked, vmapped over sizes), a block of steps at a time, and each run carries only its
+    mean, x <- F (x + K_k (z_k - H x)), the runs side by side as the columns of one matrix.
+    K_k is the derivative of `padded_filter`'s own update with respect to z_k (the update is
+    linear in z), so this is the same filter, to rounding. A padded gyro's column of K_k is
+    exactly 0 and its bias never reaches the rate, so each size's mean recursion keeps only
+    its own gyros' biases and the rate (N + 1 rows, N columns): the same sums without the
+    zero terms, a third of the padded products for sizes 1, 2, 4, 8. Where `at_rest` (T,),
+    the zero-rate update follows: x <- x - g_k x[n]."""
+    sizes = tuple(int(v) for v in sizes)
     n_steps, n, n_runs = z.shape
-    update = _make_update(h, r, False, diagonal_r, _UNROLLED_ROWS)
-    fd = jnp.diagonal(f)
-    ff = jnp.outer(fd, fd)
+    masks = jnp.asarray(np.arange(n)[None, :] < np.asarray(sizes)[:, None])
+    f, q, h, r = jax.vmap(lambda m: m.discrete())(models)
+    fd = jnp.diagonal(f, axis1=1, axis2=2)  # (sizes, n + 1)
+    ff = fd[:, :, None] * fd[:, None, :]
     x_zero, z_zero = jnp.zeros(n + 1), jnp.zeros(n)
-    present = mask_row[:, None]
+    # each size's own rows of the state: its gyros' biases and the rate
+    rows = [np.r_[0:size, n] for size in sizes]
 
-    def covariance_step(p, rest_k):
-        gain, p_post = jax.jacfwd(lambda zk: update(x_zero, p, zk, mask_row), has_aux=True)(
-            z_zero)
-        if at_rest is None:
-            return ff * p_post + q, gain
-        g, keep = rest_gain(p_post, rest_k)
-        p_post = pinned_covariance(p_post, rest_k, keep)
-        return ff * p_post + q, (gain, g, keep)
+    def covariance_step(p, rest_k):  # p (sizes, n + 1, n + 1)
+        def one(p_s, h_s, r_s, q_s, ff_s, mask_s):
+            update = _make_update(h_s, r_s, False, diagonal_r, _UNROLLED_ROWS)
+            gain, p_post = jax.jacfwd(lambda zk: update(x_zero, p_s, zk, mask_s),
+                                      has_aux=True)(z_zero)
+            if at_rest is None:
+                return ff_s * p_post + q_s, gain
+            g, keep = rest_gain(p_post, rest_k)
+            p_post = pinned_covariance(p_post, rest_k, keep)
+            return ff_s * p_post + q_s, (gain, g, keep)
 
-    def mean_step(x, inp):  # x (n + 1, runs); H = [I | 1]
-        gains, zk = inp
+        return jax.vmap(one)(p, h, r, q, ff, masks)
+
+    def own(gains):  # a block's gains (block, sizes, ...) -> each size's own rows and columns
         gain = gains if at_rest is None else gains[0]
-        x = x + gain @ (jnp.where(present, zk, 0.0) - x[:n] - x[n:])
-        if at_rest is not None:
-            _, g, keep = gains
-            x = jnp.where(keep[:, None], x - g[:, None] * x[n][None, :], 0.0)
-        xn = fd[:, None] * x
-        return xn, xn[n]  # read from the new carry (see _filter_scan), F undone outside
+        out = [gain[:, i][:, rows[i]][:, :, :size] for i, size in enumerate(sizes)]
+        if at_rest is None:
+            return out
+        _, g, keep = gains
+        return [(k, g[:, i][:, rows[i]], keep[:, i][:, rows[i]]) for i, k in enumerate(out)]
+
+    fd_own = [fd[i, rows[i]][:, None] for i in range(len(sizes))]
+
+    def mean_step(xs, inp):  # xs: per size (N + 1, runs); H = [I | 1]
+        gains, zk = inp
+        new = []
+        for i, size in enumerate(sizes):
+            x = xs[i]
+            gain = gains[i] if at_rest is None else gains[i][0]
+            x = x + gain @ (zk[:size] - x[:size] - x[size:])
+            if at_rest is not None:
+                _, g, keep = gains[i]
+                x = jnp.where(keep[:, None], x - g[:, None] * x[size][None, :], 0.0)
+            new.append(fd_own[i] * x)
+        # read from the new carry (see _filter_scan), F undone outside
+        return new, jnp.stack([x[-1] for x in new])
 
     n_blocks = -(-n_steps // block)
     padded = n_blocks * block
 
     def block_step(carry, inp):
-        p, x = carry
+        p, xs = carry
         zb, rest_b = inp
         p, gains = jax.lax.scan(covariance_step, p, rest_b, length=block)
-        x, omega = jax.lax.scan(mean_step, x, (gains, zb))
-        return (p, x), omega
+        xs, omega = jax.lax.scan(mean_step, xs, (own(gains), zb))
+        return (p, xs), omega
 
     # the last block padded with zero samples, whose rates are dropped
     zb = jnp.pad(z, ((0, padded - n_steps), (0, 0), (0, 0)))
     zb = zb.reshape(n_blocks, block, n, n_runs)
     rest = None if at_rest is None else jnp.pad(at_rest, (0, padded - n_steps)).reshape(
         n_blocks, block)
-    x0 = jnp.broadcast_to(model.x0[:, None], (n + 1, n_runs))
-    _, omega = jax.lax.scan(block_step, (model.P0, x0), (zb, rest))
-    return omega.reshape(padded, n_runs)[:n_steps] / fd[n]
+    xs0 = [jnp.broadcast_to(models.x0[i, rows[i]][:, None], (len(rows[i]), n_runs))
+           for i in range(len(sizes))]
+    _, omega = jax.lax.scan(block_step, (models.P0, xs0), (zb, rest))
+    return omega.reshape(padded, len(sizes), n_runs)[:n_steps] / fd[None, :, n, None]
 
 
-def _make_chunk(p_sim, fs, n_static, truth, white_l, rrw_l, flicker, diagonal_r, rest, *,
-                tuned: bool):
-    """The compiled chunk of runs; without `tuned` (no tuning: the tuned models are the
-    Allan-derived ones) their rate-table filter is not run a second time."""
+def _make_chunk(p_sim, fs, n_static, truth, white_l, rrw_l, flicker, diagonal_r, rest, sizes,
+                *, tuned: bool):
+    """The compiled chunk of runs for the array sizes `sizes` (static); without `tuned` (no
+    tuning: the tuned models are the Allan-derived ones) their rate-table filter is not run a
+    second time."""
     def simulate(key):
         k_static, k_rate = jax.random.split(key)
         static = _simulate(k_static, p_sim, fs, n_static, white_l, rrw_l, flicker, 2)
@@ -303,24 +331,21 @@ def _make_chunk(p_sim, fs, n_static, truth, white_l, rrw_l, flicker, diagonal_r,
     # filtered without one, as their output's Allan variance is the fused noise to measure
     table_rest = rest_flags(truth.shape[0], rest)
 
-    def rmse(est):  # (T, runs) -> (runs,)
-        e = (est - truth[:, None])[rest:]
+    def rmse(est):  # (T, ...) -> (...)
+        e = (est - truth.reshape((-1,) + (1,) * (est.ndim - 1)))[rest:]
         return jnp.sqrt(jnp.mean(e * e, axis=0))
 
-    def chunk(keys, models, tuned, masks):
+    def chunk(keys, models, tuned_models):
         # time-major, runs last: the layout the shared-gain filter scans
         static, z = jax.vmap(simulate, out_axes=-1)(keys)
 
-        def per_size(model, tuned_model, mask_row):
-            def rates(m, logs, flags=None):
-                return shared_gain_rates(m, logs, mask_row, diagonal_r, at_rest=flags)
+        def rates(m, logs, flags=None):  # (T, sizes, runs)
+            return shared_gain_rates(m, logs, sizes, diagonal_r, at_rest=flags)
 
-            rmse_allan = rmse(rates(model, z, table_rest))
-            return (rates(model, static), rmse_allan,
-                    rmse(rates(tuned_model, z, table_rest)) if tuned else rmse_allan)
-
-        out_static, ra, rt = jax.vmap(per_size)(models, tuned, masks)  # sizes first
-        return (out_static.transpose(2, 0, 1), ra.T, rt.T, rmse(z[:, 0]))
+        rmse_allan = rmse(rates(models, z, table_rest))
+        rmse_tuned = rmse(rates(tuned_models, z, table_rest)) if tuned else rmse_allan
+        return (rates(models, static).transpose(2, 1, 0), rmse_allan.T, rmse_tuned.T,
+                rmse(z[:, 0]))
 
     return jax.jit(chunk)
 
@@ -408,7 +433,6 @@ def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
     arw0, rrw0 = float(params.N), float(params.K)
     models = [_padded_model(n, np.full(n, arw0), np.full(n, rrw0), n_max, fs, q_omega, rho)
               for n in sizes]
-    masks = jnp.asarray(np.arange(n_max)[None, :] < np.asarray(sizes)[:, None])
 
     c_all = _equicorrelation(n_max, rho)
     tuned_q = np.full(len(sizes), np.nan)
@@ -441,7 +465,8 @@ def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
     lchol = correlation_factor(c_all, n_max, "rho")
     p_sim = jax.tree.map(lambda a: jnp.full(n_max, a), params.broadcast())
     chunk_fn = _make_chunk(p_sim, jnp.asarray(fs), n_static, truth, lchol, lchol,
-                           float(params.B) > 0, rho == 0.0, rest, tuned=tune_seconds > 0)
+                           float(params.B) > 0, rho == 0.0, rest, sizes,
+                           tuned=tune_seconds > 0)
     if chunk is None:
         # simulation (flicker grid 2x, complex) and the outputs dominate: ~64 bytes per
         # sample per gyro and run
@@ -452,7 +477,7 @@ def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
     shard = NamedSharding(mesh, PartitionSpec("runs"))
     replicated = NamedSharding(mesh, PartitionSpec())
     consts = jax.tree.map(lambda a: _global(a, replicated),
-                          (_stack(models), _stack(tuned_models), masks))
+                          (_stack(models), _stack(tuned_models)))
     keys = jax.random.split(jax.random.PRNGKey(seed), runs)
 
     # the fit of the static output's AVAR: above the slowest size's tracking time constant

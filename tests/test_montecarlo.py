@@ -9,7 +9,7 @@ import pytest
 
 import fitting
 import gyrojax as gj
-from fitting._montecarlo import _padded_model, shared_gain_rates
+from fitting._montecarlo import _padded_model, _stack, shared_gain_rates
 from gyrojax._kalman import _filter_scan
 
 FS = 100.0
@@ -51,8 +51,8 @@ def test_shared_gains_equal_the_filter_of_each_run(rho, rest):
     big = _padded_model(n, np.full(n, 0.01), np.full(n, 1e-3), n_max, FS, 1.0, rho)
     z = np.random.default_rng(1).normal(size=(runs, steps, n_max)) * 0.1
     flags = np.arange(steps) < rest if rest else None
-    out = np.asarray(shared_gain_rates(big, z.transpose(1, 2, 0), np.arange(n_max) < n,
-                                       rho == 0.0, block=1024, at_rest=flags))
+    out = np.asarray(shared_gain_rates(_stack([big]), z.transpose(1, 2, 0), (n,), rho == 0.0,
+                                       block=1024, at_rest=flags))[:, 0]
     if rest:
         assert np.all(out[:rest] == 0.0) and np.all(out[rest:] != 0.0)
     for i in range(runs):
@@ -68,7 +68,7 @@ def test_compiled_chunk_equals_the_filter_run_by_run():
     import jax
     import jax.numpy as jnp
 
-    from fitting._montecarlo import _make_chunk, _stack, padded_filter
+    from fitting._montecarlo import _make_chunk, padded_filter
     from gyrojax._simulate import _simulate, correlation_factor
 
     sizes, n_max, rho, n_static, rest = [1, 2, 3], 3, 0.3, 700, 50
@@ -80,11 +80,10 @@ def test_compiled_chunk_equals_the_filter_run_by_run():
     p_sim = jax.tree.map(lambda a: jnp.full(n_max, a), P.broadcast())
     truth = jnp.asarray(np.sin(np.arange(400) / 30.0))
     fs = jnp.asarray(FS)
-    chunk = _make_chunk(p_sim, fs, n_static, truth, lchol, lchol, False, False, rest,
+    chunk = _make_chunk(p_sim, fs, n_static, truth, lchol, lchol, False, False, rest, sizes,
                         tuned=True)
     keys = jax.random.split(jax.random.PRNGKey(3), 2)
-    out_static, ra, _, rr = (np.asarray(a) for a in chunk(keys, _stack(models), _stack(models),
-                                                           jnp.asarray(masks)))
+    out_static, ra, _, rr = (np.asarray(a) for a in chunk(keys, _stack(models), _stack(models)))
     assert out_static.shape == (2, len(sizes), n_static)
 
     def rmse(e):
