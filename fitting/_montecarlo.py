@@ -246,7 +246,8 @@ def shared_gain_rates(models: GyroArrayModel, z, sizes, diagonal_r: bool,
     exactly 0 and its bias never reaches the rate, so each size's mean recursion keeps only
     its own gyros' biases and the rate (N + 1 rows, N columns): the same sums without the
     zero terms, a third of the padded products for sizes 1, 2, 4, 8. Where `at_rest` (T,),
-    the zero-rate update follows: x <- x - g_k x[n]."""
+    the zero-rate update follows: x <- x - g_k x[n]. The rate is read after the update,
+    before the prediction; z is read and the rates written in place, a step at a time."""
     sizes = tuple(int(v) for v in sizes)
     n_steps, n, n_runs = z.shape
     masks = jnp.asarray(np.arange(n)[None, :] < np.asarray(sizes)[:, None])
@@ -280,9 +281,8 @@ def shared_gain_rates(models: GyroArrayModel, z, sizes, diagonal_r: bool,
 
     fd_own = [fd[i, rows[i]][:, None] for i in range(len(sizes))]
 
-    def mean_step(xs, inp):  # xs: per size (N + 1, runs); H = [I | 1]
-        gains, zk = inp
-        new = []
+    def mean_step(xs, gains, zk):  # xs: per size (N + 1, runs); H = [I | 1]
+        new, rates = [], []
         for i, size in enumerate(sizes):
             x = xs[i]
             gain = gains[i] if at_rest is None else gains[i][0]
@@ -290,29 +290,36 @@ def shared_gain_rates(models: GyroArrayModel, z, sizes, diagonal_r: bool,
             if at_rest is not None:
                 _, g, keep = gains[i]
                 x = jnp.where(keep[:, None], x - g[:, None] * x[size][None, :], 0.0)
+            rates.append(x[-1])
             new.append(fd_own[i] * x)
-        # read from the new carry (see _filter_scan), F undone outside
-        return new, jnp.stack([x[-1] for x in new])
+        return new, jnp.stack(rates)
 
-    n_blocks = -(-n_steps // block)
-    padded = n_blocks * block
+    def run_block(carry, start, length):
+        """`length` steps from `start`: the block's gains, then its means. z is read and the
+        rates written in place, step by step (no padded copy of the log or of the rates)."""
+        p, xs, out = carry
+        rest_b = None if at_rest is None else jax.lax.dynamic_slice_in_dim(at_rest, start,
+                                                                           length)
+        p, gains = jax.lax.scan(covariance_step, p, rest_b, length=length)
+        gains = own(gains)
 
-    def block_step(carry, inp):
-        p, xs = carry
-        zb, rest_b = inp
-        p, gains = jax.lax.scan(covariance_step, p, rest_b, length=block)
-        xs, omega = jax.lax.scan(mean_step, xs, (own(gains), zb))
-        return (p, xs), omega
+        def step(k, c):
+            xs, out = c
+            zk = jax.lax.dynamic_index_in_dim(z, start + k, keepdims=False)
+            xs, rates = mean_step(xs, jax.tree.map(lambda a: a[k], gains), zk)
+            return xs, jax.lax.dynamic_update_index_in_dim(out, rates, start + k, 0)
 
-    # the last block padded with zero samples, whose rates are dropped
-    zb = jnp.pad(z, ((0, padded - n_steps), (0, 0), (0, 0)))
-    zb = zb.reshape(n_blocks, block, n, n_runs)
-    rest = None if at_rest is None else jnp.pad(at_rest, (0, padded - n_steps)).reshape(
-        n_blocks, block)
+        xs, out = jax.lax.fori_loop(0, length, step, (xs, out))
+        return p, xs, out
+
+    n_full, n_last = divmod(n_steps, block)
     xs0 = [jnp.broadcast_to(models.x0[i, rows[i]][:, None], (len(rows[i]), n_runs))
            for i in range(len(sizes))]
-    _, omega = jax.lax.scan(block_step, (models.P0, xs0), (zb, rest))
-    return omega.reshape(padded, len(sizes), n_runs)[:n_steps] / fd[None, :, n, None]
+    carry = (models.P0, xs0, jnp.zeros((n_steps, len(sizes), n_runs), z.dtype))
+    carry = jax.lax.fori_loop(0, n_full, lambda b, c: run_block(c, b * block, block), carry)
+    if n_last:
+        carry = run_block(carry, n_full * block, n_last)
+    return carry[2]
 
 
 def _make_chunk(p_sim, fs, n_static, truth, white_l, rrw_l, flicker, diagonal_r, rest, sizes,
