@@ -823,24 +823,21 @@ _profile = eqx.filter_jit(jax.vmap(_holding_pass, in_axes=(0, 0, 0, 0, 0, 0, Non
 
 
 def _profile_batch(thetas, holds, masks, y, w, d) -> np.ndarray:
-    """What `_fit_holding` gives, for a list of problems, in batches of _FLAT_BATCH (the
-    last padded by repeating the first problem, dropped after), so that every profile of a
-    fit shares one compiled shape (two sizes cost 4 s more compiling); the first pass on all,
-    further ones on the problems still running. All share one channel's `y` and `w` (the
-    solver takes them per problem, as the fit's continued passes mix channels)."""
+    """What `_fit_holding` gives, for a list of problems, in batches of _FLAT_BATCH (as the
+    fit's passes: `_continue_passes`), so that every profile of a fit shares the fit's one
+    compiled solver shape. All share one channel's `y` and `w` (the solver takes them per
+    problem, as the fit's continued passes mix channels)."""
+    thetas, holds, masks = (np.asarray(a, dtype=float) for a in (thetas, holds, masks))
     n = len(thetas)
-    pad = (-n) % _FLAT_BATCH
-    per = [np.array(list(a) + [a[0]] * pad) for a in (thetas, holds, masks, [y] * n, [w] * n)]
-    parts = [_profile(*(jnp.asarray(a[lo:lo + _FLAT_BATCH]) for a in (per[0], *per)), d)
-             for lo in range(0, n + pad, _FLAT_BATCH)]
-    out = [np.concatenate([np.asarray(p[k]) for p in parts]) for k in range(len(parts[0]))]
-    out[-1][n:] = False  # the padding is never continued
+    out = [thetas.copy(), np.full(n, np.inf), np.zeros(n, bool), np.ones(n, bool)]
 
     def problem(key):
         (i,) = key
-        return (*(jnp.asarray(a[i]) for a in per[1:]), d)
+        return (jnp.asarray(holds[i]), jnp.asarray(masks[i]),
+                jnp.broadcast_to(y, (len(i), *y.shape)), jnp.broadcast_to(w, (len(i), *w.shape)),
+                d)
 
-    return _continue_passes(out, per[0], problem, _profile, _PASSES - 1)[1][:n]
+    return _continue_passes(out, thetas, problem, _profile, _PASSES, solved=False)[1]
 
 
 def _f0_lower_bound(theta, mask, y, w, d, chi2_plateau, confidence, tau, fs):
