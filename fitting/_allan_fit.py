@@ -808,7 +808,7 @@ def _holding_pass(start, anchor, hold, mask, y, w, d):
 def _fit_holding(theta0, hold, mask, y, w, d):
     """chi^2 of the best fit with the coordinates where `hold` is 1 held at theta0's values:
     one problem, all passes, unbatched (the reference the tests check profiles against;
-    the fit itself goes through `_profile_batch`)."""
+    the fit's profiles go through `_profile_batch`)."""
     start = theta0
     for _ in range(_PASSES):
         start, chi2, _, more = _holding_pass(start, theta0, hold, mask, y, w, d)

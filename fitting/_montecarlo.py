@@ -40,7 +40,15 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from gyrojax import GyroArrayModel, NoiseParams, allan_variance, fused_noise, rate_table
 from gyrojax._args import check_fs, real, whole
-from gyrojax._kalman import _filter_scan, _make_update, pinned_covariance, rest_gain
+from gyrojax._kalman import (
+    _filter_scan,
+    _mv,
+    _sequential_update,
+    _whitened,
+    check_at_rest,
+    pinned_covariance,
+    rest_gain,
+)
 from gyrojax._noise import check_params
 from gyrojax._rate_experiment import at_rest as rest_flags
 from gyrojax._simulate import _simulate, correlation_factor
@@ -225,9 +233,10 @@ def padded_filter(model: GyroArrayModel, z, mask_row, diagonal_r: bool, at_rest=
 
 _BLOCK = 256  # time steps whose gains are held at once: sizes x _BLOCK x (N+1) x N floats
 # Up to this many gyros the covariance recursion's scalar updates are unrolled into its step:
-# vmapped over sizes, that measured 20% faster for 8 gyros (0.32 against 0.40 s for
-# bench_montecarlo.py's 256 runs x 4 sizes), where a lone filter runs faster with a scan
-# over the rows beyond 4 (`gyrojax._kalman._SMALL`).
+# vmapped over sizes that was faster for 8 gyros (the whole filter 0.33 against 0.39 s for
+# bench_montecarlo.py's 256 runs x 4 sizes, measured before the mean recursion went per
+# size), where a lone filter runs faster with a scan over the rows beyond 4
+# (`gyrojax._kalman._SMALL`).
 _UNROLLED_ROWS = 8
 
 
@@ -235,7 +244,8 @@ def shared_gain_rates(models: GyroArrayModel, z, sizes, diagonal_r: bool,
                       block: int = _BLOCK, at_rest=None):
     """`padded_filter` on many logs at once, for every size, time-major: `models` the padded
     models stacked (`_stack`, one per size), z (T, n_max, runs) -> rates (T, sizes, runs).
-    `sizes` (static): each model's gyro count, the first that many columns of z.
+    `sizes` (static): each model's gyro count, the first that many columns of z (the others
+    are never read, so padding there may hold anything).
 
     The filter's covariance and gains depend on the model, the mask and the rest flags, not
     on the data, so the runs share them: the covariance recursion runs once per size (padded
@@ -250,8 +260,28 @@ def shared_gain_rates(models: GyroArrayModel, z, sizes, diagonal_r: bool,
     before the prediction; z is read and the rates written in place, a step at a time."""
     sizes = tuple(int(v) for v in sizes)
     n_steps, n, n_runs = z.shape
+    if len(sizes) != models.x0.shape[0] or not all(1 <= v <= n for v in sizes):
+        raise ValueError(f"`sizes` must give one gyro count in 1..{n} per stacked model "
+                         f"({models.x0.shape[0]}), got {sizes}")
+    at_rest = check_at_rest(at_rest, n_steps)
     masks = jnp.asarray(np.arange(n)[None, :] < np.asarray(sizes)[:, None])
     f, q, h, r = jax.vmap(lambda m: m.discrete())(models)
+    # the measurement update's constants per size, outside the recursion: R's diagonal, or
+    # the whitening of the rows by R's Cholesky factor
+    if diagonal_r:
+        consts = (jnp.diagonal(r, axis1=1, axis2=2),)
+    else:
+        consts = jax.vmap(_whitened)(h, r)
+    ones = jnp.ones(n)
+
+    def update(p_s, mask_s, *c):  # the covariance part of `_make_update`'s update, x = 0
+        if diagonal_r:
+            return lambda zk: _sequential_update(x_zero, p_s, zk, mask_s, None, c[0],
+                                                 _UNROLLED_ROWS)[:2]
+        hw, li = c
+        return lambda zk: _sequential_update(x_zero, p_s, _mv(li, zk), mask_s, hw, ones,
+                                             _UNROLLED_ROWS)[:2]
+
     fd = jnp.diagonal(f, axis1=1, axis2=2)  # (sizes, n + 1)
     ff = fd[:, :, None] * fd[:, None, :]
     x_zero, z_zero = jnp.zeros(n + 1), jnp.zeros(n)
@@ -259,17 +289,15 @@ def shared_gain_rates(models: GyroArrayModel, z, sizes, diagonal_r: bool,
     rows = [np.r_[0:size, n] for size in sizes]
 
     def covariance_step(p, rest_k):  # p (sizes, n + 1, n + 1)
-        def one(p_s, h_s, r_s, q_s, ff_s, mask_s):
-            update = _make_update(h_s, r_s, False, diagonal_r, _UNROLLED_ROWS)
-            gain, p_post = jax.jacfwd(lambda zk: update(x_zero, p_s, zk, mask_s),
-                                      has_aux=True)(z_zero)
+        def one(p_s, q_s, ff_s, mask_s, *c):
+            gain, p_post = jax.jacfwd(update(p_s, mask_s, *c), has_aux=True)(z_zero)
             if at_rest is None:
                 return ff_s * p_post + q_s, gain
             g, keep = rest_gain(p_post, rest_k)
             p_post = pinned_covariance(p_post, rest_k, keep)
             return ff_s * p_post + q_s, (gain, g, keep)
 
-        return jax.vmap(one)(p, h, r, q, ff, masks)
+        return jax.vmap(one)(p, q, ff, masks, *consts)
 
     def own(gains):  # a block's gains (block, sizes, ...) -> each size's own rows and columns
         gain = gains if at_rest is None else gains[0]
@@ -315,7 +343,8 @@ def shared_gain_rates(models: GyroArrayModel, z, sizes, diagonal_r: bool,
     n_full, n_last = divmod(n_steps, block)
     xs0 = [jnp.broadcast_to(models.x0[i, rows[i]][:, None], (len(rows[i]), n_runs))
            for i in range(len(sizes))]
-    carry = (models.P0, xs0, jnp.zeros((n_steps, len(sizes), n_runs), z.dtype))
+    carry = (models.P0, xs0, jnp.zeros((n_steps, len(sizes), n_runs),
+                                       jnp.result_type(z.dtype, fd.dtype)))
     carry = jax.lax.fori_loop(0, n_full, lambda b, c: run_block(c, b * block, block), carry)
     if n_last:
         carry = run_block(carry, n_full * block, n_last)

@@ -81,8 +81,8 @@ def _lowpass_name(order, cutoff, cutoffs) -> str:
 
 def lowpass_study(x, truth, fs: float, skip: int, orders=LPF_ORDERS, n_cutoffs: int = 28):
     """RMSE of a Butterworth low-pass of `x` over orders and cutoffs from 0.2 Hz to 0.45 fs
-    (as high as a digital low-pass goes: at the top it barely filters); the best (order,
-    cutoff) and the table of RMSEs (orders x cutoffs)."""
+    (near Nyquist, where it barely filters); the best (order, cutoff) and the table of RMSEs
+    (orders x cutoffs)."""
     cutoffs = np.geomspace(0.2, 0.45 * fs, n_cutoffs)
     table = np.array([[score(lowpass(x, fc, fs, o), truth, fs, skip)["rmse"] for fc in cutoffs]
                       for o in orders])

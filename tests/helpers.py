@@ -33,9 +33,10 @@ def sampled_random_walk_avar(m: int, k_rrw: float, dt: float) -> float:
 def extended_precision_filter(model, z: np.ndarray) -> np.ndarray:
     """Filtered means (T, N + 1) of a textbook Kalman filter (Joseph-form covariance) on the
     model's discrete matrices in numpy's extended precision (80-bit long double on x86-64:
-    rounding 1e-19, four digits below float64's), the reference that shows how close a
-    float64 filter gets. numpy's solvers stop at float64, so the gain comes from a Gauss-Jordan
-    elimination written out."""
+    rounding 1e-19, three digits below float64's), the reference that shows how close a
+    float64 filter gets. Where numpy's long double is float64 (arm64 macOS, Windows) it is only
+    another float64 filter. numpy's solvers stop at float64, so the gain comes from a
+    Gauss-Jordan elimination written out."""
     ld = np.longdouble
     f, q, h, r = (np.asarray(a).astype(ld) for a in model.discrete())
     n = z.shape[1]

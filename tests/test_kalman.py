@@ -98,6 +98,8 @@ def test_filter_matches_an_extended_precision_filter_on_a_long_log(n, corr):
     to 4e-13; the issue asks 1e-9), with the gain reused once it settles and without. The
     uncorrelated pair switches to its settled gain at step 18,432; the correlated triple's
     gain is still settling at the end."""
+    if np.finfo(np.longdouble).eps > 1e-18:
+        pytest.skip("numpy's long double is float64 on this platform: no extended reference")
     m = _array(n, corr)
     _, z = _log(m, 20_000, seed=5)
     ref = extended_precision_filter(m, z)
@@ -144,12 +146,15 @@ def test_optimal_combination_is_the_minimum_drift_weighting():
     qb = q[:3, :3]
     c = np.linalg.solve(qb, np.ones(3))
     c /= c.sum()
+    w = np.asarray(gj.optimal_combination(m, np.eye(3)))  # row i of z = e_i: the weights
+    np.testing.assert_allclose(w, c, rtol=1e-12)
     z = np.random.default_rng(7).normal(size=(50, 3))
     np.testing.assert_allclose(gj.optimal_combination(m, z), z @ c, rtol=1e-12)
-    floor = c @ qb @ c
+    floor = w @ qb @ w
     np.testing.assert_allclose(floor, 1.0 / (np.ones(3) @ np.linalg.solve(qb, np.ones(3))),
                                rtol=1e-12)
-    for other in (np.full(3, 1 / 3), np.array([0.5, 0.3, 0.2]), c + np.array([0.01, -0.01, 0])):
+    np.testing.assert_allclose(floor * FS, gj.fused_noise(m).drift_psd, rtol=1e-12)
+    for other in (np.full(3, 1 / 3), np.array([0.5, 0.3, 0.2]), w + np.array([0.01, -0.01, 0])):
         assert other @ qb @ other > floor
 
 

@@ -37,32 +37,55 @@ def test_padded_filter_equals_the_smaller_array(rho):
     np.testing.assert_allclose(np.asarray(pw), np.asarray(ref.omega_var), rtol=1e-9)
 
 
-@pytest.mark.parametrize("rho, rest", [(0.0, 0), (0.3, 0), (0.3, 1100)])
+@pytest.mark.parametrize("rho, rest", [(0.0, 0), (0.0, 1100), (0.3, 0), (0.3, 1100)])
 def test_shared_gains_equal_the_filter_of_each_run(rho, rest):
     """`shared_gain_rates` (the covariance recursion once for all runs, a block of steps at a
-    time, each run carrying only its mean) is the filter of each run: equal to
+    time, each size's mean over its own rows) is the filter of each run and size: equal to
     `kalman_filter` on the unpadded array, run by run, to rounding (1e-11 of the rate's
-    spread), over block joins and a part-filled last block; with a zero-rate update over a
-    rest that ends in the second block too."""
-    n, n_max, runs, steps = 3, 5, 4, 2500
-    c = np.full((n, n), rho) + (1 - rho) * np.eye(n)
-    small = gj.GyroArrayModel.from_noise(gj.NoiseParams(N=np.full(n, 0.01), K=np.full(n, 1e-3)),
-                                         FS, 1.0, corr_white=c, corr_rrw=c)
-    big = _padded_model(n, np.full(n, 0.01), np.full(n, 1e-3), n_max, FS, 1.0, rho)
+    spread), over block joins and a part-filled last block, for several sizes at once, with
+    R diagonal (rho = 0) and whitened (rho = 0.3); with a zero-rate update over a rest that
+    ends in the second block too. The padded columns are never read (NaN there changes
+    nothing)."""
+    sizes, n_max, runs, steps = (1, 3, 5), 5, 4, 2500
+    models = [_padded_model(n, np.full(n, 0.01), np.full(n, 1e-3), n_max, FS, 1.0, rho)
+              for n in sizes]
     z = np.random.default_rng(1).normal(size=(runs, steps, n_max)) * 0.1
     flags = np.arange(steps) < rest if rest else None
-    out = np.asarray(shared_gain_rates(_stack([big]), z.transpose(1, 2, 0), (n,), rho == 0.0,
-                                       block=1024, at_rest=flags))[:, 0]
+    out = np.asarray(shared_gain_rates(_stack(models), z.transpose(1, 2, 0), sizes,
+                                       rho == 0.0, block=1024, at_rest=flags))
+    assert out.shape == (steps, len(sizes), runs)
     if rest:
         assert np.all(out[:rest] == 0.0) and np.all(out[rest:] != 0.0)
-    for i in range(runs):
-        ref = np.asarray(gj.kalman_filter(small, z[i, :, :n], at_rest=flags).omega)
-        np.testing.assert_allclose(out[:, i], ref, rtol=0, atol=1e-11 * np.std(ref))
+    for j, n in enumerate(sizes):
+        c = np.full((n, n), rho) + (1 - rho) * np.eye(n)
+        small = gj.GyroArrayModel.from_noise(
+            gj.NoiseParams(N=np.full(n, 0.01), K=np.full(n, 1e-3)), FS, 1.0, corr_white=c,
+            corr_rrw=c)
+        for i in range(runs):
+            ref = np.asarray(gj.kalman_filter(small, z[i, :, :n], at_rest=flags).omega)
+            np.testing.assert_allclose(out[:, j, i], ref, rtol=0, atol=1e-11 * np.std(ref))
+    one = _stack(models[:1])
+    padding_nan = z[:, :, :1].transpose(1, 2, 0)
+    padding_nan = np.concatenate([padding_nan, np.full((steps, n_max - 1, runs), np.nan)], 1)
+    alone = np.asarray(shared_gain_rates(one, padding_nan, (1,), rho == 0.0, block=1024,
+                                         at_rest=flags))
+    np.testing.assert_allclose(alone, out[:, :1], rtol=0, atol=1e-12 * np.std(out[:, 0]))
+
+
+def test_shared_gains_name_bad_sizes_and_flags():
+    models = _stack([_padded_model(n, np.full(n, 0.01), np.full(n, 1e-3), 3, FS, 1.0, 0.0)
+                     for n in (1, 3)])
+    z = np.zeros((100, 3, 2))
+    for sizes in ((1, 4), (1,), (0, 3)):
+        with pytest.raises(ValueError, match="`sizes` must give one gyro count in 1..3"):
+            shared_gain_rates(models, z, sizes, True)
+    with pytest.raises(ValueError, match="`at_rest` must be a boolean array of shape"):
+        shared_gain_rates(models, z, (1, 3), True, at_rest=np.zeros(99, bool))
 
 
 def test_compiled_chunk_equals_the_filter_run_by_run():
-    """`monte_carlo`'s compiled chunk (each run's draws, the shared-gain filter vmapped over
-    sizes at its default block, the RMSEs) against `padded_filter` run by run and size by
+    """`monte_carlo`'s compiled chunk (each run's draws, the shared-gain filter for every size
+    at its default block, the RMSEs) against `padded_filter` run by run and size by
     size on the same draws: the static outputs (runs, sizes, T) to rounding, over a
     part-filled last block, and the rate-table RMSEs."""
     import jax
