@@ -42,9 +42,8 @@ from gyrojax import GyroArrayModel, NoiseParams, allan_variance, fused_noise, ra
 from gyrojax._args import check_fs, real, whole
 from gyrojax._kalman import (
     _filter_scan,
-    _mv,
-    _sequential_update,
-    _whitened,
+    _sequential_from,
+    _update_constants,
     check_at_rest,
     pinned_covariance,
     rest_gain,
@@ -266,21 +265,8 @@ def shared_gain_rates(models: GyroArrayModel, z, sizes, diagonal_r: bool,
     at_rest = check_at_rest(at_rest, n_steps)
     masks = jnp.asarray(np.arange(n)[None, :] < np.asarray(sizes)[:, None])
     f, q, h, r = jax.vmap(lambda m: m.discrete())(models)
-    # the measurement update's constants per size, outside the recursion: R's diagonal, or
-    # the whitening of the rows by R's Cholesky factor
-    if diagonal_r:
-        consts = (jnp.diagonal(r, axis1=1, axis2=2),)
-    else:
-        consts = jax.vmap(_whitened)(h, r)
-    ones = jnp.ones(n)
-
-    def update(p_s, mask_s, *c):  # the covariance part of `_make_update`'s update, x = 0
-        if diagonal_r:
-            return lambda zk: _sequential_update(x_zero, p_s, zk, mask_s, None, c[0],
-                                                 _UNROLLED_ROWS)[:2]
-        hw, li = c
-        return lambda zk: _sequential_update(x_zero, p_s, _mv(li, zk), mask_s, hw, ones,
-                                             _UNROLLED_ROWS)[:2]
+    # the measurement update's constants per size, outside the recursion
+    consts = jax.vmap(lambda h_s, r_s: _update_constants(h_s, r_s, diagonal_r))(h, r)
 
     fd = jnp.diagonal(f, axis1=1, axis2=2)  # (sizes, n + 1)
     ff = fd[:, :, None] * fd[:, None, :]
@@ -289,15 +275,17 @@ def shared_gain_rates(models: GyroArrayModel, z, sizes, diagonal_r: bool,
     rows = [np.r_[0:size, n] for size in sizes]
 
     def covariance_step(p, rest_k):  # p (sizes, n + 1, n + 1)
-        def one(p_s, q_s, ff_s, mask_s, *c):
-            gain, p_post = jax.jacfwd(update(p_s, mask_s, *c), has_aux=True)(z_zero)
+        def one(p_s, q_s, ff_s, mask_s, c):
+            update = _sequential_from(c, diagonal_r, _UNROLLED_ROWS)
+            gain, p_post = jax.jacfwd(lambda zk: update(x_zero, p_s, zk, mask_s),
+                                      has_aux=True)(z_zero)
             if at_rest is None:
                 return ff_s * p_post + q_s, gain
             g, keep = rest_gain(p_post, rest_k)
             p_post = pinned_covariance(p_post, rest_k, keep)
             return ff_s * p_post + q_s, (gain, g, keep)
 
-        return jax.vmap(one)(p, q, ff, masks, *consts)
+        return jax.vmap(one)(p, q, ff, masks, consts)
 
     def own(gains):  # a block's gains (block, sizes, ...) -> each size's own rows and columns
         gain = gains if at_rest is None else gains[0]

@@ -220,24 +220,36 @@ def _whitened(h, r):
     return li @ h, li
 
 
+def _update_constants(h, r, diagonal_r: bool):
+    """What the sequential update takes from H and R, computed once: R's diagonal, or the
+    whitening (L^-1 H, L^-1) of the rows by R's Cholesky factor."""
+    return (jnp.diagonal(r),) if diagonal_r else _whitened(h, r)
+
+
+def _sequential_from(constants, diagonal_r: bool, unrolled: int = _SMALL):
+    """The sequential measurement update (x, p, z_k, mask_k) -> (x, p) on `_update_constants`."""
+    if diagonal_r:
+        (r_diag,) = constants
+
+        def update(x, p, zk, mk):
+            return _sequential_update(x, p, zk, mk, None, r_diag, unrolled)[:2]
+    else:
+        hw, li = constants
+        ones = jnp.ones(hw.shape[0])
+
+        def update(x, p, zk, mk):
+            return _sequential_update(x, p, _mv(li, zk), mk, hw, ones, unrolled)[:2]
+    return update
+
+
 def _make_update(h, r, joint: bool, diagonal_r: bool, unrolled: int = _SMALL):
     """The filter's measurement update (x, p, z_k, mask_k) -> (x, p) for the three cases
     (see the module docstring)."""
     if joint:
         def update(x, p, zk, mk):
             return _joint_update(x, p, zk, mk, h, r)
-    elif diagonal_r:
-        r_diag = jnp.diagonal(r)
-
-        def update(x, p, zk, mk):
-            return _sequential_update(x, p, zk, mk, None, r_diag, unrolled)[:2]
-    else:
-        hw, li = _whitened(h, r)
-        ones = jnp.ones(h.shape[0])
-
-        def update(x, p, zk, mk):
-            return _sequential_update(x, p, _mv(li, zk), mk, hw, ones, unrolled)[:2]
-    return update
+        return update
+    return _sequential_from(_update_constants(h, r, diagonal_r), diagonal_r, unrolled)
 
 
 def check_at_rest(at_rest, t_len: int):
