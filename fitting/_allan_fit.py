@@ -193,7 +193,10 @@ _SOLVER = optx.LevenbergMarquardt(rtol=1e-6, atol=1e-6)
 # 100) leave twice the solves for the later passes and are still 13% faster in all.
 _STEPS = 50
 _PASSES = 8
-_FLAT_BATCH = 64
+# Batches of 4 solves: a batch's cost is its size times its slowest member's steps, and the
+# later passes and profiles often hold a few solves (a batch of 64 was mostly padding).
+# Warm fits 1.5-2x faster than in batches of 64 (4 is faster than 1, 2, 8, 16 and 32 too).
+_FLAT_BATCH = 4
 
 
 def _residuals_and_jacobian(theta, mask, y, w, d: _Design):
