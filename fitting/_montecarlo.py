@@ -297,22 +297,26 @@ def shared_gain_rates(models: GyroArrayModel, z, sizes, diagonal_r: bool,
 
     fd_own = [fd[i, rows[i]][:, None] for i in range(len(sizes))]
 
-    def mean_step(xs, gains, zk):  # xs: per size (N + 1, runs); H = [I | 1]
+    def mean_step(xs, gains, zk, first):  # xs: per size (N + 1, runs); H = [I | 1]
+        """One step of every size's mean. The carried state is the last step's posterior,
+        predicted here (the prediction fuses into the innovation's kernel: 8% faster than
+        carrying the predicted state); at the `first` step (static) it is the prior x0."""
         new, rates = [], []
         for i, size in enumerate(sizes):
-            x = xs[i]
+            x = xs[i] if first else fd_own[i] * xs[i]
             gain = gains[i] if at_rest is None else gains[i][0]
             x = x + gain @ (zk[:size] - x[:size] - x[size:])
             if at_rest is not None:
                 _, g, keep = gains[i]
                 x = jnp.where(keep[:, None], x - g[:, None] * x[size][None, :], 0.0)
             rates.append(x[-1])
-            new.append(fd_own[i] * x)
+            new.append(x)
         return new, jnp.stack(rates)
 
-    def run_block(carry, start, length):
+    def run_block(carry, start, length, first=False):
         """`length` steps from `start`: the block's gains, then its means. z is read and the
-        rates written in place, step by step (no padded copy of the log or of the rates)."""
+        rates written in place, step by step (no padded copy of the log or of the rates).
+        `first`: the block is the log's first step alone, whose mean starts from the prior."""
         p, xs, out = carry
         rest_b = None if at_rest is None else jax.lax.dynamic_slice_in_dim(at_rest, start,
                                                                            length)
@@ -322,20 +326,23 @@ def shared_gain_rates(models: GyroArrayModel, z, sizes, diagonal_r: bool,
         def step(k, c):
             xs, out = c
             zk = jax.lax.dynamic_index_in_dim(z, start + k, keepdims=False)
-            xs, rates = mean_step(xs, jax.tree.map(lambda a: a[k], gains), zk)
+            xs, rates = mean_step(xs, jax.tree.map(lambda a: a[k], gains), zk, first)
             return xs, jax.lax.dynamic_update_index_in_dim(out, rates, start + k, 0)
 
         xs, out = jax.lax.fori_loop(0, length, step, (xs, out))
         return p, xs, out
 
-    n_full, n_last = divmod(n_steps, block)
     xs0 = [jnp.broadcast_to(models.x0[i, rows[i]][:, None], (len(rows[i]), n_runs))
            for i in range(len(sizes))]
     carry = (models.P0, xs0, jnp.zeros((n_steps, len(sizes), n_runs),
                                        jnp.result_type(z.dtype, fd.dtype)))
-    carry = jax.lax.fori_loop(0, n_full, lambda b, c: run_block(c, b * block, block), carry)
+    if n_steps == 0:
+        return carry[2]
+    carry = run_block(carry, 0, 1, first=True)
+    n_full, n_last = divmod(n_steps - 1, block)
+    carry = jax.lax.fori_loop(0, n_full, lambda b, c: run_block(c, 1 + b * block, block), carry)
     if n_last:
-        carry = run_block(carry, n_full * block, n_last)
+        carry = run_block(carry, 1 + n_full * block, n_last)
     return carry[2]
 
 
