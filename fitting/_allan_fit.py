@@ -195,7 +195,7 @@ _STEPS = 50
 _PASSES = 8
 # Batches of 4 solves: a batch's cost is its size times its slowest member's steps, and the
 # later passes and profiles often hold a few solves (a batch of 64 was mostly padding).
-# Warm fits 1.5-2x faster than in batches of 64 (4 is faster than 1, 2, 8, 16 and 32 too).
+# Warm fits 1.2-2x faster than in batches of 64 (4 is faster than 1, 2, 8, 16 and 32 too).
 _FLAT_BATCH = 4
 
 
