@@ -193,9 +193,11 @@ _SOLVER = optx.LevenbergMarquardt(rtol=1e-6, atol=1e-6)
 # 100) leave twice the solves for the later passes and are still 13% faster in all.
 _STEPS = 50
 _PASSES = 8
-# Batches of 4 solves: a batch's cost is its size times its slowest member's steps, and the
-# later passes and profiles often hold a few solves (a batch of 64 was mostly padding).
-# Warm fits 1.2-2x faster than in batches of 64 (4 is faster than 1, 2, 8, 16 and 32 too).
+# Batches of 4 solves: on XLA:CPU a batch's cost is its size times its slowest member's steps,
+# and the later passes and profiles often hold a few solves (a batch of 64 was mostly
+# padding). Warm fits 1.15-2x faster than in batches of 64 on 2 CPU cores; 4 beat 1, 2, 8, 16
+# and 32 too (benchmarks/RESULTS.md). Tuned on CPU: an accelerator, with its fixed cost per
+# call, may want larger batches.
 _FLAT_BATCH = 4
 
 
@@ -483,7 +485,7 @@ def _solve_flat(start, anchor, hold, mask, y, w, d):
 def _solve_all(theta0, masks, y, w, d):
     """Every channel (y, w) x every problem (theta0 row, mask) from theta0, to convergence or
     _PASSES passes, in batches of _FLAT_BATCH that mix channels: one compiled solver shape
-    for any number of channels (a (channels x problems) vmap compiled anew, 10-15 s, for
+    for any number of channels (a (channels x problems) vmap compiled anew, 6-15 s, for
     every channel count). (theta, chi2, r, jac, ok) as numpy arrays, channels first."""
     anchor = np.asarray(theta0)
     n_ch, n_prob = anchor.shape[:2]

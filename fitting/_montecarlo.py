@@ -249,14 +249,17 @@ def shared_gain_rates(models: GyroArrayModel, z, sizes, diagonal_r: bool,
     The filter's covariance and gains depend on the model, the mask and the rest flags, not
     on the data, so the runs share them: the covariance recursion runs once per size (padded
     and masked, vmapped over sizes), a block of steps at a time, and each run carries only its
-    mean, x <- F (x + K_k (z_k - H x)), the runs side by side as the columns of one matrix.
+    mean, the posterior x <- x' + K_k (z_k - H x') with x' = F x (x' = x0 at the first step:
+    the carry starts at F^-1 x0, exact for a random-walk rate, where F = I), the runs side by
+    side as the columns of one matrix.
     K_k is the derivative of `padded_filter`'s own update with respect to z_k (the update is
     linear in z), so this is the same filter, to rounding. A padded gyro's column of K_k is
     exactly 0 and its bias never reaches the rate, so each size's mean recursion keeps only
     its own gyros' biases and the rate (N + 1 rows, N columns): the same sums without the
     zero terms, a third of the padded products for sizes 1, 2, 4, 8. Where `at_rest` (T,),
-    the zero-rate update follows: x <- x - g_k x[n]. The rate is read after the update,
-    before the prediction; z is read and the rates written in place, a step at a time."""
+    the zero-rate update follows: x <- x - g_k x[n]. The rate is read after the update (the
+    prediction opens the next step); z is read and the rates written in place, a step at a
+    time."""
     sizes = tuple(int(v) for v in sizes)
     n_steps, n, n_runs = z.shape
     if len(sizes) != models.x0.shape[0] or not all(1 <= v <= n for v in sizes):
@@ -297,13 +300,14 @@ def shared_gain_rates(models: GyroArrayModel, z, sizes, diagonal_r: bool,
 
     fd_own = [fd[i, rows[i]][:, None] for i in range(len(sizes))]
 
-    def mean_step(xs, gains, zk, first):  # xs: per size (N + 1, runs); H = [I | 1]
+    def mean_step(xs, gains, zk):  # xs: per size (N + 1, runs); H = [I | 1]
         """One step of every size's mean. The carried state is the last step's posterior,
-        predicted here (the prediction fuses into the innovation's kernel: 8% faster than
-        carrying the predicted state); at the `first` step (static) it is the prior x0."""
+        predicted here, where the prediction fuses into the innovation's kernel (the whole
+        filter 3-9% faster than carrying the predicted state, its rates bitwise the same on
+        the benchmark's inputs)."""
         new, rates = [], []
         for i, size in enumerate(sizes):
-            x = xs[i] if first else fd_own[i] * xs[i]
+            x = fd_own[i] * xs[i]
             gain = gains[i] if at_rest is None else gains[i][0]
             x = x + gain @ (zk[:size] - x[:size] - x[size:])
             if at_rest is not None:
@@ -313,10 +317,9 @@ def shared_gain_rates(models: GyroArrayModel, z, sizes, diagonal_r: bool,
             new.append(x)
         return new, jnp.stack(rates)
 
-    def run_block(carry, start, length, first=False):
+    def run_block(carry, start, length):
         """`length` steps from `start`: the block's gains, then its means. z is read and the
-        rates written in place, step by step (no padded copy of the log or of the rates).
-        `first`: the block is the log's first step alone, whose mean starts from the prior."""
+        rates written in place, step by step (no padded copy of the log or of the rates)."""
         p, xs, out = carry
         rest_b = None if at_rest is None else jax.lax.dynamic_slice_in_dim(at_rest, start,
                                                                            length)
@@ -326,23 +329,25 @@ def shared_gain_rates(models: GyroArrayModel, z, sizes, diagonal_r: bool,
         def step(k, c):
             xs, out = c
             zk = jax.lax.dynamic_index_in_dim(z, start + k, keepdims=False)
-            xs, rates = mean_step(xs, jax.tree.map(lambda a: a[k], gains), zk, first)
+            xs, rates = mean_step(xs, jax.tree.map(lambda a: a[k], gains), zk)
             return xs, jax.lax.dynamic_update_index_in_dim(out, rates, start + k, 0)
 
         xs, out = jax.lax.fori_loop(0, length, step, (xs, out))
         return p, xs, out
 
-    xs0 = [jnp.broadcast_to(models.x0[i, rows[i]][:, None], (len(rows[i]), n_runs))
-           for i in range(len(sizes))]
+    # the carry is a posterior, predicted as each step opens: F^-1 x0 makes the first step's
+    # prediction the prior x0 (F is diagonal, its entries exp(-dt / tau) > 0, and 1 for the
+    # random-walk rate every Monte-Carlo model has). Running the first step alone instead
+    # traced the block once more (0.3-1 s of compilation per filter).
+    xs0 = [jnp.broadcast_to((models.x0[i, rows[i]] / fd_own[i][:, 0])[:, None],
+                            (len(rows[i]), n_runs)) for i in range(len(sizes))]
     carry = (models.P0, xs0, jnp.zeros((n_steps, len(sizes), n_runs),
                                        jnp.result_type(z.dtype, fd.dtype)))
-    if n_steps == 0:
-        return carry[2]
-    carry = run_block(carry, 0, 1, first=True)
-    n_full, n_last = divmod(n_steps - 1, block)
-    carry = jax.lax.fori_loop(0, n_full, lambda b, c: run_block(c, 1 + b * block, block), carry)
+    n_full, n_last = divmod(n_steps, block)
+    if n_full:  # (a zero-trip loop would still trace a block longer than the log)
+        carry = jax.lax.fori_loop(0, n_full, lambda b, c: run_block(c, b * block, block), carry)
     if n_last:
-        carry = run_block(carry, 1 + n_full * block, n_last)
+        carry = run_block(carry, n_full * block, n_last)
     return carry[2]
 
 

@@ -4,12 +4,15 @@ import subprocess
 import sys
 import textwrap
 
+import equinox as eqx
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import fitting
 import gyrojax as gj
-from fitting._montecarlo import _padded_model, _stack, shared_gain_rates
+from fitting._montecarlo import _padded_model, _stack, padded_filter, shared_gain_rates
 from gyrojax._kalman import _filter_scan
 
 FS = 100.0
@@ -70,6 +73,35 @@ def test_shared_gains_equal_the_filter_of_each_run(rho, rest):
     alone = np.asarray(shared_gain_rates(one, padding_nan, (1,), rho == 0.0, block=1024,
                                          at_rest=flags))
     np.testing.assert_allclose(alone, out[:, :1], rtol=0, atol=1e-12 * np.std(out[:, 0]))
+
+
+@pytest.mark.parametrize("steps, rest", [(0, 0), (1, 0), (3, 2), (4, 0), (5, 2), (9, 6)])
+def test_shared_gains_at_the_block_boundaries(steps, rest):
+    """The first step's mean starts from the prior, later ones from the last posterior, over
+    whole blocks and a part-filled last one: every split of a short log into blocks of 4 (a
+    last block only, of one step and of three, exactly one block, one and a bit, two and a
+    bit) equals the padded filter run by run, to rounding, with and without a rest (a rest
+    in a log shorter than a block used to fail at trace time). An empty log gives an empty
+    result."""
+    sizes, n_max, runs = (1, 2), 2, 3
+    # a Gauss-Markov rate (F != I) and a nonzero prior mean, so that starting the first step
+    # from F x0 instead of x0 is seen (with a random-walk rate F = I hides it)
+    model = gj.GyroArrayModel.from_noise(
+        gj.NoiseParams(N=np.full(n_max, 0.01), K=np.full(n_max, 1e-3)), FS, 1.0,
+        omega_model="gauss_markov", tau_omega=5.0 / FS)
+    model = eqx.tree_at(lambda m: m.x0, model, model.x0 + 0.05)
+    stacked = _stack([model] * len(sizes))  # uncorrelated: one padded model for every size
+    z = np.random.default_rng(2).normal(size=(steps, n_max, runs)) * 0.1
+    flags = np.arange(steps) < rest if rest else None
+    out = np.asarray(shared_gain_rates(stacked, z, sizes, True, block=4, at_rest=flags))
+    assert out.shape == (steps, len(sizes), runs)
+    masks = np.arange(n_max)[None, :] < np.asarray(sizes)[:, None]
+    for j in range(len(sizes)):
+        model = jax.tree.map(lambda a: a[j], stacked)
+        for i in range(runs):
+            ref = np.asarray(padded_filter(model, z[:, :, i], jnp.asarray(masks[j]), True,
+                                           at_rest=flags))
+            np.testing.assert_allclose(out[:, j, i], ref, rtol=0, atol=1e-13)
 
 
 def test_shared_gains_name_bad_sizes_and_flags():
