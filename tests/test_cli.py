@@ -19,6 +19,21 @@ def run(*args, cwd=None):
                           text=True, env=ENV, cwd=cwd)
 
 
+def run_here(capsys, *args):
+    """`run` in this process, for the error paths: the same exit code and messages without a
+    Python start-up per case (3-4 s each; the start-up and a real process's error exit are
+    tested by `run`). argparse's usage errors exit through SystemExit."""
+    from gyrojax._cli import main
+
+    capsys.readouterr()
+    try:
+        code = main([str(a) for a in args])
+    except SystemExit as e:
+        code = e.code
+    out = capsys.readouterr()
+    return subprocess.CompletedProcess(args, code, out.out, out.err)
+
+
 def test_python_m_gyrojax_is_the_command_line():
     res = subprocess.run([sys.executable, "-m", "gyrojax", "montecarlo", "--help"],
                          capture_output=True, text=True, env=ENV)
@@ -546,11 +561,11 @@ def test_compiled_programs_are_kept_between_runs(tmp_path):
         ("", [], "empty"),
     ],
 )
-def test_bad_input_exits_cleanly_without_output(tmp_path, content, args, message):
+def test_bad_input_exits_cleanly_without_output(tmp_path, capsys, content, args, message):
     path = tmp_path / "bad.csv"
     path.write_text(content)
     out = tmp_path / "out.json"
-    res = run("allan", str(path), "--rate", "10", "--json", str(out), *args)
+    res = run_here(capsys, "allan", path, "--rate", "10", "--json", out, *args)
     assert res.returncode == 2
     assert message in res.stderr
     assert "Traceback" not in res.stderr
@@ -558,14 +573,16 @@ def test_bad_input_exits_cleanly_without_output(tmp_path, content, args, message
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".out")]
 
 
-def test_missing_file_and_bad_rate(tmp_path):
+def test_missing_file_and_bad_rate(tmp_path, capsys):
+    """The first case as a user meets it, a process that exits 2 with a message and no
+    traceback; the others in process."""
     res = run("allan", str(tmp_path / "nope.csv"), "--rate", "10", "--json", "x.json")
     assert res.returncode == 2 and "no such file" in res.stderr and "Traceback" not in res.stderr
-    res = run("allan", str(tmp_path / "nope.csv"), "--rate", "-5", "--json", "x.json")
+    res = run_here(capsys, "allan", tmp_path / "nope.csv", "--rate", "-5", "--json", "x.json")
     assert res.returncode == 2 and "--rate must be a positive" in res.stderr
-    res = run("demo", "--out", str(tmp_path / "d"), "--duration", "nan")
+    res = run_here(capsys, "demo", "--out", tmp_path / "d", "--duration", "nan")
     assert res.returncode == 2 and "argument --duration: must be a finite number" in res.stderr
-    res = run("demo", "--out", str(tmp_path / "d"), "--duration", "3")
+    res = run_here(capsys, "demo", "--out", tmp_path / "d", "--duration", "3")
     assert res.returncode == 2 and "--duration must be at least" in res.stderr
     assert not (tmp_path / "d").exists()
 
@@ -663,11 +680,11 @@ def test_fit_checks_every_files_columns_before_the_first_fit(tmp_path, capsys):
     assert "Allan deviation" not in err and not (tmp_path / "f.json").exists()
 
 
-def test_fit_bad_file_leaves_no_output(tmp_path):
+def test_fit_bad_file_leaves_no_output(tmp_path, capsys):
     bad = tmp_path / "bad.csv"
     bad.write_text("gx\n1\nnan\n")
     out = tmp_path / "fit.json"
-    res = run("fit", str(bad), "--rate", "100", "--json", str(out))
+    res = run_here(capsys, "fit", bad, "--rate", "100", "--json", out)
     assert res.returncode == 2 and "non-finite" in res.stderr and "Traceback" not in res.stderr
     assert not out.exists()
 
@@ -927,19 +944,19 @@ def test_fuse_says_when_a_static_log_leaves_q_omega_at_its_floor(tmp_path, capsy
     assert doc["q_omega"]["value"] == 1e-12
 
 
-def test_fuse_bad_params_exit_cleanly(tmp_path):
+def test_fuse_bad_params_exit_cleanly(tmp_path, capsys):
     log = tmp_path / "log.csv"
     np.savetxt(log, np.zeros((100, 2)), delimiter=",")
     bad = tmp_path / "fit.json"
     bad.write_text(json.dumps({"unit": "deg/s", "channels": [{"params": {
         "N": {"value": 0.01}, "K": {"value": 1e-3, "kept": True}}}]}))
     out = tmp_path / "out"
-    res = run("fuse", str(log), "--rate", "100", "--params", str(bad), "--out", str(out))
+    res = run_here(capsys, "fuse", log, "--rate", "100", "--params", bad, "--out", out)
     assert res.returncode == 2 and "1 fitted channel(s), the log has 2" in res.stderr
     assert "Traceback" not in res.stderr and not out.exists()
 
 
-def test_options_that_do_not_go_together_are_refused(tmp_path):
+def test_options_that_do_not_go_together_are_refused(tmp_path, capsys, monkeypatch):
     """An option the command would ignore, or one out of range, is an error, not a no-op."""
     log = tmp_path / "log.csv"
     np.savetxt(log, np.zeros((100, 3)), delimiter=",", header="g1,g2,truth", comments="")
@@ -948,8 +965,9 @@ def test_options_that_do_not_go_together_are_refused(tmp_path):
         (("fuse", str(log), "--rate", "100", "--params", "fit.json", "--q-omega", "-1"),
          "argument --q-omega: must be a positive number"),
     ]
+    monkeypatch.chdir(tmp_path)
     for args, message in cases:
-        res = run(*args, "--out", str(tmp_path / "out"), cwd=tmp_path)
+        res = run_here(capsys, *args, "--out", tmp_path / "out")
         assert res.returncode == 2 and message in res.stderr, (args, res.stderr)
         assert "Traceback" not in res.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["log.csv"]
@@ -1038,7 +1056,7 @@ def test_tune_scores_the_held_out_part(tmp_path):
         (None, ["--params", "nope.json"], "nope.json: no such file"),
     ],
 )
-def test_tune_bad_input_exits_cleanly_without_output(tmp_path, edit, args, message):
+def test_tune_bad_input_exits_cleanly_without_output(tmp_path, capsys, edit, args, message):
     rng = np.random.default_rng(0)
     rows = np.column_stack([np.zeros(4000), 1e-3 * rng.standard_normal((4000, 2))])
     if edit == "nan":
@@ -1053,8 +1071,8 @@ def test_tune_bad_input_exits_cleanly_without_output(tmp_path, edit, args, messa
     for flag, value in zip(args[::2], args[1::2]):
         base[flag] = str(tmp_path / value) if flag == "--params" else value
     out = tmp_path / "out"
-    res = run("tune", str(log), "--rate", "100", "--out", str(out),
-              *[x for kv in base.items() for x in kv])
+    res = run_here(capsys, "tune", log, "--rate", "100", "--out", out,
+                   *[x for kv in base.items() for x in kv])
     assert res.returncode == 2, res.stderr
     assert message in res.stderr
     assert "Traceback" not in res.stderr
@@ -1100,9 +1118,11 @@ def test_montecarlo_writes_json_table_and_plot(tmp_path):
     (["--static", "-5"], "argument --static: must be a positive number"),
     (["--q-omega", "0"], "argument --q-omega: must be a positive number"),
 ])
-def test_montecarlo_bad_input_exits_cleanly_without_output(tmp_path, args, message):
+def test_montecarlo_bad_input_exits_cleanly_without_output(tmp_path, capsys, monkeypatch, args,
+                                                          message):
     out = tmp_path / "mc"
-    res = run("montecarlo", "--out", str(out), *args, cwd=tmp_path)
+    monkeypatch.chdir(tmp_path)
+    res = run_here(capsys, "montecarlo", "--out", out, *args)
     assert res.returncode == 2, res.stderr
     assert message in res.stderr
     assert "Traceback" not in res.stderr
@@ -1327,7 +1347,7 @@ def test_fit_channels_are_matched_to_the_gyro_columns_by_name(tmp_path, capsys):
         _params_from_fit_json(fit_json, 2, "deg/s")
 
 
-def test_unwritable_outputs_and_bad_options_are_refused_before_the_work(tmp_path):
+def test_unwritable_outputs_and_bad_options_are_refused_before_the_work(tmp_path, capsys):
     """A fit or a Monte-Carlo takes minutes: where its outputs cannot go, or an option is
     invalid, it says so at once, before its first progress line (the data not even read)."""
     path = tmp_path / "log.npy"
@@ -1346,7 +1366,7 @@ def test_unwritable_outputs_and_bad_options_are_refused_before_the_work(tmp_path
           str(tmp_path / "mc")), "--rho 2"),
     ]
     for args, message in cases:
-        res = run(*args)
+        res = run_here(capsys, *args)
         assert res.returncode == 2 and message in res.stderr, (args, res.stderr)
         assert "Traceback" not in res.stderr and "\n[" not in "\n" + res.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "log.npy"]
