@@ -19,7 +19,9 @@ Gradients are reverse mode through the scan, checkpointed in chunks of about sqr
 memory grows like sqrt(T), not T.
 """
 
+import itertools
 import math
+import sys
 import time
 
 import equinox as eqx
@@ -285,8 +287,6 @@ def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking
     at their start values instead of drifting along the flat loss. `history` and the
     identifiability analysis use the loss alone.
     """
-    import sys
-
     if loss not in LOSSES:
         raise ValueError(f"`loss` must be one of {LOSSES}, got {loss!r}")
     check_model(model)
@@ -298,52 +298,28 @@ def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking
     data = _prepare(model, z, omega_true, burn_in, needs_truth=loss != "nll", what=loss,
                     at_rest=at_rest)
     zp, tp, wp, rp, chunk, n_scored, t_len = data
-    theta0 = jnp.log(jnp.asarray(_flat(model)))
     n = model.n_gyros
     free = np.ones(2 * n + 1, bool)
     if loss == "tracking":
         free[0] = False  # the scale: tracking error cannot fix it
-    free_idx = jnp.asarray(np.flatnonzero(free))
     structured = bool(np.array_equal(np.asarray(model.corr_white), np.eye(n)))
-
-    def full_theta(phi):
-        return theta0.at[free_idx].set(phi)
-
-    def parts(phi):
-        sq, nll = _loss_parts(_with_theta(model, full_theta(phi)), zp, tp, wp, chunk,
-                              structured, rp)
-        return sq / n_scored, nll / t_len
-
-    # The tracking loss is optimised relative to its start value: in the log's own units it
-    # can be ~1e-7 (deg/s, MEMS noise), and BFGS's first step (the raw gradient, from an
-    # identity Hessian) would then be below its y tolerance and stop it at once.
-    phi0 = theta0[free_idx]  # the start: the free parameters' Allan-derived values
-    mse0 = float(parts(phi0)[0]) if loss != "nll" else 1.0
-    mse0 = mse0 if mse0 > 0 else 1.0
     history = []
-
-    def record(v):
-        history.append(float(v))
-        if verbose:
-            print(f"  evaluation {len(history):4d}: loss {float(v):.8g}", file=sys.stderr,
-                  flush=True)
-
-    def objective(phi, _):
-        mse, nll = parts(phi)
-        value = {"tracking": mse, "nll": nll,
-                 "combined": nll + combined_weight * mse / mse0}[loss]
-        jax.debug.callback(record, value)  # the loss as documented (MSE in u^2 for tracking)
-        return value / mse0 if loss == "tracking" else value
-
-    def penalised(phi, args):
-        return objective(phi, args) + PRIOR_WEIGHT * jnp.sum((phi - phi0) ** 2)
-
+    call = next(_CALLS)
+    _HISTORIES[call] = (history, verbose)
     t0 = time.perf_counter()
-    sol = optx.minimise(penalised, optx.BFGS(rtol=rtol, atol=atol), phi0,
-                        max_steps=max_steps, throw=False)
-    phi = sol.value
-    hess = np.asarray(jax.jit(jax.hessian(lambda p: objective(p, None)))(phi))
+    try:
+        sol, hess = _solve(model, (zp, tp, wp, rp), jnp.float64(n_scored), jnp.float64(t_len),
+                           jnp.float64(combined_weight), jnp.int64(call),
+                           loss=loss, chunk=chunk, structured=structured,
+                           free=tuple(free.tolist()), max_steps=max_steps, rtol=rtol, atol=atol)
+        hess = np.asarray(hess)
+        jax.effects_barrier()  # every evaluation's callback has run
+    finally:
+        del _HISTORIES[call]
     seconds = time.perf_counter() - t0
+    phi = sol.value
+    free_idx = jnp.asarray(np.flatnonzero(free))
+    theta0 = jnp.log(jnp.asarray(_flat(model)))
     status = "success" if sol.result == optx.RESULTS.successful else str(sol.result)
     names = _names(n)
     stderr = {k: np.nan for k in names}
@@ -364,11 +340,66 @@ def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking
         ident[names[i]] = bool(weak[j] < 1e-2)
         if ident[names[i]] and np.isfinite(cov[j, j]):
             stderr[names[i]] = float(np.sqrt(max(cov[j, j], 0.0)))
-    tuned = _with_theta(model, full_theta(phi))
+    tuned = _with_theta(model, theta0.at[free_idx].set(phi))
     ratios = _ratios(model, tuned, names, stderr, ident, free, cov)
     return TuneResult(model=tuned, start=model, loss_history=jnp.asarray(history), loss=loss,
                       status=status, steps=int(sol.stats["num_steps"]), names=names,
                       identifiable=ident, stderr_log=stderr, ratios=ratios, seconds=seconds)
+
+
+# The loss at every evaluation reaches Python through a debug callback: the compiled solve
+# passes its call's number, and the callback appends to that call's history. `_solve` is
+# compiled once per problem shape and option set, not per `tune_filter` call (a closure per
+# call recompiled the solver and the Hessian each time: 9 s of a 10 s tuning on 400 samples).
+_HISTORIES = {}
+_CALLS = itertools.count()
+
+
+def _record(call, value):
+    history, verbose = _HISTORIES[int(call)]
+    history.append(float(value))
+    if verbose:
+        print(f"  evaluation {len(history):4d}: loss {float(value):.8g}", file=sys.stderr,
+              flush=True)
+
+
+@eqx.filter_jit
+def _solve(model, data, n_scored, t_len, combined_weight, call, *, loss, chunk, structured,
+           free, max_steps, rtol, atol):
+    """BFGS on the penalised loss from `model`'s values, and the Hessian of the loss alone at
+    the optimum (the free parameters, in ln). Returns (solution, Hessian)."""
+    zp, tp, wp, rp = data
+    theta0 = jnp.log(jnp.concatenate([model.N, model.K, model.q_omega[None]]))
+    free_idx = np.flatnonzero(np.asarray(free))
+
+    def parts(phi):
+        sq, nll = _loss_parts(_with_theta(model, theta0.at[free_idx].set(phi)), zp, tp, wp,
+                              chunk, structured, rp)
+        return sq / n_scored, nll / t_len
+
+    # The tracking loss is optimised relative to its start value: in the log's own units it
+    # can be ~1e-7 (deg/s, MEMS noise), and BFGS's first step (the raw gradient, from an
+    # identity Hessian) would then be below its y tolerance and stop it at once.
+    phi0 = theta0[free_idx]  # the start: the free parameters' Allan-derived values
+    if loss == "nll":
+        mse0 = jnp.float64(1.0)
+    else:
+        mse0 = parts(phi0)[0]
+        mse0 = jnp.where(mse0 > 0, mse0, 1.0)
+
+    def objective(phi, _):
+        mse, nll = parts(phi)
+        value = {"tracking": mse, "nll": nll,
+                 "combined": nll + combined_weight * mse / mse0}[loss]
+        jax.debug.callback(_record, call, value)  # the loss as documented (MSE in u^2)
+        return value / mse0 if loss == "tracking" else value
+
+    def penalised(phi, args):
+        return objective(phi, args) + PRIOR_WEIGHT * jnp.sum((phi - phi0) ** 2)
+
+    sol = optx.minimise(penalised, optx.BFGS(rtol=rtol, atol=atol), phi0,
+                        max_steps=max_steps, throw=False)
+    return sol, jax.hessian(lambda p: objective(p, None))(sol.value)
 
 
 def _ratios(start, tuned, names, stderr, ident, free, cov):
