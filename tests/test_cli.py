@@ -91,7 +91,7 @@ def test_allan_on_csv_with_header_and_columns(tmp_path):
     assert png.stat().st_size > 10_000
 
 
-def test_timestamps_give_the_rate_and_a_gap_is_caught(tmp_path):
+def test_timestamps_give_the_rate_and_a_gap_is_caught(tmp_path, capsys):
     """--time: the rate read from the timestamps gives the Allan variance of the other columns
     at that rate; a gap stops the command before any output, unless --gaps longest, which
     analyses the longest stretch without one."""
@@ -108,7 +108,7 @@ def test_timestamps_give_the_rate_and_a_gap_is_caught(tmp_path):
         np.savetxt(path, np.column_stack([t, x])[rows], delimiter=",", header="t,gx,gy",
                    comments="", fmt="%.6f")
     out = tmp_path / "a.json"
-    res = run("allan", str(full), "--time", "t", "--json", str(out))
+    res = run_here(capsys, "allan", full, "--time", "t", "--json", out)
     assert res.returncode == 0, res.stderr
     assert "timestamps: 100 Hz" in res.stderr and "no gaps" in res.stderr
     doc = json.loads(out.read_text())
@@ -119,12 +119,12 @@ def test_timestamps_give_the_rate_and_a_gap_is_caught(tmp_path):
     np.testing.assert_allclose(np.array(doc["avar"]).T, np.asarray(ref.avar), rtol=1e-8)
 
     out = tmp_path / "b.json"
-    res = run("allan", str(gap), "--time", "t", "--json", str(out))
+    res = run_here(capsys, "allan", gap, "--time", "t", "--json", out)
     assert res.returncode == 2 and "Traceback" not in res.stderr
     assert ("1 gap(s) in the timestamps (the first 0.21 s long, before data row 1501)"
             in res.stderr and "--gaps longest" in res.stderr and "rows 1501-5980" in res.stderr)
     assert not out.exists()
-    res = run("allan", str(gap), "--time", "t", "--gaps", "longest", "--json", str(out))
+    res = run_here(capsys, "allan", gap, "--time", "t", "--gaps", "longest", "--json", out)
     assert res.returncode == 0, res.stderr
     doc = json.loads(out.read_text())
     assert doc["clock"]["rows_used"] == [1500, 5980] and doc["n_samples"] == 4480
@@ -479,24 +479,24 @@ def test_allan_says_how_it_took_the_taus_and_checks_options_first(tmp_path, caps
         assert message in capsys.readouterr().err
 
 
-def test_allan_on_npy_and_out_of_core(tmp_path):
+def test_allan_on_npy_and_out_of_core(tmp_path, capsys):
     x = np.random.default_rng(1).standard_normal((200_000, 2))
     path = tmp_path / "log.npy"
     np.save(path, x)
     a, b = tmp_path / "a.json", tmp_path / "b.json"
-    assert run("allan", str(path), "--rate", "50", "--json", str(a)).returncode == 0
-    res = run("allan", str(path), "--rate", "50", "--json", str(b), "--chunk-size", "65536")
+    assert run_here(capsys, "allan", path, "--rate", "50", "--json", a).returncode == 0
+    res = run_here(capsys, "allan", path, "--rate", "50", "--json", b, "--chunk-size", "65536")
     assert res.returncode == 0, res.stderr
     ja, jb = json.loads(a.read_text()), json.loads(b.read_text())
     np.testing.assert_allclose(ja["adev"], jb["adev"], rtol=1e-12)
     # a column picked by name, read out of core, is that column of the in-memory result
-    res = run("allan", str(path), "--rate", "50", "--json", str(b), "--chunk-size", "65536",
-              "--columns", "col1")
+    res = run_here(capsys, "allan", path, "--rate", "50", "--json", b, "--chunk-size", "65536",
+                   "--columns", "col1")
     assert res.returncode == 0, res.stderr
     jb = json.loads(b.read_text())
     assert jb["channels"] == ["col1"] and "out of core: 100%" in res.stderr
     np.testing.assert_allclose(jb["adev"], [ja["adev"][1]], rtol=1e-12)
-    res = run("allan", str(path), "--rate", "50", "--json", str(b), "--chunk-size", "1000")
+    res = run_here(capsys, "allan", path, "--rate", "50", "--json", b, "--chunk-size", "1000")
     assert res.returncode == 2 and "--chunk-size" in res.stderr and "Traceback" not in res.stderr
 
 
@@ -1292,17 +1292,17 @@ def stat_is_fifo(path) -> bool:
     return stat.S_ISFIFO(os.stat(path).st_mode)
 
 
-def test_a_failed_plot_leaves_no_json_and_the_plot_format_follows_its_name(tmp_path):
+def test_a_failed_plot_leaves_no_json_and_the_plot_format_follows_its_name(tmp_path, capsys):
     path = tmp_path / "log.npy"
     np.save(path, np.random.default_rng(3).standard_normal((4000, 1)))
     (tmp_path / "adir").mkdir()
     out = tmp_path / "a.json"
-    res = run("allan", str(path), "--rate", "100", "--json", str(out), "--plot",
-              str(tmp_path / "adir"))
+    res = run_here(capsys, "allan", path, "--rate", "100", "--json", out, "--plot",
+                   tmp_path / "adir")
     assert res.returncode == 2 and "adir" in res.stderr and "Traceback" not in res.stderr
     assert not out.exists()
-    res = run("allan", str(path), "--rate", "100", "--json", str(out), "--plot",
-              str(tmp_path / "a.pdf"))
+    res = run_here(capsys, "allan", path, "--rate", "100", "--json", out, "--plot",
+                   tmp_path / "a.pdf")
     assert res.returncode == 0, res.stderr
     assert (tmp_path / "a.pdf").read_bytes()[:4] == b"%PDF" and out.exists()
 

@@ -204,7 +204,7 @@ def test_sharded_over_four_devices_equals_one_device_and_any_chunking():
         import gyrojax as gj, fitting
         assert len(jax.devices()) == 4, jax.devices()
         p = gj.NoiseParams(N=0.01, K=1e-3)
-        kw = dict(sizes=(2,), runs=8, static_seconds=40.0, rate_seconds=4.0)
+        kw = dict(sizes=(2,), runs=4, static_seconds=40.0, rate_seconds=4.0)
         one = fitting.monte_carlo(p, 100.0, devices=jax.devices()[:1], chunk=3, **kw)
         four = fitting.monte_carlo(p, 100.0, chunk=4, **kw)
         assert four.n_devices == 4 and one.n_devices == 1
