@@ -57,7 +57,7 @@ class TuneResult(eqx.Module):
 
     - `model`: the tuned `GyroArrayModel`; `start`: the model it started from.
     - `loss_history` (also `history`): the loss at every evaluation (line-search trials
-      included).
+      included; the last is the Hessian's, at the optimum).
     - `status`: the solver's result ("success" or why not); `steps`: iterations taken.
     - `identifiable`: per parameter name (N_i, K_i, q_omega), whether the data constrain it.
     - `ratios`: the scale-free quantities K_i^2/N_1^2, N_i^2/N_1^2, q_omega/N_1^2, tuned and
@@ -309,12 +309,13 @@ def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking
     t0 = time.perf_counter()
     try:
         sol, hess = _solve(model, (zp, tp, wp, rp), jnp.float64(n_scored), jnp.float64(t_len),
-                           jnp.float64(combined_weight), jnp.int64(call),
+                           jnp.float64(combined_weight), jnp.float64(PRIOR_WEIGHT),
+                           jnp.int64(call),
                            loss=loss, chunk=chunk, structured=structured,
                            free=tuple(free.tolist()), max_steps=max_steps, rtol=rtol, atol=atol)
         hess = np.asarray(hess)
-        jax.effects_barrier()  # every evaluation's callback has run
     finally:
+        jax.effects_barrier()  # every evaluation's callback has run (also after an error)
         del _HISTORIES[call]
     seconds = time.perf_counter() - t0
     phi = sol.value
@@ -356,7 +357,10 @@ _CALLS = itertools.count()
 
 
 def _record(call, value):
-    history, verbose = _HISTORIES[int(call)]
+    entry = _HISTORIES.get(int(call))
+    if entry is None:  # its call was interrupted and has returned
+        return
+    history, verbose = entry
     history.append(float(value))
     if verbose:
         print(f"  evaluation {len(history):4d}: loss {float(value):.8g}", file=sys.stderr,
@@ -364,10 +368,12 @@ def _record(call, value):
 
 
 @eqx.filter_jit
-def _solve(model, data, n_scored, t_len, combined_weight, call, *, loss, chunk, structured,
-           free, max_steps, rtol, atol):
-    """BFGS on the penalised loss from `model`'s values, and the Hessian of the loss alone at
-    the optimum (the free parameters, in ln). Returns (solution, Hessian)."""
+def _solve(model, data, n_scored, t_len, combined_weight, prior_weight, call, *, loss, chunk,
+           structured, free, max_steps, rtol, atol):
+    """BFGS on the penalised loss from `model`'s values, and the Hessian at the optimum (in
+    the free ln parameters) of what BFGS sees without the prior: the loss, the tracking MSE
+    relative to its start value. Returns (solution, Hessian). The numbers that may change
+    between calls of one shape (lengths, weights, the call number) are traced, not baked in."""
     zp, tp, wp, rp = data
     theta0 = jnp.log(jnp.concatenate([model.N, model.K, model.q_omega[None]]))
     free_idx = np.flatnonzero(np.asarray(free))
@@ -391,11 +397,12 @@ def _solve(model, data, n_scored, t_len, combined_weight, call, *, loss, chunk, 
         mse, nll = parts(phi)
         value = {"tracking": mse, "nll": nll,
                  "combined": nll + combined_weight * mse / mse0}[loss]
-        jax.debug.callback(_record, call, value)  # the loss as documented (MSE in u^2)
+        # the loss as documented (for tracking, the MSE in u^2)
+        jax.debug.callback(_record, call, value)
         return value / mse0 if loss == "tracking" else value
 
     def penalised(phi, args):
-        return objective(phi, args) + PRIOR_WEIGHT * jnp.sum((phi - phi0) ** 2)
+        return objective(phi, args) + prior_weight * jnp.sum((phi - phi0) ** 2)
 
     sol = optx.minimise(penalised, optx.BFGS(rtol=rtol, atol=atol), phi0,
                         max_steps=max_steps, throw=False)
