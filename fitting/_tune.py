@@ -308,19 +308,17 @@ def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking
     _HISTORIES[call] = (history, verbose)
     t0 = time.perf_counter()
     try:
-        sol, hess = _solve(model, (zp, tp, wp, rp), jnp.float64(n_scored), jnp.float64(t_len),
-                           jnp.float64(combined_weight), jnp.float64(PRIOR_WEIGHT),
-                           jnp.int64(call),
-                           loss=loss, chunk=chunk, structured=structured,
-                           free=tuple(free.tolist()), max_steps=max_steps, rtol=rtol, atol=atol)
+        sol, theta, hess = _solve(model, (zp, tp, wp, rp), jnp.float64(n_scored),
+                                  jnp.float64(t_len), jnp.float64(combined_weight),
+                                  jnp.float64(PRIOR_WEIGHT),
+                                  jnp.int64(call), loss=loss, chunk=chunk,
+                                  structured=structured, free=tuple(free.tolist()),
+                                  max_steps=max_steps, rtol=rtol, atol=atol)
         hess = np.asarray(hess)
     finally:
         jax.effects_barrier()  # every evaluation's callback has run (also after an error)
         del _HISTORIES[call]
     seconds = time.perf_counter() - t0
-    phi = sol.value
-    free_idx = jnp.asarray(np.flatnonzero(free))
-    theta0 = jnp.log(jnp.asarray(_flat(model)))
     status = "success" if sol.result == optx.RESULTS.successful else str(sol.result)
     names = _names(n)
     stderr = {k: np.nan for k in names}
@@ -341,7 +339,7 @@ def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking
         ident[names[i]] = bool(weak[j] < 1e-2)
         if ident[names[i]] and np.isfinite(cov[j, j]):
             stderr[names[i]] = float(np.sqrt(max(cov[j, j], 0.0)))
-    tuned = _with_theta(model, theta0.at[free_idx].set(phi))
+    tuned = _with_theta(model, theta)
     ratios = _ratios(model, tuned, names, stderr, ident, free, cov)
     return TuneResult(model=tuned, start=model, loss_history=jnp.asarray(history), loss=loss,
                       status=status, steps=int(sol.stats["num_steps"]), names=names,
@@ -372,8 +370,9 @@ def _solve(model, data, n_scored, t_len, combined_weight, prior_weight, call, *,
            structured, free, max_steps, rtol, atol):
     """BFGS on the penalised loss from `model`'s values, and the Hessian at the optimum (in
     the free ln parameters) of what BFGS sees without the prior: the loss, the tracking MSE
-    relative to its start value. Returns (solution, Hessian). The numbers that may change
-    between calls of one shape (lengths, weights, the call number) are traced, not baked in."""
+    relative to its start value. Returns (solution, every ln parameter at the optimum,
+    Hessian). The numbers that may change between calls of one shape (lengths, weights, the
+    call number) are traced, not baked in."""
     zp, tp, wp, rp = data
     theta0 = jnp.log(jnp.concatenate([model.N, model.K, model.q_omega[None]]))
     free_idx = np.flatnonzero(np.asarray(free))
@@ -406,7 +405,8 @@ def _solve(model, data, n_scored, t_len, combined_weight, prior_weight, call, *,
 
     sol = optx.minimise(penalised, optx.BFGS(rtol=rtol, atol=atol), phi0,
                         max_steps=max_steps, throw=False)
-    return sol, jax.hessian(lambda p: objective(p, None))(sol.value)
+    return (sol, theta0.at[free_idx].set(sol.value),
+            jax.hessian(lambda p: objective(p, None))(sol.value))
 
 
 def _ratios(start, tuned, names, stderr, ident, free, cov):
