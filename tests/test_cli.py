@@ -20,9 +20,10 @@ def run(*args, cwd=None):
 
 
 def run_here(capsys, *args):
-    """`run` in this process, for the error paths: the same exit code and messages without a
-    Python start-up per case (3-4 s each; the start-up and a real process's error exit are
-    tested by `run`). argparse's usage errors exit through SystemExit."""
+    """`run` in this process (the error paths, and the small Allan runs): the same exit code,
+    messages and files without a Python start-up per case (3-4 s each; the start-up, a real
+    process's error exit and the longer commands are tested by `run`). argparse's usage
+    errors exit through SystemExit."""
     from gyrojax._cli import main
 
     capsys.readouterr()
