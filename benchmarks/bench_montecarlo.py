@@ -1,5 +1,7 @@
-"""Speed of the Monte-Carlo over array sizes: runs x steps per second of the one compiled,
-mask-padded filter that `fitting.monte_carlo` runs (`shared_gain_rates`: the covariance
+"""Speed of the Monte-Carlo over array sizes: runs x steps per second of the filter that
+`fitting.monte_carlo` runs for its identical gyros (`common_mode_rates`: exactly the two-state
+filter of the array mean, the covariance recursion once per size), of its filter for gyros
+that differ (`shared_gain_rates`, a tuned model's: every bias in the state, the covariance
 recursion once per size, shared by the runs), and of the same padded filter vmapped over runs
 (each run its own covariance), against a Python loop over the same filter
 (`gyrojax.kalman_filter`, one call per run and size, each size compiled once) and against
@@ -47,7 +49,14 @@ def main():
 
     import fitting
     import gyrojax as gj
-    from fitting._montecarlo import _padded_model, _stack, padded_filter, shared_gain_rates
+    from fitting._montecarlo import (
+        _padded_model,
+        _stack,
+        common_mode_exact,
+        common_mode_rates,
+        padded_filter,
+        shared_gain_rates,
+    )
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from bench_kalman import _dynamax_filter
@@ -66,9 +75,13 @@ def main():
 
     # time-major, runs last, as monte_carlo simulates them
     z_time = jax.block_until_ready(jnp.transpose(z, (1, 2, 0)))
+    assert all(common_mode_exact(m, n) for m, n in zip(models, sizes))
+    common = jax.jit(lambda zz: common_mode_rates(stacked, zz, sizes))
+    t_common = _best(lambda: common(z_time), repeat=5)
+    out_common = np.asarray(common(z_time)).transpose(2, 1, 0)  # (runs, sizes, T)
     shared = jax.jit(lambda zz: shared_gain_rates(stacked, zz, sizes, True))
-    t_shared = _best(lambda: shared(z_time))
-    out_shared = np.asarray(shared(z_time)).transpose(2, 1, 0)  # (runs, sizes, T)
+    t_shared = _best(lambda: shared(z_time), repeat=5)
+    out_shared = np.asarray(shared(z_time)).transpose(2, 1, 0)
     ours = jax.jit(jax.vmap(lambda zz: jax.vmap(
         lambda m, mr: padded_filter(m, zz, mr, True))(stacked, masks)))
     t_ours = _best(lambda: ours(z))
@@ -95,6 +108,7 @@ def main():
     agree_loop = np.max(np.abs(out[0] - loop_out)) / spread
     agree_dyn = np.max(np.abs(out[0] - dyn_out)) / spread
     agree_shared = np.max(np.abs(out_shared - out)) / spread
+    agree_common = np.max(np.abs(out_common - out)) / spread
 
     mc_runs = 32
     t0 = time.perf_counter()
@@ -108,16 +122,20 @@ def main():
              f"jax {jax.__version__}, {jax.devices()[0].platform} x {len(jax.devices())}", "",
              "| method | runs x steps per second | ratio to the Python loop |",
              "|---|---|---|",
-             f"| gyrojax `monte_carlo`'s filter: mask-padded, the gains shared by the runs "
-             f"(all runs and sizes) | {lane_steps / t_shared:.3g} | {t_loop / t_shared:.1f}x |",
+             f"| gyrojax `monte_carlo`'s filter for identical gyros: the two-state filter of "
+             f"the array mean, exact (all runs and sizes) | {lane_steps / t_common:.3g} | "
+             f"{t_loop / t_common:.1f}x |",
+             f"| gyrojax `monte_carlo`'s filter for gyros that differ: mask-padded, the gains "
+             f"shared by the runs | {lane_steps / t_shared:.3g} | {t_loop / t_shared:.1f}x |",
              f"| gyrojax: the mask-padded filter vmapped over runs (each its own covariance) | "
              f"{lane_steps / t_ours:.3g} | {t_loop / t_ours:.1f}x |",
              f"| dynamax `lgssm_filter` under vmap (over runs, one call per size) | "
              f"{lane_steps / t_dyn:.3g} | {t_loop / t_dyn:.1f}x |",
              f"| Python loop over `gyrojax.kalman_filter` ({loop_runs} runs timed, scaled) | "
              f"{lane_steps / t_loop:.3g} | 1 |", "",
-             f"- rates agree: padded vs loop {agree_loop:.1e}, shared gains vs padded "
-             f"{agree_shared:.1e}, padded vs dynamax {agree_dyn:.1e} (max / sd)",
+             f"- rates agree: padded vs loop {agree_loop:.1e}, two-state vs padded "
+             f"{agree_common:.1e}, shared gains vs padded {agree_shared:.1e}, padded vs "
+             f"dynamax {agree_dyn:.1e} (max / sd)",
              f"- end to end, `monte_carlo` of {mc_runs} runs x sizes {list(res.sizes)} "
              f"(600 s static + 30 s rate table at {fs:g} Hz each; simulation, filters, Allan "
              f"fits, first-call compilation): {t_mc:.1f} s, {mc_steps / t_mc:.3g} filter "

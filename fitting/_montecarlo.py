@@ -6,7 +6,11 @@ the same draws (common random numbers: the size-to-size differences are not swam
 run noise), padded to the largest size with the filter's mask, so one compiled function covers
 all sizes and runs. The runs of one size share its model and mask, so they also share the
 filter's covariance recursion (`shared_gain_rates`): it runs once per size (padded and masked,
-vmapped over sizes), and each run carries only its mean, over its own size's rows.
+vmapped over sizes), and each run carries only its mean, over its own size's rows. Where the
+gyros are exchangeable (the same N and K, equicorrelated: every Allan-derived model here), the
+fused rate is exactly that of a two-state filter of the array mean (`common_mode_rates`, chosen
+by `common_mode_exact`), 2-3x faster again; the tuned models, whose gyros differ, take the
+shared-gain recursion.
 
 Per run and size:
 - the static output's Allan variance, fitted (`fit_allan`, terms N and K, above the filter's
@@ -230,6 +234,17 @@ def padded_filter(model: GyroArrayModel, z, mask_row, diagonal_r: bool, at_rest=
     return xs[:, -1]
 
 
+def _check_many(models, z, sizes, at_rest):
+    """The many-run filters' `sizes` (a tuple of ints, one per stacked model, each at most
+    z's gyro count) and `at_rest` (`check_at_rest`), or a clear error."""
+    sizes = tuple(int(v) for v in sizes)
+    n = z.shape[1]
+    if len(sizes) != models.x0.shape[0] or not all(1 <= v <= n for v in sizes):
+        raise ValueError(f"`sizes` must give one gyro count in 1..{n} per stacked model "
+                         f"({models.x0.shape[0]}), got {sizes}")
+    return sizes, check_at_rest(at_rest, z.shape[0])
+
+
 _BLOCK = 256  # time steps whose gains are held at once: sizes x _BLOCK x (N+1) x N floats
 # Up to this many gyros the covariance recursion's scalar updates are unrolled into its step:
 # vmapped over sizes that was faster for 8 gyros (the whole filter 0.33 against 0.39 s for
@@ -260,12 +275,8 @@ def shared_gain_rates(models: GyroArrayModel, z, sizes, diagonal_r: bool,
     the zero-rate update follows: x <- x - g_k x[n]. The rate is read after the update (the
     prediction opens the next step); z is read and the rates written in place, a step at a
     time."""
-    sizes = tuple(int(v) for v in sizes)
+    sizes, at_rest = _check_many(models, z, sizes, at_rest)
     n_steps, n, n_runs = z.shape
-    if len(sizes) != models.x0.shape[0] or not all(1 <= v <= n for v in sizes):
-        raise ValueError(f"`sizes` must give one gyro count in 1..{n} per stacked model "
-                         f"({models.x0.shape[0]}), got {sizes}")
-    at_rest = check_at_rest(at_rest, n_steps)
     masks = jnp.asarray(np.arange(n)[None, :] < np.asarray(sizes)[:, None])
     f, q, h, r = jax.vmap(lambda m: m.discrete())(models)
     # the measurement update's constants per size, outside the recursion
@@ -351,11 +362,116 @@ def shared_gain_rates(models: GyroArrayModel, z, sizes, diagonal_r: bool,
     return carry[2]
 
 
+def common_mode_exact(model: GyroArrayModel, n_gyros: int, rtol: float = 1e-12) -> bool:
+    """Whether the fused rate of the first `n_gyros` gyros of `model` (concrete, not traced) is
+    exactly the two-state filter of their average (`common_mode_rates`): the all-ones vector
+    an eigenvector of the bias blocks of Q, R and P0, each bias's cross-covariance with the
+    rate in P0 and Q the same, and one bias transition for all. Identical, equicorrelated
+    gyros (every `monte_carlo` model before tuning) pass; a tuned model, whose gyros differ,
+    does not. `rtol`: relative to each block's largest entry."""
+    n = int(n_gyros)
+    f, q, _, r = (np.asarray(a) for a in model.discrete())
+    p0 = np.asarray(model.P0)
+
+    def even(v, scale):
+        return bool(np.all(np.abs(v - v[0]) <= rtol * scale))
+
+    blocks_ok = all(
+        even(m[:n, :n].sum(axis=1), np.abs(m[:n, :n]).max() * n) for m in (q, r, p0))
+    cross_ok = all(even(m[:n, -1], np.abs(m).max()) for m in (q, p0))
+    return blocks_ok and cross_ok and even(np.diagonal(f)[:n], 1.0)
+
+
+def common_mode_rates(models: GyroArrayModel, z, sizes, block: int = 100, at_rest=None):
+    """`shared_gain_rates` for arrays of exchangeable gyros (`common_mode_exact` for every
+    size): the same rates, from a filter of two states per size.
+
+    Where every bias block of the model has the all-ones vector as an eigenvector, the
+    average bias b = mean(b_i) and the rate are independent of the gyros' differences
+    b_i - b (state, noise and prior), and the measurements' differences z_i - mean(z) depend
+    on those differences alone. So the filter's rate given all N measurements is its rate
+    given their mean, a two-state filter [b, omega] with the one measurement mean(z) = b +
+    omega + mean(v): F, Q, P0 and x0 projected onto (mean of the biases, rate), R's mean
+    entry (the all-ones quadratic form / N^2). Its covariance recursion is 2 x 2 per size and
+    each run's mean two numbers per size: per step a few elementwise kernels over all runs
+    and sizes together, against one (N + 1) x N product per size. The zero-rate update pins
+    the rate as in the full filter (the differences' block has no covariance with it).
+
+    The gains (T, sizes) come first, from the whole log's covariance recursion; then the means,
+    `block` steps at a time: the block's array means computed from z at once (a strided sum
+    over the gyros), then its steps."""
+    sizes, at_rest = _check_many(models, z, sizes, at_rest)
+    n_steps, n, n_runs = z.shape
+    f, q, _, r = jax.vmap(lambda m: m.discrete())(models)
+    # the projection onto (mean of the size's biases, rate)
+    avg = np.zeros((len(sizes), 2, n + 1))
+    for i, size in enumerate(sizes):
+        avg[i, 0, :size] = 1.0 / size
+    avg[:, 1, n] = 1.0
+    project = lambda m: jnp.einsum("sia,sab,sjb->sij", avg, m, avg)  # noqa: E731
+    q2, p2 = project(q), project(models.P0)
+    r2 = jnp.einsum("sa,sab,sb->s", avg[:, 0, :n], r, avg[:, 0, :n])
+    fd = jnp.stack([f[:, 0, 0], f[:, n, n]])  # (2, sizes): the biases' transition, the rate's
+    ff = jnp.einsum("is,js->sij", fd, fd)
+
+    def covariance_step(p, rest_k):  # p (sizes, 2, 2), the prediction; H = [1, 1]
+        ph = p[:, :, 0] + p[:, :, 1]
+        s = ph[:, 0] + ph[:, 1] + r2
+        gain = ph / s[:, None]
+        p = p - ph[:, :, None] * ph[:, None, :] / s[:, None, None]
+        if at_rest is None:
+            return ff * p + q2, gain.T
+        g, keep = jax.vmap(rest_gain, (0, None))(p, rest_k)
+        p = jax.vmap(pinned_covariance, (0, None, 0))(p, rest_k, keep)
+        return ff * p + q2, (gain.T, g.T, keep.T)
+
+    _, gains = jax.lax.scan(covariance_step, p2, at_rest, length=n_steps)
+
+    def array_means(zb):  # (L, n, runs) -> (L, sizes, runs), running sums over the gyros
+        total, means, done = None, [], 0
+        for size in sizes:
+            for j in range(done, size):
+                total = zb[:, j] if total is None else total + zb[:, j]
+            means.append(total * (1.0 / size))
+            done = size
+        return jnp.stack(means, axis=1)
+
+    def mean_step(x, inputs):  # x: (bias mean, rate), each (sizes, runs), the prediction
+        gk, zk = inputs
+        gain = gk if at_rest is None else gk[0]
+        innovation = zk - x[0] - x[1]
+        x = [x[i] + gain[i][:, None] * innovation for i in range(2)]
+        if at_rest is not None:
+            _, g, keep = gk
+            x = [jnp.where(keep[i][:, None], x[i] - g[i][:, None] * x[1], 0.0)
+                 for i in range(2)]
+        return [fd[i][:, None] * x[i] for i in range(2)], x[1]
+
+    def run_block(carry, start, length):
+        x, out = carry
+        zb = array_means(jax.lax.dynamic_slice_in_dim(z, start, length))
+        gb = jax.tree.map(lambda a: jax.lax.dynamic_slice_in_dim(a, start, length), gains)
+        x, rates = jax.lax.scan(mean_step, x, (gb, zb))
+        return x, jax.lax.dynamic_update_slice_in_dim(out, rates, start, 0)
+
+    x0 = jnp.einsum("sia,sa->is", avg, models.x0)
+    carry = ([jnp.broadcast_to(x0[i][:, None], (len(sizes), n_runs)) for i in range(2)],
+             jnp.zeros((n_steps, len(sizes), n_runs), jnp.result_type(z.dtype, fd.dtype)))
+    n_full, n_last = divmod(n_steps, block)
+    if n_full:
+        carry = jax.lax.fori_loop(0, n_full, lambda b, c: run_block(c, b * block, block), carry)
+    if n_last:
+        carry = run_block(carry, n_full * block, n_last)
+    return carry[1]
+
+
 def _make_chunk(p_sim, fs, n_static, truth, white_l, rrw_l, flicker, diagonal_r, rest, sizes,
-                *, tuned: bool):
+                *, tuned: bool, common_mode=(False, False)):
     """The compiled chunk of runs for the array sizes `sizes` (static); without `tuned` (no
     tuning: the tuned models are the Allan-derived ones) their rate-table filter is not run a
-    second time."""
+    second time. `common_mode` (static): whether the Allan-derived and the tuned models'
+    rates come from `common_mode_rates` (exchangeable gyros, `common_mode_exact`) instead of
+    `shared_gain_rates`."""
     def simulate(key):
         k_static, k_rate = jax.random.split(key)
         static = _simulate(k_static, p_sim, fs, n_static, white_l, rrw_l, flicker, 2)
@@ -375,13 +491,17 @@ def _make_chunk(p_sim, fs, n_static, truth, white_l, rrw_l, flicker, diagonal_r,
         # time-major, runs last: the layout the shared-gain filter scans
         static, z = jax.vmap(simulate, out_axes=-1)(keys)
 
-        def rates(m, logs, flags=None):  # (T, sizes, runs)
+        def rates(m, common, logs, flags=None):  # (T, sizes, runs)
+            if common:
+                return common_mode_rates(m, logs, sizes, at_rest=flags)
             return shared_gain_rates(m, logs, sizes, diagonal_r, at_rest=flags)
 
-        rmse_allan = rmse(rates(models, z, table_rest))
-        rmse_tuned = rmse(rates(tuned_models, z, table_rest)) if tuned else rmse_allan
-        return (rates(models, static).transpose(2, 1, 0), rmse_allan.T, rmse_tuned.T,
-                rmse(z[:, 0]))
+        allan_common, tuned_common = common_mode
+        rmse_allan = rmse(rates(models, allan_common, z, table_rest))
+        rmse_tuned = (rmse(rates(tuned_models, tuned_common, z, table_rest)) if tuned
+                      else rmse_allan)
+        return (rates(models, allan_common, static).transpose(2, 1, 0), rmse_allan.T,
+                rmse_tuned.T, rmse(z[:, 0]))
 
     return jax.jit(chunk)
 
@@ -502,7 +622,10 @@ def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
     p_sim = jax.tree.map(lambda a: jnp.full(n_max, a), params.broadcast())
     chunk_fn = _make_chunk(p_sim, jnp.asarray(fs), n_static, truth, lchol, lchol,
                            float(params.B) > 0, rho == 0.0, rest, sizes,
-                           tuned=tune_seconds > 0)
+                           tuned=tune_seconds > 0,
+                           common_mode=tuple(all(common_mode_exact(m, n) for m, n in
+                                                 zip(ms, sizes))
+                                             for ms in (models, tuned_models)))
     if chunk is None:
         # simulation (flicker grid 2x, complex) and the outputs dominate: ~64 bytes per
         # sample per gyro and run

@@ -12,7 +12,14 @@ import pytest
 
 import fitting
 import gyrojax as gj
-from fitting._montecarlo import _padded_model, _stack, padded_filter, shared_gain_rates
+from fitting._montecarlo import (
+    _padded_model,
+    _stack,
+    common_mode_exact,
+    common_mode_rates,
+    padded_filter,
+    shared_gain_rates,
+)
 from gyrojax._kalman import _filter_scan
 
 FS = 100.0
@@ -40,22 +47,33 @@ def test_padded_filter_equals_the_smaller_array(rho):
     np.testing.assert_allclose(np.asarray(pw), np.asarray(ref.omega_var), rtol=1e-9)
 
 
-@pytest.mark.parametrize("rho, rest", [(0.0, 0), (0.0, 1100), (0.3, 0), (0.3, 1100)])
-def test_shared_gains_equal_the_filter_of_each_run(rho, rest):
+def _rates(common, models, z, sizes, diagonal_r, block, at_rest=None):
+    """The Monte-Carlo's filter of many runs: the exchangeable gyros' two-state reduction
+    (`common`) or the shared-gain recursion over every gyro's bias."""
+    if common:
+        return common_mode_rates(models, z, sizes, block=block, at_rest=at_rest)
+    return shared_gain_rates(models, z, sizes, diagonal_r, block=block, at_rest=at_rest)
+
+
+@pytest.mark.parametrize("common, rho, rest", [
+    (False, 0.0, 0), (False, 0.0, 1100), (False, 0.3, 0), (False, 0.3, 1100),
+    (True, 0.0, 0), (True, 0.3, 1100), (True, -0.2, 0), (True, -0.2, 1100)])
+def test_shared_gains_equal_the_filter_of_each_run(common, rho, rest):
     """`shared_gain_rates` (the covariance recursion once for all runs, a block of steps at a
-    time, each size's mean over its own rows) is the filter of each run and size: equal to
-    `kalman_filter` on the unpadded array, run by run, to rounding (1e-11 of the rate's
-    spread), over block joins and a part-filled last block, for several sizes at once, with
-    R diagonal (rho = 0) and whitened (rho = 0.3); with a zero-rate update over a rest that
-    ends in the second block too. The padded columns are never read (NaN there changes
-    nothing)."""
+    time, each size's mean over its own rows) and `common_mode_rates` (the two-state filter of
+    the array mean) are the filter of each run and size: equal to `kalman_filter` on the
+    unpadded array, run by run, to rounding (1e-11 of the rate's spread), over block joins and
+    a part-filled last block, for several sizes at once, with R diagonal (rho = 0) and
+    whitened (rho = 0.3, -0.2); with a zero-rate update over a rest that ends in the second
+    block too. The padded columns are never read (NaN there changes nothing)."""
     sizes, n_max, runs, steps = (1, 3, 5), 5, 4, 2500
     models = [_padded_model(n, np.full(n, 0.01), np.full(n, 1e-3), n_max, FS, 1.0, rho)
               for n in sizes]
+    assert all(common_mode_exact(m, n) for m, n in zip(models, sizes))
     z = np.random.default_rng(1).normal(size=(runs, steps, n_max)) * 0.1
     flags = np.arange(steps) < rest if rest else None
-    out = np.asarray(shared_gain_rates(_stack(models), z.transpose(1, 2, 0), sizes,
-                                       rho == 0.0, block=1024, at_rest=flags))
+    out = np.asarray(_rates(common, _stack(models), z.transpose(1, 2, 0), sizes, rho == 0.0,
+                            1024, flags))
     assert out.shape == (steps, len(sizes), runs)
     if rest:
         assert np.all(out[:rest] == 0.0) and np.all(out[rest:] != 0.0)
@@ -70,30 +88,32 @@ def test_shared_gains_equal_the_filter_of_each_run(rho, rest):
     one = _stack(models[:1])
     padding_nan = z[:, :, :1].transpose(1, 2, 0)
     padding_nan = np.concatenate([padding_nan, np.full((steps, n_max - 1, runs), np.nan)], 1)
-    alone = np.asarray(shared_gain_rates(one, padding_nan, (1,), rho == 0.0, block=1024,
-                                         at_rest=flags))
+    alone = np.asarray(_rates(common, one, padding_nan, (1,), rho == 0.0, 1024, flags))
     np.testing.assert_allclose(alone, out[:, :1], rtol=0, atol=1e-12 * np.std(out[:, 0]))
 
 
+@pytest.mark.parametrize("common", [False, True])
 @pytest.mark.parametrize("steps, rest", [(0, 0), (1, 0), (3, 2), (4, 0), (5, 2), (9, 6)])
-def test_shared_gains_at_the_block_boundaries(steps, rest):
+def test_shared_gains_at_the_block_boundaries(steps, rest, common):
     """The first step's mean starts from the prior, later ones from the last posterior, over
     whole blocks and a part-filled last one: every split of a short log into blocks of 4 (a
     last block only, of one step and of three, exactly one block, one and a bit, two and a
     bit) equals the padded filter run by run, to rounding, with and without a rest (a rest
     in a log shorter than a block used to fail at trace time). An empty log gives an empty
-    result."""
+    result. The prior mean differs from gyro to gyro: the two-state reduction needs that only
+    of the covariances (a bias difference's prior never reaches the rate)."""
     sizes, n_max, runs = (1, 2), 2, 3
     # a Gauss-Markov rate (F != I) and a nonzero prior mean, so that starting the first step
     # from F x0 instead of x0 is seen (with a random-walk rate F = I hides it)
     model = gj.GyroArrayModel.from_noise(
         gj.NoiseParams(N=np.full(n_max, 0.01), K=np.full(n_max, 1e-3)), FS, 1.0,
         omega_model="gauss_markov", tau_omega=5.0 / FS)
-    model = eqx.tree_at(lambda m: m.x0, model, model.x0 + 0.05)
+    model = eqx.tree_at(lambda m: m.x0, model, model.x0 + np.array([0.05, -0.02, 0.03]))
+    assert common_mode_exact(model, 2)
     stacked = _stack([model] * len(sizes))  # uncorrelated: one padded model for every size
     z = np.random.default_rng(2).normal(size=(steps, n_max, runs)) * 0.1
     flags = np.arange(steps) < rest if rest else None
-    out = np.asarray(shared_gain_rates(stacked, z, sizes, True, block=4, at_rest=flags))
+    out = np.asarray(_rates(common, stacked, z, sizes, True, 4, flags))
     assert out.shape == (steps, len(sizes), runs)
     masks = np.arange(n_max)[None, :] < np.asarray(sizes)[:, None]
     for j in range(len(sizes)):
@@ -104,22 +124,50 @@ def test_shared_gains_at_the_block_boundaries(steps, rest):
             np.testing.assert_allclose(out[:, j, i], ref, rtol=0, atol=1e-13)
 
 
-def test_shared_gains_name_bad_sizes_and_flags():
+@pytest.mark.parametrize("common", [False, True])
+def test_shared_gains_name_bad_sizes_and_flags(common):
     models = _stack([_padded_model(n, np.full(n, 0.01), np.full(n, 1e-3), 3, FS, 1.0, 0.0)
                      for n in (1, 3)])
     z = np.zeros((100, 3, 2))
     for sizes in ((1, 4), (1,), (0, 3)):
         with pytest.raises(ValueError, match="`sizes` must give one gyro count in 1..3"):
-            shared_gain_rates(models, z, sizes, True)
+            _rates(common, models, z, sizes, True, 100)
     with pytest.raises(ValueError, match="`at_rest` must be a boolean array of shape"):
-        shared_gain_rates(models, z, (1, 3), True, at_rest=np.zeros(99, bool))
+        _rates(common, models, z, (1, 3), True, 100, np.zeros(99, bool))
+
+
+def test_common_mode_exact_tells_exchangeable_gyros():
+    """The two-state reduction is exact only where the all-ones vector is an eigenvector of
+    every bias block: identical gyros with an equicorrelation (any rho) pass, and so does a
+    larger padded model's first n; one gyro's N or K 1% off, a correlation whose rows sum
+    differently, a prior with unequal bias variances, or a bias prior correlated with the
+    rate's for one gyro only, fail."""
+    def model(n=3, arw=(0.01,) * 3, rrw=(1e-3,) * 3, corr=None, p0=None):
+        return gj.GyroArrayModel.from_noise(gj.NoiseParams(N=np.array(arw), K=np.array(rrw)),
+                                            FS, 1.0, corr_white=corr, corr_rrw=corr, P0=p0)
+
+    assert common_mode_exact(model(), 3)
+    assert common_mode_exact(model(corr=np.full((3, 3), -0.3) + 1.3 * np.eye(3)), 3)
+    assert common_mode_exact(_padded_model(2, np.full(2, 0.01), np.full(2, 1e-3), 5, FS, 1.0,
+                                           0.4), 2)
+    assert not common_mode_exact(model(arw=(0.01, 0.0101, 0.01)), 3)
+    assert not common_mode_exact(model(rrw=(1e-3, 1e-3, 1.01e-3)), 3)
+    assert common_mode_exact(model(arw=(0.01, 0.01, 0.02)), 2)  # only the first two count
+    uneven = np.array([[1.0, 0.3, 0.0], [0.3, 1.0, 0.3], [0.0, 0.3, 1.0]])
+    assert not common_mode_exact(model(corr=uneven), 3)
+    assert not common_mode_exact(model(p0=np.diag([100.0, 100.0, 90.0, 1e-6])), 3)
+    p0 = np.diag([100.0, 100.0, 100.0, 1e-6])
+    p0[0, 3] = p0[3, 0] = 1e-3
+    assert not common_mode_exact(model(p0=p0), 3)
+    p0[1, 3] = p0[3, 1] = p0[2, 3] = p0[3, 2] = 1e-3  # the same for every gyro: exact again
+    assert common_mode_exact(model(p0=p0), 3)
 
 
 def test_compiled_chunk_equals_the_filter_run_by_run():
-    """`monte_carlo`'s compiled chunk (each run's draws, the shared-gain filter for every size
-    at its default block, the RMSEs) against `padded_filter` run by run and size by
-    size on the same draws: the static outputs (runs, sizes, T) to rounding, over a
-    part-filled last block, and the rate-table RMSEs."""
+    """`monte_carlo`'s compiled chunk (each run's draws, the two-state and the shared-gain
+    filters for every size at their default blocks, the RMSEs) against `padded_filter` run by
+    run and size by size on the same draws: the static outputs (runs, sizes, T) to rounding,
+    over a part-filled last block, and both rate-table RMSEs."""
     import jax
     import jax.numpy as jnp
 
@@ -135,10 +183,12 @@ def test_compiled_chunk_equals_the_filter_run_by_run():
     p_sim = jax.tree.map(lambda a: jnp.full(n_max, a), P.broadcast())
     truth = jnp.asarray(np.sin(np.arange(400) / 30.0))
     fs = jnp.asarray(FS)
+    # the Allan-derived models through the two-state reduction, the "tuned" (the same) through
+    # the shared-gain recursion
     chunk = _make_chunk(p_sim, fs, n_static, truth, lchol, lchol, False, False, rest, sizes,
-                        tuned=True)
+                        tuned=True, common_mode=(True, False))
     keys = jax.random.split(jax.random.PRNGKey(3), 2)
-    out_static, ra, _, rr = (np.asarray(a) for a in chunk(keys, _stack(models), _stack(models)))
+    out_static, ra, rt, rr = (np.asarray(a) for a in chunk(keys, _stack(models), _stack(models)))
     assert out_static.shape == (2, len(sizes), n_static)
 
     def rmse(e):
@@ -158,6 +208,7 @@ def test_compiled_chunk_equals_the_filter_run_by_run():
             np.testing.assert_allclose(out_static[r, s], ref_static[s], rtol=0,
                                        atol=1e-11 * np.std(ref_static[s]))
             assert ra[r, s] == pytest.approx(rmse(ref_rate[s] - truth), rel=1e-10)
+            assert rt[r, s] == pytest.approx(rmse(ref_rate[s] - truth), rel=1e-10)
 
 
 def test_monte_carlo_improvement_follows_fused_noise():
