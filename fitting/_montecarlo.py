@@ -234,14 +234,17 @@ def padded_filter(model: GyroArrayModel, z, mask_row, diagonal_r: bool, at_rest=
     return xs[:, -1]
 
 
-def _check_many(models, z, sizes, at_rest):
+def _check_many(models, z, sizes, at_rest, block):
     """The many-run filters' `sizes` (a tuple of ints, one per stacked model, each at most
-    z's gyro count) and `at_rest` (`check_at_rest`), or a clear error."""
+    z's gyro count, in any order) and `at_rest` (`check_at_rest`), or a clear error (so too
+    for a `block` that is not a positive int)."""
     sizes = tuple(int(v) for v in sizes)
     n = z.shape[1]
     if len(sizes) != models.x0.shape[0] or not all(1 <= v <= n for v in sizes):
         raise ValueError(f"`sizes` must give one gyro count in 1..{n} per stacked model "
                          f"({models.x0.shape[0]}), got {sizes}")
+    if not (isinstance(block, int) and block >= 1):
+        raise ValueError(f"`block` must be a positive int (time steps), got {block!r}")
     return sizes, check_at_rest(at_rest, z.shape[0])
 
 
@@ -275,7 +278,7 @@ def shared_gain_rates(models: GyroArrayModel, z, sizes, diagonal_r: bool,
     the zero-rate update follows: x <- x - g_k x[n]. The rate is read after the update (the
     prediction opens the next step); z is read and the rates written in place, a step at a
     time."""
-    sizes, at_rest = _check_many(models, z, sizes, at_rest)
+    sizes, at_rest = _check_many(models, z, sizes, at_rest, block)
     n_steps, n, n_runs = z.shape
     masks = jnp.asarray(np.arange(n)[None, :] < np.asarray(sizes)[:, None])
     f, q, h, r = jax.vmap(lambda m: m.discrete())(models)
@@ -378,7 +381,9 @@ def common_mode_exact(model: GyroArrayModel, n_gyros: int, rtol: float = 1e-12) 
 
     blocks_ok = all(
         even(m[:n, :n].sum(axis=1), np.abs(m[:n, :n]).max() * n) for m in (q, r, p0))
-    cross_ok = all(even(m[:n, -1], np.abs(m).max()) for m in (q, p0))
+    # a cross-covariance on the scale of the size's own variances (not the padding's)
+    cross_ok = all(even(m[:n, -1], math.sqrt(np.abs(np.diagonal(m)[:n]).max() * abs(m[-1, -1])))
+                   for m in (q, p0))
     return blocks_ok and cross_ok and even(np.diagonal(f)[:n], 1.0)
 
 
@@ -400,7 +405,7 @@ def common_mode_rates(models: GyroArrayModel, z, sizes, block: int = 100, at_res
     The gains (T, sizes) come first, from the whole log's covariance recursion; then the means,
     `block` steps at a time: the block's array means computed from z at once (a strided sum
     over the gyros), then its steps."""
-    sizes, at_rest = _check_many(models, z, sizes, at_rest)
+    sizes, at_rest = _check_many(models, z, sizes, at_rest, block)
     n_steps, n, n_runs = z.shape
     f, q, _, r = jax.vmap(lambda m: m.discrete())(models)
     # the projection onto (mean of the size's biases, rate)
@@ -413,6 +418,7 @@ def common_mode_rates(models: GyroArrayModel, z, sizes, block: int = 100, at_res
     r2 = jnp.einsum("sa,sab,sb->s", avg[:, 0, :n], r, avg[:, 0, :n])
     fd = jnp.stack([f[:, 0, 0], f[:, n, n]])  # (2, sizes): the biases' transition, the rate's
     ff = jnp.einsum("is,js->sij", fd, fd)
+    dtype = jnp.result_type(z.dtype, fd.dtype)
 
     def covariance_step(p, rest_k):  # p (sizes, 2, 2), the prediction; H = [1, 1]
         ph = p[:, :, 0] + p[:, :, 1]
@@ -428,13 +434,14 @@ def common_mode_rates(models: GyroArrayModel, z, sizes, block: int = 100, at_res
     _, gains = jax.lax.scan(covariance_step, p2, at_rest, length=n_steps)
 
     def array_means(zb):  # (L, n, runs) -> (L, sizes, runs), running sums over the gyros
-        total, means, done = None, [], 0
-        for size in sizes:
+        zb = zb.astype(dtype)
+        total, means, done = None, {}, 0
+        for size in sorted(set(sizes)):
             for j in range(done, size):
                 total = zb[:, j] if total is None else total + zb[:, j]
-            means.append(total * (1.0 / size))
+            means[size] = total * (1.0 / size)
             done = size
-        return jnp.stack(means, axis=1)
+        return jnp.stack([means[size] for size in sizes], axis=1)
 
     def mean_step(x, inputs):  # x: (bias mean, rate), each (sizes, runs), the prediction
         gk, zk = inputs
@@ -456,7 +463,7 @@ def common_mode_rates(models: GyroArrayModel, z, sizes, block: int = 100, at_res
 
     x0 = jnp.einsum("sia,sa->is", avg, models.x0)
     carry = ([jnp.broadcast_to(x0[i][:, None], (len(sizes), n_runs)) for i in range(2)],
-             jnp.zeros((n_steps, len(sizes), n_runs), jnp.result_type(z.dtype, fd.dtype)))
+             jnp.zeros((n_steps, len(sizes), n_runs), dtype))
     n_full, n_last = divmod(n_steps, block)
     if n_full:
         carry = jax.lax.fori_loop(0, n_full, lambda b, c: run_block(c, b * block, block), carry)

@@ -57,7 +57,7 @@ def _rates(common, models, z, sizes, diagonal_r, block, at_rest=None):
 
 @pytest.mark.parametrize("common, rho, rest", [
     (False, 0.0, 0), (False, 0.0, 1100), (False, 0.3, 0), (False, 0.3, 1100),
-    (True, 0.0, 0), (True, 0.3, 1100), (True, -0.2, 0), (True, -0.2, 1100)])
+    (True, 0.0, 0), (True, 0.0, 1100), (True, 0.3, 1100), (True, -0.2, 0), (True, -0.2, 1100)])
 def test_shared_gains_equal_the_filter_of_each_run(common, rho, rest):
     """`shared_gain_rates` (the covariance recursion once for all runs, a block of steps at a
     time, each size's mean over its own rows) and `common_mode_rates` (the two-state filter of
@@ -134,6 +134,20 @@ def test_shared_gains_name_bad_sizes_and_flags(common):
             _rates(common, models, z, sizes, True, 100)
     with pytest.raises(ValueError, match="`at_rest` must be a boolean array of shape"):
         _rates(common, models, z, (1, 3), True, 100, np.zeros(99, bool))
+    with pytest.raises(ValueError, match="`block` must be a positive int"):
+        _rates(common, models, z, (1, 3), True, 0)
+
+
+def test_common_mode_sizes_in_any_order():
+    """Each size's array mean is its own: sizes out of order and repeated give the rates of
+    the sorted call (they once shared one running sum in the order given)."""
+    sizes, n_max = (4, 1, 2, 2), 4
+    models = {n: _padded_model(n, np.full(n, 0.01), np.full(n, 1e-3), n_max, FS, 1.0, 0.2)
+              for n in set(sizes)}
+    z = np.random.default_rng(4).normal(size=(300, n_max, 3)) * 0.1
+    out = np.asarray(common_mode_rates(_stack([models[n] for n in sizes]), z, sizes))
+    ref = np.asarray(shared_gain_rates(_stack([models[n] for n in sizes]), z, sizes, False))
+    np.testing.assert_allclose(out, ref, rtol=0, atol=1e-11 * np.std(ref))
 
 
 def test_common_mode_exact_tells_exchangeable_gyros():
@@ -161,6 +175,12 @@ def test_common_mode_exact_tells_exchangeable_gyros():
     assert not common_mode_exact(model(p0=p0), 3)
     p0[1, 3] = p0[3, 1] = p0[2, 3] = p0[3, 2] = 1e-3  # the same for every gyro: exact again
     assert common_mode_exact(model(p0=p0), 3)
+    # an uneven cross term is measured against the size's own variances, not the padding's
+    p0 = np.diag([100.0, 100.0, 1e14, 1e14, 1e14, 1e-6])
+    p0[0, 5] = p0[5, 0] = 5e-3
+    wide = gj.GyroArrayModel.from_noise(gj.NoiseParams(N=np.full(5, 0.01), K=np.full(5, 1e-3)),
+                                        FS, 1.0, P0=p0)
+    assert not common_mode_exact(wide, 2)
 
 
 def test_compiled_chunk_equals_the_filter_run_by_run():
