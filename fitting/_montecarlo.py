@@ -243,7 +243,7 @@ def _check_many(models, z, sizes, at_rest, block):
     if len(sizes) != models.x0.shape[0] or not all(1 <= v <= n for v in sizes):
         raise ValueError(f"`sizes` must give one gyro count in 1..{n} per stacked model "
                          f"({models.x0.shape[0]}), got {sizes}")
-    if not (isinstance(block, int) and block >= 1):
+    if not (isinstance(block, (int, np.integer)) and block >= 1):
         raise ValueError(f"`block` must be a positive int (time steps), got {block!r}")
     return sizes, check_at_rest(at_rest, z.shape[0])
 
