@@ -38,6 +38,16 @@ down to 1e-6): there the small cluster's second difference of the cosine-integra
 taken analytically, as the 9-term form cancels to that squared (errors as large as c
 itself at 1e-6).
 Quantization's covariance sits on 9 isolated lags and is added there exactly.
+
+Quantization is the rounding of the angle: its errors u_n are uniform, not Gaussian, and
+their fourth cumulant (-6/5 Q^4, kurtosis 1.8 against 3) adds kappa_4 sum_n A^i_n A^j_n to
+Cov(S_i, S_j), where A^i_n = sum_k a_kn^2 sums the squared coefficients (1, -2, 1) of u_n in
+S_i's second differences: 1, 4, 1 on the three index ranges [p m_i, p m_i + n_i), so the sum
+is the 9 overlaps of those ranges. Where quantization dominates it takes a third of the
+variance away: the Gaussian form put the shortest taus' variance 1.44x too high and the
+correlation of m = 1 and 2 at 0.40, against 0.14 with the term and 0.18 over 400 simulated
+logs. Its third cumulant is 0, so the ramp adds nothing to it. `quantization="gaussian"`
+leaves it out.
 """
 
 import functools
@@ -391,7 +401,17 @@ def _pair_moments(params: NoiseParams, m_i, m_j, n_i, n_j, tau0, fs, with_flicke
             jnp.stack([hi - shift + 1.0, shift - lo + 1.0]),
             jnp.stack([n_j - 1.0 - shift, n_i - 1.0 + shift]), jnp.asarray([1.0, -1.0]))
         sum_c2, sum_c = sum_c2 + jnp.sum(tail_c2), sum_c + jnp.sum(tail_c)
-    return c_few[-1] + q_few[-1], sum_c2, sum_c
+    return c_few[-1] + q_few[-1], sum_c2, sum_c, _quantization_overlaps(m_i, m_j, n_i, n_j)
+
+
+def _quantization_overlaps(m_i, m_j, n_i, n_j):
+    """sum_n A^i_n A^j_n (module docstring): the weighted overlaps of the index ranges
+    [p m_i, p m_i + n_i) and [q m_j, q m_j + n_j), weights 1, 4, 1 in p and in q."""
+    steps = jnp.asarray([0.0, 1.0, 2.0])
+    weights = jnp.asarray([1.0, 4.0, 1.0])
+    a, b = steps[:, None] * m_i, steps[None, :] * m_j
+    overlap = jnp.maximum(0.0, jnp.minimum(a + n_i, b + n_j) - jnp.maximum(a, b))
+    return jnp.sum(weights[:, None] * weights[None, :] * overlap)
 
 
 @functools.partial(jax.jit, static_argnames=("with_flicker", "cells"))
@@ -402,17 +422,26 @@ def _moments(params: NoiseParams, m_i, m_j, n_i, n_j, tau0, fs, with_flicker: bo
     return jax.lax.map(one, (m_i, m_j, n_i, n_j), batch_size=128)
 
 
-def estimator_covariance(params: NoiseParams, m, n_samples: int, fs: float):
+_QUANTIZATION_KAPPA4 = {"uniform": -1.2, "gaussian": 0.0}  # fourth cumulant / Q^4
+
+
+def estimator_covariance(params: NoiseParams, m, n_samples: int, fs: float, *,
+                         quantization: str = "uniform"):
     """Model AVAR, EDF and the covariance of ln(AVAR estimates) at cluster sizes `m`.
 
     **Arguments:** scalar `params` [u, s], integer cluster sizes `m` (each <= n_samples / 2),
-    log length `n_samples` (rate samples), `fs` [Hz].
+    log length `n_samples` (rate samples), `fs` [Hz]; `quantization`: the distribution of the
+    quantization's angle errors, `"uniform"` (the rounding to a step, as `simulate` draws
+    them) or `"gaussian"` (every term Gaussian, as SP 1065's EDF formulas assume).
 
     **Returns:** `(avar, edf, cov_ln)`: the expected AVAR [u^2] (n_tau,), the equivalent degrees
     of freedom 2 E[S]^2 / Var S (n_tau,), and Cov(ln sigma^2_i, ln sigma^2_j) (n_tau, n_tau),
     to first order (delta method).
     """
     check_params(params)
+    if quantization not in _QUANTIZATION_KAPPA4:
+        raise ValueError(f"`quantization` must be one of {tuple(_QUANTIZATION_KAPPA4)}, got "
+                         f"{quantization!r}")
     m = np.rint(np.asarray(m, dtype=np.float64))
     if np.any(m < 1) or np.any(2 * m > n_samples):
         raise ValueError(f"cluster sizes must lie in [1, {n_samples // 2}], got "
@@ -427,20 +456,22 @@ def estimator_covariance(params: NoiseParams, m, n_samples: int, fs: float):
     moments = _moments(params, *(jnp.asarray(np.pad(a, (0, pad), mode="edge")) for a in (
         m[iu], m[ju], n_terms[iu], n_terms[ju])), 1.0 / fs, float(fs), with_flicker,
         _tail_cells(n_samples) if with_flicker else 0)  # no tail: one compile for every length
-    return _assemble(moments, params.R, m, n_terms, 1.0 / fs)
+    kappa4 = _QUANTIZATION_KAPPA4[quantization] * params.Q**4
+    return _assemble(moments, params.R, kappa4, m, n_terms, 1.0 / fs)
 
 
 @jax.jit
-def _assemble(moments, ramp, m, n_terms, tau0):
-    """(avar, edf, cov_ln) from the pairs' moments (upper triangle, row by row, padded)."""
+def _assemble(moments, ramp, kappa4, m, n_terms, tau0):
+    """(avar, edf, cov_ln) from the pairs' moments (upper triangle, row by row, padded);
+    `kappa4` [phase^4]: the quantization errors' fourth cumulant."""
     n_tau = m.shape[0]
     iu, ju = np.triu_indices(n_tau)
-    c0, sum_c2, sum_c = (a[:iu.size] for a in moments)
+    c0, sum_c2, sum_c, overlaps = (a[:iu.size] for a in moments)
     mu = ramp * m**2 * tau0**2
     diag = iu == ju
     c_diag = jnp.zeros(n_tau).at[iu[diag]].set(c0[diag])
     mean_s = n_terms * (c_diag + mu**2)
-    cov_pairs = 2.0 * sum_c2 + 4.0 * mu[iu] * mu[ju] * sum_c
+    cov_pairs = 2.0 * sum_c2 + 4.0 * mu[iu] * mu[ju] * sum_c + kappa4 * overlaps
     cov_s = jnp.zeros((n_tau, n_tau)).at[iu, ju].set(cov_pairs).at[ju, iu].set(cov_pairs)
     avar = mean_s / (n_terms * 2.0 * m**2 * tau0**2)
     edf = 2.0 * mean_s**2 / jnp.diagonal(cov_s)

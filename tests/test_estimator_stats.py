@@ -15,15 +15,19 @@ N_SAMPLES = 1 << 15
 MS = np.unique(np.rint(np.logspace(0, np.log10(N_SAMPLES // 8), 24))).astype(int)
 
 
-def _exact_moments(params, ms, n_samples, fs):
+def _exact_moments(params, ms, n_samples, fs, kappa4=-1.2):
     """E S_m, Cov(S_i, S_j) of S_m = sum_k d_k^2 by dense linear algebra on the simulated
-    processes: rate = L xi for standard normal xi, phase x = dt cumsum(rate), d = D_m x."""
+    processes: rate = L xi for independent standard xi, phase x = dt cumsum(rate), d = D_m x;
+    Cov(xi^T A xi, xi^T B xi) = 2 tr(A B) + sum_n kappa4_n A_nn B_nn, with the fourth
+    cumulant `kappa4` for the quantization's angle errors (uniform: -6/5) and 0 for the
+    Gaussian terms."""
     dt = 1.0 / fs
     t = n_samples
     white = np.eye(t) * params.N * np.sqrt(fs)
     walk = np.tril(np.ones((t, t))) * params.K * np.sqrt(dt)
     angle = params.Q * (np.eye(t, t + 1, 1) - np.eye(t, t + 1)) / dt  # differentiated angle
     rate_map = np.hstack([white, walk, angle])
+    kurt = np.r_[np.zeros(2 * t), np.full(t + 1, kappa4)]  # per column of rate_map
     x_map = np.vstack([np.zeros(rate_map.shape[1]), np.cumsum(rate_map, axis=0) * dt])
     d_maps = []
     for m in ms:
@@ -38,22 +42,30 @@ def _exact_moments(params, ms, n_samples, fs):
     for i, a in enumerate(d_maps):
         for j, b in enumerate(d_maps):
             c = a @ b.T
-            cov[i, j] = 2.0 * np.sum(c * c) + 4.0 * mu[i] * mu[j] * c.sum()
+            cov[i, j] = (2.0 * np.sum(c * c) + 4.0 * mu[i] * mu[j] * c.sum()
+                         + np.sum(kurt * np.sum(a * a, 0) * np.sum(b * b, 0)))
     return mean, cov
 
 
-def test_moments_equal_exact_linear_algebra_at_every_length():
+@pytest.mark.parametrize("quantization, kappa4", [("uniform", -1.2), ("gaussian", 0.0)])
+def test_moments_equal_exact_linear_algebra_at_every_length(quantization, kappa4):
     """Quantization, ARW, RRW and ramp are exact for sampled data, at every cluster size up
-    to T/2 (where one cluster pair is left): equal to dense linear algebra to 1e-10."""
-    params = gj.NoiseParams(Q=0.05, N=0.3, K=0.02, R=0.004)
+    to T/2 (where one cluster pair is left): equal to dense linear algebra to 1e-10, with
+    the quantization's angle errors uniform (fourth cumulant -6/5 Q^4) or Gaussian. Q is
+    large here so that the fourth-cumulant term moves the covariances well beyond the
+    tolerance (by up to a third)."""
+    params = gj.NoiseParams(Q=0.3, N=0.3, K=0.02, R=0.004)
     n_samples, fs = 60, 2.0
     ms = np.array([1, 2, 3, 5, 8, 13, 20, 27, 30])
-    mean, cov = _exact_moments(params, ms, n_samples, fs)
+    mean, cov = _exact_moments(params, ms, n_samples, fs, kappa4)
     n_terms = n_samples + 1 - 2 * ms
-    avar, edf, cov_ln = gj.estimator_covariance(params, ms, n_samples, fs)
+    avar, edf, cov_ln = gj.estimator_covariance(params, ms, n_samples, fs,
+                                                quantization=quantization)
     np.testing.assert_allclose(avar, mean / (n_terms * 2 * ms**2 / fs**2), rtol=1e-10)
     np.testing.assert_allclose(edf, 2 * mean**2 / np.diagonal(cov), rtol=1e-10)
     np.testing.assert_allclose(cov_ln, cov / np.outer(mean, mean), rtol=1e-10, atol=1e-14)
+    _, cov_other = _exact_moments(params, ms, n_samples, fs, -1.2 - kappa4)
+    assert np.max(np.abs(cov_other / cov - 1)) > 0.05  # the term is not lost in the tolerance
 
 
 @pytest.mark.parametrize("params", [gj.NoiseParams(N=0.3), gj.NoiseParams(K=0.01),
@@ -116,8 +128,9 @@ def test_subsampled_lag_sums_match_the_all_integer_sum(monkeypatch):
 
 @pytest.mark.parametrize("params,alpha", [(gj.NoiseParams(N=1.0), 0), (gj.NoiseParams(K=1.0), -2)])
 def test_edf_agrees_with_sp1065_for_pure_noise(params, alpha):
-    """SP 1065's formulas are fits to the same quantity: within 10% for m << T."""
-    _, edf, _ = gj.estimator_covariance(params, MS, N_SAMPLES, FS)
+    """SP 1065's formulas are fits to the same quantity for Gaussian noise: within 10% for
+    m << T."""
+    _, edf, _ = gj.estimator_covariance(params, MS, N_SAMPLES, FS, quantization="gaussian")
     ref = edf_overlapping(np.full(MS.shape, alpha), N_SAMPLES + 1, MS)
     small = MS < N_SAMPLES // 64
     np.testing.assert_allclose(np.asarray(edf)[small], ref[small], rtol=0.1)
@@ -253,3 +266,30 @@ def test_variance_at_the_longest_taus_matches_monte_carlo():
     dev2 = (ratio - ratio.mean(axis=0)) ** 2
     se = dev2.std(axis=0, ddof=1) / np.sqrt(runs)
     assert np.all(np.abs(dev2.mean(axis=0) - 2 / edf) < 4 * se), (dev2.mean(axis=0), 2 / edf, se)
+
+
+def test_uniform_quantization_variances_and_correlations_match_monte_carlo():
+    """Quantization as `simulate` draws it (uniform angle errors) against 400 simulated logs:
+    the variance of ln AVAR at the shortest cluster sizes within 4 standard errors of a
+    variance (sqrt(2 / runs)), the correlation of m = 1 and m = 2 within 4 of a correlation
+    ((1 - rho^2) / sqrt(runs)). The Gaussian form fails both (its variances 1.44x, its
+    correlation 0.40 against 0.14; measured 0.18), which the check confirms, so it can tell
+    them apart."""
+    runs, n = 400, 1 << 13
+    params = gj.NoiseParams(Q=1.0, N=0.1)
+    ms = np.array([1, 2, 3, 4, 6])
+    keys = jax.random.split(jax.random.key(11), runs)
+    logs = np.asarray(jax.vmap(lambda k: gj.simulate(k, params, FS, n))(keys))
+    ln = np.log(np.stack([np.asarray(gj.allan_variance(x, FS, ms / FS).avar) for x in logs]))
+    var_mc, corr_mc = ln.var(axis=0, ddof=1), np.corrcoef(ln.T)[0, 1]
+
+    def misses(quantization):
+        _, _, cov = (np.asarray(a) for a in gj.estimator_covariance(
+            params, ms, n, FS, quantization=quantization))
+        rho = cov[0, 1] / np.sqrt(cov[0, 0] * cov[1, 1])
+        var_ok = np.abs(var_mc / np.diagonal(cov) - 1) < 4 * np.sqrt(2 / runs)
+        corr_ok = abs(corr_mc - rho) < 4 * (1 - rho**2) / np.sqrt(runs)
+        return (~var_ok).sum() + (not corr_ok)
+
+    assert misses("uniform") == 0
+    assert misses("gaussian") >= 3
