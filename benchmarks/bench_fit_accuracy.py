@@ -88,9 +88,11 @@ def main():
         if name not in args.scenarios:
             continue
         params = gj.NoiseParams(**truth)
-        est = {"gyrojax fit": [], "gyrojax fit, model-averaged": [], "slope method": [],
+        est = {"gyrojax fit": [], "gyrojax fit, model-averaged": [],
+               "gyrojax fit, the scenario's terms given": [], "slope method": [],
                "allan-variance": [], "MLE": []}
-        covered, covered_avg = [], []
+        covered, covered_avg, covered_given = [], [], []
+        given = tuple(t for t in truth if t != "f0")
         kept = []
         for b0 in range(0, args.runs, args.batch):
             keys = [jax.random.key(1000 * ord(name) + i) for i in range(b0, min(b0 + args.batch,
@@ -98,6 +100,13 @@ def main():
             logs = np.stack([np.asarray(gj.simulate(k, params, FS, n_samples)) for k in keys], 1)
             av = gj.allan_variance(logs, FS)
             fits = fitting.fit_allan(av, throw=False, criterion=args.criterion)
+            # the same fit told the terms (no selection): its accuracy without the selection's
+            for fit in fitting.fit_allan(av, terms=given, select=False, throw=False):
+                ok = isinstance(fit, fitting.AllanFit)
+                est["gyrojax fit, the scenario's terms given"].append(
+                    {t: float(getattr(fit.params, t)) if ok else np.nan for t in truth})
+                covered_given.append({t: ok and float(getattr(fit.ci_low, t)) <= v <= float(
+                    getattr(fit.ci_high, t)) for t, v in truth.items()})
             for c, fit in enumerate(fits):
                 if isinstance(fit, str):
                     est["gyrojax fit"].append({t: np.nan for t in truth})
@@ -135,8 +144,8 @@ def main():
                     continue
                 rel = np.where(np.isfinite(vals), vals / v - 1, np.nan)
                 bias, rmse = np.nanmean(rel), np.sqrt(np.nanmean(rel**2))
-                cov = {"gyrojax fit": covered, "gyrojax fit, model-averaged": covered_avg}.get(
-                    method)
+                cov = {"gyrojax fit": covered, "gyrojax fit, model-averaged": covered_avg,
+                       "gyrojax fit, the scenario's terms given": covered_given}.get(method)
                 cov = f"{100 * np.mean([c[t] for c in cov]):.0f}%" if cov else ""
                 lines.append(f"| {t} | {method} | {bias:+.3f} | {rmse:.3f} | {cov} |")
         lines.append("")
@@ -147,7 +156,10 @@ def main():
                  "counted as covered when the interval (or the lower bound of an unresolved "
                  "cutoff) contains it. The model-averaged estimate (`AllanFit.averaged`) "
                  "weights every candidate term set by exp(-BIC / 2); its interval is "
-                 "Buckland's unconditional one.")
+                 "Buckland's unconditional one. \"The scenario's terms given\" is "
+                 "`fit_allan(terms=<the simulated terms>, select=False)`: no term selection "
+                 "(the bias instability still as a plateau or with a fitted f0, whichever fits "
+                 "better), what a user who knows the terms would run.")
     lines.append("")
     text = "\n".join(lines)
     print(text)
