@@ -304,6 +304,12 @@ def _tangent_start(tau, avar):
     return np.log(np.array([q, n, b, k, r, f0]))
 
 
+def _middle_cutoff(tau, avar) -> float:
+    """ln f0 at the geometric middle of the taus below the curve's minimum, 1 / (pi tau)."""
+    t = np.asarray(tau)
+    return -math.log(math.pi * math.sqrt(t[0] * t[np.argmin(np.asarray(avar))]))
+
+
 class AllanFit(eqx.Module):
     """A fitted noise model with its uncertainty.
 
@@ -578,10 +584,16 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
     # _N_STARTS starts per candidate and channel. Stage 1: each term at 1/2 and 1/10 of its
     # tangent value. Stage 2: stage 1's solution and the nested start (see below).
     start = np.stack([_tangent_start(tau, a) for a in avar])  # (C, 6)
+    # the two starts' cutoffs: at the curve's minimum, and at the geometric middle of the taus
+    # below it. A cutoff of 0.1 Hz put the minimum of one log at 2600 s (the bias instability
+    # rolled off into white noise long before the random walk rose): every start from
+    # 1/2600 s fell into a basin with f0 at 3e-4 Hz (chi^2 446 against 45 at the truth), and
+    # a fit told the terms had no other candidate to recover from it.
+    cutoffs = np.stack([start[:, 5], [_middle_cutoff(tau, a) for a in avar]])
     scaled = []
-    for scale in (0.5, 0.1):
+    for scale, f0 in zip((0.5, 0.1), cutoffs):
         s_k = start + math.log(scale)
-        s_k[:, 5] = start[:, 5]
+        s_k[:, 5] = f0
         scaled.append(np.repeat(s_k[:, None], len(masks), 1))
     theta0 = np.concatenate(scaled, axis=1)
     all_masks = jnp.asarray(np.tile(masks, (_N_STARTS, 1)))
