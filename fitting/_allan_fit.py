@@ -509,7 +509,7 @@ def _solve_all(theta0, masks, y, w, d):
 
 
 def _better_start(chi2, ok, nc):
-    """Each candidate's best start: its index among the _N_STARTS nc solves (candidate m's
+    """Each candidate's best start: its index among the starts x nc solves (candidate m's
     starts are m, m + nc, ...) and its chi^2, inf where no start converged. Works on the last
     axis, so on one channel or on all."""
     c2 = np.where(ok, chi2, np.inf)
@@ -520,14 +520,16 @@ def _better_start(chi2, ok, nc):
 
 def _select(chi2, ok, feasible, k_free, penalty):
     """Best start per candidate, then the candidate with the lowest chi^2 + penalty * k."""
-    pick, c2 = _better_start(chi2, ok & np.tile(feasible, _N_STARTS), len(k_free))
+    pick, c2 = _better_start(chi2, ok & np.tile(feasible, chi2.shape[-1] // len(feasible)),
+                             len(k_free))
     bic = c2 + k_free * penalty
     best = pick[np.arange(len(pick)), np.argmin(bic, axis=1)]
     return best, bic.min(axis=1)
 
 
 _EIG_FLOOR = 1e-2
-_N_STARTS = 2  # solves per candidate model and channel
+_FEW_CANDIDATES = 2  # up to this many candidates (the terms given), _EXTRA_CUTOFFS starts more
+_EXTRA_CUTOFFS = 4
 _WEIGHT_ROUNDS = 4  # at most this many weight models per fit (almost always 1 or 2)
 
 
@@ -581,22 +583,31 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
     feasible = k_free + 1 <= n_tau
     if not feasible.any():
         raise FitError(f"{n_tau} taus are too few to fit any candidate model")
-    # _N_STARTS starts per candidate and channel. Stage 1: each term at 1/2 and 1/10 of its
-    # tangent value. Stage 2: stage 1's solution and the nested start (see below).
+    # Starts per candidate and channel. Stage 1: each term at 1/2 and 1/10 of its tangent
+    # value (and, with few candidates, more cutoffs). Stage 2: stage 1's solution and the
+    # nested start (see below), in the same number of solves.
     start = np.stack([_tangent_start(tau, a) for a in avar])  # (C, 6)
     # the two starts' cutoffs: at the curve's minimum, and at the geometric middle of the taus
     # below it. A cutoff of 0.1 Hz put the minimum of one log at 2600 s (the bias instability
     # rolled off into white noise long before the random walk rose): every start from
     # 1/2600 s fell into a basin with f0 at 3e-4 Hz (chi^2 446 against 45 at the truth), and
     # a fit told the terms had no other candidate to recover from it.
-    cutoffs = np.stack([start[:, 5], [_middle_cutoff(tau, a) for a in avar]])
+    cutoffs = [start[:, 5], np.array([_middle_cutoff(tau, a) for a in avar])]
+    scales = [0.5, 0.1]
+    if len(masks) <= _FEW_CANDIDATES:
+        # with the terms given there are no other candidates to lead the weights to a better
+        # basin (in another log of (b) both starts ran f0 to fs/2, chi^2 422 against 30):
+        # more cutoffs, spread over the taus, at a small cost with so few candidates
+        for f0 in -np.log(np.pi * np.geomspace(tau[0], tau[-1], _EXTRA_CUTOFFS)):
+            cutoffs.append(np.full(n_ch, f0))
+            scales.append(0.5)
     scaled = []
-    for scale, f0 in zip((0.5, 0.1), cutoffs):
+    for scale, f0 in zip(scales, cutoffs):
         s_k = start + math.log(scale)
         s_k[:, 5] = f0
         scaled.append(np.repeat(s_k[:, None], len(masks), 1))
     theta0 = np.concatenate(scaled, axis=1)
-    all_masks = jnp.asarray(np.tile(masks, (_N_STARTS, 1)))
+    all_masks = jnp.asarray(np.tile(masks, (len(scales), 1)))
 
     def run(w, y, theta0):
         theta, chi2, r, jac, ok = _solve_all(jnp.asarray(theta0), all_masks, y, w, d)
@@ -746,7 +757,7 @@ def _model_average(theta, chi2, ok, jac, masks, feasible, k_free, penalty, n_tau
     sum_m w_m sqrt(Var_m + (v_m - v_avg)^2), which carries the selection uncertainty the
     selected model's interval leaves out. Linear scale, clipped at 0."""
     nc = len(k_free)
-    pick, c2_best = _better_start(chi2, ok & np.tile(feasible, _N_STARTS), nc)
+    pick, c2_best = _better_start(chi2, ok & np.tile(feasible, chi2.shape[-1] // nc), nc)
     bic = c2_best + k_free * penalty
     w = np.where(np.isfinite(bic), np.exp(-0.5 * (bic - np.min(bic))), 0.0)
     w = w / w.sum()

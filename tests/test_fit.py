@@ -48,15 +48,18 @@ def test_resolves_a_bias_instability_cutoff():
     assert float(fit.ci_low.B) < 3e-3 < float(fit.ci_high.B)
 
 
-def test_a_cutoff_far_below_the_curves_minimum_is_found_with_the_terms_given():
-    """A log of benchmark scenario (b) whose minimum lies at 2600 s (the cutoff f0 = 0.1 Hz
-    rolls the bias instability off into white noise decades before the random walk rises):
-    every start with f0 at 1 / 2600 s fell into a basin with f0 at 3e-4 Hz, B at 0.4% of the
-    truth and chi^2 446, and a fit told the terms (no other candidate to recover from) kept
-    it. The second start's cutoff, in the middle of the taus below the minimum, finds it:
-    f0 and B within their intervals, chi^2 45."""
+@pytest.mark.parametrize("seed", [98009, 98034])
+def test_a_cutoff_far_below_the_curves_minimum_is_found_with_the_terms_given(seed):
+    """Two logs of benchmark scenario (b) (the cutoff f0 = 0.1 Hz rolls the bias instability
+    off into white noise decades before the random walk rises; the first's minimum lies at
+    2600 s). In the first, every start with f0 at 1 / 2600 s fell into a basin with f0 at
+    3e-4 Hz, B at 0.4% of the truth and chi^2 446; in the second both starts ran f0 to fs/2
+    (chi^2 422). A fit told the terms has no other candidate to recover from that, and kept
+    it. The second start's cutoff in the middle of the taus below the minimum finds the first
+    (chi^2 45), the extra cutoffs of a fit with few candidates the second (chi^2 30): f0 and
+    B within their intervals."""
     p = gj.NoiseParams(N=1e-3, B=2e-3, f0=0.1, K=2e-4)
-    log = np.asarray(gj.simulate(jax.random.key(98009), p, 100.0, 1 << 19))
+    log = np.asarray(gj.simulate(jax.random.key(seed), p, 100.0, 1 << 19))
     fit = fitting.fit_allan(gj.allan_variance(log, 100.0), terms=("N", "B", "K"), select=False)
     assert fit.f0_resolved and fit.chi2 < 100
     for name in ("B", "f0"):
