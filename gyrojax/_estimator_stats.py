@@ -407,8 +407,8 @@ def _pair_moments(params: NoiseParams, m_i, m_j, n_i, n_j, tau0, fs, with_flicke
 def _quantization_overlaps(m_i, m_j, n_i, n_j):
     """sum_n A^i_n A^j_n (module docstring): the weighted overlaps of the index ranges
     [p m_i, p m_i + n_i) and [q m_j, q m_j + n_j), weights 1, 4, 1 in p and in q."""
-    steps = jnp.asarray([0.0, 1.0, 2.0])
-    weights = jnp.asarray([1.0, 4.0, 1.0])
+    steps = jnp.asarray(_STEPS + 1.0)  # p, q = 0, 1, 2
+    weights = jnp.asarray(_COEF**2)
     a, b = steps[:, None] * m_i, steps[None, :] * m_j
     overlap = jnp.maximum(0.0, jnp.minimum(a + n_i, b + n_j) - jnp.maximum(a, b))
     return jnp.sum(weights[:, None] * weights[None, :] * overlap)
