@@ -1,13 +1,22 @@
 """Monte-Carlo accuracy of the Allan-variance fit against the slope method, allan-variance's
 `estimate_parameters` and (scenario a) the exact maximum-likelihood estimate from the raw samples.
 
-Three scenarios, R simulated logs each (fixed seeds), at 100 Hz:
+Four scenarios, R simulated logs each (fixed seeds), at 100 Hz:
   (a) ARW + RRW, 2^19 samples (1.5 h);
   (b) ARW + bias instability with a resolvable cutoff f0 + RRW, 2^19 samples;
-  (c) quantization + ARW + BI + RRW + ramp, 2^21 samples (5.8 h).
-Each scenario's terms each dominate the ADEV over at least half a decade of tau inside the
-log's range, so every parameter is identifiable from the curve; terms a log cannot resolve are
-dropped by the term selection instead (see the Table 3 reproduction in `gyrojax demo`).
+  (c) quantization + ARW + BI + RRW + ramp, 2^22 samples (11.7 h);
+  (d) the same five terms with the ramp at its detection limit: R 2/3 of (c)'s in half the
+      log (2^21 samples, 5.8 h).
+In (a)-(c) each term dominates the ADEV over at least half a decade of tau inside the log's
+range and is detected in (almost) every log, so every parameter is identifiable from the curve.
+(d) is the study of a term at the edge. Even the efficient estimate of the ramp from the raw
+samples, the rate's mean slope (omega(T) - omega(0)) / T under the random walk, has a standard
+error of K / sqrt(T) = 0.35 R; from the Allan variance it is 0.45 R, so an information
+criterion drops R in a third of the logs. A dropped term counts as an error of -1, so there
+the selecting fit's RMSE of R is above the peers' (who always report a number); the row told
+the terms shows the fit itself.
+Terms a log cannot resolve at all are dropped by the term selection (see the Table 3
+reproduction in `gyrojax demo`).
 For every parameter: relative bias and RMSE of each method, and the coverage of our 95%
 intervals. All methods see the same logs; the peers get the same Allan variance we fit.
 
@@ -24,10 +33,12 @@ from pathlib import Path
 import numpy as np
 
 FS = 100.0
-SCENARIOS = {  # (parameters in deg/s units, samples)
-    "a": (dict(N=0.02, K=2e-3), 1 << 19),
-    "b": (dict(N=1e-3, B=2e-3, f0=0.1, K=2e-4), 1 << 19),
-    "c": (dict(Q=2e-4, N=1e-3, B=1e-3, K=1e-4, R=2e-6), 1 << 21),
+SCENARIOS = {  # (parameters in deg/s units, samples, first seed)
+    "a": (dict(N=0.02, K=2e-3), 1 << 19, 1000 * ord("a")),
+    "b": (dict(N=1e-3, B=2e-3, f0=0.1, K=2e-4), 1 << 19, 1000 * ord("b")),
+    "c": (dict(Q=2e-4, N=1e-3, B=1e-3, K=1e-4, R=3e-6), 1 << 22, 1000 * ord("c") + 500),
+    # the logs of the records before 2026-12-18, when this was scenario (c)
+    "d": (dict(Q=2e-4, N=1e-3, B=1e-3, K=1e-4, R=2e-6), 1 << 21, 1000 * ord("c")),
 }
 
 
@@ -69,9 +80,11 @@ def main():
     ap.add_argument("--runs", type=int, default=50)
     ap.add_argument("--batch", type=int, default=10, help="logs fitted together (vmapped)")
     ap.add_argument("--criterion", default="bic", choices=["bic", "aic"])
-    ap.add_argument("--scenarios", default="abc", help="which scenarios to run, e.g. 'b'")
+    ap.add_argument("--scenarios", default="abcd", help="which scenarios to run, e.g. 'b'")
     ap.add_argument("--record", action="store_true")
     args = ap.parse_args()
+    if not 1 <= args.runs <= 500:  # (c)'s seeds start 500 after (d)'s
+        ap.error(f"--runs must be 1-500, got {args.runs}")
 
     import jax
     from allan_variance import estimate_parameters
@@ -84,7 +97,7 @@ def main():
              f"{datetime.date.today()}, {platform.machine()}, {os.cpu_count()} cores",
              ""]
     t_start = time.perf_counter()
-    for name, (truth, n_samples) in SCENARIOS.items():
+    for name, (truth, n_samples, seed0) in SCENARIOS.items():
         if name not in args.scenarios:
             continue
         params = gj.NoiseParams(**truth)
@@ -95,8 +108,7 @@ def main():
         given = tuple(t for t in truth if t != "f0")
         kept = []
         for b0 in range(0, args.runs, args.batch):
-            keys = [jax.random.key(1000 * ord(name) + i) for i in range(b0, min(b0 + args.batch,
-                                                                             args.runs))]
+            keys = [jax.random.key(seed0 + i) for i in range(b0, min(b0 + args.batch, args.runs))]
             logs = np.stack([np.asarray(gj.simulate(k, params, FS, n_samples)) for k in keys], 1)
             av = gj.allan_variance(logs, FS)
             fits = fitting.fit_allan(av, throw=False, criterion=args.criterion)
