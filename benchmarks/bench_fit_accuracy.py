@@ -85,6 +85,8 @@ def main():
     args = ap.parse_args()
     if not 1 <= args.runs <= 500:  # (c)'s seeds start 500 after (d)'s
         ap.error(f"--runs must be 1-500, got {args.runs}")
+    if not args.scenarios or set(args.scenarios) - set(SCENARIOS):
+        ap.error(f"--scenarios must be letters from {''.join(SCENARIOS)}, got {args.scenarios!r}")
 
     import jax
     from allan_variance import estimate_parameters
