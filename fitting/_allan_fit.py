@@ -500,12 +500,21 @@ def _solve_all(theta0, masks, y, w, d):
            np.zeros((n_ch, n_prob, n_pad, 6)), np.zeros((n_ch, n_prob), bool),
            np.ones((n_ch, n_prob), bool)]
     masks_np = np.asarray(masks)
+    # a problem identical to an earlier one of its channel (a fit with few candidates repeats
+    # its nested start in every extra start slot) is solved once and copied
+    rows = np.concatenate([anchor, np.broadcast_to(masks_np, anchor.shape)], axis=-1)
+    first = np.empty((n_ch, n_prob), int)
+    for c in range(n_ch):
+        _, idx, inv = np.unique(rows[c], axis=0, return_index=True, return_inverse=True)
+        first[c] = idx[inv.ravel()]
+    out[-1] = first == np.arange(n_prob)
 
     def problem(key):
         c, j = key
         return jnp.zeros((len(j), 6)), jnp.asarray(masks_np[j]), y[c], w[c], d
 
-    return _continue_passes(out, anchor, problem, _solve_flat, _PASSES, solved=False)[:5]
+    out = _continue_passes(out, anchor, problem, _solve_flat, _PASSES, solved=False)
+    return [a[np.arange(n_ch)[:, None], first] for a in out[:5]]
 
 
 def _better_start(chi2, ok, nc):
