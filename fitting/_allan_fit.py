@@ -527,10 +527,15 @@ def _better_start(chi2, ok, nc):
     return pick, np.take_along_axis(c2, pick, axis=-1)
 
 
+def _better_feasible_start(chi2, ok, feasible):
+    """`_better_start` among the candidates with enough taus (`feasible`, one per candidate)."""
+    nc = len(feasible)
+    return _better_start(chi2, ok & np.tile(feasible, chi2.shape[-1] // nc), nc)
+
+
 def _select(chi2, ok, feasible, k_free, penalty):
     """Best start per candidate, then the candidate with the lowest chi^2 + penalty * k."""
-    pick, c2 = _better_start(chi2, ok & np.tile(feasible, chi2.shape[-1] // len(feasible)),
-                             len(k_free))
+    pick, c2 = _better_feasible_start(chi2, ok, feasible)
     bic = c2 + k_free * penalty
     best = pick[np.arange(len(pick)), np.argmin(bic, axis=1)]
     return best, bic.min(axis=1)
@@ -766,7 +771,7 @@ def _model_average(theta, chi2, ok, jac, masks, feasible, k_free, penalty, n_tau
     sum_m w_m sqrt(Var_m + (v_m - v_avg)^2), which carries the selection uncertainty the
     selected model's interval leaves out. Linear scale, clipped at 0."""
     nc = len(k_free)
-    pick, c2_best = _better_start(chi2, ok & np.tile(feasible, chi2.shape[-1] // nc), nc)
+    pick, c2_best = _better_feasible_start(chi2, ok, feasible)
     bic = c2_best + k_free * penalty
     w = np.where(np.isfinite(bic), np.exp(-0.5 * (bic - np.min(bic))), 0.0)
     w = w / w.sum()
