@@ -17,7 +17,11 @@ for every term because d annihilates constants and linear trends:
   rate random walk  K^2 tau0^3 (|s|^3 - |s|) / 12 (exact for the sampled walk),
   bias instability  -(B^2 t^2 / 2 pi) F(pi f0 t), t = |s| tau0,
       F(x) = 3/2 - sin^2 x / (2x^2) - sin 2x / (2x) - Cin(2x)   (continuous-time flicker),
-  ramp  mu_m = R m^2 tau0^2.
+  ramp  mu_m = R m^2 tau0^2,
+  Gauss-Markov (the sampled AR(1) rate, phi = e^(-2u), u = tau0 / (2 Tc))
+      -G^2 tau0^2 [|s| (coth u - u / sinh^2 u) / 2 + psi(2u|s|) / (4 sinh^2 u)],
+      psi(y) = e^(-y) - 1 + y - y^2 / 2: the AR(1) phase's -D(s)/2 less the even quadratic
+      the second difference annihilates, so that nothing cancels when Tc is hours at a kHz.
 All but flicker are exact for sampled data; flicker uses its continuous-time form, whose AVAR
 is below the sampled one at the first cluster sizes (13% at m = 1 for f0 = 0.3 fs, under 0.5%
 from m = 13), where white noise usually dominates anyway.
@@ -37,7 +41,11 @@ hours in a long log sets the shortest taus against the longest (2 pi f0 tau0 min
 down to 1e-6): there the small cluster's second difference of the cosine-integral tails is
 taken analytically, as the 9-term form cancels to that squared (errors as large as c
 itself at 1e-6).
-Quantization's covariance sits on 9 isolated lags and is added there exactly.
+Quantization's covariance sits on 9 isolated lags and is added there exactly. The
+Gauss-Markov term's c decays as e^(-2u|l|) beyond the core (every one of the 9 shifted lags on
+one side, where the |s| and psi's polynomial parts cancel): c(l) = -G^2 tau0^2 E_i^2 E_j^2
+e^(-2u(l - 2 m_i)) / (4 sinh^2 u), E = 1 - e^(-2u m), and its sums against the piecewise-linear
+pair counts are geometric series, added in closed form out to the log's end.
 
 Quantization is the rounding of the angle: its errors u_n are uniform, not Gaussian, and
 their fourth cumulant (-6/5 Q^4, kurtosis 1.8 against 3) adds kappa_4 sum_n A^i_n A^j_n to
@@ -140,14 +148,45 @@ def _band_edge(params: NoiseParams, fs):
     return jnp.minimum(params.f0, fs / 2.0)
 
 
-def _generalised_cov(params: NoiseParams, s, tau0, fs, with_flicker: bool):
+def _gm_u(params: NoiseParams, tau0):
+    """u = tau0 / (2 Tc) (1 where there is no Gauss-Markov term, kept finite)."""
+    on = (params.G > 0) & jnp.isfinite(params.Tc)
+    return jnp.where(on, 0.5 * tau0 / jnp.where(on, params.Tc, 1.0), 1.0), on
+
+
+def _quarter_csch2(u):
+    """1 / (4 sinh^2 u), by its Laurent series below u = 1e-2."""
+    small = u < 1e-2
+    us = jnp.where(small, 1.0, u)
+    return jnp.where(small, 0.25 / u**2 - 1.0 / 12.0 + u * u / 60.0, 0.25 / jnp.sinh(us) ** 2)
+
+
+def _gauss_markov_cov(params: NoiseParams, a, tau0):
+    """The sampled Gauss-Markov rate's part of G(s) at |s| = a (module docstring)."""
+    u, on = _gm_u(params, tau0)
+    small_u = u < 1e-2
+    us = jnp.where(small_u, 1.0, u)
+    slope = jnp.where(small_u, u * (1.0 / 3.0 - u * u * (2.0 / 45.0 - u * u * 2.0 / 315.0)),
+                      0.5 / jnp.tanh(us) - 0.5 * us / jnp.sinh(us) ** 2)
+    inv4s2 = _quarter_csch2(u)
+    y = 2.0 * u * a
+    small_y = y < 0.1
+    ys = jnp.where(small_y, 1.0, y)
+    psi = jnp.where(small_y, y**3 * (-1.0 / 6.0 + y * (1.0 / 24.0 + y * (-1.0 / 120.0 + y * (
+        1.0 / 720.0 + y * (-1.0 / 5040.0 + y / 40320.0))))), jnp.expm1(-ys) + ys - 0.5 * ys**2)
+    return jnp.where(on, -params.G**2 * tau0**2 * (a * slope + psi * inv4s2), 0.0)
+
+
+def _generalised_cov(params: NoiseParams, s, tau0, fs, with_flicker: bool, with_gm=False):
     """G(s) of the phase [u^2 s^2] at lag s samples (any real s); `with_flicker` False leaves
     out the bias-instability part (for B = 0: its transcendental functions are about 98% of
-    the cost)."""
+    the cost), `with_gm` False the Gauss-Markov part."""
     a = jnp.abs(s)
     quant = jnp.where(a == 0, params.Q**2, 0.0)
     white = -0.5 * params.N**2 * tau0 * a
     walk = params.K**2 * tau0**3 * (a**3 - a) / 12.0
+    if with_gm:
+        walk = walk + _gauss_markov_cov(params, a, tau0)
     if not with_flicker:
         return quant + white + walk
     t = a * tau0
@@ -344,7 +383,67 @@ def _flicker_tail_sums(params, m_i, m_j, start, stop, lag_of, count, tau0, fs, c
             amp * jnp.sum(jnp.where(used, sum_lin, 0.0)))
 
 
-def _pair_moments(params: NoiseParams, m_i, m_j, n_i, n_j, tau0, fs, with_flicker, cells):
+def _geometric_sums(lam, n):
+    """(sum_j x^j, sum_j j x^j) over j = 0 .. n - 1, x = e^(-lam), n >= 0; by their power
+    series in lam where lam n < 1e-2 (the closed forms cancel there)."""
+    n = jnp.maximum(n, 0.0)
+    ln = lam * n
+    small = ln < 1e-2
+    lam_s = jnp.where(small, 1.0, lam)
+    ls = lam_s * n
+    x = jnp.exp(-lam_s)
+    s0_closed = jnp.expm1(-ls) / jnp.expm1(-lam_s)
+    s1_closed = x * (1.0 - n * jnp.exp(-lam_s * (n - 1.0)) + (n - 1.0) * jnp.exp(-ls)) / (
+        jnp.expm1(-lam_s) ** 2)
+    k = n - 1.0  # sums of j^p over j = 0 .. k
+    p1, p2 = k * (k + 1.0) / 2.0, k * (k + 1.0) * (2.0 * k + 1.0) / 6.0
+    p3, p4 = p1 * p1, k * (k + 1.0) * (2.0 * k + 1.0) * (3.0 * k * k + 3.0 * k - 1.0) / 30.0
+    p5 = p1 * p1 * (2.0 * k * k + 2.0 * k - 1.0) / 3.0
+    s0_series = n - lam * p1 + lam**2 * p2 / 2.0 - lam**3 * p3 / 6.0 + lam**4 * p4 / 24.0
+    s1_series = p1 - lam * p2 + lam**2 * p3 / 2.0 - lam**3 * p4 / 6.0 + lam**4 * p5 / 24.0
+    empty = n <= 0
+    return (jnp.where(empty, 0.0, jnp.where(small, s0_series, s0_closed)),
+            jnp.where(empty, 0.0, jnp.where(small, s1_series, s1_closed)))
+
+
+def _counted_geometric(lam, first, last, n_near, n_far):
+    """sum over integer offsets t = first .. last of count(t) e^(-lam (t - first)), where
+    count(t) = min(n_near, n_far - t) (the pair counts on one side of the centre)."""
+    knee = n_far - n_near  # count is n_near up to here, then falls by one per lag
+    a_end = jnp.minimum(last, knee)
+    s0, _ = _geometric_sums(lam, a_end - first + 1.0)
+    flat = n_near * s0
+    b_start = jnp.maximum(first, knee + 1.0)
+    s0b, s1b = _geometric_sums(lam, last - b_start + 1.0)
+    falling = jnp.exp(-lam * (b_start - first)) * ((n_far - b_start) * s0b - s1b)
+    return flat + falling
+
+
+def _gm_tail_sums(params: NoiseParams, m_i, m_j, n_i, n_j, lo, hi, tau0):
+    """sum N c^2 and sum N c of the Gauss-Markov term beyond the core [lo, hi] on both sides,
+    out to the log's end (module docstring)."""
+    u, on = _gm_u(params, tau0)
+    inv4s2 = _quarter_csch2(u)
+    e_i, e_j = -jnp.expm1(-2.0 * u * m_i), -jnp.expm1(-2.0 * u * m_j)
+    amp = jnp.where(on, -params.G**2 * tau0**2 * e_i**2 * e_j**2 * inv4s2, 0.0)
+    total_c2, total_c = 0.0, 0.0
+    # + side: lags l = hi + 1 .. n_j - 1, count min(n_i, n_j - l), c = amp e^(-2u (l - 2 m_i));
+    # - side: t = -l = -lo + 1 .. n_i - 1, count min(n_j, n_i - t), c = amp e^(-2u (t - 2 m_j))
+    for first, last, n_near, n_far, m_own in ((hi + 1.0, n_j - 1.0, n_i, n_j, m_i),
+                                              (1.0 - lo, n_i - 1.0, n_j, n_i, m_j)):
+        # beyond the kinks first - 2 m_own > m_i + m_j; where the core reached the log's end
+        # the tail is empty (and the clamp keeps its unused exponential finite)
+        start = jnp.where(last >= first, jnp.exp(-2.0 * u * jnp.maximum(first - 2.0 * m_own,
+                                                                          0.0)), 0.0)
+        total_c2 = total_c2 + amp**2 * start**2 * _counted_geometric(4.0 * u, first, last,
+                                                                    n_near, n_far)
+        total_c = total_c + amp * start * _counted_geometric(2.0 * u, first, last, n_near,
+                                                            n_far)
+    return total_c2, total_c
+
+
+def _pair_moments(params: NoiseParams, m_i, m_j, n_i, n_j, tau0, fs, with_flicker, cells,
+                  with_gm=False):
     """For one pair of cluster sizes: c_ij(0) and the lag sums sum N c^2 and sum N c."""
     reach = 2.0 * (m_i + m_j)
     shift = m_i - m_j  # the lag at which the two second differences share their centre
@@ -368,7 +467,7 @@ def _pair_moments(params: NoiseParams, m_i, m_j, n_i, n_j, tau0, fs, with_flicke
         # compile (9 copies, summed one by one, took 2x the compile time and ran no faster;
         # a (lags, 3, 3) layout ran 10x slower)
         g = _generalised_cov(smooth, lags[None, :] + offsets.reshape(9, 1), tau0, fs,
-                             with_flicker)
+                             with_flicker, with_gm)
         return jnp.sum(_WEIGHTS[:, None] * g, axis=0)
 
     def c_quant(lags):  # quantization's c: Q^2 on the 9 lags p - q alone
@@ -391,7 +490,10 @@ def _pair_moments(params: NoiseParams, m_i, m_j, n_i, n_j, tau0, fs, with_flicke
     n_s = count(spikes) * once
     sum_c2 = sum_c2 + jnp.sum(n_s * c_q * (2.0 * c_rest + c_q))
     sum_c = sum_c + jnp.sum(n_s * c_q)
-    if with_flicker:  # beyond the core only flicker's c is non-zero
+    if with_gm:  # beyond the core only flicker's and the Gauss-Markov term's c are non-zero
+        tail_c2, tail_c = _gm_tail_sums(params, m_i, m_j, n_i, n_j, lo, hi, tau0)
+        sum_c2, sum_c = sum_c2 + tail_c2, sum_c + tail_c
+    if with_flicker:
 
         def side_sums(start, stop, side):
             return _flicker_tail_sums(params, m_i, m_j, start, stop, lambda s: shift + side * s,
@@ -414,10 +516,11 @@ def _quantization_overlaps(m_i, m_j, n_i, n_j):
     return jnp.sum(weights[:, None] * weights[None, :] * overlap)
 
 
-@functools.partial(jax.jit, static_argnames=("with_flicker", "cells"))
-def _moments(params: NoiseParams, m_i, m_j, n_i, n_j, tau0, fs, with_flicker: bool, cells: int):
+@functools.partial(jax.jit, static_argnames=("with_flicker", "cells", "with_gm"))
+def _moments(params: NoiseParams, m_i, m_j, n_i, n_j, tau0, fs, with_flicker: bool, cells: int,
+             with_gm: bool = False):
     def one(args):
-        return _pair_moments(params, *args, tau0, fs, with_flicker, cells)
+        return _pair_moments(params, *args, tau0, fs, with_flicker, cells, with_gm)
 
     return jax.lax.map(one, (m_i, m_j, n_i, n_j), batch_size=128)
 
@@ -453,9 +556,10 @@ def estimator_covariance(params: NoiseParams, m, n_samples: int, fs: float, *,
     # different lengths share one compiled `_moments` (the cheap assembly compiles per length)
     pad = (-iu.size) % 512
     with_flicker = isinstance(params.B, jax.core.Tracer) or bool(np.any(np.asarray(params.B)))
+    with_gm = isinstance(params.G, jax.core.Tracer) or bool(np.any(np.asarray(params.G)))
     moments = _moments(params, *(jnp.asarray(np.pad(a, (0, pad), mode="edge")) for a in (
         m[iu], m[ju], n_terms[iu], n_terms[ju])), 1.0 / fs, float(fs), with_flicker,
-        _tail_cells(n_samples) if with_flicker else 0)  # no tail: one compile for every length
+        _tail_cells(n_samples) if with_flicker else 0, with_gm)  # no tail: one compile for every length
     kappa4 = _QUANTIZATION_KAPPA4[quantization] * params.Q**4
     return _assemble(moments, params.R, kappa4, m, n_terms, 1.0 / fs)
 

@@ -1,7 +1,22 @@
 """The IEEE Std 952 gyro noise model: parameters, Allan variance and power spectral density.
 
 Everything is in the rate unit `u` of the data (deg/s, rad/s, ...) and seconds:
-Q [u s], N [u/sqrt(Hz)] = [u s^0.5], B [u], K [u s^-0.5], R [u/s], f0 [Hz].
+Q [u s], N [u/sqrt(Hz)] = [u s^0.5], B [u], K [u s^-0.5], R [u/s], f0 [Hz], and a first-order
+Gauss-Markov rate G [u] (stationary standard deviation) with correlation time Tc [s].
+
+The Gauss-Markov term is what real MEMS gyros show between their white noise and their drift
+(GMWM's staple model, Guerrier et al., JASA 2013): an exponentially correlated rate, autocovariance
+G^2 exp(-|t|/Tc), two-sided PSD 2 G^2 Tc / (1 + (2 pi f Tc)^2). Its AVAR (IEEE Std 952 C.2) is
+(2 G^2 Tc / tau) [1 - (Tc / 2 tau)(3 - 4 e^(-tau/Tc) + e^(-2 tau/Tc))]: a rate random walk with
+K^2 = 2 G^2 / Tc for tau << Tc, white noise with N^2 = 2 G^2 Tc for tau >> Tc, a bump between.
+Sampled at dt as the AR(1) process b_k = phi b_(k-1) + G sqrt(1 - phi^2) w_k, phi = e^(-dt/Tc)
+(what `simulate` draws), its exact AVAR at cluster size m is, with u = dt / (2 Tc) and
+E = 1 - phi^m,
+
+    sigma^2(m) = G^2 [coth(u) / m - E (2 + E) / (4 m^2 sinh^2 u)],
+
+which is the continuous form at tau = m dt plus G^2 [(coth u - 1/u) / m - E (2 + E)
+(1 / (4 sinh^2 u) - 1 / (4 u^2)) / m^2]: written that way, neither part cancels.
 """
 
 import math
@@ -15,8 +30,8 @@ from jaxtyping import Array, ArrayLike, Float
 from ._args import check_fs, concrete, real_array
 from ._precision import require_float64
 
-TERMS = ("Q", "N", "B", "K", "R")
-FIELDS = (*TERMS, "f0")
+TERMS = ("Q", "N", "B", "K", "R", "G")
+FIELDS = (*TERMS, "f0", "Tc")
 
 # Unit of each parameter, as a template on the rate unit `u`.
 PARAM_UNITS = {
@@ -25,7 +40,9 @@ PARAM_UNITS = {
     "B": "{u}",
     "K": "{u}/sqrt(s)",
     "R": "{u}/s",
+    "G": "{u}",
     "f0": "Hz",
+    "Tc": "s",
 }
 
 
@@ -54,6 +71,8 @@ class NoiseParams(eqx.Module):
     - `K`: rate random walk [u/sqrt(s)] (AVAR $K^2 \\tau/3$).
     - `R`: rate ramp [u/s] (AVAR $R^2\\tau^2/2$).
     - `f0`: bias-instability cutoff frequency [Hz]; `inf` gives the plateau form.
+    - `G`: first-order Gauss-Markov rate, its stationary standard deviation [u].
+    - `Tc`: the Gauss-Markov correlation time [s] (inf, the default, only with G = 0).
     """
 
     Q: Float[Array, " *gyro"] = eqx.field(default=0.0, converter=_as_f64)
@@ -62,15 +81,20 @@ class NoiseParams(eqx.Module):
     K: Float[Array, " *gyro"] = eqx.field(default=0.0, converter=_as_f64)
     R: Float[Array, " *gyro"] = eqx.field(default=0.0, converter=_as_f64)
     f0: Float[Array, " *gyro"] = eqx.field(default=math.inf, converter=_as_f64)
+    G: Float[Array, " *gyro"] = eqx.field(default=0.0, converter=_as_f64)
+    Tc: Float[Array, " *gyro"] = eqx.field(default=math.inf, converter=_as_f64)
 
     def __repr__(self) -> str:
-        """The values (equinox's own repr shows only `f64[]`), shapes alone under a trace."""
+        """The values (equinox's own repr shows only `f64[]`), shapes alone under a trace; G and Tc
+        only where G is not 0."""
         values = [concrete(getattr(self, f)) for f in FIELDS]
         if any(v is None for v in values):
             return super().__repr__()
+        # the Gauss-Markov pair only where there is one
+        markov = bool(np.any(values[FIELDS.index("G")] > 0))
         shown = [f"{f}={v.item():.4g}" if v.ndim == 0 else
                  f"{f}={np.array2string(v, separator=', ', formatter={'float_kind': _g4})}"
-                 for f, v in zip(FIELDS, values)]
+                 for f, v in zip(FIELDS, values) if markov or f not in ("G", "Tc")]
         return f"NoiseParams({', '.join(shown)})"
 
     @property
@@ -117,11 +141,19 @@ def check_params(params, name: str = "params") -> None:
         if field == "f0":
             bad = np.isnan(v) | (v <= 0)
             want = "positive (inf for the plateau)"
+        elif field == "Tc":
+            bad = np.isnan(v) | (v <= 0)
+            want = "positive [s]"
         else:
             bad = ~np.isfinite(v) | (v < 0)
             want = "finite and non-negative"
         if np.any(bad):
             raise ValueError(f"`{name}.{field}` must be {want}, got {v}")
+    g, tc = concrete(params.G), concrete(params.Tc)
+    if g is not None and tc is not None and np.any(np.broadcast_to(g > 0, np.broadcast_shapes(
+            g.shape, tc.shape)) & ~np.isfinite(tc)):
+        raise ValueError(f"`{name}.Tc` must be finite where `{name}.G` > 0 (the Gauss-Markov "
+                         f"correlation time [s]), got G={g}, Tc={tc}")
 
 
 def _bias_instability_factor(x: Array) -> Array:
@@ -188,6 +220,41 @@ def _discrete_bi_excess(m: Array, u0: Array) -> Array:
     return (cin_part + smooth_part) / m**2
 
 
+def _gm_bracket(x: Array) -> Array:
+    """Gauss-Markov AVAR / G^2 at x = tau / Tc, continuous time: (2/x) [1 - E (2 + E) / (2x)],
+    E = 1 - e^(-x); below x = 1e-2 (where the bracket cancels to x^2 / 3) its series."""
+    small = x < 1e-2
+    xs = jnp.where(small, 1.0, x)
+    e = -jnp.expm1(-xs)
+    closed = (2.0 / xs) * (1.0 - e * (2.0 + e) / (2.0 * xs))
+    series = x * (2.0 / 3.0 + x * (-0.5 + x * (7.0 / 30.0 + x * (-1.0 / 12.0))))
+    return jnp.where(small, series, closed)
+
+
+def _gm_discrete_excess(m: Array, u: Array) -> Array:
+    """What sampling adds to `_gm_bracket`, per G^2: (coth u - 1/u) / m - E (2 + E)
+    (1 / (4 sinh^2 u) - 1 / (4 u^2)) / m^2, u = dt / (2 Tc), E = 1 - e^(-2 m u) (module
+    docstring); each difference by its series below u = 1e-2."""
+    small = u < 1e-2
+    us = jnp.where(small, 1.0, u)
+    coth = jnp.where(small, u * (1.0 / 3.0 - u * u / 45.0), 1.0 / jnp.tanh(us) - 1.0 / us)
+    csch = jnp.where(small, -1.0 / 12.0 + u * u / 60.0,
+                     0.25 / jnp.sinh(us) ** 2 - 0.25 / us**2)
+    e = -jnp.expm1(-2.0 * m * u)
+    return coth / m - e * (2.0 + e) * csch / m**2
+
+
+def _gm_avar(g: Array, tc: Array, tau: Array, dt=None) -> Array:
+    """The Gauss-Markov term's AVAR [u^2]: continuous time, or sampled at `dt`; 0 where
+    G = 0 (whatever Tc, inf included)."""
+    on = (g > 0) & jnp.isfinite(tc)
+    tcs = jnp.where(on, tc, 1.0)
+    out = _gm_bracket(tau / tcs)
+    if dt is not None:
+        out = out + _gm_discrete_excess(tau / dt, dt / (2.0 * tcs))
+    return jnp.where(on, g**2 * out, 0.0)
+
+
 def avar_model(
     params: NoiseParams, tau: ArrayLike, fs: float | None = None
 ) -> Float[Array, " tau *gyro"]:
@@ -201,8 +268,9 @@ def avar_model(
       data at cluster sizes $m = \\tau f_s$: the rate random walk gains its discrete-time term
       $K^2 \\tau/3 \\to K^2 \\Delta t (2m^2+1)/(6m)$ (22% in ADEV at m = 1) and the bias
       instability is that of a sampled flicker process band-limited at
-      $\\min(f_0, f_s/2)$ (40% above the continuous form at m = 1). Quantization, white
-      noise and ramp are exact either way.
+      $\\min(f_0, f_s/2)$ (40% above the continuous form at m = 1), and the Gauss-Markov
+      term is that of the sampled AR(1) rate. Quantization, white noise and ramp are exact
+      either way.
 
     **Returns:**
 
@@ -216,6 +284,7 @@ def avar_model(
     tau = tau.reshape(tau.shape + (1,) * len(p.shape))
     rrw = p.K**2 * tau / 3.0
     bi_bracket = _bi_factor_with_cutoff(p.f0, tau)
+    gm = _gm_avar(p.G, p.Tc, tau, None if fs is None else 1.0 / jnp.asarray(fs, jnp.float64))
     if fs is not None:
         dt = 1.0 / jnp.asarray(fs, dtype=jnp.float64)
         # b_k = b_{k-1} + K sqrt(dt) w_k has AVAR K^2 dt (2 m^2 + 1) / (6 m), m = tau / dt
@@ -225,7 +294,7 @@ def avar_model(
         bi_bracket = _bias_instability_factor(m * u0) + _discrete_bi_excess(
             m, jnp.broadcast_to(u0, jnp.broadcast_shapes(u0.shape, m.shape))) / math.log(2.0)
     bi = (2.0 * math.log(2.0) / math.pi) * p.B**2 * bi_bracket
-    return 3.0 * p.Q**2 / tau**2 + p.N**2 / tau + bi + rrw + p.R**2 * tau**2 / 2.0
+    return 3.0 * p.Q**2 / tau**2 + p.N**2 / tau + bi + rrw + p.R**2 * tau**2 / 2.0 + gm
 
 
 def avar_terms(
@@ -236,7 +305,7 @@ def avar_terms(
     out = {}
     for term in TERMS:
         fields = {t: (getattr(params, t) if t == term else zero) for t in TERMS}
-        out[term] = avar_model(NoiseParams(**fields, f0=params.f0), tau, fs)
+        out[term] = avar_model(NoiseParams(**fields, f0=params.f0, Tc=params.Tc), tau, fs)
     return out
 
 
@@ -274,5 +343,8 @@ def psd_model(
     bi = jnp.where(f <= p.f0, p.B**2 / (2.0 * jnp.pi * f), 0.0)
     rrw = (p.K / (2.0 * jnp.pi)) ** 2 / f**2
     ramp = p.R**2 / (2.0 * jnp.pi * f) ** 3
-    return quant + p.N**2 + bi + rrw + ramp
+    on = (p.G > 0) & jnp.isfinite(p.Tc)
+    tc = jnp.where(on, p.Tc, 1.0)
+    gm = jnp.where(on, 2.0 * p.G**2 * tc / (1.0 + (2.0 * jnp.pi * f * tc) ** 2), 0.0)
+    return quant + p.N**2 + bi + rrw + ramp + gm
 

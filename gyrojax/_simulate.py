@@ -62,8 +62,26 @@ def flicker_noise(key, b, f0, fs, n_samples: int, pad: int) -> Float[Array, " ti
     return jnp.fft.irfft(spectrum, n=length)[:n_samples]
 
 
+def gauss_markov(key, g, tc, fs, n_samples: int) -> Float[Array, " time"]:
+    """The exact AR(1) samples of a first-order Gauss-Markov rate: stationary from the first
+    sample (b_0 ~ N(0, G^2)), b_k = phi b_(k-1) + G sqrt(1 - phi^2) w_k, phi = e^(-dt/Tc).
+    The linear recursion runs as an associative scan (log depth, not a step per sample)."""
+    phi = jnp.exp(-1.0 / (fs * tc))
+    w = jax.random.normal(key, (n_samples,), dtype=jnp.float64)
+    # sqrt(1 - phi^2) via expm1: phi is within 1e-7 of 1 when Tc is hours at a kHz
+    drive = w * (g * jnp.sqrt(-jnp.expm1(-2.0 / (fs * tc))))
+    drive = drive.at[0].set(w[0] * g)
+    coef = jnp.full((n_samples,), phi).at[0].set(0.0)
+
+    def combine(a, b):  # (a1, b1) then (a2, b2): x -> a2 (a1 x + b1) + b2
+        return a[0] * b[0], b[0] * a[1] + b[1]
+
+    return jax.lax.associative_scan(combine, (coef, drive))[1]
+
+
 @eqx.filter_jit
-def _simulate(key, p: NoiseParams, fs, n_samples: int, white_l, rrw_l, flicker: bool, pad: int):
+def _simulate(key, p: NoiseParams, fs, n_samples: int, white_l, rrw_l, flicker: bool, pad: int,
+              markov: bool = False):
     n_gyros = p.N.shape[0]
     k_q, k_n, k_b, k_k = jax.random.split(key, 4)
     dt = 1.0 / fs
@@ -89,6 +107,12 @@ def _simulate(key, p: NoiseParams, fs, n_samples: int, white_l, rrw_l, flicker: 
             (keys, p.B, p.f0),
         )
         out = out + bi.T
+    if markov:
+        keys = jax.random.split(jax.random.fold_in(key, 5), n_gyros)
+        gm = jax.vmap(lambda k, g, tc: jnp.where(
+            g > 0, gauss_markov(k, g, jnp.where(g > 0, tc, 1.0), fs, n_samples), 0.0))(
+            keys, p.G, p.Tc)
+        out = out + gm.T
     return out
 
 
@@ -106,7 +130,8 @@ def simulate(
 
     Every term: quantization (a uniform white angle error, differentiated), angle random walk
     (white rate noise), bias instability (flicker rate noise with PSD $B^2/(2\\pi f)$ up to
-    $f_0$, by exact spectral synthesis), rate random walk and rate ramp.
+    $f_0$, by exact spectral synthesis), rate random walk, rate ramp and the first-order
+    Gauss-Markov rate (exact AR(1) samples, stationary from the first).
 
     **Arguments:**
 
@@ -140,6 +165,8 @@ def simulate(
         rrw_correlation, n_gyros, "rrw_correlation")
     b = concrete(params.B)
     flicker = b is None or bool(np.any(b > 0))
+    g = concrete(params.G)
+    markov = g is None or bool(np.any(g > 0))
     out = _simulate(key, p, jnp.asarray(fs, dtype=jnp.float64), int(n_samples), white_l, rrw_l,
-                    flicker, int(flicker_pad))
+                    flicker, int(flicker_pad), markov)
     return out[:, 0] if shape == () else out

@@ -33,7 +33,9 @@ DATASHEET_UNITS = {
     "B": "deg/h",
     "K": "deg/h/sqrt(h)",
     "R": "deg/h^2",
+    "G": "deg/h",
     "f0": "Hz",
+    "Tc": "s",
 }
 
 # Datasheet value per deg/s-based value of each field: N [deg/sqrt(s)] * 60 = N [deg/sqrt(h)], ...
@@ -43,6 +45,7 @@ _DATASHEET_FROM_DEG_S = {
     "B": 3600.0,
     "K": 3600.0 * 60.0,
     "R": 3600.0**2,
+    "G": 3600.0,
 }
 
 
@@ -64,11 +67,12 @@ def convert_rate(value, from_unit: str, to_unit: str):
 
 
 def convert_params(params: NoiseParams, from_unit: str, to_unit: str) -> NoiseParams:
-    """Re-express noise parameters given in `from_unit` in `to_unit` (f0 is unchanged)."""
+    """Re-express noise parameters given in `from_unit` in `to_unit` (f0 and Tc are
+    unchanged)."""
     s = rate_factor(from_unit) / rate_factor(to_unit)
     return NoiseParams(
         Q=params.Q * s, N=params.N * s, B=params.B * s, K=params.K * s, R=params.R * s,
-        f0=params.f0,
+        G=params.G * s, f0=params.f0, Tc=params.Tc,
     )
 
 
@@ -76,14 +80,15 @@ def to_datasheet(params: NoiseParams, unit: str) -> NoiseParams:
     """Noise parameters in `unit` and seconds -> datasheet units (see `DATASHEET_UNITS`)."""
     p = convert_params(params, unit, "deg/s")
     return NoiseParams(
-        **{t: getattr(p, t) * k for t, k in _DATASHEET_FROM_DEG_S.items()}, f0=p.f0
+        **{t: getattr(p, t) * k for t, k in _DATASHEET_FROM_DEG_S.items()}, f0=p.f0, Tc=p.Tc
     )
 
 
 def from_datasheet(params: NoiseParams, unit: str) -> NoiseParams:
     """Datasheet-unit noise parameters -> `unit` and seconds (inverse of `to_datasheet`)."""
     p = NoiseParams(
-        **{t: getattr(params, t) / k for t, k in _DATASHEET_FROM_DEG_S.items()}, f0=params.f0
+        **{t: getattr(params, t) / k for t, k in _DATASHEET_FROM_DEG_S.items()}, f0=params.f0,
+        Tc=params.Tc,
     )
     return convert_params(p, "deg/s", unit)
 

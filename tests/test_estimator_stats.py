@@ -26,8 +26,14 @@ def _exact_moments(params, ms, n_samples, fs, kappa4=-1.2):
     white = np.eye(t) * params.N * np.sqrt(fs)
     walk = np.tril(np.ones((t, t))) * params.K * np.sqrt(dt)
     angle = params.Q * (np.eye(t, t + 1, 1) - np.eye(t, t + 1)) / dt  # differentiated angle
-    rate_map = np.hstack([white, walk, angle])
-    kurt = np.r_[np.zeros(2 * t), np.full(t + 1, kappa4)]  # per column of rate_map
+    # the stationary AR(1) Gauss-Markov rate: covariance G^2 phi^|i - j|, factored by eigh
+    lag = np.abs(np.subtract.outer(np.arange(t), np.arange(t)))
+    gm_cov = float(params.G) ** 2 * np.exp(-lag * dt / float(params.Tc)) if float(
+        params.G) > 0 else np.zeros((t, t))
+    ev, vec = np.linalg.eigh(gm_cov)
+    markov = vec * np.sqrt(np.clip(ev, 0.0, None))
+    rate_map = np.hstack([white, walk, angle, markov])
+    kurt = np.r_[np.zeros(2 * t), np.full(t + 1, kappa4), np.zeros(t)]  # per column
     x_map = np.vstack([np.zeros(rate_map.shape[1]), np.cumsum(rate_map, axis=0) * dt])
     d_maps = []
     for m in ms:
@@ -68,11 +74,55 @@ def test_moments_equal_exact_linear_algebra_at_every_length(quantization, kappa4
     assert np.max(np.abs(cov_other / cov - 1)) > 0.05  # the term is not lost in the tolerance
 
 
+@pytest.mark.parametrize("tc", [0.3, 2.5, 40.0, 1e4])
+def test_gauss_markov_moments_equal_exact_linear_algebra(tc):
+    """The sampled AR(1) rate, from a correlation time below one sample to far beyond the
+    log: its core lags and its geometric tails beyond the core (to the log's end) equal
+    dense linear algebra to 1e-9, with white noise and a random walk beside it."""
+    params = gj.NoiseParams(N=0.2, K=0.01, G=0.5, Tc=tc)
+    n_samples, fs = 60, 2.0
+    ms = np.array([1, 2, 3, 5, 8, 13, 20, 27, 30])
+    mean, cov = _exact_moments(params, ms, n_samples, fs, 0.0)
+    n_terms = n_samples + 1 - 2 * ms
+    avar, edf, cov_ln = gj.estimator_covariance(params, ms, n_samples, fs)
+    np.testing.assert_allclose(avar, mean / (n_terms * 2 * ms**2 / fs**2), rtol=1e-9)
+    np.testing.assert_allclose(avar, gj.avar_model(params, ms / fs, fs=fs), rtol=1e-9)
+    np.testing.assert_allclose(edf, 2 * mean**2 / np.diagonal(cov), rtol=1e-9)
+    np.testing.assert_allclose(cov_ln, cov / np.outer(mean, mean), rtol=1e-9, atol=1e-14)
+
+
+def test_gauss_markov_at_half_the_log_stays_finite():
+    """Cluster sizes up to T/2 with Tc of a few samples: the core reaches the log's end, the
+    tail is empty (its exponential, e^(2u m) ~ e^3000 unclamped, must not reach the sums)."""
+    n = 1 << 14
+    ms = np.array([1, 10, 100, 1000, n // 4, n // 2])
+    avar, edf, cov_ln = gj.estimator_covariance(gj.NoiseParams(N=0.01, G=0.003, Tc=0.05), ms,
+                                                n, 100.0)
+    assert np.all(np.isfinite(np.asarray(cov_ln))) and np.all(np.asarray(edf) > 0)
+
+
+def test_gauss_markov_of_hours_is_a_random_walk_without_cancellation():
+    """Tc of 1e8 samples: the term is a rate random walk with K^2 = 2 G^2 / Tc up to
+    tau / Tc (here < 1e-4), with nothing lost to cancellation of its 1 / u^2 parts."""
+    fs, tc, g = 1000.0, 1e5, 0.02
+    ms = MS[MS < 4000]
+    gm = gj.estimator_covariance(gj.NoiseParams(N=1e-3, G=g, Tc=tc), ms, N_SAMPLES, fs)
+    rw = gj.estimator_covariance(gj.NoiseParams(N=1e-3, K=np.sqrt(2 * g**2 / tc)), ms,
+                                 N_SAMPLES, fs)
+    for a, b in zip(gm, rw):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-12)
+
+
 @pytest.mark.parametrize("params", [gj.NoiseParams(N=0.3), gj.NoiseParams(K=0.01),
-                                    gj.NoiseParams(Q=0.1), gj.NoiseParams(N=0.1, K=1e-4)])
+                                    gj.NoiseParams(Q=0.1), gj.NoiseParams(N=0.1, K=1e-4),
+                                    gj.NoiseParams(N=0.1, G=0.05, Tc=300.0)])
 def test_expected_avar_equals_the_exact_discrete_model(params):
+    """Two independent forms of the same expectation (the 9-term lag sum of the generalised
+    covariance, the closed-form AVAR); the Gauss-Markov one's sum of 9 terms, each up to
+    m^3 times the result, rounds to 2e-12."""
     avar, _, _ = gj.estimator_covariance(params, MS, N_SAMPLES, FS)
-    np.testing.assert_allclose(avar, gj.avar_model(params, MS / FS, fs=FS), rtol=1e-12)
+    rtol = 1e-11 if float(params.G) > 0 else 1e-12
+    np.testing.assert_allclose(avar, gj.avar_model(params, MS / FS, fs=FS), rtol=rtol)
 
 
 @pytest.mark.parametrize("f0", [0.05, 0.3])

@@ -48,6 +48,50 @@ def test_bias_instability_cosine_integral_form_matches_its_psd(f0, tau):
                                _avar_from_psd(p, tau, f_max=f0), rtol=1e-7)
 
 
+@pytest.mark.parametrize("tc,tau", [(0.05, 0.01), (2.0, 0.5), (2.0, 4.0), (30.0, 600.0)])
+def test_gauss_markov_avar_matches_its_psd(tc, tau):
+    """IEEE Std 952's closed form against the spectral integral of 2 G^2 Tc / (1 + (2 pi f
+    Tc)^2), whose 1/f^2 tail beyond the last piece is below 1e-8 of the sum here."""
+    p = gj.NoiseParams(G=0.02, Tc=tc)
+    np.testing.assert_allclose(float(gj.avar_model(p, [tau])[0]),
+                               _avar_from_psd(p, tau, n_periods=4000), rtol=1e-6)
+
+
+def test_gauss_markov_limits():
+    """A rate random walk with K^2 = 2 G^2 / Tc for tau << Tc, white noise with N^2 = 2 G^2 Tc
+    for tau >> Tc (REFERENCE sec. 8), and no cancellation at tau / Tc = 1e-9."""
+    g, tc = 0.03, 50.0
+    short = np.array([1e-7, 1e-5, 1e-3]) * tc
+    # the next term of the series is -3 x / 4 of the first, x = tau / Tc <= 1e-3
+    np.testing.assert_allclose(gj.avar_model(gj.NoiseParams(G=g, Tc=tc), short),
+                               2 * g**2 / tc * short / 3, rtol=1e-3)
+    long = np.array([1e4, 1e6]) * tc
+    np.testing.assert_allclose(gj.avar_model(gj.NoiseParams(G=g, Tc=tc), long),
+                               2 * g**2 * tc / long, rtol=2e-4)
+
+
+@pytest.mark.parametrize("m", [1, 2, 7, 100])
+@pytest.mark.parametrize("tc_samples", [0.3, 5.0, 1e6])
+def test_discrete_gauss_markov_is_the_sampled_ar1(m, tc_samples):
+    """The exact AVAR of the AR(1) samples, from their structure function D(n) = dt^2 G^2
+    [n + 2 sum_k (n - k) phi^k] summed term by term: 4 D(m) - D(2m) over 2 m^2 dt^2. At m = 1
+    it is G^2 (1 - phi)."""
+    fs, g = 50.0, 0.4
+    dt, tc = 1 / fs, tc_samples / fs
+    phi = math.exp(-dt / tc)
+
+    def d(n):
+        k = np.arange(1, n)
+        return dt**2 * g**2 * (n + 2 * math.fsum((n - k) * phi**k))
+
+    exact = (4 * d(m) - d(2 * m)) / (2 * m**2 * dt**2)
+    got = float(gj.avar_model(gj.NoiseParams(G=g, Tc=tc), [m * dt], fs=fs)[0])
+    # the brute-force sum itself rounds at 1e-16 of D(m) ~ (Tc / dt) of the result
+    np.testing.assert_allclose(got, exact, rtol=1e-12 * max(1.0, tc_samples / 1e3))
+    if m == 1:
+        np.testing.assert_allclose(got, g**2 * (1 - phi), rtol=1e-12 * max(1, tc_samples))
+
+
 def test_bias_instability_limits():
     b = 0.05
     plateau = 2 * math.log(2) / math.pi * b**2
@@ -142,6 +186,20 @@ def test_psd_model_terms():
     np.testing.assert_allclose(np.asarray(gj.psd_model(p, -f, fs=fs)), want, rtol=1e-14)
 
 
+def test_gauss_markov_psd_and_params():
+    p = gj.NoiseParams(G=0.1, Tc=2.0)
+    f = np.array([1e-4, 1 / (2 * np.pi * 2.0), 10.0])
+    np.testing.assert_allclose(gj.psd_model(p, f), 2 * 0.01 * 2.0 / (1 + (2 * np.pi * f * 2.0)
+                                                                    ** 2), rtol=1e-14)
+    with pytest.raises(ValueError, match="Tc` must be finite where"):
+        gj.avar_model(gj.NoiseParams(G=0.1), [1.0])
+    with pytest.raises(ValueError, match="Tc` must be positive"):
+        gj.avar_model(gj.NoiseParams(G=0.1, Tc=-1.0), [1.0])
+    # G = 0 with any Tc is no term at all
+    np.testing.assert_array_equal(gj.avar_model(gj.NoiseParams(N=0.1, Tc=3.0), [1.0, 2.0]),
+                                  gj.avar_model(gj.NoiseParams(N=0.1), [1.0, 2.0]))
+
+
 def test_psd_quantization_needs_fs():
     with pytest.raises(Exception, match="needs `fs`"):
         gj.psd_model(gj.NoiseParams(Q=1e-3), np.array([1.0]))
@@ -190,4 +248,8 @@ def test_noise_params_print_their_values():
     assert repr(p) == "NoiseParams(Q=0, N=[0.01, 0.02346], B=0, K=2e-05, R=0, f0=inf)"
     seen = []
     jax.jit(lambda q: seen.append(repr(q)) or q.N)(p)
-    assert seen == ["NoiseParams(Q=f64[], N=f64[2], B=f64[], K=f64[], R=f64[], f0=f64[])"]
+    assert [" ".join(r.split()) for r in seen] == [
+        "NoiseParams( Q=f64[], N=f64[2], B=f64[], K=f64[], R=f64[], f0=f64[], G=f64[], Tc=f64[] )"]
+    # the Gauss-Markov pair is shown where there is one
+    assert repr(gj.NoiseParams(N=0.1, G=0.02, Tc=30.0)) == (
+        "NoiseParams(Q=0, N=0.1, B=0, K=0, R=0, G=0.02, f0=inf, Tc=30)")

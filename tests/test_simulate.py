@@ -34,7 +34,22 @@ CASES = {
     "flicker_cutoff": gj.NoiseParams(B=0.01, f0=1.5),
     "random_walk": gj.NoiseParams(K=0.004),
     "combined": gj.NoiseParams(Q=3e-4, N=0.02, B=0.004, K=0.002, R=2e-5, f0=8.0),
+    "gauss_markov_short": gj.NoiseParams(N=0.01, G=0.02, Tc=0.05),
+    "gauss_markov_long": gj.NoiseParams(N=0.01, G=0.005, Tc=30.0),
 }
+
+
+def test_gauss_markov_samples_are_stationary_ar1():
+    """From the first sample on: variance G^2 at every time and lag-k correlation phi^k over
+    many logs (standard errors ~ 1/sqrt(2000): tolerance 4 of them)."""
+    g, tc, n = 0.3, 0.2, 64
+    keys = jax.random.split(jax.random.key(3), 2000)
+    x = np.asarray(jax.vmap(lambda k: gj.simulate(k, gj.NoiseParams(G=g, Tc=tc), FS, n))(keys))
+    np.testing.assert_allclose(x.var(axis=0)[[0, 1, 31, 63]], g**2, rtol=4 * np.sqrt(2 / 2000))
+    phi = np.exp(-1 / (FS * tc))
+    for k in (1, 5, 20):
+        r = np.mean(x[:, 0] * x[:, k]) / g**2
+        assert abs(r - phi**k) < 4 / np.sqrt(2000), (k, r, phi**k)
 
 
 @pytest.mark.parametrize("name", sorted(CASES))

@@ -13,14 +13,17 @@ def test_datasheet_units_reference_values():
     ds = units.to_datasheet(p, "deg/s")
     for name in ("N", "B", "K", "R"):
         assert float(getattr(ds, name)) == pytest.approx(1.0, rel=1e-14)
+    # the Gauss-Markov rate in deg/h like the bias instability; its correlation time in s
+    gm = units.to_datasheet(gj.NoiseParams(G=1 / 3600, Tc=7.0), "deg/s")
+    assert float(gm.G) == pytest.approx(1.0, rel=1e-14) and float(gm.Tc) == 7.0
     assert float(ds.Q) == pytest.approx(2.0, rel=1e-14)
 
 
 @pytest.mark.parametrize("unit", sorted(units.RATE_UNITS))
 def test_datasheet_round_trip(unit):
-    p = gj.NoiseParams(Q=1e-5, N=[3e-3, 4e-3], B=2e-4, K=1e-5, R=1e-7, f0=0.3)
+    p = gj.NoiseParams(Q=1e-5, N=[3e-3, 4e-3], B=2e-4, K=1e-5, R=1e-7, f0=0.3, G=5e-4, Tc=20.0)
     back = units.from_datasheet(units.to_datasheet(p, unit), unit)
-    for name in ("Q", "N", "B", "K", "R", "f0"):
+    for name in ("Q", "N", "B", "K", "R", "f0", "G", "Tc"):
         np.testing.assert_allclose(getattr(back, name), getattr(p, name), rtol=1e-14)
 
 
