@@ -26,6 +26,38 @@ supplied weights are compared by their Gaussian likelihood under their own covar
 (chi^2 + ln det + penalty), among the self-consistent ones (each the pick under its own
 weights) where there are any. Without this, an overfitted stage-1 pick (taus treated as
 independent) could weigh the long taus wrongly for every candidate and drop a true random walk.
+
+The Gauss-Markov term. A first-order Gauss-Markov rate (G, with its correlation time Tc fitted)
+is a candidate beside white noise: what real MEMS gyros show between their white noise and
+their drift, a bump on the curve (the ADIS16448's x and y axes: chi^2/dof 20-26 with the five
+terms, 1 with it). Tc is kept between the first fitted tau and 10x the last. Below the taus
+the term is a white noise to them (N^2 = 2 G^2 Tc) and takes the white noise's place: on the
+five real IMUs a Tc of a few ms (a sensor's internal filter) left N 2.5-15x below the published
+densities while the curve was followed as well. Above them it is a random walk (K^2 =
+2 G^2 / Tc). So a selecting fit leaves a candidate whose Tc is outside the taus to its twin
+without G (`_unresolved_markov`); a fit told the terms keeps it with `tc_resolved` False, and
+only that combination is told.
+
+When the model is not the curve's. GLS under the covariance of a model that is not the truth
+weighs differences between taus over their level: with correlations of 0.99 between
+neighbours, a fit can run above every data point around the minimum and still score well
+(on the DJI A3 x axis the GLS fit missed the curve by a factor 30 in AVAR, chi^2/dof 1.3e5).
+The GLS residuals, whitened, should be independent N(0, 1): their chi-square beyond the 99.9%
+point of chi^2_dof, or fewer sign runs than a one-sided 0.1% Wald-Wolfowitz test allows, rejects
+the model (`misspecified`). The fit is then redone with independent weights 1 / (sd_i^2 + t^2):
+sd_i the ln AVAR's own sampling error, t^2 a model discrepancy shared by all taus, estimated by
+Paule-Mandel (sum e_i^2 / (sd_i^2 + t^2) = n - k, the heterogeneity estimator of
+meta-analysis), every candidate refitted and re-selected by the information criterion at the
+pick's t^2 until the pick and t^2 settle. Where the discrepancy dominates, the weights are
+uniform in ln AVAR and the fit stays close to every tau (the median |ln(model / AVAR)| of the
+five real IMUs' 15 axes went from 0.02-3.5 to 0.02-0.04); where the model fits, t^2 = 0 and the
+weights are the estimates' own. Its intervals are Wald intervals from the sandwich covariance
+(J^T J)^-1 J^T S J (J^T J)^-1 of the whitened Jacobian J, with S the covariance of the ln AVAR
+errors: the estimates' own correlated sampling errors (`estimator_covariance` under the fitted
+model) plus the discrepancy, t^2 with a correlation exp(-|ln tau_i - ln tau_j| / l) whose
+length l comes from the residuals' lag-one correlation (a discrepancy is a bump over a decade,
+not independent from tau to tau). A curve still missed by a median of more than 0.25 in ln AVAR
+gets a "misfit" status instead of a line drawn above the data.
 """
 
 import dataclasses
@@ -45,9 +77,23 @@ from gyrojax._allan import check_allan
 from gyrojax._args import check_fs, real
 from gyrojax._confidence import chi2_ppf
 from gyrojax._io import json_number
-from gyrojax._noise import PARAM_UNITS, TERMS, _bias_instability_factor, _discrete_bi_excess
+from gyrojax._noise import (
+    FIELDS,
+    PARAM_UNITS,
+    TERMS,
+    _bias_instability_factor,
+    _discrete_bi_excess,
+    _gm_bracket,
+    _gm_discrete_excess,
+)
 
-PARAMS = (*TERMS, "f0")
+PARAMS = FIELDS
+# The fitted vector theta is ln of these; a mask of the same length says what is on. Tc is on
+# wherever G is (a Gauss-Markov term is its pair).
+THETA = ("Q", "N", "B", "K", "R", "f0", "G", "Tc")
+_N_THETA = len(THETA)
+_TERM_IDX = tuple(THETA.index(t) for t in TERMS)  # the terms' places in theta
+_F0, _G, _TC = THETA.index("f0"), THETA.index("G"), THETA.index("Tc")
 _LN2 = math.log(2.0)
 _PRIOR_SD = 20.0  # ln units: a weak prior that only keeps unsupported terms finite
 _N_U = 96  # grid of the discrete flicker correction in ln(u0)
@@ -69,6 +115,7 @@ class _Design(eqx.Module):
     # a cutoff below 1 / (pi tau_max) puts every tau on the flicker's tau^2 flank, where B and
     # f0 trade off along a ramp-like curve: the fit keeps f0 above it
     log_f0_min: Array
+    log_tc_range: Array  # ln Tc the fit keeps within: the first fitted tau to 10x the last
 
 
 @jax.jit
@@ -90,16 +137,18 @@ def _design(tau, fs, discrete: bool) -> _Design:
     else:
         excess = jnp.zeros((m.shape[0], _N_U))
     return _Design(tau=tau, m=m, dt=dt, discrete=discrete, log_u=log_u, excess=excess,
-                   log_f0_min=-jnp.log(jnp.pi * jnp.max(tau)))
+                   log_f0_min=-jnp.log(jnp.pi * jnp.max(tau)),
+                   log_tc_range=jnp.log(jnp.stack([jnp.min(tau), 10.0 * jnp.max(tau)])))
 
 
 def _params_from_theta(theta, mask) -> NoiseParams:
-    """mask[:5]: which terms are on; mask[5]: whether f0 is fitted (else the plateau)."""
+    """mask (ordered as THETA): which terms are on, whether f0 is fitted (else the plateau)."""
     v = jnp.exp(theta)
     on = mask > 0.5
     return NoiseParams(Q=jnp.where(on[0], v[0], 0.0), N=jnp.where(on[1], v[1], 0.0),
                        B=jnp.where(on[2], v[2], 0.0), K=jnp.where(on[3], v[3], 0.0),
-                       R=jnp.where(on[4], v[4], 0.0), f0=jnp.where(on[5], v[5], jnp.inf))
+                       R=jnp.where(on[4], v[4], 0.0), f0=jnp.where(on[5], v[5], jnp.inf),
+                       G=jnp.where(on[6], v[6], 0.0), Tc=jnp.where(on[6], v[7], jnp.inf))
 
 
 def _bracket(theta5, on5, d: _Design):
@@ -123,14 +172,24 @@ def _bracket(theta5, on5, d: _Design):
     return jnp.where(on5, _bias_instability_factor(x), 1.0)
 
 
-def _avar_terms(theta, mask, d: _Design, bracket):
-    """The five terms of the model AVAR per tau, (5, n_tau), 0 where a term is off."""
+def _markov_shape(theta7, d: _Design):
+    """The Gauss-Markov AVAR / G^2 per tau as a function of theta7 = ln Tc."""
+    tc = jnp.exp(theta7)
+    shape = _gm_bracket(d.tau / tc)
+    if d.discrete:
+        shape = shape + _gm_discrete_excess(d.m, d.dt / (2.0 * tc))
+    return shape
+
+
+def _avar_terms(theta, mask, d: _Design, bracket, markov):
+    """The six terms of the model AVAR per tau (Q, N, B, K, R, G), (6, n_tau), 0 where a term
+    is off."""
     on = mask > 0.5
-    q2, n2, b2, k2, r2 = (jnp.where(on[i], jnp.exp(2.0 * theta[i]), 0.0) for i in range(5))
+    q2, n2, b2, k2, r2, g2 = (jnp.where(on[i], jnp.exp(2.0 * theta[i]), 0.0) for i in _TERM_IDX)
     tau = d.tau
     rrw = tau / 3.0 + (d.dt**2 / (6.0 * tau) if d.discrete else 0.0)
     return jnp.stack([3.0 * q2 / tau**2, n2 / tau, (2.0 * _LN2 / jnp.pi) * b2 * bracket,
-                      k2 * rrw, r2 * tau**2 / 2.0])
+                      k2 * rrw, r2 * tau**2 / 2.0, g2 * markov])
 
 
 @jax.custom_jvp
@@ -140,8 +199,8 @@ def _log_avar(theta, mask, d: _Design):
 
     Differentiable in theta (not in mask or d), by the analytic Jacobian of `_log_avar_jvp`.
     """
-    return jnp.log(jnp.sum(_avar_terms(theta, mask, d, _bracket(theta[5], mask[5] > 0.5, d)),
-                           axis=0))
+    return jnp.log(jnp.sum(_avar_terms(theta, mask, d, _bracket(theta[5], mask[5] > 0.5, d),
+                                       _markov_shape(theta[_TC], d)), axis=0))
 
 
 @_log_avar.defjvp
@@ -155,10 +214,14 @@ def _log_avar_jvp(primals, tangents):
     on5 = mask[5] > 0.5
     bracket, d_bracket = jax.jvp(lambda t5: _bracket(t5, on5, d), (theta[5],),
                                  (jnp.ones_like(theta[5]),))
-    terms = _avar_terms(theta, mask, d, bracket)
+    markov, d_markov = jax.jvp(lambda t7: _markov_shape(t7, d), (theta[_TC],),
+                               (jnp.ones_like(theta[_TC]),))
+    terms = _avar_terms(theta, mask, d, bracket, markov)
     avar = jnp.sum(terms, axis=0)
     b_coeff = (2.0 * _LN2 / jnp.pi) * jnp.where(mask[2] > 0.5, jnp.exp(2.0 * theta[2]), 0.0)
-    jac = jnp.concatenate([2.0 * terms, (b_coeff * d_bracket)[None]]) / avar  # (6, n_tau)
+    g_coeff = jnp.where(mask[_G] > 0.5, jnp.exp(2.0 * theta[_G]), 0.0)
+    jac = jnp.concatenate([2.0 * terms[:5], (b_coeff * d_bracket)[None], 2.0 * terms[5:],
+                           (g_coeff * d_markov)[None]]) / avar  # (8, n_tau), ordered as THETA
     return jnp.log(avar), tangents[0] @ jac
 
 
@@ -179,7 +242,14 @@ def _residuals(theta, args):
     mask, theta0, y, w, d = args
     prior = (theta - theta0) / _PRIOR_SD
     barrier = jnp.where(mask[5] > 0.5, 1e2 * jnp.maximum(d.log_f0_min - theta[5], 0.0), 0.0)
-    return jnp.concatenate([_fit_residuals(theta, mask, y, w, d), prior, barrier[None]])
+    # Tc below the taus makes the term a white noise there (it took N's place on real curves),
+    # beyond 10x them a random walk whose G and Tc trade off along a flat valley: the fit
+    # keeps Tc within reach of the data
+    tc_out = jnp.maximum(d.log_tc_range[0] - theta[_TC], 0.0) + jnp.maximum(
+        theta[_TC] - d.log_tc_range[1], 0.0)
+    tc_barrier = jnp.where(mask[_G] > 0.5, 1e2 * tc_out, 0.0)
+    return jnp.concatenate([_fit_residuals(theta, mask, y, w, d), prior, barrier[None],
+                            tc_barrier[None]])
 
 
 # Tolerances of 1e-6 on the step in ln parameters and on the residuals: fits match those at
@@ -232,8 +302,9 @@ def _has_vanished_term(theta, hold, mask, y, w, d: _Design):
         r_i = _fit_residuals(theta, mask.at[i].set(0.0), y, w, d)
         return jnp.abs(jnp.sum(r_i * r_i) - chi2)
 
-    free = (mask[:5] > 0.5) & (hold[:5] < 0.5)
-    return jnp.any(free & (jax.vmap(change_without)(jnp.arange(5)) < _VANISHED))
+    idx = jnp.asarray(_TERM_IDX)
+    free = (mask[idx] > 0.5) & (hold[idx] < 0.5)
+    return jnp.any(free & (jax.vmap(change_without)(idx) < _VANISHED))
 
 
 _has_vanished_terms = eqx.filter_jit(jax.vmap(_has_vanished_term,
@@ -276,24 +347,43 @@ def _continue_passes(out, anchor, problem, solve, n_more, solved=True):
     return out
 
 
+def _term_mask(subset) -> np.ndarray:
+    """The mask of a set of term names (f0 not fitted; Tc with G)."""
+    base = np.zeros(_N_THETA)
+    base[[THETA.index(t) for t in subset]] = 1.0
+    base[_TC] = base[_G]
+    return base
+
+
 def _candidate_masks(terms, fit_f0: bool) -> np.ndarray:
-    idx = [TERMS.index(t) for t in terms]
+    """Every non-empty subset of `terms`, B also with a fitted f0; a Gauss-Markov term only
+    beside white noise where N is a candidate (for tau >> Tc it is a white noise itself, and
+    no gyro log lacks one): 71 candidates of all six terms instead of 95."""
     masks = []
-    for k in range(1, len(idx) + 1):
-        for subset in itertools.combinations(idx, k):
-            base = np.zeros(6)
-            base[list(subset)] = 1.0
+    for k in range(1, len(terms) + 1):
+        for subset in itertools.combinations(terms, k):
+            if "G" in subset and "N" in terms and "N" not in subset:
+                continue
+            base = _term_mask(subset)
             masks.append(base)
-            if 2 in subset and fit_f0:
+            if "B" in subset and fit_f0:
                 with_f0 = base.copy()
                 with_f0[5] = 1.0
                 masks.append(with_f0)
     return np.array(masks)
 
 
+def _markov_tangent(tau, avar, tc):
+    """ln G of the largest Gauss-Markov term of correlation time `tc` under the curve."""
+    shape = np.asarray(_gm_bracket(jnp.asarray(np.asarray(tau) / tc)))
+    return 0.5 * math.log(float(np.min(np.asarray(avar) / shape)))
+
+
 def _tangent_start(tau, avar):
     """For each term, the largest coefficient it could have alone without exceeding the data
-    anywhere (its tangent to the measured curve), and the tangency tau of the plateau."""
+    anywhere (its tangent to the measured curve), and the tangency tau of the plateau; the
+    Gauss-Markov term's correlation time at the curve's minimum (where a bump on a random
+    walk's rise shows), as a tau / 1.9 (its ADEV peaks at tau = 1.89 Tc)."""
     t, a = np.asarray(tau), np.asarray(avar)
     q = np.min(np.sqrt(a * t**2 / 3.0))
     n = np.min(np.sqrt(a * t))
@@ -301,13 +391,20 @@ def _tangent_start(tau, avar):
     k = np.min(np.sqrt(3.0 * a / t))
     r = np.min(np.sqrt(2.0 * a / t**2))
     f0 = 1.0 / t[np.argmin(a)]
-    return np.log(np.array([q, n, b, k, r, f0]))
+    tc = t[np.argmin(a)] / 1.9
+    g = math.exp(_markov_tangent(t, a, tc))
+    return np.log(np.array([q, n, b, k, r, f0, g, tc]))
+
+
+def _middle_tau(tau, avar) -> float:
+    """The geometric middle of the taus below the curve's minimum [s]."""
+    t = np.asarray(tau)
+    return math.sqrt(t[0] * t[np.argmin(np.asarray(avar))])
 
 
 def _middle_cutoff(tau, avar) -> float:
     """ln f0 at the geometric middle of the taus below the curve's minimum, 1 / (pi tau)."""
-    t = np.asarray(tau)
-    return -math.log(math.pi * math.sqrt(t[0] * t[np.argmin(np.asarray(avar))]))
+    return -math.log(math.pi * _middle_tau(tau, avar))
 
 
 class AllanFit(eqx.Module):
@@ -327,10 +424,21 @@ class AllanFit(eqx.Module):
       candidate term set (weights exp(-BIC / 2); a term a candidate leaves out is 0 there)
       and its interval with the selection uncertainty included (Buckland et al. 1997); f0 as
       in `params`. Use it where a term is near the edge of detection.
-    - `terms`: the kept terms; `f0_resolved`: whether f0 was fitted.
-    - `cov_log`: covariance of ln(Q, N, B, K, R, f0) (zero rows for what was not fitted).
-    - `status`: `"success"` or what went wrong; `chi2`, `dof`, `bic`; `residuals`: whitened
-      residuals per tau (about N(0, 1) each when the model fits).
+    - `terms`: the kept terms; `f0_resolved`: whether f0 was fitted; `tc_resolved`: whether
+      the Gauss-Markov correlation time lies inside the taus (else G and Tc trade off along
+      a random walk's or a white noise's line, and only their product is told).
+    - `cov_log`: covariance of ln(Q, N, B, K, R, f0, G, Tc) (zero rows for what was not
+      fitted).
+    - `status`: `"success"`, `"success (the model is not the curve's ...)"` for a
+      misspecified fit, `"misfit: ..."` where even that misses the curve by a median of more
+      than 0.25 in ln AVAR, or what went wrong; `chi2`, `dof`: chi-square of the GLS fit under
+      the estimates' own covariance (far above `dof`: the model is not the curve's); `bic`;
+      `residuals`: whitened residuals per tau (about N(0, 1) each when the model fits).
+    - `misspecified`: whether the GLS residuals rejected the model (chi^2 or too few sign
+      runs, each at 0.1%), so that the fit is the discrepancy fit; `discrepancy`: its model
+      discrepancy, the standard deviation in ln AVAR the model leaves unexplained (0 else).
+    - `median_abs_log`, `max_abs_log`: the median and largest |ln(model / measured AVAR)| over
+      the fitted taus: how closely the curve drawn follows the data.
     - `tau`, `avar`: the data fitted; `fs`, `discrete`: the model form used.
     """
 
@@ -341,7 +449,7 @@ class AllanFit(eqx.Module):
     averaged: NoiseParams
     averaged_low: NoiseParams
     averaged_high: NoiseParams
-    cov_log: Float[Array, "6 6"]
+    cov_log: Float[Array, "8 8"]
     residuals: Float[Array, " tau"]
     tau: Float[Array, " tau"]
     avar: Float[Array, " tau"]
@@ -354,6 +462,21 @@ class AllanFit(eqx.Module):
     confidence: float = eqx.field(static=True)
     fs: float = eqx.field(static=True)
     discrete: bool = eqx.field(static=True)
+    tc_resolved: bool = eqx.field(static=True, default=False)
+    misspecified: bool = eqx.field(static=True, default=False)
+    discrepancy: float = eqx.field(static=True, default=0.0)
+    median_abs_log: float = eqx.field(static=True, default=math.nan)
+    max_abs_log: float = eqx.field(static=True, default=math.nan)
+
+    def quality(self) -> dict:
+        """How closely the fitted curve follows the data, JSON-ready: median and largest
+        |ln(model / measured AVAR)| [1] over the fitted taus, whether the model was rejected
+        as the curve's (misspecified) and its model discrepancy [1, ln AVAR]."""
+        return {"median_abs_log_avar": json_number(self.median_abs_log),
+                "max_abs_log_avar": json_number(self.max_abs_log),
+                "misspecified": self.misspecified,
+                "discrepancy_log_avar": json_number(self.discrepancy),
+                "describes_curve": not self.status.startswith("misfit")}
 
     def to_datasheet(self, unit: str) -> dict:
         """Estimate and interval in datasheet units: {name: (value, low, high, unit)}."""
@@ -383,6 +506,7 @@ class AllanFit(eqx.Module):
                 out[f]["kept"] = f in self.terms
                 out[f]["upper"] = json_number(getattr(self.upper, f))
         out["f0"]["resolved"] = self.f0_resolved
+        out["Tc"]["resolved"] = self.tc_resolved
         return out
 
 
@@ -409,7 +533,7 @@ def _profile_intervals(theta, cov, mask, y, w, d, chi2, dof, z):
     crosses on the low side (it could be 0) gets -inf there."""
     active = mask > 0.5
     lo, hi = _interval(theta, cov, active, z)
-    kept = [i for i in range(5) if active[i]]
+    kept = [i for i in _TERM_IDX if active[i]]
     if not kept:
         return lo, hi
     # a term that collapsed towards 0 is flat in ln value (sd in the hundreds): its grid is
@@ -422,7 +546,7 @@ def _profile_intervals(theta, cov, mask, y, w, d, chi2, dof, z):
             t0 = theta.copy()
             t0[i] += o * half[i]
             thetas.append(t0)
-            holds.append(np.eye(6)[i])
+            holds.append(np.eye(_N_THETA)[i])
         row = _profile_batch(thetas, holds, [mask] * len(thetas), y, w, d) - chi2
         return np.where(np.isfinite(row), row, np.inf)
 
@@ -497,7 +621,7 @@ def _solve_all(theta0, masks, y, w, d):
     n_ch, n_prob = anchor.shape[:2]
     n_pad = y.shape[-1]
     out = [anchor.copy(), np.full((n_ch, n_prob), np.inf), np.zeros((n_ch, n_prob, n_pad)),
-           np.zeros((n_ch, n_prob, n_pad, 6)), np.zeros((n_ch, n_prob), bool),
+           np.zeros((n_ch, n_prob, n_pad, _N_THETA)), np.zeros((n_ch, n_prob), bool),
            np.ones((n_ch, n_prob), bool)]
     masks_np = np.asarray(masks)
     # a problem identical to an earlier one of its channel (a fit with few candidates repeats
@@ -511,7 +635,7 @@ def _solve_all(theta0, masks, y, w, d):
 
     def problem(key):
         c, j = key
-        return jnp.zeros((len(j), 6)), jnp.asarray(masks_np[j]), y[c], w[c], d
+        return jnp.zeros((len(j), _N_THETA)), jnp.asarray(masks_np[j]), y[c], w[c], d
 
     out = _continue_passes(out, anchor, problem, _solve_flat, _PASSES, solved=False)
     return [a[np.arange(n_ch)[:, None], first] for a in out[:5]]
@@ -586,6 +710,108 @@ def _pad_w(w, n_pad):
     return np.pad(w, [(0, 0)] * (w.ndim - 2) + [(0, extra), (0, extra)])
 
 
+# Misspecification: the GLS fit's whitened residuals should be N(0, 1) and independent. Its
+# chi^2 beyond the 99.9% point of chi^2_dof, or fewer sign runs than a one-sided 0.1% runs test
+# allows, says the model is not the curve's: the fit then switches to the discrepancy fit.
+_MISFIT_P = 1e-3
+_MISFIT_Z = float(ndtri(_MISFIT_P))
+_ROBUST_ROUNDS = 4
+# A curve whose fitted model misses half of its taus by more than this in ln AVAR (28%, 13% in
+# ADEV) is not described by the model: the status says so
+_MISFIT_MEDIAN = 0.25
+
+
+def _runs_z(r) -> float:
+    """Wald-Wolfowitz z of the sign runs of `r` (negative: fewer runs than chance)."""
+    pos = r > 0
+    n1, n2 = int(pos.sum()), int((~pos).sum())
+    if n1 == 0 or n2 == 0:
+        return -math.inf
+    n = n1 + n2
+    runs = 1 + int(np.sum(pos[1:] != pos[:-1]))
+    mean = 2.0 * n1 * n2 / n + 1.0
+    var = 2.0 * n1 * n2 * (2.0 * n1 * n2 - n) / (n * n * (n - 1.0))
+    return (runs - mean) / math.sqrt(max(var, 1e-12))
+
+
+def _is_misspecified(r, chi2: float, dof: int) -> bool:
+    """Whether the GLS fit's whitened residuals `r` reject the model (see _MISFIT_P)."""
+    crit = float(chi2_ppf(jnp.asarray(1.0 - _MISFIT_P), jnp.asarray(float(dof))))
+    return bool(chi2 > crit or _runs_z(r) < _MISFIT_Z)
+
+
+# ln Tc within this of the first or last tau counts as outside (a barrier at the first tau
+# holds it a few hundredths below)
+_PINNED = 0.05
+
+
+def _unresolved_markov(theta, masks, d: _Design) -> np.ndarray:
+    """Which solves (theta's leading axes, masks per problem) have a Gauss-Markov term whose Tc
+    is not inside the taus. Below them the term is a white noise to them (N^2 = 2 G^2 Tc): on
+    real curves such a term took the white noise's place (a sensor's filter, Tc a few ms),
+    leaving N 2.5-15x below the published densities while following the curve as well. Above
+    them it is a random walk (K^2 = 2 G^2 / Tc): in simulated logs of ARW + RRW it took K's place
+    and its correlations between gyros. Either is the twin without G, which the selection has."""
+    tau = np.asarray(d.tau)
+    tc = np.asarray(theta)[..., _TC]
+    outside = (tc < math.log(tau.min()) + _PINNED) | (tc > math.log(tau.max()) - _PINNED)
+    return (masks[..., _G] > 0.5) & outside
+
+
+def _raw_residuals(theta, mask, y, d: _Design, n_tau: int) -> np.ndarray:
+    """ln model + E[ln chi^2_nu / nu] - ln avar per tau, unweighted."""
+    half = 0.5 * y[1][:n_tau]
+    bias = np.asarray(digamma(half) - jnp.log(half))
+    model = np.asarray(_log_avar(jnp.asarray(theta), jnp.asarray(mask), d))[:n_tau]
+    return model + bias - np.asarray(y[0][:n_tau])
+
+
+def _discrepancy_variance(e, sd, n_free: int) -> float:
+    """Paule-Mandel's between-point variance t^2: sum e^2 / (sd^2 + t^2) = n - k (0 where the
+    sampling errors alone explain the residuals). The standard estimator of a heterogeneity
+    term in meta-analysis; monotone in t^2, so bisected in ln t^2."""
+    target = max(len(e) - n_free, 1)
+
+    def q(t2):
+        return float(np.sum(e * e / (sd * sd + t2)))
+
+    if q(0.0) <= target:
+        return 0.0
+    lo, hi = -40.0, math.log(float(np.max(e * e)) + 1e-300) + 2.0
+    for _ in range(80):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if q(math.exp(mid)) > target else (lo, mid)
+    return math.exp(0.5 * (lo + hi))
+
+
+def _discrepancy_weights(sd, t2, n_pad):
+    """The whitening of the discrepancy fit: residuals / sqrt(sd^2 + t^2), as W of
+    `_fit_residuals` (which divides by sd first)."""
+    return _pad_w(np.diag(sd / np.sqrt(sd * sd + t2)), n_pad)
+
+
+def _discrepancy_correlation(e, v, log_tau):
+    """The model discrepancy's correlation between taus, exp(-|ln tau_i - ln tau_j| / l), with
+    l from the lag-one correlation of the standardised residuals (their runs)."""
+    z = e / np.sqrt(v)
+    rho = float(np.corrcoef(z[:-1], z[1:])[0, 1]) if len(z) > 2 else 0.0
+    step = float(np.mean(np.diff(log_tau))) if len(z) > 1 else 1.0
+    ell = step / -math.log(min(max(rho, 1e-3), 0.999))
+    return np.exp(-np.abs(np.subtract.outer(log_tau, log_tau)) / ell)
+
+
+def _sandwich_cov(jac, active, v, cov_ln, t2, corr_delta):
+    """Covariance of the discrepancy fit's ln-parameters: (J^T J)^-1 J^T S J (J^T J)^-1 with J
+    the whitened Jacobian and S the whitened covariance of the ln AVAR errors, the estimates'
+    own (cov_ln, correlated between taus) plus the discrepancy's (t^2, correlated as
+    corr_delta)."""
+    j = jac[:, active]
+    a_inv = np.linalg.pinv(j.T @ j)
+    scale = 1.0 / np.sqrt(v)
+    s = (cov_ln + t2 * corr_delta) * np.outer(scale, scale)
+    return a_inv @ (j.T @ s @ j) @ a_inv
+
+
 def _fit_all(allan, masks, fs, d, confidence, criterion):
     tau = np.asarray(allan.tau)
     avar = np.asarray(allan.avar).reshape(len(tau), -1).T  # (C, n_tau)
@@ -593,38 +819,49 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
     n_ch, n_tau = avar.shape
     n_pad = d.tau.shape[0]
     penalty = {"bic": math.log(n_tau), "aic": 2.0}[criterion]
-    k_free = masks[:, :5].sum(axis=1) + masks[:, 5]
+    k_free = masks.sum(axis=1)  # the terms, f0 where fitted, Tc with G
+    # when selecting, a Gauss-Markov candidate whose Tc is outside the taus is its white-noise
+    # or random-walk twin and is left to that one; told the terms, it stands, unresolved
+    exclude_unresolved_markov = len(masks) > _FEW_CANDIDATES
     feasible = k_free + 1 <= n_tau
     if not feasible.any():
         raise FitError(f"{n_tau} taus are too few to fit any candidate model")
     # Starts per candidate and channel. Stage 1: each term at 1/2 and 1/10 of its tangent
     # value (and, with few candidates, more cutoffs). Stage 2: stage 1's solution and the
     # nested start (see below), in the same number of solves.
-    start = np.stack([_tangent_start(tau, a) for a in avar])  # (C, 6)
+    start = np.stack([_tangent_start(tau, a) for a in avar])  # (C, 8)
     # the two starts' cutoffs: at the curve's minimum, and at the geometric middle of the taus
     # below it. A cutoff of 0.1 Hz put the minimum of one log at 2600 s (the bias instability
     # rolled off into white noise long before the random walk rose): every start from
     # 1/2600 s fell into a basin with f0 at 3e-4 Hz (chi^2 446 against 45 at the truth), and
     # a fit told the terms had no other candidate to recover from it.
     cutoffs = [start[:, 5], np.array([_middle_cutoff(tau, a) for a in avar])]
+    # the Gauss-Markov correlation times likewise: at the curve's minimum and at the middle
+    # of the taus below it (each with G at its tangent for that Tc)
+    times = [np.exp(start[:, _TC]), np.array([_middle_tau(tau, a) for a in avar]) / 1.9]
     scales = [0.5, 0.1]
     if len(masks) <= _FEW_CANDIDATES:
         # with the terms given there are no other candidates to lead the weights to a better
         # basin (in another log of (b) both starts ran f0 to fs/2, chi^2 422 against 30):
         # more cutoffs, spread over the taus, at a small cost with so few candidates
-        for f0 in -np.log(np.pi * np.geomspace(tau[0], tau[-1], _EXTRA_CUTOFFS)):
-            cutoffs.append(np.full(n_ch, f0))
+        for t_k in np.geomspace(tau[0], tau[-1], _EXTRA_CUTOFFS):
+            cutoffs.append(np.full(n_ch, -math.log(math.pi * t_k)))
+            times.append(np.full(n_ch, t_k / 1.9))
             scales.append(0.5)
     scaled = []
-    for scale, f0 in zip(scales, cutoffs):
+    for scale, f0, tc in zip(scales, cutoffs, times):
         s_k = start + math.log(scale)
         s_k[:, 5] = f0
+        s_k[:, _TC] = np.log(tc)
+        s_k[:, _G] = [_markov_tangent(tau, a, t) + math.log(scale) for a, t in zip(avar, tc)]
         scaled.append(np.repeat(s_k[:, None], len(masks), 1))
     theta0 = np.concatenate(scaled, axis=1)
     all_masks = jnp.asarray(np.tile(masks, (len(scales), 1)))
 
-    def run(w, y, theta0):
-        theta, chi2, r, jac, ok = _solve_all(jnp.asarray(theta0), all_masks, y, w, d)
+    def run(w, y, theta0, masks_run=all_masks):
+        theta, chi2, r, jac, ok = _solve_all(jnp.asarray(theta0), masks_run, y, w, d)
+        if exclude_unresolved_markov:
+            ok = ok & ~_unresolved_markov(theta, np.asarray(masks_run), d)
         best, bic = _select(chi2, ok, feasible, k_free, penalty)
         return dict(best=best, bic=bic, theta=theta, chi2=chi2, ok=ok, r=r, jac=jac)
 
@@ -719,7 +956,56 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
     chi2 = np.where(ok_all[ch, best], chi2, np.inf)
     bic = chi2 + k_free[best % nc] * penalty
     w_gls, y = jnp.asarray(from_chosen("w")), jnp.asarray(from_chosen("y"))
-    requested = masks[:, :5].max(axis=0) > 0.5
+    # Misspecified channels: refit every candidate with independent weights 1 / (sd^2 + t^2),
+    # t^2 the model discrepancy (Paule-Mandel) of the pick, until pick and t^2 settle
+    gls_chi2 = chi2.copy()
+    dof_gls = [max(n_tau - int(k_free[best[c] % nc]), 1) for c in range(n_ch)]
+    mis = [bool(np.isfinite(chi2[c])) and _is_misspecified(r[c][:n_tau], chi2[c], dof_gls[c])
+           for c in range(n_ch)]
+    t2 = np.zeros(n_ch)
+    w_fit = np.asarray(w_gls).copy()
+    mis_ch = [c for c in range(n_ch) if mis[c]]
+    if mis_ch:
+        sd = {c: np.sqrt(np.asarray(polygamma(1, 0.5 * np.asarray(y[c][1][:n_tau]))))
+              for c in mis_ch}
+        for c in mis_ch:
+            e = _raw_residuals(theta[c], all_masks_np[best[c]], y[c], d, n_tau)
+            t2[c] = _discrepancy_variance(e, sd[c], int(k_free[best[c] % nc]))
+        # one start per candidate, its best GLS solution: the discrepancy fit moves the
+        # weights, not the basins, and half the solves
+        def best_starts():
+            return np.stack([np.take_along_axis(theta_all[c], _better_start(
+                chi2_all[c], ok_all[c], nc)[0][:, None], axis=0) for c in mis_ch])
+
+        starts = best_starts()
+        for _ in range(_ROBUST_ROUNDS):
+            w_r = np.stack([_discrepancy_weights(sd[c], t2[c], n_pad) for c in mis_ch])
+            out = run(jnp.asarray(w_r), y[np.asarray(mis_ch)], starts, jnp.asarray(masks))
+            settled = True
+            for k, c in enumerate(mis_ch):
+                b = int(out["best"][k])  # < nc: candidate b, the first start slot's mask
+                e = _raw_residuals(out["theta"][k, b], all_masks_np[b], y[c], d, n_tau)
+                new_t2 = _discrepancy_variance(e, sd[c], int(k_free[b % nc]))
+                if b % nc != best[c] % nc or abs(new_t2 - t2[c]) > 1e-2 * max(t2[c], 1e-12):
+                    settled = False
+                best[c], t2[c] = b, new_t2
+                # in the first start slot; the other slots hold no solution
+                chi2_all[c] = np.inf
+                ok_all[c] = False
+                theta_all[c, :nc], chi2_all[c, :nc], ok_all[c, :nc], jac_all[c, :nc] = (
+                    out["theta"][k], out["chi2"][k], out["ok"][k], out["jac"][k])
+                theta[c], chi2[c], r[c], jac[c] = (out["theta"][k, b], out["chi2"][k, b],
+                                                   out["r"][k, b], out["jac"][k, b])
+                w_fit[c] = w_r[k]
+            starts = best_starts()
+            if settled:
+                break
+        # the weights the profiles and bounds below refit under: the final t^2's
+        for c in mis_ch:
+            w_fit[c] = _discrepancy_weights(sd[c], t2[c], n_pad)
+        bic = chi2 + k_free[best % nc] * penalty
+    w_gls = jnp.asarray(w_fit)
+    requested = masks.max(axis=0) > 0.5
     z = float(ndtri(0.5 + confidence / 2.0))
     fits = []
     for c in range(n_ch):
@@ -732,9 +1018,23 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
         mask = all_masks_np[best[c]]
         active = mask > 0.5
         cov_active, dof = _param_cov(jac[c], active, chi2[c], n_tau)
-        cov = np.zeros((6, 6))
-        cov[np.ix_(active, active)] = cov_active
-        lo, hi = _profile_intervals(theta[c], cov, mask, y[c], w_gls[c], d, chi2[c], dof, z)
+        cov = np.zeros((_N_THETA, _N_THETA))
+        if mis[c]:
+            # intervals of the discrepancy fit: Wald, from the sandwich covariance under the
+            # estimates' own correlation and the discrepancy's
+            p_c = _params_from_theta(jnp.asarray(theta[c]), jnp.asarray(mask))
+            _, _, cov_ln = estimator_covariance(p_c, tau * fs, allan.n_samples, fs)
+            sd_c = sd[c]
+            v = sd_c * sd_c + t2[c]
+            e = _raw_residuals(theta[c], mask, y[c], d, n_tau)
+            corr_delta = _discrepancy_correlation(e, v, np.log(tau))
+            cov_active = _sandwich_cov(np.asarray(jac[c])[:n_tau], active, v,
+                                       np.asarray(cov_ln), t2[c], corr_delta)
+            cov[np.ix_(active, active)] = cov_active
+            lo, hi = _interval(theta[c], cov, active, z)
+        else:
+            cov[np.ix_(active, active)] = cov_active
+            lo, hi = _profile_intervals(theta[c], cov, mask, y[c], w_gls[c], d, chi2[c], dof, z)
         m_j = jnp.asarray(mask)
         est, low, high = (_params_from_theta(jnp.asarray(t), m_j) for t in (theta[c], lo, hi))
         f0_resolved = bool(active[5]) and not (d.discrete and hi[5] >= math.log(fs / 2))
@@ -745,22 +1045,42 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
             low = eqx.tree_at(lambda p: p.f0, low, jnp.asarray(bound))
             high = eqx.tree_at(lambda p: p.f0, high, jnp.asarray(jnp.inf))
             cov[5, :] = cov[:, 5] = 0.0
+        # Tc is resolved where the data bracket it: the estimate inside the taus and its
+        # interval finite (a Tc beyond them makes the term a random walk or a white noise)
+        tc_resolved = bool(active[_G]) and bool(
+            tau[0] <= float(est.Tc) <= tau[-1] and np.isfinite(hi[_TC]) and np.isfinite(lo[_TC]))
         upper = _upper_bounds(theta[c], mask, requested, y[c], w_gls[c], d, chi2[c], dof, z,
                               start[c], high)
         avg, avg_low, avg_high = _model_average(
             theta_all[c], chi2_all[c], ok_all[c], jac_all[c], all_masks_np, feasible, k_free,
             penalty, n_tau, z)
-        avg, avg_low, avg_high = (NoiseParams(**dict(zip(TERMS, v)), f0=float(f))
-                                  for v, f in ((avg, est.f0), (avg_low, low.f0),
-                                               (avg_high, high.f0)))
+        avg, avg_low, avg_high = (NoiseParams(**dict(zip(TERMS, v)), f0=float(f), Tc=float(t))
+                                  for v, f, t in ((avg, est.f0, est.Tc), (avg_low, low.f0, low.Tc),
+                                                  (avg_high, high.f0, high.Tc)))
+        log_miss = np.abs(np.asarray(_log_avar(jnp.asarray(theta[c]), m_j, d))[:n_tau]
+                          - np.log(avar[c]))
+        med, worst = float(np.median(log_miss)), float(np.max(log_miss))
+        status = "success"
+        if mis[c]:
+            status = (f"success (the model is not the curve's: chi^2/dof {gls_chi2[c]:.3g}/"
+                      f"{dof_gls[c]} under the estimates' own covariance; fitted with "
+                      f"independent weights and a model discrepancy of {math.sqrt(t2[c]):.2g} "
+                      f"in ln AVAR, sandwich intervals)")
+        if med > _MISFIT_MEDIAN:
+            status = (f"misfit: the model misses the curve by a median {med:.2f} (largest "
+                      f"{worst:.2f}) in ln AVAR; no combination of the terms "
+                      f"{'+'.join(TERMS)} describes it")
         fits.append(AllanFit(
             params=est, ci_low=low, ci_high=high, upper=upper, averaged=avg,
             averaged_low=avg_low, averaged_high=avg_high, cov_log=jnp.asarray(cov),
             residuals=jnp.asarray(r[c][:n_tau]), tau=jnp.asarray(tau),
             avar=jnp.asarray(avar[c]),
-            chi2=float(chi2[c]), dof=dof, bic=float(bic[c]),
-            terms=tuple(t for t, on in zip(TERMS, active[:5]) if on), f0_resolved=f0_resolved,
-            status="success", confidence=confidence, fs=fs, discrete=d.discrete))
+            chi2=float(gls_chi2[c]), dof=dof, bic=float(bic[c]),
+            terms=tuple(t for t, i in zip(TERMS, _TERM_IDX) if active[i]),
+            f0_resolved=f0_resolved, tc_resolved=tc_resolved,
+            status=status, confidence=confidence, fs=fs, discrete=d.discrete,
+            misspecified=mis[c], discrepancy=math.sqrt(t2[c]), median_abs_log=med,
+            max_abs_log=worst))
     return fits
 
 
@@ -775,14 +1095,15 @@ def _model_average(theta, chi2, ok, jac, masks, feasible, k_free, penalty, n_tau
     bic = c2_best + k_free * penalty
     w = np.where(np.isfinite(bic), np.exp(-0.5 * (bic - np.min(bic))), 0.0)
     w = w / w.sum()
-    vals, var = np.zeros((nc, 5)), np.zeros((nc, 5))
+    idx = list(_TERM_IDX)
+    vals, var = np.zeros((nc, len(idx))), np.zeros((nc, len(idx)))
     for m in np.flatnonzero(w > 1e-8):
         j = pick[m]
         active = masks[j] > 0.5
-        var_ln = np.zeros(6)
+        var_ln = np.zeros(_N_THETA)
         var_ln[active] = np.diagonal(_param_cov(jac[j], active, c2_best[m], n_tau)[0])
-        v = np.where(active[:5], np.exp(theta[j][:5]), 0.0)
-        vals[m], var[m] = v, v**2 * var_ln[:5]
+        v = np.where(active[idx], np.exp(theta[j][idx]), 0.0)
+        vals[m], var[m] = v, v**2 * var_ln[idx]
     mean = w @ vals
     se = w @ np.sqrt(var + (vals - mean) ** 2)
     return mean, np.maximum(mean - z * se, 0.0), mean + z * se
@@ -803,13 +1124,13 @@ def _upper_bounds(theta, mask, requested, y, w, d, chi2, dof, z, start, high) ->
     (scaled by chi^2/dof where that is above 1, as the intervals are). A term near zero is
     flat in ln space, so a Wald bound there would be meaningless."""
     values = {t: float(getattr(high, t)) for t in TERMS}
-    for i in range(5):
+    for i in _TERM_IDX:
         if mask[i] < 0.5 and not requested[i]:
-            values[TERMS[i]] = np.nan
+            values[THETA[i]] = np.nan
     # only the requested terms are profiled: the others were never candidates
-    dropped = [i for i in range(5) if mask[i] < 0.5 and requested[i]]
+    dropped = [i for i in _TERM_IDX if mask[i] < 0.5 and requested[i]]
     if not dropped:
-        return NoiseParams(**values, f0=float(high.f0))
+        return NoiseParams(**values, f0=float(high.f0), Tc=float(high.Tc))
     crit = z * z * max(1.0, chi2 / dof)
     # from 10^-5 to 10^4 times the largest value the term could have alone, judged by the
     # measured curve: one low, one-cluster estimate at the longest tau can put that value
@@ -819,11 +1140,15 @@ def _upper_bounds(theta, mask, requested, y, w, d, chi2, dof, z, start, high) ->
     for i in dropped:
         want = mask.copy()
         want[i] = 1.0
-        hold = np.zeros(6)
+        hold = np.zeros(_N_THETA)
         hold[i] = 1.0
+        if i == _G:  # the added Gauss-Markov term's Tc is fitted with the rest, from its start
+            want[_TC] = 1.0
         for g in grid:
             t0 = theta.copy()
             t0[i] = start[i] + g
+            if i == _G:
+                t0[_TC] = start[_TC]
             thetas.append(t0)
             masks.append(want)
             holds.append(hold)
@@ -832,8 +1157,8 @@ def _upper_bounds(theta, mask, requested, y, w, d, chi2, dof, z, start, high) ->
         excess = np.where(np.isfinite(row), row - chi2, np.inf)
         lnv = _first_crossing(excess, grid, crit, origin=grid[0])
         # never excluded on the grid: no bound
-        values[TERMS[i]] = math.inf if lnv is None else float(np.exp(start[i] + lnv))
-    return NoiseParams(**values, f0=float(high.f0))
+        values[THETA[i]] = math.inf if lnv is None else float(np.exp(start[i] + lnv))
+    return NoiseParams(**values, f0=float(high.f0), Tc=float(high.Tc))
 
 
 def _holding_pass(start, anchor, hold, mask, y, w, d):
@@ -920,7 +1245,7 @@ def filtered_prefix(allan: AllanVariance) -> int:
 
 def fit_allan(
     allan: AllanVariance,
-    terms=("Q", "N", "B", "K", "R"),
+    terms=("Q", "N", "B", "K", "R", "G"),
     fs: float | None = None,
     *,
     select: bool = True,
@@ -970,11 +1295,12 @@ def fit_allan(
     if select:
         masks = _candidate_masks(terms, fit_f0)
     else:
-        full = np.zeros(6)
-        full[[TERMS.index(t) for t in terms]] = 1.0
+        full = _term_mask(terms)
         masks = [full]
         if fit_f0 and "B" in terms:
-            masks.append(np.concatenate([full[:5], [1.0]]))
+            with_f0 = full.copy()
+            with_f0[_F0] = 1.0
+            masks.append(with_f0)
         masks = np.array(masks)
     skip = 0
     if tau_min == "auto":
@@ -999,9 +1325,14 @@ def fit_allan(
         fits = [e] * allan.n_channels
     for i, fit in enumerate(fits):
         if skip and isinstance(fit, AllanFit):
-            fits[i] = dataclasses.replace(
-                fit, status=f"success ({skip} short taus below {float(allan.tau[0]):g} s "
-                f"excluded: {why})")
+            note = f"{skip} short taus below {float(allan.tau[0]):g} s excluded: {why}"
+            if fit.status == "success":
+                status = f"success ({note})"
+            elif fit.status.startswith("success ("):
+                status = f"success ({note}; {fit.status[len('success ('):]}"
+            else:
+                status = f"{fit.status} ({note})"
+            fits[i] = dataclasses.replace(fit, status=status)
         if isinstance(fit, FitError):
             if throw:
                 raise fit

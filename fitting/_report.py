@@ -26,6 +26,17 @@ def fit_note(fit: AllanFit, unit: str) -> str:
         v, lo, hi, _ = ds["f0"]
         lines.append(f"f0 = {v:.3g} [{lo:.3g}, {hi:.3g}] Hz" if fit.f0_resolved
                      else f"f0 unresolved: > {lo:.3g} Hz")
+    if "G" in fit.terms:
+        v, lo, hi, _ = ds["Tc"]
+        lines.append(f"Tc = {v:.3g} [{lo:.3g}, {hi:.3g}] s" + (
+            "" if fit.tc_resolved else " (outside the taus: G, Tc not told apart)"))
+    lines.append(f"median |ln(model/AVAR)| {fit.median_abs_log:.3f}, largest "
+                 f"{fit.max_abs_log:.2f}")
+    if fit.status.startswith("misfit"):
+        lines.append("MISFIT: the model does not describe this curve")
+    elif fit.misspecified:
+        lines.append(f"model not exact (chi2/dof {fit.chi2 / fit.dof:.3g}): discrepancy "
+                     f"{fit.discrepancy:.2g} in ln AVAR")
     return "\n".join(lines)
 
 
@@ -34,7 +45,9 @@ def kalibr_values(fit: AllanFit, unit: str) -> dict:
     (`fit.upper.K`; failing that, sqrt(3 AVAR(tau_max) / tau_max), the largest rate random walk
     the longest tau allows): a filter tuned with K = 0 would trust its bias forever. An
     unresolved N likewise (failing its bound, sqrt(AVAR(tau_min) tau_min)): Kalibr divides by
-    the noise density."""
+    the noise density. A Gauss-Markov term adds its short-term drift, the random walk of
+    K^2 = 2 G^2 / Tc it follows up to Tc, to the random walk (Kalibr's bias has no other
+    model)."""
     k = fit.to_kalibr(unit)
     note = ""
     if "K" not in fit.terms:
@@ -46,6 +59,14 @@ def kalibr_values(fit: AllanFit, unit: str) -> dict:
             how = "the largest value the longest tau allows"
         k["gyroscope_random_walk"] = float(units.convert_rate(k_bound, unit, "rad/s"))
         note = f"K not resolved by this log: {how}"
+    if "G" in fit.terms:
+        # Kalibr's bias is a random walk: a Gauss-Markov term drifts like one with K^2 =
+        # 2 G^2 / Tc up to Tc, and a filter told less would trust its bias too long
+        k_gm = math.sqrt(2.0 * float(fit.params.G) ** 2 / float(fit.params.Tc))
+        k_si = float(units.convert_rate(k_gm, unit, "rad/s"))
+        k["gyroscope_random_walk"] = math.hypot(k["gyroscope_random_walk"], k_si)
+        note = (note + "; " if note else "") + (
+            "random walk includes the Gauss-Markov term's drift, sqrt(2 G^2 / Tc)")
     if "N" not in fit.terms:  # Kalibr divides by it: an unresolved N enters at its bound too
         n_bound = float(fit.upper.N)
         how = "its upper confidence bound"

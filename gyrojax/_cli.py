@@ -903,7 +903,8 @@ def _fit(args) -> int:
                              datasheet={k: {"value": json_number(v[0]), "low": json_number(v[1]),
                                             "high": json_number(v[2]), "unit": v[3]}
                                         for k, v in fit.to_datasheet(args.units).items()},
-                             chi2=fit.chi2, dof=fit.dof, confidence=fit.confidence)
+                             chi2=fit.chi2, dof=fit.dof, confidence=fit.confidence,
+                             quality=fit.quality())
                 axes[name] = kalibr_values(fit, args.units)
                 entry["kalibr"] = axes[name]
                 notes.append(fit_note(fit, args.units))
@@ -1607,7 +1608,9 @@ def _parser() -> argparse.ArgumentParser:
     fit.add_argument("--plot", help="folder for one PNG per channel")
     fit.add_argument("--plot-units", help="y-axis unit of the plots (default deg/h)")
     fit.add_argument("--kalibr", help="folder for one Kalibr <stem>.imu.yaml per file")
-    fit.add_argument("--terms", default="Q,N,B,K,R", help="candidate terms (default Q,N,B,K,R)")
+    fit.add_argument("--terms", default="Q,N,B,K,R,G",
+                     help="candidate terms (default Q,N,B,K,R,G; G: a Gauss-Markov rate with "
+                     "its correlation time Tc)")
     fit.add_argument("--no-select", action="store_true",
                      help="fit exactly --terms instead of selecting the supported ones")
     fit.add_argument("--chunk-size", type=int, help="read .npy logs out of core in chunks of "

@@ -16,12 +16,16 @@ _TERM_STYLE = {
     "B": ("bias instability", "tab:green"),
     "K": ("rate random walk", "tab:red"),
     "R": ("rate ramp", "tab:brown"),
+    "G": ("Gauss-Markov", "tab:olive"),
 }
 
 
 def _term_label(term: str, params_ds) -> str:
     value = float(getattr(params_ds, term))
-    return f"{_TERM_STYLE[term][0]}: {term} = {value:.3g} {units.DATASHEET_UNITS[term]}"
+    label = f"{_TERM_STYLE[term][0]}: {term} = {value:.3g} {units.DATASHEET_UNITS[term]}"
+    if term == "G":
+        label += f", Tc = {float(params_ds.Tc):.3g} s"
+    return label
 
 
 def _model_params(params):
@@ -42,7 +46,8 @@ def _model_params(params):
 
 def plot_allan(allan, params=None, *, unit: str = "deg/s", display_unit: str = "deg/h",
                names=None, title: str | None = None, model_fs: float | None = None,
-               notes=None, model_label: str = "model") -> "Figure":
+               notes=None, model_label: str = "model", residuals: bool | None = None
+               ) -> "Figure":
     """Log-log Allan deviation per channel with confidence bars, and optionally a noise model.
 
     **Arguments:**
@@ -54,6 +59,9 @@ def plot_allan(allan, params=None, *, unit: str = "deg/s", display_unit: str = "
     - `display_unit`: the rate unit of the y axis.
     - `names`: channel names; `title`: figure title; `model_fs`: draw the discrete-time model.
     - `notes`: one text block per channel printed on its panel (e.g. fitted values).
+    - `residuals`: a panel under each curve with ln(measured / model AVAR) per tau and the
+      measurement's interval around it (default: where a model is drawn), so that a model
+      running above or below the data shows at a glance.
 
     **Returns:** a matplotlib `Figure` (save it with `fig.savefig(path, dpi=...)`).
     """
@@ -69,9 +77,15 @@ def plot_allan(allan, params=None, *, unit: str = "deg/s", display_unit: str = "
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(6.4 * n_ch, 5.0), layout="constrained")
+    residuals = params is not None if residuals is None else bool(residuals and params is not None)
+    fig = Figure(figsize=(6.4 * n_ch, 6.4 if residuals else 5.0), layout="constrained")
     FigureCanvasAgg(fig)
-    axes = fig.subplots(1, n_ch, squeeze=False)[0]
+    if residuals:
+        grid = fig.subplots(2, n_ch, squeeze=False, sharex="col",
+                            gridspec_kw={"height_ratios": [3.2, 1.0]})
+        axes, res_axes = grid[0], grid[1]
+    else:
+        axes, res_axes = fig.subplots(1, n_ch, squeeze=False)[0], [None] * n_ch
     tau = np.asarray(allan.tau)
     dense = np.geomspace(tau[0], tau[-1], 200)
     params_ds = None if params is None else units.to_datasheet(params, unit)
@@ -91,11 +105,26 @@ def plot_allan(allan, params=None, *, unit: str = "deg/s", display_unit: str = "
                     name, color = _TERM_STYLE[term]
                     ax.loglog(dense, np.sqrt(np.asarray(curve)) * scale, "--", color=color,
                               lw=1.2, label=_term_label(term, ds_i))
+            if residuals:
+                model_at = np.sqrt(np.asarray(avar_model(p_i, tau, model_fs))) * scale
+                r_ax = res_axes[i]
+                lr = 2.0 * np.log(adev / model_at)
+                r_ax.errorbar(tau, lr, yerr=[2.0 * np.log(adev / low), 2.0 * np.log(high / adev)],
+                              fmt="o", ms=3, color="black", ecolor="0.55", elinewidth=1,
+                              capsize=1.5)
+                r_ax.axhline(0.0, color="tab:orange", lw=1.5)
+                r_ax.set_xscale("log")
+                r_ax.set_xlabel("averaging time tau [s]")
+                r_ax.set_ylabel("ln(measured / model)\nAVAR [1]", fontsize=8)
+                r_ax.grid(True, which="both", alpha=0.3)
+                span = max(0.25, float(np.nanmax(np.abs(lr))) * 1.15)
+                r_ax.set_ylim(-span, span)
         ax.set_xscale("log")
         ax.set_yscale("log")
         top = np.nanmax(high)
         ax.set_ylim(np.nanmin(low) / 2, top * 2)
-        ax.set_xlabel("averaging time tau [s]")
+        if res_axes[i] is None:
+            ax.set_xlabel("averaging time tau [s]")
         ax.set_ylabel(f"Allan deviation [{display_unit}]")
         ax.set_title(names[i])
         ax.grid(True, which="both", alpha=0.3)

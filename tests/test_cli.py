@@ -425,7 +425,7 @@ def test_channel_names_become_safe_file_names():
     (["fit", "{log}", "--rate", "100", "--json", "{out}", "--plot-units", "rad/s"],
      "--plot-units sets the unit of the plots; give --plot too"),
     (["fit", "{log}", "--rate", "100", "--json", "{out}", "--terms", "N,X"],
-     "--terms must be comma-separated names from Q,N,B,K,R, got 'N,X'"),
+     "--terms must be comma-separated names from Q,N,B,K,R,G, got 'N,X'"),
     (["allan", "{log}", "--rate", "100", "--json", "{out}"],
      "column 't' looks like timestamps or a counter (named so, and it only increases): give "
      "--time t"),
@@ -611,7 +611,8 @@ def test_fit_writes_json_plots_and_kalibr(tmp_path):
         # plumbing check that fails by chance once in 10^4 logs, not a coverage test
         sd = np.log(n["high"] / n["low"]) / (2 * 1.96)
         assert abs(np.log(n["value"] / n_true)) < 4 * sd
-        assert set(c["params"]) == {"Q", "N", "B", "K", "R", "f0"}
+        assert set(c["params"]) == {"Q", "N", "B", "K", "R", "f0", "G", "Tc"}
+        assert set(c["quality"]) >= {"median_abs_log_avar", "max_abs_log_avar", "misspecified"}
     assert (tmp_path / "plots" / "imu_col0.png").stat().st_size > 20_000
     yaml = (tmp_path / "kalibr" / "imu.imu.yaml").read_text()
     n_si = max(c["kalibr"]["gyroscope_noise_density"] for c in doc["channels"])

@@ -13,6 +13,7 @@ import gyrojax as gj
 from fitting import _allan_fit as F
 
 FS = 100.0
+FIVE_TERMS = ("Q", "N", "B", "K", "R")
 
 
 @pytest.fixture(scope="module")
@@ -106,42 +107,43 @@ def test_forced_terms_the_log_lacks_collapse_under_a_likelihood_ratio_bound(arw_
     assert fit.status == "success" and fit.terms == ("Q", "N", "K", "R")
     (theta, mask, y, w, d, chi2, crit, hi), = seen
     for name in ("Q", "R"):
-        i = F.TERMS.index(name)
+        i = F.THETA.index(name)
         assert float(getattr(fit.ci_low, name)) == 0.0
         assert float(getattr(fit.params, name)) < float(getattr(fit.ci_high, name)) < np.inf
         excess = []
         for end in (hi[i] - 0.05, hi[i] + 0.05):
             t0 = theta.copy()
             t0[i] = end
-            excess.append(float(F._fit_holding(jnp.asarray(t0), jnp.asarray(np.eye(6)[i]),
+            excess.append(float(F._fit_holding(jnp.asarray(t0), jnp.asarray(np.eye(F._N_THETA)[i]),
                                                jnp.asarray(mask), y, w, d)) - chi2)
         assert excess[0] < crit < excess[1], (name, excess, crit)
 
 
 @pytest.mark.parametrize("discrete, f0, on", [
-    (True, 0.3, "111111"),  # every term, f0 fitted
-    (True, 0.3, "110100"),  # the plateau off: f0 and B carry no weight
-    (True, 0.3, "011110"),  # B on its plateau
-    (True, 80.0, "011101"),  # f0 above Nyquist (fs / 2 = 50 Hz): the cutoff is clamped there
-    (True, 1e-6, "011101"),  # below the flicker correction's table
-    (False, 0.3, "111111"),  # the continuous-time formulas
+    (True, 0.3, "11111111"),  # every term, f0 fitted, the Gauss-Markov term with its Tc
+    (True, 0.3, "11010000"),  # the plateau off: f0 and B carry no weight
+    (True, 0.3, "01111000"),  # B on its plateau
+    (True, 80.0, "01110100"),  # f0 above Nyquist (fs / 2 = 50 Hz): the cutoff is clamped there
+    (True, 1e-6, "01110100"),  # below the flicker correction's table
+    (True, 0.3, "01010011"),  # N + K + Gauss-Markov
+    (False, 0.3, "11111111"),  # the continuous-time formulas
 ])
 def test_residual_gradients_match_finite_differences(discrete, f0, on):
     """The model's hand-written Jacobian (`_log_avar_jvp`) against central differences, in
-    every branch of the bias-instability bracket."""
+    every branch of the bias-instability bracket, and for the Gauss-Markov term's G and Tc."""
     tau = jnp.logspace(-2, 3, 30)
     d = F._design(tau, FS, discrete)
     mask = jnp.array([float(c) for c in on])
-    theta = jnp.log(jnp.array([1e-4, 0.02, 3e-3, 1e-4, 1e-6, f0]))
+    theta = jnp.log(jnp.array([1e-4, 0.02, 3e-3, 1e-4, 1e-6, f0, 5e-3, 2.0]))
     ln_avar = F._log_avar(theta, mask, d) + 0.01 * jnp.sin(jnp.arange(30.0))
     y = jnp.stack([ln_avar, jnp.geomspace(1e5, 2.0, 30)])  # (ln AVAR, EDF) per tau
     w = jnp.eye(30)
     args = (mask, theta, y, w, d)
     jac = jax.jacfwd(F._residuals)(theta, args)
     np.testing.assert_allclose(jax.jacrev(F._residuals)(theta, args), jac, rtol=1e-12, atol=0)
-    for k in range(6):
+    for k in range(F._N_THETA):
         h = 1e-6
-        e = jnp.zeros(6).at[k].set(h)
+        e = jnp.zeros(F._N_THETA).at[k].set(h)
         fd = (F._residuals(theta + e, args) - F._residuals(theta - e, args)) / (2 * h)
         # the residuals are weighted up to 1 / sd ~ 300; central differences at h = 1e-6 then
         # carry a rounding error of ~1e-8 absolute, so the bound is relative to the column
@@ -153,11 +155,11 @@ def test_a_vanished_term_is_recognised():
     one, or a held one, is not."""
     tau = jnp.logspace(-2, 3, 30)
     d = F._design(tau, FS, True)
-    mask = jnp.array([1.0, 1.0, 0.0, 1.0, 0.0, 0.0])  # Q + N + K
-    truth = jnp.log(jnp.array([1e-4, 0.02, 1.0, 1e-4, 1.0, 1.0]))
+    mask = jnp.asarray(F._term_mask(("Q", "N", "K")))
+    truth = jnp.log(jnp.array([1e-4, 0.02, 1.0, 1e-4, 1.0, 1.0, 1.0, 1.0]))
     y = jnp.stack([F._log_avar(truth, mask, d), jnp.geomspace(1e5, 2.0, 30)])
     w = jnp.eye(30)
-    no_hold = jnp.zeros(6)
+    no_hold = jnp.zeros(F._N_THETA)
     assert not bool(F._has_vanished_term(truth, no_hold, mask, y, w, d))
     faded = truth.at[0].set(jnp.log(1e-12))  # Q a 10^-8 of itself: nothing left of it
     assert bool(F._has_vanished_term(faded, no_hold, mask, y, w, d))
@@ -165,12 +167,15 @@ def test_a_vanished_term_is_recognised():
 
 
 def test_fit_model_equals_avar_model():
-    """The fit's table-based discrete model is gyrojax.avar_model to 1e-6."""
+    """The fit's table-based discrete model is gyrojax.avar_model to 1e-6, the Gauss-Markov
+    term included."""
     tau = np.unique(np.rint(np.logspace(0, 5, 40))) / FS
-    for f0 in (np.inf, 0.7, 20.0):
-        p = gj.NoiseParams(Q=1e-4, N=0.02, B=3e-3, K=1e-4, R=1e-6, f0=f0)
-        mask = jnp.array([1, 1, 1, 1, 1, float(np.isfinite(f0))])
-        theta = jnp.log(jnp.array([1e-4, 0.02, 3e-3, 1e-4, 1e-6, f0 if np.isfinite(f0) else 1.]))
+    for f0, g in ((np.inf, 0.0), (0.7, 0.0), (20.0, 0.0), (0.7, 4e-3)):
+        p = gj.NoiseParams(Q=1e-4, N=0.02, B=3e-3, K=1e-4, R=1e-6, f0=f0, G=g,
+                           Tc=3.0 if g else np.inf)
+        mask = jnp.array([1, 1, 1, 1, 1, float(np.isfinite(f0)), float(g > 0), float(g > 0)])
+        theta = jnp.log(jnp.array([1e-4, 0.02, 3e-3, 1e-4, 1e-6, f0 if np.isfinite(f0) else 1.,
+                                   g or 1.0, 3.0]))
         got = np.exp(np.asarray(F._log_avar(theta, mask, F._design(tau, FS, True))))
         np.testing.assert_allclose(got, gj.avar_model(p, tau, fs=FS), rtol=1e-6)
 
@@ -266,8 +271,8 @@ ADIS = Path(__file__).parent / "data" / "adis16448_gyro_adev.csv"
 
 
 def test_real_adis16448_curve():
-    """A measured curve is not the model: the filtered short taus are excluded, the misfit
-    inflates the intervals, and N lands near the published values (datasheet 0.66 deg/sqrt(h),
+    """A measured curve is not the model: the filtered short taus are excluded, a Gauss-Markov
+    term describes the rest, and N lands near the published values (datasheet 0.66 deg/sqrt(h),
     EuRoC's Kalibr calibration 1.6968e-4 rad/s/sqrt(Hz) = 0.583 deg/sqrt(h))."""
     d = np.loadtxt(ADIS, delimiter=",", skiprows=1)
     tau, adev = d[:, 0], d[:, 1:] / 3600.0  # deg/h -> deg/s
@@ -275,17 +280,26 @@ def test_real_adis16448_curve():
     av = gj.AllanVariance.from_adev(tau, adev, fs, n_samples=2 * int(round(tau[-1] * fs)) + 1)
     assert fitting.filtered_prefix(av) >= 1
     fits = fitting.fit_allan(av)
-    for fit in fits:
+    for c, fit in enumerate(fits):
         assert "excluded: internal filtering" in fit.status
         assert {"N", "B"} <= set(fit.terms)
         n_ds = fit.to_datasheet("deg/s")["N"][0]
         assert 0.45 < n_ds < 0.75
-        # chi^2/dof >> 1 on real data, and the intervals were widened by it
-        assert fit.chi2 / fit.dof > 3
+        # the Gauss-Markov term describes the bump of the x and y axes, which the five terms
+        # could not (chi^2/dof 20 and 26 without it); where the GLS residuals still reject the
+        # model, the fit says so
+        if c < 2:
+            assert "G" in fit.terms and fit.tc_resolved
+        assert fit.misspecified == ("not the curve's" in fit.status)
         b = fit.to_datasheet("deg/s")["B"]
         assert b[1] < b[0] < b[2]
-        # the bias instability sits at the curve's minimum / 0.664, within a factor 1.5
-        assert 1 / 1.5 < b[0] / (adev.min(axis=0).mean() * 3600 / 0.664) < 1.5
+        # the fitted curve sits at the measured minimum (it used to run above every point
+        # around it, B 1.5-2x the plateau the data show), within 15% in ADEV; with a
+        # Gauss-Markov term beside it the bias instability is part of that minimum, so B alone
+        # stays at or below the plateau's value, minimum / 0.664
+        model = np.sqrt(np.asarray(gj.avar_model(fit.params, tau, fs=fs)))
+        assert 1 / 1.15 < model.min() / adev[:, c].min() < 1.15
+        assert b[0] <= 1.1 * adev[:, c].min() * 3600 / 0.664
 
 
 def test_array_correlations_from_the_allan_covariance():
@@ -297,7 +311,10 @@ def test_array_correlations_from_the_allan_covariance():
     p = gj.NoiseParams(N=jnp.array([0.02, 0.03, 0.015]), K=jnp.array([2e-3, 1.5e-3, 3e-3]))
     x = np.asarray(gj.simulate(jax.random.key(0), p, FS, 1 << 20, white_correlation=rw,
                                rrw_correlation=rk))
-    fits = fitting.fit_allan(gj.allan_variance(x, FS))
+    # the five classic terms: with a Gauss-Markov candidate, the third gyro's random walk,
+    # whose last taus flatten by chance, is told as a Gauss-Markov term with Tc = 1150 s (inside
+    # the log), K = 0 and no random-walk correlation (issue 32's note)
+    fits = fitting.fit_allan(gj.allan_variance(x, FS), terms=FIVE_TERMS)
     cf = fitting.fit_allan_covariance(gj.allan_covariance(x, FS), fits)
     np.testing.assert_allclose(cf.white_correlation, rw, atol=0.02)
     np.testing.assert_allclose(cf.rrw_correlation, rk, atol=0.45)
@@ -351,7 +368,10 @@ def test_model_average(arw_rrw_log):
     for t in ("N", "K"):
         assert float(getattr(one.averaged, t)) == pytest.approx(float(getattr(one.params, t)),
                                                                 rel=1e-12)
-    fit = fitting.fit_allan(av.channel(0))
+    # the five classic terms: with a Gauss-Markov candidate, a long Tc inside the log is a
+    # random walk's twin that shares its weight (issue 32's note), and K's average falls below
+    # the selected fit's interval
+    fit = fitting.fit_allan(av.channel(0), terms=FIVE_TERMS)
     for t in ("N", "K"):
         a = float(getattr(fit.averaged, t))
         assert float(getattr(fit.ci_low, t)) < a < float(getattr(fit.ci_high, t))
@@ -384,8 +404,8 @@ def test_intervals_are_likelihood_ratio_bounds(arw_rrw_log, monkeypatch):
     (theta, cov, mask, y, w, d, chi2, dof, z, lo, hi), = seen
     crit = z * z * max(1.0, chi2 / dof)
     for name in fit.terms:
-        i = F.TERMS.index(name)
-        hold = np.zeros(6)
+        i = F.THETA.index(name)
+        hold = np.zeros(F._N_THETA)
         hold[i] = 1.0
         for end in (lo[i], hi[i]):
             t0 = theta.copy()
@@ -395,7 +415,7 @@ def test_intervals_are_likelihood_ratio_bounds(arw_rrw_log, monkeypatch):
             assert excess == pytest.approx(crit, rel=0.05), (name, end, excess, crit)
         np.testing.assert_allclose(float(getattr(fit.ci_low, name)), np.exp(lo[i]))
         np.testing.assert_allclose(float(getattr(fit.ci_high, name)), np.exp(hi[i]))
-    i_n = F.TERMS.index("N")
+    i_n = F.THETA.index("N")
     half = z * np.sqrt(cov[i_n, i_n])
     np.testing.assert_allclose([theta[i_n] - lo[i_n], hi[i_n] - theta[i_n]], half, rtol=0.02)
 
@@ -426,17 +446,22 @@ def test_fit_is_the_pick_under_its_own_weights(monkeypatch):
     tangent = F._tangent_start(np.asarray(av.tau), np.asarray(av.avar))
     tenth = tangent + np.log(0.1)
     bic = chi2 + mask.sum() * penalty
-    for i in range(6):
+    for i in range(F._N_THETA):
+        if i == F._TC:
+            continue  # on and off with G
         other = mask.copy()
         other[i] = 1.0 - other[i]
         if other[2] < 0.5:
             other[5] = 0.0  # no cutoff without the bias instability
+        other[F._TC] = other[F._G]
         if np.array_equal(other, mask):
             continue
         start = np.where(mask > 0.5, theta, tenth)
         start[5] = theta[5] if mask[5] > 0.5 else tangent[5]
-        c2 = float(F._fit_holding(jnp.asarray(start), jnp.zeros(6), jnp.asarray(other), y, w, d))
-        assert bic <= c2 + other.sum() * penalty, (F.TERMS + ("f0",))[i]
+        start[F._TC] = theta[F._TC] if mask[F._G] > 0.5 else tangent[F._TC]
+        c2 = float(F._fit_holding(jnp.asarray(start), jnp.zeros(F._N_THETA), jnp.asarray(other),
+                                  y, w, d))
+        assert bic <= c2 + other.sum() * penalty, F.THETA[i]
 
 
 def test_kalibr_values_never_write_a_zero_noise_density():

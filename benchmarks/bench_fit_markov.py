@@ -1,0 +1,87 @@
+"""Coverage and bias of the Gauss-Markov term's fit on simulated logs: white noise + a
+first-order Gauss-Markov rate + a rate random walk at 100 Hz, Tc = 1, 10 and 100 s (the bump
+three times the white noise's AVAR at its peak, G = 2 N / sqrt(Tc)), R logs each (fixed
+seeds), fitted with the default term selection.
+
+Per Tc: how often G is kept and Tc resolved, and for G, Tc and N the relative bias with its
+standard error, the relative RMSE and the coverage of the 95% intervals (a dropped G counts as
+not covered). The aims (issue 32): G kept, coverage between 90% and 99%, |bias| below one
+standard error of the estimates.
+
+Usage: python benchmarks/bench_fit_markov.py [--runs 50] [--record]
+"""
+
+import argparse
+import datetime
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+FS = 100.0
+N = 0.005
+# Tc [s]: samples (0.7-11.7 h). K = 1e-5 crosses the bump at 25 Tc (2500 s for Tc = 100 s):
+# the log reaches half a decade beyond, or a plateau B describes the bump as well
+CASES = {1.0: 1 << 18, 10.0: 1 << 19, 100.0: 1 << 22}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=50)
+    ap.add_argument("--batch", type=int, default=10, help="logs fitted together")
+    ap.add_argument("--record", action="store_true")
+    args = ap.parse_args()
+
+    import jax
+
+    import fitting
+    import gyrojax as gj
+
+    lines = [f"### bench_fit_markov.py: {args.runs} logs per Tc at {FS:g} Hz, "
+             f"{datetime.date.today()}, {platform.machine()}, {os.cpu_count()} cores", "",
+             "| Tc [s] | G kept | Tc resolved | parameter | rel. bias (s.e.) | rel. RMSE | "
+             "95% coverage |", "|---|---|---|---|---|---|---|"]
+    t0 = time.perf_counter()
+    for tc, n_samples in CASES.items():
+        truth = gj.NoiseParams(N=N, G=2 * N / np.sqrt(tc), Tc=tc, K=1e-5)
+        est = {t: [] for t in ("G", "Tc", "N")}
+        cover = {t: [] for t in est}
+        kept = resolved = 0
+        for b0 in range(0, args.runs, args.batch):
+            seeds = range(10_000 * int(tc) + b0, 10_000 * int(tc) + min(b0 + args.batch,
+                                                                         args.runs))
+            logs = np.stack([np.asarray(gj.simulate(jax.random.key(s), truth, FS, n_samples))
+                             for s in seeds], 1)
+            for fit in fitting.fit_allan(gj.allan_variance(logs, FS), throw=False):
+                if isinstance(fit, str):
+                    for t in est:
+                        est[t].append(np.nan)
+                        cover[t].append(False)
+                    continue
+                kept += "G" in fit.terms
+                resolved += fit.tc_resolved
+                for t in est:
+                    v = float(getattr(truth, t))
+                    est[t].append(float(getattr(fit.params, t)) if "G" in fit.terms or t == "N"
+                                  else np.nan)
+                    cover[t].append(float(getattr(fit.ci_low, t)) <= v <= float(
+                        getattr(fit.ci_high, t)))
+        for t in est:
+            rel = np.asarray(est[t]) / float(getattr(truth, t)) - 1
+            ok = rel[np.isfinite(rel)]
+            se = ok.std(ddof=1) / np.sqrt(len(ok)) if len(ok) > 1 else np.nan
+            lines.append(f"| {tc:g} | {kept}/{args.runs} | {resolved}/{args.runs} | {t} | "
+                         f"{ok.mean():+.3f} ({se:.3f}) | {np.sqrt(np.mean(ok**2)):.3f} | "
+                         f"{100 * np.mean(cover[t]):.0f}% |")
+    lines += ["", f"{time.perf_counter() - t0:.0f} s in all."]
+    text = "\n".join(lines) + "\n"
+    print(text)
+    if args.record:
+        with open(Path(__file__).with_name("RESULTS.md"), "a") as f:
+            f.write(text + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,50 @@
+"""The fit of a Gauss-Markov term on simulated logs: white noise + Gauss-Markov + random walk,
+correlation times from 1 s to 100 s, the term kept by the default selection and its G and Tc
+inside their intervals.
+
+The random walk (K = 1e-5) crosses the bump at about 25 Tc, 2500 s for Tc = 100 s: that log
+is 11.7 h, so that its taus reach half a decade beyond (in 2.9 h, two logs of six kept a plateau
+B for the bump: as good a description of what the log showed). Six logs per correlation time;
+with 95% intervals, 4 or more of 6 covering has probability
+0.998 (binomial), so a failure says the intervals are too narrow, not chance. The benchmark
+(`benchmarks/bench_fit_markov.py`) measures coverage and bias on many more logs.
+"""
+
+import jax
+import numpy as np
+import pytest
+
+import fitting
+from fitting._report import fit_note
+import gyrojax as gj
+
+FS = 100.0
+LOGS = 6
+
+
+@pytest.mark.parametrize("tc, n_samples", [(1.0, 1 << 18), (10.0, 1 << 19), (100.0, 1 << 22)])
+def test_gauss_markov_is_kept_and_covered(tc, n_samples):
+    n = 0.005
+    truth = gj.NoiseParams(N=n, G=2 * n / np.sqrt(tc), Tc=tc, K=1e-5)  # the bump 3x the white
+    logs = np.stack([np.asarray(gj.simulate(jax.random.key(100 + i), truth, FS, n_samples))
+                     for i in range(LOGS)], 1)
+    fits = fitting.fit_allan(gj.allan_variance(logs, FS))
+    covered = {"G": 0, "Tc": 0, "N": 0}
+    for fit in fits:
+        assert "G" in fit.terms and "N" in fit.terms, fit.terms
+        assert fit.tc_resolved
+        for t in covered:
+            covered[t] += float(getattr(fit.ci_low, t)) <= float(getattr(truth, t)) <= float(
+                getattr(fit.ci_high, t))
+        assert fit.to_json("deg/s")["Tc"]["unit"] == "s"
+    assert all(v >= 4 for v in covered.values()), covered
+
+
+def test_a_gauss_markov_beyond_the_taus_is_said_so():
+    """Tc far beyond the log: the term is a random walk to the data, G and Tc only told as
+    their ratio; where the fit is told to keep G, its Tc is flagged as unresolved."""
+    truth = gj.NoiseParams(N=0.005, G=0.01, Tc=1e6)
+    x = np.asarray(gj.simulate(jax.random.key(5), truth, FS, 1 << 18))
+    fit = fitting.fit_allan(gj.allan_variance(x, FS), terms=("N", "G"), select=False)
+    assert not fit.tc_resolved
+    assert "outside the taus" in fit_note(fit, "deg/s")
