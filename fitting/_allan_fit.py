@@ -432,7 +432,8 @@ class AllanFit(eqx.Module):
     - `status`: `"success"`, `"success (the model is not the curve's ...)"` for a
       misspecified fit, `"misfit: ..."` where even that misses the curve by a median of more
       than 0.25 in ln AVAR, or what went wrong; `chi2`, `dof`: chi-square of the GLS fit under
-      the estimates' own covariance (far above `dof`: the model is not the curve's); `bic`;
+      the estimates' own covariance (far above `dof`: the model is not the curve's); `bic`:
+      chi^2 + penalty under the fit's own weights (the discrepancy fit's where misspecified);
       `residuals`: whitened residuals per tau (about N(0, 1) each when the model fits).
     - `misspecified`: whether the GLS residuals rejected the model (chi^2 or too few sign
       runs, each at 0.1%), so that the fit is the discrepancy fit; `discrepancy`: its model
@@ -742,7 +743,7 @@ def _is_misspecified(r, chi2: float, dof: int) -> bool:
 
 # ln Tc within this of the first or last tau counts as outside (a barrier at the first tau
 # holds it a few hundredths below)
-_PINNED = 0.05
+_EDGE_MARGIN = 0.05
 
 
 def _unresolved_markov(theta, masks, d: _Design) -> np.ndarray:
@@ -754,7 +755,8 @@ def _unresolved_markov(theta, masks, d: _Design) -> np.ndarray:
     and its correlations between gyros. Either is the twin without G, which the selection has."""
     tau = np.asarray(d.tau)
     tc = np.asarray(theta)[..., _TC]
-    outside = (tc < math.log(tau.min()) + _PINNED) | (tc > math.log(tau.max()) - _PINNED)
+    lo, hi = math.log(tau.min()) + _EDGE_MARGIN, math.log(tau.max()) - _EDGE_MARGIN
+    outside = (tc < lo) | (tc > hi)
     return (masks[..., _G] > 0.5) & outside
 
 
@@ -954,7 +956,6 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
     theta_all, chi2_all, ok_all, jac_all = (from_chosen(k) for k in ("theta", "chi2", "ok", "jac"))
     theta, chi2, r, jac = (a[ch, best] for a in (theta_all, chi2_all, from_chosen("r"), jac_all))
     chi2 = np.where(ok_all[ch, best], chi2, np.inf)
-    bic = chi2 + k_free[best % nc] * penalty
     w_gls, y = jnp.asarray(from_chosen("w")), jnp.asarray(from_chosen("y"))
     # Misspecified channels: refit every candidate with independent weights 1 / (sd^2 + t^2),
     # t^2 the model discrepancy (Paule-Mandel) of the pick, until pick and t^2 settle
@@ -996,15 +997,14 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
                     out["theta"][k], out["chi2"][k], out["ok"][k], out["jac"][k])
                 theta[c], chi2[c], r[c], jac[c] = (out["theta"][k, b], out["chi2"][k, b],
                                                    out["r"][k, b], out["jac"][k, b])
-                w_fit[c] = w_r[k]
             starts = best_starts()
             if settled:
                 break
         # the weights the profiles and bounds below refit under: the final t^2's
         for c in mis_ch:
             w_fit[c] = _discrepancy_weights(sd[c], t2[c], n_pad)
-        bic = chi2 + k_free[best % nc] * penalty
     w_gls = jnp.asarray(w_fit)
+    bic = chi2 + k_free[best % nc] * penalty  # under the fit's own weights
     requested = masks.max(axis=0) > 0.5
     z = float(ndtri(0.5 + confidence / 2.0))
     fits = []

@@ -559,7 +559,8 @@ def estimator_covariance(params: NoiseParams, m, n_samples: int, fs: float, *,
     with_gm = isinstance(params.G, jax.core.Tracer) or bool(np.any(np.asarray(params.G)))
     moments = _moments(params, *(jnp.asarray(np.pad(a, (0, pad), mode="edge")) for a in (
         m[iu], m[ju], n_terms[iu], n_terms[ju])), 1.0 / fs, float(fs), with_flicker,
-        _tail_cells(n_samples) if with_flicker else 0, with_gm)  # no tail: one compile for every length
+        # no flicker tail: one compile for every length
+        _tail_cells(n_samples) if with_flicker else 0, with_gm)
     kappa4 = _QUANTIZATION_KAPPA4[quantization] * params.Q**4
     return _assemble(moments, params.R, kappa4, m, n_terms, 1.0 / fs)
 

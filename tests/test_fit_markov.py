@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 import fitting
-from fitting._report import fit_note
 import gyrojax as gj
+from fitting._report import fit_note
 
 FS = 100.0
 LOGS = 6
