@@ -3,10 +3,12 @@ first-order Gauss-Markov rate + a rate random walk at 100 Hz, Tc = 1, 10 and 100
 three times the white noise's AVAR at its peak, G = 2 N / sqrt(Tc)), R logs each (fixed
 seeds), fitted with the default term selection.
 
-Per Tc: how often G is kept and Tc resolved, and for G, Tc and N the relative bias with its
-standard error, the relative RMSE and the coverage of the 95% intervals (a dropped G counts as
-not covered). The aims (issue 32): G kept, coverage between 90% and 99%, |bias| below one
-standard error of the estimates.
+Per Tc: how often G is kept and Tc resolved, the term sets chosen, and for G, Tc and N the
+relative bias with its standard error, the relative RMSE and the coverage of three 95%
+intervals: the selected fit's (`ci_low`/`ci_high`, a dropped G counting as not covered), the
+model-averaged one (`averaged_low`/`averaged_high`, which carries the selection's
+uncertainty) and that of the fit told the simulated terms N, G, K (`select=False`). The aims
+(issue 32): G kept, coverage between 90% and 99%, |bias| below one standard error.
 
 Usage: python benchmarks/bench_fit_markov.py [--runs 50] [--record]
 """
@@ -16,6 +18,7 @@ import datetime
 import os
 import platform
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -42,39 +45,56 @@ def main():
     lines = [f"### bench_fit_markov.py: {args.runs} logs per Tc at {FS:g} Hz, "
              f"{datetime.date.today()}, {platform.machine()}, {os.cpu_count()} cores", "",
              "| Tc [s] | G kept | Tc resolved | parameter | rel. bias (s.e.) | rel. RMSE | "
-             "95% coverage |", "|---|---|---|---|---|---|---|"]
+             "95% coverage: selected / model-averaged / terms given |",
+             "|---|---|---|---|---|---|---|"]
+    chosen = []
     t0 = time.perf_counter()
     for tc, n_samples in CASES.items():
         truth = gj.NoiseParams(N=N, G=2 * N / np.sqrt(tc), Tc=tc, K=1e-5)
         est = {t: [] for t in ("G", "Tc", "N")}
-        cover = {t: [] for t in est}
+        cover = {(kind, t): [] for kind in ("sel", "avg", "given") for t in est}
         kept = resolved = 0
+        sets = Counter()
+
+        def covered(low, high, t):
+            return float(getattr(low, t)) <= float(getattr(truth, t)) <= float(getattr(high, t))
+
         for b0 in range(0, args.runs, args.batch):
             seeds = range(10_000 * int(tc) + b0, 10_000 * int(tc) + min(b0 + args.batch,
                                                                          args.runs))
             logs = np.stack([np.asarray(gj.simulate(jax.random.key(s), truth, FS, n_samples))
                              for s in seeds], 1)
-            for fit in fitting.fit_allan(gj.allan_variance(logs, FS), throw=False):
+            allan = gj.allan_variance(logs, FS)
+            selected = fitting.fit_allan(allan, throw=False)
+            given = fitting.fit_allan(allan, terms=("N", "G", "K"), select=False, throw=False)
+            for fit, told in zip(selected, given):
+                for t in est:
+                    cover["given", t].append(not isinstance(told, str) and covered(
+                        told.ci_low, told.ci_high, t))
                 if isinstance(fit, str):
+                    sets[fit] += 1
                     for t in est:
                         est[t].append(np.nan)
-                        cover[t].append(False)
+                        cover["sel", t].append(False)
+                        cover["avg", t].append(False)
                     continue
+                sets["+".join(fit.terms)] += 1
                 kept += "G" in fit.terms
                 resolved += fit.tc_resolved
                 for t in est:
-                    v = float(getattr(truth, t))
                     est[t].append(float(getattr(fit.params, t)) if "G" in fit.terms or t == "N"
                                   else np.nan)
-                    cover[t].append(float(getattr(fit.ci_low, t)) <= v <= float(
-                        getattr(fit.ci_high, t)))
+                    cover["sel", t].append(covered(fit.ci_low, fit.ci_high, t))
+                    cover["avg", t].append(covered(fit.averaged_low, fit.averaged_high, t))
+        chosen.append(f"Tc = {tc:g} s: " + ", ".join(f"{k} x{v}" for k, v in sets.most_common()))
         for t in est:
             rel = np.asarray(est[t]) / float(getattr(truth, t)) - 1
             ok = rel[np.isfinite(rel)]
             se = ok.std(ddof=1) / np.sqrt(len(ok)) if len(ok) > 1 else np.nan
+            cov = " / ".join(f"{100 * np.mean(cover[k, t]):.0f}%" for k in ("sel", "avg", "given"))
             lines.append(f"| {tc:g} | {kept}/{args.runs} | {resolved}/{args.runs} | {t} | "
-                         f"{ok.mean():+.3f} ({se:.3f}) | {np.sqrt(np.mean(ok**2)):.3f} | "
-                         f"{100 * np.mean(cover[t]):.0f}% |")
+                         f"{ok.mean():+.3f} ({se:.3f}) | {np.sqrt(np.mean(ok**2)):.3f} | {cov} |")
+    lines += ["", "Terms kept: " + "; ".join(chosen) + "."]
     lines += ["", f"{time.perf_counter() - t0:.0f} s in all."]
     text = "\n".join(lines) + "\n"
     print(text)

@@ -423,7 +423,8 @@ class AllanFit(eqx.Module):
     - `averaged`, `averaged_low`, `averaged_high`: the model-averaged estimate over every
       candidate term set (weights exp(-BIC / 2); a term a candidate leaves out is 0 there)
       and its interval with the selection uncertainty included (Buckland et al. 1997); f0 as
-      in `params`. Use it where a term is near the edge of detection.
+      in `params`; Tc averaged over the candidates with G. Use it where a term is near the
+      edge of detection, or where the selection hesitates between terms.
     - `terms`: the kept terms; `f0_resolved`: whether f0 was fitted; `tc_resolved`: whether
       the Gauss-Markov correlation time lies inside the taus (else G and Tc trade off along
       a random walk's or a white noise's line, and only their product is told).
@@ -1051,12 +1052,14 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
             tau[0] <= float(est.Tc) <= tau[-1] and np.isfinite(hi[_TC]) and np.isfinite(lo[_TC]))
         upper = _upper_bounds(theta[c], mask, requested, y[c], w_gls[c], d, chi2[c], dof, z,
                               start[c], high)
-        avg, avg_low, avg_high = _model_average(
+        averaged, tc_averaged = _model_average(
             theta_all[c], chi2_all[c], ok_all[c], jac_all[c], all_masks_np, feasible, k_free,
             penalty, n_tau, z)
+        if tc_averaged is None:  # no candidate with G carries weight: Tc as in params
+            tc_averaged = (est.Tc, low.Tc, high.Tc)
         avg, avg_low, avg_high = (NoiseParams(**dict(zip(TERMS, v)), f0=float(f), Tc=float(t))
-                                  for v, f, t in ((avg, est.f0, est.Tc), (avg_low, low.f0, low.Tc),
-                                                  (avg_high, high.f0, high.Tc)))
+                                  for v, f, t in zip(averaged, (est.f0, low.f0, high.f0),
+                                                     tc_averaged))
         log_miss = np.abs(np.asarray(_log_avar(jnp.asarray(theta[c]), m_j, d))[:n_tau]
                           - np.log(avar[c]))
         med, worst = float(np.median(log_miss)), float(np.max(log_miss))
@@ -1089,13 +1092,16 @@ def _model_average(theta, chi2, ok, jac, masks, feasible, k_free, penalty, n_tau
     posterior probability): the averaged coefficients (a term a candidate leaves out counts as
     0 there) and an interval from Buckland et al. (1997)'s unconditional standard error
     sum_m w_m sqrt(Var_m + (v_m - v_avg)^2), which carries the selection uncertainty the
-    selected model's interval leaves out. Linear scale, clipped at 0."""
+    selected model's interval leaves out. Linear scale, clipped at 0. The Gauss-Markov
+    correlation time, which only candidates with G have, is averaged over those (their
+    weights renormalised): the last of the returned (mean, low, high) triples, None where
+    no candidate with G carries weight."""
     nc = len(k_free)
     pick, c2_best = _better_feasible_start(chi2, ok, feasible)
     bic = c2_best + k_free * penalty
     w = np.where(np.isfinite(bic), np.exp(-0.5 * (bic - np.min(bic))), 0.0)
     w = w / w.sum()
-    idx = list(_TERM_IDX)
+    idx = [*_TERM_IDX, _TC]
     vals, var = np.zeros((nc, len(idx))), np.zeros((nc, len(idx)))
     for m in np.flatnonzero(w > 1e-8):
         j = pick[m]
@@ -1104,9 +1110,17 @@ def _model_average(theta, chi2, ok, jac, masks, feasible, k_free, penalty, n_tau
         var_ln[active] = np.diagonal(_param_cov(jac[j], active, c2_best[m], n_tau)[0])
         v = np.where(active[idx], np.exp(theta[j][idx]), 0.0)
         vals[m], var[m] = v, v**2 * var_ln[idx]
-    mean = w @ vals
-    se = w @ np.sqrt(var + (vals - mean) ** 2)
-    return mean, np.maximum(mean - z * se, 0.0), mean + z * se
+
+    def buckland(w, vals, var):
+        mean = w @ vals
+        se = w @ np.sqrt(var + (vals - mean) ** 2)
+        return mean, np.maximum(mean - z * se, 0.0), mean + z * se
+
+    terms = buckland(w, vals[:, :-1], var[:, :-1])
+    w_tc = np.where(masks[pick][:, _TC] > 0.5, w, 0.0)
+    if w_tc.sum() <= 1e-8:
+        return terms, None
+    return terms, buckland(w_tc / w_tc.sum(), vals[:, -1], var[:, -1])
 
 
 def _param_cov(jac, active, chi2, n_tau):
@@ -1243,6 +1257,35 @@ def filtered_prefix(allan: AllanVariance) -> int:
     return int(steep[0])
 
 
+def _without_vanished(fit, allan, channel, terms, fs, d, confidence, criterion, fit_f0):
+    """A fit told its terms whose every solve failed, redone by selecting among subsets of
+    those terms. A told term the data do not support at all (a random walk that never rises
+    above the other terms within the log) drifts towards 0 along a flat direction, and its
+    solve is stopped unconverged (`_continue_passes`): the smaller model stands for it, and
+    told the terms there was none. The status names the terms left out; `upper` bounds them."""
+    if not (isinstance(fit, FitError) and "no candidate model converged" in str(fit)
+            and len(terms) > 1):
+        return fit
+    one = allan.channel(channel) if np.ndim(allan.avar) == 2 else allan
+    try:
+        redo = _fit_all(one, _candidate_masks(terms, fit_f0), fs, d, confidence, criterion)[0]
+    except FitError:
+        return fit
+    if not isinstance(redo, AllanFit):
+        return fit
+    left = [t for t in terms if t not in redo.terms]
+    if not left:
+        return redo
+    note = (f"told {', '.join(terms)}: the data do not support {', '.join(left)} (its fit "
+            "drifted to 0), so the terms were selected among those told; `upper` bounds it")
+    rest = redo.status[len("success"):].strip().removeprefix("(").removesuffix(")")
+    if redo.status.startswith("success"):
+        status = f"success ({note}{'; ' + rest if rest else ''})"
+    else:
+        status = f"{redo.status} ({note})"
+    return dataclasses.replace(redo, status=status)
+
+
 def fit_allan(
     allan: AllanVariance,
     terms=("Q", "N", "B", "K", "R", "G"),
@@ -1262,7 +1305,9 @@ def fit_allan(
 
     - `allan`: an `AllanVariance` (one or several channels).
     - `terms`: the candidate terms. With `select=True` (default) every subset is fitted and the
-      one with the lowest BIC kept; with `select=False` exactly these terms are fitted.
+      one with the lowest BIC kept; with `select=False` exactly these terms are fitted (where
+      the data do not support one of them at all, its fit drifting to 0, the fit selects
+      among the told terms instead of failing and its status names the term left out).
     - `fs`: sample rate [Hz] of the discrete-time model; default `allan.fs`.
     - `criterion`: the information criterion of the term selection, `"bic"` (penalty ln n_tau
       per parameter) or `"aic"` (2 per parameter: keeps weakly supported terms more often).
@@ -1323,6 +1368,9 @@ def fit_allan(
         fits = _fit_all(allan, masks, fs, d, confidence, criterion)
     except FitError as e:
         fits = [e] * allan.n_channels
+    if not select:
+        fits = [_without_vanished(fit, allan, i, terms, fs, d, confidence, criterion, fit_f0)
+                for i, fit in enumerate(fits)]
     for i, fit in enumerate(fits):
         if skip and isinstance(fit, AllanFit):
             note = f"{skip} short taus below {float(allan.tau[0]):g} s excluded: {why}"

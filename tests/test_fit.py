@@ -209,6 +209,18 @@ def test_datasheet_and_kalibr_views(arw_rrw_log):
     assert js["N"]["unit"] == "deg/s/sqrt(Hz)" and js["K"]["unit"] == "deg/s/sqrt(s)"
 
 
+def test_a_told_term_the_data_do_not_support_is_left_out_and_said_so():
+    """Told N and K on white noise: K's fit drifts to 0 and its solve never settles. The fit
+    selects among the told terms instead of failing, names K in its status and bounds it."""
+    truth = gj.NoiseParams(N=0.02)
+    x = np.asarray(gj.simulate(jax.random.key(11), truth, FS, 1 << 18))
+    fit = fitting.fit_allan(gj.allan_variance(x, FS), terms=("N", "K"), select=False)
+    assert fit.terms == ("N",)
+    assert "the data do not support K" in fit.status
+    assert 0 < float(fit.upper.K) < np.inf
+    assert float(fit.ci_low.N) <= 0.02 <= float(fit.ci_high.N)
+
+
 def test_bad_input():
     av = gj.allan_variance(np.random.default_rng(0).standard_normal(1000), FS)
     with pytest.raises(ValueError, match="`terms`"):

@@ -29,13 +29,16 @@ def test_gauss_markov_is_kept_and_covered(tc, n_samples):
     logs = np.stack([np.asarray(gj.simulate(jax.random.key(100 + i), truth, FS, n_samples))
                      for i in range(LOGS)], 1)
     fits = fitting.fit_allan(gj.allan_variance(logs, FS))
-    covered = {"G": 0, "Tc": 0, "N": 0}
+    covered = {"G": 0, "Tc": 0, "N": 0, "averaged G": 0, "averaged Tc": 0}
     for fit in fits:
         assert "G" in fit.terms and "N" in fit.terms, fit.terms
         assert fit.tc_resolved
-        for t in covered:
-            covered[t] += float(getattr(fit.ci_low, t)) <= float(getattr(truth, t)) <= float(
-                getattr(fit.ci_high, t))
+        for t in ("G", "Tc", "N"):
+            v = float(getattr(truth, t))
+            covered[t] += float(getattr(fit.ci_low, t)) <= v <= float(getattr(fit.ci_high, t))
+            if t != "N":  # Tc averaged over the candidates with G, not taken from the pick
+                covered["averaged " + t] += (float(getattr(fit.averaged_low, t)) <= v
+                                             <= float(getattr(fit.averaged_high, t)))
         assert fit.to_json("deg/s")["Tc"]["unit"] == "s"
     assert all(v >= 4 for v in covered.values()), covered
 
@@ -47,4 +50,6 @@ def test_a_gauss_markov_beyond_the_taus_is_said_so():
     x = np.asarray(gj.simulate(jax.random.key(5), truth, FS, 1 << 18))
     fit = fitting.fit_allan(gj.allan_variance(x, FS), terms=("N", "G"), select=False)
     assert not fit.tc_resolved
+    # one candidate: the averaged Tc is the fit's own
+    assert float(fit.averaged.Tc) == pytest.approx(float(fit.params.Tc), rel=1e-12)
     assert "outside the taus" in fit_note(fit, "deg/s")
