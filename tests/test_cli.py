@@ -15,7 +15,7 @@ ENV = {**os.environ, "PYTHONWARNINGS": "ignore", "MPLBACKEND": "Agg"}
 
 
 def run(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "gyrojax._cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "gyrojax.cli", *args], capture_output=True,
                           text=True, env=ENV, cwd=cwd)
 
 
@@ -24,7 +24,7 @@ def run_here(capsys, *args):
     messages and files without a Python start-up per case (3-4 s each; the start-up, a real
     process's error exit and the longer commands are tested by `run`). argparse's usage
     errors exit through SystemExit."""
-    from gyrojax._cli import main
+    from gyrojax.cli import main
 
     capsys.readouterr()
     try:
@@ -138,7 +138,8 @@ def test_with_time_only_the_columns_used_are_read_and_a_second_clock_is_no_gyro(
     """--time reads the time and the picked columns: a NaN in another column (a temperature
     sensor that dropped out) does not stop it, as it would not without --time. A second
     column of timestamps is refused as a channel, --time or not."""
-    from gyrojax._cli import _check_at_rest, main
+    from gyrojax.cli import main
+    from gyrojax.cli._filter_inputs import _check_at_rest
 
     n = 3000
     t = np.arange(n) / 100.0
@@ -190,7 +191,7 @@ def test_header_units_and_a_nanosecond_time_column_are_read(tmp_path, capsys):
     left out where the others are rates by their headers, refused where not; bare names select
     columns; epoch nanoseconds are read exactly (as float64 they would jitter by ~100 ns)."""
     import gyrojax as gj
-    from gyrojax._cli import main
+    from gyrojax.cli import main
 
     log, out = tmp_path / "imu.csv", tmp_path / "a.json"
     x = _euroc_log(log)
@@ -260,7 +261,7 @@ def test_an_ardupilot_imu_export_is_read_as_one_imu(tmp_path, capsys):
     IMU field is left out by name (T is its temperature there); the gyros are rad/s and
     TimeUS microseconds; rows of several interleaved IMU instances are refused, naming them,
     with or without --columns."""
-    from gyrojax._cli import main
+    from gyrojax.cli import main
 
     n = 3000
     header = ("timestamp,TimeUS,I,GyrX,GyrY,GyrZ,AccX,AccY,AccZ,EG,EA,T,GH,AH,GHz,AHz")
@@ -301,7 +302,7 @@ def test_common_log_conventions(tmp_path, capsys):
     """What PX4, ArduPilot and ROS logs say by their column names alone: rad/s for PX4's
     `gyro_rad[i]` and ROS's `angular_velocity`, us for ArduPilot's `TimeUS`; accelerometer,
     counter and constant columns are not taken for gyros unnoticed."""
-    from gyrojax._cli import main
+    from gyrojax.cli import main
 
     n = 3000
     x = np.random.default_rng(4).normal(0.0, 0.003, (n, 3))
@@ -366,7 +367,7 @@ def test_common_log_conventions(tmp_path, capsys):
 
 
 def test_outputs_named_for_the_wrong_kind_are_refused(tmp_path, capsys):
-    from gyrojax._cli import main
+    from gyrojax.cli import main
 
     log = tmp_path / "log.csv"
     np.savetxt(log, np.random.default_rng(0).normal(size=(3000, 2)), delimiter=",",
@@ -395,7 +396,7 @@ def test_outputs_named_for_the_wrong_kind_are_refused(tmp_path, capsys):
 
 
 def test_channel_names_become_safe_file_names():
-    from gyrojax._cli import _file_parts
+    from gyrojax.cli._output import _file_parts
 
     assert _file_parts(["gx [deg/s]", "gx (rad/s)", "a b/c", "#"]) == ["gx_0", "gx_1", "a_b_c",
                                                                       "channel"]
@@ -437,7 +438,7 @@ def test_channel_names_become_safe_file_names():
 def test_bad_timestamp_options(tmp_path, capsys, args, message):
     """In process (the messages; start-up is tested above): exit 2, the option named, nothing
     written."""
-    from gyrojax._cli import main
+    from gyrojax.cli import main
 
     log = tmp_path / "log.csv"
     np.savetxt(log, np.column_stack([np.arange(50) / 100.0, np.ones((50, 2))]), delimiter=",",
@@ -457,7 +458,7 @@ def test_bad_timestamp_options(tmp_path, capsys, args, message):
 def test_allan_says_how_it_took_the_taus_and_checks_options_first(tmp_path, capsys):
     """--taus are whole cluster sizes: a tau moved, merged or repeated is said; a --confidence
     given in percent and a --sizes of 0 are refused by option name before any work."""
-    from gyrojax._cli import main
+    from gyrojax.cli import main
 
     path = tmp_path / "log.npy"
     np.save(path, np.random.default_rng(4).standard_normal((4000, 1)))
@@ -504,8 +505,8 @@ def test_allan_on_npy_and_out_of_core(tmp_path, capsys):
 def test_large_npy_logs_are_read_out_of_core(tmp_path, monkeypatch):
     """Above _IN_MEMORY_BYTES a .npy goes through the out-of-core reader (a 10^9-sample log
     held in memory as float64, a few copies of it, would not fit), with the same result."""
-    from gyrojax import _cli
     from gyrojax._allan import allan_variance
+    from gyrojax.cli import _logs as _cli
 
     x = np.random.default_rng(2).standard_normal((150_000, 3)).astype(np.float32)
     path = tmp_path / "log.npy"
@@ -537,7 +538,7 @@ def test_compiled_programs_are_kept_between_runs(tmp_path):
     for name, where in (("a", cache), ("b", cache), ("c", tmp_path / "off")):
         out = tmp_path / f"{name}.json"
         setting = "off" if name == "c" else str(where)
-        res = subprocess.run([sys.executable, "-m", "gyrojax._cli", "allan", str(path), "--rate",
+        res = subprocess.run([sys.executable, "-m", "gyrojax.cli", "allan", str(path), "--rate",
                               "100", "--json", str(out)], capture_output=True, text=True,
                              env={**env, "GYROJAX_CACHE_DIR": setting})
         assert res.returncode == 0, res.stderr
@@ -640,7 +641,8 @@ def test_fit_writes_json_plots_and_kalibr(tmp_path):
 def test_files_of_one_name_get_outputs_of_their_own(tmp_path, capsys):
     """Plots and Kalibr files are named after each file's stem: where stems collide the
     folders, then the extension, tell them apart, and the same file twice is refused."""
-    from gyrojax._cli import _output_stems, main
+    from gyrojax.cli import main
+    from gyrojax.cli._output import _output_stems
 
     a, b = tmp_path / "d1" / "imu.csv", tmp_path / "d2" / "imu.csv"
     assert _output_stems([a, b, tmp_path / "x.csv"]) == ["d1_imu", "d2_imu", "x"]
@@ -669,7 +671,7 @@ def test_files_of_one_name_get_outputs_of_their_own(tmp_path, capsys):
 def test_fit_checks_every_files_columns_before_the_first_fit(tmp_path, capsys):
     """A batch stops at once, naming the file, when a later file lacks a picked column, not
     after the earlier files' Allan variances and fits."""
-    from gyrojax._cli import main
+    from gyrojax.cli import main
 
     first, second = tmp_path / "a.csv", tmp_path / "b.csv"
     np.savetxt(first, np.random.default_rng(7).standard_normal((4096, 2)), delimiter=",",
@@ -749,7 +751,7 @@ def test_fuse_says_when_params_look_like_another_sensor_or_rate(tmp_path, capsys
     """A fit whose N is 10x the log's noise, or that was made at another rate, gets a note
     (the filter would weigh the gyros wrongly, silently); a fitted channel that is another
     gyro's in the log (the fit's g1 given as --truth) is refused, not matched by position."""
-    from gyrojax._cli import main
+    from gyrojax.cli import main
 
     log, fit_json, *_ = _rate_table_files(tmp_path, 12.0, 200.0)
     doc = json.loads(fit_json.read_text())
@@ -775,7 +777,7 @@ def test_fuse_and_tune_score_a_log_that_starts_moving_with_rest_0(tmp_path, caps
     to the filter. With the at-rest prior instead, the filter took the table's 30 deg/s at the
     first sample for a common bias and kept it (RMSE 30 deg/s); now it carries the gyros'
     offsets as the average does (0.35 and -0.21 deg/s here: the average's error is 0.07)."""
-    from gyrojax._cli import main
+    from gyrojax.cli import main
 
     log, fit_json, *_ = _rate_table_files(tmp_path, 12.0, 200.0)
     moving = tmp_path / "moving.csv"
@@ -837,7 +839,7 @@ def test_fuse_rest_without_truth_is_a_zero_rate_update(tmp_path, capsys):
     0 there), and fused.json says so. A log that moves during the declared rest earns a note:
     over the paper profile's first second the average varies far beyond the white noise."""
     import gyrojax as gj
-    from gyrojax._cli import main
+    from gyrojax.cli import main
 
     log, fit_json, z, truth, params = _rate_table_files(tmp_path, 6.0, 200.0)
     static = tmp_path / "static.csv"
@@ -868,7 +870,7 @@ def test_fuse_rest_is_counted_from_the_file_start_when_gaps_cut_the_log(tmp_path
     first S s of the file. A rest that ends before that part is refused (read from the part's
     own start it would pin a moving log); one that reaches into it covers what is left, with
     a note. Log: at rest for 3 s, a 0.5 s gap at 1 s, then 5 deg/s from 3 s on."""
-    from gyrojax._cli import main
+    from gyrojax.cli import main
 
     log, fit_json, z, truth, params = _rate_table_files(tmp_path, 6.0, 200.0)
     n = 1200
@@ -918,7 +920,7 @@ def test_a_truth_that_moves_during_the_rest_period_is_refused(tmp_path, capsys, 
     (the public rate_table starts moving at once unless given `rest`) would score every
     baseline against a wrong offset. The truth is given by its 0-based index here."""
     import gyrojax as gj
-    from gyrojax._cli import main
+    from gyrojax.cli import main
 
     log, fit_json, z, truth, params = _rate_table_files(tmp_path, 6.0, 200.0)
     moving = gj.rate_table("paper", 200.0, 6.0).rate
@@ -933,7 +935,7 @@ def test_a_truth_that_moves_during_the_rest_period_is_refused(tmp_path, capsys, 
 
 
 def test_fuse_says_when_a_static_log_leaves_q_omega_at_its_floor(tmp_path, capsys):
-    from gyrojax._cli import main
+    from gyrojax.cli import main
 
     log, fit_json, z, truth, params = _rate_table_files(tmp_path, 6.0, 200.0)
     static = tmp_path / "static.csv"  # constant: its increments have less than the white part
@@ -1263,8 +1265,9 @@ def test_outputs_through_a_link_or_into_a_fifo_keep_what_the_path_is(tmp_path):
     into, not replaced by a regular file; a folder that cannot be written is refused first."""
     import threading
 
-    from gyrojax._cli import _check_outputs, _fit
     from gyrojax._io import atomic_write, outputs_together
+    from gyrojax.cli._output import _check_outputs
+    from gyrojax.cli.fit import run as _fit
 
     (tmp_path / "real").mkdir()
     target, link = tmp_path / "real" / "t.json", tmp_path / "link.json"
@@ -1310,7 +1313,7 @@ def test_a_failed_plot_leaves_no_json_and_the_plot_format_follows_its_name(tmp_p
 
 
 def test_fit_channels_are_matched_to_the_gyro_columns_by_name(tmp_path, capsys):
-    from gyrojax._cli import _params_from_fit_json
+    from gyrojax.cli._filter_inputs import _params_from_fit_json
 
     chans = [{"name": g, "params": {"N": {"value": n, "kept": True},
                                     "K": {"value": 10 * n, "kept": True}}}

@@ -80,7 +80,7 @@ def test_header_units(name, bare, read):
 
 
 def test_the_cli_help_lists_every_rate_unit():
-    from gyrojax._cli import _UNITS_HELP
+    from gyrojax.cli._options import _UNITS_HELP
 
     assert all(u in _UNITS_HELP for u in units.RATE_UNITS)
 

@@ -1,0 +1,208 @@
+"""Reading a rate log for a command: the columns picked, the timestamps turned into a sample
+clock (gaps, jitter; `gyrojax.sample_clock`), and the Allan variance of a log in memory or,
+above `_IN_MEMORY_BYTES` or with --chunk-size, out of core from a .npy file. The formats
+themselves are read by `gyrojax._io`."""
+
+import math
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from ._columns import (
+    _check_plausible_rate,
+    _column_roles,
+    _header_units,
+    _note_default_units,
+    _one_instance,
+    _refuse_time_column,
+)
+from ._progress import _note, _Percent
+
+# A .npy log larger than this as float64 is read out of core (the in-memory path holds a few
+# copies of it); --chunk-size asks for that at any size.
+_IN_MEMORY_BYTES = 1 << 30
+
+
+def _npy_shape(path) -> tuple | None:
+    """The shape of a .npy file from its header, None where it cannot be read (the reader
+    that follows reports why)."""
+    try:
+        return np.load(path, mmap_mode="r", allow_pickle=False).shape
+    except (ValueError, OSError):
+        return None
+
+
+_JITTER_NOTE = 0.05  # rms interval jitter, as a fraction of 1/rate, that earns a note
+
+
+class _Log(NamedTuple):
+    """A log as the commands read it (`_load_timed`)."""
+
+    data: np.ndarray  # (T, C) channels [rate unit]
+    names: list
+    truth: np.ndarray | None  # the --truth column, or None
+    rate: float  # [Hz]
+    clock: dict | None  # the --time record (a SampleClock as JSON, the rows used), or None
+    mask: np.ndarray | None  # samples present, with --gaps fill; else None
+    first_row: int  # the file's 0-based data row of data[0]
+    truth_name: str | None = None  # the --truth column's name (the option may be an index)
+
+
+def _load_timed(path, rate, columns, args, say, truth=None) -> _Log:
+    """A log's channels (`columns`; never the --time or the `truth` column), their names, the
+    `truth` column and the rate; only the columns used are read and checked.
+
+    With --time the rate comes from the timestamps (checked against --rate where both are
+    given), and a gap stops with an error, or with --gaps longest cuts the log to its longest
+    stretch without one: a cumsum-based Allan variance, or a filter stepping at a fixed rate,
+    would take the samples on either side of a gap for neighbours. With --gaps fill (`fuse`)
+    the gaps are filled with masked samples (`_filled`)."""
+    from .._clock import TIME_UNITS, sample_clock
+    from .._io import exact_integer_column, read_columns
+    from ..units import ardupilot_field
+
+    timed = getattr(args, "time", None) is not None
+    roles = {}
+
+    instance = []  # ArduPilot's IMU instance column, read to check the rows are one IMU's
+
+    def pick(names):
+        roles.update(_column_roles(path, names, columns, args, truth))
+        _header_units(path, names, roles, args)
+        if ardupilot_field("I", names) and "I" in names:
+            instance.append(names.index("I"))
+        return [roles[r] for r in ("time", "truth") if r in roles] + roles["channels"] + instance
+
+    full, picked = read_columns(path, pick)
+    if instance:
+        _one_instance(path, full[:, -1])
+        full, picked = full[:, :-1], picked[:-1]
+    _note_default_units(args)
+    n_aux = len(roles) - 1  # time and truth lead, in that order
+    data, names = full[:, n_aux:], picked[n_aux:]
+    if columns is None:
+        _refuse_time_column(path, data, names)
+    truth_values = full[:, n_aux - 1] if truth is not None else None
+    truth_name = picked[n_aux - 1] if truth is not None else None
+    if not timed:
+        return _Log(np.ascontiguousarray(data), names, truth_values, rate, None, None, 0,
+                    truth_name)
+    time_name = picked[0]
+    stamps = exact_integer_column(path, roles["time"], full[:, 0])
+    clock = sample_clock(stamps, rate, time_unit=args.time_unit,
+                         name=f"{path}: --time column {time_name!r}")
+    if rate is None:
+        _check_plausible_rate(path, time_name, clock.rate, args.time_unit,
+                              args.time_unit_source,
+                              bool(np.all(np.asarray(stamps) == np.round(stamps))), args)
+    rate = clock.rate
+    if clock.jitter * rate > _JITTER_NOTE:
+        _note(args, f"{path}: the sample intervals jitter by {100 * clock.jitter * rate:.0f}% "
+                    "of 1/rate (rms); if the samples themselves are that uneven, not only their "
+                    "stamps, the shortest taus of the Allan variance are not reliable")
+    start_s = lambda row: float(stamps[row] - stamps[0]) * TIME_UNITS[args.time_unit]  # noqa: E731
+    record = {**clock.to_json(), "time_column": time_name}
+    lo, hi = 0, full.shape[0]
+    if clock.gap_rows:
+        a, b = clock.longest()
+        where = (f"the first {clock.gap_seconds[0]:.3g} s long, before data row "
+                 f"{clock.gap_rows[0] + 1}")
+        if args.gaps == "fill":
+            if truth is not None:
+                raise ValueError(f"{path}: --gaps fill does not go with --truth: the "
+                                 "rate-table scores need every sample (--gaps longest)")
+            return _filled(data, names, clock, say, path,
+                           {**record, "rows_used": [0, hi], "start_s": 0.0}, where)
+        if args.gaps == "error":
+            raise ValueError(
+                f"{path}: {len(clock.gap_rows)} gap(s) in the timestamps ({where}); the "
+                f"samples on either side of a gap are not {1 / rate:.3g} s apart. --gaps "
+                f"longest analyses the longest stretch without one: data rows {a + 1}-{b}, "
+                f"{(b - a) / rate:.6g} s")
+        lo, hi = a, b
+        say(f"{path}: {clock.describe()} ({where}); using data rows {lo + 1}-{hi}, "
+            f"{(hi - lo) / rate:.6g} s, the longest stretch without a gap")
+    else:
+        say(f"{path}: {clock.describe()}")
+    record.update(rows_used=[lo, hi], start_s=float(start_s(lo)))
+    return _Log(np.ascontiguousarray(data[lo:hi]), names,
+                None if truth_values is None else truth_values[lo:hi], rate, record, None, lo,
+                truth_name)
+
+
+def _filled(data, names, clock, say, path, record, where):
+    """`data` placed on a uniform grid at `clock.rate`, each gap's missing samples zeros
+    under a False mask (the filter predicts through them): each interval that is not a gap
+    is one step, a gap as many as it spans."""
+    steps = np.ones(data.shape[0] - 1, np.int64)
+    steps[np.asarray(clock.gap_rows) - 1] = [max(round(g * clock.rate), 2)
+                                             for g in clock.gap_seconds]
+    slots = np.concatenate([[0], np.cumsum(steps)])
+    filled = np.zeros((slots[-1] + 1, data.shape[1]))
+    filled[slots] = data
+    mask = np.zeros(filled.shape, bool)
+    mask[slots] = True
+    added = filled.shape[0] - data.shape[0]
+    say(f"{path}: {clock.describe()} ({where}); {added:,} masked sample(s) fill the gaps")
+    return _Log(filled, names, None, clock.rate, {**record, "filled_samples": added}, mask, 0)
+
+
+def _log_allan(path, rate, columns, taus, confidence, chunk_size, say, quiet=False,
+               args=None):
+    """The Allan variance of a rate log file and its channel names. A .npy is read out of
+    core with `chunk_size`, or when it is larger than _IN_MEMORY_BYTES as float64 (with the
+    fraction done shown as it goes). Also returns the --time record (`_load_timed`), or
+    None."""
+    from .._allan import allan_variance
+    from .._allan_stream import DEFAULT_CHUNK, check_chunk_size
+    from .._io import _parse_columns, column_names
+
+    shape = _npy_shape(path) if str(path).lower().endswith(".npy") else None
+    if chunk_size is not None and shape is None:
+        raise ValueError(f"{path}: --chunk-size (out of core) needs a readable .npy file")
+    if chunk_size is not None:
+        check_chunk_size(chunk_size, "--chunk-size")
+    out_of_core = shape is not None and len(shape) in (1, 2) and (
+        chunk_size is not None or 8 * math.prod(shape) > _IN_MEMORY_BYTES)
+    if out_of_core and getattr(args, "time", None) is not None:
+        raise ValueError(f"{path}: --time reads the whole log into memory, and this one is read "
+                         "out of core; give --rate and leave out --time")
+    if out_of_core:
+        _note_default_units(args)
+        names = column_names(path)
+        cols = _parse_columns(columns, names, str(path))
+        say(f"{Path(path).name}: {shape[0]:,} samples x {len(cols)} channel(s), read out of "
+            f"core in chunks of {chunk_size or DEFAULT_CHUNK:,} samples")
+        allan = allan_variance(str(path), rate, taus, confidence=confidence,
+                               chunk_size=chunk_size, columns=None if columns is None else cols,
+                               progress=_Percent("Allan variance, out of core", quiet))
+        return allan, [names[c] for c in cols], None
+    log = _load_timed(path, rate, columns, args, say)
+    say(f"{Path(path).name}: {log.data.shape[0]:,} samples x {log.data.shape[1]} channel(s) "
+        f"{log.names}")
+    return allan_variance(log.data, log.rate, taus, confidence=confidence), log.names, log.clock
+
+
+def _constant_channels(allan) -> list[int]:
+    """The channels whose Allan variance is 0 at every tau: constant columns."""
+    avar = np.asarray(allan.avar).reshape(len(allan.tau), -1)
+    return np.flatnonzero(np.all(avar == 0, axis=0)).tolist()
+
+
+_MIN_FILTER_SAMPLES = 10  # below this the data say nothing of q_omega, nor of the filter
+
+
+def _enough_samples(path, data):
+    if data.shape[0] < _MIN_FILTER_SAMPLES:
+        raise ValueError(f"{path}: {data.shape[0]} sample(s); the filter needs at least "
+                         f"{_MIN_FILTER_SAMPLES}")
+
+
+def _read_gyro_log(path, columns, truth, args, say) -> _Log:
+    """The gyro columns of a log (`_load_timed`), with `truth` (a column) that column, which
+    is never taken as a gyro; at least _MIN_FILTER_SAMPLES of them."""
+    log = _load_timed(path, args.rate, columns, args, say, truth)
+    _enough_samples(path, log.data)
+    return log
+

@@ -1,0 +1,125 @@
+"""`gyrojax fit`: the Allan deviation and noise-model fit of each channel of one or more logs,
+as JSON, plots and Kalibr IMU YAML files."""
+
+import sys
+from pathlib import Path
+
+from ._columns import _batch_units
+from ._logs import _constant_channels, _log_allan
+from ._options import _UNITS_HELP, _number, _timing_options
+from ._output import _file_parts, _output_stems, _save_figure
+from ._progress import _Bar, _note
+
+_MIN_FIT_SAMPLES = 100
+
+
+def run(args) -> int:
+    from fitting import fit_allan
+    from fitting._report import fit_note, kalibr_values, kalibr_yaml
+
+    from .._io import atomic_write, json_number, write_json
+    from .._noise import TERMS
+    from .._plot import plot_allan
+
+    if args.plot_units is not None and args.plot is None:
+        raise ValueError("--plot-units sets the unit of the plots; give --plot too")
+    plot_units = args.plot_units or "deg/h"
+    terms = tuple(t.strip() for t in args.terms.split(","))
+    if not terms or any(t not in TERMS for t in terms):  # before the first file's Allan variance
+        raise ValueError(f"--terms must be comma-separated names from {','.join(TERMS)}, got "
+                         f"{args.terms!r}")
+    _batch_units(args)  # every file's columns and units, before the first file's minutes
+    stems = _output_stems(args.files)
+    if (args.plot or args.kalibr) and stems != [Path(f).stem for f in args.files]:
+        _note(args, "files share a name; their plots and Kalibr files are named "
+              + ", ".join(f"{f} -> {st}" for f, st in zip(args.files, stems)
+                          if Path(f).stem != st))
+    # per file: reading (and its timestamps), the Allan deviation, the fit
+    bar = _Bar((3 + (args.time is not None)) * len(args.files), args.quiet)
+    channels, kalibr_files, failures = [], {}, 0
+    for path, stem in zip(args.files, stems):
+        allan, names, clock = _log_allan(path, args.rate, args.columns, "log", 0.683,
+                                         args.chunk_size, bar.step, args.quiet, args)
+        rate = allan.fs
+        if allan.n_samples < _MIN_FIT_SAMPLES:
+            raise ValueError(f"{path}: {allan.n_samples} samples are too few to fit a noise "
+                             f"model (at least {_MIN_FIT_SAMPLES}; a useful fit takes thousands)")
+        for i in _constant_channels(allan):
+            raise ValueError(f"{path}: column {names[i]!r} is constant: it has no noise to fit; "
+                             "leave it out with --columns")
+        bar.step(f"{Path(path).name}: Allan deviation, {len(allan.tau)} taus")
+        try:
+            fits = fit_allan(allan, terms=terms, select=not args.no_select, throw=False)
+        except ValueError as e:  # e.g. a constant channel: an AVAR of zeros
+            raise ValueError(f"{path}: {e}") from None
+        fits = fits if isinstance(fits, list) else [fits]
+        bar.step(f"{Path(path).name}: fitted {len(fits)} channel(s)")
+        axes, notes, models = {}, [], []
+        for name, fit in zip(names, fits):
+            entry = {"name": name, "file": str(path), "fs": rate}
+            if clock is not None:
+                entry["clock"] = clock
+            if isinstance(fit, str):
+                failures += 1
+                print(f"gyrojax: {path} column {name!r}: fit failed: {fit}", file=sys.stderr)
+                entry.update(status=f"failed: {fit}", terms=[], params=None)
+                notes.append(f"fit failed: {fit}")
+                models.append(None)
+            else:
+                entry.update(status=fit.status, terms=list(fit.terms),
+                             params=fit.to_json(args.units),
+                             datasheet={k: {"value": json_number(v[0]), "low": json_number(v[1]),
+                                            "high": json_number(v[2]), "unit": v[3]}
+                                        for k, v in fit.to_datasheet(args.units).items()},
+                             chi2=fit.chi2, dof=fit.dof, confidence=fit.confidence,
+                             quality=fit.quality())
+                axes[name] = kalibr_values(fit, args.units)
+                entry["kalibr"] = axes[name]
+                notes.append(fit_note(fit, args.units))
+                models.append(fit.params)
+            channels.append(entry)
+        if args.plot:
+            for i, (name, part) in enumerate(zip(names, _file_parts(names))):
+                fig = plot_allan(allan.channel(i), models[i], unit=args.units,
+                                 display_unit=plot_units, names=[f"{stem}: {name}"],
+                                 model_fs=rate, notes=[notes[i]], model_label="fitted model")
+                _save_figure(fig, Path(args.plot) / f"{stem}_{part}.png")
+        if args.kalibr and axes:
+            text = kalibr_yaml(str(path), axes, rate)
+            target = Path(args.kalibr) / f"{stem}.imu.yaml"
+            atomic_write(target, lambda tmp, text=text: Path(tmp).write_text(text))
+            kalibr_files[str(path)] = str(target)
+    rates = {c["fs"] for c in channels}  # one per file with --time: then per channel only
+    write_json(args.json, {"unit": args.units, "fs": rates.pop() if len(rates) == 1 else None,
+                           "channels": channels,
+                           "kalibr_files": kalibr_files})
+    if not args.quiet:
+        for c in channels:
+            kept = "+".join(c["terms"]) or "-"
+            print(f"{c['file']} {c['name']}: {kept} ({c['status']})", file=sys.stderr)
+        print(f"wrote {args.json}", file=sys.stderr)
+    return 1 if failures else 0
+
+
+def add_parser(sub) -> None:
+    """The `gyrojax fit` subcommand and its options."""
+    fit = sub.add_parser("fit", help="Allan deviation and noise-model fit of rate logs")
+    fit.add_argument("files", nargs="+", help="CSV or .npy logs, one column per gyro axis")
+    fit.add_argument("--rate", type=_number, help="sample rate in Hz (or --time)")
+    _timing_options(fit)
+    fit.add_argument("--units", help=_UNITS_HELP)
+    fit.add_argument("--columns", help="comma-separated column names or 0-based indices")
+    fit.add_argument("--json", required=True, help="output JSON with every channel's fit")
+    fit.add_argument("--plot", help="folder for one PNG per channel")
+    fit.add_argument("--plot-units", help="y-axis unit of the plots (default deg/h)")
+    fit.add_argument("--kalibr", help="folder for one Kalibr <stem>.imu.yaml per file")
+    fit.add_argument("--terms", default="Q,N,B,K,R,G",
+                     help="candidate terms (default Q,N,B,K,R,G; G: a Gauss-Markov rate with "
+                     "its correlation time Tc)")
+    fit.add_argument("--no-select", action="store_true",
+                     help="fit exactly --terms instead of selecting the supported ones")
+    fit.add_argument("--chunk-size", type=int, help="read .npy logs out of core in chunks of "
+                     "this many samples (automatic above 1 GiB as float64)")
+    fit.add_argument("--quiet", action="store_true",
+                    help="no progress on stderr (notes and errors stay)")
+    fit.set_defaults(func=run)
