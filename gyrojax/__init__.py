@@ -11,7 +11,6 @@ from ._allan import AllanCovariance as AllanCovariance
 from ._allan import AllanVariance as AllanVariance
 from ._allan import allan_covariance as allan_covariance
 from ._allan import allan_variance as allan_variance
-from ._allan import cluster_sizes as cluster_sizes
 from ._array_model import GyroArrayModel as GyroArrayModel
 from ._array_model import van_loan as van_loan
 from ._clock import SampleClock as SampleClock
@@ -37,6 +36,7 @@ from ._plot import plot_allan as plot_allan
 from ._rate_table import RateTable as RateTable
 from ._rate_table import rate_table as rate_table
 from ._simulate import simulate as simulate
+from ._tau_grid import cluster_sizes as cluster_sizes
 
 try:
     __version__ = version("gyrojax")

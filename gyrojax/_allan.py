@@ -1,6 +1,5 @@
 """Fully overlapping Allan variance and covariance of gyro rate logs (the paper's eq. 4)."""
 
-import math
 import os
 
 import equinox as eqx
@@ -16,9 +15,11 @@ from ._allan_kernel import (
     second_difference_sums,
     subblock_sums,
 )
-from ._args import check_fs, real, whole
+from ._allan_stream import streamed_sums
+from ._args import check_fs, first_nonfinite, real, whole
 from ._confidence import NOISE_TYPES, chi2_bounds, edf_overlapping, noise_alpha
 from ._precision import require_float64
+from ._tau_grid import cluster_sizes
 
 
 class AllanVariance(eqx.Module):
@@ -120,54 +121,6 @@ class AllanVariance(eqx.Module):
         return self._with(per_tau=lambda a: a[k:], per_point=lambda a: a[k:])
 
 
-def cluster_sizes(taus, n_samples: int, fs: float, name: str = "`rate`") -> np.ndarray:
-    """Cluster sizes m for a named grid or an array of averaging times [s].
-
-    Named grids run from m = 1 to m = floor(T / 2), the largest cluster with one term:
-    `"octave"` (powers of 2), `"decade"` (1, 2, 4 x 10^k), `"log"` (about 10 per decade),
-    `"all"` (every m; its cost grows as T^2). Arrays are rounded to whole cluster sizes,
-    then sorted with duplicates removed.
-    """
-    m_max = n_samples // 2
-    if m_max < 1:
-        raise ValueError(f"{name} has {n_samples} sample(s); at least 2 are needed")
-    if isinstance(taus, str):
-        if taus == "octave":
-            ms = 2 ** np.arange(int(math.log2(m_max)) + 1)
-        elif taus == "decade":
-            ms = np.array([b * 10**k for k in range(int(math.log10(m_max)) + 1) for b in (1, 2, 4)])
-        elif taus == "log":
-            decades = math.log10(m_max)
-            ms = np.rint(np.logspace(0, decades, max(2, int(round(10 * decades)) + 1)))
-        elif taus == "all":
-            ms = np.arange(1, m_max + 1)
-        else:
-            raise ValueError(
-                f"`taus` must be 'octave', 'decade', 'log', 'all' or an array of seconds; "
-                f"got {taus!r}"
-            )
-        ms = ms[(ms >= 1) & (ms <= m_max)]
-        return np.unique(ms.astype(np.int64))
-    try:
-        tau = np.atleast_1d(np.asarray(taus, dtype=np.float64))
-    except (TypeError, ValueError):
-        raise TypeError(f"`taus` must be a grid name or an array of seconds, got {taus!r}"
-                        ) from None
-    if tau.ndim != 1 or tau.size == 0:
-        raise ValueError(f"`taus` must be a non-empty 1-D array of seconds, got shape {tau.shape}")
-    if not np.all(np.isfinite(tau)):
-        raise ValueError("`taus` contains NaN or inf")
-    lo, hi = 1.0 / fs, m_max / fs
-    bad = (tau < lo * (1 - 1e-9)) | (tau > hi * (1 + 1e-9))
-    if np.any(bad):
-        raise ValueError(
-            f"`taus` has {int(bad.sum())} value(s) outside [1/fs, T/(2 fs)] = [{lo:g}, {hi:g}] s "
-            f"for {n_samples} samples at {fs:g} Hz: {tau[bad][:5].tolist()}"
-        )
-    return np.unique(np.clip(np.rint(tau * fs), 1, m_max).astype(np.int64))
-
-
-
 def check_allan(allan, name: str = "allan") -> None:
     """Refuse what cannot be fitted: not an AllanVariance, taus not positive and ascending,
     an AVAR value that is zero, negative or not finite, or an EDF that is not positive
@@ -189,17 +142,9 @@ def check_allan(allan, name: str = "allan") -> None:
             raise ValueError(f"`{name}.{field}` is zero, negative or not finite at {at}; fit "
                              "only positive, finite values")
 
+
 def _check_confidence(confidence) -> float:
     return real(confidence, "confidence", "a number in (0, 1)", lambda v: 0.0 < v < 1.0)
-
-
-def first_nonfinite(block: np.ndarray, row_offset: int = 0) -> tuple[int, int] | None:
-    """(row, column) of the first NaN/inf in a 2-D block, or None."""
-    bad = ~np.isfinite(block)
-    if not bad.any():
-        return None
-    row, col = np.argwhere(bad)[0]
-    return int(row) + row_offset, int(col)
 
 
 def _as_rate_matrix(rate, name: str) -> tuple[np.ndarray, bool]:
@@ -284,8 +229,6 @@ def allan_variance(
     fs = check_fs(fs)
     confidence = _check_confidence(confidence)
     if isinstance(rate, (str, os.PathLike)) or isinstance(rate, np.memmap):
-        from ._allan_stream import streamed_sums
-
         def finish(*sums):
             return _finish(*sums, noise, confidence)
 

@@ -21,7 +21,9 @@ from ._allan_kernel import (
     second_difference_sums,
     subblock_sums,
 )
+from ._args import first_nonfinite
 from ._io import check_orientation
+from ._tau_grid import cluster_sizes
 
 DEFAULT_CHUNK = 1 << 20
 
@@ -165,8 +167,6 @@ def streamed_sums(rate, fs, taus, chunk_size, finish, columns=None, progress=Non
     """Out-of-core counterpart of the in-memory path of `allan_variance`, on `columns` of
     the log (all by default); `progress(fraction)` is called after every chunk of the three
     passes."""
-    from ._allan import cluster_sizes, first_nonfinite
-
     block = DEFAULT_CHUNK if chunk_size is None else check_chunk_size(chunk_size)
     source = _open(rate, columns)
     phase = None

@@ -62,3 +62,12 @@ def check_fs(fs, name: str = "fs"):
     if isinstance(fs, jax.core.Tracer):
         return fs
     return real(fs, name, "a positive, finite sample rate in Hz", lambda v: v > 0)
+
+
+def first_nonfinite(block: np.ndarray, row_offset: int = 0) -> tuple[int, int] | None:
+    """(row, column) of the first NaN/inf in a 2-D block, or None."""
+    bad = ~np.isfinite(block)
+    if not bad.any():
+        return None
+    row, col = np.argwhere(bad)[0]
+    return int(row) + row_offset, int(col)

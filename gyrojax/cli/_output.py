@@ -91,13 +91,21 @@ def _file_parts(names) -> list[str]:
 _IMAGE_SUFFIXES = (".png", ".pdf", ".svg")
 
 
+_PLOT_FOLDERS = set()  # the commands whose --plot is a folder
+
+
+def plots_to_a_folder(run):
+    """Marks a command whose --plot is a folder (one plot per channel), not an image file."""
+    _PLOT_FOLDERS.add(run)
+    return run
+
+
 def _check_outputs(args):
     """Output paths that cannot be written are refused before any work (a fit takes minutes)."""
     from .._io import _special
-    from . import fit  # the commands import this module
 
     for opt, folder in (("out", True), ("kalibr", True), ("json", False),
-                        ("plot", args.func is fit.run)):  # fit's --plot is a folder of plots
+                        ("plot", args.func in _PLOT_FOLDERS)):
         raw = getattr(args, opt, None)
         if raw is None:
             continue

@@ -7,12 +7,13 @@ from pathlib import Path
 from ._columns import _batch_units
 from ._logs import _constant_channels, _log_allan
 from ._options import _UNITS_HELP, _number, _timing_options
-from ._output import _file_parts, _output_stems, _save_figure
+from ._output import _file_parts, _output_stems, _save_figure, plots_to_a_folder
 from ._progress import _Bar, _note
 
 _MIN_FIT_SAMPLES = 100
 
 
+@plots_to_a_folder
 def run(args) -> int:
     from fitting import fit_allan
     from fitting._report import fit_note, kalibr_values, kalibr_yaml
