@@ -10,7 +10,9 @@ import pytest
 
 import fitting
 import gyrojax as gj
-from fitting import _allan_fit as F
+from fitting._allan_fit import fit as F  # the fit's stages as fit_allan sees them
+from fitting._allan_fit import model as M
+from fitting._allan_fit import solve as S
 
 FS = 100.0
 FIVE_TERMS = ("Q", "N", "B", "K", "R")
@@ -107,14 +109,14 @@ def test_forced_terms_the_log_lacks_collapse_under_a_likelihood_ratio_bound(arw_
     assert fit.status == "success" and fit.terms == ("Q", "N", "K", "R")
     (theta, mask, y, w, d, chi2, crit, hi), = seen
     for name in ("Q", "R"):
-        i = F.THETA.index(name)
+        i = M.THETA.index(name)
         assert float(getattr(fit.ci_low, name)) == 0.0
         assert float(getattr(fit.params, name)) < float(getattr(fit.ci_high, name)) < np.inf
         excess = []
         for end in (hi[i] - 0.05, hi[i] + 0.05):
             t0 = theta.copy()
             t0[i] = end
-            excess.append(float(F._fit_holding(jnp.asarray(t0), jnp.asarray(np.eye(F._N_THETA)[i]),
+            excess.append(float(S._fit_holding(jnp.asarray(t0), jnp.asarray(np.eye(F._N_THETA)[i]),
                                                jnp.asarray(mask), y, w, d)) - chi2)
         assert excess[0] < crit < excess[1], (name, excess, crit)
 
@@ -139,12 +141,12 @@ def test_residual_gradients_match_finite_differences(discrete, f0, on):
     y = jnp.stack([ln_avar, jnp.geomspace(1e5, 2.0, 30)])  # (ln AVAR, EDF) per tau
     w = jnp.eye(30)
     args = (mask, theta, y, w, d)
-    jac = jax.jacfwd(F._residuals)(theta, args)
-    np.testing.assert_allclose(jax.jacrev(F._residuals)(theta, args), jac, rtol=1e-12, atol=0)
+    jac = jax.jacfwd(M._residuals)(theta, args)
+    np.testing.assert_allclose(jax.jacrev(M._residuals)(theta, args), jac, rtol=1e-12, atol=0)
     for k in range(F._N_THETA):
         h = 1e-6
         e = jnp.zeros(F._N_THETA).at[k].set(h)
-        fd = (F._residuals(theta + e, args) - F._residuals(theta - e, args)) / (2 * h)
+        fd = (M._residuals(theta + e, args) - M._residuals(theta - e, args)) / (2 * h)
         # the residuals are weighted up to 1 / sd ~ 300; central differences at h = 1e-6 then
         # carry a rounding error of ~1e-8 absolute, so the bound is relative to the column
         np.testing.assert_allclose(jac[:, k], fd, rtol=1e-6, atol=1e-6 * np.abs(fd).max() + 1e-9)
@@ -160,10 +162,10 @@ def test_a_vanished_term_is_recognised():
     y = jnp.stack([F._log_avar(truth, mask, d), jnp.geomspace(1e5, 2.0, 30)])
     w = jnp.eye(30)
     no_hold = jnp.zeros(F._N_THETA)
-    assert not bool(F._has_vanished_term(truth, no_hold, mask, y, w, d))
+    assert not bool(S._has_vanished_term(truth, no_hold, mask, y, w, d))
     faded = truth.at[0].set(jnp.log(1e-12))  # Q a 10^-8 of itself: nothing left of it
-    assert bool(F._has_vanished_term(faded, no_hold, mask, y, w, d))
-    assert not bool(F._has_vanished_term(faded, no_hold.at[0].set(1.0), mask, y, w, d))
+    assert bool(S._has_vanished_term(faded, no_hold, mask, y, w, d))
+    assert not bool(S._has_vanished_term(faded, no_hold.at[0].set(1.0), mask, y, w, d))
 
 
 def test_fit_model_equals_avar_model():
@@ -416,18 +418,18 @@ def test_intervals_are_likelihood_ratio_bounds(arw_rrw_log, monkeypatch):
     (theta, cov, mask, y, w, d, chi2, dof, z, lo, hi), = seen
     crit = z * z * max(1.0, chi2 / dof)
     for name in fit.terms:
-        i = F.THETA.index(name)
+        i = M.THETA.index(name)
         hold = np.zeros(F._N_THETA)
         hold[i] = 1.0
         for end in (lo[i], hi[i]):
             t0 = theta.copy()
             t0[i] = end
-            excess = float(F._fit_holding(jnp.asarray(t0), jnp.asarray(hold), jnp.asarray(mask),
+            excess = float(S._fit_holding(jnp.asarray(t0), jnp.asarray(hold), jnp.asarray(mask),
                                           y, w, d)) - chi2
             assert excess == pytest.approx(crit, rel=0.05), (name, end, excess, crit)
         np.testing.assert_allclose(float(getattr(fit.ci_low, name)), np.exp(lo[i]))
         np.testing.assert_allclose(float(getattr(fit.ci_high, name)), np.exp(hi[i]))
-    i_n = F.THETA.index("N")
+    i_n = M.THETA.index("N")
     half = z * np.sqrt(cov[i_n, i_n])
     np.testing.assert_allclose([theta[i_n] - lo[i_n], hi[i_n] - theta[i_n]], half, rtol=0.02)
 
@@ -471,9 +473,9 @@ def test_fit_is_the_pick_under_its_own_weights(monkeypatch):
         start = np.where(mask > 0.5, theta, tenth)
         start[5] = theta[5] if mask[5] > 0.5 else tangent[5]
         start[F._TC] = theta[F._TC] if mask[F._G] > 0.5 else tangent[F._TC]
-        c2 = float(F._fit_holding(jnp.asarray(start), jnp.zeros(F._N_THETA), jnp.asarray(other),
+        c2 = float(S._fit_holding(jnp.asarray(start), jnp.zeros(F._N_THETA), jnp.asarray(other),
                                   y, w, d))
-        assert bic <= c2 + other.sum() * penalty, F.THETA[i]
+        assert bic <= c2 + other.sum() * penalty, M.THETA[i]
 
 
 def test_kalibr_values_never_write_a_zero_noise_density():

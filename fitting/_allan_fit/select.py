@@ -1,0 +1,77 @@
+"""Term selection: every non-empty subset of the requested terms (bias instability both as a plateau
+and with a fitted cutoff f0) is fitted under one `vmap`, and the subset with the lowest BIC wins.
+The stage-2 weights belong to one model, so when the pick under them is a different model, the
+weights are recomputed under that one (and so on, a few rounds at most), and the models that
+supplied weights are compared by their Gaussian likelihood under their own covariance
+(chi^2 + ln det + penalty), among the self-consistent ones (each the pick under its own
+weights) where there are any. Without this, an overfitted stage-1 pick (taus treated as
+independent) could weigh the long taus wrongly for every candidate and drop a true random walk.
+
+This module: each candidate's best start, the pick by information criterion, and the
+model average over every candidate (Buckland et al. 1997).
+"""
+
+import numpy as np
+
+from .intervals import _param_cov
+from .model import _N_THETA, _TC, _TERM_IDX
+
+
+def _better_start(chi2, ok, nc):
+    """Each candidate's best start: its index among the starts x nc solves (candidate m's
+    starts are m, m + nc, ...) and its chi^2, inf where no start converged. Works on the last
+    axis, so on one channel or on all."""
+    c2 = np.where(ok, chi2, np.inf)
+    first = np.argmin(c2.reshape(c2.shape[:-1] + (-1, nc)), axis=-2)  # ties: the earlier
+    pick = first * nc + np.arange(nc)
+    return pick, np.take_along_axis(c2, pick, axis=-1)
+
+
+def _better_feasible_start(chi2, ok, feasible):
+    """`_better_start` among the candidates with enough taus (`feasible`, one per candidate)."""
+    nc = len(feasible)
+    return _better_start(chi2, ok & np.tile(feasible, chi2.shape[-1] // nc), nc)
+
+
+def _select(chi2, ok, feasible, k_free, penalty):
+    """Best start per candidate, then the candidate with the lowest chi^2 + penalty * k."""
+    pick, c2 = _better_feasible_start(chi2, ok, feasible)
+    bic = c2 + k_free * penalty
+    best = pick[np.arange(len(pick)), np.argmin(bic, axis=1)]
+    return best, bic.min(axis=1)
+
+
+def _model_average(theta, chi2, ok, jac, masks, feasible, k_free, penalty, n_tau, z):
+    """Every candidate model weighted by exp(-BIC / 2) (the BIC's approximation to its
+    posterior probability): the averaged coefficients (a term a candidate leaves out counts as
+    0 there) and an interval from Buckland et al. (1997)'s unconditional standard error
+    sum_m w_m sqrt(Var_m + (v_m - v_avg)^2), which carries the selection uncertainty the
+    selected model's interval leaves out. Linear scale, clipped at 0. The Gauss-Markov
+    correlation time, which only candidates with G have, is averaged over those (their
+    weights renormalised): the last of the returned (mean, low, high) triples, None where
+    no candidate with G carries weight."""
+    nc = len(k_free)
+    pick, c2_best = _better_feasible_start(chi2, ok, feasible)
+    bic = c2_best + k_free * penalty
+    w = np.where(np.isfinite(bic), np.exp(-0.5 * (bic - np.min(bic))), 0.0)
+    w = w / w.sum()
+    idx = [*_TERM_IDX, _TC]
+    vals, var = np.zeros((nc, len(idx))), np.zeros((nc, len(idx)))
+    for m in np.flatnonzero(w > 1e-8):
+        j = pick[m]
+        active = masks[j] > 0.5
+        var_ln = np.zeros(_N_THETA)
+        var_ln[active] = np.diagonal(_param_cov(jac[j], active, c2_best[m], n_tau)[0])
+        v = np.where(active[idx], np.exp(theta[j][idx]), 0.0)
+        vals[m], var[m] = v, v**2 * var_ln[idx]
+
+    def buckland(w, vals, var):
+        mean = w @ vals
+        se = w @ np.sqrt(var + (vals - mean) ** 2)
+        return mean, np.maximum(mean - z * se, 0.0), mean + z * se
+
+    terms = buckland(w, vals[:, :-1], var[:, :-1])
+    w_tc = np.where(masks[pick][:, _TC] > 0.5, w, 0.0)
+    if w_tc.sum() <= 1e-8:
+        return terms, None
+    return terms, buckland(w_tc / w_tc.sum(), vals[:, -1], var[:, -1])
