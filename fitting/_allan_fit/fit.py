@@ -21,6 +21,7 @@ from gyrojax._noise import TERMS
 from .candidates import (
     _candidate_masks,
     _markov_tangent,
+    _markov_twins,
     _middle_cutoff,
     _middle_tau,
     _tangent_start,
@@ -51,6 +52,7 @@ _EXTRA_CUTOFFS = 4
 
 
 _WEIGHT_ROUNDS = 4  # at most this many weight models per fit (almost always 1 or 2)
+_TWIN_ROUNDS = 2  # and this many more for a Gauss-Markov pick's twins
 
 
 def _fit_all(allan, masks, fs, d, confidence, criterion):
@@ -102,7 +104,7 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
     def run(w, y, theta0, masks_run=all_masks):
         theta, chi2, r, jac, ok = _solve_all(jnp.asarray(theta0), masks_run, y, w, d)
         if exclude_unresolved_markov:
-            ok = ok & ~_unresolved_markov(theta, np.asarray(masks_run), d)
+            ok = ok & ~_unresolved_markov(theta, np.asarray(masks_run), d, jac, chi2, n_tau)
         best, bic = _select(chi2, ok, feasible, k_free, penalty)
         return dict(best=best, bic=bic, theta=theta, chi2=chi2, ok=ok, r=r, jac=jac)
 
@@ -143,7 +145,7 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
     weights = [(np.asarray(w_diag[c]), np.asarray(y[c]), 0.0) if model[c] is None else None
                for c in range(n_ch)]
     rounds = []
-    for it in range(_WEIGHT_ROUNDS):
+    for it in range(_WEIGHT_ROUNDS + _TWIN_ROUNDS):
         for c in range(n_ch):
             if weights[c] is not None:
                 continue
@@ -173,6 +175,17 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
                 model[c], model_theta[c] = new_pick, out["theta"][c, out["best"][c]]
                 weights[c] = None
                 settled = False
+            elif exclude_unresolved_markov:
+                # a Gauss-Markov pick is scored against its twins under their own weights:
+                # its flexibility fits any weights' curve, so they rarely become the pick
+                # (in 2 of 50 ARW + RRW logs N + G stood, N + K scoring 20 lower)
+                start_of = _better_start(out["chi2"][c], out["ok"][c], nc)[0]
+                twin = next((t for t in _markov_twins(masks, new_pick) if t not in scored[c]
+                             and out["ok"][c][start_of[t]]), None)
+                if twin is not None:
+                    model[c], model_theta[c] = twin, out["theta"][c, start_of[twin]]
+                    weights[c] = None
+                    settled = False
         if settled:
             break
     # each channel's fit: its best-scoring (self-consistent) weight model, from the round that

@@ -41,7 +41,7 @@ _N_THETA = len(THETA)
 _TERM_IDX = tuple(THETA.index(t) for t in TERMS)  # the terms' places in theta
 
 
-_F0, _G, _TC = THETA.index("f0"), THETA.index("G"), THETA.index("Tc")
+_K, _F0, _G, _TC = (THETA.index(t) for t in ("K", "f0", "G", "Tc"))
 
 
 _LN2 = math.log(2.0)
