@@ -1226,7 +1226,7 @@ def test_npy_columns_are_read_block_by_block(tmp_path, monkeypatch):
     block boundaries against numpy on the whole array."""
     import gyrojax._io as io
 
-    monkeypatch.setattr(io, "_BLOCK_ROWS", 1000)
+    monkeypatch.setattr(io.checks, "_BLOCK_ROWS", 1000)
     x = np.random.default_rng(0).normal(size=(4321, 3)).astype(np.float32)
     path = tmp_path / "log.npy"
     np.save(path, x)

@@ -1,0 +1,43 @@
+"""Results as JSON: numbers that JSON can hold (NaN and inf as null), written atomically."""
+
+import json
+import math
+
+import numpy as np
+
+from .outputs import atomic_write
+
+
+def json_number(x):
+    """A JSON number, or null for inf/NaN (standard JSON has neither)."""
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def write_json(path, obj) -> None:
+    def write(tmp):
+        with open(tmp, "w") as f:
+            json.dump(obj, f, indent=1, allow_nan=False)
+            f.write("\n")
+
+    atomic_write(path, write)
+
+
+def allan_to_json(allan, names: list[str], unit: str) -> dict:
+    """The JSON form of an `AllanVariance`: one list per channel for every per-tau field."""
+    per_channel = lambda a: np.asarray(a).reshape(len(allan.tau), -1).T.tolist()  # noqa: E731
+    return {
+        "unit": {"tau": "s", "adev": unit, "avar": f"({unit})^2"},
+        "fs": allan.fs,
+        "n_samples": allan.n_samples,
+        "confidence": allan.confidence,
+        "channels": names,
+        "tau": np.asarray(allan.tau).tolist(),
+        "m": np.asarray(allan.m).tolist(),
+        "adev": per_channel(allan.adev),
+        "adev_low": per_channel(allan.adev_low),
+        "adev_high": per_channel(allan.adev_high),
+        "avar": per_channel(allan.avar),
+        "edf": per_channel(allan.edf),
+        "noise_alpha": per_channel(allan.alpha),
+    }
