@@ -299,11 +299,13 @@ def test_real_adis16448_curve():
         assert {"N", "B"} <= set(fit.terms)
         n_ds = fit.to_datasheet("deg/s")["N"][0]
         assert 0.45 < n_ds < 0.75
-        # the Gauss-Markov term describes the bump of the x and y axes, which the five terms
-        # could not (chi^2/dof 20 and 26 without it); where the GLS residuals still reject the
-        # model, the fit says so
-        if c < 2:
-            assert "G" in fit.terms and fit.tc_resolved
+        # a Gauss-Markov term describes the bump of the x axis (chi^2/dof 20 with the five terms
+        # alone); it is kept only where the curve shows its turn-over, with its Tc resolved;
+        # where the GLS residuals still reject the model, the fit says so
+        if c == 0:
+            assert "G" in fit.terms
+        if "G" in fit.terms:
+            assert fit.tc_resolved
         assert fit.misspecified == ("not the curve's" in fit.status)
         b = fit.to_datasheet("deg/s")["B"]
         assert b[1] < b[0] < b[2]
