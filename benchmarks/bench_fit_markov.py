@@ -4,11 +4,13 @@ three times the white noise's AVAR at its peak, G = 2 N / sqrt(Tc)), R logs each
 seeds), fitted with the default term selection.
 
 Per Tc: how often G is kept and Tc resolved, the term sets chosen, and for G, Tc and N the
-relative bias with its standard error, the relative RMSE and the coverage of three 95%
-intervals: the selected fit's (`ci_low`/`ci_high`, a dropped G counting as not covered), the
-model-averaged one (`averaged_low`/`averaged_high`, which carries the selection's
-uncertainty) and that of the fit told the simulated terms N, G, K (`select=False`). The aims
-(issue 32): G kept, coverage between 90% and 99%, |bias| below one standard error.
+relative bias with its standard error and the relative RMSE of the selected fit, the bias of
+the ln estimate (the scale the fit and its intervals work in) for the selected fit, the model
+average and the fit told the terms, and the coverage of three 95% intervals: the selected
+fit's (`ci_low`/`ci_high`, widened by the selection's uncertainty; a dropped G counting as not
+covered), the model-averaged one (`averaged_low`/`averaged_high`) and that of the fit told
+the simulated terms N, G, K (`select=False`). The aims (issue 32): G kept, coverage between
+90% and 99%, |bias| below one standard error.
 
 Usage: python benchmarks/bench_fit_markov.py [--runs 50] [--record]
 """
@@ -30,6 +32,15 @@ N = 0.005
 CASES = {1.0: 1 << 18, 10.0: 1 << 19, 100.0: 1 << 22}
 
 
+def log_bias(estimates, truth):
+    """Mean of ln(estimate / truth) with its standard error, over the finite positive ones."""
+    r = np.asarray(estimates, float) / truth
+    r = np.log(r[np.isfinite(r) & (r > 0)])
+    if len(r) < 2:
+        return "n/a"
+    return f"{r.mean():+.3f} ({r.std(ddof=1) / np.sqrt(len(r)):.3f})"
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=50)
@@ -45,13 +56,15 @@ def main():
     lines = [f"### bench_fit_markov.py: {args.runs} logs per Tc at {FS:g} Hz, "
              f"{datetime.date.today()}, {platform.machine()}, {os.cpu_count()} cores", "",
              "| Tc [s] | G kept | Tc resolved | parameter | rel. bias (s.e.) | rel. RMSE | "
+             "bias of ln (s.e.): selected / model-averaged / terms given | "
              "95% coverage: selected / model-averaged / terms given |",
-             "|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|"]
     chosen = []
     t0 = time.perf_counter()
     for tc, n_samples in CASES.items():
         truth = gj.NoiseParams(N=N, G=2 * N / np.sqrt(tc), Tc=tc, K=1e-5)
         est = {t: [] for t in ("G", "Tc", "N")}
+        est_avg, est_given = ({t: [] for t in est} for _ in range(2))
         cover = {(kind, t): [] for kind in ("sel", "avg", "given") for t in est}
         kept = resolved = 0
         sets = Counter()
@@ -71,10 +84,13 @@ def main():
                 for t in est:
                     cover["given", t].append(not isinstance(told, str) and covered(
                         told.ci_low, told.ci_high, t))
+                    est_given[t].append(np.nan if isinstance(told, str)
+                                        else float(getattr(told.params, t)))
                 if isinstance(fit, str):
                     sets[fit] += 1
                     for t in est:
                         est[t].append(np.nan)
+                        est_avg[t].append(np.nan)
                         cover["sel", t].append(False)
                         cover["avg", t].append(False)
                     continue
@@ -86,14 +102,18 @@ def main():
                                   else np.nan)
                     cover["sel", t].append(covered(fit.ci_low, fit.ci_high, t))
                     cover["avg", t].append(covered(fit.averaged_low, fit.averaged_high, t))
+                    est_avg[t].append(float(getattr(fit.averaged, t)))
         chosen.append(f"Tc = {tc:g} s: " + ", ".join(f"{k} x{v}" for k, v in sets.most_common()))
         for t in est:
             rel = np.asarray(est[t]) / float(getattr(truth, t)) - 1
             ok = rel[np.isfinite(rel)]
             se = ok.std(ddof=1) / np.sqrt(len(ok)) if len(ok) > 1 else np.nan
             cov = " / ".join(f"{100 * np.mean(cover[k, t]):.0f}%" for k in ("sel", "avg", "given"))
+            ln_bias = " / ".join(log_bias(e, float(getattr(truth, t)))
+                                 for e in (est[t], est_avg[t], est_given[t]))
             lines.append(f"| {tc:g} | {kept}/{args.runs} | {resolved}/{args.runs} | {t} | "
-                         f"{ok.mean():+.3f} ({se:.3f}) | {np.sqrt(np.mean(ok**2)):.3f} | {cov} |")
+                         f"{ok.mean():+.3f} ({se:.3f}) | {np.sqrt(np.mean(ok**2)):.3f} | "
+                         f"{ln_bias} | {cov} |")
     lines += ["", "Terms kept: " + "; ".join(chosen) + "."]
     lines += ["", f"{time.perf_counter() - t0:.0f} s in all."]
     text = "\n".join(lines) + "\n"

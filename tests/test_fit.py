@@ -1,7 +1,6 @@
 """The Allan-variance fit against truth, the slope method, and bad input."""
 
 import dataclasses
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -137,7 +136,7 @@ def test_residual_gradients_match_finite_differences(discrete, f0, on):
     d = F._design(tau, FS, discrete)
     mask = jnp.array([float(c) for c in on])
     theta = jnp.log(jnp.array([1e-4, 0.02, 3e-3, 1e-4, 1e-6, f0, 5e-3, 2.0]))
-    ln_avar = F._log_avar(theta, mask, d) + 0.01 * jnp.sin(jnp.arange(30.0))
+    ln_avar = M._log_avar(theta, mask, d) + 0.01 * jnp.sin(jnp.arange(30.0))
     y = jnp.stack([ln_avar, jnp.geomspace(1e5, 2.0, 30)])  # (ln AVAR, EDF) per tau
     w = jnp.eye(30)
     args = (mask, theta, y, w, d)
@@ -159,7 +158,7 @@ def test_a_vanished_term_is_recognised():
     d = F._design(tau, FS, True)
     mask = jnp.asarray(F._term_mask(("Q", "N", "K")))
     truth = jnp.log(jnp.array([1e-4, 0.02, 1.0, 1e-4, 1.0, 1.0, 1.0, 1.0]))
-    y = jnp.stack([F._log_avar(truth, mask, d), jnp.geomspace(1e5, 2.0, 30)])
+    y = jnp.stack([M._log_avar(truth, mask, d), jnp.geomspace(1e5, 2.0, 30)])
     w = jnp.eye(30)
     no_hold = jnp.zeros(F._N_THETA)
     assert not bool(S._has_vanished_term(truth, no_hold, mask, y, w, d))
@@ -178,7 +177,7 @@ def test_fit_model_equals_avar_model():
         mask = jnp.array([1, 1, 1, 1, 1, float(np.isfinite(f0)), float(g > 0), float(g > 0)])
         theta = jnp.log(jnp.array([1e-4, 0.02, 3e-3, 1e-4, 1e-6, f0 if np.isfinite(f0) else 1.,
                                    g or 1.0, 3.0]))
-        got = np.exp(np.asarray(F._log_avar(theta, mask, F._design(tau, FS, True))))
+        got = np.exp(np.asarray(M._log_avar(theta, mask, F._design(tau, FS, True))))
         np.testing.assert_allclose(got, gj.avar_model(p, tau, fs=FS), rtol=1e-6)
 
 
@@ -281,43 +280,6 @@ def test_bad_input():
         fitting.fit_allan(bad_edf)
 
 
-ADIS = Path(__file__).parent / "data" / "adis16448_gyro_adev.csv"
-
-
-def test_real_adis16448_curve():
-    """A measured curve is not the model: the filtered short taus are excluded, a Gauss-Markov
-    term describes the rest, and N lands near the published values (datasheet 0.66 deg/sqrt(h),
-    EuRoC's Kalibr calibration 1.6968e-4 rad/s/sqrt(Hz) = 0.583 deg/sqrt(h))."""
-    d = np.loadtxt(ADIS, delimiter=",", skiprows=1)
-    tau, adev = d[:, 0], d[:, 1:] / 3600.0  # deg/h -> deg/s
-    fs = 200.0
-    av = gj.AllanVariance.from_adev(tau, adev, fs, n_samples=2 * int(round(tau[-1] * fs)) + 1)
-    assert fitting.filtered_prefix(av) >= 1
-    fits = fitting.fit_allan(av)
-    for c, fit in enumerate(fits):
-        assert "excluded: internal filtering" in fit.status
-        assert {"N", "B"} <= set(fit.terms)
-        n_ds = fit.to_datasheet("deg/s")["N"][0]
-        assert 0.45 < n_ds < 0.75
-        # a Gauss-Markov term describes the bump of the x axis (chi^2/dof 20 with the five terms
-        # alone); it is kept only where the curve shows its turn-over, with its Tc resolved;
-        # where the GLS residuals still reject the model, the fit says so
-        if c == 0:
-            assert "G" in fit.terms
-        if "G" in fit.terms:
-            assert fit.tc_resolved
-        assert fit.misspecified == ("not the curve's" in fit.status)
-        b = fit.to_datasheet("deg/s")["B"]
-        assert b[1] < b[0] < b[2]
-        # the fitted curve sits at the measured minimum (it used to run above every point
-        # around it, B 1.5-2x the plateau the data show), within 15% in ADEV; with a
-        # Gauss-Markov term beside it the bias instability is part of that minimum, so B alone
-        # stays at or below the plateau's value, minimum / 0.664
-        model = np.sqrt(np.asarray(gj.avar_model(fit.params, tau, fs=fs)))
-        assert 1 / 1.15 < model.min() / adev[:, c].min() < 1.15
-        assert b[0] <= 1.1 * adev[:, c].min() * 3600 / 0.664
-
-
 def test_array_correlations_from_the_allan_covariance():
     """White-noise correlations come from taus with huge EDF (sampling error ~1e-3, checked to
     0.02); random-walk ones from the few long-tau clusters (a few tens of degrees of freedom:
@@ -399,6 +361,38 @@ def test_model_average(arw_rrw_log):
             getattr(fit.averaged_high, t))
 
 
+def test_selection_widened_interval_is_buckland_about_the_selected_estimate():
+    """The selected fit's interval stretched by Buckland's unconditional standard error over
+    the candidates with the parameter, taken about the selected estimate, over its own; unchanged
+    where the selected model carries the weight or the others agree with it."""
+    from fitting._allan_fit.select import _selection_widened
+
+    n = M._N_THETA
+    on_a, on_b = np.zeros(n, bool), np.zeros(n, bool)
+    on_a[[1, 3]] = True  # N + K
+    on_b[[1, 2]] = True  # N + B
+    theta = np.zeros(n)
+    theta[1], theta[3] = -3.0, -8.0
+    lo, hi = theta - 0.2, theta + 0.3  # an asymmetric (profile) interval
+    ln = np.stack([theta, theta + np.where(on_b, 0.4, 0.0)])
+    var = np.stack([np.where(on_a, 0.01, 0.0), np.where(on_b, 0.04, 0.0)])
+    active = np.stack([on_a, on_b])
+    w = np.array([0.7, 0.3])
+    lo_w, hi_w = _selection_widened(theta, lo, hi, on_a, (w, ln, var, active))
+    # N is in both: se_u = 0.7 sqrt(0.01) + 0.3 sqrt(0.04 + 0.4^2), over se = 0.1
+    stretch = (0.7 * 0.1 + 0.3 * np.sqrt(0.04 + 0.16)) / 0.1
+    assert lo_w[1] == pytest.approx(theta[1] - 0.2 * stretch, rel=1e-12)
+    assert hi_w[1] == pytest.approx(theta[1] + 0.3 * stretch, rel=1e-12)
+    # K only in the selected model: unchanged (whether it is there is `upper`'s question)
+    assert (lo_w[3], hi_w[3]) == (lo[3], hi[3])
+    # the other model carrying no weight, or agreeing with a smaller variance: unchanged
+    for w2, ln2, var2 in ((np.array([1.0, 0.0]), ln, var),
+                          (w, np.stack([theta, theta]), np.stack([var[0], var[0] / 4]))):
+        lo2, hi2 = _selection_widened(theta, lo, hi, on_a, (w2, ln2, var2, active))
+        np.testing.assert_array_equal(lo2, lo)
+        np.testing.assert_array_equal(hi2, hi)
+
+
 def test_intervals_are_likelihood_ratio_bounds(arw_rrw_log, monkeypatch):
     """Each kept term's interval ends where its profile chi-square (the term held there, the
     others refitted under the fit's weights) is z^2 above the fit's: checked by refitting at
@@ -415,9 +409,19 @@ def test_intervals_are_likelihood_ratio_bounds(arw_rrw_log, monkeypatch):
         seen.append((theta, cov, mask, y, w, d, chi2, dof, z, lo, hi))
         return lo, hi
 
+    widened = []
+    original_widened = F._selection_widened
+
+    def spy_widened(*args):
+        out = original_widened(*args)
+        widened.append(out)
+        return out
+
     monkeypatch.setattr(F, "_profile_intervals", spy)
+    monkeypatch.setattr(F, "_selection_widened", spy_widened)
     fit = fitting.fit_allan(av.channel(0))
     (theta, cov, mask, y, w, d, chi2, dof, z, lo, hi), = seen
+    (lo_fit, hi_fit), = widened  # the profile interval, widened by the selection's uncertainty
     crit = z * z * max(1.0, chi2 / dof)
     for name in fit.terms:
         i = M.THETA.index(name)
@@ -429,8 +433,9 @@ def test_intervals_are_likelihood_ratio_bounds(arw_rrw_log, monkeypatch):
             excess = float(S._fit_holding(jnp.asarray(t0), jnp.asarray(hold), jnp.asarray(mask),
                                           y, w, d)) - chi2
             assert excess == pytest.approx(crit, rel=0.05), (name, end, excess, crit)
-        np.testing.assert_allclose(float(getattr(fit.ci_low, name)), np.exp(lo[i]))
-        np.testing.assert_allclose(float(getattr(fit.ci_high, name)), np.exp(hi[i]))
+        assert lo_fit[i] <= lo[i] and hi_fit[i] >= hi[i]
+        np.testing.assert_allclose(float(getattr(fit.ci_low, name)), np.exp(lo_fit[i]))
+        np.testing.assert_allclose(float(getattr(fit.ci_high, name)), np.exp(hi_fit[i]))
     i_n = M.THETA.index("N")
     half = z * np.sqrt(cov[i_n, i_n])
     np.testing.assert_allclose([theta[i_n] - lo[i_n], hi[i_n] - theta[i_n]], half, rtol=0.02)

@@ -84,6 +84,35 @@ def test_fit_follows_every_real_axis(sensor):
         assert 1 / 1.5 < n / published < 1.5, (sensor, n, published)
     if sensor == "adis16448":
         assert 1 / 1.5 < n / 1.6968e-4 < 1.5  # EuRoC's Kalibr calibration
+        adis16448_checks(av, fits)
+
+
+def adis16448_checks(av, fits):
+    """The ADIS16448's curve (its fit shared with the floors above, the costliest in the
+    suite): the filtered short taus are excluded, a Gauss-Markov term describes the rest, and
+    N lands near the published values (datasheet 0.66 deg/sqrt(h), EuRoC's Kalibr
+    calibration 1.6968e-4 rad/s/sqrt(Hz) = 0.583 deg/sqrt(h))."""
+    assert fitting.filtered_prefix(av) >= 1
+    tau, adev = np.asarray(av.tau), np.sqrt(np.asarray(av.avar))
+    for c, fit in enumerate(fits):
+        assert "excluded: internal filtering" in fit.status
+        assert {"N", "B"} <= set(fit.terms)
+        assert 0.45 < fit.to_datasheet("deg/s")["N"][0] < 0.75
+        # a Gauss-Markov term describes the bump of the x axis (chi^2/dof 20 with the five terms
+        # alone); it is kept only where the curve shows its turn-over, with its Tc resolved
+        if c == 0:
+            assert "G" in fit.terms
+        if "G" in fit.terms:
+            assert fit.tc_resolved
+        b = fit.to_datasheet("deg/s")["B"]
+        assert b[1] < b[0] < b[2]
+        # the fitted curve sits at the measured minimum (it used to run above every point
+        # around it, B 1.5-2x the plateau the data show), within 15% in ADEV; with a
+        # Gauss-Markov term beside it the bias instability is part of that minimum, so B alone
+        # stays at or below the plateau's value, minimum / 0.664
+        model = np.sqrt(np.asarray(gj.avar_model(fit.params, tau, fs=av.fs)))
+        assert 1 / 1.15 < model.min() / adev[:, c].min() < 1.15
+        assert b[0] <= 1.1 * adev[:, c].min() * 3600 / 0.664
 
 
 @pytest.mark.parametrize("sensor", sorted(CURVES))

@@ -39,9 +39,18 @@ from .misspecified import (
     _raw_residuals,
     _sandwich_cov,
 )
-from .model import _F0, _G, _N_THETA, _TC, _TERM_IDX, _design, _log_avar, _params_from_theta
+from .model import (
+    _F0,
+    _G,
+    _N_THETA,
+    _TC,
+    _TERM_IDX,
+    _design,
+    _log_avar_compiled,
+    _params_from_theta,
+)
 from .result import AllanFit, FitError
-from .select import _better_start, _model_average, _select
+from .select import _better_start, _candidates, _model_average, _select, _selection_widened
 from .solve import _solve_all
 from .weights import _bucket, _pad_w, _pad_y, _whitening
 
@@ -144,25 +153,48 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
     # model did not change keeps its weights (estimator_covariance is the costly part)
     weights = [(np.asarray(w_diag[c]), np.asarray(y[c]), 0.0) if model[c] is None else None
                for c in range(n_ch)]
+
+    def weights_of(c, m, theta_m):
+        """(padded W, padded y, ln det) of the estimates' covariance under model m."""
+        p_m = _params_from_theta(jnp.asarray(theta_m), jnp.asarray(masks[m]))
+        _, edf_model, cov_ln = estimator_covariance(p_m, tau * fs, allan.n_samples, fs)
+        w_c, logdet = _whitening(np.asarray(cov_ln), np.asarray(edf_model))
+        return (_pad_w(w_c, n_pad),
+                _pad_y(np.stack([np.log(avar[c]), np.asarray(edf_model)]), n_pad), logdet)
+
+    def nested(c, m, theta_m):
+        return np.where(masks[m] > 0.5, theta_m, tenth[c])
+
+    def own_score(c, m, theta_m, w_m):
+        """Candidate m's score under its own weights w_m, from the two starts a round would
+        give it (stage 1's solution and the nested one): the solve of m alone."""
+        starts = np.stack([warm[c, m], nested(c, m, theta_m)])[None]
+        _, chi2_m, _, _, ok_m = _solve_all(jnp.asarray(starts), jnp.asarray(masks[[m, m]]),
+                                           jnp.asarray(w_m[1][None]), jnp.asarray(w_m[0][None]),
+                                           d)
+        return float(np.min(np.where(ok_m, chi2_m, np.inf))) + w_m[2] + k_free[m] * penalty
+
+    stale = [True] * n_ch  # channels whose weight model changed since their last solve
     rounds = []
     for it in range(_WEIGHT_ROUNDS + _TWIN_ROUNDS):
-        for c in range(n_ch):
-            if weights[c] is not None:
-                continue
-            p1 = _params_from_theta(jnp.asarray(model_theta[c]), jnp.asarray(masks[model[c]]))
-            _, edf_model, cov_ln = estimator_covariance(p1, tau * fs, allan.n_samples, fs)
-            w_c, logdet = _whitening(np.asarray(cov_ln), np.asarray(edf_model))
-            weights[c] = (_pad_w(w_c, n_pad),
-                          _pad_y(np.stack([np.log(avar[c]), np.asarray(edf_model)]), n_pad),
-                          logdet)
+        # only the channels whose weight model changed are solved again: the others' solves
+        # under unchanged weights and starts are the last round's
+        todo = np.flatnonzero(stale)
+        for c in todo:
+            if weights[c] is None:
+                weights[c] = weights_of(c, model[c], model_theta[c])
         w_gls, y_gls, logdet = zip(*weights)
         for c in range(n_ch):
             if model[c] is not None:
-                on = masks[model[c]] > 0.5
-                warm[c, nc:] = np.where(on, model_theta[c], tenth[c])
-        out = run(jnp.asarray(np.stack(w_gls)), jnp.asarray(np.stack(y_gls)), warm)
+                warm[c, nc:] = nested(c, model[c], model_theta[c])
+        solved = run(jnp.asarray(np.stack([w_gls[c] for c in todo])),
+                     jnp.asarray(np.stack([y_gls[c] for c in todo])), warm[todo])
+        out = {k: np.array(rounds[-1][k]) for k in solved} if rounds else solved
+        for k in solved:
+            out[k][todo] = solved[k]
         out["w"], out["y"] = w_gls, y_gls
         rounds.append(out)
+        stale = [False] * n_ch
         settled = True
         for c in range(n_ch):
             if model[c] is None:
@@ -173,26 +205,38 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
             scored[c].setdefault(m, (own + logdet[c] + k_free[m] * penalty, it, new_pick == m))
             if np.isfinite(out["bic"][c]) and new_pick not in scored[c]:
                 model[c], model_theta[c] = new_pick, out["theta"][c, out["best"][c]]
-                weights[c] = None
+                weights[c], stale[c] = None, True
                 settled = False
             elif exclude_unresolved_markov:
                 # a Gauss-Markov pick is scored against its twins under their own weights:
                 # its flexibility fits any weights' curve, so they rarely become the pick
-                # (in 2 of 50 ARW + RRW logs N + G stood, N + K scoring 20 lower)
+                # (in 2 of 50 ARW + RRW logs N + G stood, N + K scoring 20 lower). A twin is
+                # first solved alone under its weights; only one that scores below the best
+                # self-consistent model, so could become the fit, gets a round of every
+                # candidate under them (to tell whether it is self-consistent)
                 start_of = _better_start(out["chi2"][c], out["ok"][c], nc)[0]
-                twin = next((t for t in _markov_twins(masks, new_pick) if t not in scored[c]
-                             and out["ok"][c][start_of[t]]), None)
-                if twin is not None:
-                    model[c], model_theta[c] = twin, out["theta"][c, start_of[twin]]
-                    weights[c] = None
+                for t in _markov_twins(masks, new_pick):
+                    if t in scored[c] or not out["ok"][c][start_of[t]]:
+                        continue
+                    theta_t = out["theta"][c, start_of[t]]
+                    w_t = weights_of(c, t, theta_t)
+                    score = own_score(c, t, theta_t, w_t)
+                    best_consistent = min((v[0] for v in scored[c].values() if v[2]),
+                                          default=np.inf)
+                    if score >= best_consistent:
+                        scored[c][t] = (score, None, False)  # cannot be the fit
+                        continue
+                    model[c], model_theta[c] = t, theta_t
+                    weights[c], stale[c] = w_t, True
                     settled = False
+                    break
         if settled:
             break
     # each channel's fit: its best-scoring (self-consistent) weight model, from the round that
     # used its weights
     chosen = []
     for c in range(n_ch):
-        finite = {m: v for m, v in scored[c].items() if np.isfinite(v[0])}
+        finite = {m: v for m, v in scored[c].items() if np.isfinite(v[0]) and v[1] is not None}
         if not finite:
             chosen.append((0, int(rounds[0]["best"][c])))
             continue
@@ -287,6 +331,9 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
         else:
             cov[np.ix_(active, active)] = cov_active
             lo, hi = _profile_intervals(theta[c], cov, mask, y[c], w_gls[c], d, chi2[c], dof, z)
+        cands = _candidates(theta_all[c], chi2_all[c], ok_all[c], jac_all[c], all_masks_np,
+                            feasible, k_free, penalty, n_tau)
+        lo, hi = _selection_widened(theta[c], lo, hi, active, cands)
         m_j = jnp.asarray(mask)
         est, low, high = (_params_from_theta(jnp.asarray(t), m_j) for t in (theta[c], lo, hi))
         f0_resolved = bool(active[5]) and not (d.discrete and hi[5] >= math.log(fs / 2))
@@ -303,15 +350,13 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
             tau[0] <= float(est.Tc) <= tau[-1] and np.isfinite(hi[_TC]) and np.isfinite(lo[_TC]))
         upper = _upper_bounds(theta[c], mask, requested, y[c], w_gls[c], d, chi2[c], dof, z,
                               start[c], high)
-        averaged, tc_averaged = _model_average(
-            theta_all[c], chi2_all[c], ok_all[c], jac_all[c], all_masks_np, feasible, k_free,
-            penalty, n_tau, z)
+        averaged, tc_averaged = _model_average(cands, z)
         if tc_averaged is None:  # no candidate with G carries weight: Tc as in params
             tc_averaged = (est.Tc, low.Tc, high.Tc)
         avg, avg_low, avg_high = (NoiseParams(**dict(zip(TERMS, v)), f0=float(f), Tc=float(t))
                                   for v, f, t in zip(averaged, (est.f0, low.f0, high.f0),
                                                      tc_averaged))
-        log_miss = np.abs(np.asarray(_log_avar(jnp.asarray(theta[c]), m_j, d))[:n_tau]
+        log_miss = np.abs(np.asarray(_log_avar_compiled(jnp.asarray(theta[c]), m_j, d))[:n_tau]
                           - np.log(avar[c]))
         med, worst = float(np.median(log_miss)), float(np.max(log_miss))
         status = "success"

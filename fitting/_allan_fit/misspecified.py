@@ -28,7 +28,7 @@ from jax.scipy.special import digamma, ndtri
 
 from gyrojax._confidence import chi2_ppf
 
-from .model import _Design, _log_avar
+from .model import _Design, _log_avar_compiled
 from .weights import _pad_w
 
 # Misspecification: the GLS fit's whitened residuals should be N(0, 1) and independent. Its
@@ -71,7 +71,7 @@ def _raw_residuals(theta, mask, y, d: _Design, n_tau: int) -> np.ndarray:
     """ln model + E[ln chi^2_nu / nu] - ln avar per tau, unweighted."""
     half = 0.5 * y[1][:n_tau]
     bias = np.asarray(digamma(half) - jnp.log(half))
-    model = np.asarray(_log_avar(jnp.asarray(theta), jnp.asarray(mask), d))[:n_tau]
+    model = np.asarray(_log_avar_compiled(jnp.asarray(theta), jnp.asarray(mask), d))[:n_tau]
     return model + bias - np.asarray(y[0][:n_tau])
 
 

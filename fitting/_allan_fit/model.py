@@ -175,6 +175,11 @@ def _log_avar_jvp(primals, tangents):
     return jnp.log(avar), tangents[0] @ jac
 
 
+# `_log_avar` outside a trace (residuals and misfit of a finished fit): compiled, as
+# op-by-op it took 0.25 s a call
+_log_avar_compiled = eqx.filter_jit(_log_avar)
+
+
 def _fit_residuals(theta, mask, y, w, d: _Design):
     """Whitened residuals of ln AVAR. y = (ln avar, edf) per tau; w whitens their correlation.
 

@@ -41,29 +41,37 @@ def _select(chi2, ok, feasible, k_free, penalty):
     return best, bic.min(axis=1)
 
 
-def _model_average(theta, chi2, ok, jac, masks, feasible, k_free, penalty, n_tau, z):
-    """Every candidate model weighted by exp(-BIC / 2) (the BIC's approximation to its
-    posterior probability): the averaged coefficients (a term a candidate leaves out counts as
-    0 there) and an interval from Buckland et al. (1997)'s unconditional standard error
-    sum_m w_m sqrt(Var_m + (v_m - v_avg)^2), which carries the selection uncertainty the
-    selected model's interval leaves out. Linear scale, clipped at 0. The Gauss-Markov
-    correlation time, which only candidates with G have, is averaged over those (their
-    weights renormalised): the last of the returned (mean, low, high) triples, None where
-    no candidate with G carries weight."""
+def _candidates(theta, chi2, ok, jac, masks, feasible, k_free, penalty, n_tau):
+    """Every candidate's BIC weight exp(-BIC / 2), normalised (the BIC's approximation to its
+    posterior probability), and, for those with weight above 1e-8, its best start's ln
+    parameters, their conditional variances and which it fits, each (nc, _N_THETA)."""
     nc = len(k_free)
     pick, c2_best = _better_feasible_start(chi2, ok, feasible)
     bic = c2_best + k_free * penalty
     w = np.where(np.isfinite(bic), np.exp(-0.5 * (bic - np.min(bic))), 0.0)
     w = w / w.sum()
-    idx = [*_TERM_IDX, _TC]
-    vals, var = np.zeros((nc, len(idx))), np.zeros((nc, len(idx)))
+    ln, var_ln = np.zeros((nc, _N_THETA)), np.zeros((nc, _N_THETA))
+    active = np.zeros((nc, _N_THETA), bool)
     for m in np.flatnonzero(w > 1e-8):
         j = pick[m]
-        active = masks[j] > 0.5
-        var_ln = np.zeros(_N_THETA)
-        var_ln[active] = np.diagonal(_param_cov(jac[j], active, c2_best[m], n_tau)[0])
-        v = np.where(active[idx], np.exp(theta[j][idx]), 0.0)
-        vals[m], var[m] = v, v**2 * var_ln[idx]
+        active[m] = masks[j] > 0.5
+        var_ln[m, active[m]] = np.diagonal(_param_cov(jac[j], active[m], c2_best[m], n_tau)[0])
+        ln[m] = theta[j]
+    return w, ln, var_ln, active
+
+
+def _model_average(cands, z):
+    """The candidates (`_candidates`) averaged: the averaged coefficients (a term a candidate
+    leaves out counts as 0 there) and an interval from Buckland et al. (1997)'s unconditional
+    standard error sum_m w_m sqrt(Var_m + (v_m - v_avg)^2), which carries the selection
+    uncertainty the selected model's interval leaves out. Linear scale, clipped at 0. The
+    Gauss-Markov correlation time, which only candidates with G have, is averaged over those
+    (their weights renormalised): the last of the returned (mean, low, high) triples, None
+    where no candidate with G carries weight."""
+    w, ln, var_ln, active = cands
+    idx = [*_TERM_IDX, _TC]
+    vals = np.where(active[:, idx], np.exp(ln[:, idx]), 0.0)
+    var = vals**2 * var_ln[:, idx]
 
     def buckland(w, vals, var):
         mean = w @ vals
@@ -71,7 +79,35 @@ def _model_average(theta, chi2, ok, jac, masks, feasible, k_free, penalty, n_tau
         return mean, np.maximum(mean - z * se, 0.0), mean + z * se
 
     terms = buckland(w, vals[:, :-1], var[:, :-1])
-    w_tc = np.where(masks[pick][:, _TC] > 0.5, w, 0.0)
+    w_tc = np.where(active[:, _TC], w, 0.0)
     if w_tc.sum() <= 1e-8:
         return terms, None
     return terms, buckland(w_tc / w_tc.sum(), vals[:, -1], var[:, -1])
+
+
+def _selection_widened(theta, lo, hi, on, cands):
+    """The selected fit's interval (ln scale, `lo`/`hi` about `theta`) widened by the selection's
+    uncertainty: each half-width times max(1, se_u / se), se the selected model's conditional
+    standard error of the ln parameter and se_u Buckland et al. (1997)'s unconditional one
+    taken about the selected estimate, sum_m w_m sqrt(Var_m + (ln v_m - ln v_sel)^2) over the
+    candidates with that parameter (their weights renormalised). Where one model carries the
+    weight the interval is unchanged; where the data hesitate between models that place a
+    parameter differently (a random walk beyond a Gauss-Markov bump as K, as a plateau B or
+    as a ramp: the selected intervals covered Tc in 84% of simulated logs) it spans them.
+    Terms and Tc; not f0. Whether a term is there at all is `upper`'s and `averaged`'s."""
+    w, ln, var_ln, active = cands
+    lo, hi = np.array(lo, float), np.array(hi, float)
+    sel = np.flatnonzero(np.all(active == on, axis=1) & (w > 1e-8))
+    if not len(sel):
+        return lo, hi
+    s = sel[0]
+    for i in [*_TERM_IDX, _TC]:
+        has = active[:, i] & (w > 1e-8)
+        if not on[i] or var_ln[s, i] <= 0.0 or has.sum() < 2:
+            continue
+        w_i = w[has] / w[has].sum()
+        se_u = w_i @ np.sqrt(var_ln[has, i] + (ln[has, i] - theta[i]) ** 2)
+        stretch = max(1.0, se_u / np.sqrt(var_ln[s, i]))
+        lo[i] = theta[i] - stretch * (theta[i] - lo[i])
+        hi[i] = theta[i] + stretch * (hi[i] - theta[i])
+    return lo, hi
