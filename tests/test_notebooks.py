@@ -1,4 +1,5 @@
-"""The notebooks run top to bottom at a small size (GYROJAX_NOTEBOOK_SMALL=1)."""
+"""The notebooks are committed executed (outputs and figures, at full size) and run top to
+bottom here at a small size (GYROJAX_NOTEBOOK_SMALL=1)."""
 
 import os
 from pathlib import Path
@@ -13,8 +14,12 @@ NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
 def test_notebook_executes(path, tmp_path, monkeypatch):
     nb = nbformat.read(path, as_version=4)
-    assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code"), \
-        "notebooks are committed without outputs"
+    # committed executed at full size, figures included, for a reader browsing the repository
+    code = [c for c in nb.cells if c.cell_type == "code"]
+    assert all(c.get("execution_count") for c in code), "notebooks are committed executed"
+    outputs = [o for c in code for o in c.get("outputs", [])]
+    assert any("image/png" in o.get("data", {}) for o in outputs), "with their figures"
+    assert not any(o.output_type == "error" for o in outputs)
     monkeypatch.setenv("GYROJAX_NOTEBOOK_SMALL", "1")
     monkeypatch.setenv("MPLBACKEND", "Agg")
     monkeypatch.setenv("PYTHONWARNINGS", "ignore")
