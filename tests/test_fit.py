@@ -363,8 +363,9 @@ def test_model_average(arw_rrw_log):
 
 def test_selection_widened_interval_is_buckland_about_the_selected_estimate():
     """The selected fit's interval stretched by Buckland's unconditional standard error over
-    the candidates with the parameter, taken about the selected estimate, over its own; unchanged
-    where the selected model carries the weight or the others agree with it."""
+    the candidates with the parameter, taken about the selected estimate with the selected
+    model's variance, over its own; unchanged where the selected model carries the weight or
+    the others agree with it, whatever their own variances."""
     from fitting._allan_fit.select import _selection_widened
 
     n = M._N_THETA
@@ -379,15 +380,15 @@ def test_selection_widened_interval_is_buckland_about_the_selected_estimate():
     active = np.stack([on_a, on_b])
     w = np.array([0.7, 0.3])
     lo_w, hi_w = _selection_widened(theta, lo, hi, on_a, (w, ln, var, active))
-    # N is in both: se_u = 0.7 sqrt(0.01) + 0.3 sqrt(0.04 + 0.4^2), over se = 0.1
-    stretch = (0.7 * 0.1 + 0.3 * np.sqrt(0.04 + 0.16)) / 0.1
+    # N is in both: se_u = 0.7 sqrt(0.01) + 0.3 sqrt(0.01 + 0.4^2), over se = 0.1
+    stretch = (0.7 * 0.1 + 0.3 * np.sqrt(0.01 + 0.16)) / 0.1
     assert lo_w[1] == pytest.approx(theta[1] - 0.2 * stretch, rel=1e-12)
     assert hi_w[1] == pytest.approx(theta[1] + 0.3 * stretch, rel=1e-12)
     # K only in the selected model: unchanged (whether it is there is `upper`'s question)
     assert (lo_w[3], hi_w[3]) == (lo[3], hi[3])
-    # the other model carrying no weight, or agreeing with a smaller variance: unchanged
+    # the other model carrying no weight, or agreeing with any variance: unchanged
     for w2, ln2, var2 in ((np.array([1.0, 0.0]), ln, var),
-                          (w, np.stack([theta, theta]), np.stack([var[0], var[0] / 4]))):
+                          (w, np.stack([theta, theta]), np.stack([var[0], var[0] * 1e4]))):
         lo2, hi2 = _selection_widened(theta, lo, hi, on_a, (w2, ln2, var2, active))
         np.testing.assert_array_equal(lo2, lo)
         np.testing.assert_array_equal(hi2, hi)

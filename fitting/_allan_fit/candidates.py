@@ -21,7 +21,7 @@ import numpy as np
 
 from gyrojax._noise import _gm_bracket
 
-from .model import _G, _K, _LN2, _N_THETA, _TC, THETA, _Design
+from .model import _F0, _G, _K, _LN2, _N_THETA, _TC, THETA, _Design
 
 
 def _term_mask(subset) -> np.ndarray:
@@ -45,7 +45,7 @@ def _candidate_masks(terms, fit_f0: bool) -> np.ndarray:
             masks.append(base)
             if "B" in subset and fit_f0:
                 with_f0 = base.copy()
-                with_f0[5] = 1.0
+                with_f0[_F0] = 1.0
                 masks.append(with_f0)
     return np.array(masks)
 
@@ -99,8 +99,8 @@ def _middle_cutoff(tau, avar) -> float:
     return -math.log(math.pi * _middle_tau(tau, avar))
 
 
-# ln Tc within this of the first or last tau counts as outside (a barrier at the first tau
-# holds it a few hundredths below)
+# ln Tc within this above the first tau counts as below it (a barrier at the first tau holds it
+# a few hundredths below)
 _EDGE_MARGIN = 0.05
 # the two-sided 95% Wald interval of ln Tc must lie inside the taus for a selecting fit to
 # place the term: a fixed level, so that the selection does not move with `confidence`
@@ -110,7 +110,7 @@ _TC_PLACED_Z = 1.959963984540054
 _TURNOVER = math.log(1.89) + 0.5 * math.log(10.0)
 
 
-def _unresolved_markov(theta, masks, d: _Design, jac=None, chi2=None, n_tau=None) -> np.ndarray:
+def _unresolved_markov(theta, masks, d: _Design, jac, chi2, n_tau) -> np.ndarray:
     """Which solves (theta's leading axes, masks per problem) have a Gauss-Markov term whose Tc
     the data do not place inside the taus. Below them the term is a white noise to them (N^2 =
     2 G^2 Tc): on real curves such a term took the white noise's place (a sensor's filter, Tc
@@ -118,7 +118,7 @@ def _unresolved_markov(theta, masks, d: _Design, jac=None, chi2=None, n_tau=None
     well. Above them it is a random walk (K^2 = 2 G^2 / Tc). Either is the twin without G,
     which the selection has.
 
-    With the solves' whitened Jacobians (`jac`, `chi2`, `n_tau`), the whole 95% Wald interval
+    From the solves' whitened Jacobians (`jac`, `chi2`, `n_tau`): the whole 95% Wald interval
     of ln Tc must be inside the taus, and at its upper end the turn-over must show: the ADEV
     peak (tau = 1.89 Tc) and half a decade of its decline before the last tau. Short of that
     the bump is a random walk whose last few estimates (1-3 degrees of freedom each) came out
@@ -127,20 +127,16 @@ def _unresolved_markov(theta, masks, d: _Design, jac=None, chi2=None, n_tau=None
     the taus a G took K's place in 9 of 50 logs (K's RMSE 0.35 against 0.08 without G)."""
     tau = np.asarray(d.tau)
     tc = np.asarray(theta)[..., _TC]
-    lo, hi = math.log(tau.min()) + _EDGE_MARGIN, math.log(tau.max()) - _EDGE_MARGIN
-    half = 0.0
-    if jac is not None:
-        hi = math.log(tau.max()) - _TURNOVER
-    if jac is not None:
-        on = np.asarray(masks) > 0.5
-        j = np.asarray(jac) * on[..., None, :]
-        broken = ~np.all(np.isfinite(j), axis=(-1, -2))  # a failed solve (not ok anyway)
-        j = np.where(broken[..., None, None], 0.0, j)
-        with np.errstate(invalid="ignore", over="ignore"):
-            cov = np.linalg.pinv(np.swapaxes(j, -1, -2) @ j)
-            dof = np.maximum(n_tau - on.sum(-1), 1)
-            scale = np.maximum(1.0, np.asarray(chi2) / dof)
-            half = _TC_PLACED_Z * np.sqrt(np.clip(cov[..., _TC, _TC] * scale, 0.0, None))
-        half = np.where(np.isfinite(half) & ~broken, half, np.inf)
+    lo, hi = math.log(tau.min()) + _EDGE_MARGIN, math.log(tau.max()) - _TURNOVER
+    on = np.asarray(masks) > 0.5
+    j = np.asarray(jac) * on[..., None, :]
+    broken = ~np.all(np.isfinite(j), axis=(-1, -2))  # a failed solve (not ok anyway)
+    j = np.where(broken[..., None, None], 0.0, j)
+    with np.errstate(invalid="ignore", over="ignore"):
+        cov = np.linalg.pinv(np.swapaxes(j, -1, -2) @ j)
+        dof = np.maximum(n_tau - on.sum(-1), 1)
+        scale = np.maximum(1.0, np.asarray(chi2) / dof)
+        half = _TC_PLACED_Z * np.sqrt(np.clip(cov[..., _TC, _TC] * scale, 0.0, None))
+    half = np.where(np.isfinite(half) & ~broken, half, np.inf)
     outside = (tc - half < lo) | (tc + half > hi)
-    return (np.asarray(masks)[..., _G] > 0.5) & outside
+    return on[..., _G] & outside

@@ -1,6 +1,8 @@
 """Parameter uncertainty of a fit: likelihood-ratio (profile) intervals of the kept terms,
 Wald intervals for f0, the covariance of the ln parameters, upper bounds on dropped terms
-(from the fit that adds each back) and the lower bound of an unresolved cutoff f0.
+(from the fit that adds each back) and the lower bound of an unresolved cutoff f0. These are
+conditional on the selected term set; `select._selection_widened` widens them where the
+selection hesitates.
 """
 
 import math

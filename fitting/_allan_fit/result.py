@@ -28,9 +28,11 @@ class AllanFit(eqx.Module):
 
     - `params`, `ci_low`, `ci_high`: estimate and two-sided interval at level `confidence`, as
       `NoiseParams` in the data's rate unit and seconds: likelihood-ratio (profile) intervals
-      for the terms, Wald for f0. Terms that were not kept are 0 in all three. When the
-      bias-instability cutoff is not resolved, `params.f0` is inf and `ci_low.f0` is its
-      lower bound.
+      for the terms (sandwich Wald where the model is not the curve's), Wald for f0, each
+      term's and Tc's widened by the selection's uncertainty where other candidate term sets
+      carry weight and place it differently (`select._selection_widened`). Terms that were
+      not kept are 0 in all three. When the bias-instability cutoff is not resolved,
+      `params.f0` is inf and `ci_low.f0` is its lower bound.
     - `upper`: an upper bound on every term: `ci_high` where the term was kept; where it was
       dropped, the upper end of its interval in the fit that adds it back ("K < upper.K": what
       the log still allows).

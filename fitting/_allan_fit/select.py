@@ -7,8 +7,13 @@ supplied weights are compared by their Gaussian likelihood under their own covar
 weights) where there are any. Without this, an overfitted stage-1 pick (taus treated as
 independent) could weigh the long taus wrongly for every candidate and drop a true random walk.
 
-This module: each candidate's best start, the pick by information criterion, and the
-model average over every candidate (Buckland et al. 1997).
+This module: each candidate's best start, the pick by information criterion, the model
+average over every candidate (Buckland et al. 1997), and the selected fit's intervals widened
+by the same unconditional standard error. A selected model's interval is conditional on the
+selection: where the data hesitate between term sets that place a parameter differently, it
+covers less than it claims (Tc of a Gauss-Markov term at 100 s, a random walk beyond it
+described as K, a plateau B or a ramp from log to log: 84% for 95% intervals, 90% widened;
+`benchmarks/RESULTS.md`).
 """
 
 import numpy as np
@@ -87,14 +92,18 @@ def _model_average(cands, z):
 
 def _selection_widened(theta, lo, hi, on, cands):
     """The selected fit's interval (ln scale, `lo`/`hi` about `theta`) widened by the selection's
-    uncertainty: each half-width times max(1, se_u / se), se the selected model's conditional
-    standard error of the ln parameter and se_u Buckland et al. (1997)'s unconditional one
-    taken about the selected estimate, sum_m w_m sqrt(Var_m + (ln v_m - ln v_sel)^2) over the
-    candidates with that parameter (their weights renormalised). Where one model carries the
-    weight the interval is unchanged; where the data hesitate between models that place a
-    parameter differently (a random walk beyond a Gauss-Markov bump as K, as a plateau B or
-    as a ramp: the selected intervals covered Tc in 84% of simulated logs) it spans them.
-    Terms and Tc; not f0. Whether a term is there at all is `upper`'s and `averaged`'s."""
+    uncertainty: each half-width times se_u / se, se the selected model's conditional standard
+    error of the ln parameter and se_u = sum_m w_m sqrt(se^2 + (ln v_m - ln v_sel)^2) over the
+    candidates with that parameter (their weights renormalised): Buckland et al. (1997)'s
+    unconditional standard error about the selected estimate, with each candidate's own
+    variance taken as the selected model's. The candidates' own Wald variances are left out:
+    where a term is barely determined in a candidate (sd of ln B 133 in one) they are no
+    variance at all and blew a well-determined interval up e^5-fold. se_u >= se, equal where
+    one model carries the weight or the others agree with it; where the data hesitate between
+    models that place a parameter differently (a random walk beyond a Gauss-Markov bump as K,
+    as a plateau B or as a ramp: the selected intervals covered Tc in 84% of simulated logs)
+    it spans them. Terms and Tc; not f0. Whether a term is there at all is `upper`'s and
+    `averaged`'s."""
     w, ln, var_ln, active = cands
     lo, hi = np.array(lo, float), np.array(hi, float)
     sel = np.flatnonzero(np.all(active == on, axis=1) & (w > 1e-8))
@@ -106,8 +115,7 @@ def _selection_widened(theta, lo, hi, on, cands):
         if not on[i] or var_ln[s, i] <= 0.0 or has.sum() < 2:
             continue
         w_i = w[has] / w[has].sum()
-        se_u = w_i @ np.sqrt(var_ln[has, i] + (ln[has, i] - theta[i]) ** 2)
-        stretch = max(1.0, se_u / np.sqrt(var_ln[s, i]))
+        stretch = w_i @ np.sqrt(1.0 + (ln[has, i] - theta[i]) ** 2 / var_ln[s, i])
         lo[i] = theta[i] - stretch * (theta[i] - lo[i])
         hi[i] = theta[i] + stretch * (hi[i] - theta[i])
     return lo, hi
