@@ -12,7 +12,7 @@ average over every candidate (Buckland et al. 1997), and the selected fit's inte
 by the same unconditional standard error. A selected model's interval is conditional on the
 selection: where the data hesitate between term sets that place a parameter differently, it
 covers less than it claims (Tc of a Gauss-Markov term at 100 s, a random walk beyond it
-described as K, a plateau B or a ramp from log to log: 84% for 95% intervals, 90% widened;
+described as K, a plateau B or a ramp from log to log: 84% for 95% intervals, 88% widened;
 `benchmarks/RESULTS.md`).
 """
 
