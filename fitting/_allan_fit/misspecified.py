@@ -95,7 +95,7 @@ def _discrepancy_variance(e, sd, n_free: int) -> float:
 
 def _discrepancy_weights(sd, t2, n_pad):
     """The whitening of the discrepancy fit: residuals / sqrt(sd^2 + t^2), as W of
-    `_fit_residuals` (which divides by sd first)."""
+    `model._whitened` (which divides by sd first)."""
     return _pad_w(np.diag(sd / np.sqrt(sd * sd + t2)), n_pad)
 
 

@@ -180,21 +180,26 @@ def _log_avar_jvp(primals, tangents):
 _log_avar_compiled = eqx.filter_jit(_log_avar)
 
 
-def _fit_residuals(theta, mask, y, w, d: _Design):
-    """Whitened residuals of ln AVAR. y = (ln avar, edf) per tau; w whitens their correlation.
-
-    ln of a chi^2_nu / nu variable has mean psi(nu/2) - ln(nu/2) and variance psi'(nu/2): at
-    the long taus (few degrees of freedom) the log-AVAR is biased low (by 0.37 at nu = 3), not
-    just noisier, and leaving that out biases the long-tau terms (K, R) low.
+def _standardise(y):
+    """y = (ln avar, edf) per tau as (ln avar - E[ln chi^2_nu / nu], its sd), nu the edf: what
+    the residuals subtract and divide by, computed once per problem (not in every
+    Levenberg-Marquardt step: psi' alone cost more than the model). The mean is
+    psi(nu/2) - ln(nu/2), the variance psi'(nu/2) (the module docstring says why).
     """
     half = 0.5 * y[1]
-    bias = digamma(half) - jnp.log(half)
-    sd = jnp.sqrt(polygamma(1, half))
-    return w @ ((_log_avar(theta, mask, d) + bias - y[0]) / sd)
+    return jnp.stack([y[0] - (digamma(half) - jnp.log(half)), jnp.sqrt(polygamma(1, half))])
 
 
-def _residuals(theta, args):
-    mask, theta0, y, w, d = args
+def _whitened(theta, mask, ys, w, d: _Design):
+    """Whitened residuals of ln AVAR from standardised data ys (`_standardise`); w whitens
+    their correlation."""
+    return w @ ((_log_avar(theta, mask, d) - ys[0]) / ys[1])
+
+
+def _penalised(theta, args):
+    """The residuals a solve minimises, from standardised data: the whitened residuals, the
+    weak prior about theta0, and the barriers on f0 and Tc."""
+    mask, theta0, ys, w, d = args
     prior = (theta - theta0) / _PRIOR_SD
     barrier = jnp.where(mask[5] > 0.5, 1e2 * jnp.maximum(d.log_f0_min - theta[5], 0.0), 0.0)
     # Tc below the taus makes the term a white noise there (it took N's place on real curves),
@@ -203,5 +208,11 @@ def _residuals(theta, args):
     tc_out = jnp.maximum(d.log_tc_range[0] - theta[_TC], 0.0) + jnp.maximum(
         theta[_TC] - d.log_tc_range[1], 0.0)
     tc_barrier = jnp.where(mask[_G] > 0.5, 1e2 * tc_out, 0.0)
-    return jnp.concatenate([_fit_residuals(theta, mask, y, w, d), prior, barrier[None],
+    return jnp.concatenate([_whitened(theta, mask, ys, w, d), prior, barrier[None],
                             tc_barrier[None]])
+
+
+def _residuals(theta, args):
+    """`_penalised` from y = (ln avar, edf)."""
+    mask, theta0, y, w, d = args
+    return _penalised(theta, (mask, theta0, _standardise(y), w, d))

@@ -11,7 +11,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array
 
-from .model import _N_THETA, _TERM_IDX, _Design, _fit_residuals, _residuals
+from .model import _N_THETA, _TERM_IDX, _Design, _penalised, _standardise, _whitened
 
 # Tolerances of 1e-6 on the step in ln parameters and on the residuals: fits match those at
 # 1e-8 to 1e-7 relative (in benchmark logs of all three scenarios, and chi^2 to 1e-5), far
@@ -39,8 +39,9 @@ _FLAT_BATCH = 4
 
 
 def _residuals_and_jacobian(theta, mask, y, w, d: _Design):
-    return (_fit_residuals(theta, mask, y, w, d),
-            jax.jacfwd(lambda t: _fit_residuals(t, mask, y, w, d))(theta))
+    ys = _standardise(y)
+    return (_whitened(theta, mask, ys, w, d),
+            jax.jacfwd(lambda t: _whitened(t, mask, ys, w, d))(theta))
 
 
 def _outcome(sol, r) -> tuple[Array, Array]:
@@ -62,11 +63,12 @@ def _has_vanished_term(theta, hold, mask, y, w, d: _Design):
     by less than _VANISHED. Such a solve is a smaller model's with a term drifting to 0
     along a flat direction, held only by the weak prior; Levenberg-Marquardt's damping makes
     that drift last hundreds of steps."""
-    r = _fit_residuals(theta, mask, y, w, d)
+    ys = _standardise(y)
+    r = _whitened(theta, mask, ys, w, d)
     chi2 = jnp.sum(r * r)
 
     def change_without(i):
-        r_i = _fit_residuals(theta, mask.at[i].set(0.0), y, w, d)
+        r_i = _whitened(theta, mask.at[i].set(0.0), ys, w, d)
         return jnp.abs(jnp.sum(r_i * r_i) - chi2)
 
     idx = jnp.asarray(_TERM_IDX)
@@ -158,11 +160,13 @@ def _solve_all(theta0, masks, y, w, d):
 def _holding_pass(start, anchor, hold, mask, y, w, d):
     """One pass of the fit with the coordinates where `hold` is 1 held at anchor's values:
     (last iterate, chi^2, converged, stopped at the step limit)."""
+    ys = _standardise(y)  # outside the solver's loop
+
     def res(t, args):
-        return _residuals(jnp.where(hold > 0.5, anchor, t), (mask, anchor, y, w, d))
+        return _penalised(jnp.where(hold > 0.5, anchor, t), (mask, anchor, ys, w, d))
 
     sol = optx.least_squares(res, _SOLVER, start, max_steps=_STEPS, throw=False)
-    r = _fit_residuals(jnp.where(hold > 0.5, anchor, sol.value), mask, y, w, d)
+    r = _whitened(jnp.where(hold > 0.5, anchor, sol.value), mask, ys, w, d)
     return sol.value, jnp.sum(r * r), *_outcome(sol, r)
 
 
