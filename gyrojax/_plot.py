@@ -121,16 +121,22 @@ def plot_allan(allan, params=None, *, unit: str = "deg/s", display_unit: str = "
                 r_ax.set_ylim(-span, span)
         ax.set_xscale("log")
         ax.set_yscale("log")
-        top = np.nanmax(high)
-        ax.set_ylim(np.nanmin(low) / 2, top * 2)
+        top, bottom = 2.0 * np.nanmax(high), 0.5 * np.nanmin(low)
+        note = notes[i] if notes is not None else ""
+        if note:
+            # room under the data for the note (lower left), so that it never covers the
+            # curve: its height as a fraction of the panel's (about 4 in tall)
+            h = min(0.6, ((note.count("\n") + 1) * 7.5 * 1.3 / 72.0 + 0.12) / 4.0)
+            bottom *= (top / bottom) ** (-h / (1.0 - h))
+        ax.set_ylim(bottom, top)
         if res_axes[i] is None:
             ax.set_xlabel("averaging time tau [s]")
         ax.set_ylabel(f"Allan deviation [{display_unit}]")
         ax.set_title(names[i])
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8, loc="upper right")
-        if notes is not None and notes[i]:
-            ax.text(0.02, 0.02, notes[i], transform=ax.transAxes, fontsize=7.5, family="monospace",
+        if note:
+            ax.text(0.02, 0.02, note, transform=ax.transAxes, fontsize=7.5, family="monospace",
                     va="bottom", ha="left", bbox=dict(boxstyle="round", fc="white", ec="0.7",
                                                       alpha=0.9))
     if title:

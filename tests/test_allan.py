@@ -308,3 +308,22 @@ def test_bad_options_are_named(rng):
             gj.AllanVariance.from_adev(tau, adev, 100.0, n_samples)
     with pytest.raises(ValueError, match="`tau` is empty"):
         gj.AllanVariance.from_adev([], [], 100.0, 1000)
+
+
+def test_plot_note_sits_under_the_data():
+    """A panel's note (the fitted values, up to a dozen lines) is placed in room left under the
+    curve: it used to cover the curve's minimum on the real sensors' plots."""
+    t = np.arange(1, 200001) / 100.0
+    x = 0.01 * np.random.default_rng(5).standard_normal(t.size) + 1e-6 * t  # a minimum, a rise
+    av = gj.allan_variance(x, 100.0)
+    note = "\n".join(f"line {k}: N = 0.123 deg/sqrt(h) [0.120, 0.126]" for k in range(12))
+    fig = gj.plot_allan(av, gj.NoiseParams(N=0.01, R=1e-6), notes=[note])
+    fig.canvas.draw()
+    ax = fig.axes[0]
+    box = ax.texts[0].get_window_extent()
+    ch = av.channel(0)
+    scale = gj.units.convert_rate(1.0, "deg/s", "deg/h")
+    low = np.asarray(ch.adev_low) * scale
+    points = ax.transData.transform(np.column_stack([np.asarray(av.tau), low]))
+    assert box.y1 < points[:, 1].min()  # the lowest interval's foot is above the note
+    assert box.y0 > ax.get_window_extent().y0  # and the note inside the panel
