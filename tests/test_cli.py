@@ -1,4 +1,5 @@
-"""The command line, as a user runs it: a subprocess, exit codes, files and messages."""
+"""The command line, as a user runs it: exit codes, files and messages (through `main` in
+this process, and as a subprocess for the start-up and a real process's exit)."""
 
 import argparse
 import json
@@ -20,10 +21,10 @@ def run(*args, cwd=None):
 
 
 def run_here(capsys, *args):
-    """`run` in this process (the error paths, and the small Allan runs): the same exit code,
-    messages and files without a Python start-up per case (3-4 s each; the start-up, a real
-    process's error exit and the longer commands are tested by `run`). argparse's usage
-    errors exit through SystemExit."""
+    """`run` in this process: the same exit code, messages and files without a Python
+    start-up per case (3-4 s each, and the compiled programs' tracing again), so most cases;
+    the start-up, a real process's error exit and a small Allan run are tested by `run`.
+    argparse's usage errors exit through SystemExit."""
     from gyrojax.cli import main
 
     capsys.readouterr()
@@ -42,9 +43,9 @@ def test_python_m_gyrojax_is_the_command_line():
     assert "simulated arrays per size (default 32)" in res.stdout
 
 
-def test_demo_writes_plot_and_json(tmp_path):
+def test_demo_writes_plot_and_json(tmp_path, capsys):
     out = tmp_path / "demo"
-    res = run("demo", "--out", str(out), "--duration", "120")
+    res = run_here(capsys, "demo", "--out", str(out), "--duration", "120")
     assert res.returncode == 0, res.stderr
     assert (out / "allan.png").stat().st_size > 20_000
     doc = json.loads((out / "allan.json").read_text())
@@ -589,7 +590,7 @@ def test_missing_file_and_bad_rate(tmp_path, capsys):
     assert not (tmp_path / "d").exists()
 
 
-def test_fit_writes_json_plots_and_kalibr(tmp_path):
+def test_fit_writes_json_plots_and_kalibr(tmp_path, capsys):
     import jax
 
     import gyrojax as gj
@@ -599,8 +600,9 @@ def test_fit_writes_json_plots_and_kalibr(tmp_path):
     path = tmp_path / "imu.npy"
     np.save(path, x)
     out = tmp_path / "fit.json"
-    res = run("fit", str(path), "--rate", "100", "--units", "deg/s", "--json", str(out),
-              "--plot", str(tmp_path / "plots"), "--kalibr", str(tmp_path / "kalibr"))
+    res = run_here(capsys, "fit", str(path), "--rate", "100", "--units", "deg/s", "--json",
+                   str(out), "--plot", str(tmp_path / "plots"), "--kalibr",
+                   str(tmp_path / "kalibr"))
     assert res.returncode == 0, res.stderr
     doc = json.loads(out.read_text())
     assert [c["name"] for c in doc["channels"]] == ["col0", "col1"]
@@ -623,8 +625,8 @@ def test_fit_writes_json_plots_and_kalibr(tmp_path):
     assert "[" in res.stderr  # the progress bar
     # one axis, read out of core: the same fit as that axis's in memory
     one = tmp_path / "fit_col1.json"
-    res = run("fit", str(path), "--rate", "100", "--units", "deg/s", "--json", str(one),
-              "--columns", "col1", "--chunk-size", "65536")
+    res = run_here(capsys, "fit", str(path), "--rate", "100", "--units", "deg/s", "--json",
+                   str(one), "--columns", "col1", "--chunk-size", "65536")
     assert res.returncode == 0, res.stderr
     (c1,) = json.loads(one.read_text())["channels"]
     assert c1["name"] == "col1" and c1["terms"] == doc["channels"][1]["terms"]
@@ -714,14 +716,14 @@ def _rate_table_files(tmp_path, duration, fs, seed=0):
     return log, fit_json, z, truth, params
 
 
-def test_fuse_scores_a_rate_table_log(tmp_path):
+def test_fuse_scores_a_rate_table_log(tmp_path, capsys):
     """fit JSON + a 2-gyro rate-table CSV with a truth column -> fused CSV/JSON/plots."""
     import gyrojax as gj
 
     log, fit_json, z, truth, params = _rate_table_files(tmp_path, 12.0, 200.0)
     out = tmp_path / "fused"
-    res = run("fuse", str(log), "--rate", "200", "--params", str(fit_json), "--truth", "truth",
-              "--out", str(out))
+    res = run_here(capsys, "fuse", str(log), "--rate", "200", "--params", str(fit_json), "--truth",
+                   "truth", "--out", str(out))
     assert res.returncode == 0, res.stderr
     fused = np.loadtxt(out / "fused.csv", delimiter=",", skiprows=1)
     assert fused.shape == (len(truth), 3)
@@ -740,8 +742,8 @@ def test_fuse_scores_a_rate_table_log(tmp_path):
     assert gj.GyroArrayModel  # the library the CLI wraps
     for name in ("fused.png", "rate_table.png"):
         assert (out / name).stat().st_size > 10_000
-    res = run("fuse", str(log), "--rate", "200", "--params", str(fit_json), "--truth", "truth",
-              "--rest", "100", "--out", str(tmp_path / "none"))
+    res = run_here(capsys, "fuse", str(log), "--rate", "200", "--params", str(fit_json), "--truth",
+                   "truth", "--rest", "100", "--out", str(tmp_path / "none"))
     assert res.returncode == 2 and "--rest 100 s must be at least one sample and shorter than " \
         "the log (12 s)" in res.stderr, res.stderr
     assert not (tmp_path / "none").exists()
@@ -802,7 +804,7 @@ def test_fuse_and_tune_score_a_log_that_starts_moving_with_rest_0(tmp_path, caps
     assert held["Kalman filter, Allan-derived"]["rmse"] < 1.1 * held["average"]["rmse"]
 
 
-def test_fuse_fills_a_gap_with_masked_samples(tmp_path):
+def test_fuse_fills_a_gap_with_masked_samples(tmp_path, capsys):
     """fuse --time --gaps fill: the samples that follow a gap land on their own slots of the
     uniform grid, and the fused rate is the masked filter's on the log with those slots
     missing (computed here from the log before its rows were dropped)."""
@@ -817,7 +819,7 @@ def test_fuse_fills_a_gap_with_masked_samples(tmp_path):
     np.savetxt(gap_log, np.column_stack([t, z])[keep], delimiter=",", header="t,g1,g2",
                comments="", fmt=["%.7f", "%.17g", "%.17g"])
     out = tmp_path / "fused"
-    res = run("fuse", str(gap_log), "--time", "t", "--gaps", "fill", "--params",
+    res = run_here(capsys, "fuse", str(gap_log), "--time", "t", "--gaps", "fill", "--params",
               str(fit_json), "--q-omega", "10", "--out", str(out))
     assert res.returncode == 0, res.stderr
     assert "41 masked sample(s) fill the gaps" in res.stderr
@@ -977,7 +979,7 @@ def test_options_that_do_not_go_together_are_refused(tmp_path, capsys, monkeypat
     assert sorted(p.name for p in tmp_path.iterdir()) == ["log.csv"]
 
 
-def test_tune_scores_the_held_out_part(tmp_path):
+def test_tune_scores_the_held_out_part(tmp_path, capsys):
     """`gyrojax tune` on a 2 x 10^4-sample simulated rate-table log (100 s at 200 Hz).
 
     Checked against what can fail: the start values are the fit JSON's; N_1 is held (tracking
@@ -994,8 +996,9 @@ def test_tune_scores_the_held_out_part(tmp_path):
     fs, rest = 200.0, 400
     log, fit_json, z, truth, params = _rate_table_files(tmp_path, 100.0, fs)
     out = tmp_path / "tuned"
-    res = run("tune", str(log), "--rate", "200", "--truth", "0", "--params", str(fit_json),
-              "--out", str(out))  # the truth column by its index: recorded by its name
+    res = run_here(capsys, "tune", str(log), "--rate", "200", "--truth", "0", "--params",
+                   str(fit_json), "--out", str(out))  # the truth column by its index:
+    # recorded by its name
     assert res.returncode == 0, res.stderr
     assert "evaluation" in res.stderr and "Traceback" not in res.stderr  # the loss progress
     doc = json.loads((out / "tune.json").read_text())
@@ -1083,14 +1086,15 @@ def test_tune_bad_input_exits_cleanly_without_output(tmp_path, capsys, edit, arg
     assert not out.exists()
 
 
-def test_montecarlo_writes_json_table_and_plot(tmp_path):
+def test_montecarlo_writes_json_table_and_plot(tmp_path, capsys):
     fit_json = tmp_path / "fit.json"
     chans = [{"name": "g", "params": {"N": {"value": 0.6, "kept": True},
                                       "K": {"value": 3.6, "kept": True}}}]
     fit_json.write_text(json.dumps({"unit": "deg/h", "channels": chans}))
     out = tmp_path / "mc"
-    res = run("montecarlo", "--sizes", "2", "--runs", "2", "--rho", "0.2", "--static", "30",
-              "--rate-table", "4", "--tune", "4", "--params", str(fit_json), "--out", str(out))
+    res = run_here(capsys, "montecarlo", "--sizes", "2", "--runs", "2", "--rho", "0.2", "--static",
+                   "30", "--rate-table", "4", "--tune", "4", "--params", str(fit_json), "--out",
+                   str(out))
     assert res.returncode == 0, res.stderr
     doc = json.loads((out / "montecarlo.json").read_text())
     # the fit's deg/h converted to the run's deg/s
