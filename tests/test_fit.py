@@ -139,13 +139,13 @@ def test_residual_gradients_match_finite_differences(discrete, f0, on):
     ln_avar = M._log_avar(theta, mask, d) + 0.01 * jnp.sin(jnp.arange(30.0))
     y = jnp.stack([ln_avar, jnp.geomspace(1e5, 2.0, 30)])  # (ln AVAR, EDF) per tau
     w = jnp.eye(30)
-    args = (mask, theta, y, w, d)
-    jac = jax.jacfwd(M._residuals)(theta, args)
-    np.testing.assert_allclose(jax.jacrev(M._residuals)(theta, args), jac, rtol=1e-12, atol=0)
+    args = (mask, theta, M._standardise(y), w, d)
+    jac = jax.jacfwd(M._penalised)(theta, args)
+    np.testing.assert_allclose(jax.jacrev(M._penalised)(theta, args), jac, rtol=1e-12, atol=0)
     for k in range(F._N_THETA):
         h = 1e-6
         e = jnp.zeros(F._N_THETA).at[k].set(h)
-        fd = (M._residuals(theta + e, args) - M._residuals(theta - e, args)) / (2 * h)
+        fd = (M._penalised(theta + e, args) - M._penalised(theta - e, args)) / (2 * h)
         # the residuals are weighted up to 1 / sd ~ 300; central differences at h = 1e-6 then
         # carry a rounding error of ~1e-8 absolute, so the bound is relative to the column
         np.testing.assert_allclose(jac[:, k], fd, rtol=1e-6, atol=1e-6 * np.abs(fd).max() + 1e-9)

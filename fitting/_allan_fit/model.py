@@ -210,9 +210,3 @@ def _penalised(theta, args):
     tc_barrier = jnp.where(mask[_G] > 0.5, 1e2 * tc_out, 0.0)
     return jnp.concatenate([_whitened(theta, mask, ys, w, d), prior, barrier[None],
                             tc_barrier[None]])
-
-
-def _residuals(theta, args):
-    """`_penalised` from y = (ln avar, edf)."""
-    mask, theta0, y, w, d = args
-    return _penalised(theta, (mask, theta0, _standardise(y), w, d))
