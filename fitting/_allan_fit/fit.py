@@ -1,10 +1,8 @@
 """`fit_allan`: the stages of a fit, channel by channel in one batch. Stage 1 fits every
 candidate with independent weights; stage 2 refits them by GLS under the weights of a
-model, iterated until the pick is a model its weights came from (`weights`, `select`), or
-until the pick's residuals reject those weights by far (chi^2 over 10 dof: no weight model
-brings a real curve near its dof); where the residuals reject the model, the discrepancy fit
-(`misspecified`); then each channel's intervals, bounds and model average (`intervals`,
-`select`).
+model, iterated until the pick is a model its weights came from (`weights`, `select`);
+where the residuals reject the model, the discrepancy fit (`misspecified`); then each
+channel's intervals, bounds and model average (`intervals`, `select`).
 """
 
 import dataclasses
@@ -64,15 +62,6 @@ _EXTRA_CUTOFFS = 4
 
 _WEIGHT_ROUNDS = 4  # at most this many weight models per fit (almost always 1 or 2)
 _TWIN_ROUNDS = 2  # and this many more for a Gauss-Markov pick's twins
-
-
-# A round's pick whose GLS chi^2 exceeds this many times its degrees of freedom (and that the
-# misspecification test rejects) ends the weight iteration of its channel: the curve rejects
-# every candidate under the estimates' own covariance, the fit will be the discrepancy fit,
-# and other weight models cannot bring the chi^2 anywhere near its dof (on the real curves
-# 19.6 to 1.7e5 times the dof after the first round, and after every later one). In simulated
-# logs from the model a wrong weight model moves chi^2 by tens, chi^2 / dof by tenths.
-_REJECTS_EVERY_WEIGHT = 10.0
 
 
 def _fit_all(allan, masks, fs, d, confidence, criterion):
@@ -186,7 +175,6 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
         return float(np.min(np.where(ok_m, chi2_m, np.inf))) + w_m[2] + k_free[m] * penalty
 
     stale = [True] * n_ch  # channels whose weight model changed since their last solve
-    rejected = [None] * n_ch  # channel -> the round whose pick rejected its weights
     rounds = []
     for it in range(_WEIGHT_ROUNDS + _TWIN_ROUNDS):
         # only the channels whose weight model changed are solved again: the others' solves
@@ -206,17 +194,10 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
             out[k][todo] = solved[k]
         out["w"], out["y"] = w_gls, y_gls
         rounds.append(out)
-        for c in todo:
-            b = int(out["best"][c])
-            dof_c = max(n_tau - int(k_free[b % nc]), 1)
-            if (model[c] is not None and np.isfinite(out["bic"][c])
-                    and out["chi2"][c, b] > _REJECTS_EVERY_WEIGHT * dof_c
-                    and _is_misspecified(out["r"][c, b][:n_tau], out["chi2"][c, b], dof_c)):
-                rejected[c] = it
         stale = [False] * n_ch
         settled = True
         for c in range(n_ch):
-            if model[c] is None or rejected[c] is not None:
+            if model[c] is None:
                 continue
             m = model[c]
             own = _better_start(out["chi2"][c], out["ok"][c], nc)[1][m]
@@ -255,9 +236,6 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
     # used its weights
     chosen = []
     for c in range(n_ch):
-        if rejected[c] is not None:  # the pick of the round that rejected its weights
-            chosen.append((rejected[c], int(rounds[rejected[c]]["best"][c])))
-            continue
         finite = {m: v for m, v in scored[c].items() if np.isfinite(v[0]) and v[1] is not None}
         if not finite:
             chosen.append((0, int(rounds[0]["best"][c])))
@@ -287,35 +265,19 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
     if mis_ch:
         sd = {c: np.sqrt(np.asarray(polygamma(1, 0.5 * np.asarray(y[c][1][:n_tau]))))
               for c in mis_ch}
-        # t^2 starts from the stage-1 pick's residuals: an independent-weights fit, as this
-        # one is with t^2 = 0, and close to the data, where the GLS fit can lie outside them
-        # (from the GLS pick's residuals t^2 started several times too large on the real
-        # curves, and took one or two more rounds to settle)
         for c in mis_ch:
-            b1 = int(first["best"][c])
-            e = _raw_residuals(first["theta"][c, b1], all_masks_np[b1], y[c], d, n_tau)
-            t2[c] = _discrepancy_variance(e, sd[c], int(k_free[b1 % nc]))
-
-        def best_starts():  # each candidate's best solution so far
+            e = _raw_residuals(theta[c], all_masks_np[best[c]], y[c], d, n_tau)
+            t2[c] = _discrepancy_variance(e, sd[c], int(k_free[best[c] % nc]))
+        # one start per candidate, its best GLS solution: the discrepancy fit moves the
+        # weights, not the basins, and half the solves
+        def best_starts():
             return np.stack([np.take_along_axis(theta_all[c], _better_start(
                 chi2_all[c], ok_all[c], nc)[0][:, None], axis=0) for c in mis_ch])
 
-        # the first round from two starts per candidate, its best GLS solution and its
-        # stage-1 one (independent weights, as here): from the GLS ones alone DJI A3 y kept
-        # Q+N+B+K+R at a median |ln| of 0.046, where stage 1's lead to N+B+K+G at 0.018;
-        # later rounds from the last round's solutions (they move the weights, not the basins)
-        starts = np.concatenate([best_starts(), warm[np.asarray(mis_ch), :nc]], axis=1)
-        masks_r = np.tile(masks, (2, 1))
+        starts = best_starts()
         for _ in range(_ROBUST_ROUNDS):
             w_r = np.stack([_discrepancy_weights(sd[c], t2[c], n_pad) for c in mis_ch])
-            out = run(jnp.asarray(w_r), y[np.asarray(mis_ch)], starts, jnp.asarray(masks_r))
-            if len(masks_r) != nc:  # each candidate's better start, in the candidate's slot
-                pick = _better_start(out["chi2"], out["ok"], nc)[0]
-                for key in ("theta", "chi2", "ok", "r", "jac"):
-                    out[key] = np.take_along_axis(
-                        out[key], pick.reshape(pick.shape + (1,) * (out[key].ndim - 2)), axis=1)
-                out["best"] = out["best"] % nc
-                masks_r = masks
+            out = run(jnp.asarray(w_r), y[np.asarray(mis_ch)], starts, jnp.asarray(masks))
             settled = True
             for k, c in enumerate(mis_ch):
                 b = int(out["best"][k])  # < nc: candidate b, the first start slot's mask
