@@ -22,8 +22,8 @@ def run(*args, cwd=None):
 
 def run_here(capsys, *args):
     """`run` in this process: the same exit code, messages and files without a Python
-    start-up per case (3-4 s each, and the compiled programs' tracing again), so most cases;
-    the start-up, a real process's error exit and a small Allan run are tested by `run`.
+    start-up per case (3-4 s each, and the compiled programs' tracing again): most cases.
+    The start-up, a real process's error exit and a small Allan run are tested by `run`.
     argparse's usage errors exit through SystemExit."""
     from gyrojax.cli import main
 
@@ -820,7 +820,7 @@ def test_fuse_fills_a_gap_with_masked_samples(tmp_path, capsys):
                comments="", fmt=["%.7f", "%.17g", "%.17g"])
     out = tmp_path / "fused"
     res = run_here(capsys, "fuse", str(gap_log), "--time", "t", "--gaps", "fill", "--params",
-              str(fit_json), "--q-omega", "10", "--out", str(out))
+                   str(fit_json), "--q-omega", "10", "--out", str(out))
     assert res.returncode == 0, res.stderr
     assert "41 masked sample(s) fill the gaps" in res.stderr
     fused = np.loadtxt(out / "fused.csv", delimiter=",", skiprows=1)
@@ -996,9 +996,9 @@ def test_tune_scores_the_held_out_part(tmp_path, capsys):
     fs, rest = 200.0, 400
     log, fit_json, z, truth, params = _rate_table_files(tmp_path, 100.0, fs)
     out = tmp_path / "tuned"
+    # the truth column by its index: recorded by its name
     res = run_here(capsys, "tune", str(log), "--rate", "200", "--truth", "0", "--params",
-                   str(fit_json), "--out", str(out))  # the truth column by its index:
-    # recorded by its name
+                   str(fit_json), "--out", str(out))
     assert res.returncode == 0, res.stderr
     assert "evaluation" in res.stderr and "Traceback" not in res.stderr  # the loss progress
     doc = json.loads((out / "tune.json").read_text())
