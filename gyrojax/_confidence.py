@@ -130,8 +130,19 @@ def chi2_ppf(q: jax.Array, df: jax.Array) -> jax.Array:
 def chi2_bounds(avar, edf, confidence: float):
     """Two-sided chi-square interval `edf s^2 / chi2_{1-a/2} <= sigma^2 <= edf s^2 / chi2_{a/2}`."""
     a = 1.0 - confidence
-    edf = jnp.asarray(edf, jnp.float64)
-    upper_q = chi2_ppf(jnp.full_like(edf, 1.0 - a / 2), edf)
-    lower_q = chi2_ppf(jnp.full_like(edf, a / 2), edf)
-    avar = jnp.asarray(avar, jnp.float64)
-    return np.asarray(edf * avar / upper_q), np.asarray(edf * avar / lower_q)
+    edf = np.asarray(edf, np.float64)
+    # both quantiles of every (tau, channel) in one call, padded to a power of two: curves of
+    # different lengths and channel counts share a few compiled `chi2_ppf` (one per shape was
+    # 0.9 s each), at most twice the elements (its bisection costs per element: a floor of
+    # 256 made a 4-tau curve's bounds 30x slower)
+    flat = edf.ravel()
+    size = 1 << max(2 * flat.size - 1, 1).bit_length()
+    df = np.ones(size)
+    df[:flat.size] = df[flat.size:2 * flat.size] = flat
+    q = np.full(size, 0.5)
+    q[:flat.size], q[flat.size:2 * flat.size] = 1.0 - a / 2, a / 2
+    quantiles = np.asarray(chi2_ppf(jnp.asarray(q), jnp.asarray(df)))
+    upper_q = quantiles[:flat.size].reshape(edf.shape)
+    lower_q = quantiles[flat.size:2 * flat.size].reshape(edf.shape)
+    avar = np.asarray(avar, np.float64)
+    return edf * avar / upper_q, edf * avar / lower_q

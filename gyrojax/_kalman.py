@@ -98,9 +98,12 @@ def _check_inputs(model: GyroArrayModel, z, mask):
     return jnp.where(mask, z, 0.0).astype(jnp.float64), mask
 
 
-@jax.jit
-def _any_nonfinite(z):  # one fused pass over the log
-    return jnp.any(~jnp.isfinite(z))
+def _any_nonfinite(z):
+    """Whether z holds a NaN or inf: traced, one fused pass inside the caller's program; in
+    host memory, by numpy (a jitted check compiled anew for every log shape, 0.3 s each)."""
+    if isinstance(z, jax.core.Tracer) or any(d.platform != "cpu" for d in z.devices()):
+        return jnp.any(~jnp.isfinite(z))
+    return not np.isfinite(np.asarray(z)).all()
 
 
 def _mv(a, x):

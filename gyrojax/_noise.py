@@ -22,6 +22,7 @@ which is the continuous form at tau = m dt plus G^2 [(coth u - 1/u) / m - E (2 +
 import math
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.scipy.special import sici
@@ -280,13 +281,20 @@ def avar_model(
     check_params(params)
     fs = None if fs is None else check_fs(fs)
     tau = real_array(tau, "tau", "positive and finite [s]", lambda v: v > 0)
-    p = params.broadcast()
+    dt = None if fs is None else jnp.asarray(1.0 / fs, dtype=jnp.float64)
+    return _avar_model(params.broadcast(), tau, dt)
+
+
+@jax.jit
+def _avar_model(p: NoiseParams, tau: Array, dt: Array | None) -> Array:
+    """`avar_model` of checked arguments, `dt` = 1 / fs or None (continuous time): one
+    compiled program per shape (run eagerly, its few dozen operations were dispatched and
+    compiled one by one for every new tau grid)."""
     tau = tau.reshape(tau.shape + (1,) * len(p.shape))
     rrw = p.K**2 * tau / 3.0
     bi_bracket = _bi_factor_with_cutoff(p.f0, tau)
-    gm = _gm_avar(p.G, p.Tc, tau, None if fs is None else 1.0 / jnp.asarray(fs, jnp.float64))
-    if fs is not None:
-        dt = 1.0 / jnp.asarray(fs, dtype=jnp.float64)
+    gm = _gm_avar(p.G, p.Tc, tau, dt)
+    if dt is not None:
         # b_k = b_{k-1} + K sqrt(dt) w_k has AVAR K^2 dt (2 m^2 + 1) / (6 m), m = tau / dt
         rrw = rrw + p.K**2 * dt**2 / (6.0 * tau)
         u0 = jnp.pi * jnp.minimum(p.f0, 0.5 / dt) * dt

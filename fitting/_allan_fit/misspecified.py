@@ -21,10 +21,11 @@ gets a "misfit" status instead of a line drawn above the data.
 """
 
 import math
+import statistics
 
 import jax.numpy as jnp
 import numpy as np
-from jax.scipy.special import digamma, ndtri
+from jax.scipy.special import digamma
 
 from gyrojax._confidence import chi2_ppf
 
@@ -37,7 +38,7 @@ from .weights import _pad_w
 _MISFIT_P = 1e-3
 
 
-_MISFIT_Z = float(ndtri(_MISFIT_P))
+_MISFIT_Z = statistics.NormalDist().inv_cdf(_MISFIT_P)  # stdlib: no compile at import
 
 
 _ROBUST_ROUNDS = 4
