@@ -98,11 +98,19 @@ def _check_inputs(model: GyroArrayModel, z, mask):
     return jnp.where(mask, z, 0.0).astype(jnp.float64), mask
 
 
+@jax.jit
+def _nonfinite_on_device(z):  # one fused pass, no temporary the size of the log
+    return jnp.any(~jnp.isfinite(z))
+
+
 def _any_nonfinite(z):
-    """Whether z holds a NaN or inf: traced, one fused pass inside the caller's program; in
-    host memory, by numpy (a jitted check compiled anew for every log shape, 0.3 s each)."""
-    if isinstance(z, jax.core.Tracer) or any(d.platform != "cpu" for d in z.devices()):
+    """Whether z holds a NaN or inf: traced, inside the caller's program; in host memory, by
+    numpy (the jitted check compiled anew for every log shape, 0.3 s each); on an
+    accelerator, the jitted check where the log is."""
+    if isinstance(z, jax.core.Tracer):
         return jnp.any(~jnp.isfinite(z))
+    if any(d.platform != "cpu" for d in z.devices()):
+        return _nonfinite_on_device(z)
     return not np.isfinite(np.asarray(z)).all()
 
 
