@@ -34,16 +34,16 @@ jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 
-# The test files, slowest first (their summed `--durations=0` times: 380, 351, 272, 158, 144,
-# 139, 101, 86, 80, 73, 56, 44 and 35 s on 2 cores). xdist's `--dist loadfile` hands out whole
-# files, and by default the files with the most tests first: test_real_curves.py (10 tests,
-# 351 s) then started among the last and ran alone for a minute at the end. With
+# The test files, slowest first (their summed `--durations=0` times on 4152398: 279, 274, 192,
+# 137, 129, 118, 80, 79, 72, 66, 38, 27 and 17 s on 2 cores). xdist's `--dist loadfile` hands
+# out whole files, and by default the files with the most tests first: test_real_curves.py
+# (10 tests) then started among the last and ran alone for a minute at the end. With
 # `--no-loadscope-reorder` it follows this order instead (longest first), and the short files
 # fill the end. A file not listed runs after these.
 _SLOWEST_FIRST = ("test_cli.py", "test_real_curves.py", "test_fit.py", "test_notebooks.py",
-                  "test_montecarlo.py", "test_fit_markov.py", "test_kalman.py",
-                  "test_estimator_stats.py", "test_tune.py", "test_table3.py", "test_allan.py",
-                  "test_simulate.py", "test_noise.py")
+                  "test_montecarlo.py", "test_fit_markov.py", "test_table3.py",
+                  "test_estimator_stats.py", "test_kalman.py", "test_tune.py",
+                  "test_simulate.py", "test_allan.py", "test_noise.py")
 
 
 def pytest_collection_modifyitems(config, items):
