@@ -6,15 +6,11 @@ import jax
 
 import gyrojax  # noqa: F401  (sets float64 mode, as a user's import would)
 
-# One persistent compilation cache for the whole test session, shared through the environment
-# by the xdist workers and the processes they start (CLI runs, notebook kernels): different test
-# files compile many of the same programs (fits of equal-length tau grids, the estimator
-# covariance, filters, simulators). A size limit turns on JAX's file lock around every read and
-# write (jax._src.lru_cache), so a process never reads an entry another is writing; the limit
-# itself is never reached. (Without the lock the workers need directories of their own, and the
-# cache key holds the directory's path: no worker then finds what another compiled.) Programs
-# that compile in under 50 ms are not kept: every entry written scans the directory under the
-# lock (the size check), and those save little.
+# One persistent compilation cache per test process, shared through the environment with the
+# processes it starts (CLI runs, notebook kernels): they compile many of the same functions
+# (fits of equal-length tau grids, filters, simulators) as the tests themselves. Each xdist
+# worker gets its own directory: JAX writes cache entries without a lock, and a worker must
+# never read a half-written entry of another.
 # The process that makes the directory (the xdist controller, or a serial run) removes it
 # at the end; a directory the user named is theirs and stays.
 _OWN_CACHE = None
@@ -22,11 +18,11 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     _OWN_CACHE = tempfile.mkdtemp(prefix="gyrojax-test-jax-cache-")
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _OWN_CACHE
 _CACHE = os.environ["JAX_COMPILATION_CACHE_DIR"]
-os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(1 << 40))
-os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.05")
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    _CACHE = os.path.join(_CACHE, os.environ["PYTEST_XDIST_WORKER"])
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 jax.config.update("jax_compilation_cache_dir", _CACHE)
-jax.config.update("jax_compilation_cache_max_size",
-                  int(os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"]))
 jax.config.update("jax_persistent_cache_min_compile_time_secs",
                   float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
 
@@ -34,12 +30,12 @@ jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 
-# The test files, slowest first (their summed `--durations=0` times on 4152398: 279, 274, 192,
-# 137, 129, 118, 80, 79, 72, 66, 38, 27 and 17 s on 2 cores). xdist's `--dist loadfile` hands
-# out whole files, and by default the files with the most tests first: test_real_curves.py
-# (10 tests) then started among the last and ran alone for a minute at the end. With
-# `--no-loadscope-reorder` it follows this order instead (longest first), and the short files
-# fill the end. A file not listed runs after these.
+# The test files, slowest first (their summed `--durations=0` times in one run on 2 cores,
+# 2026-12-24: 279, 274, 192, 137, 129, 118, 80, 79, 72, 66, 38, 27 and 17 s). xdist's
+# `--dist loadfile` hands out whole files, and by default the files with the most tests first:
+# test_real_curves.py (10 tests) then started among the last and ran alone for a minute at the
+# end. With `--no-loadscope-reorder` it follows this order instead (longest first), and the
+# short files fill the end. A file not listed runs after these.
 _SLOWEST_FIRST = ("test_cli.py", "test_real_curves.py", "test_fit.py", "test_notebooks.py",
                   "test_montecarlo.py", "test_fit_markov.py", "test_table3.py",
                   "test_estimator_stats.py", "test_kalman.py", "test_tune.py",
