@@ -104,12 +104,10 @@ def _nonfinite_on_device(z):  # one fused pass, no temporary the size of the log
 
 
 def _any_nonfinite(z):
-    """Whether z holds a NaN or inf: traced, inside the caller's program; in host memory, by
-    numpy (the jitted check compiled anew for every log shape, 0.3 s each); on an
-    accelerator, the jitted check where the log is."""
-    if isinstance(z, jax.core.Tracer):
-        return jnp.any(~jnp.isfinite(z))
-    if any(d.platform != "cpu" for d in z.devices()):
+    """Whether z holds a NaN or inf: traced or on an accelerator, the jitted check (inside
+    the caller's program, or where the log is); in host memory, by numpy (the jitted check
+    compiled anew for every log shape, 0.3 s each)."""
+    if isinstance(z, jax.core.Tracer) or any(d.platform != "cpu" for d in z.devices()):
         return _nonfinite_on_device(z)
     return not np.isfinite(np.asarray(z)).all()
 
