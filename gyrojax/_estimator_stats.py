@@ -45,7 +45,10 @@ Quantization's covariance sits on 9 isolated lags and is added there exactly. Th
 Gauss-Markov term's c decays as e^(-2u|l|) beyond the core (every one of the 9 shifted lags on
 one side, where the |s| and psi's polynomial parts cancel): c(l) = -G^2 tau0^2 E_i^2 E_j^2
 e^(-2u(l - 2 m_i)) / (4 sinh^2 u), E = 1 - e^(-2u m), and its sums against the piecewise-linear
-pair counts are geometric series, added in closed form out to the log's end.
+pair counts are geometric series, added in closed form out to the log's end. Beside flicker,
+the tail's c is the sum of the two, and c^2 holds their cross term: flicker's cells (their
+factors linear, as above) summed against e^(-2u l) e^(i w l) exactly, by geometric series of
+complex ratio (left out, EDFs were 1.6-2.6% off at fs / f0 = 20, Tc fs = 20).
 
 Quantization is the rounding of the angle: its errors u_n are uniform, not Gaussian, and
 their fourth cumulant (-6/5 Q^4, kurtosis 1.8 against 3) adds kappa_4 sum_n A^i_n A^j_n to
@@ -342,8 +345,11 @@ def _tail_cells(n_samples: int) -> int:
     return 32 * math.ceil(need / 32)
 
 
-def _flicker_tail_sums(params, m_i, m_j, start, stop, lag_of, count, tau0, fs, cells):
-    """sum N c^2 and sum N c over the integer lag offsets |s| in [start, stop] on one side."""
+def _flicker_tail_sums(params, m_i, m_j, start, stop, lag_of, count, tau0, fs, cells,
+                       decay=None):
+    """sum N c^2 and sum N c over the integer lag offsets |s| in [start, stop] on one side;
+    with `decay` = (lam, ref), also sum N c e^(-lam (|s| - ref)): flicker's part of the cross
+    term with the Gauss-Markov c (`_pair_moments`)."""
     w = 2.0 * jnp.pi * _band_edge(params, fs) * tau0
     amp = params.B**2 * tau0**2 / jnp.pi
     k = jnp.arange(cells + 1, dtype=jnp.float64)
@@ -379,16 +385,38 @@ def _flicker_tail_sums(params, m_i, m_j, start, stop, lag_of, count, tau0, fs, c
               + wave(n * q * r, 0.5 * n * (r * r - q * q), twice))
     sum_lin = h * level_c + wave(n * q, n * r, once)
     used = h > 0
-    return (amp**2 * jnp.sum(jnp.where(used, sum_sq, 0.0)),
+    sums = (amp**2 * jnp.sum(jnp.where(used, sum_sq, 0.0)),
             amp * jnp.sum(jnp.where(used, sum_lin, 0.0)))
+    if decay is None:
+        return sums
+    lam, ref = decay
+    # the smooth factors linear in the cell (as above) against e^(-lam l) e^(i phi l), summed
+    # exactly: the exponential can fall by orders of magnitude across one cell
+    first = edges[:-1] + 0.5
+    centre = 0.5 * (safe - 1.0)  # u = j - centre, j = 0 .. h - 1 from the cell's first lag
+
+    def decaying(amp_lin, phi):
+        a0, a1 = jnp.mean(amp_lin, axis=1), (amp_lin[:, 1] - amp_lin[:, 0]) * slope
+        z = jax.lax.complex(lam * jnp.ones_like(first), -phi * jnp.ones_like(first))
+        s0, s1 = _geometric_sums(z, safe)
+        phase = jax.lax.complex(-lam * (first - ref), phi * first)
+        a0, a1, u0 = (v.astype(z.dtype) for v in (a0, a1, centre))
+        return jnp.exp(phase) * (a0 * s0 + a1 * (s1 - u0 * s0))
+
+    # sum of (smooth + q sin + r cos) e^(-lam (l - ref)): the sine's part is an imaginary one
+    sum_decay = (jnp.real(decaying(n * p, jnp.zeros_like(w))) + jnp.imag(decaying(n * q, w))
+                 + jnp.real(decaying(n * r, w)))
+    return sums + (amp * jnp.sum(jnp.where(used, sum_decay, 0.0)),)
 
 
 def _geometric_sums(lam, n):
-    """(sum_j x^j, sum_j j x^j) over j = 0 .. n - 1, x = e^(-lam), n >= 0; by their power
-    series in lam where lam n < 1e-2 (the closed forms cancel there)."""
-    n = jnp.maximum(n, 0.0)
+    """(sum_j x^j, sum_j j x^j) over j = 0 .. n - 1, x = e^(-lam), n >= 0 (lam real >= 0, or
+    complex with Re lam >= 0); by their power series in lam where |lam n| < 1e-2 (the closed
+    forms cancel there)."""
+    empty = n <= 0
+    n = jnp.maximum(n, 0.0).astype(jnp.result_type(lam))
     ln = lam * n
-    small = ln < 1e-2
+    small = jnp.abs(ln) < 1e-2
     lam_s = jnp.where(small, 1.0, lam)
     ls = lam_s * n
     x = jnp.exp(-lam_s)
@@ -401,7 +429,6 @@ def _geometric_sums(lam, n):
     p5 = p1 * p1 * (2.0 * k * k + 2.0 * k - 1.0) / 3.0
     s0_series = n - lam * p1 + lam**2 * p2 / 2.0 - lam**3 * p3 / 6.0 + lam**4 * p4 / 24.0
     s1_series = p1 - lam * p2 + lam**2 * p3 / 2.0 - lam**3 * p4 / 6.0 + lam**4 * p5 / 24.0
-    empty = n <= 0
     return (jnp.where(empty, 0.0, jnp.where(small, s0_series, s0_closed)),
             jnp.where(empty, 0.0, jnp.where(small, s1_series, s1_closed)))
 
@@ -419,13 +446,18 @@ def _counted_geometric(lam, first, last, n_near, n_far):
     return flat + falling
 
 
+def _gm_tail_amplitude(params: NoiseParams, m_i, m_j, tau0):
+    """(u, A): beyond the core the Gauss-Markov c is A e^(-2u (s - m_i - m_j)) on both sides,
+    s the lag's distance from the centre m_i - m_j (module docstring)."""
+    u, on = _gm_u(params, tau0)
+    e_i, e_j = -jnp.expm1(-2.0 * u * m_i), -jnp.expm1(-2.0 * u * m_j)
+    return u, jnp.where(on, -params.G**2 * tau0**2 * e_i**2 * e_j**2 * _quarter_csch2(u), 0.0)
+
+
 def _gm_tail_sums(params: NoiseParams, m_i, m_j, n_i, n_j, lo, hi, tau0):
     """sum N c^2 and sum N c of the Gauss-Markov term beyond the core [lo, hi] on both sides,
     out to the log's end (module docstring)."""
-    u, on = _gm_u(params, tau0)
-    inv4s2 = _quarter_csch2(u)
-    e_i, e_j = -jnp.expm1(-2.0 * u * m_i), -jnp.expm1(-2.0 * u * m_j)
-    amp = jnp.where(on, -params.G**2 * tau0**2 * e_i**2 * e_j**2 * inv4s2, 0.0)
+    u, amp = _gm_tail_amplitude(params, m_i, m_j, tau0)
     total_c2, total_c = 0.0, 0.0
     # + side: lags l = hi + 1 .. n_j - 1, count min(n_i, n_j - l), c = amp e^(-2u (l - 2 m_i));
     # - side: t = -l = -lo + 1 .. n_i - 1, count min(n_j, n_i - t), c = amp e^(-2u (t - 2 m_j))
@@ -494,15 +526,22 @@ def _pair_moments(params: NoiseParams, m_i, m_j, n_i, n_j, tau0, fs, with_flicke
         tail_c2, tail_c = _gm_tail_sums(params, m_i, m_j, n_i, n_j, lo, hi, tau0)
         sum_c2, sum_c = sum_c2 + tail_c2, sum_c + tail_c
     if with_flicker:
+        # with a Gauss-Markov term too, the tail's c is the sum of the two: its square holds
+        # the cross term 2 N c_flicker c_gm (without it EDFs were 3% off at fs / f0 = 20 and
+        # Tc fs = 20)
+        u_gm, amp_gm = _gm_tail_amplitude(params, m_i, m_j, tau0) if with_gm else (None, None)
 
         def side_sums(start, stop, side):
             return _flicker_tail_sums(params, m_i, m_j, start, stop, lambda s: shift + side * s,
-                                      count, tau0, fs, cells)
+                                      count, tau0, fs, cells,
+                                      (2.0 * u_gm, m_i + m_j) if with_gm else None)
 
-        tail_c2, tail_c = jax.vmap(side_sums)(
+        tails = jax.vmap(side_sums)(
             jnp.stack([hi - shift + 1.0, shift - lo + 1.0]),
             jnp.stack([n_j - 1.0 - shift, n_i - 1.0 + shift]), jnp.asarray([1.0, -1.0]))
-        sum_c2, sum_c = sum_c2 + jnp.sum(tail_c2), sum_c + jnp.sum(tail_c)
+        sum_c2, sum_c = sum_c2 + jnp.sum(tails[0]), sum_c + jnp.sum(tails[1])
+        if with_gm:
+            sum_c2 = sum_c2 + 2.0 * amp_gm * jnp.sum(tails[2])
     return c_few[-1] + q_few[-1], sum_c2, sum_c, _quantization_overlaps(m_i, m_j, n_i, n_j)
 
 

@@ -254,6 +254,53 @@ def test_flicker_lag_sums_match_the_spectral_integral_at_every_lag(f0, ms):
                                rtol=0, atol=1e-4)
 
 
+def _ar1_c(lags, m_i, m_j, g, tc, tau0):
+    """c(l) of the sampled AR(1) rate (variance g^2, correlation e^(-tau0 / tc) per sample)
+    by brute force: d = tau0 (sum of the rate over [k + m, k + 2m) - over [k, k + m)), so
+    c(l) = tau0^2 sum over coefficient pairs of a_p b_q g^2 rho(l + q - p)."""
+    rho = np.exp(-tau0 / tc)
+    a = np.concatenate([-np.ones(m_i), np.ones(m_i)])
+    b = np.concatenate([-np.ones(m_j), np.ones(m_j)])
+    pairs = np.convolve(a, b[::-1])  # sum of a_p b_q over p - q = t
+    t = np.arange(len(pairs)) - (m_j * 2 - 1)
+    return tau0**2 * g**2 * (rho ** np.abs(np.asarray(lags)[:, None] - t[None])) @ pairs
+
+
+@pytest.mark.parametrize("f0,tc,ms", [(5.0, 0.2, [1, 3, 10, 60]), (50.0, 10.0, [1, 7, 40, 200]),
+                                      (0.05, 0.01, [1, 7, 40, 200])])
+def test_flicker_with_a_gauss_markov_term_matches_brute_force_at_every_lag(f0, tc, ms):
+    """Band-limited flicker and a Gauss-Markov rate together: beyond the core c is the sum of
+    flicker's tail and the exponential one, so c^2 holds their cross term (left out, EDFs
+    were 1.6-2.6% off in the first case). E S and Cov S from every integer lag, flicker's c by
+    quadrature of its spectral integral and the AR(1)'s by its coefficients. fs / f0 from 2
+    to 2000 (both sides of the tail's Taylor switch), Tc fs from 1 to 1000, n = 1024. EDF and
+    correlations to 1e-4, as the flicker test (measured: 2e-5 at n = 4096)."""
+    ms, n = np.array(ms), 1024
+    fs, b, g = 100.0, 1e-3, 2e-3
+    tau0 = 1.0 / fs
+    w = 2 * np.pi * min(f0, fs / 2) * tau0
+    n_terms = n + 1 - 2 * ms
+    mean, cov, cross = np.empty(len(ms)), np.empty((len(ms), len(ms))), 0.0
+    for i, m_i in enumerate(ms):
+        for j, m_j in enumerate(ms):
+            lags = np.arange(-(n_terms[i] - 1), n_terms[j])
+            c_f = b**2 * tau0**2 / np.pi * _spectral_flicker_c(np.abs(lags + m_j - m_i), m_i,
+                                                               m_j, w)
+            c_g = _ar1_c(lags, m_i, m_j, g, tc, tau0)
+            count = np.maximum(0, np.minimum(n_terms[i], n_terms[j] - lags) - np.maximum(0, -lags))
+            cov[i, j] = 2 * np.sum(count * (c_f + c_g) ** 2)
+            cross = max(cross, abs(4 * np.sum(count * c_f * c_g)) / cov[i, j])
+            if i == j:
+                mean[i] = n_terms[i] * (c_f + c_g)[lags == 0][0]
+    assert cross > 1e-2  # the cross term is not lost in the tolerance
+    _, edf, cov_ln = gj.estimator_covariance(gj.NoiseParams(B=b, f0=f0, G=g, Tc=tc), ms, n, fs)
+    np.testing.assert_allclose(edf, 2 * mean**2 / np.diagonal(cov), rtol=1e-4)
+    ref = cov / np.outer(mean, mean)
+    sd = np.sqrt(np.diagonal(ref))
+    np.testing.assert_allclose(np.asarray(cov_ln) / np.outer(sd, sd), ref / np.outer(sd, sd),
+                               rtol=0, atol=1e-4)
+
+
 @pytest.mark.parametrize("w,m_i,m_j", [(1e-6, 1, 5e6), (1e-6, 5e6, 3), (1e-4, 1, 5e4),
                                        (1e-3, 5, 5e3), (1e-3, 11, 5e3), (0.3, 1, 20)])
 def test_flicker_tail_keeps_its_precision_for_a_tiny_cluster_against_a_large_one(w, m_i, m_j):
