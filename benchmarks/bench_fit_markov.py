@@ -9,10 +9,12 @@ the ln estimate (the scale the fit and its intervals work in) for the selected f
 average and the fit told the terms, and the coverage of three 95% intervals: the selected
 fit's (`ci_low`/`ci_high`, widened by the selection's uncertainty; a dropped G counting as not
 covered), the model-averaged one (`averaged_low`/`averaged_high`) and that of the fit told
-the simulated terms N, G, K (`select=False`). The aims (issue 32): G kept, coverage between
-90% and 99%, |bias| below one standard error.
+the simulated terms N, G, K (`select=False`). A dropped G is also reported as
+bench_fit_accuracy.py counts a dropped term: covered when the truth lies below its upper
+bound (`AllanFit.upper`, the fit's statement about it), in the column "G by [0, upper]".
+The aims (issue 32): G kept, coverage between 90% and 99%, |bias| below one standard error.
 
-Usage: python benchmarks/bench_fit_markov.py [--runs 50] [--record]
+Usage: python benchmarks/bench_fit_markov.py [--runs 50] [--tc 1,10,100] [--record]
 """
 
 import argparse
@@ -45,8 +47,14 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=50)
     ap.add_argument("--batch", type=int, default=10, help="logs fitted together")
+    ap.add_argument("--tc", default=",".join(f"{t:g}" for t in CASES),
+                    help="correlation times [s] to run, of %(default)s")
     ap.add_argument("--record", action="store_true")
     args = ap.parse_args()
+
+    wanted = {float(t) for t in args.tc.split(",")}
+    if not wanted <= set(CASES):
+        ap.error(f"--tc: each of {sorted(wanted)} must be one of {sorted(CASES)}")
 
     import jax
 
@@ -57,16 +65,19 @@ def main():
              f"{datetime.date.today()}, {platform.machine()}, {os.cpu_count()} cores", "",
              "| Tc [s] | G kept | Tc resolved | parameter | rel. bias (s.e.) | rel. RMSE | "
              "bias of ln (s.e.): selected / model-averaged / terms given | "
-             "95% coverage: selected / model-averaged / terms given |",
-             "|---|---|---|---|---|---|---|---|"]
+             "95% coverage: selected / model-averaged / terms given | G by [0, upper] |",
+             "|---|---|---|---|---|---|---|---|---|"]
     chosen = []
     t0 = time.perf_counter()
     for tc, n_samples in CASES.items():
+        if tc not in wanted:
+            continue
         truth = gj.NoiseParams(N=N, G=2 * N / np.sqrt(tc), Tc=tc, K=1e-5)
         est = {t: [] for t in ("G", "Tc", "N")}
         est_avg, est_given = ({t: [] for t in est} for _ in range(2))
         cover = {(kind, t): [] for kind in ("sel", "avg", "given") for t in est}
         kept = resolved = 0
+        by_upper = []  # G inside its interval, or below its upper bound where dropped
         sets = Counter()
 
         def covered(low, high, t):
@@ -88,6 +99,7 @@ def main():
                                         else float(getattr(told.params, t)))
                 if isinstance(fit, str):
                     sets[fit] += 1
+                    by_upper.append(False)
                     for t in est:
                         est[t].append(np.nan)
                         est_avg[t].append(np.nan)
@@ -96,6 +108,8 @@ def main():
                     continue
                 sets["+".join(fit.terms)] += 1
                 kept += "G" in fit.terms
+                by_upper.append(covered(fit.ci_low, fit.ci_high, "G") if "G" in fit.terms
+                                else float(truth.G) <= float(fit.upper.G))
                 resolved += fit.tc_resolved
                 for t in est:
                     est[t].append(float(getattr(fit.params, t)) if "G" in fit.terms or t == "N"
@@ -113,7 +127,8 @@ def main():
                                  for e in (est[t], est_avg[t], est_given[t]))
             lines.append(f"| {tc:g} | {kept}/{args.runs} | {resolved}/{args.runs} | {t} | "
                          f"{ok.mean():+.3f} ({se:.3f}) | {np.sqrt(np.mean(ok**2)):.3f} | "
-                         f"{ln_bias} | {cov} |")
+                         f"{ln_bias} | {cov} | "
+                         f"{f'{100 * np.mean(by_upper):.0f}%' if t == 'G' else ''} |")
     lines += ["", "Terms kept: " + "; ".join(chosen) + "."]
     lines += ["", f"{time.perf_counter() - t0:.0f} s in all."]
     text = "\n".join(lines) + "\n"
