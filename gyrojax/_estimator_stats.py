@@ -47,7 +47,7 @@ one side, where the |s| and psi's polynomial parts cancel): c(l) = -G^2 tau0^2 E
 e^(-2u(l - 2 m_i)) / (4 sinh^2 u), E = 1 - e^(-2u m), and its sums against the piecewise-linear
 pair counts are geometric series, added in closed form out to the log's end. Beside flicker,
 the tail's c is the sum of the two, and c^2 holds their cross term: flicker's cells (their
-factors linear, as above) summed against e^(-2u l) e^(i w l) exactly, by geometric series of
+factors linear, as above) summed against e^(-2u s) e^(i w s) exactly, by geometric series of
 complex ratio (left out, EDFs were 1.6-2.6% off at fs / f0 = 20, Tc fs = 20).
 
 Quantization is the rounding of the angle: its errors u_n are uniform, not Gaussian, and
@@ -390,20 +390,23 @@ def _flicker_tail_sums(params, m_i, m_j, start, stop, lag_of, count, tau0, fs, c
     if decay is None:
         return sums
     lam, ref = decay
-    # the smooth factors linear in the cell (as above) against e^(-lam l) e^(i phi l), summed
+    # the smooth factors linear in the cell (as above) against e^(-lam s) e^(i phi s), summed
     # exactly: the exponential can fall by orders of magnitude across one cell
     first = edges[:-1] + 0.5
-    centre = 0.5 * (safe - 1.0)  # u = j - centre, j = 0 .. h - 1 from the cell's first lag
+    centre = 0.5 * (safe - 1.0)  # v = j - centre, j = 0 .. h - 1 from the cell's first lag
+    # an empty side can put first - ref near -T / 3: clamped, its exponential stays finite
+    # and the masked cells' gradients are 0, not 0 * inf
+    after_ref = jnp.maximum(first - ref, 0.0)
 
     def decaying(amp_lin, phi):
         a0, a1 = jnp.mean(amp_lin, axis=1), (amp_lin[:, 1] - amp_lin[:, 0]) * slope
         z = jax.lax.complex(lam * jnp.ones_like(first), -phi * jnp.ones_like(first))
         s0, s1 = _geometric_sums(z, safe)
-        phase = jax.lax.complex(-lam * (first - ref), phi * first)
-        a0, a1, u0 = (v.astype(z.dtype) for v in (a0, a1, centre))
-        return jnp.exp(phase) * (a0 * s0 + a1 * (s1 - u0 * s0))
+        phase = jax.lax.complex(-lam * after_ref, phi * first)
+        a0, a1, v0 = (a.astype(z.dtype) for a in (a0, a1, centre))
+        return jnp.exp(phase) * (a0 * s0 + a1 * (s1 - v0 * s0))
 
-    # sum of (smooth + q sin + r cos) e^(-lam (l - ref)): the sine's part is an imaginary one
+    # sum of (smooth + q sin + r cos) e^(-lam (s - ref)): the sine's part is an imaginary one
     sum_decay = (jnp.real(decaying(n * p, jnp.zeros_like(w))) + jnp.imag(decaying(n * q, w))
                  + jnp.real(decaying(n * r, w)))
     return sums + (amp * jnp.sum(jnp.where(used, sum_decay, 0.0)),)
@@ -527,8 +530,8 @@ def _pair_moments(params: NoiseParams, m_i, m_j, n_i, n_j, tau0, fs, with_flicke
         sum_c2, sum_c = sum_c2 + tail_c2, sum_c + tail_c
     if with_flicker:
         # with a Gauss-Markov term too, the tail's c is the sum of the two: its square holds
-        # the cross term 2 N c_flicker c_gm (without it EDFs were 3% off at fs / f0 = 20 and
-        # Tc fs = 20)
+        # the cross term 2 N c_flicker c_gm (without it EDFs were 1.6-2.6% off at fs / f0 = 20
+        # and Tc fs = 20)
         u_gm, amp_gm = _gm_tail_amplitude(params, m_i, m_j, tau0) if with_gm else (None, None)
 
         def side_sums(start, stop, side):

@@ -266,15 +266,18 @@ def _ar1_c(lags, m_i, m_j, g, tc, tau0):
     return tau0**2 * g**2 * (rho ** np.abs(np.asarray(lags)[:, None] - t[None])) @ pairs
 
 
-@pytest.mark.parametrize("f0,tc,ms", [(5.0, 0.2, [1, 3, 10, 60]), (50.0, 10.0, [1, 7, 40, 200]),
-                                      (0.05, 0.01, [1, 7, 40, 200])])
-def test_flicker_with_a_gauss_markov_term_matches_brute_force_at_every_lag(f0, tc, ms):
+# the largest share of the tail's cross term in a covariance: 2.8e-2, 2.4e-3, 9e-9 (Tc fs = 1:
+# there the case checks the Taylor branch's precision, not the cross term)
+@pytest.mark.parametrize("f0,tc,ms,crossed", [(5.0, 0.2, [1, 3, 10, 60], True),
+                                              (50.0, 10.0, [1, 7, 40, 200], True),
+                                              (0.05, 0.01, [1, 7, 40, 200], False)])
+def test_flicker_with_a_gauss_markov_term_matches_brute_force_at_every_lag(f0, tc, ms, crossed):
     """Band-limited flicker and a Gauss-Markov rate together: beyond the core c is the sum of
     flicker's tail and the exponential one, so c^2 holds their cross term (left out, EDFs
     were 1.6-2.6% off in the first case). E S and Cov S from every integer lag, flicker's c by
     quadrature of its spectral integral and the AR(1)'s by its coefficients. fs / f0 from 2
     to 2000 (both sides of the tail's Taylor switch), Tc fs from 1 to 1000, n = 1024. EDF and
-    correlations to 1e-4, as the flicker test (measured: 2e-5 at n = 4096)."""
+    correlations to 1e-4, as the flicker test (measured: 3e-5)."""
     ms, n = np.array(ms), 1024
     fs, b, g = 100.0, 1e-3, 2e-3
     tau0 = 1.0 / fs
@@ -289,10 +292,11 @@ def test_flicker_with_a_gauss_markov_term_matches_brute_force_at_every_lag(f0, t
             c_g = _ar1_c(lags, m_i, m_j, g, tc, tau0)
             count = np.maximum(0, np.minimum(n_terms[i], n_terms[j] - lags) - np.maximum(0, -lags))
             cov[i, j] = 2 * np.sum(count * (c_f + c_g) ** 2)
-            cross = max(cross, abs(4 * np.sum(count * c_f * c_g)) / cov[i, j])
+            tail = np.abs(lags - (m_i - m_j)) > 2 * (m_i + m_j)  # beyond the core
+            cross = max(cross, abs(4 * np.sum((count * c_f * c_g)[tail])) / cov[i, j])
             if i == j:
                 mean[i] = n_terms[i] * (c_f + c_g)[lags == 0][0]
-    assert cross > 1e-2  # the cross term is not lost in the tolerance
+    assert cross > 1e-3 or not crossed  # the tail's cross term is 10x the tolerance
     _, edf, cov_ln = gj.estimator_covariance(gj.NoiseParams(B=b, f0=f0, G=g, Tc=tc), ms, n, fs)
     np.testing.assert_allclose(edf, 2 * mean**2 / np.diagonal(cov), rtol=1e-4)
     ref = cov / np.outer(mean, mean)
