@@ -21,7 +21,8 @@ def fit_note(fit: AllanFit, unit: str) -> str:
     for term in ("N", "B", "K"):
         bound = float(getattr(upper, term))
         if term not in fit.terms and np.isfinite(bound):
-            lines.append(f"{term} not resolved: < {bound:.3g} {units.DATASHEET_UNITS[term]}")
+            lines.append(f"{term} not resolved: < {bound:.3g} "
+                         f"{units.datasheet_units(unit)[term]}")
     if "B" in fit.terms:
         v, lo, hi, _ = ds["f0"]
         lines.append(f"f0 = {v:.3g} [{lo:.3g}, {hi:.3g}] Hz" if fit.f0_resolved
@@ -40,14 +41,25 @@ def fit_note(fit: AllanFit, unit: str) -> str:
     return "\n".join(lines)
 
 
+# The longest interval between a visual-inertial estimator's updates (a 10 Hz camera): a
+# Gauss-Markov term correlated for less is white noise to it, one correlated for longer a drift
+_ESTIMATOR_HORIZON = 0.1  # [s]
+
+
 def kalibr_values(fit: AllanFit, unit: str) -> dict:
-    """Kalibr N and K of one axis [SI]. An unresolved K is replaced by its upper bound
-    (`fit.upper.K`; failing that, sqrt(3 AVAR(tau_max) / tau_max), the largest rate random walk
-    the longest tau allows): a filter tuned with K = 0 would trust its bias forever. An
-    unresolved N likewise (failing its bound, sqrt(AVAR(tau_min) tau_min)): Kalibr divides by
-    the noise density. A Gauss-Markov term adds its short-term drift, the random walk of
-    K^2 = 2 G^2 / Tc it follows up to Tc, to the random walk (Kalibr's bias has no other
-    model)."""
+    """Kalibr N and K of one axis [SI]: `gyroscope_noise_density` and `gyroscope_random_walk`
+    for a gyro, `accelerometer_...` for an accelerometer (`unit` an acceleration). An
+    unresolved K is replaced by its upper bound (`fit.upper.K`; failing that,
+    sqrt(3 AVAR(tau_max) / tau_max), the largest random walk the longest tau allows): a filter
+    tuned with K = 0 would trust its bias forever. An unresolved N likewise (failing its bound,
+    sqrt(AVAR(tau_min) tau_min)): Kalibr divides by the noise density. A Gauss-Markov term adds
+    its short-term drift, the random walk of K^2 = 2 G^2 / Tc it follows up to Tc, to the
+    random walk (Kalibr's bias has no other model); one correlated for less than
+    `_ESTIMATOR_HORIZON` is white noise to the estimator, and adds its long-term density
+    N^2 = 2 G^2 Tc to the noise density instead. The bias instability B is never written
+    into the random walk."""
+    density, walk = units.kalibr_names(unit)
+    si = units.si_unit(unit)
     k = fit.to_kalibr(unit)
     note = ""
     if "K" not in fit.terms:
@@ -57,14 +69,14 @@ def kalibr_values(fit: AllanFit, unit: str) -> dict:
             tau, avar = float(fit.tau[-1]), float(fit.avar[-1])
             k_bound = math.sqrt(3.0 * avar / tau)
             how = "the largest value the longest tau allows"
-        k["gyroscope_random_walk"] = float(units.convert_rate(k_bound, unit, "rad/s"))
+        k[walk] = float(units.convert_rate(k_bound, unit, si))
         note = f"K not resolved by this log: {how}"
-    if "G" in fit.terms:
+    g, tc = (float(fit.params.G), float(fit.params.Tc)) if "G" in fit.terms else (0.0, 0.0)
+    if "G" in fit.terms and tc >= _ESTIMATOR_HORIZON:
         # Kalibr's bias is a random walk: a Gauss-Markov term drifts like one with K^2 =
         # 2 G^2 / Tc up to Tc, and a filter told less would trust its bias too long
-        k_gm = math.sqrt(2.0 * float(fit.params.G) ** 2 / float(fit.params.Tc))
-        k_si = float(units.convert_rate(k_gm, unit, "rad/s"))
-        k["gyroscope_random_walk"] = math.hypot(k["gyroscope_random_walk"], k_si)
+        k[walk] = math.hypot(k[walk], float(units.convert_rate(math.sqrt(2.0 * g * g / tc),
+                                                               unit, si)))
         note = (note + "; " if note else "") + (
             "random walk includes the Gauss-Markov term's drift, sqrt(2 G^2 / Tc)")
     if "N" not in fit.terms:  # Kalibr divides by it: an unresolved N enters at its bound too
@@ -74,30 +86,25 @@ def kalibr_values(fit: AllanFit, unit: str) -> dict:
             tau, avar = float(fit.tau[0]), float(fit.avar[0])
             n_bound = math.sqrt(avar * tau)
             how = "the largest value the shortest tau allows"
-        k["gyroscope_noise_density"] = float(units.convert_rate(n_bound, unit, "rad/s"))
+        k[density] = float(units.convert_rate(n_bound, unit, si))
         note = (note + "; " if note else "") + f"N not resolved by this log: {how}"
-    return {**k, "unit": {"gyroscope_noise_density": "rad/s/sqrt(Hz)",
-                          "gyroscope_random_walk": "rad/s^2/sqrt(Hz)"}, "note": note}
+    if "G" in fit.terms and tc < _ESTIMATOR_HORIZON:
+        # correlated for less than an estimator's update interval: over every interval it
+        # integrates, the term averages out like white noise of density sqrt(2 G^2 Tc)
+        k[density] = math.hypot(k[density], float(units.convert_rate(math.sqrt(2.0 * g * g * tc),
+                                                                     unit, si)))
+        note = (note + "; " if note else "") + (
+            f"noise density includes the Gauss-Markov term (Tc {tc:.3g} s, shorter than "
+            f"{_ESTIMATOR_HORIZON:g} s: white over an update interval), sqrt(2 G^2 Tc)")
+    return {**k, "unit": dict(zip((density, walk), units.kalibr_units(unit))), "note": note}
 
 
-def kalibr_yaml(source: str, axes: dict, fs: float) -> str:
-    """A Kalibr `imu.yaml` gyro section: the largest value over the axes, each axis below."""
-    n = max(v["gyroscope_noise_density"] for v in axes.values())
-    k = max(v["gyroscope_random_walk"] for v in axes.values())
-    lines = [
-        f"# gyrojax fit of {source}: continuous-time gyroscope noise for Kalibr.",
-        "# One value per IMU: the largest over the gyro axes below (the conservative choice).",
-        f"gyroscope_noise_density: {n:.6e}  # [rad/s/sqrt(Hz)] angle random walk N",
-        f"gyroscope_random_walk: {k:.6e}  # [rad/s^2/sqrt(Hz)] rate random walk K "
-        "(not the bias instability)",
-        f"update_rate: {fs:g}  # [Hz]",
-        "# per axis:",
-    ]
-    for name, v in axes.items():
-        extra = f"  ({v['note']})" if v.get("note") else ""
-        lines.append(f"#   {name}: gyroscope_noise_density {v['gyroscope_noise_density']:.6e}, "
-                     f"gyroscope_random_walk {v['gyroscope_random_walk']:.6e}{extra}")
-    return "\n".join(lines) + "\n"
+def kalibr_yaml(source: str, axes: dict, fs: float, topic: str | None = None,
+                inflate: float | None = None) -> str:
+    """A Kalibr `imu.yaml` (see `fitting._configs`); kept for the gyro-only callers."""
+    from ._configs import estimator_config
+
+    return estimator_config("kalibr", source, axes, fs, topic=topic, inflate=inflate)[1]
 
 
 def table3(truth: dict, fits: dict, slope: dict, unit: str, axes) -> str:

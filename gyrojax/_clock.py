@@ -76,7 +76,7 @@ def _seconds(x: float) -> str:
 
 
 def sample_clock(t, rate=None, *, time_unit: str = "s", gap: float = 1.5,
-                 name: str = "timestamps") -> SampleClock:
+                 name: str = "timestamps", rows: str = "data row") -> SampleClock:
     """The sampling of a log from its timestamps.
 
     **Arguments:**
@@ -88,6 +88,7 @@ def sample_clock(t, rate=None, *, time_unit: str = "s", gap: float = 1.5,
     - `gap`: an interval longer than `gap` times the nominal interval (1 / `rate`, or the
       median interval) is a gap: samples are missing there.
     - `name`: how errors name `t` (a file and column).
+    - `rows`: how errors name a sample, numbered from 1 ("message" for a bag's).
 
     **Returns:** a `SampleClock`. Timestamps that repeat or go backwards, are not finite, or
     number fewer than two raise a ValueError naming the row (1-based data rows).
@@ -103,7 +104,7 @@ def sample_clock(t, rate=None, *, time_unit: str = "s", gap: float = 1.5,
         raise ValueError(f"{name}: {t.shape[0]} timestamp(s); the rate needs at least two")
     bad = np.flatnonzero(~np.isfinite(t)) if t.dtype.kind == "f" else []
     if len(bad):
-        raise ValueError(f"{name}: non-finite timestamp {t[bad[0]]} at data row {bad[0] + 1}")
+        raise ValueError(f"{name}: non-finite timestamp {t[bad[0]]} at {rows} {bad[0] + 1}")
     if t.dtype.kind == "u":  # differences of unsigned integers would wrap round
         t = t.astype(np.int64)
     # differences before scaling: epoch nanoseconds keep their resolution
@@ -112,9 +113,11 @@ def sample_clock(t, rate=None, *, time_unit: str = "s", gap: float = 1.5,
     if len(back):
         i = back[0]
         raise ValueError(
-            f"{name}: timestamps must increase, but data row {i + 2} has {t[i + 1].item()!r} "
-            f"after {t[i].item()!r} (a logger that stamps batches of samples repeats times: "
-            "give the rate and leave the timestamps out)")
+            f"{name}: timestamps must increase, but {rows} {i + 2} has {t[i + 1].item()!r} "
+            f"after {t[i].item()!r} (" + (
+                "out of order: --sort-stamps reads them in timestamp order" if dt[i] < 0 else
+                "a logger that stamps batches of samples repeats times: give the rate and "
+                "leave the timestamps out") + ")")
     median_rate = 1.0 / float(np.median(dt))
     if rate is not None:
         rate = real(rate, "rate", "a positive rate [Hz]", lambda v: v > 0)

@@ -20,9 +20,13 @@ _TERM_STYLE = {
 }
 
 
-def _term_label(term: str, params_ds) -> str:
+def _term_label(term: str, params_ds, unit: str) -> str:
     value = float(getattr(params_ds, term))
-    label = f"{_TERM_STYLE[term][0]}: {term} = {value:.3g} {units.DATASHEET_UNITS[term]}"
+    name = _TERM_STYLE[term][0]
+    if units.unit_kind(unit) == "acceleration":  # the same slopes, named for a velocity
+        name = {"angle random walk": "velocity random walk",
+                "rate random walk": "acceleration random walk"}.get(name, name)
+    label = f"{name}: {term} = {value:.3g} {units.datasheet_units(unit)[term]}"
     if term == "G":
         label += f", Tc = {float(params_ds.Tc):.3g} s"
     return label
@@ -52,11 +56,13 @@ def plot_allan(allan, params=None, *, unit: str = "deg/s", display_unit: str = "
 
     **Arguments:**
 
-    - `allan`: an `AllanVariance` in `unit`.
+    - `allan`: an `AllanVariance` in `unit` (or one unit per channel: a log's gyros and
+      accelerometers together, `display_unit` then one per channel too).
     - `params`: a `NoiseParams` in `unit` (one entry per channel), a fit
       (`fitting.AllanFit`) or a list of fits (one per channel), drawn as the model and its
       term lines, labelled in datasheet units.
-    - `display_unit`: the rate unit of the y axis.
+    - `display_unit`: the unit of the y axis (a rate unit, or an acceleration unit for an
+      accelerometer's `allan`).
     - `names`: channel names; `title`: figure title; `model_fs`: draw the discrete-time model.
     - `notes`: one text block per channel printed on its panel (e.g. fitted values).
     - `residuals`: a panel under each curve with ln(measured / model AVAR) per tau and the
@@ -71,7 +77,10 @@ def plot_allan(allan, params=None, *, unit: str = "deg/s", display_unit: str = "
         raise ValueError(f"`params` has shape {params.shape}: one entry per channel of the "
                          f"{n_ch}-channel `allan` (or scalars)")
     names = names or [f"channel {i}" for i in range(n_ch)]
-    scale = units.convert_rate(1.0, unit, display_unit)
+    per_channel = lambda u: [u] * n_ch if isinstance(u, str) else list(u)  # noqa: E731
+    unit_of, shown_in = per_channel(unit), per_channel(display_unit)
+    if len(unit_of) != n_ch or len(shown_in) != n_ch:
+        raise ValueError(f"`unit` and `display_unit`: one unit, or one per channel ({n_ch})")
     # imported here, as the other figures do: matplotlib adds 0.35 s to `import gyrojax`,
     # which every CLI call and every run that never plots would pay
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -88,8 +97,8 @@ def plot_allan(allan, params=None, *, unit: str = "deg/s", display_unit: str = "
         axes, res_axes = fig.subplots(1, n_ch, squeeze=False)[0], [None] * n_ch
     tau = np.asarray(allan.tau)
     dense = np.geomspace(tau[0], tau[-1], 200)
-    params_ds = None if params is None else units.to_datasheet(params, unit)
     for i, ax in enumerate(axes):
+        scale = units.convert_rate(1.0, unit_of[i], shown_in[i])
         ch = allan.channel(i)
         adev = np.asarray(ch.adev) * scale
         low, high = np.asarray(ch.adev_low) * scale, np.asarray(ch.adev_high) * scale
@@ -97,14 +106,15 @@ def plot_allan(allan, params=None, *, unit: str = "deg/s", display_unit: str = "
                     ecolor="0.55", elinewidth=1, capsize=1.5,
                     label=f"measured ({100 * allan.confidence:.1f}% interval)")
         if params is not None:
-            p_i, ds_i = params.select(i), params_ds.select(i)
+            p_i = params.select(i)
+            ds_i = units.to_datasheet(p_i, unit_of[i])
             ax.loglog(dense, np.sqrt(np.asarray(avar_model(p_i, dense, model_fs))) * scale,
                       color="tab:orange", lw=2, label=model_label)
             for term, curve in avar_terms(p_i, dense, model_fs).items():
                 if float(getattr(p_i, term)) > 0:
                     name, color = _TERM_STYLE[term]
                     ax.loglog(dense, np.sqrt(np.asarray(curve)) * scale, "--", color=color,
-                              lw=1.2, label=_term_label(term, ds_i))
+                              lw=1.2, label=_term_label(term, ds_i, unit_of[i]))
             if residuals:
                 model_at = np.sqrt(np.asarray(avar_model(p_i, tau, model_fs))) * scale
                 r_ax = res_axes[i]
@@ -131,7 +141,7 @@ def plot_allan(allan, params=None, *, unit: str = "deg/s", display_unit: str = "
         ax.set_ylim(bottom, top)
         if res_axes[i] is None:
             ax.set_xlabel("averaging time tau [s]")
-        ax.set_ylabel(f"Allan deviation [{display_unit}]")
+        ax.set_ylabel(f"Allan deviation [{shown_in[i]}]")
         ax.set_title(names[i])
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8, loc="upper right")

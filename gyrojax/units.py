@@ -1,9 +1,15 @@
-"""Unit conversions between rate units, datasheet units and Kalibr's SI noise parameters.
+"""Unit conversions between rate and acceleration units, datasheet units and Kalibr's SI
+noise parameters.
 
-The library computes in the data's rate unit `u` and seconds (see `NoiseParams`). Datasheets
-quote N in deg/sqrt(h), B in deg/h, K in deg/h/sqrt(h); Kalibr's `imu.yaml` wants continuous-time
-SI: `gyroscope_noise_density` = N [rad/s/sqrt(Hz)], `gyroscope_random_walk` = K
-[rad/s^2/sqrt(Hz)] (a rate random walk, never the bias instability B).
+The library computes in the data's unit `u` and seconds (see `NoiseParams`): an angular rate
+(a gyro) or an acceleration (an accelerometer; the same Allan variance, fit and intervals).
+A unit's kind (`unit_kind`) says which. Gyro datasheets quote N in deg/sqrt(h), B in deg/h, K
+in deg/h/sqrt(h); accelerometer datasheets the velocity random walk N in m/s/sqrt(h), the bias
+instability B in ug (micro-g, g = 9.80665 m/s^2) and the acceleration random walk K in
+m/s/h/sqrt(h). Kalibr's `imu.yaml` wants continuous-time SI: `gyroscope_noise_density` = N
+[rad/s/sqrt(Hz)], `gyroscope_random_walk` = K [rad/s^2/sqrt(Hz)], `accelerometer_noise_density`
+= N [m/s^2/sqrt(Hz)], `accelerometer_random_walk` = K [m/s^3/sqrt(Hz)] (random walks, never
+the bias instability B).
 """
 
 import math
@@ -26,7 +32,20 @@ RATE_UNITS = {
     "rps": 2.0 * math.pi,  # revolutions per second
 }
 
-# Units of each field after `to_datasheet`.
+STANDARD_GRAVITY = 9.80665  # [m/s^2]
+# Metres per second squared in one unit of each supported acceleration unit.
+ACCEL_UNITS = {
+    "m/s^2": 1.0,
+    "mm/s^2": 1e-3,
+    "g": STANDARD_GRAVITY,
+    "mg": 1e-3 * STANDARD_GRAVITY,
+    "ug": 1e-6 * STANDARD_GRAVITY,
+    "ft/s^2": 0.3048,
+    "gal": 0.01,  # cm/s^2
+}
+
+# Units of each field after `to_datasheet`, for a gyro (`ACCEL_DATASHEET_UNITS`: an
+# accelerometer).
 DATASHEET_UNITS = {
     "Q": "deg",
     "N": "deg/sqrt(h)",
@@ -36,6 +55,28 @@ DATASHEET_UNITS = {
     "G": "deg/h",
     "f0": "Hz",
     "Tc": "s",
+}
+
+ACCEL_DATASHEET_UNITS = {
+    "Q": "m/s",
+    "N": "m/s/sqrt(h)",
+    "B": "ug",
+    "K": "m/s/h/sqrt(h)",
+    "R": "m/s/h^2",
+    "G": "ug",
+    "f0": "Hz",
+    "Tc": "s",
+}
+
+# Datasheet value per m/s^2-based value of each field: N [m/s/sqrt(s)] * 60 = N [m/s/sqrt(h)],
+# B [m/s^2] / 9.80665e-6 = B [ug], K [m/s^2/sqrt(s)] * 3600 * 60 = K [m/s/h/sqrt(h)], ...
+_ACCEL_DATASHEET_FROM_SI = {
+    "Q": 1.0,
+    "N": 60.0,
+    "B": 1.0 / ACCEL_UNITS["ug"],
+    "K": 3600.0 * 60.0,
+    "R": 3600.0**2,
+    "G": 1.0 / ACCEL_UNITS["ug"],
 }
 
 # Datasheet value per deg/s-based value of each field: N [deg/sqrt(s)] * 60 = N [deg/sqrt(h)], ...
@@ -61,46 +102,104 @@ def rate_factor(unit: str) -> float:
         ) from None
 
 
+def unit_kind(unit: str) -> str:
+    """"rate" for an angular-rate unit (`RATE_UNITS`), "acceleration" for an acceleration
+    unit (`ACCEL_UNITS`); an unknown unit is an error listing both."""
+    if isinstance(unit, str) and unit in ACCEL_UNITS:
+        return "acceleration"
+    if isinstance(unit, str) and unit not in RATE_UNITS:
+        raise ValueError(f"unknown rate unit {unit!r}; known units: {', '.join(RATE_UNITS)} "
+                         f"(and for accelerometers {', '.join(ACCEL_UNITS)})")
+    rate_factor(unit)
+    return "rate"
+
+
+def si_factor(unit: str) -> float:
+    """SI units (rad/s, or m/s^2 for an acceleration unit) in one `unit`."""
+    return ACCEL_UNITS[unit] if unit_kind(unit) == "acceleration" else RATE_UNITS[unit]
+
+
+def si_unit(unit: str) -> str:
+    """The SI unit of `unit`'s kind: rad/s or m/s^2."""
+    return "m/s^2" if unit_kind(unit) == "acceleration" else "rad/s"
+
+
+def _ratio(from_unit: str, to_unit: str) -> float:
+    if unit_kind(from_unit) != unit_kind(to_unit):
+        raise ValueError(f"cannot convert {from_unit} ({unit_kind(from_unit)}) to {to_unit} "
+                         f"({unit_kind(to_unit)})")
+    return si_factor(from_unit) / si_factor(to_unit)
+
+
 def convert_rate(value, from_unit: str, to_unit: str):
-    """Convert a rate (or any quantity linear in the rate unit) between rate units."""
-    return value * (rate_factor(from_unit) / rate_factor(to_unit))
+    """Convert a rate (or any quantity linear in the rate unit) between rate units; or an
+    acceleration between acceleration units."""
+    return value * _ratio(from_unit, to_unit)
+
+
+def datasheet_units(unit: str) -> dict:
+    """The datasheet unit of each field for data in `unit`: `DATASHEET_UNITS` for a rate,
+    `ACCEL_DATASHEET_UNITS` for an acceleration."""
+    return ACCEL_DATASHEET_UNITS if unit_kind(unit) == "acceleration" else DATASHEET_UNITS
 
 
 def convert_params(params: NoiseParams, from_unit: str, to_unit: str) -> NoiseParams:
     """Re-express noise parameters given in `from_unit` in `to_unit` (f0 and Tc are
-    unchanged)."""
-    s = rate_factor(from_unit) / rate_factor(to_unit)
+    unchanged); both rate units, or both acceleration units."""
+    s = _ratio(from_unit, to_unit)
     return NoiseParams(
         Q=params.Q * s, N=params.N * s, B=params.B * s, K=params.K * s, R=params.R * s,
         G=params.G * s, f0=params.f0, Tc=params.Tc,
     )
 
 
+def _datasheet_basis(unit: str) -> tuple[str, dict]:
+    """The unit the datasheet factors apply to, and the factors."""
+    if unit_kind(unit) == "acceleration":
+        return "m/s^2", _ACCEL_DATASHEET_FROM_SI
+    return "deg/s", _DATASHEET_FROM_DEG_S
+
+
 def to_datasheet(params: NoiseParams, unit: str) -> NoiseParams:
-    """Noise parameters in `unit` and seconds -> datasheet units (see `DATASHEET_UNITS`)."""
-    p = convert_params(params, unit, "deg/s")
-    return NoiseParams(
-        **{t: getattr(p, t) * k for t, k in _DATASHEET_FROM_DEG_S.items()}, f0=p.f0, Tc=p.Tc
-    )
+    """Noise parameters in `unit` and seconds -> datasheet units (`datasheet_units(unit)`:
+    deg/sqrt(h), deg/h, ... for a gyro; m/s/sqrt(h), ug, ... for an accelerometer)."""
+    basis, factors = _datasheet_basis(unit)
+    p = convert_params(params, unit, basis)
+    return NoiseParams(**{t: getattr(p, t) * k for t, k in factors.items()}, f0=p.f0, Tc=p.Tc)
 
 
 def from_datasheet(params: NoiseParams, unit: str) -> NoiseParams:
     """Datasheet-unit noise parameters -> `unit` and seconds (inverse of `to_datasheet`)."""
-    p = NoiseParams(
-        **{t: getattr(params, t) / k for t, k in _DATASHEET_FROM_DEG_S.items()}, f0=params.f0,
-        Tc=params.Tc,
-    )
-    return convert_params(p, "deg/s", unit)
+    basis, factors = _datasheet_basis(unit)
+    p = NoiseParams(**{t: getattr(params, t) / k for t, k in factors.items()}, f0=params.f0,
+                    Tc=params.Tc)
+    return convert_params(p, basis, unit)
+
+
+def kalibr_names(unit: str) -> tuple[str, str]:
+    """Kalibr's names of N and K for data in `unit`: gyroscope_... or accelerometer_..."""
+    sensor = "accelerometer" if unit_kind(unit) == "acceleration" else "gyroscope"
+    return f"{sensor}_noise_density", f"{sensor}_random_walk"
+
+
+def kalibr_units(unit: str) -> tuple[str, str]:
+    """The SI units of Kalibr's noise density and random walk for data in `unit`."""
+    if unit_kind(unit) == "acceleration":
+        return "m/s^2/sqrt(Hz)", "m/s^3/sqrt(Hz)"
+    return "rad/s/sqrt(Hz)", "rad/s^2/sqrt(Hz)"
 
 
 def to_kalibr(params: NoiseParams, unit: str) -> dict:
-    """Kalibr's continuous-time gyro noise: N [rad/s/sqrt(Hz)] and K [rad/s^2/sqrt(Hz)].
+    """Kalibr's continuous-time noise: for a gyro N [rad/s/sqrt(Hz)] and K [rad/s^2/sqrt(Hz)]
+    as `gyroscope_noise_density` and `gyroscope_random_walk`; for an accelerometer (`unit` an
+    acceleration) N [m/s^2/sqrt(Hz)] and K [m/s^3/sqrt(Hz)] as `accelerometer_...`.
 
     The discrete-time standard deviations Kalibr derives are density / sqrt(dt) for the white
     noise and density * sqrt(dt) for the random walk.
     """
-    p = convert_params(params, unit, "rad/s")
-    return {"gyroscope_noise_density": p.N, "gyroscope_random_walk": p.K}
+    p = convert_params(params, unit, si_unit(unit))
+    density, walk = kalibr_names(unit)
+    return {density: p.N, walk: p.K}
 
 
 def from_kalibr(gyroscope_noise_density, gyroscope_random_walk, unit: str) -> NoiseParams:
@@ -126,7 +225,8 @@ _HEADER_RATES = {
 }
 _HEADER_TIMES = {"s": "s", "ms": "ms", "us": "us", "ns": "ns"}
 _HEADER_OTHER = {
-    "acceleration": ("m/s^2", "m/s2", "m/s²", "g", "mg", "ug", "ft/s^2", "gal"),
+    "acceleration": ("m/s^2", "m/s2", "m/s²", "mm/s^2", "mm/s2", "g", "mg", "ug", "ft/s^2",
+                     "ft/s2", "gal"),
     "angular acceleration": ("rad/s^2", "deg/s^2", "rad/s2", "deg/s2", "rad/s²", "deg/s²"),
     "angle": ("deg", "rad", "mrad", "arcsec", "arcmin"),
     "temperature": ("degc", "c", "k", "degf"),
@@ -298,6 +398,16 @@ def name_unit(name: str, time_column: bool = False) -> tuple[str, str] | None:
     if any(t in ("raw", "lsb", "counts", "adc") for t in tokens):
         return "raw sensor counts", name
     return None
+
+
+def canonical_accel_unit(unit: str) -> str | None:
+    """An acceleration unit as `ACCEL_UNITS` names it, from the ways people write it ('m s^-2',
+    'm/s2', 'm/s²'); None where `unit` is not one."""
+    if not isinstance(unit, str):
+        return None
+    t = _normalise_unit(unit).replace("m/s2", "m/s^2").replace("²", "^2")
+    t = {"mm/s2": "mm/s^2", "ft/s2": "ft/s^2", "µg": "ug"}.get(t, t)
+    return t if t in ACCEL_UNITS else None
 
 
 def canonical_rate_unit(unit: str) -> str:

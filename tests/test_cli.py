@@ -205,18 +205,17 @@ def test_header_units_and_a_nanosecond_time_column_are_read(tmp_path, capsys):
     assert doc["clock"]["rate"]["value"] == pytest.approx(200.0, rel=1e-12)
     ref = gj.allan_variance(np.round(x[:, :2], 9), 200.0, "log")
     np.testing.assert_allclose(np.array(doc["avar"]).T, np.asarray(ref.avar), rtol=1e-9)
+    # `allan` analyses the accelerometer column too, in the unit its header gives
     assert main(["allan", str(log), "--time", "0", "--json", str(out), "--quiet"]) == 0
-    assert ("reading the angular-rate columns ['w_RS_S_x [rad s^-1]', 'w_RS_S_y [rad s^-1]'] "
-            "as the gyros, leaving out 'a_RS_S_x [m s^-2]' (acceleration in m s^-2 by its "
-            "header)") in capsys.readouterr().err
-    np.testing.assert_allclose(np.array(json.loads(out.read_text())["avar"]).T,
-                               np.asarray(ref.avar), rtol=1e-9)
-    mixed = tmp_path / "mixed.csv"  # 'gx' says nothing of its unit: no guessing which is a gyro
+    doc = json.loads(out.read_text())
+    assert doc["channel_units"] == ["rad/s", "rad/s", "m/s^2"]
+    ref3 = gj.allan_variance(np.round(x, 9), 200.0, "log")
+    np.testing.assert_allclose(np.array(doc["avar"]).T, np.asarray(ref3.avar), rtol=1e-9)
+    mixed = tmp_path / "mixed.csv"  # 'gx' says nothing of its unit: read in --units' default
     np.savetxt(mixed, np.column_stack([np.arange(300) / 200.0, x[:300, :2]]), delimiter=",",
                header="t [s],gx,a_x [m s^-2]", comments="")
-    assert main(["allan", str(mixed), "--time", "0", "--json", str(out), "--quiet"]) == 2
-    assert ("not angular rates: 'a_x [m s^-2]' (acceleration in m s^-2 by its header); pick "
-            "the gyro columns with --columns") in capsys.readouterr().err
+    assert main(["allan", str(mixed), "--time", "0", "--json", str(out), "--quiet"]) == 0
+    assert json.loads(out.read_text())["channel_units"] == ["deg/s", "m/s^2"]
     refused = [
         (["--rate", "200"], "column '#timestamp [ns]' holds times (ns) by its header, not an "
                             "angular rate: give --time '#timestamp [ns]'"),

@@ -101,10 +101,11 @@ class AllanFit(eqx.Module):
         est, lo, hi = (units.to_datasheet(p, unit) for p in (self.params, self.ci_low,
                                                              self.ci_high))
         return {f: (float(getattr(est, f)), float(getattr(lo, f)), float(getattr(hi, f)),
-                    units.DATASHEET_UNITS[f]) for f in PARAMS}
+                    units.datasheet_units(unit)[f]) for f in PARAMS}
 
     def to_kalibr(self, unit: str) -> dict:
-        """Kalibr's `gyroscope_noise_density` (N) and `gyroscope_random_walk` (K), SI."""
+        """Kalibr's `gyroscope_noise_density` (N) and `gyroscope_random_walk` (K), SI; for an
+        accelerometer (`unit` an acceleration) `accelerometer_...`."""
         return {k: float(v) for k, v in units.to_kalibr(self.params, unit).items()}
 
     def to_json(self, unit: str) -> dict:
@@ -113,7 +114,7 @@ class AllanFit(eqx.Module):
         Standard JSON: an infinite or undefined number is `null` (an unresolved f0 has value
         and high `null`, its lower bound in `low`, and `"resolved": false`).
         """
-        units.rate_factor(unit)  # an unknown unit is an error here too, not a label
+        units.si_factor(unit)  # an unknown unit is an error here too, not a label
         out = {}
         for f in PARAMS:
             out[f] = {"value": json_number(getattr(self.params, f)),

@@ -15,11 +15,12 @@ def check_orientation(path, n_rows: int, n_cols: int) -> None:
 _BLOCK_ROWS = 1 << 18  # rows selected and checked at a time
 
 
-def _finite_columns(path, data, cols, names, header_rows) -> np.ndarray:
+def _finite_columns(path, data, cols, names, header_rows, rows: str = "") -> np.ndarray:
     """`data[:, cols]` as a C-ordered float64 array, the first non-finite value named by its
     row and column. Blocks of rows: no full-size temporary (a 2.4e7 x 2 log took 6 s to read
     with two whole-array copies and a mask, on a machine where touching new memory is slow);
-    an array that already is the result (a CSV's, all columns) is checked, not copied."""
+    an array that already is the result (a CSV's, all columns) is checked, not copied.
+    `rows`: what a row is where it is not a file's line ("message": a bag's or ULog's)."""
     whole = cols == list(range(data.shape[1]))
     same = (whole and not isinstance(data, np.memmap) and data.dtype == np.float64
             and data.flags.c_contiguous)
@@ -32,8 +33,8 @@ def _finite_columns(path, data, cols, names, header_rows) -> np.ndarray:
         if bad.any():
             row, col = np.argwhere(bad)[0]
             row += lo
-            raise ValueError(
-                f"{path}: non-finite value {block[row - lo, col]} at data row {row + 1} "
-                f"(file line {row + 1 + header_rows}), column {names[cols[col]]!r}"
-            )
+            where = (f"{rows} {row + 1}" if rows else
+                     f"data row {row + 1} (file line {row + 1 + header_rows})")
+            raise ValueError(f"{path}: non-finite value {block[row - lo, col]} at {where}, "
+                             f"column {names[cols[col]]!r}")
     return out

@@ -23,11 +23,16 @@ def write_json(path, obj) -> None:
     atomic_write(path, write)
 
 
-def allan_to_json(allan, names: list[str], unit: str) -> dict:
-    """The JSON form of an `AllanVariance`: one list per channel for every per-tau field."""
+def allan_to_json(allan, names: list[str], unit) -> dict:
+    """The JSON form of an `AllanVariance`: one list per channel for every per-tau field.
+    `unit`: the channels' unit, or one per channel (gyros and accelerometers of one log); each
+    channel's is in `channel_units`, and `unit.adev` where all share one (null where not)."""
     per_channel = lambda a: np.asarray(a).reshape(len(allan.tau), -1).T.tolist()  # noqa: E731
+    each = [unit] * len(names) if isinstance(unit, str) else list(unit)
+    common = each[0] if len(set(each)) == 1 else None
     return {
-        "unit": {"tau": "s", "adev": unit, "avar": f"({unit})^2"},
+        "unit": {"tau": "s", "adev": common, "avar": None if common is None else f"({common})^2"},
+        "channel_units": each,
         "fs": allan.fs,
         "n_samples": allan.n_samples,
         "confidence": allan.confidence,

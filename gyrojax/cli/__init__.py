@@ -66,10 +66,32 @@ def _use_compilation_cache() -> None:
     warnings.filterwarnings("ignore", message="Error (reading|writing) persistent compilation")
 
 
+def _format_time_column(args) -> None:
+    """--time from the format: a bag's, ULog's or EuRoC CSV's timestamps are always read (the
+    rate checked against them where --rate is given too), where every file has the same
+    timestamp column. An unreadable file is left to the command, which says why."""
+    from .._io import time_column
+
+    paths = getattr(args, "files", None) or [getattr(args, "file", None)]
+    try:
+        found = {time_column(p, getattr(args, "topic", None)) for p in paths if p}
+    except (ValueError, OSError):
+        return
+    if len(found) == 1 and None not in found:
+        args.time = found.pop()
+        args.time_from_format = True
+        if args.rate is not None:
+            print(f"gyrojax: note: the timestamps of {', '.join(map(str, paths))} are read as "
+                  f"the format defines them; --rate {args.rate:g} is checked against them",
+                  file=sys.stderr)
+
+
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     _use_compilation_cache()
     if hasattr(args, "time"):
+        if args.time is None:
+            _format_time_column(args)
         if args.rate is None and args.time is None:
             print("gyrojax: error: give the sample rate with --rate, or a timestamp column "
                   "with --time to read it from", file=sys.stderr)

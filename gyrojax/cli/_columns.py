@@ -76,14 +76,20 @@ def _header_units(path, names, roles, args) -> None:
     is a rate by its header or name: then those are the gyro columns (an IMU export with its
     accelerometer, EuRoC's or ArduPilot's), with a note. One that --columns or --truth picks
     gets a note. A `fit` batch settles the units of all its files first (`_batch_units`)."""
-    from ..units import ardupilot_field, header_unit, name_unit
+    from .._io import column_units
+    from ..units import ardupilot_field, canonical_accel_unit, header_unit, name_unit
+
+    defined = column_units(path, getattr(args, "topic", None))  # a bag's, ULog's, EuRoC's
+
+    def stated_unit(name):  # by the header's brackets, else by the format
+        return header_unit(name) or defined.get(name)
 
     used = roles["channels"] + ([roles["truth"]] if "truth" in roles else [])
     picked = getattr(args, "columns", None) is not None
-    rates, named, refused, analysed = {}, {}, [], []
+    rates, named, refused, analysed, accels = {}, {}, [], [], {}
     rate_columns, refused_columns = [], []
     for i in used:
-        kind, unit = header_unit(names[i]) or (None, None)
+        kind, unit = stated_unit(names[i]) or (None, None)
         strong = kind is not None
         if not strong:
             kind, unit = name_unit(names[i]) or (None, None)
@@ -93,6 +99,11 @@ def _header_units(path, names, roles, args) -> None:
         if kind == "rate":
             (rates if strong else named).setdefault(unit, names[i])
             rate_columns.append(i)
+            continue
+        if (kind == "acceleration" and strong and getattr(args, "accelerometers", False)
+                and canonical_accel_unit(unit) is not None):
+            accels[names[i]] = canonical_accel_unit(unit)
+            rate_columns.append(i)  # a channel, analysed in its own unit
             continue
         if kind is None:
             continue
@@ -121,8 +132,10 @@ def _header_units(path, names, roles, args) -> None:
             set(rate_columns) | set(refused_columns) | timelike):
         roles["channels"] = gyros  # an IMU export: its rate columns are the gyros
         left = refused + [f"{names[i]!r} (times by its name)" for i in sorted(timelike)]
-        _note(args, f"{path}: reading the angular-rate columns "
-                    f"{[names[i] for i in gyros]} as the gyros, leaving out "
+        what = ("angular-rate and acceleration columns" if accels else "angular-rate columns")
+        _note(args, f"{path}: reading the {what} "
+                    f"{[names[i] for i in gyros]} as the {'channels' if accels else 'gyros'}, "
+                    "leaving out "
                     f"{', '.join(left[:4])}{' and more' if len(left) > 4 else ''}; "
                     "--columns picks others")
         refused = []
@@ -130,6 +143,11 @@ def _header_units(path, names, roles, args) -> None:
         raise ValueError(f"{path}: not angular rates: " + ", ".join(refused[:6])
                          + (f" and {len(refused) - 6} more" if len(refused) > 6 else "")
                          + "; pick the gyro columns with --columns")
+    if len(set(accels.values())) > 1:
+        raise ValueError(f"{path}: the accelerometer columns give different units ({accels});"
+                         " convert them to one unit first")
+    if args is not None:
+        args.accel_units = accels  # channel name -> its acceleration unit (`channel_units`)
     if len(rates) > 1:
         raise ValueError(f"{path}: the headers of the columns used give different rate units ("
                          + ", ".join(f"{n!r}: {u}" for u, n in rates.items())
@@ -140,7 +158,7 @@ def _header_units(path, names, roles, args) -> None:
                          + "); give --units, or pick the columns of one unit with --columns")
     if "time" in roles:
         name = names[roles["time"]]
-        kind, unit = header_unit(name) or (None, None)
+        kind, unit = stated_unit(name) or (None, None)
         if kind == "unknown":
             _note(args, f"{path}: the --time column {name!r} gives a unit gyrojax does not "
                         f"know ({unit}); it is read in --time-unit ({args.time_unit})")
@@ -264,7 +282,7 @@ def _batch_units(args) -> None:
 
     found = {"units": {}, "time_unit": {}}  # option -> file -> (unit, where)
     for f in args.files:
-        names = column_names(f)
+        names = column_names(f, getattr(args, "topic", None))
         probe = copy.copy(args)
         probe._probe = True  # the notes come once, below
         _header_units(f, names, _column_roles(f, names, args.columns, args), probe)
@@ -292,3 +310,9 @@ def _batch_units(args) -> None:
         _note(args, f"{flag} {unit}, from {where}" + (
             f" (and the other {len(per_file) - 1} file(s))" if len(per_file) > 1 else ""))
 
+
+
+def channel_units(args, names) -> list[str]:
+    """Each channel's unit: an accelerometer's own (`_header_units`), else --units."""
+    accels = getattr(args, "accel_units", {}) or {}
+    return [accels.get(n, args.units) for n in names]

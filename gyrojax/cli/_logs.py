@@ -59,7 +59,7 @@ def _load_timed(path, rate, columns, args, say, truth=None) -> _Log:
     would take the samples on either side of a gap for neighbours. With --gaps fill (`fuse`)
     the gaps are filled with masked samples (`_filled`)."""
     from .._clock import TIME_UNITS, sample_clock
-    from .._io import exact_integer_column, read_columns
+    from .._io import exact_integer_column, read_columns, row_noun
     from ..units import ardupilot_field
 
     timed = getattr(args, "time", None) is not None
@@ -74,7 +74,10 @@ def _load_timed(path, rate, columns, args, say, truth=None) -> _Log:
             instance.append(names.index("I"))
         return [roles[r] for r in ("time", "truth") if r in roles] + roles["channels"] + instance
 
-    full, picked = read_columns(path, pick)
+    topic = getattr(args, "topic", None)
+    full, picked = read_columns(path, pick, topic,
+                                _Percent(f"reading {Path(path).name}",
+                                         getattr(args, "quiet", False)))
     if instance:
         _one_instance(path, full[:, -1])
         full, picked = full[:, :-1], picked[:-1]
@@ -83,15 +86,21 @@ def _load_timed(path, rate, columns, args, say, truth=None) -> _Log:
     data, names = full[:, n_aux:], picked[n_aux:]
     if columns is None:
         _refuse_time_column(path, data, names)
+        data, names = _without_empty_fields(path, data, names, topic, args)
     truth_values = full[:, n_aux - 1] if truth is not None else None
     truth_name = picked[n_aux - 1] if truth is not None else None
     if not timed:
         return _Log(np.ascontiguousarray(data), names, truth_values, rate, None, None, 0,
                     truth_name)
     time_name = picked[0]
-    stamps = exact_integer_column(path, roles["time"], full[:, 0])
+    stamps = exact_integer_column(path, roles["time"], full[:, 0], topic)
+    by_format = getattr(args, "time_from_format", False)
+    if getattr(args, "sort_stamps", False):
+        stamps, data, truth_values = _sorted_by_stamp(path, stamps, data, truth_values, args)
+    rows = row_noun(path)  # "message" in a bag or ULog
     clock = sample_clock(stamps, rate, time_unit=args.time_unit,
-                         name=f"{path}: --time column {time_name!r}")
+                         name=f"{path}: " + (f"the timestamps ({time_name!r})" if by_format
+                                             else f"--time column {time_name!r}"), rows=rows)
     if rate is None:
         _check_plausible_rate(path, time_name, clock.rate, args.time_unit,
                               args.time_unit_source,
@@ -106,7 +115,7 @@ def _load_timed(path, rate, columns, args, say, truth=None) -> _Log:
     lo, hi = 0, full.shape[0]
     if clock.gap_rows:
         a, b = clock.longest()
-        where = (f"the first {clock.gap_seconds[0]:.3g} s long, before data row "
+        where = (f"the first {clock.gap_seconds[0]:.3g} s long, before {rows} "
                  f"{clock.gap_rows[0] + 1}")
         if args.gaps == "fill":
             if truth is not None:
@@ -118,10 +127,10 @@ def _load_timed(path, rate, columns, args, say, truth=None) -> _Log:
             raise ValueError(
                 f"{path}: {len(clock.gap_rows)} gap(s) in the timestamps ({where}); the "
                 f"samples on either side of a gap are not {1 / rate:.3g} s apart. --gaps "
-                f"longest analyses the longest stretch without one: data rows {a + 1}-{b}, "
+                f"longest analyses the longest stretch without one: {rows}s {a + 1}-{b}, "
                 f"{(b - a) / rate:.6g} s")
         lo, hi = a, b
-        say(f"{path}: {clock.describe()} ({where}); using data rows {lo + 1}-{hi}, "
+        say(f"{path}: {clock.describe()} ({where}); using {rows}s {lo + 1}-{hi}, "
             f"{(hi - lo) / rate:.6g} s, the longest stretch without a gap")
     else:
         say(f"{path}: {clock.describe()}")
@@ -129,6 +138,36 @@ def _load_timed(path, rate, columns, args, say, truth=None) -> _Log:
     return _Log(np.ascontiguousarray(data[lo:hi]), names,
                 None if truth_values is None else truth_values[lo:hi], rate, record, None, lo,
                 truth_name)
+
+
+def _without_empty_fields(path, data, names, topic, args):
+    """An IMU format's channels less those that are zero in every message: a topic that
+    carries one sensor in an Imu message (RealSense publishes its gyro and accelerometer on
+    separate topics, the other fields zero) has no noise to analyse in the rest."""
+    from .._io import column_units
+
+    if not column_units(path, topic):
+        return data, names
+    empty = [j for j in range(data.shape[1]) if not np.any(data[:, j])]
+    if not empty or len(empty) == data.shape[1]:
+        return data, names
+    keep = [j for j in range(data.shape[1]) if j not in empty]
+    _note(args, f"{path}: {', '.join(names[j] for j in empty)} are zero in every message "
+                "(a topic that carries another sensor's fields empty): left out")
+    return data[:, keep], [names[j] for j in keep]
+
+
+def _sorted_by_stamp(path, stamps, data, truth, args):
+    """--sort-stamps: the stamps, channels and truth (or None) in timestamp order (a stable
+    sort), with a note counting the stamps that went backwards; repeated stamps stay an error
+    (`sample_clock`)."""
+    backwards = int(np.sum(np.diff(stamps) < 0))
+    if not backwards:
+        return stamps, data, truth
+    order = np.argsort(stamps, kind="stable")
+    _note(args, f"{path}: {backwards:,} timestamp(s) went backwards; the {order.size:,} rows "
+                "are read in timestamp order (--sort-stamps)")
+    return stamps[order], data[order], None if truth is None else truth[order]
 
 
 def _filled(data, names, clock, say, path, record, where):

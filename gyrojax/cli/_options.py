@@ -36,8 +36,15 @@ def _positive(text: str) -> float:
 
 
 def _timing_options(cmd, fill: bool = False) -> None:
+    cmd.add_argument("--topic", help="the stream of a ROS bag (an Imu topic; default: the "
+                     "bag's only one) or of a PX4 ULog (default sensor_combined; "
+                     "sensor_gyro, sensor_accel, name:k for instance k)")
     cmd.add_argument("--time", help="the timestamp column (name or 0-based index): the rate "
-                     "is read from it and the log checked for gaps; never taken as a channel")
+                     "is read from it and the log checked for gaps; never taken as a channel "
+                     "(default for bags, ULogs and EuRoC CSVs: their timestamps)")
+    cmd.add_argument("--sort-stamps", action="store_true",
+                     help="sort messages whose timestamps go backwards (counted in the output) "
+                     "instead of stopping with an error naming the first")
     cmd.add_argument("--time-unit", choices=("s", "ms", "us", "ns"),
                      help="unit of --time (default: the unit its header gives in brackets, "
                      "e.g. '#timestamp [ns]', else s)")

@@ -5,6 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._columns import channel_units
 from ._logs import _constant_channels, _log_allan
 from ._options import _UNITS_HELP, _number, _timing_options
 from ._output import _save_figure
@@ -47,13 +48,14 @@ def run(args) -> int:
     for i in _constant_channels(allan):
         _note(args, f"{args.file}: column {names[i]!r} is constant: its Allan deviation is 0 at "
                     "every tau")
-    doc = allan_to_json(allan, names, args.units)
+    units_of = channel_units(args, names)
+    doc = allan_to_json(allan, names, units_of)
     if clock is not None:
         doc["clock"] = clock
     write_json(args.json, doc)
     say(f"wrote {args.json}")
     if args.plot:
-        fig = plot_allan(allan, unit=args.units, display_unit=args.units, names=names,
+        fig = plot_allan(allan, unit=units_of, display_unit=units_of, names=names,
                          title=Path(args.file).name)
         _save_figure(fig, args.plot)
         say(f"wrote {args.plot}")
@@ -76,4 +78,4 @@ def add_parser(sub) -> None:
     allan.add_argument("--chunk-size", type=int, help="read a .npy out of core in chunks")
     allan.add_argument("--quiet", action="store_true",
                     help="no progress on stderr (notes and errors stay)")
-    allan.set_defaults(func=run)
+    allan.set_defaults(func=run, accelerometers=True)

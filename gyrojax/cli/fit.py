@@ -1,10 +1,11 @@
-"""`gyrojax fit`: the Allan deviation and noise-model fit of each channel of one or more logs,
-as JSON, plots and Kalibr IMU YAML files."""
+"""`gyrojax fit`: the Allan deviation and noise-model fit of each channel of one or more logs
+(gyros and accelerometers, each in its own unit), as JSON, plots and the noise configurations
+of Kalibr, OpenVINS, VINS-Fusion and ORB-SLAM3 (`fitting._configs`)."""
 
 import sys
 from pathlib import Path
 
-from ._columns import _batch_units
+from ._columns import _batch_units, channel_units
 from ._logs import _constant_channels, _log_allan
 from ._options import _UNITS_HELP, _number, _timing_options
 from ._output import _file_parts, _output_stems, _save_figure, plots_to_a_folder
@@ -16,11 +17,23 @@ _MIN_FIT_SAMPLES = 100
 @plots_to_a_folder
 def run(args) -> int:
     from fitting import fit_allan
-    from fitting._report import fit_note, kalibr_values, kalibr_yaml
+    from fitting._configs import FORMATS, estimator_config
+    from fitting._report import fit_note, kalibr_values
 
-    from .._io import atomic_write, json_number, write_json
+    from .._io import atomic_write, json_number, stream_name, write_json
     from .._noise import TERMS
     from .._plot import plot_allan
+    from ..units import unit_kind
+
+    formats = [f.strip() for f in (args.format or "kalibr").split(",")]
+    if not formats or any(f not in FORMATS for f in formats) or len(set(formats)) < len(formats):
+        raise ValueError(f"--format must be comma-separated names from {','.join(FORMATS)}, "
+                         f"got {args.format!r}")
+    if args.kalibr is None and (args.format is not None or args.inflate is not None):
+        raise ValueError("--format and --inflate set the configuration files; give --kalibr "
+                         "DIR, their folder, too")
+    if args.inflate is not None and not args.inflate > 0:  # before the first file's work
+        raise ValueError(f"--inflate is a factor > 0, got {args.inflate:g}")
 
     if args.plot_units is not None and args.plot is None:
         raise ValueError("--plot-units sets the unit of the plots; give --plot too")
@@ -37,11 +50,12 @@ def run(args) -> int:
                           if Path(f).stem != st))
     # per file: reading (and its timestamps), the Allan deviation, the fit
     bar = _Bar((3 + (args.time is not None)) * len(args.files), args.quiet)
-    channels, kalibr_files, failures = [], {}, 0
+    channels, kalibr_files, config_files, failures = [], {}, {}, 0
     for path, stem in zip(args.files, stems):
         allan, names, clock = _log_allan(path, args.rate, args.columns, "log", 0.683,
                                          args.chunk_size, bar.step, args.quiet, args)
         rate = allan.fs
+        units_of = channel_units(args, names)
         if allan.n_samples < _MIN_FIT_SAMPLES:
             raise ValueError(f"{path}: {allan.n_samples} samples are too few to fit a noise "
                              f"model (at least {_MIN_FIT_SAMPLES}; a useful fit takes thousands)")
@@ -56,8 +70,9 @@ def run(args) -> int:
         fits = fits if isinstance(fits, list) else [fits]
         bar.step(f"{Path(path).name}: fitted {len(fits)} channel(s)")
         axes, notes, models = {}, [], []
-        for name, fit in zip(names, fits):
-            entry = {"name": name, "file": str(path), "fs": rate}
+        for name, fit, unit in zip(names, fits, units_of):
+            entry = {"name": name, "file": str(path), "fs": rate, "unit": unit,
+                     "kind": unit_kind(unit)}
             if clock is not None:
                 entry["clock"] = clock
             if isinstance(fit, str):
@@ -68,32 +83,38 @@ def run(args) -> int:
                 models.append(None)
             else:
                 entry.update(status=fit.status, terms=list(fit.terms),
-                             params=fit.to_json(args.units),
+                             params=fit.to_json(unit),
                              datasheet={k: {"value": json_number(v[0]), "low": json_number(v[1]),
                                             "high": json_number(v[2]), "unit": v[3]}
-                                        for k, v in fit.to_datasheet(args.units).items()},
+                                        for k, v in fit.to_datasheet(unit).items()},
                              chi2=fit.chi2, dof=fit.dof, confidence=fit.confidence,
                              quality=fit.quality())
-                axes[name] = kalibr_values(fit, args.units)
+                axes[name] = kalibr_values(fit, unit)
                 entry["kalibr"] = axes[name]
-                notes.append(fit_note(fit, args.units))
+                notes.append(fit_note(fit, unit))
                 models.append(fit.params)
             channels.append(entry)
         if args.plot:
             for i, (name, part) in enumerate(zip(names, _file_parts(names))):
-                fig = plot_allan(allan.channel(i), models[i], unit=args.units,
-                                 display_unit=plot_units, names=[f"{stem}: {name}"],
+                shown = plot_units if unit_kind(units_of[i]) == "rate" else units_of[i]
+                fig = plot_allan(allan.channel(i), models[i], unit=units_of[i],
+                                 display_unit=shown, names=[f"{stem}: {name}"],
                                  model_fs=rate, notes=[notes[i]], model_label="fitted model")
                 _save_figure(fig, Path(args.plot) / f"{stem}_{part}.png")
         if args.kalibr and axes:
-            text = kalibr_yaml(str(path), axes, rate)
-            target = Path(args.kalibr) / f"{stem}.imu.yaml"
-            atomic_write(target, lambda tmp, text=text: Path(tmp).write_text(text))
-            kalibr_files[str(path)] = str(target)
+            topic = stream_name(path, getattr(args, "topic", None))
+            for fmt in formats:
+                suffix, text = estimator_config(fmt, str(path), axes, rate, topic=topic,
+                                                inflate=args.inflate)
+                target = Path(args.kalibr) / f"{stem}{suffix}"
+                atomic_write(target, lambda tmp, text=text: Path(tmp).write_text(text))
+                config_files.setdefault(str(path), []).append(str(target))
+                if fmt == "kalibr":
+                    kalibr_files[str(path)] = str(target)
     rates = {c["fs"] for c in channels}  # one per file with --time: then per channel only
     write_json(args.json, {"unit": args.units, "fs": rates.pop() if len(rates) == 1 else None,
                            "channels": channels,
-                           "kalibr_files": kalibr_files})
+                           "kalibr_files": kalibr_files, "config_files": config_files})
     if not args.quiet:
         for c in channels:
             kept = "+".join(c["terms"]) or "-"
@@ -113,7 +134,16 @@ def add_parser(sub) -> None:
     fit.add_argument("--json", required=True, help="output JSON with every channel's fit")
     fit.add_argument("--plot", help="folder for one PNG per channel")
     fit.add_argument("--plot-units", help="y-axis unit of the plots (default deg/h)")
-    fit.add_argument("--kalibr", help="folder for one Kalibr <stem>.imu.yaml per file")
+    fit.add_argument("--kalibr", help="folder for one Kalibr <stem>.imu.yaml per file (and the "
+                     "--format files)")
+    fit.add_argument("--format",
+                     help="comma-separated estimator configurations to write into the --kalibr "
+                     "folder: kalibr (<stem>.imu.yaml, default), openvins "
+                     "(<stem>.kalibr_imu_chain.yaml), vins (<stem>.vins_imu.yaml), orbslam3 "
+                     "(<stem>.orbslam3_imu.yaml); each in its project's units and convention")
+    fit.add_argument("--inflate", type=_number,
+                     help="multiply every noise value written by this factor (recorded in the "
+                     "files with the reason); never applied unless given")
     fit.add_argument("--terms", default="Q,N,B,K,R,G",
                      help="candidate terms (default Q,N,B,K,R,G; G: a Gauss-Markov rate with "
                      "its correlation time Tc)")
@@ -123,4 +153,4 @@ def add_parser(sub) -> None:
                      "this many samples (automatic above 1 GiB as float64)")
     fit.add_argument("--quiet", action="store_true",
                     help="no progress on stderr (notes and errors stay)")
-    fit.set_defaults(func=run)
+    fit.set_defaults(func=run, accelerometers=True)
