@@ -45,22 +45,28 @@ def _largest(axes: dict) -> dict:
     return out
 
 
-def _per_axis(axes: dict) -> list[str]:
+def _per_axis(axes: dict, rates: dict | None) -> list[str]:
     lines = ["# per axis (continuous time, SI, before any inflation):"]
+    several = rates is not None and len(set(rates.values())) > 1
     for name, v in axes.items():
         sensor = "gyroscope" if "gyroscope_noise_density" in v else "accelerometer"
         extra = f"  ({v['note']})" if v.get("note") else ""
+        if several:  # a bag's gyro and accelerometer on topics of their own rates
+            extra = f"  [sampled at {rates[name]:g} Hz]" + extra
         lines.append(f"#   {name}: {sensor}_noise_density {v[f'{sensor}_noise_density']:.6e}, "
                      f"{sensor}_random_walk {v[f'{sensor}_random_walk']:.6e}{extra}")
     return lines
 
 
-def estimator_config(fmt: str, source: str, axes: dict, fs: float, *, topic: str | None = None,
-                     inflate: float | None = None) -> tuple[str, str]:
+def estimator_config(fmt: str, source: str, axes: dict, fs: float, *, topic=None,
+                     inflate: float | None = None,
+                     rates: dict | None = None) -> tuple[str, str]:
     """The configuration file `fmt` (one of `FORMATS`) for the fitted axes `axes` ({channel:
     `kalibr_values`}, gyro and accelerometer axes alike) of a log sampled at `fs` [Hz]:
     returns (file-name suffix, text). `topic`: the bag's Imu topic, for the formats that name
-    one. `inflate`: a factor > 0 on every noise value, written into the file."""
+    one (a list: the topics the sensors were read from). `inflate`: a factor > 0 on every
+    noise value, written into the file. `rates`: {channel: its rate [Hz]} where the axes come
+    from streams of different rates (written beside each axis; `fs` is then the gyro's)."""
     if fmt not in FORMATS:
         raise ValueError(f"unknown estimator format {fmt!r}; one of {', '.join(FORMATS)}")
     if inflate is not None and not (math.isfinite(inflate) and inflate > 0):
@@ -85,7 +91,7 @@ def estimator_config(fmt: str, source: str, axes: dict, fs: float, *, topic: str
                     f"{', '.join(missing)} values left out.")
     body = _WRITERS[fmt](values, fs, topic)
     first = [] if fmt == "kalibr" else ["%YAML:1.0"]  # OpenCV's FileStorage wants it first
-    return FILE_SUFFIX[fmt], "\n".join(first + head + body + _per_axis(axes)) + "\n"
+    return FILE_SUFFIX[fmt], "\n".join(first + head + body + _per_axis(axes, rates)) + "\n"
 
 
 def _kalibr_lines(values, indent=""):
@@ -98,12 +104,21 @@ def _kalibr_lines(values, indent=""):
     return lines
 
 
+def _rostopic(topic, indent=""):
+    """The `rostopic` line: the bag's topic, or /imu0 with a comment saying why."""
+    if isinstance(topic, str):
+        return f"{indent}rostopic: {topic}"
+    if topic:  # several: RealSense's gyro and accelerometer topics
+        return (f"{indent}rostopic: /imu0  # read from {' and '.join(topic)}: the topic that "
+                "unites them goes here")
+    return f"{indent}rostopic: /imu0  # the log is not a bag: the topic your IMU is published on"
+
+
 def _kalibr(values, fs, topic):
     lines = ["# Kalibr convention: continuous-time densities; Kalibr discretises with the "
              "sample interval."]
     lines += _kalibr_lines(values)
-    lines.append(f"rostopic: {topic}" if topic is not None else
-                 "rostopic: /imu0  # the log is not a bag: the topic your IMU is published on")
+    lines.append(_rostopic(topic))
     lines.append(f"update_rate: {fs:g}  # [Hz]")
     return lines
 
@@ -114,9 +129,7 @@ def _openvins(values, fs, topic):
              "    - [1.0, 0.0, 0.0, 0.0]", "    - [0.0, 1.0, 0.0, 0.0]",
              "    - [0.0, 0.0, 1.0, 0.0]", "    - [0.0, 0.0, 0.0, 1.0]"]
             + _kalibr_lines(values, "  ")
-            + ["  model: calibrated", f"  rostopic: {topic}" if topic is not None else
-               "  rostopic: /imu0  # the log is not a bag: the topic your IMU is published on",
-               "  time_offset: 0.0",
+            + ["  model: calibrated", _rostopic(topic, "  "), "  time_offset: 0.0",
                f"  update_rate: {fs:g}"])
 
 
@@ -132,7 +145,7 @@ def _vins(values, fs, topic):
             unit = "m/s^2" if short == "acc" else "rad/s"
             lines.append(f"{short}_n: {d * root:.6e}  # [{unit}] from N = {d:.6e}")
             lines.append(f"{short}_w: {w * root:.6e}  # [{unit}/s] from K = {w:.6e}")
-    if topic is not None:
+    if isinstance(topic, str):
         lines.append(f'imu_topic: "{topic}"')
     return lines
 

@@ -228,7 +228,8 @@ def test_bag_fit_writes_every_estimator_configuration(tmp_path, capsys):
     _write_bag(bag, 1, {"/imu/data": (stamps, g)})
     js, cfg = tmp_path / "f.json", tmp_path / "cfg"
     assert main(["fit", str(bag), "--json", str(js), "--kalibr", str(cfg), "--format",
-                 "kalibr,openvins,vins,orbslam3", "--inflate", "10", "--quiet"]) == 0
+                 "kalibr,openvins,vins,orbslam3", "--inflate", "10", "--terms", "N,K",
+                 "--quiet"]) == 0
     text = (cfg / "static.imu.yaml").read_text()
     kalibr = _key_values(text)
     assert kalibr["rostopic"] == "/imu/data" and float(kalibr["update_rate"]) == fs
@@ -355,8 +356,10 @@ def test_a_missing_reader_package_names_the_extra(monkeypatch, tmp_path, capsys)
 
 def test_a_euroc_csv_gives_the_four_kalibr_values_of_its_simulated_imu(tmp_path):
     """A 6-axis EuRoC CSV (recognised from its header: no --time, --rate or --columns) of
-    simulated white noise and random walk with known values. The noise densities in the Kalibr
-    file within 3% of the truth (their standard error at 2^18 samples is about 0.2%); each
+    simulated white noise and random walk with known values, fitted with those candidate
+    terms (--terms N,K: the selection among all six is `test_fit`'s, and five times slower).
+    The noise densities in the Kalibr file within 3% of the truth (their standard error at
+    2^18 samples is about 0.2%); each
     axis' random walk within 3 of its own 68% interval's half-widths in ln (99.7% each, so
     that six axes pass together 98% of seeds), or, where the log does not resolve it, the
     truth below the upper bound written in its place."""
@@ -380,7 +383,8 @@ def test_a_euroc_csv_gives_the_four_kalibr_values_of_its_simulated_imu(tmp_path)
         np.savetxt(f, np.column_stack([t.astype(object), values]), delimiter=",",
                    fmt=["%d"] + ["%.10g"] * 6)
     js, cfg = tmp_path / "f.json", tmp_path / "cfg"
-    assert main(["fit", str(log), "--json", str(js), "--kalibr", str(cfg), "--quiet"]) == 0
+    assert main(["fit", str(log), "--json", str(js), "--kalibr", str(cfg), "--terms", "N,K",
+                 "--quiet"]) == 0
     text = (cfg / "imu0.imu.yaml").read_text()
     kalibr = _key_values(text)
     assert float(kalibr["update_rate"]) == fs and "Not inflated" in text
@@ -417,3 +421,46 @@ def test_accelerometer_datasheet_and_kalibr_units_are_closed_forms():
     assert float(units.convert_rate(1.0, "mg", "m/s^2")) == pytest.approx(9.80665e-3)
     with pytest.raises(ValueError, match="cannot convert m/s\\^2 \\(acceleration\\) to deg/s"):
         units.convert_params(p, "m/s^2", "deg/s")
+
+
+def test_a_bag_with_gyro_and_accelerometer_on_topics_of_their_own(tmp_path, capsys):
+    """RealSense publishes its gyro (here 200 Hz) and accelerometer (100 Hz) as Imu messages
+    on topics of their own, the other fields zero: `fit --topic G,A` fits both streams in one
+    run and writes one Kalibr file with the four fields at the gyro's update_rate, each axis'
+    rate beside it; other commands take one topic."""
+    import jax
+
+    import gyrojax as gj
+
+    n = 6000
+    t_gyro, _ = _imu_messages(n, fs=200.0)
+    t_accel, _ = _imu_messages(n // 2, fs=100.0)
+    gyro = np.asarray(gj.simulate(jax.random.key(8), gj.NoiseParams(N=np.full(3, 1e-3)),
+                                  200.0, n))
+    accel = np.asarray(gj.simulate(jax.random.key(9), gj.NoiseParams(N=np.full(3, 2e-2)),
+                                   100.0, n // 2)) + [0, 0, 9.81]
+    bag = tmp_path / "d435i.bag"
+    _write_bag(bag, 1, {"/camera/gyro/sample": (t_gyro, np.column_stack([gyro, 0 * gyro])),
+                        "/camera/accel/sample": (t_accel, np.column_stack([0 * accel, accel]))})
+    js, cfg = tmp_path / "f.json", tmp_path / "cfg"
+    topics = "/camera/gyro/sample,/camera/accel/sample"
+    assert main(["fit", str(bag), "--topic", topics, "--json", str(js), "--kalibr", str(cfg),
+                 "--terms", "N,K", "--quiet"]) == 0
+    doc = json.loads(js.read_text())
+    assert [(c["topic"], c["name"], c["fs"]) for c in doc["channels"]] == (
+        [("/camera/gyro/sample", f"gyro_{a}", pytest.approx(200.0)) for a in "xyz"]
+        + [("/camera/accel/sample", f"accel_{a}", pytest.approx(100.0)) for a in "xyz"])
+    text = (cfg / "d435i.imu.yaml").read_text()
+    kalibr = _key_values(text)
+    assert set(kalibr) == {"gyroscope_noise_density", "gyroscope_random_walk",
+                           "accelerometer_noise_density", "accelerometer_random_walk",
+                           "rostopic", "update_rate"}
+    assert float(kalibr["update_rate"]) == pytest.approx(200.0) and kalibr["rostopic"] == "/imu0"
+    assert "read from /camera/gyro/sample and /camera/accel/sample" in text
+    assert "/camera/accel/sample accel_x: accelerometer_noise_density" in text
+    assert "[sampled at 100 Hz]" in text and "[sampled at 200 Hz]" in text
+    # N per axis: the s.e. at 3,000-6,000 samples is about 2%
+    assert float(kalibr["accelerometer_noise_density"]) == pytest.approx(2e-2, rel=0.1)
+    assert float(kalibr["gyroscope_noise_density"]) == pytest.approx(1e-3, rel=0.1)
+    assert main(["allan", str(bag), "--topic", topics, "--json", str(js)]) == 2
+    assert "--topic names one topic here" in capsys.readouterr().err

@@ -89,6 +89,17 @@ def _format_time_column(args) -> None:
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     _use_compilation_cache()
+    if getattr(args, "topic", None) is not None:
+        topics = [t.strip() for t in args.topic.split(",")]
+        if len(topics) > 1 and not getattr(args, "several_topics", False):
+            print("gyrojax: error: --topic names one topic here (`gyrojax fit` takes several: "
+                  "a gyro and an accelerometer topic, --topic A,B)", file=sys.stderr)
+            return 2
+        if not all(topics) or len(set(topics)) < len(topics):
+            print(f"gyrojax: error: --topic {args.topic!r}: topics separated by commas, each "
+                  "once", file=sys.stderr)
+            return 2
+        args.topic, args.topics = topics[0], topics
     if hasattr(args, "time"):
         if args.time is None:
             _format_time_column(args)

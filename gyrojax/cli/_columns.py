@@ -281,14 +281,17 @@ def _batch_units(args) -> None:
     from .._io import column_names
 
     found = {"units": {}, "time_unit": {}}  # option -> file -> (unit, where)
+    topics = getattr(args, "topics", None) or [getattr(args, "topic", None)]
     for f in args.files:
-        names = column_names(f, getattr(args, "topic", None))
-        probe = copy.copy(args)
-        probe._probe = True  # the notes come once, below
-        _header_units(f, names, _column_roles(f, names, args.columns, args), probe)
-        for option in found:
-            if getattr(args, option + "_source") is None and getattr(probe, option + "_source"):
-                found[option][f] = getattr(probe, option), getattr(probe, option + "_source")
+        for topic in topics:  # a bag's gyro and accelerometer topics
+            names = column_names(f, topic)
+            probe = copy.copy(args)
+            probe._probe, probe.topic = True, topic  # the notes come once, below
+            _header_units(f, names, _column_roles(f, names, args.columns, args), probe)
+            for option in found:
+                if getattr(args, option + "_source") is None and getattr(probe,
+                                                                         option + "_source"):
+                    found[option][f] = getattr(probe, option), getattr(probe, option + "_source")
     for option, per_file in found.items():
         if not per_file:
             continue

@@ -38,7 +38,8 @@ def _positive(text: str) -> float:
 def _timing_options(cmd, fill: bool = False) -> None:
     cmd.add_argument("--topic", help="the stream of a ROS bag (an Imu topic; default: the "
                      "bag's only one) or of a PX4 ULog (default sensor_combined; "
-                     "sensor_gyro, sensor_accel, name:k for instance k)")
+                     "sensor_gyro, sensor_accel, name:k for instance k); fit takes several, "
+                     "comma-separated: a gyro and an accelerometer topic, one config file")
     cmd.add_argument("--time", help="the timestamp column (name or 0-based index): the rate "
                      "is read from it and the log checked for gaps; never taken as a channel "
                      "(default for bags, ULogs and EuRoC CSVs: their timestamps)")

@@ -16,14 +16,10 @@ _MIN_FIT_SAMPLES = 100
 
 @plots_to_a_folder
 def run(args) -> int:
-    from fitting import fit_allan
     from fitting._configs import FORMATS, estimator_config
-    from fitting._report import fit_note, kalibr_values
 
-    from .._io import atomic_write, json_number, stream_name, write_json
+    from .._io import atomic_write, stream_name, write_json
     from .._noise import TERMS
-    from .._plot import plot_allan
-    from ..units import unit_kind
 
     formats = [f.strip() for f in (args.format or "kalibr").split(",")]
     if not formats or any(f not in FORMATS for f in formats) or len(set(formats)) < len(formats):
@@ -48,64 +44,27 @@ def run(args) -> int:
         _note(args, "files share a name; their plots and Kalibr files are named "
               + ", ".join(f"{f} -> {st}" for f, st in zip(args.files, stems)
                           if Path(f).stem != st))
-    # per file: reading (and its timestamps), the Allan deviation, the fit
-    bar = _Bar((3 + (args.time is not None)) * len(args.files), args.quiet)
+    # per file and stream: reading (and its timestamps), the Allan deviation, the fit
+    topics = getattr(args, "topics", None) or [getattr(args, "topic", None)]
+    bar = _Bar((3 + (args.time is not None)) * len(args.files) * len(topics), args.quiet)
     channels, kalibr_files, config_files, failures = [], {}, {}, 0
     for path, stem in zip(args.files, stems):
-        allan, names, clock = _log_allan(path, args.rate, args.columns, "log", 0.683,
-                                         args.chunk_size, bar.step, args.quiet, args)
-        rate = allan.fs
-        units_of = channel_units(args, names)
-        if allan.n_samples < _MIN_FIT_SAMPLES:
-            raise ValueError(f"{path}: {allan.n_samples} samples are too few to fit a noise "
-                             f"model (at least {_MIN_FIT_SAMPLES}; a useful fit takes thousands)")
-        for i in _constant_channels(allan):
-            raise ValueError(f"{path}: column {names[i]!r} is constant: it has no noise to fit; "
-                             "leave it out with --columns")
-        bar.step(f"{Path(path).name}: Allan deviation, {len(allan.tau)} taus")
-        try:
-            fits = fit_allan(allan, terms=terms, select=not args.no_select, throw=False)
-        except ValueError as e:  # e.g. a constant channel: an AVAR of zeros
-            raise ValueError(f"{path}: {e}") from None
-        fits = fits if isinstance(fits, list) else [fits]
-        bar.step(f"{Path(path).name}: fitted {len(fits)} channel(s)")
-        axes, notes, models = {}, [], []
-        for name, fit, unit in zip(names, fits, units_of):
-            entry = {"name": name, "file": str(path), "fs": rate, "unit": unit,
-                     "kind": unit_kind(unit)}
-            if clock is not None:
-                entry["clock"] = clock
-            if isinstance(fit, str):
-                failures += 1
-                print(f"gyrojax: {path} column {name!r}: fit failed: {fit}", file=sys.stderr)
-                entry.update(status=f"failed: {fit}", terms=[], params=None)
-                notes.append(f"fit failed: {fit}")
-                models.append(None)
-            else:
-                entry.update(status=fit.status, terms=list(fit.terms),
-                             params=fit.to_json(unit),
-                             datasheet={k: {"value": json_number(v[0]), "low": json_number(v[1]),
-                                            "high": json_number(v[2]), "unit": v[3]}
-                                        for k, v in fit.to_datasheet(unit).items()},
-                             chi2=fit.chi2, dof=fit.dof, confidence=fit.confidence,
-                             quality=fit.quality())
-                axes[name] = kalibr_values(fit, unit)
-                entry["kalibr"] = axes[name]
-                notes.append(fit_note(fit, unit))
-                models.append(fit.params)
-            channels.append(entry)
-        if args.plot:
-            for i, (name, part) in enumerate(zip(names, _file_parts(names))):
-                shown = plot_units if unit_kind(units_of[i]) == "rate" else units_of[i]
-                fig = plot_allan(allan.channel(i), models[i], unit=units_of[i],
-                                 display_unit=shown, names=[f"{stem}: {name}"],
-                                 model_fs=rate, notes=[notes[i]], model_label="fitted model")
-                _save_figure(fig, Path(args.plot) / f"{stem}_{part}.png")
+        axes, rates_of = {}, {}  # over the file's streams: channel -> Kalibr values, rate
+        for topic in topics:
+            args.topic = topic
+            entries, stream_axes, rate = _fit_stream(path, stem, args, terms, bar,
+                                                     plot_units, several=len(topics) > 1)
+            channels += entries
+            failures += sum(e["status"].startswith("failed") for e in entries)
+            axes.update(stream_axes)
+            rates_of.update(dict.fromkeys(stream_axes, rate))
         if args.kalibr and axes:
-            topic = stream_name(path, getattr(args, "topic", None))
+            named = [n for n in (stream_name(path, t) for t in topics) if n]
+            rate = _update_rate(axes, rates_of)
             for fmt in formats:
-                suffix, text = estimator_config(fmt, str(path), axes, rate, topic=topic,
-                                                inflate=args.inflate)
+                suffix, text = estimator_config(fmt, str(path), axes, rate,
+                                                topic=named[0] if len(named) == 1 else named,
+                                                inflate=args.inflate, rates=rates_of)
                 target = Path(args.kalibr) / f"{stem}{suffix}"
                 atomic_write(target, lambda tmp, text=text: Path(tmp).write_text(text))
                 config_files.setdefault(str(path), []).append(str(target))
@@ -121,6 +80,83 @@ def run(args) -> int:
             print(f"{c['file']} {c['name']}: {kept} ({c['status']})", file=sys.stderr)
         print(f"wrote {args.json}", file=sys.stderr)
     return 1 if failures else 0
+
+
+def _update_rate(axes: dict, rates_of: dict) -> float:
+    """The rate the estimator's IMU topic runs at: the gyro's, where a bag's gyro and
+    accelerometer come on topics of their own rates (RealSense; its united topic runs at the
+    gyro's rate). The densities and random walks are continuous-time: the rate only sets how
+    the estimator discretises them."""
+    gyro = [rates_of[a] for a, v in axes.items() if "gyroscope_noise_density" in v]
+    return (gyro or list(rates_of.values()))[0]
+
+
+def _fit_stream(path, stem, args, terms, bar, plot_units, several: bool):
+    """One stream of a log (the file, or one --topic of a bag): its Allan deviations and fits,
+    plots; returns the JSON entries, {channel: Kalibr values} and the rate [Hz]. With
+    `several` streams per file the channels are told apart by their topic."""
+    from fitting import fit_allan
+    from fitting._report import fit_note, kalibr_values
+
+    from .._io import json_number
+    from .._plot import plot_allan
+    from ..units import unit_kind
+
+    topic = args.topic if several else None
+    allan, names, clock = _log_allan(path, args.rate, args.columns, "log", 0.683,
+                                     args.chunk_size, bar.step, args.quiet, args)
+    rate = allan.fs
+    units_of = channel_units(args, names)
+    where = f"{path}" + (f" topic {topic}" if topic else "")
+    if allan.n_samples < _MIN_FIT_SAMPLES:
+        raise ValueError(f"{where}: {allan.n_samples} samples are too few to fit a noise "
+                         f"model (at least {_MIN_FIT_SAMPLES}; a useful fit takes thousands)")
+    for i in _constant_channels(allan):
+        raise ValueError(f"{where}: column {names[i]!r} is constant: it has no noise to fit; "
+                         "leave it out with --columns")
+    bar.step(f"{Path(path).name}: Allan deviation, {len(allan.tau)} taus")
+    try:
+        fits = fit_allan(allan, terms=terms, select=not args.no_select, throw=False)
+    except ValueError as e:  # e.g. a constant channel: an AVAR of zeros
+        raise ValueError(f"{where}: {e}") from None
+    fits = fits if isinstance(fits, list) else [fits]
+    bar.step(f"{Path(path).name}: fitted {len(fits)} channel(s)")
+    key = (lambda n: f"{topic} {n}") if topic else (lambda n: n)  # noqa: E731
+    entries, axes, notes, models = [], {}, [], []
+    for name, fit, unit in zip(names, fits, units_of):
+        entry = {"name": name, "file": str(path), "fs": rate, "unit": unit,
+                 "kind": unit_kind(unit)}
+        if topic:
+            entry["topic"] = topic
+        if clock is not None:
+            entry["clock"] = clock
+        if isinstance(fit, str):
+            print(f"gyrojax: {where} column {name!r}: fit failed: {fit}", file=sys.stderr)
+            entry.update(status=f"failed: {fit}", terms=[], params=None)
+            notes.append(f"fit failed: {fit}")
+            models.append(None)
+        else:
+            entry.update(status=fit.status, terms=list(fit.terms),
+                         params=fit.to_json(unit),
+                         datasheet={k: {"value": json_number(v[0]), "low": json_number(v[1]),
+                                        "high": json_number(v[2]), "unit": v[3]}
+                                    for k, v in fit.to_datasheet(unit).items()},
+                         chi2=fit.chi2, dof=fit.dof, confidence=fit.confidence,
+                         quality=fit.quality())
+            axes[key(name)] = kalibr_values(fit, unit)
+            entry["kalibr"] = axes[key(name)]
+            notes.append(fit_note(fit, unit))
+            models.append(fit.params)
+        entries.append(entry)
+    if args.plot:
+        labels = [key(n) for n in names]
+        for i, (label, part) in enumerate(zip(labels, _file_parts(labels))):
+            shown = plot_units if unit_kind(units_of[i]) == "rate" else units_of[i]
+            fig = plot_allan(allan.channel(i), models[i], unit=units_of[i],
+                             display_unit=shown, names=[f"{stem}: {label}"],
+                             model_fs=rate, notes=[notes[i]], model_label="fitted model")
+            _save_figure(fig, Path(args.plot) / f"{stem}_{part}.png")
+    return entries, axes, rate
 
 
 def add_parser(sub) -> None:
@@ -153,4 +189,4 @@ def add_parser(sub) -> None:
                      "this many samples (automatic above 1 GiB as float64)")
     fit.add_argument("--quiet", action="store_true",
                     help="no progress on stderr (notes and errors stay)")
-    fit.set_defaults(func=run, accelerometers=True)
+    fit.set_defaults(func=run, accelerometers=True, several_topics=True)
