@@ -211,47 +211,64 @@ def test_the_fixed_offset_imu_layout_matches_rosbags_deserialisation(frame_id):
 
 
 def test_bag_fit_writes_every_estimator_configuration(tmp_path, capsys):
-    """`gyrojax fit BAG --kalibr DIR --format ... --inflate 10`: gyro and accelerometer noise
-    fitted in one call; the Kalibr file holds the four fields (10x the largest per-axis value
-    of the JSON, which stays measured, and says so), the bag's rostopic and update_rate as
-    plain `key: value` lines, and the other formats the same values in their projects' names
-    and conventions (VINS-Fusion per sample: x sqrt(rate))."""
+    """A RealSense-like bag, its gyro (200 Hz) and accelerometer (100 Hz) as Imu messages on
+    topics of their own, the other fields zero: `gyrojax fit BAG --topic G,A --kalibr DIR
+    --format ... --inflate 10` fits both streams in one run. The Kalibr file holds the four
+    fields (10x the largest per-axis value of the JSON, which stays measured, and says so) and
+    update_rate (the gyro's; each axis' rate beside it) as plain `key: value` lines, rostopic a
+    placeholder naming the topics read; the other formats the same values in their projects'
+    names and conventions (VINS-Fusion per sample: x sqrt(rate)); other commands take one
+    topic."""
     import jax
 
     import gyrojax as gj
+    from fitting._configs import estimator_config
 
     n, fs = 40_000, 200.0
-    stamps, _ = _imu_messages(n, fs=fs)
-    noise = gj.NoiseParams(N=np.array([1e-3] * 3 + [2e-2] * 3))  # gyro, accelerometer
-    g = np.asarray(gj.simulate(jax.random.key(5), noise, fs, n))
-    bag = tmp_path / "static.bag"
-    _write_bag(bag, 1, {"/imu/data": (stamps, g)})
+    t_gyro, _ = _imu_messages(n, fs=fs)
+    t_accel, _ = _imu_messages(n // 2, fs=fs / 2)
+    gyro = np.asarray(gj.simulate(jax.random.key(5), gj.NoiseParams(N=np.full(3, 1e-3)), fs, n))
+    accel = np.asarray(gj.simulate(jax.random.key(6), gj.NoiseParams(N=np.full(3, 2e-2)),
+                                   fs / 2, n // 2)) + [0, 0, 9.81]
+    bag = tmp_path / "d435i.bag"
+    _write_bag(bag, 1, {"/camera/gyro/sample": (t_gyro, np.column_stack([gyro, 0 * gyro])),
+                        "/camera/accel/sample": (t_accel, np.column_stack([0 * accel, accel]))})
     js, cfg = tmp_path / "f.json", tmp_path / "cfg"
-    assert main(["fit", str(bag), "--json", str(js), "--kalibr", str(cfg), "--format",
-                 "kalibr,openvins,vins,orbslam3", "--inflate", "10", "--terms", "N,K",
-                 "--quiet"]) == 0
-    text = (cfg / "static.imu.yaml").read_text()
-    kalibr = _key_values(text)
-    assert kalibr["rostopic"] == "/imu/data" and float(kalibr["update_rate"]) == fs
-    assert "INFLATED x10 (--inflate)" in text and "K not resolved by this log" in text
+    topics = "/camera/gyro/sample,/camera/accel/sample"
+    assert main(["fit", str(bag), "--topic", topics, "--json", str(js), "--kalibr", str(cfg),
+                 "--format", "kalibr,openvins,vins,orbslam3", "--inflate", "10", "--terms",
+                 "N,K", "--quiet"]) == 0
     doc = json.loads(js.read_text())  # the measured values, per axis, never inflated
+    assert [(c["topic"], c["name"], c["kind"], c["fs"]) for c in doc["channels"]] == (
+        [("/camera/gyro/sample", f"gyro_{a}", "rate", pytest.approx(fs)) for a in "xyz"]
+        + [("/camera/accel/sample", f"accel_{a}", "acceleration", pytest.approx(fs / 2))
+           for a in "xyz"])
+    assert doc["channels"][3]["params"]["N"]["unit"] == "m/s^2/sqrt(Hz)"
+    assert doc["channels"][3]["datasheet"]["N"]["unit"] == "m/s/sqrt(h)"
+    text = (cfg / "d435i.imu.yaml").read_text()
+    kalibr = _key_values(text)
+    assert set(kalibr) == {"gyroscope_noise_density", "gyroscope_random_walk",
+                           "accelerometer_noise_density", "accelerometer_random_walk",
+                           "rostopic", "update_rate"}
+    assert float(kalibr["update_rate"]) == fs and kalibr["rostopic"] == "/imu0"
+    assert "read from /camera/gyro/sample and /camera/accel/sample" in text
+    assert "/camera/accel/sample accel_x: accelerometer_noise_density" in text
+    assert "[sampled at 100 Hz]" in text and "[sampled at 200 Hz]" in text
+    assert "INFLATED x10 (--inflate)" in text and "K not resolved by this log" in text
     for sensor, axes, n_true in (("gyroscope", doc["channels"][:3], 1e-3),
                                  ("accelerometer", doc["channels"][3:], 2e-2)):
         for field in ("noise_density", "random_walk"):
             each = [c["kalibr"][f"{sensor}_{field}"] for c in axes]
             assert float(kalibr[f"{sensor}_{field}"]) == pytest.approx(10 * max(each), rel=1e-6)
-        # the s.e. of one axis' N is about 1% at 40,000 samples
+        # the s.e. of one axis' N is 1-1.4% at 20,000-40,000 samples
         assert max(c["kalibr"][f"{sensor}_noise_density"] for c in axes) == pytest.approx(
             n_true, rel=0.05)
         assert all(c["kalibr"]["note"].startswith("K not resolved") for c in axes)  # no K
-    assert [c["kind"] for c in doc["channels"]] == ["rate"] * 3 + ["acceleration"] * 3
-    assert doc["channels"][3]["params"]["N"]["unit"] == "m/s^2/sqrt(Hz)"
-    assert doc["channels"][3]["datasheet"]["N"]["unit"] == "m/s/sqrt(h)"
-    chain = (cfg / "static.kalibr_imu_chain.yaml").read_text()
+    chain = (cfg / "d435i.kalibr_imu_chain.yaml").read_text()
     assert chain.startswith("%YAML:1.0\n") and "imu0:" in chain and "T_i_b:" in chain
-    assert "  rostopic: /imu/data" in chain and "  model: calibrated" in chain
-    vins = _key_values((cfg / "static.vins_imu.yaml").read_text())
-    orb = _key_values((cfg / "static.orbslam3_imu.yaml").read_text())
+    assert "  rostopic: /imu0" in chain and "  model: calibrated" in chain
+    vins = _key_values((cfg / "d435i.vins_imu.yaml").read_text())
+    orb = _key_values((cfg / "d435i.orbslam3_imu.yaml").read_text())
     for short, sensor, orb_n, orb_w in (("gyr", "gyroscope", "IMU.NoiseGyro", "IMU.GyroWalk"),
                                         ("acc", "accelerometer", "IMU.NoiseAcc", "IMU.AccWalk")):
         n_si, w_si = (float(kalibr[f"{sensor}_{k}"]) for k in ("noise_density", "random_walk"))
@@ -260,10 +277,19 @@ def test_bag_fit_writes_every_estimator_configuration(tmp_path, capsys):
         assert float(orb[orb_n]) == pytest.approx(n_si, rel=1e-6)
         assert float(orb[orb_w]) == pytest.approx(w_si, rel=1e-6)
     assert float(orb["IMU.Frequency"]) == fs
+    # one bag topic: its name in the files that take one
+    one = {"gyro_x": doc["channels"][0]["kalibr"]}
+    assert "\nrostopic: /imu/data\n" in estimator_config("kalibr", "b", one, fs,
+                                                          topic="/imu/data")[1]
+    assert "\n  rostopic: /imu/data\n" in estimator_config("openvins", "b", one, fs,
+                                                            topic="/imu/data")[1]
     for extra, message in ((["--format", "vins"], "give --kalibr DIR"),
-                           (["--kalibr", str(cfg), "--inflate", "0"], "--inflate is a factor")):
+                           (["--kalibr", str(cfg), "--inflate", "0"], "--inflate is a factor"),
+                           (["--topic", "a,a"], "topics separated by commas, each once")):
         assert main(["fit", str(bag), "--json", str(tmp_path / "g.json"), *extra]) == 2
         assert message in capsys.readouterr().err
+    assert main(["allan", str(bag), "--topic", topics, "--json", str(js)]) == 2
+    assert "--topic names one topic here" in capsys.readouterr().err
 
 
 def _key_values(text: str) -> dict:
@@ -422,45 +448,3 @@ def test_accelerometer_datasheet_and_kalibr_units_are_closed_forms():
     with pytest.raises(ValueError, match="cannot convert m/s\\^2 \\(acceleration\\) to deg/s"):
         units.convert_params(p, "m/s^2", "deg/s")
 
-
-def test_a_bag_with_gyro_and_accelerometer_on_topics_of_their_own(tmp_path, capsys):
-    """RealSense publishes its gyro (here 200 Hz) and accelerometer (100 Hz) as Imu messages
-    on topics of their own, the other fields zero: `fit --topic G,A` fits both streams in one
-    run and writes one Kalibr file with the four fields at the gyro's update_rate, each axis'
-    rate beside it; other commands take one topic."""
-    import jax
-
-    import gyrojax as gj
-
-    n = 6000
-    t_gyro, _ = _imu_messages(n, fs=200.0)
-    t_accel, _ = _imu_messages(n // 2, fs=100.0)
-    gyro = np.asarray(gj.simulate(jax.random.key(8), gj.NoiseParams(N=np.full(3, 1e-3)),
-                                  200.0, n))
-    accel = np.asarray(gj.simulate(jax.random.key(9), gj.NoiseParams(N=np.full(3, 2e-2)),
-                                   100.0, n // 2)) + [0, 0, 9.81]
-    bag = tmp_path / "d435i.bag"
-    _write_bag(bag, 1, {"/camera/gyro/sample": (t_gyro, np.column_stack([gyro, 0 * gyro])),
-                        "/camera/accel/sample": (t_accel, np.column_stack([0 * accel, accel]))})
-    js, cfg = tmp_path / "f.json", tmp_path / "cfg"
-    topics = "/camera/gyro/sample,/camera/accel/sample"
-    assert main(["fit", str(bag), "--topic", topics, "--json", str(js), "--kalibr", str(cfg),
-                 "--terms", "N,K", "--quiet"]) == 0
-    doc = json.loads(js.read_text())
-    assert [(c["topic"], c["name"], c["fs"]) for c in doc["channels"]] == (
-        [("/camera/gyro/sample", f"gyro_{a}", pytest.approx(200.0)) for a in "xyz"]
-        + [("/camera/accel/sample", f"accel_{a}", pytest.approx(100.0)) for a in "xyz"])
-    text = (cfg / "d435i.imu.yaml").read_text()
-    kalibr = _key_values(text)
-    assert set(kalibr) == {"gyroscope_noise_density", "gyroscope_random_walk",
-                           "accelerometer_noise_density", "accelerometer_random_walk",
-                           "rostopic", "update_rate"}
-    assert float(kalibr["update_rate"]) == pytest.approx(200.0) and kalibr["rostopic"] == "/imu0"
-    assert "read from /camera/gyro/sample and /camera/accel/sample" in text
-    assert "/camera/accel/sample accel_x: accelerometer_noise_density" in text
-    assert "[sampled at 100 Hz]" in text and "[sampled at 200 Hz]" in text
-    # N per axis: the s.e. at 3,000-6,000 samples is about 2%
-    assert float(kalibr["accelerometer_noise_density"]) == pytest.approx(2e-2, rel=0.1)
-    assert float(kalibr["gyroscope_noise_density"]) == pytest.approx(1e-3, rel=0.1)
-    assert main(["allan", str(bag), "--topic", topics, "--json", str(js)]) == 2
-    assert "--topic names one topic here" in capsys.readouterr().err
