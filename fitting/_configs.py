@@ -25,12 +25,14 @@ advise a factor of 10-20). Nothing is inflated unless asked for.
 
 import math
 
+from gyrojax import units
+
 FORMATS = ("kalibr", "openvins", "vins", "orbslam3")
 FILE_SUFFIX = {"kalibr": ".imu.yaml", "openvins": ".kalibr_imu_chain.yaml",
                "vins": ".vins_imu.yaml", "orbslam3": ".orbslam3_imu.yaml"}
-_SENSORS = (("gyroscope", "rad/s/sqrt(Hz)", "rad/s^2/sqrt(Hz)", "angle random walk N",
+_SENSORS = (("gyroscope", *units.kalibr_units("rad/s"), "angle random walk N",
              "rate random walk K"),
-            ("accelerometer", "m/s^2/sqrt(Hz)", "m/s^3/sqrt(Hz)", "velocity random walk N",
+            ("accelerometer", *units.kalibr_units("m/s^2"), "velocity random walk N",
              "acceleration random walk K"))
 
 

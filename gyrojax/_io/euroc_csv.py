@@ -4,23 +4,20 @@
 columns are renamed as every IMU reader names them (`gyrojax._io.imu`); the parsing is
 `csv_log`'s."""
 
-import re
-
 import numpy as np
 
+from ..units import header_unit, split_header_unit
 from . import csv_log
-from .imu import ACCEL, GYRO, TIME
+from .imu import ACCEL, GYRO, TIME, imu_units
 
 _EUROC = {**{f"w_RS_S_{a}": g for a, g in zip("xyz", GYRO)},
           **{f"a_RS_S_{a}": g for a, g in zip("xyz", ACCEL)}}
 _KALIBR = {**{f"omega_{a}": g for a, g in zip("xyz", GYRO)},
            **{f"alpha_{a}": g for a, g in zip("xyz", ACCEL)}}
-_UNITS = {"timestamp": ("time", "ns"), **dict.fromkeys(GYRO, ("rate", "rad/s")),
-          **dict.fromkeys(ACCEL, ("acceleration", "m/s^2"))}
 
 
 def _bare(name: str) -> str:
-    return re.sub(r"\s*\[[^\]]*\]\s*$", "", name.strip().lstrip("#%").strip())
+    return split_header_unit(name)[0]  # '#timestamp [ns]' -> 'timestamp'
 
 
 def _renaming(path) -> dict | None:
@@ -54,11 +51,10 @@ def names(path: str) -> list[str]:
 def units(path: str) -> dict:
     """The (kind, unit) of each column: as its header's brackets give it ('[rad s^-1]'), else
     as the format defines it (Kalibr's header has no brackets)."""
-    from ..units import header_unit
-
     renaming = _renaming(path)
-    return {renaming.get(n, n): header_unit(n) or _UNITS[renaming[n]]
-            for n in csv_log.names(path) if renaming.get(n) in _UNITS}
+    defined = imu_units(renaming.values(), "ns")
+    return {renaming[n]: header_unit(n) or defined[renaming[n]]
+            for n in csv_log.names(path) if renaming.get(n) in defined}
 
 
 def time_column(path: str) -> str:
