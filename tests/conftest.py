@@ -30,21 +30,26 @@ jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 
-# The test files, slowest first (their summed `--durations=0` times in one run on 2 cores,
-# 2026-12-24: 279, 274, 192, 137, 129, 118, 80, 79, 72, 66, 38, 27 and 17 s; test_logs.py
-# 62 s alone, placed by that: unlisted, it ran last and alone, and the suite took 1125 s). xdist's
+# The test files, slowest first, in the default run and in the slow one (`-m slow`): their
+# summed `--durations=0` times in one run on 2 cores, 2026-12-24 (default: 376, 294, 253, 192,
+# 123, 74, 73, 64, 52, 35, 26 and 24 s; slow: 147, 126, 95, 60, 43, 28, 26 and 16 s). xdist's
 # `--dist loadfile` hands out whole files, and by default the files with the most tests first:
-# test_real_curves.py (10 tests) then started among the last and ran alone for a minute at the
-# end. With `--no-loadscope-reorder` it follows this order instead (longest first), and the
-# short files fill the end. A file not listed runs after these.
-_SLOWEST_FIRST = ("test_cli.py", "test_real_curves.py", "test_fit.py", "test_notebooks.py",
-                  "test_montecarlo.py", "test_fit_markov.py", "test_table3.py",
-                  "test_estimator_stats.py", "test_logs.py", "test_kalman.py",
-                  "test_tune.py", "test_simulate.py", "test_allan.py", "test_noise.py")
+# a long file with few tests then started among the last and ran alone at the end. With
+# `--no-loadscope-reorder` it follows this order instead (longest first), and the short files
+# fill the end. A file not listed runs after these.
+_SLOWEST_FIRST = ("test_real_curves.py", "test_fit.py", "test_cli.py", "test_notebooks.py",
+                  "test_montecarlo.py", "test_kalman.py", "test_estimator_stats.py",
+                  "test_tune.py", "test_simulate.py", "test_allan.py", "test_logs.py",
+                  "test_noise.py", "test_clock.py")
+_SLOWEST_FIRST_OF_SLOW = ("test_fit_markov.py", "test_cli.py", "test_table3.py",
+                          "test_estimator_stats.py", "test_montecarlo.py", "test_kalman.py",
+                          "test_tune.py", "test_allan.py")
 
 
 def pytest_collection_modifyitems(config, items):
-    rank = {name: i for i, name in enumerate(_SLOWEST_FIRST)}
+    order = (_SLOWEST_FIRST_OF_SLOW if config.getoption("markexpr") == "slow"
+             else _SLOWEST_FIRST)
+    rank = {name: i for i, name in enumerate(order)}
     # stable: the order within a file (which its module-scoped fixtures may rely on) is kept
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
 

@@ -22,6 +22,7 @@ FS = 100.0
 LOGS = 6
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("tc, n_samples", [(1.0, 1 << 18), (10.0, 1 << 19), (100.0, 1 << 22)])
 def test_gauss_markov_is_kept_and_covered(tc, n_samples):
     n = 0.005
