@@ -5,15 +5,17 @@ import os
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 from ._allan_kernel import (
     exact_mean,
     padded_length,
     phase_rows,
     phase_rows_empty,
+    present_runs,
     second_difference_sums,
     subblock_sums,
+    windows_without_missing,
 )
 from ._allan_stream import streamed_sums
 from ._args import check_fs, first_nonfinite, real, whole
@@ -35,7 +37,11 @@ class AllanVariance(eqx.Module):
     - `alpha`: the power-law noise exponent each point's EDF assumes (2 quantization,
       0 angle random walk, -1 bias instability, -2 rate random walk).
     - `ci_low`, `ci_high`: chi-square bounds on the AVAR at level `confidence`.
-    - `fs` [Hz], `n_samples`, `confidence`: how it was computed.
+    - `fs` [Hz], `n_samples`, `confidence`: how it was computed (`n_samples` counts the
+      grid's samples, missing ones included, for a log with dropouts).
+    - `n_missing`: samples missing from the grid (`allan_variance`'s `present`); `filled`:
+      (tau,) bool, True where the point is computed with those samples interpolated, False
+      where from the windows without a missing sample (None for a log without dropouts).
     """
 
     tau: Float[Array, " tau"]
@@ -48,6 +54,8 @@ class AllanVariance(eqx.Module):
     fs: float = eqx.field(static=True)
     n_samples: int = eqx.field(static=True)
     confidence: float = eqx.field(static=True)
+    filled: Bool[Array, " tau"] | None = None
+    n_missing: int = eqx.field(static=True, default=0)
 
     @property
     def adev(self) -> Float[Array, " tau *channel"]:
@@ -103,6 +111,8 @@ class AllanVariance(eqx.Module):
             edf=per_point(self.edf), alpha=per_point(self.alpha),
             ci_low=per_point(self.ci_low), ci_high=per_point(self.ci_high),
             fs=self.fs, n_samples=self.n_samples, confidence=self.confidence,
+            filled=None if self.filled is None else per_tau(self.filled),
+            n_missing=self.n_missing,
         )
 
     def channel(self, i: int) -> "AllanVariance":
@@ -168,15 +178,19 @@ def _as_rate_matrix(rate, name: str) -> tuple[np.ndarray, bool]:
     return x, one_d
 
 
-def _finish(sums, ms, n_samples, fs, one_d, noise, confidence) -> AllanVariance:
-    n_terms = n_samples + 1 - 2 * ms
+def _finish(sums, ms, n_samples, fs, one_d, noise, confidence, n_terms=None,
+            filled=None, n_missing=0) -> AllanVariance:
+    """The AllanVariance from the sums S(m); `n_terms` the windows each sum holds (default
+    all of a gap-free log), which also set the EDF (that of a gap-free log with as many)."""
+    if n_terms is None:
+        n_terms = n_samples + 1 - 2 * ms
     avar = sums / (2.0 * ms.astype(np.float64) ** 2 * n_terms)[:, None]
     if not np.all(np.isfinite(avar)):
         raise ValueError("the Allan variance overflows float64: the rates are too large (scale "
                          "them to another unit)")
     tau = ms / fs
     alpha = noise_alpha(noise, tau, avar)
-    edf = edf_overlapping(alpha, n_samples + 1, ms[:, None])
+    edf = edf_overlapping(alpha, (n_terms + 2 * ms)[:, None], ms[:, None])
     low, high = chi2_bounds(avar, edf, confidence)
     squeeze = (lambda a: a[:, 0]) if one_d else (lambda a: a)
     return AllanVariance(
@@ -184,6 +198,7 @@ def _finish(sums, ms, n_samples, fs, one_d, noise, confidence) -> AllanVariance:
         edf=jnp.asarray(squeeze(edf)), alpha=jnp.asarray(squeeze(alpha)),
         ci_low=jnp.asarray(squeeze(low)), ci_high=jnp.asarray(squeeze(high)),
         fs=fs, n_samples=int(n_samples), confidence=confidence,
+        filled=None if filled is None else jnp.asarray(filled), n_missing=int(n_missing),
     )
 
 
@@ -197,6 +212,8 @@ def allan_variance(
     chunk_size: int | None = None,
     columns=None,
     progress=None,
+    present=None,
+    gaps: str = "auto",
 ) -> AllanVariance:
     """Fully overlapping Allan variance of a rate log (Cho & Kwag 2021, eq. 4).
 
@@ -220,6 +237,10 @@ def allan_variance(
       single-channel result); default all.
     - `progress`: for out-of-core input, called with the fraction done (0..1) after every
       chunk read (a 10^9-sample log takes minutes).
+    - `present`: for a log with dropouts, (T,) bool, False at the grid samples that have no
+      message (`SampleClock.present`; their values in `rate` are ignored and may be NaN).
+    - `gaps`: how a log with dropouts is analysed: `"skip"`, `"interpolate"` or `"auto"`
+      (`_with_dropouts` says how, and how far each is exact).
 
     **Returns:**
 
@@ -236,18 +257,113 @@ def allan_variance(
     if columns is not None or progress is not None:
         raise ValueError("`columns` and `progress` are for a .npy path or memmap read out of "
                          "core; index an in-memory array directly")
+    if present is not None:
+        return _with_dropouts(rate, fs, taus, present, gaps, noise, confidence)
     x, one_d = _as_rate_matrix(rate, "rate")
     n = x.shape[0]
     ms = cluster_sizes(taus, n, fs)
-    mean = exact_mean(subblock_sums(x), n)
-    # one channel's phase at a time: the channels' sums are independent, and a log of C
-    # channels needs one phase buffer instead of C
+    sums = _sums(x, exact_mean(subblock_sums(x), n), ms, n + 1 - 2 * ms)
+    return _finish(sums, ms, n, fs, one_d, noise, confidence)
+
+
+GAP_METHODS = ("skip", "interpolate", "auto")
+# auto: a tau whose windows without a missing sample number fewer than this fraction of a
+# gap-free log's takes the interpolated estimate (one dropout in the middle of a log leaves
+# the longest taus 2 windows of their T / 2)
+_SKIP_KEEPS = 0.5
+# auto: dropouts longer than this many samples are never interpolated (a straight line through
+# a long pause is no estimate of the rate there)
+MAX_INTERPOLATED = 16
+
+
+def _sums(x, mean, ms, n_terms, free=None) -> np.ndarray:
+    """S(m) of each channel of (T, C) `x`, one channel's phase at a time: the channels' sums
+    are independent, and a log of C channels needs one phase buffer instead of C."""
+    n = x.shape[0]
     theta = phase_rows_empty(1, padded_length(n))
     sums = np.empty((ms.size, x.shape[1]))
     for j in range(x.shape[1]):
         phase_rows(x[:, j : j + 1], mean[j : j + 1], padded_length(n) - n - 1, out=theta)
-        sums[:, j] = second_difference_sums(theta, ms, n + 1 - 2 * ms)[:, 0]
-    return _finish(sums, ms, n, fs, one_d, noise, confidence)
+        sums[:, j] = second_difference_sums(theta, ms, n_terms, free=free)[:, 0]
+    return sums
+
+
+def interpolate_dropouts(x: np.ndarray, present: np.ndarray) -> np.ndarray:
+    """(T, C) `x` with each run of missing samples replaced by the straight line between the
+    present samples on either side (the edge value where the run reaches an end)."""
+    at = np.flatnonzero(present)
+    out = np.array(x, dtype=np.float64, copy=True)
+    gaps = np.flatnonzero(~present)
+    for j in range(out.shape[1]):
+        out[gaps, j] = np.interp(gaps, at, out[at, j])
+    return out
+
+
+def _with_dropouts(rate, fs, taus, present, gaps, noise, confidence) -> AllanVariance:
+    """The Allan variance of a log on a grid with missing samples.
+
+    - `"skip"`: exact and unbiased: only the second differences whose 2m samples are all
+      present are summed, and each tau's EDF is that of a gap-free log with as many windows
+      (conservative where the windows fall in separate runs, which are less correlated). A
+      tau left without a window is left out.
+    - `"interpolate"`: each dropout (of at most MAX_INTERPOLATED samples) filled by the
+      straight line between its neighbours, then every window is used. The bias grows with
+      the fraction p of samples filled; for white rate noise it is -1.5 p of the AVAR at
+      m = 1 (a filled sample, the mean of its neighbours, takes 3/4 of the variance from
+      the two differences it enters) and +1.5 p at long taus (its neighbours carry its
+      weight: variance 4.5 for 3 inside a cluster); the correlated terms, which a straight
+      line follows, less (`benchmarks/bench_dropouts.py` measures it). The EDF is a
+      gap-free log's.
+    - `"auto"`: each tau skips where it keeps at least half of a gap-free log's windows, and
+      interpolates (short dropouts only) where it would keep fewer: periodic dropouts, or one
+      near the middle, leave the long taus almost no window."""
+    if gaps not in GAP_METHODS:
+        raise ValueError(f"`gaps` must be one of {list(GAP_METHODS)}, got {gaps!r}")
+    present = np.asarray(present)
+    n = np.shape(rate)[0] if np.ndim(rate) else 0
+    if present.dtype != bool or present.shape != (n,):
+        raise ValueError(f"`present` must be a (T,) bool mask of the rate's {n} samples, got "
+                         f"{present.dtype} {present.shape}")
+    # the missing samples' values are ignored: zeros, so that a NaN there is no error
+    x, one_d = _as_rate_matrix(np.where(present.reshape((n,) + (1,) * (np.ndim(rate) - 1)),
+                                        rate, 0), "rate")
+    n_missing = int(n - present.sum())
+    if n_missing == 0:
+        return allan_variance(x[:, 0] if one_d else x, fs, taus, confidence=confidence,
+                              noise=noise)
+    if not present[0] or not present[-1]:
+        raise ValueError("`present` must be True at the first and last sample (a log starts "
+                         "and ends with a message)")
+    ms = cluster_sizes(taus, n, fs)
+    full = n + 1 - 2 * ms
+    kept = windows_without_missing(present, ms)
+    runs = np.diff(np.flatnonzero(np.diff(np.r_[1, present.astype(np.int8), 1])))[::2]
+    short = runs.size and int(runs.max()) <= MAX_INTERPOLATED
+    if gaps == "interpolate" and not short:
+        raise ValueError(f"a dropout of {int(runs.max())} samples: `gaps='interpolate'` fills "
+                         f"dropouts of at most {MAX_INTERPOLATED} (use 'skip')")
+    use_fill = np.zeros(ms.size, bool) if gaps == "skip" else (
+        np.ones(ms.size, bool) if gaps == "interpolate" else
+        (kept < _SKIP_KEEPS * full) & bool(short))
+    use_skip = ~use_fill & (kept > 0)
+    if not np.any(use_fill | use_skip):
+        raise ValueError(f"every window of every tau holds a missing sample ({n_missing:,} "
+                         "of the log's samples are missing): interpolate the dropouts "
+                         "(`gaps='interpolate'`) or analyse a stretch without them")
+    sums = np.zeros((ms.size, x.shape[1]))
+    n_terms = np.where(use_fill, full, kept)
+    if np.any(use_skip):
+        mean = exact_mean(subblock_sums(x[present]), int(present.sum()))
+        x = np.where(present[:, None], x, mean)  # a missing sample adds nothing to the phase
+        free = present_runs(present, padded_length(n))
+        sums[use_skip] = _sums(x, mean, ms[use_skip], full[use_skip], free)
+    if np.any(use_fill):
+        filled = interpolate_dropouts(x, present)
+        mean = exact_mean(subblock_sums(filled), n)
+        sums[use_fill] = _sums(filled, mean, ms[use_fill], full[use_fill])
+    keep = use_fill | use_skip
+    return _finish(sums[keep], ms[keep], n, fs, one_d, noise, confidence, n_terms[keep],
+                   use_fill[keep], n_missing)
 
 
 class AllanCovariance(eqx.Module):

@@ -130,6 +130,29 @@ def phase_rows(rate: np.ndarray, mean: np.ndarray, pad: int, out=None) -> np.nda
     return theta
 
 
+def present_runs(present: np.ndarray, length: int) -> np.ndarray:
+    """free[k]: how many samples from k on are present before the next missing one, for the
+    (T,) `present` mask, as a (length,) buffer (zero past T) for `second_difference_sums`.
+    A window k of cluster size m holds no missing sample exactly where free[k] >= 2 m."""
+    n = present.size
+    dtype = np.int32 if length < 2**31 else np.int64
+    at = np.arange(n, dtype=dtype)
+    next_missing = np.where(present, dtype(n), at)
+    next_missing = np.minimum.accumulate(next_missing[::-1])[::-1]
+    free = np.zeros(length, dtype)
+    free[:n] = next_missing - at
+    return free
+
+
+def windows_without_missing(present: np.ndarray, ms: np.ndarray) -> np.ndarray:
+    """For each cluster size m, the windows of 2m samples (k = 0 .. T - 2m) that hold no
+    missing sample: sum over the runs of present samples of max(run - 2m + 1, 0)."""
+    edges = np.flatnonzero(np.diff(np.r_[0, present.astype(np.int8), 0]))
+    runs = (edges[1::2] - edges[::2]).astype(np.int64)
+    return np.array([np.maximum(runs - 2 * m + 1, 0).sum() for m in np.asarray(ms)],
+                    dtype=np.int64)
+
+
 def _run_threads(fn, ranges):
     if len(ranges) == 1:
         return [fn(*ranges[0])]
@@ -152,9 +175,10 @@ def _run_threads(fn, ranges):
     return out
 
 
-def _kernel(theta, ms, n_terms, c_lo, c_hi, covariance: bool):
+def _kernel(theta, ms, n_terms, c_lo, c_hi, covariance: bool, free=None):
     """Partial sums over chunks [c_lo, c_hi) for every m (ms ascending), theta channel-major
-    (C, T')."""
+    (C, T'). With `free` ((1, T'): the samples present from k on without a missing one), only
+    the windows whose 2m samples are all present are summed."""
     n_ch = theta.shape[0]
     cols = jnp.arange(CHUNK)
     acc0 = jnp.zeros((ms.shape[0], n_ch, n_ch) if covariance else (ms.shape[0], n_ch))
@@ -162,12 +186,16 @@ def _kernel(theta, ms, n_terms, c_lo, c_hi, covariance: bool):
     def chunk_body(c, acc):
         k0 = c * CHUNK
         a = lax.dynamic_slice(theta, (0, k0), (n_ch, CHUNK))
+        run = None if free is None else lax.dynamic_slice(free, (0, k0), (1, CHUNK))
 
         def tau_body(i, acc):
             m = ms[i]
             b = lax.dynamic_slice(theta, (0, k0 + m), (n_ch, CHUNK))
             cc = lax.dynamic_slice(theta, (0, k0 + 2 * m), (n_ch, CHUNK))
-            d = jnp.where((k0 + cols < n_terms[i])[None, :], cc - 2.0 * b + a, 0.0)
+            valid = (k0 + cols < n_terms[i])[None, :]
+            if run is not None:
+                valid = valid & (run.astype(m.dtype) >= 2 * m)
+            d = jnp.where(valid, cc - 2.0 * b + a, 0.0)
             s = d @ d.T if covariance else jnp.sum(d * d, axis=1)
             return acc.at[i].add(s)
 
@@ -182,13 +210,15 @@ _kernel_jit = jax.jit(_kernel, static_argnames="covariance")
 
 
 def second_difference_sums(
-    theta: np.ndarray, ms: np.ndarray, n_terms: np.ndarray, covariance: bool = False
+    theta: np.ndarray, ms: np.ndarray, n_terms: np.ndarray, covariance: bool = False,
+    free: np.ndarray | None = None,
 ) -> np.ndarray:
     """S(m) for every m, (n_m, C) (or (n_m, C, C) with `covariance`), from a channel-major
     (C, T') phase buffer padded with at least CHUNK zeros (`phase_rows`).
 
     `n_terms[i]` is the number of valid k for `ms[i]`; it may be smaller than the buffer allows
-    (the out-of-core path uses windows of a longer log).
+    (the out-of-core path uses windows of a longer log). `free` ((T',) from `present_runs`)
+    restricts the sums to the windows without a missing sample.
     """
     order = np.argsort(ms, kind="stable")
     ms_sorted = np.asarray(ms, dtype=np.int64)[order]
@@ -206,12 +236,14 @@ def second_difference_sums(
     ms_dev = jnp.asarray(np.pad(ms_sorted, (0, n_pad), mode="edge"))
     nt_dev = jnp.asarray(np.pad(nt_sorted, (0, n_pad)))
     ranges = list(zip(edges[:-1], edges[1:]))
+    free_dev = None if free is None else jax.device_put(free[None, :])
 
     def sums(rows):
         theta_dev = jax.device_put(rows)
 
         def run(lo, hi):
-            out = _kernel_jit(theta_dev, ms_dev, nt_dev, int(lo), int(hi), covariance)
+            out = _kernel_jit(theta_dev, ms_dev, nt_dev, int(lo), int(hi), covariance,
+                              free_dev)
             return np.asarray(out.block_until_ready())
 
         return np.sum(_run_threads(run, ranges), axis=0)

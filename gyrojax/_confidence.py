@@ -27,10 +27,12 @@ def edf_overlapping(alpha: np.ndarray, n_phase: int, m: np.ndarray) -> np.ndarra
     **Arguments:**
 
     - `alpha`: noise exponent per tau (2, 0, -1 or -2).
-    - `n_phase`: number of phase (integrated-rate) points, T + 1 for T rate samples.
+    - `n_phase`: number of phase (integrated-rate) points, T + 1 for T rate samples (or one
+      per tau, broadcast against `m`: a log with dropouts counts, per tau, the phase points of
+      a gap-free log with as many windows).
     - `m`: cluster size per tau.
     """
-    n = float(n_phase)
+    n = np.asarray(n_phase, dtype=np.float64)
     m = np.asarray(m, dtype=np.float64)
     alpha = np.broadcast_to(np.asarray(alpha), np.broadcast_shapes(np.shape(alpha), m.shape))
     m = np.broadcast_to(m, alpha.shape)

@@ -59,3 +59,17 @@ def extended_precision_filter(model, z: np.ndarray) -> np.ndarray:
         xs[k] = x
         x, p = f @ x, f @ p @ f.T + q
     return xs.astype(np.float64)
+
+
+def brute_force_avar_with_dropouts(rate: np.ndarray, present: np.ndarray, fs: float,
+                                   m: int) -> tuple[float, int]:
+    """Eq. (4) over the windows k whose 2m samples rate[k .. k + 2m - 1] are all present:
+    (the AVAR, the windows used). Each window's second difference is the difference of its
+    two cluster means, taken from the samples themselves (no phase, no mean removed)."""
+    total, used = 0.0, 0
+    for k in range(len(rate) - 2 * m + 1):
+        if present[k:k + 2 * m].all():
+            d = rate[k + m:k + 2 * m].mean() - rate[k:k + m].mean()
+            total += d * d
+            used += 1
+    return (total / (2.0 * used) if used else float("nan")), used

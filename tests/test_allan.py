@@ -9,7 +9,7 @@ import allantools
 import jax
 import numpy as np
 import pytest
-from helpers import brute_force_avar
+from helpers import brute_force_avar, brute_force_avar_with_dropouts
 from scipy import stats
 
 import gyrojax as gj
@@ -327,3 +327,104 @@ def test_plot_note_sits_under_the_data():
     points = ax.transData.transform(np.column_stack([np.asarray(av.tau), low]))
     assert box.y1 < points[:, 1].min()  # the lowest interval's foot is above the note
     assert box.y0 > ax.get_window_extent().y0  # and the note inside the panel
+
+
+def _dropouts(n, rng, burst_at=(), single=12):
+    """(T,) present mask: `single` scattered single dropouts and bursts of 5 at `burst_at`."""
+    present = np.ones(n, bool)
+    present[rng.choice(np.arange(5, n - 5), single, replace=False)] = False
+    for b in burst_at:
+        present[b:b + 5] = False
+    return present
+
+
+def test_dropouts_skipped_match_the_brute_force_definition(rng):
+    """--gaps skip: the AVAR over the windows without a missing sample equals eq. (4) summed
+    term by term over those windows (rtol 1e-10: float64 sums of 10^3 terms), for every
+    cluster size; the missing samples' values (NaN here) are never read; the EDF is that of a
+    gap-free log with as many windows; a tau left without any window is left out."""
+    n = 600
+    x = 0.3 * rng.standard_normal(n) + np.cumsum(rng.standard_normal(n)) * 0.05 + 2.0
+    present = _dropouts(n, rng, burst_at=(200,))
+    r = gj.allan_variance(np.where(present, x, np.nan), 10.0, "all", present=present,
+                          gaps="skip")
+    want = [brute_force_avar_with_dropouts(x, present, 10.0, m) for m in range(1, n // 2 + 1)]
+    used = np.array([w[1] for w in want])
+    assert np.array_equal(np.asarray(r.m), np.flatnonzero(used > 0) + 1)
+    np.testing.assert_allclose(np.asarray(r.avar), [w[0] for w in want if w[1]], rtol=1e-10)
+    edf = edf_overlapping(np.asarray(r.alpha), used[used > 0] + 2 * np.asarray(r.m),
+                          np.asarray(r.m))
+    np.testing.assert_allclose(np.asarray(r.edf), edf)
+    assert r.n_samples == n and r.n_missing == int((~present).sum())
+    assert not np.asarray(r.filled).any()
+    # two channels: each as it is alone
+    two = gj.allan_variance(np.column_stack([x, 2 * x]), 10.0, "all", present=present,
+                            gaps="skip")
+    np.testing.assert_allclose(np.asarray(two.avar)[:, 1], 4 * np.asarray(r.avar), rtol=1e-12)
+
+
+def test_dropouts_interpolated_and_auto(rng):
+    """--gaps interpolate is the plain AVAR of the log with each dropout filled by the straight
+    line between its neighbours; auto takes, per tau, the skipped estimate where at least half
+    of a gap-free log's windows are free of dropouts and the interpolated one beyond. A log
+    whose every sample is present gives the plain AVAR, bit for bit."""
+    n = 4000
+    x = rng.standard_normal(n) + 3.0
+    present = _dropouts(n, rng)
+    filled = gj._allan.interpolate_dropouts(x[:, None], present)[:, 0]
+    at = np.flatnonzero(~present)
+    np.testing.assert_allclose(filled[at], 0.5 * (x[at - 1] + x[at + 1]))
+    interp = gj.allan_variance(x, 10.0, present=present, gaps="interpolate")
+    plain = gj.allan_variance(filled, 10.0)
+    np.testing.assert_allclose(np.asarray(interp.avar), np.asarray(plain.avar), rtol=1e-12)
+    assert np.asarray(interp.filled).all()
+    auto = gj.allan_variance(x, 10.0, present=present)
+    skip = gj.allan_variance(x, 10.0, present=present, gaps="skip")
+    m = np.asarray(auto.m)
+    kept = gj._allan_kernel.windows_without_missing(present, m)
+    use_fill = kept < 0.5 * (n + 1 - 2 * m)
+    assert use_fill.any() and not use_fill.all()
+    assert np.array_equal(np.asarray(auto.filled), use_fill)
+    np.testing.assert_allclose(np.asarray(auto.avar)[use_fill],
+                               np.asarray(plain.avar)[use_fill], rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(auto.avar)[~use_fill],
+                               np.asarray(skip.avar)[: (~use_fill).sum()], rtol=1e-12)
+    whole = gj.allan_variance(x, 10.0, present=np.ones(n, bool))
+    assert np.array_equal(np.asarray(whole.avar), np.asarray(gj.allan_variance(x, 10.0).avar))
+
+
+@pytest.mark.parametrize(("kwargs", "match"), [
+    ({"present": np.ones(10, bool)}, r"`present` must be a \(T,\) bool mask of the rate's 100"),
+    ({"present": np.r_[False, np.ones(99, bool)]}, r"True at the first and last sample"),
+    ({"present": np.r_[np.ones(50, bool), np.zeros(20, bool), np.ones(30, bool)],
+      "gaps": "interpolate"}, r"a dropout of 20 samples: `gaps='interpolate'` fills dropouts "
+                              r"of at most 16"),
+    ({"present": np.r_[np.tile([True, False], 49), False, True], "gaps": "skip"},
+     r"every window of every tau holds a missing sample"),
+    ({"present": np.ones(100, bool), "gaps": "fill"}, r"`gaps` must be one of"),
+])
+def test_bad_dropout_masks_are_named(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        gj.allan_variance(np.ones(100), 10.0, **kwargs)
+
+
+def test_interpolated_dropouts_bias_white_noise_by_about_1_5_p():
+    """The bias `interpolate` states: a filled sample is the mean of its neighbours, so at
+    m = 1 each of the 2 differences it enters loses 3/4 of its variance (AVAR x (1 - 1.5 p)),
+    and inside a long cluster the two neighbours carry its weight (variance 4.5 for 3: AVAR
+    x (1 + 1.5 p)). White noise, 2% isolated dropouts, against the same log with every
+    sample: (ratio - 1) / p at m = 1 is -1.5 (its spread over seeds is 0.01: tolerance 0.1),
+    and at m = 8 and 64 between 0.5 and 2.5 (the spread there is 0.2, from the windows'
+    sampling: 5 of it)."""
+    n, p = 200_000, 0.02
+    rng = np.random.default_rng(11)
+    x = rng.standard_normal(n)
+    present = np.ones(n, bool)
+    present[rng.choice(np.arange(2, n - 2, 3), int(p * n), replace=False)] = False
+    taus = np.array([1, 8, 64]) / 100.0
+    full = np.asarray(gj.allan_variance(x, 100.0, taus).avar)
+    interp = np.asarray(gj.allan_variance(x, 100.0, taus, present=present,
+                                          gaps="interpolate").avar)
+    bias = (interp / full - 1) / p
+    assert bias[0] == pytest.approx(-1.5, abs=0.1)
+    assert np.all((bias[1:] > 0.5) & (bias[1:] < 2.5)), bias

@@ -43,6 +43,7 @@ def test_python_m_gyrojax_is_the_command_line():
     assert "simulated arrays per size (default 32)" in res.stdout
 
 
+@pytest.mark.slow
 def test_demo_writes_plot_and_json(tmp_path, capsys):
     out = tmp_path / "demo"
     res = run_here(capsys, "demo", "--out", str(out), "--duration", "120")
@@ -93,10 +94,11 @@ def test_allan_on_csv_with_header_and_columns(tmp_path):
     assert png.stat().st_size > 10_000
 
 
-def test_timestamps_give_the_rate_and_a_gap_is_caught(tmp_path, capsys):
+def test_timestamps_give_the_rate_and_the_grid_of_a_log_with_a_dropout(tmp_path, capsys):
     """--time: the rate read from the timestamps gives the Allan variance of the other columns
-    at that rate; a gap stops the command before any output, unless --gaps longest, which
-    analyses the longest stretch without one."""
+    at that rate. A dropout: by default (auto) the log is placed on its grid with the missing
+    samples marked (the library's masked Allan variance, `test_allan`); --gaps error stops
+    before any output, naming the longest stretch without one; --gaps longest analyses it."""
     import gyrojax as gj
     from gyrojax._io import load_log
 
@@ -112,7 +114,7 @@ def test_timestamps_give_the_rate_and_a_gap_is_caught(tmp_path, capsys):
     out = tmp_path / "a.json"
     res = run_here(capsys, "allan", full, "--time", "t", "--json", out)
     assert res.returncode == 0, res.stderr
-    assert "timestamps: 100 Hz" in res.stderr and "no gaps" in res.stderr
+    assert "timestamps: 100 Hz" in res.stderr and "no dropouts" in res.stderr
     doc = json.loads(out.read_text())
     data, _ = load_log(full, "gx,gy")
     ref = gj.allan_variance(data, 100.0, "log")
@@ -122,10 +124,19 @@ def test_timestamps_give_the_rate_and_a_gap_is_caught(tmp_path, capsys):
 
     out = tmp_path / "b.json"
     res = run_here(capsys, "allan", gap, "--time", "t", "--json", out)
+    assert res.returncode == 0, res.stderr
+    doc = json.loads(out.read_text())
+    assert doc["n_samples"] == n and doc["clock"]["missing_samples"] == 20
+    assert doc["clock"]["gaps"] == [{"row": 1500, "samples": 20, "seconds": pytest.approx(0.21)}]
+    assert doc["clock"]["rows_used"] == [0, n - 20]
+    ref = gj.allan_variance(np.where(keep[:, None], data, 0.0), doc["fs"], "log", present=keep)
+    np.testing.assert_allclose(np.array(doc["avar"]).T, np.asarray(ref.avar), rtol=1e-8)
+    assert doc["interpolated"] == np.asarray(ref.filled).tolist()
+    res = run_here(capsys, "allan", gap, "--time", "t", "--gaps", "error", "--json", out)
     assert res.returncode == 2 and "Traceback" not in res.stderr
-    assert ("1 gap(s) in the timestamps (the first 0.21 s long, before data row 1501)"
-            in res.stderr and "--gaps longest" in res.stderr and "rows 1501-5980" in res.stderr)
-    assert not out.exists()
+    assert ("20 sample(s) of the timestamps' grid are missing, in 1 dropout(s) (the first 20 "
+            "sample(s) before data row 1501)" in res.stderr and "--gaps longest" in res.stderr
+            and "rows 1501-5980" in res.stderr)
     res = run_here(capsys, "allan", gap, "--time", "t", "--gaps", "longest", "--json", out)
     assert res.returncode == 0, res.stderr
     doc = json.loads(out.read_text())
@@ -155,12 +166,13 @@ def test_with_time_only_the_columns_used_are_read_and_a_second_clock_is_no_gyro(
                  "--quiet"]) == 0
     assert json.loads(out.read_text())["channels"] == ["gx", "gy"]
     assert "jitter" not in capsys.readouterr().err
-    jittery = tmp_path / "jittery.csv"  # intervals jittered by 10% rms (+-0.16%: "10%")
+    jittery = tmp_path / "jittery.csv"  # stamps jittered by 7% rms (+-0.1%: "7%")
     noisy_t = t + np.random.default_rng(8).normal(0.0, 0.1 / 100.0 / np.sqrt(2), n)
     np.savetxt(jittery, np.column_stack([noisy_t, x]), delimiter=",", header="t,gx,gy",
                comments="")
     assert main(["allan", str(jittery), "--time", "t", "--json", str(out), "--quiet"]) == 0
-    assert "the sample intervals jitter by 10% of 1/rate (rms)" in capsys.readouterr().err
+    assert ("the timestamps jitter by 7% of the sample interval (rms, stamp minus the sensor's "
+            "grid)" in capsys.readouterr().err)
     assert main(["allan", str(log), "--time", "t", "--json", str(out), "--quiet"]) == 2
     assert "non-finite value nan at data row 18 (file line 19), column 'aux'" in \
         capsys.readouterr().err
@@ -201,7 +213,8 @@ def test_header_units_and_a_nanosecond_time_column_are_read(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "--time-unit ns, from" in err and "--units rad/s, from" in err
     doc = json.loads(out.read_text())
-    assert doc["unit"]["adev"] == "rad/s" and doc["clock"]["jitter_rms"]["value"] == 0.0
+    # exact integer nanoseconds: the grid fits them to float64 rounding (1e-13 s)
+    assert doc["unit"]["adev"] == "rad/s" and doc["clock"]["jitter_rms"]["value"] < 1e-12
     assert doc["clock"]["rate"]["value"] == pytest.approx(200.0, rel=1e-12)
     ref = gj.allan_variance(np.round(x[:, :2], 9), 200.0, "log")
     np.testing.assert_allclose(np.array(doc["avar"]).T, np.asarray(ref.avar), rtol=1e-9)
@@ -821,7 +834,7 @@ def test_fuse_fills_a_gap_with_masked_samples(tmp_path, capsys):
     res = run_here(capsys, "fuse", str(gap_log), "--time", "t", "--gaps", "fill", "--params",
                    str(fit_json), "--q-omega", "10", "--out", str(out))
     assert res.returncode == 0, res.stderr
-    assert "41 masked sample(s) fill the gaps" in res.stderr
+    assert "41 masked sample(s) fill the dropouts" in res.stderr
     fused = np.loadtxt(out / "fused.csv", delimiter=",", skiprows=1)
     doc = json.loads((out / "fused.json").read_text())
     assert fused.shape == (n, 3) and doc["clock"]["filled_samples"] == 41
@@ -911,7 +924,8 @@ def test_fuse_rest_is_counted_from_the_file_start_when_gaps_cut_the_log(tmp_path
                  "truth", "--params", str(fit_json), "--rest", "2.5", "--q-omega", "10",
                  "--max-steps", "2", "--out", str(tmp_path / "d"), "--quiet"]) in (0, 1)
     doc = json.loads((tmp_path / "d" / "tune.json").read_text())
-    assert doc["rest_in_part_read_s"] == 1.0 and doc["scores"]["training_part_s"][0] == 1.0
+    assert doc["rest_in_part_read_s"] == pytest.approx(1.0, rel=1e-12)
+    assert doc["scores"]["training_part_s"][0] == pytest.approx(1.0, rel=1e-12)
     assert doc["scores"]["training_part"]["Kalman filter, Allan-derived"]["rmse"] < 0.5
 
 

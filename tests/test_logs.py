@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import brute_force_avar
+from helpers import brute_force_avar, brute_force_avar_with_dropouts
 
 from gyrojax.cli import main
 
@@ -29,25 +29,51 @@ def _ulog_reference():
 
 def test_a_real_px4_ulog_is_read_with_its_channels_rate_and_dropouts(tmp_path, capsys):
     """sensor_combined by default: six IMU channels named gyro_x..accel_z, the rate from the
-    microsecond timestamps (250 Hz), its dropouts an error naming the longest stretch, and with
-    --gaps longest the ADEV of that stretch equal to the brute-force definition on the same
-    samples (rtol 1e-9: float64 rounding of sums over 10^4 samples)."""
+    microsecond timestamps, each message placed on the sensor's grid. The log's dropouts (its
+    intervals of 3 to 16 periods, 51 samples in 8 dropouts) are found at the rows where the
+    intervals say so, and its 4.8 ms intervals among the 4.0 ms ones (sensor_combined sums 5 or
+    6 samples of the IMU's 1250 Hz) are jitter, not dropouts. --gaps error stops naming the
+    longest stretch; by default (auto) the short taus skip the windows that hold a missing
+    sample and equal eq. (4) over the other windows on the grid (rtol 1e-9: float64 rounding of
+    sums over 10^4 samples); --gaps longest gives the ADEV of that stretch, brute force too."""
     out = tmp_path / "u.json"
-    assert main(["allan", ULOG, "--json", str(out), "--quiet"]) == 2
+    assert main(["allan", ULOG, "--gaps", "error", "--json", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err
-    assert "gap(s) in the timestamps" in err and "--gaps longest" in err and not out.exists()
-    assert main(["allan", ULOG, "--gaps", "longest", "--taus", "0.008,0.08,0.8,8",
-                 "--json", str(out), "--quiet"]) == 0
+    assert "51 sample(s) of the timestamps' grid are missing, in 8 dropout(s)" in err
+    assert "--gaps longest" in err and not out.exists()
+    stamps, ref = _ulog_reference()
+    dt = np.diff(stamps)
+    gap_rows = (np.flatnonzero(dt > 1.5 * np.median(dt)) + 1).tolist()
+    assert main(["allan", ULOG, "--taus", "0.008,0.08,0.8,8", "--json", str(out),
+                 "--quiet"]) == 0
     doc = json.loads(out.read_text())
     assert doc["channels"] == ["gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z"]
     assert doc["channel_units"] == ["rad/s"] * 3 + ["m/s^2"] * 3
     assert doc["fs"] == pytest.approx(250.0, rel=0.01)
-    stamps, ref = _ulog_reference()
-    assert doc["clock"]["n_samples"] == stamps.size == 17_070
-    # the gaps: intervals over 1.5 x the median one, counted on pyulog's own stamps
-    dt = np.diff(stamps)
-    gap_rows = (np.flatnonzero(dt > 1.5 * np.median(dt)) + 1).tolist()
-    assert [g["row"] for g in doc["clock"]["gaps"]] == gap_rows and len(gap_rows) >= 4
+    clock = doc["clock"]
+    assert clock["n_samples"] == stamps.size == 17_070
+    assert [g["row"] for g in clock["gaps"]] == gap_rows and len(gap_rows) == 8
+    assert clock["missing_samples"] == 51 and doc["missing_samples"] == 51
+    assert doc["n_samples"] == clock["grid_samples"] == 17_070 + 51
+    assert clock["rows_used"] == [0, 17_070]
+    # the grid from the gaps' sample counts: each row after a dropout moves on by its samples
+    shift = np.zeros(17_070, np.int64)
+    shift[[g["row"] for g in clock["gaps"]]] = [g["samples"] for g in clock["gaps"]]
+    grid = np.arange(17_070) + np.cumsum(shift)
+    present = np.zeros(grid[-1] + 1, bool)
+    present[grid] = True
+    placed = np.zeros((grid[-1] + 1, 6))
+    placed[grid] = ref
+    for j in range(6):
+        for k, m in enumerate(doc["m"]):
+            if doc["interpolated"][k]:
+                continue
+            want, _ = brute_force_avar_with_dropouts(placed[:, j], present, doc["fs"], m)
+            assert doc["avar"][j][k] == pytest.approx(want, rel=1e-9)
+    assert not doc["interpolated"][0] and doc["interpolated"][-1]
+    assert main(["allan", ULOG, "--gaps", "longest", "--taus", "0.008,0.08,0.8,8",
+                 "--json", str(out), "--quiet"]) == 0
+    doc = json.loads(out.read_text())
     lo, hi = doc["clock"]["rows_used"]
     assert doc["n_samples"] == hi - lo and hi - lo > 10_000
     for j in range(6):

@@ -1,5 +1,6 @@
-"""Reading a rate log for a command: the columns picked, the timestamps turned into a sample
-clock (gaps, jitter; `gyrojax.sample_clock`), and the Allan variance of a log in memory or,
+"""Reading a rate log for a command: the columns picked, the timestamps turned into the
+sensor's sample grid (jitter, dropouts, repeated messages; `gyrojax.sample_clock`) and what
+--gaps does with its missing samples, and the Allan variance of a log in memory or,
 above `_IN_MEMORY_BYTES` or with --chunk-size, out of core from a .npy file. The formats
 themselves are read by `gyrojax._io`."""
 
@@ -47,6 +48,7 @@ class _Log(NamedTuple):
     mask: np.ndarray | None  # samples present, with --gaps fill; else None
     first_row: int  # the file's 0-based data row of data[0]
     truth_name: str | None = None  # the --truth column's name (the option may be an index)
+    present: np.ndarray | None = None  # (T,) grid samples with a message (allan, fit)
 
 
 def _load_timed(path, rate, columns, args, say, truth=None) -> _Log:
@@ -54,10 +56,12 @@ def _load_timed(path, rate, columns, args, say, truth=None) -> _Log:
     `truth` column and the rate; only the columns used are read and checked.
 
     With --time the rate comes from the timestamps (checked against --rate where both are
-    given), and a gap stops with an error, or with --gaps longest cuts the log to its longest
-    stretch without one: a cumsum-based Allan variance, or a filter stepping at a fixed rate,
-    would take the samples on either side of a gap for neighbours. With --gaps fill (`fuse`)
-    the gaps are filled with masked samples (`_filled`)."""
+    given), and each message is placed on the sensor's sample grid (`gyrojax.sample_clock`:
+    jitter told from dropouts, repeated messages left out). Samples missing from the grid
+    (dropouts) do what --gaps says: stop with an error; cut the log to its longest stretch
+    without one; fill them with masked samples the filter steps through (`fuse`); or, for the
+    Allan variance, place the log on its grid with `present` marking the samples it has
+    (auto, skip, interpolate: `gyrojax.allan_variance`)."""
     from .._clock import TIME_UNITS, sample_clock
     from .._io import exact_integer_column, read_columns, row_noun
     from ..units import ardupilot_field
@@ -107,37 +111,63 @@ def _load_timed(path, rate, columns, args, say, truth=None) -> _Log:
                               bool(np.all(np.asarray(stamps) == np.round(stamps))), args)
     rate = clock.rate
     if clock.jitter * rate > _JITTER_NOTE:
-        _note(args, f"{path}: the sample intervals jitter by {100 * clock.jitter * rate:.0f}% "
-                    "of 1/rate (rms); if the samples themselves are that uneven, not only their "
-                    "stamps, the shortest taus of the Allan variance are not reliable")
+        _note(args, f"{path}: the timestamps jitter by {100 * clock.jitter * rate:.0f}% of the "
+                    "sample interval (rms, stamp minus the sensor's grid); if the samples "
+                    "themselves are that uneven, not only their stamps, the shortest taus of "
+                    "the Allan variance are not reliable")
+    if clock.repeated_rows:
+        _note(args, f"{path}: {len(clock.repeated_rows):,} repeated or out-of-order {rows}(s) "
+                    f"left out ({rows} {clock.repeated_rows[0] + 1} the first): each repeats a "
+                    "sample of the grid another one holds")
     start_s = lambda row: float(stamps[row] - stamps[0]) * TIME_UNITS[args.time_unit]  # noqa: E731
     record = {**clock.to_json(), "time_column": time_name}
-    lo, hi = 0, full.shape[0]
-    if clock.gap_rows:
-        a, b = clock.longest()
-        where = (f"the first {clock.gap_seconds[0]:.3g} s long, before {rows} "
-                 f"{clock.gap_rows[0] + 1}")
-        if args.gaps == "fill":
-            if truth is not None:
-                raise ValueError(f"{path}: --gaps fill does not go with --truth: the "
-                                 "rate-table scores need every sample (--gaps longest)")
-            return _filled(data, names, clock, say, path,
-                           {**record, "rows_used": [0, hi], "start_s": 0.0}, where)
-        if args.gaps == "error":
-            raise ValueError(
-                f"{path}: {len(clock.gap_rows)} gap(s) in the timestamps ({where}); the "
-                f"samples on either side of a gap are not {1 / rate:.3g} s apart. --gaps "
-                f"longest analyses the longest stretch without one: {rows}s {a + 1}-{b}, "
-                f"{(b - a) / rate:.6g} s")
-        lo, hi = a, b
-        say(f"{path}: {clock.describe()} ({where}); using {rows}s {lo + 1}-{hi}, "
-            f"{(hi - lo) / rate:.6g} s, the longest stretch without a gap")
-    else:
+    keep = clock.grid >= 0
+    pick_rows = lambda sel: (np.ascontiguousarray(data[sel]),  # noqa: E731
+                             None if truth_values is None else truth_values[sel])
+    if not clock.missing:
         say(f"{path}: {clock.describe()}")
-    record.update(rows_used=[lo, hi], start_s=float(start_s(lo)))
-    return _Log(np.ascontiguousarray(data[lo:hi]), names,
-                None if truth_values is None else truth_values[lo:hi], rate, record, None, lo,
-                truth_name)
+        record.update(rows_used=[0, int(keep.size)], start_s=0.0)
+        values, truth_part = pick_rows(keep)
+        return _Log(values, names, truth_part, rate, record, None, 0, truth_name)
+    where = (f"the first {clock.gap_samples[0]:,} sample(s) before {rows} "
+             f"{clock.gap_rows[0] + 1}")
+    if args.gaps == "error":
+        a, b = clock.longest()
+        raise ValueError(
+            f"{path}: {clock.missing:,} sample(s) of the timestamps' grid are missing, in "
+            f"{len(clock.gap_rows):,} dropout(s) ({where}). --gaps chooses what they do: "
+            f"{', '.join(g for g in _gap_choices(args) if g != 'error')}; --gaps longest "
+            f"analyses the longest stretch without one: {rows}s {a + 1}-{b}, "
+            f"{(b - a) / rate:.6g} s")
+    if args.gaps == "longest":
+        lo, hi = clock.longest()
+        sel = keep & (np.arange(keep.size) >= lo) & (np.arange(keep.size) < hi)
+        say(f"{path}: {clock.describe()} ({where}); using {rows}s {lo + 1}-{hi}, "
+            f"{int(sel.sum()) / rate:.6g} s, the longest stretch without a dropout")
+        record.update(rows_used=[int(lo), int(hi)], start_s=float(start_s(lo)))
+        values, truth_part = pick_rows(sel)
+        return _Log(values, names, truth_part, rate, record, None, int(lo), truth_name)
+    if truth is not None:  # fuse's --gaps fill with --truth (never the default then)
+        raise ValueError(f"{path}: --gaps fill does not go with --truth: the rate-table "
+                         "scores need every sample (--gaps longest)")
+    # on the sensor's grid: a row per grid sample, the missing ones masked
+    present = clock.present
+    placed = np.zeros((clock.grid_samples, data.shape[1]))
+    placed[clock.grid[keep]] = data[keep]
+    record.update(rows_used=[0, int(keep.size)], start_s=0.0)
+    if args.gaps == "fill":
+        say(f"{path}: {clock.describe()} ({where}); {clock.missing:,} masked sample(s) fill "
+            "the dropouts")
+        record["filled_samples"] = clock.missing
+        mask = np.repeat(present[:, None], data.shape[1], axis=1)
+        return _Log(placed, names, None, rate, record, mask, 0)
+    say(f"{path}: {clock.describe()} ({where}); --gaps {args.gaps}")
+    return _Log(placed, names, None, rate, record, None, 0, truth_name, present)
+
+
+def _gap_choices(args) -> tuple:
+    return {"fill": ("fill", "longest", "error"), "error": ("error", "longest")}.get(
+        args.gaps_default, ("auto", "skip", "interpolate", "longest", "error"))
 
 
 def _without_empty_fields(path, data, names, topic, args):
@@ -168,23 +198,6 @@ def _sorted_by_stamp(path, stamps, data, truth, args):
     _note(args, f"{path}: {backwards:,} timestamp(s) went backwards; the {order.size:,} rows "
                 "are read in timestamp order (--sort-stamps)")
     return stamps[order], data[order], None if truth is None else truth[order]
-
-
-def _filled(data, names, clock, say, path, record, where):
-    """`data` placed on a uniform grid at `clock.rate`, each gap's missing samples zeros
-    under a False mask (the filter predicts through them): each interval that is not a gap
-    is one step, a gap as many as it spans."""
-    steps = np.ones(data.shape[0] - 1, np.int64)
-    steps[np.asarray(clock.gap_rows) - 1] = [max(round(g * clock.rate), 2)
-                                             for g in clock.gap_seconds]
-    slots = np.concatenate([[0], np.cumsum(steps)])
-    filled = np.zeros((slots[-1] + 1, data.shape[1]))
-    filled[slots] = data
-    mask = np.zeros(filled.shape, bool)
-    mask[slots] = True
-    added = filled.shape[0] - data.shape[0]
-    say(f"{path}: {clock.describe()} ({where}); {added:,} masked sample(s) fill the gaps")
-    return _Log(filled, names, None, clock.rate, {**record, "filled_samples": added}, mask, 0)
 
 
 def _log_allan(path, rate, columns, taus, confidence, chunk_size, say, quiet=False,
@@ -220,7 +233,15 @@ def _log_allan(path, rate, columns, taus, confidence, chunk_size, say, quiet=Fal
     log = _load_timed(path, rate, columns, args, say)
     say(f"{Path(path).name}: {log.data.shape[0]:,} samples x {log.data.shape[1]} channel(s) "
         f"{log.names}")
-    return allan_variance(log.data, log.rate, taus, confidence=confidence), log.names, log.clock
+    allan = allan_variance(log.data, log.rate, taus, confidence=confidence,
+                           present=log.present, gaps=getattr(args, "gaps", "auto"))
+    filled = np.zeros(0, bool) if allan.filled is None else np.asarray(allan.filled)
+    if args is not None and args.gaps == "auto" and filled.any() and not filled.all():
+        first = float(np.asarray(allan.tau)[np.argmax(filled)])
+        _note(args, f"{path}: from tau {first:g} s on, the Allan variance interpolates the "
+                    f"{allan.n_missing:,} missing sample(s) (fewer than half of the windows "
+                    "there are free of them); below, it skips the windows that hold one")
+    return allan, log.names, log.clock
 
 
 def _constant_channels(allan) -> list[int]:

@@ -4,6 +4,8 @@ share (the timing options, the units help)."""
 import argparse
 import math
 
+from .._allan import MAX_INTERPOLATED
+
 
 def _number_list(text, name, kind):
     try:
@@ -35,26 +37,42 @@ def _positive(text: str) -> float:
     return value
 
 
-def _timing_options(cmd, fill: bool = False) -> None:
+# --gaps: what each choice does with a log whose timestamps show dropouts
+_GAP_HELP = {
+    "auto": "skip where that keeps at least half of a tau's windows, else interpolate",
+    "skip": "the Allan variance from the windows without a missing sample (exact, unbiased)",
+    "interpolate": f"fill each dropout (of at most {MAX_INTERPOLATED} samples) with the "
+                   "straight line between its neighbours (biased by at most about 1.5 x the "
+                   "fraction filled)",
+    "fill": "fill the dropouts with masked samples the filter steps through",
+    "longest": "analyse the longest stretch without a dropout",
+    "error": "stop with an error",
+}
+
+
+def _timing_options(cmd, gaps=("auto", "skip", "interpolate", "longest", "error")) -> None:
+    """--topic, --time, --sort-stamps, --time-unit and --gaps (`gaps`: its choices, the
+    first the default)."""
     cmd.add_argument("--topic", help="the stream of a ROS bag (an Imu topic; default: the "
                      "bag's only one) or of a PX4 ULog (default sensor_combined; "
                      "sensor_gyro, sensor_accel, name:k for instance k); fit takes several, "
                      "comma-separated: a gyro and an accelerometer topic, one config file")
     cmd.add_argument("--time", help="the timestamp column (name or 0-based index): the rate "
-                     "is read from it and the log checked for gaps; never taken as a channel "
+                     "is read from it and each message placed on the sensor's sample grid "
+                     "(jitter told from dropouts); never taken as a channel "
                      "(default for bags, ULogs and EuRoC CSVs: their timestamps)")
     cmd.add_argument("--sort-stamps", action="store_true",
-                     help="sort messages whose timestamps go backwards (counted in the output) "
-                     "instead of stopping with an error naming the first")
+                     help="sort messages whose timestamps go backwards by more than a sample "
+                     "interval (counted in the output) instead of stopping with an error "
+                     "naming the first")
     cmd.add_argument("--time-unit", choices=("s", "ms", "us", "ns"),
                      help="unit of --time (default: the unit its header gives in brackets, "
                      "e.g. '#timestamp [ns]', else s)")
-    cmd.add_argument("--gaps", choices=("error", "longest", "fill") if fill else (
-        "error", "longest"),
-                     help="what a gap in the timestamps does: stop with an error (default), "
-                     "analyse the longest stretch without one" + (
-                         ", or fill it with masked samples the filter steps through"
-                         if fill else ""))
+    cmd.add_argument("--gaps", choices=gaps,
+                     help="what samples missing from the timestamps' grid (dropouts) do: " +
+                     "; ".join(f"{g}: {_GAP_HELP[g]}" + (" (default)" if i == 0 else "")
+                               for i, g in enumerate(gaps)))
+    cmd.set_defaults(gaps_default=gaps[0])
 
 
 _UNITS_HELP = ("rate unit of the log: rad/s, mrad/s, urad/s, deg/s, mdeg/s, deg/min, deg/h, "

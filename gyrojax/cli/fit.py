@@ -125,7 +125,7 @@ def _fit_stream(path, stem, args, terms, bar, plot_units, several: bool):
     entries, axes, notes, models = [], {}, [], []
     for name, fit, unit in zip(names, fits, units_of):
         entry = {"name": name, "file": str(path), "fs": rate, "unit": unit,
-                 "kind": unit_kind(unit)}
+                 "kind": unit_kind(unit), "n_samples": allan.n_samples}
         if topic:
             entry["topic"] = topic
         if clock is not None:

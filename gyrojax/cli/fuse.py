@@ -127,7 +127,7 @@ def add_parser(sub) -> None:
     fuse = sub.add_parser("fuse", help="Kalman-fuse an array log into one rate")
     fuse.add_argument("file", help="CSV or .npy log, one column per gyro (same axis)")
     fuse.add_argument("--rate", type=_number, help="sample rate in Hz (or --time)")
-    _timing_options(fuse, fill=True)
+    _timing_options(fuse, gaps=("fill", "longest", "error"))
     fuse.add_argument("--params", required=True, help="`gyrojax fit` JSON, one channel per gyro")
     fuse.add_argument("--units", help=_UNITS_HELP)
     fuse.add_argument("--columns", help="comma-separated gyro column names or 0-based indices")

@@ -240,7 +240,7 @@ def add_parser(sub) -> None:
                           "score it on a held-out part")
     tune.add_argument("file", help="CSV or .npy log: one column per gyro and a truth column")
     tune.add_argument("--rate", type=_number, help="sample rate in Hz (or --time)")
-    _timing_options(tune)
+    _timing_options(tune, gaps=("error", "longest"))
     tune.add_argument("--truth", required=True, help="the rate-table truth column")
     tune.add_argument("--params", required=True, help="`gyrojax fit` JSON, one channel per gyro")
     tune.add_argument("--out", required=True, help="output folder")
