@@ -239,8 +239,11 @@ def allan_variance(
       chunk read (a 10^9-sample log takes minutes).
     - `present`: for a log with dropouts, (T,) bool, False at the grid samples that have no
       message (`SampleClock.present`; their values in `rate` are ignored and may be NaN).
-    - `gaps`: how a log with dropouts is analysed: `"skip"`, `"interpolate"` or `"auto"`
-      (`_with_dropouts` says how, and how far each is exact).
+    - `gaps`: how a log with dropouts is analysed: `"skip"` (exact: the windows without a
+      missing sample), `"interpolate"` (dropouts of at most MAX_INTERPOLATED samples filled
+      by a straight line; biased by about 1.5 x the fraction filled at white noise) or
+      `"auto"` (skip where a tau keeps half of its windows, else interpolate); the function
+      `_with_dropouts` in this module says how far each is exact.
 
     **Returns:**
 
@@ -249,7 +252,12 @@ def allan_variance(
     require_float64()
     fs = check_fs(fs)
     confidence = _check_confidence(confidence)
+    if gaps not in GAP_METHODS:
+        raise ValueError(f"`gaps` must be one of {list(GAP_METHODS)}, got {gaps!r}")
     if isinstance(rate, (str, os.PathLike)) or isinstance(rate, np.memmap):
+        if present is not None:
+            raise ValueError("`present` (a log with dropouts) is for a log in memory; the "
+                             "out-of-core path reads gap-free logs only")
         def finish(*sums):
             return _finish(*sums, noise, confidence)
 
@@ -288,12 +296,12 @@ def _sums(x, mean, ms, n_terms, free=None) -> np.ndarray:
     return sums
 
 
-def interpolate_dropouts(x: np.ndarray, present: np.ndarray) -> np.ndarray:
-    """(T, C) `x` with each run of missing samples replaced by the straight line between the
-    present samples on either side (the edge value where the run reaches an end)."""
+def interpolate_dropouts(x: np.ndarray, present: np.ndarray, which=None) -> np.ndarray:
+    """(T, C) `x` with each run of missing samples (those of `which` only, where given)
+    replaced by the straight line between the present samples on either side."""
     at = np.flatnonzero(present)
     out = np.array(x, dtype=np.float64, copy=True)
-    gaps = np.flatnonzero(~present)
+    gaps = np.flatnonzero(~present if which is None else which)
     for j in range(out.shape[1]):
         out[gaps, j] = np.interp(gaps, at, out[at, j])
     return out
@@ -306,8 +314,9 @@ def _with_dropouts(rate, fs, taus, present, gaps, noise, confidence) -> AllanVar
       present are summed, and each tau's EDF is that of a gap-free log with as many windows
       (conservative where the windows fall in separate runs, which are less correlated). A
       tau left without a window is left out.
-    - `"interpolate"`: each dropout (of at most MAX_INTERPOLATED samples) filled by the
-      straight line between its neighbours, then every window is used. The bias grows with
+    - `"interpolate"`: each dropout of at most MAX_INTERPOLATED samples filled by the
+      straight line between its neighbours, then every window used that holds no longer
+      one. The bias grows with
       the fraction p of samples filled; for white rate noise it is -1.5 p of the AVAR at
       m = 1 (a filled sample, the mean of its neighbours, takes 3/4 of the variance from
       the two differences it enters) and +1.5 p at long taus (its neighbours carry its
@@ -315,10 +324,8 @@ def _with_dropouts(rate, fs, taus, present, gaps, noise, confidence) -> AllanVar
       line follows, less (`benchmarks/bench_dropouts.py` measures it). The EDF is a
       gap-free log's.
     - `"auto"`: each tau skips where it keeps at least half of a gap-free log's windows, and
-      interpolates (short dropouts only) where it would keep fewer: periodic dropouts, or one
-      near the middle, leave the long taus almost no window."""
-    if gaps not in GAP_METHODS:
-        raise ValueError(f"`gaps` must be one of {list(GAP_METHODS)}, got {gaps!r}")
+      interpolates where it would keep fewer: periodic dropouts, or one near the middle,
+      leave the long taus almost no window."""
     present = np.asarray(present)
     n = np.shape(rate)[0] if np.ndim(rate) else 0
     if present.dtype != bool or present.shape != (n,):
@@ -337,33 +344,47 @@ def _with_dropouts(rate, fs, taus, present, gaps, noise, confidence) -> AllanVar
     ms = cluster_sizes(taus, n, fs)
     full = n + 1 - 2 * ms
     kept = windows_without_missing(present, ms)
-    runs = np.diff(np.flatnonzero(np.diff(np.r_[1, present.astype(np.int8), 1])))[::2]
-    short = runs.size and int(runs.max()) <= MAX_INTERPOLATED
-    if gaps == "interpolate" and not short:
-        raise ValueError(f"a dropout of {int(runs.max())} samples: `gaps='interpolate'` fills "
-                         f"dropouts of at most {MAX_INTERPOLATED} (use 'skip')")
-    use_fill = np.zeros(ms.size, bool) if gaps == "skip" else (
-        np.ones(ms.size, bool) if gaps == "interpolate" else
-        (kept < _SKIP_KEEPS * full) & bool(short))
-    use_skip = ~use_fill & (kept > 0)
-    if not np.any(use_fill | use_skip):
+    # the filled log: its short dropouts interpolated; the longer ones stay missing, their
+    # windows skipped
+    fillable = _short_dropouts(present)
+    after_fill = present | fillable
+    kept_filled = windows_without_missing(after_fill, ms)
+    use_fill = (np.zeros(ms.size, bool) if gaps == "skip" or not fillable.any() else
+                np.ones(ms.size, bool) if gaps == "interpolate" else
+                (kept < _SKIP_KEEPS * full) & (kept_filled > kept))
+    n_terms = np.where(use_fill, kept_filled, kept)
+    keep = n_terms > 0
+    if not np.any(keep):
         raise ValueError(f"every window of every tau holds a missing sample ({n_missing:,} "
-                         "of the log's samples are missing): interpolate the dropouts "
-                         "(`gaps='interpolate'`) or analyse a stretch without them")
+                         "of the log's samples are missing, in dropouts too long to "
+                         "interpolate): analyse a stretch without them")
     sums = np.zeros((ms.size, x.shape[1]))
-    n_terms = np.where(use_fill, full, kept)
-    if np.any(use_skip):
+    skip, fill = keep & ~use_fill, keep & use_fill
+    if np.any(skip):
         mean = exact_mean(subblock_sums(x[present]), int(present.sum()))
         x = np.where(present[:, None], x, mean)  # a missing sample adds nothing to the phase
-        free = present_runs(present, padded_length(n))
-        sums[use_skip] = _sums(x, mean, ms[use_skip], full[use_skip], free)
-    if np.any(use_fill):
-        filled = interpolate_dropouts(x, present)
-        mean = exact_mean(subblock_sums(filled), n)
-        sums[use_fill] = _sums(filled, mean, ms[use_fill], full[use_fill])
-    keep = use_fill | use_skip
+        sums[skip] = _sums(x, mean, ms[skip], full[skip],
+                           present_runs(present, padded_length(n)))
+    if np.any(fill):
+        filled = interpolate_dropouts(x, present, fillable)
+        mean = exact_mean(subblock_sums(filled[after_fill]), int(after_fill.sum()))
+        filled = np.where(after_fill[:, None], filled, mean)
+        sums[fill] = _sums(filled, mean, ms[fill], full[fill],
+                           None if after_fill.all() else present_runs(after_fill,
+                                                                      padded_length(n)))
     return _finish(sums[keep], ms[keep], n, fs, one_d, noise, confidence, n_terms[keep],
                    use_fill[keep], n_missing)
+
+
+def _short_dropouts(present: np.ndarray) -> np.ndarray:
+    """(T,) bool: the missing samples in dropouts of at most MAX_INTERPOLATED samples."""
+    edges = np.flatnonzero(np.diff(np.r_[1, present.astype(np.int8), 1]))
+    starts, stops = edges[::2], edges[1::2]
+    out = np.zeros(present.size, bool)
+    for a, b in zip(starts.tolist(), stops.tolist()):
+        if b - a <= MAX_INTERPOLATED:
+            out[a:b] = True
+    return out
 
 
 class AllanCovariance(eqx.Module):

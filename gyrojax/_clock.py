@@ -8,17 +8,21 @@ away; a dropout is instead a sample index with no message. `sample_clock` recove
 1. The stamps' offset from a gap-free grid at the median interval, in periods:
    `level_j = (t_j - t_0) / P - j`. Jitter moves single stamps; a dropout of s samples raises
    the level by s for every later message, and a repeated message lowers it by one.
-2. A step is where the median level of the `_STEP_WINDOW` messages after a point differs from
-   that of the ones before by half a period or more. Its size is the whole number of periods
-   between the levels around it, and its place the one that fits the levels best (L1). Slow
-   clock drift moves the level by ppm per message, far below a step in any window, so the grid
-   follows drift of any size; jitter of up to about 0.7 period on single stamps leaves the
-   medians in place.
-3. Each message's grid index is its row plus the steps before it; messages that step back
-   (repeated or out-of-order ones) are left out and listed. The period is then the
-   least-squares slope of the stamps over the grid indices, the jitter each stamp's deviation
-   from the grid after the drift (the stamps' mean offset over blocks of `_DRIFT_BLOCK`
-   messages) is taken out, and the drift the spread of the rate over the log's tenths.
+2. A step is where the level of the `_STEP_WINDOW` messages after a point differs from that
+   of the ones before by half a period or more, the level of 8 messages being their second
+   smallest offset (host stamps run late, in runs: a median of 8 sat late among them). Its
+   size is the whole number of periods between the levels around it, and its place the one
+   that fits best (L1, an early stamp counting twice); bursts, and dropouts a few samples
+   apart, are placed by a dynamic programme over whole-period level paths. Slow clock drift
+   moves the level by ppm per message, far below a step in any window, so the grid follows
+   drift of any size.
+3. Each message's count of missing samples is the steps before it, checked against its own
+   stamp once the period is refitted (least squares over that grid) and the drift taken out
+   (a low quantile of the offsets over blocks of `_DRIFT_BLOCK` messages): a stamp more than
+   a quarter period beyond the jitter a sample's stamp has (0.3 early, 0.7 late) takes the
+   count it gives itself. Messages that repeat a grid index (repeated or out-of-order ones)
+   are left out and listed. The jitter is each stamp's deviation from the grid after the
+   drift, and the drift the spread of the rate over the log's tenths.
 """
 
 import math
@@ -39,7 +43,15 @@ MAX_MISSING_FRACTION = 0.5
 # Most intervals that may be zero: a repeated message is rare, while a logger that stamps
 # samples in batches repeats every stamp of the batch.
 MAX_REPEATED_FRACTION = 0.01
-_STEP_WINDOW = 8  # messages on each side of a step whose median level it is judged by
+_STEP_WINDOW = 8  # messages on each side of a step whose level it is judged by
+# The level of those messages: the second smallest offset of the 8. Host stamps run late, by
+# up to most of a period, in runs: the median of 8 sits late then and a cluster of late
+# stamps moved it by half a period (a step that was none); the second smallest is an
+# on-time stamp unless 7 of the 8 are late, and one early stamp does not move it.
+_LEVEL_RANK = 1
+_EARLY = 0.3  # [periods] a stamp may run early of its sample (late: up to 1 - _EARLY)
+_SLACK = 0.25  # [periods] beyond that, a stamp's own count overrules its steps
+_EDGE = 0.25  # [periods] of a whole step a change near either end may lack and count
 _DRIFT_BLOCK = 1024  # messages over which the stamps' mean offset (drift) is taken as constant
 _MEDIAN_BLOCK = 1 << 18  # rows per block of the running medians (bounds their memory)
 
@@ -176,8 +188,7 @@ def sample_clock(t, rate=None, *, time_unit: str = "s", name: str = "timestamps"
         rate = real(rate, "rate", "a positive rate [Hz]", lambda v: v > 0)
         _check_rate(1.0 / period, rate, time_unit, name)
     level = since / period - np.arange(t.size)
-    steps = _steps(level)
-    grid, repeated = _grid(t.size, steps)
+    grid, repeated = _grid(since, level, _steps(level))
     kept = grid >= 0
     slope, offset = _line(grid[kept], since[kept])
     n_grid = int(grid.max()) + 1
@@ -192,13 +203,18 @@ def sample_clock(t, rate=None, *, time_unit: str = "s", name: str = "timestamps"
         _check_rate(measured, rate, time_unit, name)
     deviation = since[kept] - (offset + slope * grid[kept])
     deviation -= _drift(deviation)
-    gap_rows = [int(r) for r, s in steps if s > 0]
+    # the dropouts as the grid has them (a step back beside a step up leaves no hole)
+    rows_kept = np.flatnonzero(kept)
+    jumps = np.diff(grid[rows_kept])
+    after_gap = np.flatnonzero(jumps > 1)
+    gap_rows = rows_kept[after_gap + 1].tolist()
     return SampleClock(
         rate=float(rate if rate is not None else measured), measured_rate=float(measured),
         n_samples=int(t.size), grid=grid,
         jitter=float(math.sqrt(np.mean(deviation * deviation))),
         worst=float(np.max(np.abs(deviation))),
-        gap_rows=tuple(gap_rows), gap_samples=tuple(int(s) for _, s in steps if s > 0),
+        gap_rows=tuple(int(r) for r in gap_rows),
+        gap_samples=tuple(int(j) - 1 for j in jumps[after_gap]),
         gap_seconds=tuple(float(dt[r - 1]) for r in gap_rows),
         repeated_rows=tuple(int(r) for r in repeated),
         drift_ppm=0.0 if rate is None else float((measured / rate - 1.0) * 1e6),
@@ -218,7 +234,7 @@ def _check_order(t, dt, period, name, rows):
             f"after {t[i].item()!r} (out of order: --sort-stamps reads them in timestamp "
             "order)")
     repeated = np.flatnonzero(dt <= 0)
-    if period == 0 or repeated.size > MAX_REPEATED_FRACTION * dt.size:
+    if period == 0 or repeated.size > max(1.0, MAX_REPEATED_FRACTION * dt.size):
         i = repeated[0]
         raise ValueError(
             f"{name}: timestamps must increase, but {rows} {i + 2} has {t[i + 1].item()!r} "
@@ -227,16 +243,17 @@ def _check_order(t, dt, period, name, rows):
             "rate and leave the timestamps out)")
 
 
-def _medians(x, h, forward):
-    """The median of x[j : j + h] (`forward`) or x[j - h : j] for every j, x extended by its
-    edge values; in blocks of _MEDIAN_BLOCK rows."""
+def _levels(x, h, forward):
+    """The `_LEVEL_RANK`-th smallest of x[j : j + h] (`forward`) or of x[j - h : j] for every
+    j, x extended by its edge values; in blocks of _MEDIAN_BLOCK rows."""
     pad = np.concatenate([np.full(h, x[0]), x, np.full(h, x[-1])])
     windows = sliding_window_view(pad, h)  # windows[i] = pad[i : i + h] = x[i - h : i]
     shift = h if forward else 0
     out = np.empty(x.size)
     for lo in range(0, x.size, _MEDIAN_BLOCK):
         hi = min(lo + _MEDIAN_BLOCK, x.size)
-        out[lo:hi] = np.median(windows[lo + shift:hi + shift], axis=1)
+        block = np.partition(windows[lo + shift:hi + shift], _LEVEL_RANK, axis=1)
+        out[lo:hi] = block[:, _LEVEL_RANK]
     return out
 
 
@@ -245,7 +262,7 @@ def _steps(level) -> list[tuple[int, int]]:
     the periods it rose (a dropout) or fell (a repeated message)."""
     h = _STEP_WINDOW
     n = level.size
-    forward, backward = _medians(level, h, True), _medians(level, h, False)
+    forward, backward = _levels(level, h, True), _levels(level, h, False)
     candidates = np.flatnonzero(np.abs(forward - backward) >= 0.5)
     candidates = candidates[candidates > 0]
     if not candidates.size:
@@ -257,12 +274,19 @@ def _steps(level) -> list[tuple[int, int]]:
     # either side of it
     before = backward[firsts]
     after = forward[np.minimum(lasts + 1, n - 1)]
-    # within h messages of an end one side is a few stamps only, and a late or early one
-    # there could pass for a step: only whole periods count (a late last stamp is no
-    # dropout; a first interval of 9 periods is 8 samples missing)
-    near_end = (firsts - h < 0) | (lasts + h + 1 > n)
-    size = np.where(near_end, np.trunc(after - before), np.rint(after - before)).astype(np.int64)
     lo, hi = np.maximum(firsts - h, 0), np.minimum(lasts + h + 1, n)
+    # runs whose windows overlap share the level between them: the sizes then add up to the
+    # whole change (a dropout next to a repeated message)
+    close = np.flatnonzero(lo[1:] < hi[:-1]) + 1
+    before[close] = after[close - 1]
+    # within h messages of an end one side is a few stamps only, and a late or early one
+    # there could pass for a step: a change counts from 1 - _EDGE periods on (a last stamp
+    # 0.7 late is no dropout, one 0.2 early after a missing sample is one; a first interval
+    # of 9 periods is 8 samples missing)
+    near_end = (firsts - h < 0) | (lasts + h + 1 > n)
+    change = after - before
+    size = np.where(near_end, np.floor(change + _EDGE) * (change > 0)
+                    + np.ceil(change - _EDGE) * (change < 0), np.rint(change)).astype(np.int64)
     single = np.abs(size) == 1
     steps = list(zip(_place_single(level, lo[single], hi[single], before[single],
                                    size[single]).tolist(), size[single].tolist()))
@@ -272,13 +296,14 @@ def _steps(level) -> list[tuple[int, int]]:
     return sorted(steps)
 
 
-def _place_single(level, lo, hi, before, size, block: int = 1 << 16):
+def _place_single(level, lo, hi, before, size):
     """The row of each one-period step, all at once: `_place` for |size| = 1 on the rows
-    [lo, hi) of each, in blocks of `block` steps."""
+    [lo, hi) of each, in blocks of about 2^22 numbers."""
     rows = np.empty(lo.size, np.int64)
     if not lo.size:
         return rows
     width = int((hi - lo).max())
+    block = max(1, (1 << 22) // width)
     at = np.arange(width)
     for k in range(0, lo.size, block):
         sl = slice(k, k + block)
@@ -350,13 +375,30 @@ def _misfit(r):
     return np.where(r >= 0, r, -2.0 * r)
 
 
-def _grid(n, steps):
-    """Each row's grid index (its row plus the steps before it), and the rows left out: the
-    messages a step back makes repeat grid indices already taken."""
+def _grid(since, level, steps):
+    """Each row's grid index, and the rows left out (messages that repeat a grid index already
+    taken: a repeated message, or one out of order).
+
+    The steps give each row's missing samples before it, with them the period (the
+    stamps' least-squares slope over the grid: the median interval is off by 1e-4 under
+    jitter, a tenth of a period per 1000 rows) and the stamps' slow offset from that grid
+    (the drift: a low quantile of the offsets over blocks of _DRIFT_BLOCK rows, where
+    on-time stamps are). A row whose stamp then sits more than _SLACK beyond the jitter a
+    sample's stamp has (_EARLY early, 1 - _EARLY late) takes the count its own stamp gives:
+    rows next to several dropouts, which the steps may place a row off."""
+    n = level.size
     shift = np.zeros(n, np.int64)
     for row, size in steps:
         shift[row] += size
-    grid = np.arange(n, dtype=np.int64) + np.cumsum(shift)
+    counted = np.cumsum(shift)
+    rows = np.arange(n, dtype=np.int64)
+    slope, start = _line(rows + counted, since)
+    level = (since - start) / slope - rows  # against the refined period
+    offset = _drift(level - counted, quantile=25)
+    off = level - offset - counted
+    wrong = (off >= 1.0 - _EARLY + _SLACK) | (off < -_EARLY - _SLACK)
+    missing = counted + np.where(wrong, np.floor(off + _EARLY), 0.0).astype(np.int64)
+    grid = rows + missing
     # a step back of s at row p: rows p .. p + s - 1 repeat indices of earlier rows
     taken = np.maximum.accumulate(grid)
     repeated = np.flatnonzero(np.r_[False, grid[1:] <= taken[:-1]])
@@ -374,13 +416,14 @@ def _line(x, y):
     return slope, float(ym - slope * xm)
 
 
-def _drift(deviation):
+def _drift(deviation, quantile=50):
     """The stamps' slow offset from the straight grid (clock drift that varies over the log):
-    the median deviation of each block of _DRIFT_BLOCK messages, interpolated between blocks."""
+    the `quantile` (percent) of the deviations in each block of _DRIFT_BLOCK messages,
+    interpolated between blocks; one block's for a shorter log."""
     if deviation.size < 2 * _DRIFT_BLOCK:
-        return np.zeros_like(deviation)
+        return np.full_like(deviation, np.percentile(deviation, quantile))
     whole = deviation.size // _DRIFT_BLOCK * _DRIFT_BLOCK  # the rest joins the last block
-    levels = np.median(deviation[:whole].reshape(-1, _DRIFT_BLOCK), axis=1)
+    levels = np.percentile(deviation[:whole].reshape(-1, _DRIFT_BLOCK), quantile, axis=1)
     centres = (np.arange(levels.size) + 0.5) * _DRIFT_BLOCK - 0.5
     return np.interp(np.arange(deviation.size), centres, levels)
 

@@ -330,9 +330,10 @@ def test_plot_note_sits_under_the_data():
 
 
 def _dropouts(n, rng, burst_at=(), single=12):
-    """(T,) present mask: `single` scattered single dropouts and bursts of 5 at `burst_at`."""
+    """(T,) present mask: `single` scattered single dropouts (never adjacent) and bursts of 5
+    at `burst_at`."""
     present = np.ones(n, bool)
-    present[rng.choice(np.arange(5, n - 5), single, replace=False)] = False
+    present[rng.choice(np.arange(5, n - 5, 3), single, replace=False)] = False
     for b in burst_at:
         present[b:b + 5] = False
     return present
@@ -391,16 +392,21 @@ def test_dropouts_interpolated_and_auto(rng):
                                np.asarray(skip.avar)[: (~use_fill).sum()], rtol=1e-12)
     whole = gj.allan_variance(x, 10.0, present=np.ones(n, bool))
     assert np.array_equal(np.asarray(whole.avar), np.asarray(gj.allan_variance(x, 10.0).avar))
+    # and so allantools' overlapping ADEV where no sample is missing
+    taus, adev, _, _ = allantools.oadev(x, rate=10.0, data_type="freq",
+                                        taus=np.asarray(whole.tau))
+    assert len(taus) >= len(whole.tau) - 1  # it leaves out the one-term tau
+    np.testing.assert_allclose(np.asarray(whole.adev)[:len(adev)], adev, rtol=1e-9)
 
 
 @pytest.mark.parametrize(("kwargs", "match"), [
     ({"present": np.ones(10, bool)}, r"`present` must be a \(T,\) bool mask of the rate's 100"),
     ({"present": np.r_[False, np.ones(99, bool)]}, r"True at the first and last sample"),
-    ({"present": np.r_[np.ones(50, bool), np.zeros(20, bool), np.ones(30, bool)],
-      "gaps": "interpolate"}, r"a dropout of 20 samples: `gaps='interpolate'` fills dropouts "
-                              r"of at most 16"),
     ({"present": np.r_[np.tile([True, False], 49), False, True], "gaps": "skip"},
      r"every window of every tau holds a missing sample"),
+    ({"present": np.r_[True, np.zeros(98, bool), True]},
+     r"every window of every tau .* in dropouts too long to interpolate"),
+    ({"gaps": "fill"}, r"`gaps` must be one of"),
     ({"present": np.ones(100, bool), "gaps": "fill"}, r"`gaps` must be one of"),
 ])
 def test_bad_dropout_masks_are_named(kwargs, match):
@@ -428,3 +434,21 @@ def test_interpolated_dropouts_bias_white_noise_by_about_1_5_p():
     bias = (interp / full - 1) / p
     assert bias[0] == pytest.approx(-1.5, abs=0.1)
     assert np.all((bias[1:] > 0.5) & (bias[1:] < 2.5)), bias
+
+
+def test_long_dropouts_are_skipped_while_short_ones_are_interpolated(rng):
+    """A log with short dropouts and one of 40 samples (beyond MAX_INTERPOLATED): interpolate
+    fills the short ones and skips the windows that hold the long one, which equals the
+    skip estimate of the log with its short dropouts filled."""
+    n = 3000
+    x = rng.standard_normal(n)
+    present = _dropouts(n, rng)
+    present[1000:1040] = False
+    r = gj.allan_variance(x, 10.0, present=present, gaps="interpolate")
+    after_fill = np.ones(n, bool)
+    after_fill[1000:1040] = False  # only the long dropout stays missing
+    filled = gj._allan.interpolate_dropouts(x[:, None], present, ~present & after_fill)[:, 0]
+    want = gj.allan_variance(np.where(after_fill, filled, 0.0), 10.0, present=after_fill,
+                             gaps="skip")
+    np.testing.assert_allclose(np.asarray(r.avar), np.asarray(want.avar), rtol=1e-12)
+    assert np.asarray(r.filled).all() and r.n_missing == int((~present).sum())

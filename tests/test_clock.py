@@ -141,8 +141,8 @@ def test_integer_epoch_nanoseconds_keep_their_resolution():
 
 
 @pytest.mark.parametrize(("t", "kwargs", "match"), [
-    (np.r_[0.0, 0.1, 0.1, 0.3], {}, r"must increase, but data row 3 has 0.1 after 0.1, "
-                                    r"and 1 of the 3 .*stamps batches"),
+    (np.r_[0.0, 0.1, 0.1, 0.3, 0.3, 0.5], {}, r"must increase, but data row 3 has 0.1 after "
+                                              r"0.1, and 2 of the 5 .*stamps batches"),
     (np.r_[np.arange(10), 4.0, 11 + np.arange(10)] * 0.1, {},
      r"data row 11 has 0.4 after 0.9 \(out of order: --sort-stamps"),
     (np.r_[0.0, np.nan, 0.2], {}, r"non-finite timestamp nan at data row 2"),
@@ -156,7 +156,7 @@ def test_integer_epoch_nanoseconds_keep_their_resolution():
     (np.array([0, 10, 20, 30, 15, 40], np.uint32), {"time_unit": "ms"},
      r"data row 5 has 15 after 30"),
     # epoch nanoseconds printed in full, not as 1.7e+18 after 1.7e+18
-    (np.int64(1_700_000_000_000_000_000) + np.array([0, 10, 10, 20]), {"time_unit": "ns"},
+    (np.int64(1_700_000_000_000_000_000) + np.array([0, 10, 10, 20, 20]), {"time_unit": "ns"},
      r"data row 3 has 1700000000000000010 after 1700000000000000010"),
     # samples stamped in bursts of 4 a grid's length apart: most of the median interval's
     # grid would be empty
@@ -167,3 +167,18 @@ def test_integer_epoch_nanoseconds_keep_their_resolution():
 def test_bad_timestamps_are_named(t, kwargs, match):
     with pytest.raises(ValueError, match=match):
         gj.sample_clock(t, name="log.csv: column 't'", **kwargs)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_runs_of_late_stamps_are_no_dropouts(seed):
+    """Dense late stamps: 20% of them up to 0.7 period late, or half of them up to 0.6, in a
+    log without a dropout. A median of 8 levels sits late among them, and a cluster of late
+    stamps once read as a step (a message dropped as repeated, the rest a sample off); the
+    levels are judged by the second smallest of 8, an on-time stamp unless 7 are late."""
+    rng = np.random.default_rng(seed)
+    for share, late in ((0.2, 0.7), (0.5, 0.6)):
+        t = np.arange(20_000) + rng.uniform(0, late, 20_000) * (rng.random(20_000) < share)
+        clock = gj.sample_clock(t)
+        assert clock.missing == 0 and clock.repeated_rows == ()
+        assert np.array_equal(clock.grid, np.arange(20_000))
+        assert abs(clock.measured_rate - 1.0) < 1e-6

@@ -166,8 +166,10 @@ def _load_timed(path, rate, columns, args, say, truth=None) -> _Log:
 
 
 def _gap_choices(args) -> tuple:
-    return {"fill": ("fill", "longest", "error"), "error": ("error", "longest")}.get(
+    """The --gaps choices of the command, less fill where --truth is given (fuse's scores)."""
+    choices = {"fill": ("fill", "longest", "error"), "error": ("error", "longest")}.get(
         args.gaps_default, ("auto", "skip", "interpolate", "longest", "error"))
+    return tuple(c for c in choices if c != "fill" or getattr(args, "truth", None) is None)
 
 
 def _without_empty_fields(path, data, names, topic, args):
@@ -189,8 +191,8 @@ def _without_empty_fields(path, data, names, topic, args):
 
 def _sorted_by_stamp(path, stamps, data, truth, args):
     """--sort-stamps: the stamps, channels and truth (or None) in timestamp order (a stable
-    sort), with a note counting the stamps that went backwards; repeated stamps stay an error
-    (`sample_clock`)."""
+    sort), with a note counting the stamps that went backwards; repeated messages are then
+    left out by `sample_clock`."""
     backwards = int(np.sum(np.diff(stamps) < 0))
     if not backwards:
         return stamps, data, truth
@@ -234,7 +236,8 @@ def _log_allan(path, rate, columns, taus, confidence, chunk_size, say, quiet=Fal
     say(f"{Path(path).name}: {log.data.shape[0]:,} samples x {log.data.shape[1]} channel(s) "
         f"{log.names}")
     allan = allan_variance(log.data, log.rate, taus, confidence=confidence,
-                           present=log.present, gaps=getattr(args, "gaps", "auto"))
+                           present=log.present,
+                           **({} if log.present is None else {"gaps": args.gaps}))
     filled = np.zeros(0, bool) if allan.filled is None else np.asarray(allan.filled)
     if args is not None and args.gaps == "auto" and filled.any() and not filled.all():
         first = float(np.asarray(allan.tau)[np.argmax(filled)])

@@ -62,9 +62,9 @@ def _timing_options(cmd, gaps=("auto", "skip", "interpolate", "longest", "error"
                      "(jitter told from dropouts); never taken as a channel "
                      "(default for bags, ULogs and EuRoC CSVs: their timestamps)")
     cmd.add_argument("--sort-stamps", action="store_true",
-                     help="sort messages whose timestamps go backwards by more than a sample "
-                     "interval (counted in the output) instead of stopping with an error "
-                     "naming the first")
+                     help="read the messages in timestamp order (the ones that went back "
+                     "counted in the output) instead of stopping at a stamp that goes back by "
+                     "more than half a sample interval (smaller steps back are jitter)")
     cmd.add_argument("--time-unit", choices=("s", "ms", "us", "ns"),
                      help="unit of --time (default: the unit its header gives in brackets, "
                      "e.g. '#timestamp [ns]', else s)")
