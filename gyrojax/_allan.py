@@ -13,6 +13,7 @@ from ._allan_kernel import (
     phase_rows,
     phase_rows_empty,
     present_runs,
+    runs_of,
     second_difference_sums,
     subblock_sums,
     windows_without_missing,
@@ -378,12 +379,12 @@ def _with_dropouts(rate, fs, taus, present, gaps, noise, confidence) -> AllanVar
 
 def _short_dropouts(present: np.ndarray) -> np.ndarray:
     """(T,) bool: the missing samples in dropouts of at most MAX_INTERPOLATED samples."""
-    edges = np.flatnonzero(np.diff(np.r_[1, present.astype(np.int8), 1]))
-    starts, stops = edges[::2], edges[1::2]
+    starts, stops = runs_of(~present)
+    short = stops - starts <= MAX_INTERPOLATED
+    lengths = stops[short] - starts[short]
+    at = np.repeat(starts[short] - np.cumsum(np.r_[0, lengths[:-1]]), lengths)
     out = np.zeros(present.size, bool)
-    for a, b in zip(starts.tolist(), stops.tolist()):
-        if b - a <= MAX_INTERPOLATED:
-            out[a:b] = True
+    out[at + np.arange(lengths.sum())] = True
     return out
 
 

@@ -144,11 +144,17 @@ def present_runs(present: np.ndarray, length: int) -> np.ndarray:
     return free
 
 
+def runs_of(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(starts, stops) of the runs of True in a (T,) bool mask, stops exclusive."""
+    edges = np.flatnonzero(np.diff(np.r_[0, mask.astype(np.int8), 0]))
+    return edges[::2], edges[1::2]
+
+
 def windows_without_missing(present: np.ndarray, ms: np.ndarray) -> np.ndarray:
     """For each cluster size m, the windows of 2m samples (k = 0 .. T - 2m) that hold no
     missing sample: sum over the runs of present samples of max(run - 2m + 1, 0)."""
-    edges = np.flatnonzero(np.diff(np.r_[0, present.astype(np.int8), 0]))
-    runs = (edges[1::2] - edges[::2]).astype(np.int64)
+    starts, stops = runs_of(present)
+    runs = (stops - starts).astype(np.int64)
     return np.array([np.maximum(runs - 2 * m + 1, 0).sum() for m in np.asarray(ms)],
                     dtype=np.int64)
 

@@ -53,7 +53,7 @@ _EARLY = 0.3  # [periods] a stamp may run early of its sample (late: up to 1 - _
 _SLACK = 0.25  # [periods] beyond that, a stamp's own count overrules its steps
 _EDGE = 0.25  # [periods] of a whole step a change near either end may lack and count
 _DRIFT_BLOCK = 1024  # messages over which the stamps' mean offset (drift) is taken as constant
-_MEDIAN_BLOCK = 1 << 18  # rows per block of the running medians (bounds their memory)
+_LEVEL_BLOCK = 1 << 18  # rows per block of the running levels (bounds their memory)
 
 
 class SampleClock(eqx.Module):
@@ -245,13 +245,13 @@ def _check_order(t, dt, period, name, rows):
 
 def _levels(x, h, forward):
     """The `_LEVEL_RANK`-th smallest of x[j : j + h] (`forward`) or of x[j - h : j] for every
-    j, x extended by its edge values; in blocks of _MEDIAN_BLOCK rows."""
+    j, x extended by its edge values; in blocks of _LEVEL_BLOCK rows."""
     pad = np.concatenate([np.full(h, x[0]), x, np.full(h, x[-1])])
     windows = sliding_window_view(pad, h)  # windows[i] = pad[i : i + h] = x[i - h : i]
     shift = h if forward else 0
     out = np.empty(x.size)
-    for lo in range(0, x.size, _MEDIAN_BLOCK):
-        hi = min(lo + _MEDIAN_BLOCK, x.size)
+    for lo in range(0, x.size, _LEVEL_BLOCK):
+        hi = min(lo + _LEVEL_BLOCK, x.size)
         block = np.partition(windows[lo + shift:hi + shift], _LEVEL_RANK, axis=1)
         out[lo:hi] = block[:, _LEVEL_RANK]
     return out
@@ -287,7 +287,8 @@ def _steps(level) -> list[tuple[int, int]]:
     change = after - before
     size = np.where(near_end, np.floor(change + _EDGE) * (change > 0)
                     + np.ceil(change - _EDGE) * (change < 0), np.rint(change)).astype(np.int64)
-    single = np.abs(size) == 1
+    # one step each: a single dropout or repeat, or a long pause (not searched for two)
+    single = (np.abs(size) == 1) | (np.abs(size) > 2 * h)
     steps = list(zip(_place_single(level, lo[single], hi[single], before[single],
                                    size[single]).tolist(), size[single].tolist()))
     for k in np.flatnonzero(~single & (size != 0)).tolist():
@@ -297,8 +298,9 @@ def _steps(level) -> list[tuple[int, int]]:
 
 
 def _place_single(level, lo, hi, before, size):
-    """The row of each one-period step, all at once: `_place` for |size| = 1 on the rows
-    [lo, hi) of each, in blocks of about 2^22 numbers."""
+    """The row of each single step (of `size` periods: one, or a long pause), all at once, on
+    the rows [lo, hi) of each: the row that fits best (L1, an early stamp counting twice), in
+    blocks of about 2^22 numbers."""
     rows = np.empty(lo.size, np.int64)
     if not lo.size:
         return rows
@@ -323,17 +325,12 @@ _STEP_COST = 0.5  # [periods] of misfit a further step must remove to be placed
 
 
 def _place(seg, size) -> list[tuple[int, int]]:
-    """Where in `seg` (levels less the level before) a rise or fall of `size` periods falls,
-    as [(row in seg, step)], the steps adding up to `size`: one step at the row that fits best
-    (L1); for |size| >= 2 (a burst, or dropouts a few samples apart) the monotone whole-period
-    level path that fits best, each step after the first costing _STEP_COST (the message
-    between two single dropouts sits a whole period off either level). A long pause (|size|
-    beyond 2 _STEP_WINDOW) is one step."""
-    if abs(size) == 1 or abs(size) > 2 * _STEP_WINDOW:
-        stay = np.r_[0.0, np.cumsum(_misfit(seg))]
-        move = np.r_[0.0, np.cumsum(_misfit(seg - size))]
-        one = stay[1:-1] + (move[-1] - move[1:-1])  # the step at row p = 1 .. len(seg) - 1
-        return [(int(np.argmin(one)) + 1, size)]
+    """Where in `seg` (levels less the level before) a burst of `size` periods falls
+    (2 <= |size| <= 2 _STEP_WINDOW: a burst, or dropouts a few samples apart), as [(row in
+    seg, step)], the steps adding up to `size`: the monotone whole-period level path that
+    fits best (L1, an early stamp counting twice), each step after the first costing
+    _STEP_COST (the message between two single dropouts sits a whole period off either
+    level). Single steps are placed by `_place_single`."""
     # dynamic programming over (row, level), levels 0 .. |size| in the step's direction, in
     # plain floats: the segments are a few dozen rows and levels
     sign = 1 if size > 0 else -1

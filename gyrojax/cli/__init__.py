@@ -115,8 +115,9 @@ def main(argv=None) -> int:
         args.time_unit_source = "--time-unit" if args.time_unit else None  # or a header
         # fuse's default fills dropouts with masked samples, which the rate-table scores of
         # --truth cannot take: there they stop with an error naming the other choices
-        default = ("error" if args.gaps_default == "fill" and getattr(args, "truth", None)
-                   is not None else args.gaps_default)
+        default = args.gaps_choices[0]
+        if default == "fill" and getattr(args, "truth", None) is not None:
+            default = "error"
         args.time_unit, args.gaps = args.time_unit or "s", args.gaps or default
     if hasattr(args, "units"):
         args.units_source = "--units" if args.units is not None else None  # or a header

@@ -166,10 +166,10 @@ def _load_timed(path, rate, columns, args, say, truth=None) -> _Log:
 
 
 def _gap_choices(args) -> tuple:
-    """The --gaps choices of the command, less fill where --truth is given (fuse's scores)."""
-    choices = {"fill": ("fill", "longest", "error"), "error": ("error", "longest")}.get(
-        args.gaps_default, ("auto", "skip", "interpolate", "longest", "error"))
-    return tuple(c for c in choices if c != "fill" or getattr(args, "truth", None) is None)
+    """The --gaps choices of the command (`_timing_options`), less fill where --truth is
+    given (fuse's scores)."""
+    return tuple(c for c in args.gaps_choices
+                 if c != "fill" or getattr(args, "truth", None) is None)
 
 
 def _without_empty_fields(path, data, names, topic, args):

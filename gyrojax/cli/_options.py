@@ -72,7 +72,7 @@ def _timing_options(cmd, gaps=("auto", "skip", "interpolate", "longest", "error"
                      help="what samples missing from the timestamps' grid (dropouts) do: " +
                      "; ".join(f"{g}: {_GAP_HELP[g]}" + (" (default)" if i == 0 else "")
                                for i, g in enumerate(gaps)))
-    cmd.set_defaults(gaps_default=gaps[0])
+    cmd.set_defaults(gaps_choices=gaps)
 
 
 _UNITS_HELP = ("rate unit of the log: rad/s, mrad/s, urad/s, deg/s, mdeg/s, deg/min, deg/h, "
