@@ -15,6 +15,9 @@ sample is lost (periodic dropouts, 6% of it). Measured:
   ignores the stamps computes (the messages as if consecutive, the incumbents' way). Per
   method: the median and largest |ln(ADEV / reference ADEV)| over the taus, and the taus it
   keeps; the time against the plain kernel on the gap-free log.
+- Out of core: the messages as a `.npy` on disk, placed on the grid chunk by chunk
+  (`allan_variance(path, grid=clock.grid)`, `auto`), beside the out-of-core run of the
+  gap-free log, and its largest relative difference from the in-memory `auto`.
 
 Usage: python benchmarks/bench_dropouts.py [--samples N] [--plot PNG] [--record]
 """
@@ -22,6 +25,7 @@ Usage: python benchmarks/bench_dropouts.py [--samples N] [--plot PNG] [--record]
 import argparse
 import datetime
 import platform
+import tempfile
 import time
 from pathlib import Path
 
@@ -145,6 +149,22 @@ def main() -> int:
                                     ref_adev[at])
         rows.append(f"| {name} | {len(m)} of {len(ref_adev)} | {float(r.tau[-1]):.4g} | "
                     f"{med:.4f} | {worst:.4f} | {secs:.2f} | {secs / t_plain:.2f} |")
+    with tempfile.TemporaryDirectory() as tmp:
+        np.save(f"{tmp}/messages.npy", values)
+        np.save(f"{tmp}/gap_free.npy", x)
+        streamed, secs = timed(lambda: gj.allan_variance(f"{tmp}/messages.npy", fs, taus,
+                                                         grid=clock.grid))
+        _, secs_free = timed(lambda: gj.allan_variance(f"{tmp}/gap_free.npy", fs, taus))
+    in_memory = curves["auto"]
+    differ = float(np.max(np.abs(np.asarray(streamed.avar) / np.asarray(in_memory.avar) - 1)))
+    med, worst = median_max_log(np.asarray(streamed.adev), ref_adev)
+    rows += [f"| auto, out of core (grid=) | {len(streamed.m)} of {len(ref_adev)} | "
+             f"{float(streamed.tau[-1]):.4g} | {med:.4f} | {worst:.4f} | {secs:.2f} | "
+             f"{secs / t_plain:.2f} |",
+             f"| gap-free log, out of core | {len(ref_adev)} of {len(ref_adev)} | "
+             f"{taus[-1]:.4g} | 0 | 0 | {secs_free:.2f} | {secs_free / t_plain:.2f} |"]
+    lines.append(f"out of core against in memory (auto): largest relative AVAR difference "
+                 f"{differ:.1e}")
     table = ["| method | taus | longest tau [s] | median abs ln(ADEV/ref) | largest | time [s] | "
              "/ plain |", "|---|---|---|---|---|---|---|", *rows]
     lines += [f"plain kernel on the gap-free log: {t_plain:.2f} s", *table]

@@ -12,15 +12,13 @@ from ._allan_kernel import (
     padded_length,
     phase_rows,
     phase_rows_empty,
-    present_runs,
-    runs_of,
     second_difference_sums,
     subblock_sums,
-    windows_without_missing,
 )
 from ._allan_stream import streamed_sums
 from ._args import check_fs, first_nonfinite, real, whole
 from ._confidence import NOISE_TYPES, chi2_bounds, edf_overlapping, noise_alpha
+from ._dropouts import GAP_METHODS, Dropouts, check_ends, fill_short, plan, set_rows
 from ._precision import require_float64
 from ._tau_grid import cluster_sizes
 
@@ -215,6 +213,7 @@ def allan_variance(
     progress=None,
     present=None,
     gaps: str = "auto",
+    grid=None,
 ) -> AllanVariance:
     """Fully overlapping Allan variance of a rate log (Cho & Kwag 2021, eq. 4).
 
@@ -243,8 +242,13 @@ def allan_variance(
     - `gaps`: how a log with dropouts is analysed: `"skip"` (exact: the windows without a
       missing sample), `"interpolate"` (dropouts of at most MAX_INTERPOLATED samples filled
       by a straight line; biased by about 1.5 x the fraction filled at white noise) or
-      `"auto"` (skip where a tau keeps half of its windows, else interpolate); the function
-      `_with_dropouts` in this module says how far each is exact.
+      `"auto"` (skip where a tau keeps half of its windows, else interpolate);
+      `gyrojax._dropouts` says how far each is exact. Out of core, `present` may be an
+      `np.memmap` (read in chunks).
+    - `grid`: instead of `present`, for a log of messages as they came: each row's sample
+      index on the sensor's grid (`SampleClock.grid`; -1 for a row left out). The rows are
+      placed on the grid, the samples no row lands on missing; out of core too, where the
+      rows are placed chunk by chunk.
 
     **Returns:**
 
@@ -255,17 +259,20 @@ def allan_variance(
     confidence = _check_confidence(confidence)
     if gaps not in GAP_METHODS:
         raise ValueError(f"`gaps` must be one of {list(GAP_METHODS)}, got {gaps!r}")
+    if grid is not None and present is not None:
+        raise ValueError("give `present` (a log already on its grid) or `grid` (the rows' "
+                         "places on it), not both")
     if isinstance(rate, (str, os.PathLike)) or isinstance(rate, np.memmap):
-        if present is not None:
-            raise ValueError("`present` (a log with dropouts) is for a log in memory; the "
-                             "out-of-core path reads gap-free logs only")
-        def finish(*sums):
-            return _finish(*sums, noise, confidence)
+        def finish(*sums, **dropouts):
+            return _finish(*sums, noise, confidence, **dropouts)
 
-        return streamed_sums(rate, fs, taus, chunk_size, finish, columns, progress)
+        return streamed_sums(rate, fs, taus, chunk_size, finish, columns, progress, present,
+                             gaps, grid)
     if columns is not None or progress is not None:
         raise ValueError("`columns` and `progress` are for a .npy path or memmap read out of "
                          "core; index an in-memory array directly")
+    if grid is not None:
+        rate, present = _on_grid(rate, grid)
     if present is not None:
         return _with_dropouts(rate, fs, taus, present, gaps, noise, confidence)
     x, one_d = _as_rate_matrix(rate, "rate")
@@ -273,16 +280,6 @@ def allan_variance(
     ms = cluster_sizes(taus, n, fs)
     sums = _sums(x, exact_mean(subblock_sums(x), n), ms, n + 1 - 2 * ms)
     return _finish(sums, ms, n, fs, one_d, noise, confidence)
-
-
-GAP_METHODS = ("skip", "interpolate", "auto")
-# auto: a tau whose windows without a missing sample number fewer than this fraction of a
-# gap-free log's takes the interpolated estimate (one dropout in the middle of a log leaves
-# the longest taus 2 windows of their T / 2)
-_SKIP_KEEPS = 0.5
-# auto: dropouts longer than this many samples are never interpolated (a straight line through
-# a long pause is no estimate of the rate there)
-MAX_INTERPOLATED = 16
 
 
 def _sums(x, mean, ms, n_terms, free=None) -> np.ndarray:
@@ -297,36 +294,9 @@ def _sums(x, mean, ms, n_terms, free=None) -> np.ndarray:
     return sums
 
 
-def interpolate_dropouts(x: np.ndarray, present: np.ndarray, which=None) -> np.ndarray:
-    """(T, C) `x` with each run of missing samples (those of `which` only, where given)
-    replaced by the straight line between the present samples on either side."""
-    at = np.flatnonzero(present)
-    out = np.array(x, dtype=np.float64, copy=True)
-    gaps = np.flatnonzero(~present if which is None else which)
-    for j in range(out.shape[1]):
-        out[gaps, j] = np.interp(gaps, at, out[at, j])
-    return out
-
-
 def _with_dropouts(rate, fs, taus, present, gaps, noise, confidence) -> AllanVariance:
-    """The Allan variance of a log on a grid with missing samples.
-
-    - `"skip"`: exact and unbiased: only the second differences whose 2m samples are all
-      present are summed, and each tau's EDF is that of a gap-free log with as many windows
-      (conservative where the windows fall in separate runs, which are less correlated). A
-      tau left without a window is left out.
-    - `"interpolate"`: each dropout of at most MAX_INTERPOLATED samples filled by the
-      straight line between its neighbours, then every window used that holds no longer
-      one. The bias grows with
-      the fraction p of samples filled; for white rate noise it is -1.5 p of the AVAR at
-      m = 1 (a filled sample, the mean of its neighbours, takes 3/4 of the variance from
-      the two differences it enters) and +1.5 p at long taus (its neighbours carry its
-      weight: variance 4.5 for 3 inside a cluster); the correlated terms, which a straight
-      line follows, less (`benchmarks/bench_dropouts.py` measures it). The EDF is a
-      gap-free log's.
-    - `"auto"`: each tau skips where it keeps at least half of a gap-free log's windows, and
-      interpolates where it would keep fewer: periodic dropouts, or one near the middle,
-      leave the long taus almost no window."""
+    """The Allan variance of a log on a grid with missing samples; `gyrojax._dropouts` says
+    what each of `gaps` does and how far it is exact."""
     present = np.asarray(present)
     n = np.shape(rate)[0] if np.ndim(rate) else 0
     if present.dtype != bool or present.shape != (n,):
@@ -335,57 +305,58 @@ def _with_dropouts(rate, fs, taus, present, gaps, noise, confidence) -> AllanVar
     # the missing samples' values are ignored: zeros, so that a NaN there is no error
     x, one_d = _as_rate_matrix(np.where(present.reshape((n,) + (1,) * (np.ndim(rate) - 1)),
                                         rate, 0), "rate")
-    n_missing = int(n - present.sum())
-    if n_missing == 0:
+    drops = Dropouts.from_present(present)
+    if drops.missing.size == 0:
         return allan_variance(x[:, 0] if one_d else x, fs, taus, confidence=confidence,
                               noise=noise)
-    if not present[0] or not present[-1]:
-        raise ValueError("`present` must be True at the first and last sample (a log starts "
-                         "and ends with a message)")
+    check_ends(drops)
     ms = cluster_sizes(taus, n, fs)
-    full = n + 1 - 2 * ms
-    kept = windows_without_missing(present, ms)
-    # the filled log: its short dropouts interpolated; the longer ones stay missing, their
-    # windows skipped
-    fillable = _short_dropouts(present)
-    after_fill = present | fillable
-    kept_filled = windows_without_missing(after_fill, ms)
-    use_fill = (np.zeros(ms.size, bool) if gaps == "skip" or not fillable.any() else
-                np.ones(ms.size, bool) if gaps == "interpolate" else
-                (kept < _SKIP_KEEPS * full) & (kept_filled > kept))
-    n_terms = np.where(use_fill, kept_filled, kept)
-    keep = n_terms > 0
-    if not np.any(keep):
-        raise ValueError(f"every window of every tau holds a missing sample ({n_missing:,} "
-                         "of the log's samples are missing, in dropouts too long to "
-                         "interpolate): analyse a stretch without them")
+    chosen = plan(drops, ms, gaps)
     sums = np.zeros((ms.size, x.shape[1]))
-    skip, fill = keep & ~use_fill, keep & use_fill
-    if np.any(skip):
-        mean = exact_mean(subblock_sums(x[present]), int(present.sum()))
-        x = np.where(present[:, None], x, mean)  # a missing sample adds nothing to the phase
-        sums[skip] = _sums(x, mean, ms[skip], full[skip],
-                           present_runs(present, padded_length(n)))
-    if np.any(fill):
-        filled = interpolate_dropouts(x, present, fillable)
-        mean = exact_mean(subblock_sums(filled[after_fill]), int(after_fill.sum()))
-        filled = np.where(after_fill[:, None], filled, mean)
-        sums[fill] = _sums(filled, mean, ms[fill], full[fill],
-                           None if after_fill.all() else present_runs(after_fill,
-                                                                      padded_length(n)))
-    return _finish(sums[keep], ms[keep], n, fs, one_d, noise, confidence, n_terms[keep],
-                   use_fill[keep], n_missing)
+    for fill in (False, True):
+        which = chosen.keep & (chosen.use_fill == fill)
+        if np.any(which):
+            sums[which] = _sums_with_dropouts(x, drops, fill, ms[which])
+    keep = chosen.keep
+    return _finish(sums[keep], ms[keep], n, fs, one_d, noise, confidence,
+                   chosen.n_terms[keep], chosen.use_fill[keep], drops.missing.size)
 
 
-def _short_dropouts(present: np.ndarray) -> np.ndarray:
-    """(T,) bool: the missing samples in dropouts of at most MAX_INTERPOLATED samples."""
-    starts, stops = runs_of(~present)
-    short = stops - starts <= MAX_INTERPOLATED
-    lengths = stops[short] - starts[short]
-    at = np.repeat(starts[short] - np.cumsum(np.r_[0, lengths[:-1]]), lengths)
-    out = np.zeros(present.size, bool)
-    out[at + np.arange(lengths.sum())] = True
-    return out
+def _on_grid(rate, grid) -> tuple[np.ndarray, np.ndarray]:
+    """The rows of `rate` placed on their `grid` samples (NaN where none), and `present`."""
+    grid = np.asarray(grid)
+    n = np.shape(rate)[0] if np.ndim(rate) else 0
+    kept = grid >= 0 if grid.shape == (n,) and grid.dtype.kind in "iu" else None
+    if kept is None or not kept.any() or np.any(np.diff(grid[kept]) <= 0):
+        raise ValueError(f"`grid` must be the (T,) integer grid index of each of the {n} rows "
+                         "(-1 for one left out), increasing over the rows it places "
+                         "(`SampleClock.grid`)")
+    rate = np.asarray(rate, dtype=np.float64)
+    rows = np.flatnonzero(kept)
+    where = first_nonfinite(rate[rows].reshape(rows.size, -1))
+    if where is not None:
+        raise ValueError(f"`rate` contains NaN or inf at row {rows[where[0]]}, column "
+                         f"{where[1]}; remove or interpolate the gap first")
+    at = grid[kept]
+    placed = np.full((int(at[-1]) + 1,) + rate.shape[1:], np.nan)
+    placed[at] = rate[kept]
+    present = np.zeros(placed.shape[0], bool)
+    present[at] = True
+    return placed, present
+
+
+def _sums_with_dropouts(x, drops: Dropouts, fill: bool, ms) -> np.ndarray:
+    """S(m) over the windows without a missing sample, the short dropouts first filled where
+    `fill`; `x` is zero at the missing samples. The out-of-core path makes the same phase."""
+    n = x.shape[0]
+    x = x.copy()
+    if fill:
+        fill_short(x, 0, *drops.short_runs())
+    gone = drops.after_fill() if fill else drops
+    mean = exact_mean(subblock_sums(x), n - gone.missing.size)
+    set_rows(x, 0, gone.missing, mean)  # a missing sample adds nothing to the phase
+    free = gone.free(0, padded_length(n)) if gone.missing.size else None
+    return _sums(x, mean, ms, n + 1 - 2 * ms, free)
 
 
 class AllanCovariance(eqx.Module):

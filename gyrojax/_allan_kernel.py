@@ -130,35 +130,6 @@ def phase_rows(rate: np.ndarray, mean: np.ndarray, pad: int, out=None) -> np.nda
     return theta
 
 
-def present_runs(present: np.ndarray, length: int) -> np.ndarray:
-    """free[k]: how many samples from k on are present before the next missing one, for the
-    (T,) `present` mask, as a (length,) buffer (zero past T) for `second_difference_sums`.
-    A window k of cluster size m holds no missing sample exactly where free[k] >= 2 m."""
-    n = present.size
-    dtype = np.int32 if length < 2**31 else np.int64
-    at = np.arange(n, dtype=dtype)
-    next_missing = np.where(present, dtype(n), at)
-    next_missing = np.minimum.accumulate(next_missing[::-1])[::-1]
-    free = np.zeros(length, dtype)
-    free[:n] = next_missing - at
-    return free
-
-
-def runs_of(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(starts, stops) of the runs of True in a (T,) bool mask, stops exclusive."""
-    edges = np.flatnonzero(np.diff(np.r_[0, mask.astype(np.int8), 0]))
-    return edges[::2], edges[1::2]
-
-
-def windows_without_missing(present: np.ndarray, ms: np.ndarray) -> np.ndarray:
-    """For each cluster size m, the windows of 2m samples (k = 0 .. T - 2m) that hold no
-    missing sample: sum over the runs of present samples of max(run - 2m + 1, 0)."""
-    starts, stops = runs_of(present)
-    runs = (stops - starts).astype(np.int64)
-    return np.array([np.maximum(runs - 2 * m + 1, 0).sum() for m in np.asarray(ms)],
-                    dtype=np.int64)
-
-
 def _run_threads(fn, ranges):
     if len(ranges) == 1:
         return [fn(*ranges[0])]
@@ -223,7 +194,7 @@ def second_difference_sums(
     (C, T') phase buffer padded with at least CHUNK zeros (`phase_rows`).
 
     `n_terms[i]` is the number of valid k for `ms[i]`; it may be smaller than the buffer allows
-    (the out-of-core path uses windows of a longer log). `free` ((T',) from `present_runs`)
+    (the out-of-core path uses windows of a longer log). `free` ((T',) from `Dropouts.free`)
     restricts the sums to the windows without a missing sample.
     """
     order = np.argsort(ms, kind="stable")

@@ -4,6 +4,13 @@ Pass 1 reads the log for its mean (and rejects NaN/inf, naming the row and colum
 writes the mean-removed phase theta to a temporary file. Then, window by window, the cluster
 sizes with 2m <= chunk are evaluated by the in-memory kernel on one phase window, and the larger
 ones from their three shifted windows. Peak memory is a few chunks, whatever the log length.
+
+A log with dropouts (`present`) keeps only the sorted indices of its missing samples in
+memory (8 bytes each); each window's mask of second differences without one comes from them
+(`Dropouts.free`), for the small and the large clusters alike. Filled dropouts read each
+chunk with the MAX_INTERPOLATED + 1 samples on either side, so a dropout across a chunk edge
+gets the same line as in memory. `gaps="auto"` runs the passes once for the taus that skip
+and once for those that interpolate.
 """
 
 import os
@@ -22,6 +29,15 @@ from ._allan_kernel import (
     subblock_sums,
 )
 from ._args import first_nonfinite
+from ._dropouts import (
+    MAX_INTERPOLATED,
+    Dropouts,
+    check_ends,
+    fill_short,
+    plan,
+    run_indices,
+    set_rows,
+)
 from ._io import check_orientation
 from ._tau_grid import cluster_sizes
 
@@ -76,6 +92,9 @@ class _NpyFile:
             block = block[:, self._cols]
         return block.astype(np.float64)
 
+    def row_of(self, index: int) -> int:
+        return index
+
     def close(self):
         self._file.close()
 
@@ -98,8 +117,52 @@ class _MemmapSource:
             block = block[:, self._cols]
         return np.array(block, dtype=np.float64)
 
+    def row_of(self, index: int) -> int:
+        return index
+
     def close(self):
         pass
+
+
+class _OnGrid:
+    """A source's rows placed on the sensor's sample grid: grid sample g holds the row whose
+    `grid` index (`SampleClock.grid`) is g, and NaN where no row is (a dropout, which
+    `dropouts` lists). Rows at -1 (repeated or out-of-order messages) are left out."""
+
+    def __init__(self, source, grid):
+        grid = np.asarray(grid)
+        self._source, self.path, self.one_d = source, source.path, source.one_d
+        self.n_cols = source.n_cols
+        if grid.shape != (source.n_rows,) or grid.dtype.kind not in "iu":
+            raise ValueError(f"`grid` must be the (T,) integer grid index of each of the "
+                             f"{source.n_rows} rows, got {grid.dtype} {grid.shape}")
+        self._rows = np.flatnonzero(grid >= 0)
+        self._at = grid[self._rows].astype(np.int64)
+        if not self._at.size or np.any(np.diff(self._at) <= 0):
+            raise ValueError("`grid` must place at least one row, and its rows (those not -1) "
+                             "on increasing grid samples (`SampleClock.grid`)")
+        self.n_rows = int(self._at[-1]) + 1
+
+    def dropouts(self) -> Dropouts:
+        """The grid samples no row lands on."""
+        before = np.r_[-1, self._at]
+        gap = np.diff(before) - 1
+        return Dropouts(self.n_rows, run_indices(before[:-1][gap > 0] + 1, gap[gap > 0]))
+
+    def read(self, lo: int, hi: int) -> np.ndarray:
+        i0, i1 = np.searchsorted(self._at, [lo, hi])
+        out = np.full((hi - lo, self.n_cols), np.nan)
+        if i1 > i0:
+            r0, r1 = int(self._rows[i0]), int(self._rows[i1 - 1]) + 1
+            out[self._at[i0:i1] - lo] = self._source.read(r0, r1)[self._rows[i0:i1] - r0]
+        return out
+
+    def row_of(self, index: int) -> int:
+        """The source row at grid sample `index`."""
+        return int(self._rows[np.searchsorted(self._at, index)])
+
+    def close(self):
+        self._source.close()
 
 
 class _PhaseFile:
@@ -157,80 +220,162 @@ def _column_indices(columns, width: int, path) -> list[int]:
     return [int(c) % width for c in cols]
 
 
+def read_column(path, column: int, block: int = DEFAULT_CHUNK) -> np.ndarray:
+    """One column of a .npy log as float64, read in blocks (the others never in memory)."""
+    source = _NpyFile(path, column)
+    try:
+        out = np.empty(source.n_rows)
+        for lo in range(0, source.n_rows, block):
+            hi = min(lo + block, source.n_rows)
+            out[lo:hi] = source.read(lo, hi)[:, 0]
+        return out
+    finally:
+        source.close()
+
+
 def _open(rate, columns):
     if isinstance(rate, np.memmap):
         return _MemmapSource(rate, columns)
     return _NpyFile(rate, columns)
 
 
-def streamed_sums(rate, fs, taus, chunk_size, finish, columns=None, progress=None):
+def streamed_sums(rate, fs, taus, chunk_size, finish, columns=None, progress=None,
+                  present=None, gaps="auto", grid=None):
     """Out-of-core counterpart of the in-memory path of `allan_variance`, on `columns` of
-    the log (all by default); `progress(fraction)` is called after every chunk of the three
-    passes."""
+    the log (all by default), with the grid samples `present` marks (a (T,) bool array or
+    memmap), or the rows placed on the `grid`, where given; `progress(fraction)` is called
+    after every chunk of the passes."""
     block = DEFAULT_CHUNK if chunk_size is None else check_chunk_size(chunk_size)
     source = _open(rate, columns)
-    phase = None
     try:
-        n, c = source.n_rows, source.n_cols
-        if n == 0:
+        if source.n_rows == 0:
             raise ValueError(f"rate log {source.path!r} is empty")
+        if grid is not None:
+            source = _OnGrid(source, grid)
+        n = source.n_rows
         ms = cluster_sizes(taus, n, fs)
-        n_terms = n + 1 - 2 * ms
-        total = 2 * n + int(n_terms.max())  # samples the three passes walk
+        drops = (source.dropouts() if grid is not None else
+                 None if present is None else _read_present(present, n, block))
+        if drops is None or drops.missing.size == 0:
+            return finish(_streamed(source, ms, block, progress), ms, n, fs, source.one_d)
+        check_ends(drops)
+        chosen = plan(drops, ms, gaps)
+        sums = np.zeros((ms.size, source.n_cols))
+        variants = [fill for fill in (False, True)
+                    if np.any(chosen.keep & (chosen.use_fill == fill))]
+        for i, fill in enumerate(variants):
+            which = chosen.keep & (chosen.use_fill == fill)
+            part = None if progress is None else (
+                lambda f, i=i: progress((i + f) / len(variants)))
+            sums[which] = _streamed(source, ms[which], block, part, drops, fill)
+        keep = chosen.keep
+        return finish(sums[keep], ms[keep], n, fs, source.one_d, n_terms=chosen.n_terms[keep],
+                      filled=chosen.use_fill[keep], n_missing=drops.missing.size)
+    finally:
+        source.close()
 
-        def done(samples):
-            if progress is not None:
-                progress(min(samples / total, 1.0))
 
-        # Pass 1: the mean (the same sub-block sums as the in-memory path).
-        block_sums = []
-        for lo in range(0, n, block):
-            x = source.read(lo, min(lo + block, n))
-            where = first_nonfinite(x, lo)
+def _read_present(present, n: int, block: int) -> Dropouts:
+    """The missing samples of a (T,) bool `present` (an array or memmap, read in blocks)."""
+    if not isinstance(present, np.ndarray):  # a memmap is one
+        present = np.asarray(present)
+    if present.dtype.kind != "b" or present.shape != (n,):
+        raise ValueError(f"`present` must be a (T,) bool mask of the rate's {n} samples, got "
+                         f"{present.dtype} {present.shape}")
+    missing = [lo + np.flatnonzero(~np.asarray(present[lo : lo + block]))
+               for lo in range(0, n, block)]
+    return Dropouts(n, np.concatenate(missing).astype(np.int64))
+
+
+def _streamed(source, ms, block, progress, drops=None, fill=False) -> np.ndarray:
+    """S(m) of every channel, in three passes over `source`. With `drops`, over the windows
+    without a missing sample, the short dropouts filled first where `fill` (as
+    `_allan._sums_with_dropouts` does in memory, to the same phase)."""
+    n, c = source.n_rows, source.n_cols
+    n_terms = n + 1 - 2 * ms
+    total = 2 * n + int(n_terms.max())  # samples the three passes walk
+    gone = None if drops is None else drops.after_fill() if fill else drops
+    short = drops.short_runs() if fill else None
+    margin = MAX_INTERPOLATED + 1 if fill else 0  # a filled dropout's neighbours
+
+    def done(samples):
+        if progress is not None:
+            progress(min(samples / total, 1.0))
+
+    def grid_rows(lo, hi, gone_value=None):
+        """Rows lo..hi of the log as analysed: the short dropouts filled (`fill`), the
+        missing samples `gone_value`, or 0 and checked for NaN in pass 1 (None)."""
+        a, b = max(lo - margin, 0), min(hi + margin, n)
+        x = source.read(a, b)
+        if drops is not None:
+            set_rows(x, a, drops.missing, 0.0)  # their values are ignored (NaN allowed)
+        if gone_value is None:
+            where = first_nonfinite(x, a)
             if where is not None:
+                row = source.row_of(where[0])
                 raise ValueError(
-                    f"rate log {source.path!r} contains NaN or inf at data row {where[0] + 1} "
-                    f"(index {where[0]}), column index {where[1]}"
-                )
-            block_sums.append(subblock_sums(x))
-            done(lo + x.shape[0])
-        mean = exact_mean(np.concatenate(block_sums), n)
+                    f"rate log {source.path!r} contains NaN or inf at data row "
+                    f"{row + 1} (index {row}), column index {where[1]}")
+        if fill:
+            fill_short(x, a, *short)
+        x = x[lo - a : hi - a]
+        if gone is not None and gone_value is not None:
+            set_rows(x, lo, gone.missing, gone_value)
+        return x
 
-        # Pass 2: the mean-removed phase, to disk, the numbers `phase_rows` makes.
-        phase = _PhaseFile(c)
+    # Pass 1: the mean (the same sub-block sums as the in-memory path).
+    block_sums = []
+    for lo in range(0, n, block):
+        x = grid_rows(lo, min(lo + block, n))
+        block_sums.append(subblock_sums(x))
+        done(lo + x.shape[0])
+    mean = exact_mean(np.concatenate(block_sums), n - (0 if gone is None else gone.missing.size))
+
+    # Pass 2: the mean-removed phase, to disk, the numbers `phase_rows` makes.
+    phase = _PhaseFile(c)
+    try:
         phase.append(np.zeros((1, c)))
         carry = np.zeros(c)
         for lo in range(0, n, block):
-            x = source.read(lo, min(lo + block, n))
+            x = grid_rows(lo, min(lo + block, n), mean)
             theta = np.empty_like(x)
             local_phase(x, mean, theta)
             carry = add_carries(theta, carry)
             phase.append(theta)
             done(n + lo + x.shape[0])
-
-        small = 2 * ms <= block
-        sums = np.zeros((ms.size, c))
-        window = block + 2 * int(ms[small].max(initial=0)) + CHUNK
-        rows = phase_rows_empty(c, window)  # the kernel reads the window channel-major
-        for k0 in range(0, int(n_terms.max()), block):
-            local = np.clip(n_terms - k0, 0, block)
-            theta = phase.read(k0, window)
-            if np.any(small & (local > 0)):
-                np.copyto(rows, theta.T)
-                sums[small] += second_difference_sums(rows, ms[small], local[small])
-            # the larger clusters from their two shifted windows and this block's start
-            for i in np.flatnonzero(~small & (local > 0)):
-                m, length = int(ms[i]), int(local[i])
-                d = phase.read(k0 + m, length)
-                d *= -2.0
-                d += phase.read(k0 + 2 * m, length)
-                d += theta[:length]
-                # BLAS: a reduction over the long axis of a (length, C) array adds C numbers
-                # at a time, 2x slower
-                sums[i] += np.diagonal(d.T @ d)
-            done(2 * n + k0 + block)
-        return finish(sums, ms, n, fs, source.one_d)
+        return _phase_sums(phase, ms, n_terms, block, gone,
+                           lambda k0: done(2 * n + k0 + block))
     finally:
-        source.close()
-        if phase is not None:
-            phase.close()
+        phase.close()
+
+
+def _phase_sums(phase, ms, n_terms, block, gone, done) -> np.ndarray:
+    """S(m) from the phase file, window by window: the cluster sizes with 2m <= block by the
+    in-memory kernel on one phase window, the larger ones from their three shifted windows;
+    only the windows without a sample of `gone` where given."""
+    small = 2 * ms <= block
+    sums = np.zeros((ms.size, phase.n_cols))
+    window = block + 2 * int(ms[small].max(initial=0)) + CHUNK
+    rows = phase_rows_empty(phase.n_cols, window)  # the kernel reads the window channel-major
+    masked = gone is not None and gone.missing.size > 0
+    for k0 in range(0, int(n_terms.max()), block):
+        local = np.clip(n_terms - k0, 0, block)
+        theta = phase.read(k0, window)
+        free = gone.free(k0, window) if masked else None
+        if np.any(small & (local > 0)):
+            np.copyto(rows, theta.T)
+            sums[small] += second_difference_sums(rows, ms[small], local[small], free=free)
+        # the larger clusters from their two shifted windows and this block's start
+        for i in np.flatnonzero(~small & (local > 0)):
+            m, length = int(ms[i]), int(local[i])
+            d = phase.read(k0 + m, length)
+            d *= -2.0
+            d += phase.read(k0 + 2 * m, length)
+            d += theta[:length]
+            if masked:
+                d[free[:length] < 2 * m] = 0.0
+            # BLAS: a reduction over the long axis of a (length, C) array adds C numbers
+            # at a time, 2x slower
+            sums[i] += np.diagonal(d.T @ d)
+        done(k0)
+    return sums

@@ -73,3 +73,21 @@ def brute_force_avar_with_dropouts(rate: np.ndarray, present: np.ndarray, fs: fl
             total += d * d
             used += 1
     return (total / (2.0 * used) if used else float("nan")), used
+
+
+def interpolate_dropouts(x: np.ndarray, present: np.ndarray, which=None) -> np.ndarray:
+    """(T, C) `x` with each run of missing samples (those of `which` only, where given)
+    replaced by the straight line between the present samples on either side (np.interp)."""
+    at = np.flatnonzero(present)
+    out = np.array(x, dtype=np.float64, copy=True)
+    gaps = np.flatnonzero(~present if which is None else which)
+    for j in range(out.shape[1]):
+        out[gaps, j] = np.interp(gaps, at, out[at, j])
+    return out
+
+
+def clean_windows(present: np.ndarray, ms) -> np.ndarray:
+    """For each m, the windows k = 0 .. T - 2m whose 2m samples are all present, counted
+    window by window (from the running count of missing samples)."""
+    missing = np.r_[0, np.cumsum(~present)]
+    return np.array([np.sum(missing[2 * m:] - missing[: -2 * m] == 0) for m in ms])

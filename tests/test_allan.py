@@ -9,7 +9,12 @@ import allantools
 import jax
 import numpy as np
 import pytest
-from helpers import brute_force_avar, brute_force_avar_with_dropouts
+from helpers import (
+    brute_force_avar,
+    brute_force_avar_with_dropouts,
+    clean_windows,
+    interpolate_dropouts,
+)
 from scipy import stats
 
 import gyrojax as gj
@@ -372,7 +377,7 @@ def test_dropouts_interpolated_and_auto(rng):
     n = 4000
     x = rng.standard_normal(n) + 3.0
     present = _dropouts(n, rng)
-    filled = gj._allan.interpolate_dropouts(x[:, None], present)[:, 0]
+    filled = interpolate_dropouts(x[:, None], present)[:, 0]
     at = np.flatnonzero(~present)
     np.testing.assert_allclose(filled[at], 0.5 * (x[at - 1] + x[at + 1]))
     interp = gj.allan_variance(x, 10.0, present=present, gaps="interpolate")
@@ -382,7 +387,7 @@ def test_dropouts_interpolated_and_auto(rng):
     auto = gj.allan_variance(x, 10.0, present=present)
     skip = gj.allan_variance(x, 10.0, present=present, gaps="skip")
     m = np.asarray(auto.m)
-    kept = gj._allan_kernel.windows_without_missing(present, m)
+    kept = clean_windows(present, m)
     use_fill = kept < 0.5 * (n + 1 - 2 * m)
     assert use_fill.any() and not use_fill.all()
     assert np.array_equal(np.asarray(auto.filled), use_fill)
@@ -397,6 +402,85 @@ def test_dropouts_interpolated_and_auto(rng):
                                         taus=np.asarray(whole.tau))
     assert len(taus) >= len(whole.tau) - 1  # it leaves out the one-term tau
     np.testing.assert_allclose(np.asarray(whole.adev)[:len(adev)], adev, rtol=1e-9)
+
+
+def test_dropouts_out_of_core_equal_in_memory(tmp_path, rng):
+    """A log with dropouts read out of core gives the in-memory result (rtol 1e-12: the same
+    phase, summed in other groups) for skip, interpolate and auto, with dropouts across chunk
+    edges (a short one, to be filled from both chunks, and a long one), periodic dropouts,
+    NaN at the missing samples, cluster sizes above the chunk (their own masked path), and
+    `present` as an array or a memmap."""
+    n, chunk = 1 << 18, 1 << 16
+    x = 0.02 * rng.standard_normal((n, 2)) + 1e-4 * np.cumsum(rng.standard_normal((n, 2)),
+                                                              axis=0) + 0.5
+    present = _dropouts(n, rng, burst_at=(chunk - 2, 3 * chunk - 4), single=40)
+    present[2 * chunk - 20 : 2 * chunk + 20] = False  # 40: skipped, never filled
+    present[200_000:210_000:17] = False  # one sample in 17
+    path = tmp_path / "log.npy"
+    np.save(path, np.where(present[:, None], x, np.nan))
+    np.save(tmp_path / "present.npy", present)
+    mask = np.load(tmp_path / "present.npy", mmap_mode="r")
+    for gaps in ("skip", "interpolate", "auto"):
+        want = gj.allan_variance(x, 100.0, present=present, gaps=gaps)
+        for given in (present, mask):
+            seen = []
+            got = gj.allan_variance(str(path), 100.0, chunk_size=chunk, present=given,
+                                    gaps=gaps, progress=seen.append)
+            np.testing.assert_array_equal(got.m, want.m)
+            np.testing.assert_array_equal(got.filled, want.filled)
+            np.testing.assert_array_equal(got.edf, want.edf)
+            np.testing.assert_allclose(got.avar, want.avar, rtol=1e-12)
+            assert got.n_missing == want.n_missing == int((~present).sum())
+            assert np.all(np.diff(seen) >= 0) and seen[-1] == 1.0
+    assert np.asarray(want.filled).any() and not np.asarray(want.filled).all()
+    assert np.max(np.asarray(want.m)) > chunk // 2  # the large-cluster path was taken
+    one = gj.allan_variance(str(path), 100.0, chunk_size=chunk, present=present, columns=1)
+    np.testing.assert_allclose(one.avar, gj.allan_variance(x[:, 1], 100.0,
+                                                           present=present).avar, rtol=1e-12)
+    with pytest.raises(ValueError, match=r"`present` must be a \(T,\) bool mask of the rate's "
+                                         r"262144 samples, got float64 \(262144,\)"):
+        gj.allan_variance(str(path), 100.0, present=present.astype(float))
+    nan_row = x.copy()
+    nan_row[5000, 1] = np.nan  # a present sample
+    np.save(path, nan_row)
+    with pytest.raises(ValueError, match=r"NaN or inf at data row 5001 \(index 5000\), column "
+                                         r"index 1"):
+        gj.allan_variance(str(path), 100.0, chunk_size=chunk, present=present, gaps="auto")
+
+
+def test_rows_placed_on_their_grid(tmp_path, rng):
+    """`grid=` (each row's sample index, -1 for a repeated message) places the rows, in
+    memory and out of core, as `present=` on the placed log does; a NaN is named by its row
+    in the file, not its place on the grid."""
+    n, chunk = 300_000, 1 << 16
+    present = _dropouts(n, rng, burst_at=(chunk - 3, 150_000), single=30)
+    placed = np.where(present[:, None], rng.standard_normal((n, 2)), np.nan)
+    grid = np.flatnonzero(present)
+    repeat = np.sort(rng.choice(np.arange(10, grid.size - 10), 20, replace=False))
+    rows = np.insert(placed[grid], repeat + 1, 7.0, axis=0)  # a repeated message after each
+    grid = np.insert(grid, repeat + 1, -1)
+    path = tmp_path / "rows.npy"
+    np.save(path, rows)
+    want = gj.allan_variance(placed, 200.0, present=present)
+    for got in (gj.allan_variance(rows, 200.0, grid=grid),
+                gj.allan_variance(str(path), 200.0, grid=grid, chunk_size=chunk)):
+        np.testing.assert_array_equal(got.filled, want.filled)
+        np.testing.assert_allclose(got.avar, want.avar, rtol=1e-12)
+        assert got.n_missing == want.n_missing and got.n_samples == n
+    rows[200_000, 0] = np.inf
+    np.save(path, rows)
+    for source, match in ((rows, r"row 200000, column 0"),
+                          (str(path), r"data row 200001 \(index 200000\), column index 0")):
+        with pytest.raises(ValueError, match=match):
+            gj.allan_variance(source, 200.0, grid=grid, chunk_size=None if source is rows
+                              else chunk)
+    for bad in (grid[:-1], grid[::-1], grid.astype(float)):
+        with pytest.raises(ValueError, match=r"`grid` must be the \(T,\) integer grid index"):
+            gj.allan_variance(rows, 200.0, grid=bad)
+    with pytest.raises(ValueError, match=r"`grid` must .*increasing"):
+        gj.allan_variance(str(path), 200.0, grid=grid[::-1])
+    with pytest.raises(ValueError, match="not both"):
+        gj.allan_variance(rows, 200.0, grid=grid, present=present)
 
 
 @pytest.mark.parametrize(("kwargs", "match"), [
@@ -447,7 +531,7 @@ def test_long_dropouts_are_skipped_while_short_ones_are_interpolated(rng):
     r = gj.allan_variance(x, 10.0, present=present, gaps="interpolate")
     after_fill = np.ones(n, bool)
     after_fill[1000:1040] = False  # only the long dropout stays missing
-    filled = gj._allan.interpolate_dropouts(x[:, None], present, ~present & after_fill)[:, 0]
+    filled = interpolate_dropouts(x[:, None], present, ~present & after_fill)[:, 0]
     want = gj.allan_variance(np.where(after_fill, filled, 0.0), 10.0, present=after_fill,
                              gaps="skip")
     np.testing.assert_allclose(np.asarray(r.avar), np.asarray(want.avar), rtol=1e-12)

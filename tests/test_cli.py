@@ -515,6 +515,60 @@ def test_allan_on_npy_and_out_of_core(tmp_path, capsys):
     assert res.returncode == 2 and "--chunk-size" in res.stderr and "Traceback" not in res.stderr
 
 
+def test_host_stamped_npy_log_out_of_core_equals_in_memory(tmp_path, capsys, monkeypatch):
+    """--time on a .npy read out of core: the time column alone is read for the grid, the
+    channels are placed on it as they stream, and the JSON is the in-memory run's (jittered
+    stamps, short and long dropouts across chunk edges, a repeated message); --gaps longest
+    and error as in memory."""
+    rng = np.random.default_rng(12)
+    n, chunk = 200_000, 65536
+    present = np.ones(n, bool)
+    for lo, length in ((chunk - 2, 4), (2 * chunk - 30, 60), (150_000, 1)):
+        present[lo : lo + length] = False
+    grid = np.flatnonzero(present)
+    t = 1.7e9 + (grid + rng.uniform(0.0, 0.4, grid.size)) / 100.0
+    rows = np.column_stack([t, rng.standard_normal((grid.size, 2))])
+    rows = np.insert(rows, 90_000, rows[89_999], axis=0)  # a repeated message
+    path = tmp_path / "log.npy"
+    np.save(path, rows)
+    for gaps in ("auto", "longest"):
+        docs = []
+        for extra in ((), ("--chunk-size", str(chunk))):
+            out = tmp_path / f"{gaps}{len(extra)}.json"
+            res = run_here(capsys, "allan", path, "--time", "col0", "--gaps", gaps, "--json",
+                           out, *extra)
+            assert res.returncode == 0, res.stderr
+            docs.append(json.loads(out.read_text()))
+        assert "out of core" in res.stderr
+        ram, ooc = docs
+        assert ooc["channels"] == ram["channels"] == ["col1", "col2"]
+        for key in ("n_samples", "interpolated", "missing_samples", "tau"):
+            assert ooc.get(key) == ram.get(key), key
+        for key in ("missing_samples", "rows_used", "repeated_rows", "gaps", "grid_samples"):
+            assert ooc["clock"][key] == ram["clock"][key], key
+        np.testing.assert_allclose(ooc["avar"], ram["avar"], rtol=1e-12)
+    assert ram["clock"]["rows_used"] == [0, chunk - 2] and ram["n_samples"] == chunk - 2
+    auto = json.loads((tmp_path / "auto2.json").read_text())
+    assert auto["n_samples"] == n and auto["clock"]["missing_samples"] == 65
+    assert auto["clock"]["repeated_rows"] == [90_000] and auto["missing_samples"] == 65
+    res = run_here(capsys, "allan", path, "--time", "col0", "--gaps", "error", "--chunk-size",
+                   str(chunk), "--json", tmp_path / "e.json")
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert "65 sample(s) of the timestamps' grid are missing" in res.stderr
+    assert not (tmp_path / "e.json").exists()
+    # a grid that would not fit in memory stops before it is built
+    from gyrojax.cli import _logs
+
+    monkeypatch.setattr(_logs, "_available_memory", lambda: 10 * 2**20)
+    res = run_here(capsys, "allan", path, "--time", "col0", "--chunk-size", str(chunk),
+                   "--json", tmp_path / "m.json")
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert ("the sample grid of its 199,936 timestamps needs about 0.0261 GiB of memory (140 "
+            "bytes a row), and 0.00977 GiB are available: analyse it in parts of at most 74,898 "
+            "rows" in res.stderr)
+    assert not (tmp_path / "m.json").exists()
+
+
 def test_large_npy_logs_are_read_out_of_core(tmp_path, monkeypatch):
     """Above _IN_MEMORY_BYTES a .npy goes through the out-of-core reader (a 10^9-sample log
     held in memory as float64, a few copies of it, would not fit), with the same result."""
@@ -531,9 +585,6 @@ def test_large_npy_logs_are_read_out_of_core(tmp_path, monkeypatch):
     assert names == ["col2", "col0"] and "out of core" in said[-1] and clock is None
     ref = allan_variance(x[:, [2, 0]].astype(np.float64), 100.0, "log")
     np.testing.assert_allclose(allan.avar, ref.avar, rtol=1e-12)
-    timed = argparse.Namespace(time="col0", time_unit="s", gaps="error")
-    with pytest.raises(ValueError, match="--time reads the whole log into memory"):
-        _cli._log_allan(path, None, None, "log", 0.683, None, said.append, args=timed)
     monkeypatch.setattr(_cli, "_IN_MEMORY_BYTES", x.size * 8)
     _, names, _ = _cli._log_allan(path, 100.0, None, "log", 0.683, None, said.append)
     assert names == ["col0", "col1", "col2"] and "out of core" not in said[-1]

@@ -1,8 +1,9 @@
 """Reading a rate log for a command: the columns picked, the timestamps turned into the
 sensor's sample grid (jitter, dropouts, repeated messages; `gyrojax.sample_clock`) and what
 --gaps does with its missing samples, and the Allan variance of a log in memory or,
-above `_IN_MEMORY_BYTES` or with --chunk-size, out of core from a .npy file. The formats
-themselves are read by `gyrojax._io`."""
+above `_IN_MEMORY_BYTES` or with --chunk-size, out of core from a .npy file (with --time,
+only its time column is read into memory, for the grid the channels are placed on as they
+stream). The formats themselves are read by `gyrojax._io`."""
 
 import math
 from pathlib import Path
@@ -62,7 +63,7 @@ def _load_timed(path, rate, columns, args, say, truth=None) -> _Log:
     without one; fill them with masked samples the filter steps through (`fuse`); or, for the
     Allan variance, place the log on its grid with `present` marking the samples it has
     (auto, skip, interpolate: `gyrojax.allan_variance`)."""
-    from .._clock import TIME_UNITS, sample_clock
+    from .._clock import TIME_UNITS
     from .._io import exact_integer_column, read_columns, row_noun
     from ..units import ardupilot_field
 
@@ -102,25 +103,9 @@ def _load_timed(path, rate, columns, args, say, truth=None) -> _Log:
     if getattr(args, "sort_stamps", False):
         stamps, data, truth_values = _sorted_by_stamp(path, stamps, data, truth_values, args)
     rows = row_noun(path)  # "message" in a bag or ULog
-    clock = sample_clock(stamps, rate, time_unit=args.time_unit,
-                         name=f"{path}: " + (f"the timestamps ({time_name!r})" if by_format
-                                             else f"--time column {time_name!r}"), rows=rows)
-    if rate is None:
-        _check_plausible_rate(path, time_name, clock.rate, args.time_unit,
-                              args.time_unit_source,
-                              bool(np.all(np.asarray(stamps) == np.round(stamps))), args)
+    clock, record = _sample_grid(path, stamps, rate, time_name, by_format, rows, args)
     rate = clock.rate
-    if clock.jitter * rate > _JITTER_NOTE:
-        _note(args, f"{path}: the timestamps jitter by {100 * clock.jitter * rate:.0f}% of the "
-                    "sample interval (rms, stamp minus the sensor's grid); if the samples "
-                    "themselves are that uneven, not only their stamps, the shortest taus of "
-                    "the Allan variance are not reliable")
-    if clock.repeated_rows:
-        _note(args, f"{path}: {len(clock.repeated_rows):,} repeated or out-of-order {rows}(s) "
-                    f"left out ({rows} {clock.repeated_rows[0] + 1} the first): each repeats a "
-                    "sample of the grid another one holds")
     start_s = lambda row: float(stamps[row] - stamps[0]) * TIME_UNITS[args.time_unit]  # noqa: E731
-    record = {**clock.to_json(), "time_column": time_name}
     keep = clock.grid >= 0
     pick_rows = lambda sel: (np.ascontiguousarray(data[sel]),  # noqa: E731
                              None if truth_values is None else truth_values[sel])
@@ -129,16 +114,7 @@ def _load_timed(path, rate, columns, args, say, truth=None) -> _Log:
         record.update(rows_used=[0, int(keep.size)], start_s=0.0)
         values, truth_part = pick_rows(keep)
         return _Log(values, names, truth_part, rate, record, None, 0, truth_name)
-    where = (f"the first {clock.gap_samples[0]:,} sample(s) before {rows} "
-             f"{clock.gap_rows[0] + 1}")
-    if args.gaps == "error":
-        a, b = clock.longest()
-        raise ValueError(
-            f"{path}: {clock.missing:,} sample(s) of the timestamps' grid are missing, in "
-            f"{len(clock.gap_rows):,} dropout(s) ({where}). --gaps chooses what they do: "
-            f"{', '.join(g for g in _gap_choices(args) if g != 'error')}; --gaps longest "
-            f"analyses the longest stretch without one: {rows}s {a + 1}-{b}, "
-            f"{(b - a) / rate:.6g} s")
+    where = _first_dropout(path, clock, rows, args)
     if args.gaps == "longest":
         lo, hi = clock.longest()
         sel = keep & (np.arange(keep.size) >= lo) & (np.arange(keep.size) < hi)
@@ -163,6 +139,115 @@ def _load_timed(path, rate, columns, args, say, truth=None) -> _Log:
         return _Log(placed, names, None, rate, record, mask, 0)
     say(f"{path}: {clock.describe()} ({where}); --gaps {args.gaps}")
     return _Log(placed, names, None, rate, record, None, 0, truth_name, present)
+
+
+def _sample_grid(path, stamps, rate, time_name, by_format, rows, args):
+    """`sample_clock` of a log's stamps, with the notes on its rate, jitter and repeated
+    messages: (the clock, its JSON record)."""
+    from .._clock import sample_clock
+
+    clock = sample_clock(stamps, rate, time_unit=args.time_unit,
+                         name=f"{path}: " + (f"the timestamps ({time_name!r})" if by_format
+                                             else f"--time column {time_name!r}"), rows=rows)
+    if rate is None:
+        _check_plausible_rate(path, time_name, clock.rate, args.time_unit,
+                              args.time_unit_source,
+                              bool(np.all(np.asarray(stamps) == np.round(stamps))), args)
+    if clock.jitter * clock.rate > _JITTER_NOTE:
+        _note(args, f"{path}: the timestamps jitter by {100 * clock.jitter * clock.rate:.0f}% "
+                    "of the sample interval (rms, stamp minus the sensor's grid); if the "
+                    "samples themselves are that uneven, not only their stamps, the shortest "
+                    "taus of the Allan variance are not reliable")
+    if clock.repeated_rows:
+        _note(args, f"{path}: {len(clock.repeated_rows):,} repeated or out-of-order {rows}(s) "
+                    f"left out ({rows} {clock.repeated_rows[0] + 1} the first): each repeats a "
+                    "sample of the grid another one holds")
+    return clock, {**clock.to_json(), "time_column": time_name}
+
+
+def _first_dropout(path, clock, rows, args) -> str:
+    """Where the first dropout is, in words; with --gaps error, the error that stops."""
+    where = (f"the first {clock.gap_samples[0]:,} sample(s) before {rows} "
+             f"{clock.gap_rows[0] + 1}")
+    if args.gaps == "error":
+        a, b = clock.longest()
+        raise ValueError(
+            f"{path}: {clock.missing:,} sample(s) of the timestamps' grid are missing, in "
+            f"{len(clock.gap_rows):,} dropout(s) ({where}). --gaps chooses what they do: "
+            f"{', '.join(g for g in _gap_choices(args) if g != 'error')}; --gaps longest "
+            f"analyses the longest stretch without one: {rows}s {a + 1}-{b}, "
+            f"{(b - a) / clock.rate:.6g} s")
+    return where
+
+
+def _timed_out_of_core(path, rate, columns, args, say):
+    """A .npy log read out of core with --time: the time column alone is read (in chunks,
+    8 bytes a row) for the sample grid, which `allan_variance(grid=)` then places the
+    channels on as it streams them. Returns (the channels' column indices, their names, the
+    grid, the rate, the --time record)."""
+    from .._allan_stream import read_column
+    from .._clock import TIME_UNITS
+    from .._io import column_names, exact_integer_column
+
+    names = column_names(path)
+    roles = _column_roles(path, names, columns, args)
+    _header_units(path, names, roles, args)
+    _note_default_units(args)
+    if getattr(args, "sort_stamps", False):
+        raise ValueError(f"{path}: --sort-stamps reorders the rows in memory, and this log is "
+                         "read out of core; sort it first")
+    _check_clock_memory(path, _npy_shape(path)[0])
+    time_name = names[roles["time"]]
+    stamps = exact_integer_column(path, roles["time"], read_column(path, roles["time"]))
+    clock, record = _sample_grid(path, stamps, rate, time_name, False, "data row", args)
+    grid = clock.grid
+    record.update(rows_used=[0, int(grid.size)], start_s=0.0)
+    if clock.missing:
+        where = _first_dropout(path, clock, "data row", args)
+        if args.gaps == "longest":
+            lo, hi = clock.longest()
+            inside = (np.arange(grid.size) >= lo) & (np.arange(grid.size) < hi) & (grid >= 0)
+            grid = np.where(inside, grid - grid[lo:hi][grid[lo:hi] >= 0][0], -1)
+            say(f"{path}: {clock.describe()} ({where}); using data rows {lo + 1}-{hi}, "
+                f"{int(inside.sum()) / clock.rate:.6g} s, the longest stretch without a "
+                "dropout")
+            record.update(rows_used=[int(lo), int(hi)],
+                          start_s=float(stamps[lo] - stamps[0]) * TIME_UNITS[args.time_unit])
+        else:
+            say(f"{path}: {clock.describe()} ({where}); --gaps {args.gaps}")
+    else:
+        say(f"{path}: {clock.describe()}")
+    channels = roles["channels"]
+    return channels, [names[c] for c in channels], grid, clock.rate, record
+
+
+# sample_clock's peak memory per timestamp, the stamps included (121-127 bytes above them,
+# measured on 3e6-2e7 host stamps with dropouts)
+_CLOCK_BYTES_PER_ROW = 140
+
+
+def _available_memory() -> int | None:
+    """The memory available to a new allocation [bytes] (Linux's MemAvailable), or None."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def _check_clock_memory(path, n_rows: int) -> None:
+    """Stop before the sample grid of a log read out of core would exhaust the memory (the
+    stamps are one column, but recovering their grid holds a few dozen numbers a row)."""
+    need, available = n_rows * _CLOCK_BYTES_PER_ROW, _available_memory()
+    if available is not None and need > available:
+        raise ValueError(
+            f"{path}: the sample grid of its {n_rows:,} timestamps needs about "
+            f"{need / 2**30:.3g} GiB of memory ({_CLOCK_BYTES_PER_ROW} bytes a row), and "
+            f"{available / 2**30:.3g} GiB are available: analyse it in parts of at most "
+            f"{available // _CLOCK_BYTES_PER_ROW:,} rows, or give --rate and leave out --time")
 
 
 def _gap_choices(args) -> tuple:
@@ -210,6 +295,7 @@ def _log_allan(path, rate, columns, taus, confidence, chunk_size, say, quiet=Fal
     None."""
     from .._allan import allan_variance
     from .._allan_stream import DEFAULT_CHUNK, check_chunk_size
+    from .._dropouts import GAP_METHODS
     from .._io import _parse_columns, column_names
 
     shape = _npy_shape(path) if str(path).lower().endswith(".npy") else None
@@ -219,32 +305,43 @@ def _log_allan(path, rate, columns, taus, confidence, chunk_size, say, quiet=Fal
         check_chunk_size(chunk_size, "--chunk-size")
     out_of_core = shape is not None and len(shape) in (1, 2) and (
         chunk_size is not None or 8 * math.prod(shape) > _IN_MEMORY_BYTES)
-    if out_of_core and getattr(args, "time", None) is not None:
-        raise ValueError(f"{path}: --time reads the whole log into memory, and this one is read "
-                         "out of core; give --rate and leave out --time")
     if out_of_core:
-        _note_default_units(args)
-        names = column_names(path)
-        cols = _parse_columns(columns, names, str(path))
-        say(f"{Path(path).name}: {shape[0]:,} samples x {len(cols)} channel(s), read out of "
+        timed = {}
+        if getattr(args, "time", None) is not None:
+            cols, picked, grid, rate, record = _timed_out_of_core(path, rate, columns, args,
+                                                                  say)
+            timed = {"grid": grid, "gaps": args.gaps if args.gaps in GAP_METHODS else "auto"}
+        else:
+            _note_default_units(args)
+            names = column_names(path)
+            cols = _parse_columns(columns, names, str(path))
+            picked, record = [names[c] for c in cols], None
+        say(f"{Path(path).name}: {shape[0]:,} rows x {len(cols)} channel(s), read out of "
             f"core in chunks of {chunk_size or DEFAULT_CHUNK:,} samples")
         allan = allan_variance(str(path), rate, taus, confidence=confidence,
-                               chunk_size=chunk_size, columns=None if columns is None else cols,
-                               progress=_Percent("Allan variance, out of core", quiet))
-        return allan, [names[c] for c in cols], None
+                               chunk_size=chunk_size,
+                               columns=None if columns is None and not timed else cols,
+                               progress=_Percent("Allan variance, out of core", quiet), **timed)
+        _note_interpolated(path, allan, args)
+        return allan, picked, record
     log = _load_timed(path, rate, columns, args, say)
     say(f"{Path(path).name}: {log.data.shape[0]:,} samples x {log.data.shape[1]} channel(s) "
         f"{log.names}")
     allan = allan_variance(log.data, log.rate, taus, confidence=confidence,
                            present=log.present,
                            **({} if log.present is None else {"gaps": args.gaps}))
+    _note_interpolated(path, allan, args)
+    return allan, log.names, log.clock
+
+
+def _note_interpolated(path, allan, args):
+    """With --gaps auto, a note on the taus from which the dropouts are interpolated."""
     filled = np.zeros(0, bool) if allan.filled is None else np.asarray(allan.filled)
     if args is not None and args.gaps == "auto" and filled.any() and not filled.all():
         first = float(np.asarray(allan.tau)[np.argmax(filled)])
         _note(args, f"{path}: from tau {first:g} s on, the Allan variance interpolates the "
                     f"{allan.n_missing:,} missing sample(s) (fewer than half of the windows "
                     "there are free of them); below, it skips the windows that hold one")
-    return allan, log.names, log.clock
 
 
 def _constant_channels(allan) -> list[int]:

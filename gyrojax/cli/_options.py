@@ -4,7 +4,7 @@ share (the timing options, the units help)."""
 import argparse
 import math
 
-from .._allan import MAX_INTERPOLATED
+from .._dropouts import MAX_INTERPOLATED
 
 
 def _number_list(text, name, kind):
