@@ -18,7 +18,15 @@ from ._allan_kernel import (
 from ._allan_stream import streamed_sums
 from ._args import check_fs, first_nonfinite, real, whole
 from ._confidence import NOISE_TYPES, chi2_bounds, edf_overlapping, noise_alpha
-from ._dropouts import GAP_METHODS, Dropouts, check_ends, fill_short, plan, set_rows
+from ._dropouts import (
+    GAP_METHODS,
+    Dropouts,
+    check_ends,
+    check_grid,
+    fill_short,
+    plan,
+    set_rows,
+)
 from ._precision import require_float64
 from ._tau_grid import cluster_sizes
 
@@ -324,25 +332,13 @@ def _with_dropouts(rate, fs, taus, present, gaps, noise, confidence) -> AllanVar
 
 def _on_grid(rate, grid) -> tuple[np.ndarray, np.ndarray]:
     """The rows of `rate` placed on their `grid` samples (NaN where none), and `present`."""
-    grid = np.asarray(grid)
-    n = np.shape(rate)[0] if np.ndim(rate) else 0
-    kept = grid >= 0 if grid.shape == (n,) and grid.dtype.kind in "iu" else None
-    if kept is None or not kept.any() or np.any(np.diff(grid[kept]) <= 0):
-        raise ValueError(f"`grid` must be the (T,) integer grid index of each of the {n} rows "
-                         "(-1 for one left out), increasing over the rows it places "
-                         "(`SampleClock.grid`)")
-    rate = np.asarray(rate, dtype=np.float64)
-    rows = np.flatnonzero(kept)
-    where = first_nonfinite(rate[rows].reshape(rows.size, -1))
-    if where is not None:
-        raise ValueError(f"`rate` contains NaN or inf at row {rows[where[0]]}, column "
-                         f"{where[1]}; remove or interpolate the gap first")
-    at = grid[kept]
-    placed = np.full((int(at[-1]) + 1,) + rate.shape[1:], np.nan)
-    placed[at] = rate[kept]
+    x, one_d = _as_rate_matrix(rate, "rate")  # every row finite, the ones left out too
+    rows, at = check_grid(grid, x.shape[0])
+    placed = np.full((int(at[-1]) + 1, x.shape[1]), np.nan)
+    placed[at] = x[rows]
     present = np.zeros(placed.shape[0], bool)
     present[at] = True
-    return placed, present
+    return placed[:, 0] if one_d else placed, present
 
 
 def _sums_with_dropouts(x, drops: Dropouts, fill: bool, ms) -> np.ndarray:

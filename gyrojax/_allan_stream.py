@@ -5,9 +5,10 @@ writes the mean-removed phase theta to a temporary file. Then, window by window,
 sizes with 2m <= chunk are evaluated by the in-memory kernel on one phase window, and the larger
 ones from their three shifted windows. Peak memory is a few chunks, whatever the log length.
 
-A log with dropouts (`present`) keeps only the sorted indices of its missing samples in
-memory (8 bytes each); each window's mask of second differences without one comes from them
-(`Dropouts.free`), for the small and the large clusters alike. Filled dropouts read each
+A log with dropouts (`present`) keeps the sorted indices of its missing samples in memory
+(8 bytes each; rows placed on their `grid`, 16 bytes a row besides); each window's mask of
+second differences without one comes from them (`Dropouts.free`), for the small and the
+large clusters alike. Filled dropouts read each
 chunk with the MAX_INTERPOLATED + 1 samples on either side, so a dropout across a chunk edge
 gets the same line as in memory. `gaps="auto"` runs the passes once for the taus that skip
 and once for those that interpolate.
@@ -33,6 +34,7 @@ from ._dropouts import (
     MAX_INTERPOLATED,
     Dropouts,
     check_ends,
+    check_grid,
     fill_short,
     plan,
     run_indices,
@@ -95,6 +97,10 @@ class _NpyFile:
     def row_of(self, index: int) -> int:
         return index
 
+    def col_of(self, j: int) -> int:
+        """The file's column index of column j of the blocks read."""
+        return self._cols[j]
+
     def close(self):
         self._file.close()
 
@@ -120,6 +126,9 @@ class _MemmapSource:
     def row_of(self, index: int) -> int:
         return index
 
+    def col_of(self, j: int) -> int:
+        return self._cols[j]
+
     def close(self):
         pass
 
@@ -127,20 +136,13 @@ class _MemmapSource:
 class _OnGrid:
     """A source's rows placed on the sensor's sample grid: grid sample g holds the row whose
     `grid` index (`SampleClock.grid`) is g, and NaN where no row is (a dropout, which
-    `dropouts` lists). Rows at -1 (repeated or out-of-order messages) are left out."""
+    `dropouts` lists). Rows at -1 (repeated or out-of-order messages) are left out, but
+    checked as every row is. Holds 16 bytes a row (the rows placed and their samples)."""
 
     def __init__(self, source, grid):
-        grid = np.asarray(grid)
         self._source, self.path, self.one_d = source, source.path, source.one_d
         self.n_cols = source.n_cols
-        if grid.shape != (source.n_rows,) or grid.dtype.kind not in "iu":
-            raise ValueError(f"`grid` must be the (T,) integer grid index of each of the "
-                             f"{source.n_rows} rows, got {grid.dtype} {grid.shape}")
-        self._rows = np.flatnonzero(grid >= 0)
-        self._at = grid[self._rows].astype(np.int64)
-        if not self._at.size or np.any(np.diff(self._at) <= 0):
-            raise ValueError("`grid` must place at least one row, and its rows (those not -1) "
-                             "on increasing grid samples (`SampleClock.grid`)")
+        self._rows, self._at = check_grid(grid, source.n_rows)
         self.n_rows = int(self._at[-1]) + 1
 
     def dropouts(self) -> Dropouts:
@@ -154,15 +156,27 @@ class _OnGrid:
         out = np.full((hi - lo, self.n_cols), np.nan)
         if i1 > i0:
             r0, r1 = int(self._rows[i0]), int(self._rows[i1 - 1]) + 1
-            out[self._at[i0:i1] - lo] = self._source.read(r0, r1)[self._rows[i0:i1] - r0]
+            block = self._source.read(r0, r1)
+            where = first_nonfinite(block, r0)  # the rows left out among them too
+            if where is not None:
+                raise ValueError(nonfinite_message(self.path, where[0], self.col_of(where[1])))
+            out[self._at[i0:i1] - lo] = block[self._rows[i0:i1] - r0]
         return out
 
     def row_of(self, index: int) -> int:
         """The source row at grid sample `index`."""
         return int(self._rows[np.searchsorted(self._at, index)])
 
+    def col_of(self, j: int) -> int:
+        return self._source.col_of(j)
+
     def close(self):
         self._source.close()
+
+
+def nonfinite_message(path, row: int, column: int) -> str:
+    return (f"rate log {path!r} contains NaN or inf at data row {row + 1} (index {row}), "
+            f"column index {column}")
 
 
 class _PhaseFile:
@@ -312,10 +326,8 @@ def _streamed(source, ms, block, progress, drops=None, fill=False) -> np.ndarray
         if gone_value is None:
             where = first_nonfinite(x, a)
             if where is not None:
-                row = source.row_of(where[0])
-                raise ValueError(
-                    f"rate log {source.path!r} contains NaN or inf at data row "
-                    f"{row + 1} (index {row}), column index {where[1]}")
+                raise ValueError(nonfinite_message(source.path, source.row_of(where[0]),
+                                                   source.col_of(where[1])))
         if fill:
             fill_short(x, a, *short)
         x = x[lo - a : hi - a]

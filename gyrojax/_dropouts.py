@@ -43,10 +43,13 @@ class Dropouts(NamedTuple):
 
     @classmethod
     def from_present(cls, present: np.ndarray) -> "Dropouts":
+        """The dropouts of a (T,) bool mask, False at the missing samples."""
         return cls(present.size, np.flatnonzero(~present).astype(np.int64))
 
     def runs(self) -> tuple[np.ndarray, np.ndarray]:
         """(starts, lengths) of the runs of consecutive missing samples."""
+        if not self.missing.size:
+            return self.missing, self.missing
         breaks = np.flatnonzero(np.diff(self.missing) != 1) + 1
         first = np.r_[0, breaks].astype(np.int64)
         return self.missing[first], np.diff(np.r_[first, self.missing.size])
@@ -74,12 +77,20 @@ class Dropouts(NamedTuple):
         """free[k - lo] for k = lo .. lo + length - 1: how many samples from k on are present
         before the next missing one (zero past the grid), the mask `second_difference_sums`
         takes: window k of cluster size m holds no missing sample exactly where
-        free >= 2m."""
-        dtype = np.int32 if lo + length < 2**31 else np.int64
-        k = np.arange(lo, lo + length, dtype=np.int64)
-        after = np.searchsorted(self.missing, k)  # the first missing sample at or after k
-        nxt = np.append(self.missing, self.n)[after]
-        return np.maximum(nxt - k, 0).astype(dtype)
+        free >= 2m. Computed in blocks: 4 or 8 bytes a sample, whatever the dropouts."""
+        out = np.empty(length, np.int32 if self.n < 2**31 else np.int64)
+        i0, i1 = np.searchsorted(self.missing, [lo, lo + length])
+        # the missing samples in the range, and the first one after it (or the grid's end)
+        ahead = np.append(self.missing[i0:i1],
+                          self.missing[i1] if i1 < self.missing.size else self.n)
+        for a in range(lo, lo + length, _FREE_BLOCK):
+            k = np.arange(a, min(a + _FREE_BLOCK, lo + length), dtype=np.int64)
+            nxt = ahead[np.searchsorted(ahead[:-1], k)]
+            out[a - lo : a - lo + k.size] = np.maximum(nxt - k, 0)
+        return out
+
+
+_FREE_BLOCK = 1 << 20
 
 
 def run_indices(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
@@ -90,16 +101,34 @@ def run_indices(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
 
 def fill_short(x: np.ndarray, lo: int, starts: np.ndarray, lengths: np.ndarray) -> None:
     """Fill, in place, the rows of (R, C) `x` (grid rows lo .. lo + R - 1) that lie in the
-    runs (starts, lengths) whose two neighbours are rows of `x`, by the straight line between
-    those neighbours. The arithmetic depends on grid indices only, so a run gets the same
-    numbers from any window that holds it."""
-    inside = (starts - 1 >= lo) & (starts + lengths < lo + len(x))
-    s, n = starts[inside], lengths[inside]
+    runs (starts, lengths; in order) whose two neighbours are rows of `x`, by the straight
+    line between those neighbours. The arithmetic depends on grid indices only, so a run gets
+    the same numbers from any window that holds it."""
+    i0, i1 = np.searchsorted(starts, [lo + 1, lo + len(x)])  # the runs that may fit
+    s, n = starts[i0:i1], lengths[i0:i1]
+    inside = s + n < lo + len(x)
+    s, n = s[inside], n[inside]
     at = run_indices(s, n)
     left, right = np.repeat(s - 1, n), np.repeat(s + n, n)
     w = ((at - left) / (right - left))[:, None]
     a, b = x[left - lo], x[right - lo]
     x[at - lo] = a + w * (b - a)
+
+
+def check_grid(grid, n_rows: int) -> tuple[np.ndarray, np.ndarray]:
+    """(the rows placed, their grid samples), int64, from `grid` (`SampleClock.grid`: each
+    of the n_rows rows' sample index, -1 for a row left out), or a clear error."""
+    grid = np.asarray(grid)
+    if grid.shape != (n_rows,) or grid.dtype.kind not in "iu":
+        raise ValueError(f"`grid` must be the (T,) integer grid index of each of the {n_rows} "
+                         f"rows (-1 for one left out), got {grid.dtype} {grid.shape}")
+    grid = grid.astype(np.int64)
+    rows = np.flatnonzero(grid >= 0)
+    at = grid[rows]
+    if not at.size or np.any(np.diff(at) <= 0):
+        raise ValueError("`grid` must place at least one row, and its rows (those not -1) on "
+                         "increasing grid samples (`SampleClock.grid`)")
+    return rows, at
 
 
 class Plan(NamedTuple):
@@ -131,6 +160,7 @@ def plan(dropouts: Dropouts, ms: np.ndarray, gaps: str) -> Plan:
 
 
 def check_ends(dropouts: Dropouts) -> None:
+    """A log starts and ends with a message: its first and last grid samples are present."""
     if dropouts.missing.size and (dropouts.missing[0] == 0
                                   or dropouts.missing[-1] == dropouts.n - 1):
         raise ValueError("`present` must be True at the first and last sample (a log starts "

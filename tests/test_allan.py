@@ -448,6 +448,29 @@ def test_dropouts_out_of_core_equal_in_memory(tmp_path, rng):
         gj.allan_variance(str(path), 100.0, chunk_size=chunk, present=present, gaps="auto")
 
 
+def test_free_runs_of_present_samples_match_their_definition(rng):
+    """`Dropouts.free(lo, L)`, the mask of windows without a missing sample, against its
+    definition sample by sample (the next missing index minus k) at any offset, including
+    a grid longer than int32 counts (there in int64, 3e9 - k past the last dropout)."""
+    from gyrojax._dropouts import Dropouts
+
+    n = 5000
+    present = rng.random(n) > 0.05
+    present[[0, -1]] = True
+    drops = Dropouts.from_present(present)
+    missing = np.flatnonzero(~present)
+    for lo, length in ((0, n + 300), (1234, 777), (n - 10, 50), (17, 1)):
+        k = np.arange(lo, lo + length)
+        want = [0 if j >= n else (missing[missing >= j].min() if (missing >= j).any() else n)
+                - j for j in k]
+        np.testing.assert_array_equal(drops.free(lo, length), want)
+    big = Dropouts(3_000_000_000, np.array([10, 2_900_000_000]))
+    got = big.free(1 << 20, 4)
+    assert got.dtype == np.int64
+    np.testing.assert_array_equal(got, 2_900_000_000 - (1 << 20) - np.arange(4))
+    np.testing.assert_array_equal(big.free(2_999_999_998, 4), [2, 1, 0, 0])
+
+
 def test_rows_placed_on_their_grid(tmp_path, rng):
     """`grid=` (each row's sample index, -1 for a repeated message) places the rows, in
     memory and out of core, as `present=` on the placed log does; a NaN is named by its row
@@ -474,11 +497,27 @@ def test_rows_placed_on_their_grid(tmp_path, rng):
         with pytest.raises(ValueError, match=match):
             gj.allan_variance(source, 200.0, grid=grid, chunk_size=None if source is rows
                               else chunk)
-    for bad in (grid[:-1], grid[::-1], grid.astype(float)):
-        with pytest.raises(ValueError, match=r"`grid` must be the \(T,\) integer grid index"):
-            gj.allan_variance(rows, 200.0, grid=bad)
-    with pytest.raises(ValueError, match=r"`grid` must .*increasing"):
-        gj.allan_variance(str(path), 200.0, grid=grid[::-1])
+    rows[200_000, 0] = 1.0
+    rows[repeat[3] + 4, 1] = np.nan  # a repeated message, left out, is still checked
+    np.save(path, rows)
+    nan_row = int(repeat[3] + 4)
+    for source, match in ((rows, rf"row {nan_row}, column 1"),
+                          (str(path), rf"data row {nan_row + 1} \(index {nan_row}\), column "
+                                      r"index 1")):
+        with pytest.raises(ValueError, match=match):
+            gj.allan_variance(source, 200.0, grid=grid, chunk_size=None if source is rows
+                              else chunk, columns=None if source is rows else [1])
+    rows[nan_row, 1] = 7.0
+    np.save(path, rows)
+    swapped = grid.astype(np.uint64)
+    swapped[[100, 101]] = swapped[[101, 100]]
+    for bad, match in ((grid[:-1], r"`grid` must be the \(T,\) integer grid index"),
+                       (grid.astype(float), r"`grid` must be the \(T,\) integer grid index"),
+                       (grid[::-1], r"`grid` must .*increasing"),
+                       (swapped, r"`grid` must .*increasing")):
+        for source in (rows, str(path)):
+            with pytest.raises(ValueError, match=match):
+                gj.allan_variance(source, 200.0, grid=bad)
     with pytest.raises(ValueError, match="not both"):
         gj.allan_variance(rows, 200.0, grid=grid, present=present)
 

@@ -556,6 +556,11 @@ def test_host_stamped_npy_log_out_of_core_equals_in_memory(tmp_path, capsys, mon
     assert res.returncode == 2 and "Traceback" not in res.stderr
     assert "65 sample(s) of the timestamps' grid are missing" in res.stderr
     assert not (tmp_path / "e.json").exists()
+    rows[5000, 2] = np.nan  # named by the file's row and column
+    np.save(path, rows)
+    res = run_here(capsys, "allan", path, "--time", "col0", "--chunk-size", str(chunk),
+                   "--json", tmp_path / "n.json")
+    assert res.returncode == 2 and "data row 5001 (index 5000), column index 2" in res.stderr
     # a grid that would not fit in memory stops before it is built
     from gyrojax.cli import _logs
 

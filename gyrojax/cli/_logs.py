@@ -316,7 +316,8 @@ def _log_allan(path, rate, columns, taus, confidence, chunk_size, say, quiet=Fal
             names = column_names(path)
             cols = _parse_columns(columns, names, str(path))
             picked, record = [names[c] for c in cols], None
-        say(f"{Path(path).name}: {shape[0]:,} rows x {len(cols)} channel(s), read out of "
+        noun = "rows" if timed else "samples"
+        say(f"{Path(path).name}: {shape[0]:,} {noun} x {len(cols)} channel(s), read out of "
             f"core in chunks of {chunk_size or DEFAULT_CHUNK:,} samples")
         allan = allan_variance(str(path), rate, taus, confidence=confidence,
                                chunk_size=chunk_size,
