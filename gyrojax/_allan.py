@@ -48,7 +48,9 @@ class AllanVariance(eqx.Module):
       grid's samples, missing ones included, for a log with dropouts).
     - `n_missing`: samples missing from the grid (`allan_variance`'s `present`); `filled`:
       (tau,) bool, True where the point is computed with those samples interpolated, False
-      where from the windows without a missing sample (None for a log without dropouts).
+      where from the windows without a missing sample (None for a log without dropouts);
+      `windows`: (tau,) the windows (second differences) each point sums, None where every
+      window of a gap-free log is (`window_fraction` says which share of those it has).
     """
 
     tau: Float[Array, " tau"]
@@ -63,6 +65,14 @@ class AllanVariance(eqx.Module):
     confidence: float = eqx.field(static=True)
     filled: Bool[Array, " tau"] | None = None
     n_missing: int = eqx.field(static=True, default=0)
+    windows: Int[Array, " tau"] | None = None
+
+    @property
+    def window_fraction(self) -> np.ndarray:
+        """(tau,) the share of a gap-free log's windows each point sums (1 without dropouts):
+        the variance of a point grows about as its inverse."""
+        full = self.n_samples + 1 - 2 * np.asarray(self.m)
+        return np.ones(full.shape) if self.windows is None else np.asarray(self.windows) / full
 
     @property
     def adev(self) -> Float[Array, " tau *channel"]:
@@ -120,6 +130,7 @@ class AllanVariance(eqx.Module):
             fs=self.fs, n_samples=self.n_samples, confidence=self.confidence,
             filled=None if self.filled is None else per_tau(self.filled),
             n_missing=self.n_missing,
+            windows=None if self.windows is None else per_tau(self.windows),
         )
 
     def channel(self, i: int) -> "AllanVariance":
@@ -206,6 +217,7 @@ def _finish(sums, ms, n_samples, fs, one_d, noise, confidence, n_terms=None,
         ci_low=jnp.asarray(squeeze(low)), ci_high=jnp.asarray(squeeze(high)),
         fs=fs, n_samples=int(n_samples), confidence=confidence,
         filled=None if filled is None else jnp.asarray(filled), n_missing=int(n_missing),
+        windows=None if filled is None else jnp.asarray(n_terms),
     )
 
 

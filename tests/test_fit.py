@@ -504,3 +504,53 @@ def test_kalibr_values_never_write_a_zero_noise_density():
     assert "N not resolved by this log: the largest value the shortest tau allows" in k["note"]
     k = kalibr_values(fit(0.5), "deg/s")
     assert k["gyroscope_noise_density"] == pytest.approx(0.5 * np.pi / 180)
+
+
+def _log_with_dropouts(seed):
+    """White noise (N 0.01 u/sqrt(Hz) at 100 Hz), one sample in 9 missing over its first half:
+    `skip` leaves the taus 17-90% of their windows."""
+    rng = np.random.default_rng(seed)
+    n = 100_000
+    present = np.ones(n, bool)
+    present[1000:50_000:9] = False
+    return gj.allan_variance(0.1 * rng.standard_normal(n), 100.0, present=present,
+                             gaps="skip")
+
+
+def test_a_log_with_dropouts_weighs_each_tau_by_the_windows_it_sums():
+    """Where `skip` leaves a tau a fraction f of its windows, the fit takes that point's
+    variance 1 / f as large and its EDF f as large (`_estimates_covariance`, against
+    `estimator_covariance` itself); a curve without dropouts keeps its weights."""
+    gap = _log_with_dropouts(3)
+    kept = gap.window_fraction
+    assert np.all((kept > 0.1) & (kept < 0.9))
+    params = gj.NoiseParams(N=0.01)
+    tau = np.asarray(gap.tau)
+    edf, cov = F._estimates_covariance(params, gap, tau, 100.0)
+    _, edf0, cov0 = gj.estimator_covariance(params, tau * 100.0, gap.n_samples, 100.0)
+    np.testing.assert_allclose(edf, np.asarray(edf0) * kept, rtol=1e-12)
+    np.testing.assert_allclose(cov, np.asarray(cov0) / np.sqrt(np.outer(kept, kept)),
+                               rtol=1e-12)
+    whole = gj.allan_variance(np.ones(10) + np.arange(10) % 3, 100.0)
+    assert whole.windows is None and np.all(whole.window_fraction == 1.0)
+    edf_w, cov_w = F._estimates_covariance(params, whole, np.asarray(whole.tau), 100.0)
+    _, edf_w0, cov_w0 = gj.estimator_covariance(params, np.asarray(whole.m), 10, 100.0)
+    assert np.array_equal(edf_w, edf_w0) and np.array_equal(cov_w, cov_w0)
+
+
+@pytest.mark.slow
+def test_the_fit_of_a_log_with_dropouts_is_calibrated():
+    """The chi-square of the N fit on 8 logs with dropouts (`_log_with_dropouts`, 40 degrees
+    of freedom each): weighted by the windows each tau sums, its mean over the logs is below
+    1 + 2.5 sd of that mean (sd sqrt(2 / 40 / 8) = 0.079: 1.2) and above 0.5 (conservative,
+    as the windows kept in runs apart are less correlated than the gap-free log's); weighted
+    as a gap-free log, the skipped taus' scatter reads as misfit (mean above 1.2)."""
+    ratios = []
+    for seed in range(8):
+        gap = _log_with_dropouts(seed)
+        naive = dataclasses.replace(gap, windows=None)
+        ratios.append([(f.chi2 / f.dof) for f in (fitting.fit_allan(a, fs=100.0, terms=("N",))
+                                                  for a in (gap, naive))])
+    weighted, as_gap_free = np.mean(ratios, axis=0)
+    assert 0.5 < weighted < 1.2, ratios
+    assert as_gap_free > 1.2, ratios

@@ -157,7 +157,7 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
     def weights_of(c, m, theta_m):
         """(padded W, padded y, ln det) of the estimates' covariance under model m."""
         p_m = _params_from_theta(jnp.asarray(theta_m), jnp.asarray(masks[m]))
-        _, edf_model, cov_ln = estimator_covariance(p_m, tau * fs, allan.n_samples, fs)
+        edf_model, cov_ln = _estimates_covariance(p_m, allan, tau, fs)
         w_c, logdet = _whitening(np.asarray(cov_ln), np.asarray(edf_model))
         return (_pad_w(w_c, n_pad),
                 _pad_y(np.stack([np.log(avar[c]), np.asarray(edf_model)]), n_pad), logdet)
@@ -319,7 +319,7 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
             # intervals of the discrepancy fit: Wald, from the sandwich covariance under the
             # estimates' own correlation and the discrepancy's
             p_c = _params_from_theta(jnp.asarray(theta[c]), jnp.asarray(mask))
-            _, _, cov_ln = estimator_covariance(p_c, tau * fs, allan.n_samples, fs)
+            _, cov_ln = _estimates_covariance(p_c, allan, tau, fs)
             sd_c = sd[c]
             v = sd_c * sd_c + t2[c]
             e = _raw_residuals(theta[c], mask, y[c], d, n_tau)
@@ -381,6 +381,20 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
             misspecified=mis[c], discrepancy=math.sqrt(t2[c]), median_abs_log=med,
             max_abs_log=worst))
     return fits
+
+
+def _estimates_covariance(params, allan: AllanVariance, tau, fs):
+    """The EDFs and the covariance of ln AVAR at `tau` under `params` for a gap-free log of
+    `allan.n_samples` (`estimator_covariance`), each point's share scaled by the windows it
+    sums: a log with dropouts whose skipped points sum a fraction f of the windows has
+    variances about 1 / f as large (conservative where the windows kept fall in runs apart,
+    which are less correlated) and EDFs f as large."""
+    _, edf, cov = estimator_covariance(params, tau * fs, allan.n_samples, fs)
+    if allan.windows is None:
+        return edf, cov
+    kept = jnp.asarray(allan.window_fraction)
+    scale = 1.0 / jnp.sqrt(kept)
+    return edf * kept, cov * scale[:, None] * scale[None, :]
 
 
 def filtered_prefix(allan: AllanVariance) -> int:

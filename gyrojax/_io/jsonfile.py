@@ -46,8 +46,9 @@ def allan_to_json(allan, names: list[str], unit) -> dict:
         "edf": per_channel(allan.edf),
         "noise_alpha": per_channel(allan.alpha),
         # a log with dropouts: the grid samples missing, and per tau whether they were
-        # interpolated (else the windows holding one were skipped)
+        # interpolated (else the windows holding one were skipped) and the windows summed
         **({} if allan.filled is None else {
             "missing_samples": allan.n_missing,
-            "interpolated": np.asarray(allan.filled).tolist()}),
+            "interpolated": np.asarray(allan.filled).tolist(),
+            "windows": np.asarray(allan.windows).tolist()}),
     }
