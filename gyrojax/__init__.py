@@ -16,6 +16,7 @@ from ._array_model import van_loan as van_loan
 from ._clock import SampleClock as SampleClock
 from ._clock import sample_clock as sample_clock
 from ._estimator_stats import estimator_covariance as estimator_covariance
+from ._faults import inject_fault as inject_fault
 from ._fusion import FUSION_METHODS as FUSION_METHODS
 from ._fusion import FusedNoise as FusedNoise
 from ._fusion import butterworth_sos as butterworth_sos

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._args import check_fs, real, real_array
+from ._args import check_fs, real, real_array, whole
 from ._noise import NoiseParams
 
 OMEGA_MODELS = ("random_walk", "gauss_markov")
@@ -159,6 +159,44 @@ class GyroArrayModel(eqx.Module):
     def discrete(self):
         """Discrete (F, Q, H, R) at dt = 1/fs: exact (Van Loan); R = R_c fs."""
         return _discrete(self)
+
+    def simulate(self, seed, n_samples: int, omega=None) -> tuple[np.ndarray, np.ndarray]:
+        """A log drawn from this model: the state starts from the prior (x0, P0) and follows
+        x_{k+1} = F x_k + w_k, w ~ N(0, Q), and each sample is z_k = H x_k + v_k,
+        v ~ N(0, R) (`discrete`): exactly what the filter assumes. `omega` ((T,) [u]), where
+        given, replaces the modelled rate (a rate-table profile). `seed`: an int or a
+        `np.random.Generator`. Returns (z (T, N) [u], the states (T, N+1): the biases, then
+        the rate)."""
+        rng = np.random.default_rng(seed)
+        n_samples = whole(n_samples, "n_samples", 1, "a positive number of samples")
+        f, q, _, r = (np.asarray(a) for a in self.discrete())
+        n = self.n_gyros
+        fd = np.diagonal(f)
+        lq, lr = _factor(q), _factor(r)
+        x = np.empty((n_samples, n + 1))
+        x[0] = np.asarray(self.x0) + _factor(np.asarray(self.P0)) @ rng.standard_normal(n + 1)
+        steps = rng.standard_normal((n_samples - 1, n + 1)) @ lq.T
+        walk = fd == 1.0  # F is diagonal: each entry a random walk, or an AR(1) (Gauss-Markov)
+        x[1:, walk] = x[0, walk] + np.cumsum(steps[:, walk], axis=0)
+        for k in range(1, n_samples if not walk.all() else 1):
+            x[k, ~walk] = fd[~walk] * x[k - 1, ~walk] + steps[k - 1, ~walk]
+        if omega is not None:
+            omega = np.asarray(omega, dtype=np.float64)
+            if omega.shape != (n_samples,):
+                raise ValueError(f"`omega` must have shape ({n_samples},), got {omega.shape}")
+            x[:, n] = omega
+        z = x[:, :n] + x[:, n:] + rng.standard_normal((n_samples, n)) @ lr.T
+        return z, x
+
+
+def _factor(a: np.ndarray) -> np.ndarray:
+    """L with L L^T = a for a positive semi-definite a (an eigen-factor where Cholesky fails
+    on a singular one)."""
+    try:
+        return np.linalg.cholesky(a)
+    except np.linalg.LinAlgError:
+        w, v = np.linalg.eigh(0.5 * (a + a.T))
+        return v * np.sqrt(np.clip(w, 0.0, None))
 
 
 # compiled: op by op, the few small matrices took 5.6 ms a call, more than the fixed-gain

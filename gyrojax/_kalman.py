@@ -27,10 +27,11 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 from ._args import whole
 from ._array_model import GyroArrayModel
+from ._faults import FaultTests, Statistics, fault_events, fault_step, innovation_cov
 from ._precision import require_float64
 
 
@@ -44,6 +45,11 @@ class FilterResult(eqx.Module):
     - `converged_at`: the sample from which the full filter reused its converged gain
       (`kalman_filter`'s `converged_gain`; T where the gain never settled); None where the
       recursion was not checked (a mask, `full=True`, a log of 16,384 samples or fewer).
+    - With `fault_detection` (else None): `excluded` (T, N), the gyros left out of each
+      step's update; `fault_started` (T, N), the kind (1 + index in `_faults.KINDS`) where an
+      exclusion starts, else 0; `nonfinite` (T, N), the samples that were NaN or inf;
+      `valid` (T,), False where no gyro was used (every one excluded or missing, and not at
+      rest): `omega` is NaN there. `faults()` lists the events.
     """
 
     omega: Float[Array, " T"]
@@ -53,6 +59,21 @@ class FilterResult(eqx.Module):
     cov: Float[Array, "T n1 n1"] | None = None
     gain: Float[Array, "n1 n"] | None = None
     converged_at: Int[Array, ""] | None = None
+    excluded: Bool[Array, "T n"] | None = None
+    fault_started: Int[Array, "T n"] | None = None
+    nonfinite: Bool[Array, "T n"] | None = None
+    valid: Bool[Array, " T"] | None = None
+
+    def faults(self) -> list[dict]:
+        """With `fault_detection`: each gyro's runs of exclusion, as dicts of `gyro`,
+        `start`, `end` (samples, end exclusive) and `kind` (the test that fired:
+        `gyrojax._faults.KINDS`), and the runs of samples that were not finite (kind
+        "nonfinite"), in order of start."""
+        if self.excluded is None:
+            raise ValueError("the filter ran without `fault_detection`: no faults were looked "
+                             "for")
+        return fault_events(np.asarray(self.excluded), np.asarray(self.fault_started),
+                            np.asarray(self.nonfinite))
 
 
 def _concrete_true(x) -> bool | None:
@@ -456,7 +477,8 @@ def _traced(tree) -> bool:
 
 def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = False,
                   warmup: int | None = None, full: bool = False,
-                  at_rest=None, converged_gain: bool = True) -> FilterResult:
+                  at_rest=None, converged_gain: bool = True, fault_detection: bool = False,
+                  p_false_alarm: float = 1e-6) -> FilterResult:
     """Fuse an array log into one rate with the Kalman filter of `model`.
 
     **Arguments:**
@@ -486,7 +508,16 @@ def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = F
       of the rate's spread or less over 10^6 steps), at the fixed-gain cost per step;
       `converged_at` says where it switched. False runs the covariance recursion to the end,
       as `full=True` and a mask always do.
+    - `fault_detection`: test every gyro at every step against the others and leave a gyro
+      that fails out of the update until it passes again (`gyrojax._faults` says how; N >= 2,
+      and with N = 2 a disagreement flags both). NaN or inf samples are then masked and
+      reported instead of refused. `p_false_alarm`: the probability, per gyro and sample,
+      that a healthy gyro is excluded. The result's `excluded`, `valid` and `faults()` say
+      what happened. Runs the covariance recursion at every step (a mask that can change).
     """
+    if fault_detection:
+        return _with_fault_detection(model, z, mask, steady_state, full, at_rest,
+                                     FaultTests.for_rate(p_false_alarm))
     given = mask
     z, mask = _check_inputs(model, z, mask)
     # "every sample present" is read from the mask as given (and checked): under jit, a
@@ -534,6 +565,75 @@ def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = F
     omega, pw, bias = _filtered_fields(f, q, h, r, model.x0, model.P0, z, mask, joint,
                                        structured, at_rest)
     return FilterResult(omega=omega, omega_var=pw, bias=bias)
+
+
+def _with_fault_detection(model, z, mask, steady_state, full, at_rest, tests) -> FilterResult:
+    if steady_state or full:
+        raise ValueError("`fault_detection` runs the full filter (the mask changes where a "
+                         "gyro is excluded): not with `steady_state` or `full`")
+    check_model(model)
+    n = model.n_gyros
+    if n < 2:
+        raise ValueError("`fault_detection` compares each gyro with the others: the array "
+                         "needs at least 2 gyros")
+    try:
+        raw = jnp.asarray(z)
+    except TypeError:
+        raise TypeError(f"`z` must be an array of rates, got {type(z).__name__}") from None
+    finite = jnp.isfinite(raw) if jnp.issubdtype(raw.dtype, jnp.floating) else None
+    if finite is not None and mask is not None:
+        mask = jnp.asarray(mask)
+        if mask.shape != raw.shape or mask.dtype != jnp.bool_:
+            raise ValueError(f"`mask` must be a boolean array of shape {raw.shape}, got "
+                             f"{mask.dtype} {mask.shape}")
+    given = mask
+    if finite is not None:
+        mask = finite if mask is None else mask & finite
+    z, mask = _check_inputs(model, raw, mask)
+    at_rest = check_at_rest(at_rest, z.shape[0])
+    f, q, h, r = model.discrete()
+    correlated = _traced(model.corr_white) or not np.array_equal(model.corr_white, np.eye(n))
+    structured = not correlated and n <= _SMALL
+    xs, pw, excluded, started = _detecting_scan(f, q, h, r, model.x0, model.P0, z, mask,
+                                                tests, correlated, structured, at_rest)
+    used = jnp.any(mask & ~excluded, axis=1)
+    valid = used if at_rest is None else used | at_rest
+    nonfinite = (jnp.zeros(z.shape, bool) if finite is None else
+                 ~finite if given is None else ~finite & jnp.asarray(given))
+    return FilterResult(omega=jnp.where(valid, xs[:, n], jnp.nan),
+                        omega_var=jnp.where(valid, pw, jnp.nan), bias=xs[:, :n],
+                        excluded=excluded, fault_started=started, nonfinite=nonfinite,
+                        valid=valid)
+
+
+@eqx.filter_jit
+def _detecting_scan(f, q, h, r, x0, p0, z, mask, tests, joint: bool, diagonal_r: bool,
+                    at_rest=None):
+    """`_filter_scan` with the fault tests before every update (`gyrojax._faults`): the
+    filtered states, the rate's variance, and per step the gyros excluded and the kind of
+    each exclusion that starts there."""
+    update = _make_update(h, r, joint, diagonal_r)
+    fd = jnp.diagonal(f)
+    filter_step = _filter_step(update, fd, jnp.outer(fd, fd), q)
+    n = h.shape[0]
+
+    def step(carry, inp):
+        x, p, stats = carry
+        zk, mk = inp[0], inp[1]
+        e = jnp.where(mk, zk - x[:n] - x[n], 0.0)
+        stats, started = fault_step(stats, e, innovation_cov(p, r), mk, tests)
+        _, (xn, pn) = filter_step(x, p, zk, mk & ~stats.excluded, *inp[2:])
+        # two outputs (the state, and the exclusions packed with the kinds that start)
+        flags = started + jnp.int8(_EXCLUDED) * stats.excluded.astype(jnp.int8)
+        return (xn, pn, stats), (jnp.concatenate([xn, pn[n, n][None]]), flags)
+
+    inputs = (z, mask) if at_rest is None else (z, mask, at_rest)
+    _, (out, flags) = jax.lax.scan(step, (x0, p0, Statistics.start(n)), inputs)
+    return (out[:, :n + 1] / fd, (out[:, n + 1] - q[n, n]) / fd[n] ** 2,
+            flags >= _EXCLUDED, flags % _EXCLUDED)
+
+
+_EXCLUDED = 8  # the flag of an excluded gyro, above the kind codes
 
 
 def _fields(xs, pw):

@@ -872,6 +872,53 @@ def test_fuse_and_tune_score_a_log_that_starts_moving_with_rest_0(tmp_path, caps
     assert held["Kalman filter, Allan-derived"]["rmse"] < 1.1 * held["average"]["rmse"]
 
 
+def test_fuse_detects_a_failed_gyro(tmp_path, capsys):
+    """fuse --detect-faults on a 4-gyro log drawn from the filter's model with a bias step on
+    g3 and a NaN run on g1: fused.json lists both events (named gyros, samples and seconds),
+    the fused rate is the library's `kalman_filter(fault_detection=True)`, and the plot is
+    written; with --truth, or a single gyro, it stops with the reason and writes nothing."""
+    import gyrojax as gj
+
+    n, fs = 4, 100.0
+    model = gj.GyroArrayModel.from_noise(gj.NoiseParams(N=np.full(n, 0.02),
+                                                        K=np.full(n, 2e-3)), fs, 4.0)
+    z, _ = model.simulate(9, 6000)
+    z[3000:, 2] += 0.5
+    z[1000:1100, 0] = np.nan
+    log = tmp_path / "array.csv"
+    np.savetxt(log, z, delimiter=",", header="g1,g2,g3,g4", comments="")
+    chans = [{"name": f"g{i + 1}", "params": {"N": {"value": 0.02, "kept": True},
+                                              "K": {"value": 2e-3, "kept": True}}}
+             for i in range(n)]
+    fit_json = tmp_path / "fit.json"
+    fit_json.write_text(json.dumps({"unit": "deg/s", "channels": chans}))
+    out = tmp_path / "fused"
+    res = run_here(capsys, "fuse", log, "--rate", "100", "--params", fit_json, "--q-omega",
+                   "4", "--detect-faults", "--out", out)
+    assert res.returncode == 0, res.stderr
+    assert "2 fault event(s) (drift, nonfinite), the first on g1 at 10 s" in res.stderr
+    doc = json.loads((out / "fused.json").read_text())
+    faults = doc["faults"]
+    assert faults["p_false_alarm"] == 1e-6 and faults["samples_without_output"] == 0
+    assert [(ev["gyro"], ev["kind"], ev["start"]) for ev in faults["events"]][0] == (
+        "g1", "nonfinite", 1000)
+    step = faults["events"][1]
+    assert step["gyro"] == "g3" and 3000 <= step["start"] < 3020 and step["end"] == 6000
+    assert step["start_s"] == pytest.approx(step["start"] / fs)
+    fused = np.loadtxt(out / "fused.csv", delimiter=",", skiprows=1)
+    ref = gj.kalman_filter(model, z, fault_detection=True)
+    np.testing.assert_allclose(fused[:, 1], ref.omega, rtol=0,
+                               atol=1e-9 * np.std(np.asarray(ref.omega)))
+    assert (out / "fused.png").stat().st_size > 0
+    for extra, message in ((["--truth", "g4"], "--detect-faults does not go with --truth"),
+                           (["--columns", "g2"], "it needs at least 2 gyros")):
+        bad = tmp_path / "bad"
+        res = run_here(capsys, "fuse", log, "--rate", "100", "--params", fit_json,
+                       "--detect-faults", "--out", bad, *extra)
+        assert res.returncode == 2 and message in res.stderr, res.stderr
+        assert not bad.exists() or not any(bad.iterdir())
+
+
 def test_fuse_fills_a_gap_with_masked_samples(tmp_path, capsys):
     """fuse --time --gaps fill: the samples that follow a gap land on their own slots of the
     uniform grid, and the fused rate is the masked filter's on the log with those slots

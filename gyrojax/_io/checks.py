@@ -1,7 +1,25 @@
 """Checks every log reader makes: one row per sample, and the first non-finite value named by
-its row and column."""
+its row and column (unless the caller reads with `nonfinite_kept`: a filter that masks and
+reports them)."""
+
+import contextlib
+import contextvars
 
 import numpy as np
+
+# set by `nonfinite_kept`: the readers keep NaN and inf instead of refusing them
+_KEEP_NONFINITE = contextvars.ContextVar("keep_nonfinite", default=False)
+
+
+@contextlib.contextmanager
+def nonfinite_kept():
+    """Within this block the log readers keep NaN and inf values (`fuse --detect-faults`
+    masks and reports them) instead of stopping at the first one."""
+    token = _KEEP_NONFINITE.set(True)
+    try:
+        yield
+    finally:
+        _KEEP_NONFINITE.reset(token)
 
 
 def check_orientation(path, n_rows: int, n_cols: int) -> None:
@@ -30,7 +48,7 @@ def _finite_columns(path, data, cols, names, header_rows, rows: str = "") -> np.
         if not same:
             block[...] = data[lo:lo + _BLOCK_ROWS] if whole else data[lo:lo + _BLOCK_ROWS][:, cols]
         bad = ~np.isfinite(block)
-        if bad.any():
+        if bad.any() and not _KEEP_NONFINITE.get():
             row, col = np.argwhere(bad)[0]
             row += lo
             where = (f"{rows} {row + 1}" if rows else

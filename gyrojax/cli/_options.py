@@ -37,6 +37,14 @@ def _positive(text: str) -> float:
     return value
 
 
+def _probability(text: str) -> float:
+    """A false-alarm probability per gyro and sample: in (0, 0.1)."""
+    value = _number(text)
+    if not 0 < value < 0.1:
+        raise argparse.ArgumentTypeError(f"must be a probability in (0, 0.1), got {text!r}")
+    return value
+
+
 # --gaps: what each choice does with a log whose timestamps show dropouts
 _GAP_HELP = {
     "auto": "skip where that keeps at least half of a tau's windows, else interpolate",

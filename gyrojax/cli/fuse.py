@@ -1,6 +1,7 @@
 """`gyrojax fuse`: the Kalman fusion of an array log (one column per gyro of one axis) into one
 rate, with the noise from a `gyrojax fit` JSON, scored against a truth column where given."""
 
+import contextlib
 import sys
 from pathlib import Path
 
@@ -15,7 +16,7 @@ from ._filter_inputs import (
     _rest_in_part_read,
 )
 from ._logs import _read_gyro_log
-from ._options import _UNITS_HELP, _number, _positive, _timing_options
+from ._options import _UNITS_HELP, _number, _positive, _probability, _timing_options
 from ._output import _save_figure
 from ._progress import _note, _Progress
 
@@ -34,12 +35,21 @@ def run(args) -> int:
     from .._array_model import GyroArrayModel
     from .._fusion import fused_noise
     from .._io import atomic_write, write_json
+    from .._io.checks import nonfinite_kept
     from .._kalman import kalman_filter
 
     say = _Progress(args.quiet)
+    if args.detect_faults and args.truth is not None:
+        raise ValueError("--detect-faults does not go with --truth: the rate-table scores "
+                         "compare the filter without it against the baselines")
     _params_from_fit_json(args.params, None, args.units)  # a bad --params before a long read
-    log = _read_gyro_log(args.file, args.columns, args.truth, args, say)
+    with nonfinite_kept() if args.detect_faults else contextlib.nullcontext():
+        log = _read_gyro_log(args.file, args.columns, args.truth, args, say)
     data, names, truth, rate, clock, mask = log[:6]
+    given_mask = mask
+    if args.detect_faults and not np.isfinite(data).all():
+        # the filter masks and reports them; the checks and the plot leave them out
+        mask = np.isfinite(data) if mask is None else mask & np.isfinite(data)
     say(f"{args.file}: {data.shape[0]:,} samples x {data.shape[1]} gyro(s) {names}")
     sampled = {}
     params = _params_from_fit_json(args.params, data.shape[1], args.units, names, sampled)
@@ -83,8 +93,15 @@ def run(args) -> int:
                             "moves; give --q-omega for a log with motion")
     # --rest 0: the first sample's rate is unknown
     model = GyroArrayModel.from_noise(params, rate, q_omega, **rx.rate_prior(rest_s != 0))
-    res_kf = kalman_filter(model, data, mask, at_rest=at_rest)
+    detect = ({"fault_detection": True, "p_false_alarm": args.p_false_alarm}
+              if args.detect_faults else {})
+    if args.detect_faults and data.shape[1] < 2:
+        raise ValueError(f"{args.file}: --detect-faults compares each gyro with the others: "
+                         f"it needs at least 2 gyros, the log has {data.shape[1]}")
+    res_kf = kalman_filter(model, data, given_mask if args.detect_faults else mask,
+                           at_rest=at_rest, **detect)
     omega, sd = np.asarray(res_kf.omega), np.sqrt(np.asarray(res_kf.omega_var))
+    faults = _fault_record(res_kf, names, rate, args) if args.detect_faults else None
     fn = fused_noise(model)
     # from the log's first sample: with --gaps longest the stretch starts later
     t = (0.0 if clock is None else clock["start_s"]) + np.arange(data.shape[0]) / rate
@@ -101,7 +118,8 @@ def run(args) -> int:
         "fused_noise_prediction": {
             "N": {"value": float(fn.N), "unit": f"{args.units}/sqrt(Hz)"},
             "K": {"value": float(fn.K), "unit": f"{args.units}/s/sqrt(Hz)"},
-            "drift_growth": {"value": float(fn.drift_growth), "unit": f"({args.units})^2/s"}}})
+            "drift_growth": {"value": float(fn.drift_growth), "unit": f"({args.units})^2/s"}},
+        **({} if faults is None else {"faults": faults})})
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(10, 4), layout="constrained")
@@ -110,6 +128,8 @@ def run(args) -> int:
     for i, nm in enumerate(names):
         ax.plot(t, shown[:, i], lw=0.4, alpha=0.6, label=f"raw {nm}")
     ax.plot(t, omega, "k", lw=0.8, label="Kalman filter")
+    if faults is not None:
+        _shade_faults(ax, t, res_kf, names)
     ax.set_xlabel("time [s]")
     ax.set_ylabel(f"rate [{args.units}]")
     ax.grid(alpha=0.3)
@@ -120,6 +140,34 @@ def run(args) -> int:
         ["rate_table.json", "rate_table.png"] if truth is not None else [])
     say(f"wrote {', '.join(str(out / w) for w in written[:-1])} and {out / written[-1]}")
     return 0
+
+
+def _fault_record(res, names, rate, args) -> dict:
+    """--detect-faults: the events (gyro names, samples and seconds from the first sample
+    analysed), with notes on them, for fused.json."""
+    events = res.faults()
+    for ev in events:
+        ev["gyro"] = names[ev["gyro"]]
+        ev["start_s"], ev["end_s"] = ev["start"] / rate, ev["end"] / rate
+    invalid = int(np.sum(~np.asarray(res.valid)))
+    if events:
+        kinds = sorted({ev["kind"] for ev in events})
+        _note(args, f"{len(events)} fault event(s) ({', '.join(kinds)}), the first on "
+                    f"{events[0]['gyro']} at {events[0]['start_s']:.6g} s: see fused.json")
+    if invalid:
+        _note(args, f"{invalid:,} sample(s) without any gyro to use: the fused rate is NaN "
+                    "there")
+    return {"p_false_alarm": args.p_false_alarm, "events": events,
+            "samples_without_output": invalid}
+
+
+def _shade_faults(ax, t, res, names):
+    """Each gyro's exclusions shaded in its raw trace's colour."""
+    excluded = np.asarray(res.excluded)
+    for j, nm in enumerate(names):
+        if excluded[:, j].any():
+            ax.fill_between(t, 0, 1, where=excluded[:, j], color=f"C{j}", alpha=0.15,
+                            transform=ax.get_xaxis_transform(), label=f"{nm} excluded")
 
 
 def add_parser(sub) -> None:
@@ -139,6 +187,14 @@ def add_parser(sub) -> None:
                       help="seconds at rest at the start: the filter's zero-rate update there, "
                       "and the baselines' offset calibration with --truth (default: 2 with "
                       "--truth, else none)")
+    fuse.add_argument("--detect-faults", action="store_true",
+                      help="test every gyro against the others at every sample and leave a "
+                      "failed one out until it passes again (steps, drifts, stuck outputs, "
+                      "noise bursts; NaN samples masked): the events in fused.json, shaded "
+                      "on the plot; at least 2 gyros, not with --truth")
+    fuse.add_argument("--p-false-alarm", type=_probability, default=1e-6,
+                      help="with --detect-faults: the probability, per gyro and sample, of "
+                      "leaving a healthy gyro out (default 1e-6)")
     fuse.add_argument("--out", required=True, help="output folder")
     fuse.add_argument("--quiet", action="store_true",
                     help="no progress on stderr (notes and errors stay)")

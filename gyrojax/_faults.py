@@ -1,0 +1,248 @@
+"""Fault detection and exclusion for the array filter (`kalman_filter(fault_detection=True)`).
+
+At every step, before the update, each gyro's innovation is compared with what the other
+gyros say: the parity residual r_i = e_i - mean of e_j over the other healthy gyros, where
+e = z - H x is the filter's innovation. The common rate and its prediction error cancel in
+r_i (a rate-table move is no fault), while a fault of size d in gyro i moves r_i by d and
+each other gyro's by d / (N_h - 1) only. For a filter whose model is right, the innovations
+are white with covariance S = H P H^T + R, so r_i / sd(r_i) = u_i is N(0, 1) and white, and
+three tests on u_i have known false-alarm rates, each given a third of `p_false_alarm`:
+
+- `outlier`: |u_i| > c (a step, a spike, a noise burst): a false alarm with probability p/3
+  at every sample, exactly.
+- `drift`: a two-sided CUSUM with reference CUSUM_SHIFT (a shift of half a standard deviation
+  is let pass), alarming above h: slow faults (a ramp the bias state trails, a small step).
+  h is set from Siegmund's approximation of the average run length,
+  ARL(h) = (exp(2 k b) - 2 k b - 1) / (2 k^2), b = h + 1.166, to one false alarm in 6 / p
+  samples per side; the delay for a shift of d > k standard deviations follows from the
+  same formula with k replaced by k - d.
+- `noise` / `stuck`: the exponentially weighted mean (weight EWMA_WEIGHT) of u_i^2, whose
+  mean is 1, above or below the quantiles p/6 of a gamma law with its mean and variance
+  2 l / (2 - l) (Wilson-Hilferty): a noisier gyro, or one whose output no longer moves (a
+  stuck gyro's innovation lacks the white noise, u_i^2 about 1/N).
+
+The first two tests' exclusions start at their rates; the variance statistic's exceedances
+come in runs of about its memory, so it starts far fewer than its third, and a healthy gyro
+is excluded at about 2/3 of `p_false_alarm` in all (`benchmarks/bench_faults.py`).
+
+Attribution: one new exclusion per step at most, of the healthy gyro whose statistic lies
+furthest beyond its threshold; every gyro's statistics then restart (the faulty one had
+moved the others' residuals). With two gyros the residuals are each other's negatives: a
+disagreement is detected but not attributed, and both gyros are flagged (`disagreement`).
+An excluded gyro is masked from the update, its tests go on against the healthy gyros, and
+it is admitted again after READMIT_AFTER consecutive samples without an alarm (hysteresis:
+a stepped gyro comes back once its bias variance, grown while excluded, takes the step).
+Samples that are not finite are masked and reported, never used.
+"""
+
+import math
+from statistics import NormalDist
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+CUSUM_SHIFT = 0.5  # k: the CUSUM's reference, in standard deviations of u
+EWMA_WEIGHT = 1.0 / 64  # l: the variance statistic's weight (a memory of about 64 samples)
+READMIT_AFTER = 256  # samples without an alarm before an excluded gyro is used again
+KINDS = ("outlier", "drift", "noise", "stuck", "disagreement")
+
+
+class FaultTests(NamedTuple):
+    """The thresholds of the three tests for a per-gyro, per-sample false-alarm rate."""
+
+    outlier: float  # c
+    cusum: float  # h
+    low: float  # the variance statistic's lower threshold
+    high: float  # and upper one
+
+    @classmethod
+    def for_rate(cls, p_false_alarm: float) -> "FaultTests":
+        p = float(p_false_alarm)
+        if not (0.0 < p < 0.1) or not math.isfinite(p):
+            raise ValueError(f"`p_false_alarm` must be a probability in (0, 0.1) (per gyro and "
+                             f"sample), got {p_false_alarm!r}")
+        third = p / 3
+        c = NormalDist().inv_cdf(1.0 - third / 2)
+        var = 2 * EWMA_WEIGHT / (2 - EWMA_WEIGHT)
+        low, high = (_gamma_quantile(1.0, var, q) for q in (third / 2, 1 - third / 2))
+        return cls(c, cusum_threshold(2.0 / third), low, high)
+
+
+def siegmund_arl(h: float, drift: float) -> float:
+    """Siegmund's average run length of a one-sided CUSUM at threshold h on unit-variance
+    samples whose mean exceeds the reference by `drift` (negative: no fault)."""
+    b = h + 1.166
+    if abs(drift) < 1e-9:
+        return b * b
+    return (math.exp(-2 * drift * b) + 2 * drift * b - 1) / (2 * drift * drift)
+
+
+def cusum_threshold(arl: float) -> float:
+    """The h whose false-alarm ARL (mean 0, reference CUSUM_SHIFT) is `arl` samples."""
+    lo, hi = 0.0, 100.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if siegmund_arl(mid, -CUSUM_SHIFT) < arl else (lo, mid)
+    return 0.5 * (lo + hi)
+
+
+def _gamma_quantile(mean: float, var: float, q: float) -> float:
+    """The q quantile of a gamma law of that mean and variance (Wilson-Hilferty)."""
+    shape = mean * mean / var
+    z = NormalDist().inv_cdf(q)
+    return mean * (1 - 1 / (9 * shape) + z * math.sqrt(1 / (9 * shape))) ** 3
+
+
+_UNROLLED = 8  # up to this many gyros the tests' sums over gyros are written out term by term
+
+
+def _total(v):
+    """sum(v) over its last axis: written out for a few gyros, where XLA:CPU then fuses the
+    whole step into one loop (a reduction is a kernel of its own, and each costs more than
+    the arithmetic: 3.9 against 0.2 us/step at N = 4)."""
+    n = v.shape[-1]
+    if n > _UNROLLED:
+        return jnp.sum(v, axis=-1)
+    out = v[..., 0]
+    for i in range(1, n):
+        out = out + v[..., i]
+    return out
+
+
+def _largest(v):
+    n = v.shape[-1]
+    if n > _UNROLLED:
+        return jnp.max(v, axis=-1)
+    out = v[..., 0]
+    for i in range(1, n):
+        out = jnp.maximum(out, v[..., i])
+    return out
+
+
+def innovation_cov(p, r):
+    """S = H P H^T + R for the array's H = [I | 1], written on P's blocks (no product)."""
+    n = r.shape[0]
+    cross = p[:n, n]
+    return p[:n, :n] + cross[:, None] + cross[None, :] + p[n, n] + r
+
+
+def parity(e, s, reference):
+    """u_i = r_i / sd(r_i) for each gyro, r_i = e_i - the mean of e over the `reference`
+    gyros other than i, and whether gyro i has another to be compared with. With a the
+    reference's indicator and c_i = sum(a) - a_i, the mean is (a.e - a_i e_i) / c_i and
+    var(r_i) = S_ii - 2 ((S a)_i - a_i S_ii) / c_i + (a.S.a - 2 a_i (S a)_i + a_i S_ii) / c_i^2:
+    O(N^2) a step, elementwise."""
+    a = reference.astype(e.dtype)
+    count = _total(a) - a
+    c = jnp.maximum(count, 1.0)
+    diag = jnp.diagonal(s)
+    sa = _total(s * a[None, :])
+    r = e - (_total(a * e) - a * e) / c
+    var = (diag - 2 * (sa - a * diag) / c
+           + (_total(a * sa) - 2 * a * sa + a * diag) / (c * c))
+    ok = (count > 0) & (var > 0)
+    return jnp.where(ok, r / jnp.sqrt(jnp.where(ok, var, 1.0)), 0.0), ok
+
+
+class Statistics(NamedTuple):
+    """The tests' running state per gyro."""
+
+    up: jnp.ndarray  # CUSUM upper
+    down: jnp.ndarray  # CUSUM lower
+    power: jnp.ndarray  # EWMA of u^2
+    clean: jnp.ndarray  # samples since the last alarm (int)
+    excluded: jnp.ndarray  # bool
+
+    @classmethod
+    def start(cls, n: int) -> "Statistics":
+        return cls(jnp.zeros(n), jnp.zeros(n), jnp.ones(n), jnp.zeros(n, jnp.int32),
+                   jnp.zeros(n, bool))
+
+
+def fault_step(stats: Statistics, e, s, present, tests: FaultTests):
+    """One step of the tests: the new statistics (their `excluded` the gyros masked from
+    this step's update) and the kind code (1 + index in KINDS; 0 none) of each exclusion
+    that starts here."""
+    n = e.shape[0]
+    healthy = present & ~stats.excluded
+    reference = jnp.where(_total(healthy.astype(e.dtype)) >= 1, healthy, present)
+    u, testable = parity(e, s, reference)
+    testable = testable & present
+    up = jnp.where(testable, jnp.maximum(stats.up + u - CUSUM_SHIFT, 0.0), stats.up)
+    down = jnp.where(testable, jnp.maximum(stats.down - u - CUSUM_SHIFT, 0.0), stats.down)
+    power = jnp.where(testable, stats.power + EWMA_WEIGHT * (u * u - stats.power), stats.power)
+    # how far beyond its threshold each test is (> 1: an alarm), written elementwise so the
+    # step stays one fused loop
+    outlier = jnp.abs(u) / tests.outlier
+    drift = jnp.maximum(up, down) / tests.cusum
+    noise = power / tests.high
+    stuck = tests.low / jnp.maximum(power, 1e-300)
+    score = jnp.maximum(jnp.maximum(outlier, drift), jnp.maximum(noise, stuck))
+    alarm = testable & (score > 1.0)
+    kind = jnp.where(score == outlier, 1, jnp.where(score == drift, 2,
+                                                    jnp.where(score == noise, 3, 4)))
+    # a new exclusion: the healthy gyro furthest beyond; with two gyros, both
+    candidate = alarm & healthy
+    new = candidate & (score == _largest(jnp.where(candidate, score, -1.0)))
+    pair = n == 2
+    if pair:
+        new = (_largest(candidate.astype(e.dtype)) > 0) & present
+        kind = jnp.full(n, len(KINDS))
+    restart = _largest(new.astype(e.dtype)) > 0
+    clean = jnp.where(alarm | new, 0, stats.clean + 1)
+    back = stats.excluded & (clean >= READMIT_AFTER)
+    excluded = (stats.excluded & ~back) | new
+    stats = Statistics(jnp.where(restart, 0.0, up), jnp.where(restart, 0.0, down),
+                       jnp.where(restart, 1.0, power), clean, excluded)
+    return stats, jnp.where(new, kind, 0).astype(jnp.int8)
+
+
+def fault_events(excluded: np.ndarray, started: np.ndarray, nonfinite: np.ndarray) -> list:
+    """The runs of exclusion per gyro as dicts (gyro, start, end exclusive, kind), and the
+    runs of samples that were not finite (kind "nonfinite"), in order of start."""
+    events = []
+    for kind_of, mask in ((lambda j, a: KINDS[int(started[a, j]) - 1], excluded),
+                          (lambda j, a: "nonfinite", nonfinite)):
+        for j in range(mask.shape[1]):
+            edges = np.flatnonzero(np.diff(np.r_[0, mask[:, j].astype(np.int8), 0]))
+            for a, b in zip(edges[::2], edges[1::2]):
+                events.append({"gyro": j, "start": int(a), "end": int(b),
+                               "kind": kind_of(j, a)})
+    return sorted(events, key=lambda ev: (ev["start"], ev["gyro"]))
+
+
+FAULT_KINDS = ("step", "ramp", "stuck", "noise", "nan")
+
+
+def inject_fault(z, gyro: int, start: int, kind: str, size: float = 0.0, *,
+                 length: int | None = None, fs: float | None = None, seed=0) -> np.ndarray:
+    """A copy of the (T, N) log `z` [u] with a fault on column `gyro` from sample `start`,
+    for `length` samples (to the end by default), to test a detection with:
+
+    - `"step"`: `size` [u] added; `"ramp"`: `size` [u/s] times the time since `start`
+      (needs `fs` [Hz]); `"stuck"`: the output held at its value at `start`;
+    - `"noise"`: white noise of standard deviation `size` [u] added (`seed`: an int or a
+      `np.random.Generator`); `"nan"`: NaN samples.
+    """
+    z = np.array(z, dtype=np.float64, copy=True)
+    if z.ndim != 2 or not 0 <= gyro < z.shape[1] or not 0 <= start < z.shape[0]:
+        raise ValueError(f"`gyro` and `start` must index the (T, N) log, got {gyro}, {start} "
+                         f"for shape {z.shape}")
+    stop = z.shape[0] if length is None else min(start + int(length), z.shape[0])
+    span = slice(start, stop)
+    if kind == "step":
+        z[span, gyro] += size
+    elif kind == "ramp":
+        if fs is None:
+            raise ValueError("a ramp needs `fs` [Hz]: its `size` is a rate of change [u/s]")
+        z[span, gyro] += size * np.arange(stop - start) / fs
+    elif kind == "stuck":
+        z[span, gyro] = z[start, gyro]
+    elif kind == "noise":
+        z[span, gyro] += size * np.random.default_rng(seed).standard_normal(stop - start)
+    elif kind == "nan":
+        z[span, gyro] = np.nan
+    else:
+        raise ValueError(f"`kind` must be one of {list(FAULT_KINDS)}, got {kind!r}")
+    return z
