@@ -20,9 +20,9 @@ N 0.02 u/sqrt(Hz), K 2e-3 u/s/sqrt(Hz), q_omega 4 u^2/s^3 (u: deg/s, say). Measu
   a moving rate with a rest first: its RMSE over the samples after the fault against the
   filter given only the 7 healthy gyros (the floor: within 10%), and the filter without
   detection.
-- Cost per step: the filter with detection against the filter without (the converged-gain
-  path it takes on a long log without a mask, and the full recursion that a mask, or
-  `converged_gain=False`, takes).
+- Cost per step: the filter with detection against the filter without, each with the
+  converged gain it reuses on a long log with every gyro (detection: while no gyro is
+  excluded) and with the full recursion that a mask, or `converged_gain=False`, takes.
 
 Usage: python benchmarks/bench_faults.py [--plot PNG] [--record] [--quick]
 """
@@ -212,7 +212,9 @@ def cost(t_len=200_000):
         z, _ = m.simulate(5, t_len)
         times = {}
         for name, kw in (("converged gain", {}), ("full recursion", {"converged_gain": False}),
-                         ("detection", {"fault_detection": True})):
+                         ("detection", {"fault_detection": True}),
+                         ("detection, full", {"fault_detection": True,
+                                              "converged_gain": False})):
             gj.kalman_filter(m, z, **kw).omega.block_until_ready()
             best = np.inf
             for _ in range(3):
@@ -302,11 +304,14 @@ def main() -> int:
     for kind, (ratios, plain_ratios, _) in examples.items():
         lines.append(f"| {kind} | {ratios.mean():.3f} ({ratios.max():.3f}) | "
                      f"{plain_ratios.mean():.2f} |")
-    lines += ["", "| gyros | converged gain [us/step] | full recursion (mask) | detection | "
-              "detection / converged | detection / full |", "|---|---|---|---|---|---|"]
+    lines += ["", "| gyros | without detection: converged gain [us/step] | full recursion | "
+              "detection: converged gain | full recursion | / without, converged | / without, "
+              "full |", "|---|---|---|---|---|---|---|"]
     for n, times in cost(20_000 if args.quick else 200_000):
-        c, f, d = times["converged gain"], times["full recursion"], times["detection"]
-        lines.append(f"| {n} | {c:.2f} | {f:.2f} | {d:.2f} | {d / c:.1f} | {d / f:.1f} |")
+        c, f = times["converged gain"], times["full recursion"]
+        d, df = times["detection"], times["detection, full"]
+        lines.append(f"| {n} | {c:.2f} | {f:.2f} | {d:.2f} | {df:.2f} | {d / c:.1f} | "
+                     f"{df / f:.1f} |")
     print("\n".join(lines))
     if args.plot:
         plot(args.plot, examples, delay_rows)

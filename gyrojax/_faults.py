@@ -17,21 +17,24 @@ three tests on u_i have known false-alarm rates, each given a third of `p_false_
   samples per side; the delay for a shift of d > k standard deviations follows from the
   same formula with k replaced by k - d.
 - `noise` / `stuck`: the exponentially weighted mean (weight EWMA_WEIGHT) of u_i^2, whose
-  mean is 1, above or below the quantiles p/6 of a gamma law with its mean and variance
-  2 l / (2 - l) (Wilson-Hilferty): a noisier gyro, or one whose output no longer moves (a
-  stuck gyro's innovation lacks the white noise, u_i^2 about 1/N).
+  mean is 1, above or below its quantiles p/6 (a weighted sum of chi-square(1) variables:
+  the Lugannani-Rice saddlepoint approximation, `ewma_tail`): a noisier gyro, or one whose
+  output no longer moves (a stuck gyro's innovation lacks the white noise, u_i^2 about
+  1/N).
 
 The first two tests' exclusions start at their rates; the variance statistic's exceedances
-come in runs of about its memory, so it starts far fewer than its third, and a healthy gyro
-is excluded at about 2/3 of `p_false_alarm` in all (`benchmarks/bench_faults.py`).
+come in runs of about its memory, so it starts fewer than its third, and a healthy gyro is
+excluded at somewhat less than `p_false_alarm` in all (`benchmarks/bench_faults.py`).
 
 Attribution: one new exclusion per step at most, of the healthy gyro whose statistic lies
 furthest beyond its threshold; every gyro's statistics then restart (the faulty one had
-moved the others' residuals). With two gyros the residuals are each other's negatives: a
-disagreement is detected but not attributed, and both gyros are flagged (`disagreement`).
-An excluded gyro is masked from the update, its tests go on against the healthy gyros, and
-it is admitted again after READMIT_AFTER consecutive samples without an alarm (hysteresis:
-a stepped gyro comes back once its bias variance, grown while excluded, takes the step).
+moved the others' residuals). Where two healthy gyros are left (an array of two, or a
+larger one that has lost the others) the residuals are each other's negatives: a
+disagreement is detected but not attributed, and both are flagged (`disagreement`). An
+excluded gyro is masked from the update, its tests go on against the healthy gyros (its
+CUSUM held below 2h, so it returns soon after a fault ends), and it is admitted again after
+READMIT_AFTER consecutive tested samples without an alarm (hysteresis: a stepped gyro comes
+back once its bias variance, grown while excluded, takes the step).
 Samples that are not finite are masked and reported, never used.
 """
 
@@ -64,9 +67,8 @@ class FaultTests(NamedTuple):
                              f"sample), got {p_false_alarm!r}")
         third = p / 3
         c = NormalDist().inv_cdf(1.0 - third / 2)
-        var = 2 * EWMA_WEIGHT / (2 - EWMA_WEIGHT)
-        low, high = (_gamma_quantile(1.0, var, q) for q in (third / 2, 1 - third / 2))
-        return cls(c, cusum_threshold(2.0 / third), low, high)
+        return cls(c, cusum_threshold(2.0 / third), ewma_quantile(third / 2, upper=False),
+                   ewma_quantile(third / 2, upper=True))
 
 
 def siegmund_arl(h: float, drift: float) -> float:
@@ -87,11 +89,46 @@ def cusum_threshold(arl: float) -> float:
     return 0.5 * (lo + hi)
 
 
-def _gamma_quantile(mean: float, var: float, q: float) -> float:
-    """The q quantile of a gamma law of that mean and variance (Wilson-Hilferty)."""
-    shape = mean * mean / var
-    z = NormalDist().inv_cdf(q)
-    return mean * (1 - 1 / (9 * shape) + z * math.sqrt(1 / (9 * shape))) ** 3
+# the EWMA of u^2 is sum_i w_i chi2_1 with w_i = l (1 - l)^i; 60 / l terms hold all but e^-60
+_EWMA_WEIGHTS = EWMA_WEIGHT * (1 - EWMA_WEIGHT) ** np.arange(int(60 / EWMA_WEIGHT))
+
+
+def ewma_tail(x: float, upper: bool) -> float:
+    """P(EWMA > x) (`upper`) or P(EWMA < x) of the EWMA of chi-square(1) samples, by the
+    Lugannani-Rice saddlepoint approximation on its cumulant generating function
+    K(t) = -1/2 sum log(1 - 2 w_i t) (a gamma law of its mean and variance, the first try,
+    put 1.7x too much probability above the upper bound at p 1e-3 and 4x at 1e-6)."""
+    w = _EWMA_WEIGHTS
+
+    def k1(t):
+        return float(np.sum(w / (1 - 2 * w * t)))
+
+    lo, hi = -1e6, 1 / (2 * w.max()) * (1 - 1e-12)  # K'(t) = x, K' increasing
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if k1(mid) < x else (lo, mid)
+    t = 0.5 * (lo + hi)
+    kt = float(-0.5 * np.sum(np.log1p(-2 * w * t)))
+    k2 = float(np.sum(2 * w * w / (1 - 2 * w * t) ** 2))
+    r = math.copysign(math.sqrt(max(2 * (t * x - kt), 0.0)), t)
+    v = t * math.sqrt(k2)
+    norm = NormalDist()
+    above = 1 - norm.cdf(r) + norm.pdf(r) * (1 / v - 1 / r)
+    return above if upper else 1 - above
+
+
+def ewma_quantile(q: float, upper: bool) -> float:
+    """The bound the EWMA of chi-square(1) samples exceeds (`upper`) or falls below with
+    probability q (`ewma_tail`, inverted by bisection)."""
+    lo, hi = (1.0 + 1e-6, 20.0) if upper else (1e-3, 1.0 - 1e-6)
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        tail = ewma_tail(mid, upper)
+        if upper:
+            lo, hi = (mid, hi) if tail > q else (lo, mid)
+        else:
+            lo, hi = (lo, mid) if tail > q else (mid, hi)
+    return 0.5 * (lo + hi)
 
 
 _UNROLLED = 8  # up to this many gyros the tests' sums over gyros are written out term by term
@@ -120,6 +157,19 @@ def _largest(v):
     return out
 
 
+def _first(mask):
+    """The first True of a bool vector alone (all False where none), written out for a few
+    gyros (an argmax is a kernel of its own)."""
+    n = mask.shape[-1]
+    if n > _UNROLLED:
+        return mask & (jnp.arange(n) == jnp.argmax(mask))
+    seen, out = jnp.zeros((), bool), []
+    for i in range(n):
+        out.append(mask[i] & ~seen)
+        seen = seen | mask[i]
+    return jnp.stack(out)
+
+
 def innovation_cov(p, r):
     """S = H P H^T + R for the array's H = [I | 1], written on P's blocks (no product)."""
     n = r.shape[0]
@@ -136,13 +186,29 @@ def parity(e, s, reference):
     a = reference.astype(e.dtype)
     count = _total(a) - a
     c = jnp.maximum(count, 1.0)
-    diag = jnp.diagonal(s)
-    sa = _total(s * a[None, :])
     r = e - (_total(a * e) - a * e) / c
-    var = (diag - 2 * (sa - a * diag) / c
-           + (_total(a * sa) - 2 * a * sa + a * diag) / (c * c))
+    var = _residual_var(s, a, c)
     ok = (count > 0) & (var > 0)
     return jnp.where(ok, r / jnp.sqrt(jnp.where(ok, var, 1.0)), 0.0), ok
+
+
+def _residual_var(s, a, c):
+    diag = jnp.diagonal(s)
+    sa = _total(s * a[None, :])
+    return diag - 2 * (sa - a * diag) / c + (_total(a * sa) - 2 * a * sa + a * diag) / (c * c)
+
+
+def parity_sd(s):
+    """sd(r_i) under S with every gyro present and healthy: constant once the filter's
+    covariance has converged (`parity_all`)."""
+    n = s.shape[0]
+    return jnp.sqrt(_residual_var(s, jnp.ones(n, s.dtype), n - 1.0))
+
+
+def parity_all(e, sd):
+    """`parity` with every gyro present and healthy, given `parity_sd`: O(N) a step."""
+    n = e.shape[0]
+    return (e - (_total(e) - e) / (n - 1)) / sd
 
 
 class Statistics(NamedTuple):
@@ -164,13 +230,23 @@ def fault_step(stats: Statistics, e, s, present, tests: FaultTests):
     """One step of the tests: the new statistics (their `excluded` the gyros masked from
     this step's update) and the kind code (1 + index in KINDS; 0 none) of each exclusion
     that starts here."""
-    n = e.shape[0]
     healthy = present & ~stats.excluded
     reference = jnp.where(_total(healthy.astype(e.dtype)) >= 1, healthy, present)
     u, testable = parity(e, s, reference)
-    testable = testable & present
-    up = jnp.where(testable, jnp.maximum(stats.up + u - CUSUM_SHIFT, 0.0), stats.up)
-    down = jnp.where(testable, jnp.maximum(stats.down - u - CUSUM_SHIFT, 0.0), stats.down)
+    return tests_step(stats, u, testable & present, present, tests)
+
+
+def tests_step(stats: Statistics, u, testable, present, tests: FaultTests):
+    """`fault_step` from the normalised residuals u and where they are defined."""
+    healthy = present & ~stats.excluded
+    # an excluded gyro's CUSUM held below 2h: it goes on alarming while the fault lasts, and
+    # comes back within about h / k samples of its end, however long the fault was
+    cap = jnp.where(stats.excluded, 2 * tests.cusum, jnp.inf)
+    up = jnp.where(testable, jnp.minimum(jnp.maximum(stats.up + u - CUSUM_SHIFT, 0.0), cap),
+                   stats.up)
+    down = jnp.where(testable,
+                     jnp.minimum(jnp.maximum(stats.down - u - CUSUM_SHIFT, 0.0), cap),
+                     stats.down)
     power = jnp.where(testable, stats.power + EWMA_WEIGHT * (u * u - stats.power), stats.power)
     # how far beyond its threshold each test is (> 1: an alarm), written elementwise so the
     # step stays one fused loop
@@ -182,15 +258,17 @@ def fault_step(stats: Statistics, e, s, present, tests: FaultTests):
     alarm = testable & (score > 1.0)
     kind = jnp.where(score == outlier, 1, jnp.where(score == drift, 2,
                                                     jnp.where(score == noise, 3, 4)))
-    # a new exclusion: the healthy gyro furthest beyond; with two gyros, both
+    # a new exclusion: the healthy gyro furthest beyond (the first of equal ones); where two
+    # healthy gyros are left, their residuals are each other's negatives: both, flagged as a
+    # disagreement
     candidate = alarm & healthy
-    new = candidate & (score == _largest(jnp.where(candidate, score, -1.0)))
-    pair = n == 2
-    if pair:
-        new = (_largest(candidate.astype(e.dtype)) > 0) & present
-        kind = jnp.full(n, len(KINDS))
-    restart = _largest(new.astype(e.dtype)) > 0
-    clean = jnp.where(alarm | new, 0, stats.clean + 1)
+    new = _first(candidate & (score == _largest(jnp.where(candidate, score, -1.0))))
+    two_left = _total(healthy.astype(u.dtype)) == 2
+    new = jnp.where(two_left, healthy & (_largest(candidate.astype(u.dtype)) > 0), new)
+    kind = jnp.where(two_left, len(KINDS), kind)
+    restart = _largest(new.astype(u.dtype)) > 0
+    # samples passed: only those where the gyro was tested count towards its return
+    clean = jnp.where(alarm | new, 0, jnp.where(testable, stats.clean + 1, stats.clean))
     back = stats.excluded & (clean >= READMIT_AFTER)
     excluded = (stats.excluded & ~back) | new
     stats = Statistics(jnp.where(restart, 0.0, up), jnp.where(restart, 0.0, down),

@@ -31,7 +31,16 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ._args import whole
 from ._array_model import GyroArrayModel
-from ._faults import FaultTests, Statistics, fault_events, fault_step, innovation_cov
+from ._faults import (
+    FaultTests,
+    Statistics,
+    fault_events,
+    fault_step,
+    innovation_cov,
+    parity_all,
+    parity_sd,
+    tests_step,
+)
 from ._precision import require_float64
 
 
@@ -513,11 +522,14 @@ def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = F
       and with N = 2 a disagreement flags both). NaN or inf samples are then masked and
       reported instead of refused. `p_false_alarm`: the probability, per gyro and sample,
       that a healthy gyro is excluded. The result's `excluded`, `valid` and `faults()` say
-      what happened. Runs the covariance recursion at every step (a mask that can change).
+      what happened. With `converged_gain`, on a log of more than 16,384 samples with every
+      gyro at every step and no rest, the converged gain is reused while no gyro is excluded
+      (`_converging_detecting_scan`: the same results to rounding); else the covariance
+      recursion runs at every step.
     """
     if fault_detection:
         return _with_fault_detection(model, z, mask, steady_state, full, at_rest,
-                                     FaultTests.for_rate(p_false_alarm))
+                                     FaultTests.for_rate(p_false_alarm), converged_gain)
     given = mask
     z, mask = _check_inputs(model, z, mask)
     # "every sample present" is read from the mask as given (and checked): under jit, a
@@ -567,7 +579,8 @@ def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = F
     return FilterResult(omega=omega, omega_var=pw, bias=bias)
 
 
-def _with_fault_detection(model, z, mask, steady_state, full, at_rest, tests) -> FilterResult:
+def _with_fault_detection(model, z, mask, steady_state, full, at_rest, tests,
+                          converged_gain: bool) -> FilterResult:
     if steady_state or full:
         raise ValueError("`fault_detection` runs the full filter (the mask changes where a "
                          "gyro is excluded): not with `steady_state` or `full`")
@@ -594,8 +607,15 @@ def _with_fault_detection(model, z, mask, steady_state, full, at_rest, tests) ->
     f, q, h, r = model.discrete()
     correlated = _traced(model.corr_white) or not np.array_equal(model.corr_white, np.eye(n))
     structured = not correlated and n <= _SMALL
-    xs, pw, excluded, started = _detecting_scan(f, q, h, r, model.x0, model.P0, z, mask,
-                                                tests, correlated, structured, at_rest)
+    every = (given is None and at_rest is None and converged_gain
+             and z.shape[0] > _MIN_CHUNKS * _CHUNK and not _traced(model)
+             and not _traced(raw) and bool(np.all(np.asarray(mask))))
+    if every:
+        xs, pw, excluded, started = _converging_detecting_scan(f, q, h, r, model.x0, model.P0,
+                                                               z, tests, structured)
+    else:
+        xs, pw, excluded, started = _detecting_scan(f, q, h, r, model.x0, model.P0, z, mask,
+                                                    tests, correlated, structured, at_rest)
     used = jnp.any(mask & ~excluded, axis=1)
     valid = used if at_rest is None else used | at_rest
     nonfinite = (jnp.zeros(z.shape, bool) if finite is None else
@@ -613,9 +633,19 @@ def _detecting_scan(f, q, h, r, x0, p0, z, mask, tests, joint: bool, diagonal_r:
     filtered states, the rate's variance, and per step the gyros excluded and the kind of
     each exclusion that starts there."""
     update = _make_update(h, r, joint, diagonal_r)
+    n = h.shape[0]
+    step = _detecting_step(update, f, q, r, n, tests)
+    inputs = (z, mask) if at_rest is None else (z, mask, at_rest)
+    _, (out, flags) = jax.lax.scan(step, (x0, p0, Statistics.start(n)), inputs)
+    return _unpacked(out, flags, f, q)
+
+
+def _detecting_step(update, f, q, r, n, tests):
+    """One step of `_detecting_scan`: the tests on the predicted state, then the update
+    without the gyros excluded, then the prediction; outputs the predicted state and rate
+    variance, and the exclusions packed with the kinds that start (two outputs)."""
     fd = jnp.diagonal(f)
     filter_step = _filter_step(update, fd, jnp.outer(fd, fd), q)
-    n = h.shape[0]
 
     def step(carry, inp):
         x, p, stats = carry
@@ -623,14 +653,97 @@ def _detecting_scan(f, q, h, r, x0, p0, z, mask, tests, joint: bool, diagonal_r:
         e = jnp.where(mk, zk - x[:n] - x[n], 0.0)
         stats, started = fault_step(stats, e, innovation_cov(p, r), mk, tests)
         _, (xn, pn) = filter_step(x, p, zk, mk & ~stats.excluded, *inp[2:])
-        # two outputs (the state, and the exclusions packed with the kinds that start)
         flags = started + jnp.int8(_EXCLUDED) * stats.excluded.astype(jnp.int8)
         return (xn, pn, stats), (jnp.concatenate([xn, pn[n, n][None]]), flags)
 
-    inputs = (z, mask) if at_rest is None else (z, mask, at_rest)
-    _, (out, flags) = jax.lax.scan(step, (x0, p0, Statistics.start(n)), inputs)
+    return step
+
+
+def _unpacked(out, flags, f, q):
+    """(filtered states, rate variance, excluded, kinds started) from the scans' outputs."""
+    fd = jnp.diagonal(f)
+    n = fd.shape[0] - 1
     return (out[:, :n + 1] / fd, (out[:, n + 1] - q[n, n]) / fd[n] ** 2,
             flags >= _EXCLUDED, flags % _EXCLUDED)
+
+
+@eqx.filter_jit
+def _converging_detecting_scan(f, q, h, r, x0, p0, z, tests, diagonal_r: bool):
+    """`_detecting_scan` on a log with every gyro at every step, the covariance recursion
+    stopped while no gyro is excluded and the gain has converged (as `_converging_scan`).
+
+    In chunks of `_CHUNK` steps. A full chunk runs `_detecting_step` and compares its gain
+    with the previous chunk's; once the change is below `_GAIN_TOL` with every gyro used at
+    the chunk's end, the next chunks run the fixed-gain step with the tests on residuals
+    scaled by the converged covariance's S (`parity_all`), which are the full step's
+    numbers to rounding. A fixed-gain chunk in which an exclusion starts is run again with
+    the full step from its start, with the covariance grown by the unobservable common
+    mode's steady increment since the last full chunk (which moves no gain); the full
+    chunks go on until the gain has settled again with every gyro back."""
+    update = _make_update(h, r, False, diagonal_r)
+    fd = jnp.diagonal(f)
+    n_steps, n = z.shape
+    step = _detecting_step(update, f, q, r, n, tests)
+    present = jnp.ones(n, bool)
+    x_zero, z_zero = jnp.zeros(n + 1), jnp.zeros(n)
+
+    def gain_of(p):
+        return jax.jacfwd(lambda zk: update(x_zero, p, zk, present)[0])(z_zero)
+
+    def full_chunk(c, zk):
+        x, p, stats, gain, _, _, _ = c
+        ones = jnp.ones(zk.shape, bool)
+        (x1, p1, stats1), (out, flags) = jax.lax.scan(step, (x, p, stats), (zk, ones))
+        new_gain = gain_of(p1)
+        change = jnp.max(jnp.abs(new_gain - gain)) / jnp.max(jnp.abs(new_gain))
+        done = (change < _GAIN_TOL) & ~jnp.any(stats1.excluded)
+        growth = (p1 - p) / zk.shape[0]
+        return (x1, p1, stats1, new_gain, done, growth, jnp.zeros((), z.dtype)), (out, flags)
+
+    def fixed_chunk(c, zk):
+        x, p, stats, gain, done, growth, since = c
+        a = jnp.eye(n + 1) - gain @ h
+        sd = parity_sd(innovation_cov(p, r))
+
+        def fixed(carry, zk_):
+            x, stats, k = carry
+            stats, started = tests_step(stats, parity_all(zk_ - x[:n] - x[n], sd), present,
+                                        present, tests)
+            xn = fd * (_mv(a, x) + _mv(gain, zk_))
+            pww = p[n, n] + (since + k + 1.0) * growth[n, n]
+            flags = started + jnp.int8(_EXCLUDED) * stats.excluded.astype(jnp.int8)
+            return (xn, stats, k + 1.0), (jnp.concatenate([xn, pww[None]]), flags)
+
+        (x1, stats1, _), (out, flags) = jax.lax.scan(fixed, (x, stats, 0.0), zk)
+        fault = jnp.any(flags >= _EXCLUDED)  # an exclusion started here (none was on before)
+        steps = since + zk.shape[0]
+        grown = p + since * growth
+        return jax.lax.cond(
+            fault, lambda: full_chunk((x, grown, stats, gain, done, growth, since), zk),
+            lambda: ((x1, p, stats1, gain, done, growth, steps), (out, flags)))
+
+    def run(c, start, length):
+        zk = jax.lax.dynamic_slice_in_dim(z, start, length)
+        return jax.lax.cond(c[4], fixed_chunk, full_chunk, c, zk)
+
+    carry = (x0, p0, Statistics.start(n), jnp.full((n + 1, n), jnp.inf), jnp.asarray(False),
+             jnp.zeros_like(p0), jnp.zeros((), z.dtype))
+    n_full, tail = divmod(n_steps, _CHUNK)
+
+    def into(start, length):
+        def body(i, state):
+            c, out_buf, flag_buf = state
+            c, (out, flags) = run(c, start(i), length)
+            return (c, jax.lax.dynamic_update_slice_in_dim(out_buf, out, start(i), 0),
+                    jax.lax.dynamic_update_slice_in_dim(flag_buf, flags, start(i), 0))
+        return body
+
+    state = (carry, jnp.zeros((n_steps, n + 2), z.dtype), jnp.zeros((n_steps, n), jnp.int8))
+    state = jax.lax.fori_loop(0, n_full, into(lambda i: i * _CHUNK, _CHUNK), state)
+    if tail:
+        state = into(lambda i: n_full * _CHUNK, tail)(0, state)
+    _, out, flags = state
+    return _unpacked(out, flags, f, q)
 
 
 _EXCLUDED = 8  # the flag of an excluded gyro, above the kind codes

@@ -910,6 +910,12 @@ def test_fuse_detects_a_failed_gyro(tmp_path, capsys):
     np.testing.assert_allclose(fused[:, 1], ref.omega, rtol=0,
                                atol=1e-9 * np.std(np.asarray(ref.omega)))
     assert (out / "fused.png").stat().st_size > 0
+    dead = tmp_path / "dead.csv"
+    z[:, 1] = np.nan  # a gyro that never gave a value: nothing to read q_omega from
+    np.savetxt(dead, z, delimiter=",", header="g1,g2,g3,g4", comments="")
+    res = run_here(capsys, "fuse", dead, "--rate", "100", "--params", fit_json,
+                   "--detect-faults", "--out", tmp_path / "dead")
+    assert res.returncode == 2 and "no sample where every gyro has a value" in res.stderr
     for extra, message in ((["--truth", "g4"], "--detect-faults does not go with --truth"),
                            (["--columns", "g2"], "it needs at least 2 gyros")):
         bad = tmp_path / "bad"

@@ -21,17 +21,24 @@ def test_thresholds_follow_their_distributions():
     """The outlier threshold is the normal quantile p / 6 (scipy); the CUSUM's is where
     Siegmund's run length is 6 / p, and that run length matches a simulated CUSUM's within
     8% at 600 samples (Siegmund's approximation is within a few % at k = 0.5; 2000 runs give
-    the mean to 2.2%); the variance statistic's bounds are the gamma quantiles of its mean and
-    variance (Wilson-Hilferty, within 2% of scipy's at a shape of 64)."""
+    the mean to 2.2%); the variance statistic's bounds are its saddlepoint quantiles."""
     p = 1e-6
     t = _faults.FaultTests.for_rate(p)
     assert t.outlier == pytest.approx(stats.norm.isf(p / 6), rel=1e-9)
     assert _faults.siegmund_arl(t.cusum, -_faults.CUSUM_SHIFT) == pytest.approx(6 / p,
                                                                                 rel=1e-6)
-    var = 2 * _faults.EWMA_WEIGHT / (2 - _faults.EWMA_WEIGHT)
-    shape = 1 / var
-    for bound, q in ((t.low, p / 6), (t.high, 1 - p / 6)):
-        assert bound == pytest.approx(stats.gamma.ppf(q, shape, scale=var), rel=0.02)
+    # the variance statistic's bounds against its own simulated law at p 1e-3: exceeded
+    # 1 / (p / 6) as often as asked, within 35% (4e6 samples give about 670 exceedances in
+    # runs of some tens: a spread of about 15%); a gamma law of its mean and variance, the
+    # first try, was 1.7x above and 0.45x below
+    from scipy.signal import lfilter
+
+    lam = _faults.EWMA_WEIGHT
+    chi2 = np.random.default_rng(5).standard_normal(4_000_000) ** 2
+    power = lfilter([lam], [1, -(1 - lam)], chi2, zi=[1 - lam])[0][5000:]
+    t3 = _faults.FaultTests.for_rate(1e-3)
+    assert np.mean(power > t3.high) / (1e-3 / 6) == pytest.approx(1.0, abs=0.35)
+    assert np.mean(power < t3.low) / (1e-3 / 6) == pytest.approx(1.0, abs=0.35)
     h = _faults.cusum_threshold(600.0)
     rng = np.random.default_rng(0)
     runs, s, length = 2000, np.zeros(2000), np.zeros(2000)
@@ -84,7 +91,9 @@ def test_healthy_gyros_are_excluded_at_the_rate_asked_for():
     healthy_samples = np.sum(~np.vstack([np.zeros((1, n), bool), excluded[:-1]]))
     rate = starts / healthy_samples
     assert p / 2 < rate < 2 * p, rate
-    assert np.all(np.isfinite(np.asarray(r.omega))) and np.asarray(r.valid).all()
+    # at this p two gyros are sometimes out at once; the two left are then flagged together
+    valid = np.asarray(r.valid)
+    assert np.all(np.isfinite(np.asarray(r.omega)[valid])) and valid.mean() > 0.99
 
 
 _FAULTS = {"step": (0.3, None), "ramp": (0.02, None), "stuck": (0.0, None),
@@ -101,8 +110,8 @@ _FAULTS = {"step": (0.3, None), "ramp": (0.02, None), "stuck": (0.0, None),
 def test_each_kind_of_fault_is_found_on_its_gyro(kind, found, within):
     """Four gyros on a moving rate with a rest first (`at_rest`), a fault on gyro 2 from
     sample 10,000: the first event after it is on gyro 2, of the kind expected, within the
-    delay given (a step of 0.3 u is 5 standard deviations of its residual; a ramp of 0.02 u/s
-    shifts it by 1 after about 15 s); no other gyro is left out for more than its
+    delay given (a step of 0.3 u is 1.3 standard deviations of its residual, 0.23 u here:
+    the CUSUM's ground); no other gyro is left out for more than its
     re-admission time; the fused rate after it is within 10% (RMSE) of a filter given only the
     healthy gyros (the floor), and NaN samples never reach it."""
     n, t_len, at, gyro = 4, 20_000, 10_000, 2
@@ -125,6 +134,25 @@ def test_each_kind_of_fault_is_found_on_its_gyro(kind, found, within):
     assert err(r.omega) <= 1.10 * err(ref.omega), (err(r.omega), err(ref.omega))
 
 
+def test_the_converged_gain_gives_the_full_recursions_results():
+    """On a log with every gyro (60,000 samples, so the gain converges after about 15,000),
+    a noise burst (excluded, then admitted again: the gain settles anew) and a later step
+    (a fixed-gain chunk run again with the full step): the exclusions are the full
+    recursion's exactly, the fused rate and its variance to rounding."""
+    model = _model(4)
+    z, _ = model.simulate(12, 60_000)
+    z = gj.inject_fault(z, 1, 24_000, "noise", 2.0, length=500, seed=2)
+    z = gj.inject_fault(z, 3, 50_000, "step", 0.5)
+    fast = gj.kalman_filter(model, z, fault_detection=True)
+    full = gj.kalman_filter(model, z, fault_detection=True, converged_gain=False)
+    assert np.array_equal(np.asarray(fast.excluded), np.asarray(full.excluded))
+    assert np.array_equal(np.asarray(fast.fault_started), np.asarray(full.fault_started))
+    assert [ev["gyro"] for ev in full.faults()] == [1, 3]
+    np.testing.assert_allclose(fast.omega, full.omega, rtol=0,
+                               atol=1e-12 * float(np.std(np.asarray(full.omega))))
+    np.testing.assert_allclose(fast.omega_var, full.omega_var, rtol=1e-9)
+
+
 def test_two_gyros_flag_both_where_they_disagree():
     """With two gyros a disagreement cannot be attributed: a noise burst on one flags both
     (`disagreement`), the output is marked invalid (NaN) while neither is used, and both are
@@ -140,6 +168,33 @@ def test_two_gyros_flag_both_where_they_disagree():
     assert 6000 <= first < 6050 and not valid[first]
     assert np.isnan(np.asarray(r.omega)[first]) and np.isnan(np.asarray(r.omega_var)[first])
     assert valid[-1000:].all() and np.all(np.isfinite(np.asarray(r.omega)[-1000:]))
+
+
+def test_two_gyros_left_of_three_are_flagged_together():
+    """Three gyros, one NaN throughout (dead): a step on another leaves two whose residuals
+    are each other's negatives, so both are flagged (`disagreement`), never the healthy one
+    alone, and the output is invalid while neither is used."""
+    z, _ = _model(3).simulate(13, 8000)
+    z[:, 2] = np.nan
+    z = gj.inject_fault(z, 0, 4000, "step", 1.0)
+    r = gj.kalman_filter(_model(3), z, fault_detection=True)
+    flagged = [ev for ev in r.faults() if ev["kind"] != "nonfinite"]
+    assert {ev["gyro"] for ev in flagged} == {0, 1}
+    assert {ev["kind"] for ev in flagged} == {"disagreement"}
+    assert all(4000 <= ev["start"] < 4050 for ev in flagged)
+    assert not np.asarray(r.valid)[4100:].any()
+
+
+def test_a_short_fault_is_let_back_soon_after_it_ends():
+    """A 1000-sample step of 2.3 residual sd on one of four gyros: excluded within tens of
+    samples, and back within READMIT_AFTER plus the CUSUM's drain from its 2h cap (about
+    2h / k = 55 samples) of the fault's end, not a multiple of the fault's length."""
+    z, _ = _model(4).simulate(14, 12_000)
+    z = gj.inject_fault(z, 1, 5000, "step", 0.5, length=1000)
+    r = gj.kalman_filter(_model(4), z, fault_detection=True)
+    (ev,) = [e for e in r.faults() if e["gyro"] == 1]
+    assert 5000 <= ev["start"] < 5050
+    assert 6000 < ev["end"] <= 6000 + _faults.READMIT_AFTER + 150, ev
 
 
 def test_detection_under_jit_and_vmap_with_masks_and_rest():

@@ -21,11 +21,15 @@ from ._output import _save_figure
 from ._progress import _note, _Progress
 
 
-def _longest_present(mask) -> slice:
+def _longest_present(mask, path) -> slice:
     """The longest run of rows in which every gyro is present."""
     full = np.concatenate([[False], mask.all(axis=1), [False]])
     edges = np.flatnonzero(np.diff(full.astype(np.int8)))
     starts, stops = edges[::2], edges[1::2]
+    if not starts.size:
+        raise ValueError(f"{path}: no sample where every gyro has a value, to read q_omega "
+                         "from the data: give --q-omega (a gyro that is NaN throughout "
+                         "could also be left out with --columns)")
     k = int(np.argmax(stops - starts))
     return slice(int(starts[k]), int(stops[k]))
 
@@ -85,8 +89,8 @@ def run(args) -> int:
     else:
         q_omega = args.q_omega
         if q_omega is None:  # from the longest stretch where every gyro is present
-            q_omega = rx.default_q_omega(data if mask is None else data[_longest_present(mask)],
-                                         rate, params)
+            stretch = slice(None) if mask is None else _longest_present(mask, args.file)
+            q_omega = rx.default_q_omega(data[stretch], rate, params)
             if q_omega <= rx.Q_OMEGA_FLOOR:
                 _note(args, f"the log shows no motion beyond the gyros' white noise, so q_omega "
                             f"is {q_omega:g} ({args.units})^2/s^3 and the fused rate barely "
@@ -101,10 +105,10 @@ def run(args) -> int:
     res_kf = kalman_filter(model, data, given_mask if args.detect_faults else mask,
                            at_rest=at_rest, **detect)
     omega, sd = np.asarray(res_kf.omega), np.sqrt(np.asarray(res_kf.omega_var))
-    faults = _fault_record(res_kf, names, rate, args) if args.detect_faults else None
-    fn = fused_noise(model)
     # from the log's first sample: with --gaps longest the stretch starts later
     t = (0.0 if clock is None else clock["start_s"]) + np.arange(data.shape[0]) / rate
+    faults = _fault_record(res_kf, names, t, args) if args.detect_faults else None
+    fn = fused_noise(model)
     table = np.column_stack([t, omega, sd])
     atomic_write(out / "fused.csv", lambda tmp: np.savetxt(
         tmp, table, delimiter=",", header=f"t_s,omega_{args.units},omega_sd_{args.units}",
@@ -142,13 +146,15 @@ def run(args) -> int:
     return 0
 
 
-def _fault_record(res, names, rate, args) -> dict:
-    """--detect-faults: the events (gyro names, samples and seconds from the first sample
-    analysed), with notes on them, for fused.json."""
+def _fault_record(res, names, t, args) -> dict:
+    """--detect-faults: the events (gyro names, samples from the first sample analysed, and
+    seconds as fused.csv counts them), with notes on them, for fused.json."""
     events = res.faults()
+    step = t[1] - t[0] if t.size > 1 else 0.0
     for ev in events:
         ev["gyro"] = names[ev["gyro"]]
-        ev["start_s"], ev["end_s"] = ev["start"] / rate, ev["end"] / rate
+        ev["start_s"] = float(t[ev["start"]])
+        ev["end_s"] = float(t[ev["end"] - 1] + step)
     invalid = int(np.sum(~np.asarray(res.valid)))
     if events:
         kinds = sorted({ev["kind"] for ev in events})
