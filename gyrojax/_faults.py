@@ -131,45 +131,6 @@ def ewma_quantile(q: float, upper: bool) -> float:
     return 0.5 * (lo + hi)
 
 
-_UNROLLED = 8  # up to this many gyros the tests' sums over gyros are written out term by term
-
-
-def _total(v):
-    """sum(v) over its last axis: written out for a few gyros, where XLA:CPU then fuses the
-    whole step into one loop (a reduction is a kernel of its own, and each costs more than
-    the arithmetic: 3.9 against 0.2 us/step at N = 4)."""
-    n = v.shape[-1]
-    if n > _UNROLLED:
-        return jnp.sum(v, axis=-1)
-    out = v[..., 0]
-    for i in range(1, n):
-        out = out + v[..., i]
-    return out
-
-
-def _largest(v):
-    n = v.shape[-1]
-    if n > _UNROLLED:
-        return jnp.max(v, axis=-1)
-    out = v[..., 0]
-    for i in range(1, n):
-        out = jnp.maximum(out, v[..., i])
-    return out
-
-
-def _first(mask):
-    """The first True of a bool vector alone (all False where none), written out for a few
-    gyros (an argmax is a kernel of its own)."""
-    n = mask.shape[-1]
-    if n > _UNROLLED:
-        return mask & (jnp.arange(n) == jnp.argmax(mask))
-    seen, out = jnp.zeros((), bool), []
-    for i in range(n):
-        out.append(mask[i] & ~seen)
-        seen = seen | mask[i]
-    return jnp.stack(out)
-
-
 def innovation_cov(p, r):
     """S = H P H^T + R for the array's H = [I | 1], written on P's blocks (no product)."""
     n = r.shape[0]
@@ -184,9 +145,9 @@ def parity(e, s, reference):
     var(r_i) = S_ii - 2 ((S a)_i - a_i S_ii) / c_i + (a.S.a - 2 a_i (S a)_i + a_i S_ii) / c_i^2:
     O(N^2) a step, elementwise."""
     a = reference.astype(e.dtype)
-    count = _total(a) - a
+    count = jnp.sum(a) - a
     c = jnp.maximum(count, 1.0)
-    r = e - (_total(a * e) - a * e) / c
+    r = e - (jnp.sum(a * e) - a * e) / c
     var = _residual_var(s, a, c)
     ok = (count > 0) & (var > 0)
     return jnp.where(ok, r / jnp.sqrt(jnp.where(ok, var, 1.0)), 0.0), ok
@@ -194,8 +155,8 @@ def parity(e, s, reference):
 
 def _residual_var(s, a, c):
     diag = jnp.diagonal(s)
-    sa = _total(s * a[None, :])
-    return diag - 2 * (sa - a * diag) / c + (_total(a * sa) - 2 * a * sa + a * diag) / (c * c)
+    sa = jnp.sum(s * a[None, :], axis=-1)
+    return diag - 2 * (sa - a * diag) / c + (jnp.sum(a * sa) - 2 * a * sa + a * diag) / (c * c)
 
 
 def parity_sd(s):
@@ -208,7 +169,7 @@ def parity_sd(s):
 def parity_all(e, sd):
     """`parity` with every gyro present and healthy, given `parity_sd`: O(N) a step."""
     n = e.shape[0]
-    return (e - (_total(e) - e) / (n - 1)) / sd
+    return (e - (jnp.sum(e) - e) / (n - 1)) / sd
 
 
 class Statistics(NamedTuple):
@@ -231,7 +192,7 @@ def fault_step(stats: Statistics, e, s, present, tests: FaultTests):
     this step's update) and the kind code (1 + index in KINDS; 0 none) of each exclusion
     that starts here."""
     healthy = present & ~stats.excluded
-    reference = jnp.where(_total(healthy.astype(e.dtype)) >= 1, healthy, present)
+    reference = jnp.where(jnp.any(healthy), healthy, present)
     u, testable = parity(e, s, reference)
     return tests_step(stats, u, testable & present, present, tests)
 
@@ -262,11 +223,12 @@ def tests_step(stats: Statistics, u, testable, present, tests: FaultTests):
     # healthy gyros are left, their residuals are each other's negatives: both, flagged as a
     # disagreement
     candidate = alarm & healthy
-    new = _first(candidate & (score == _largest(jnp.where(candidate, score, -1.0))))
-    two_left = _total(healthy.astype(u.dtype)) == 2
-    new = jnp.where(two_left, healthy & (_largest(candidate.astype(u.dtype)) > 0), new)
+    worst = jnp.argmax(jnp.where(candidate, score, -1.0))  # the first of equal ones
+    new = candidate & (jnp.arange(u.shape[0]) == worst)
+    two_left = jnp.sum(healthy) == 2
+    new = jnp.where(two_left, healthy & jnp.any(candidate), new)
     kind = jnp.where(two_left, len(KINDS), kind)
-    restart = _largest(new.astype(u.dtype)) > 0
+    restart = jnp.any(new)
     # samples passed: only those where the gyro was tested count towards its return
     clean = jnp.where(alarm | new, 0, jnp.where(testable, stats.clean + 1, stats.clean))
     back = stats.excluded & (clean >= READMIT_AFTER)

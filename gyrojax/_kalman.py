@@ -117,15 +117,20 @@ def _check_inputs(model: GyroArrayModel, z, mask):
                              "there) to skip missing samples")
         # every sample present: z itself (no masked copy) and a mask of ones
         return z.astype(jnp.float64), jnp.ones(z.shape, dtype=bool)
-    mask = jnp.asarray(mask)
-    if mask.shape != z.shape or mask.dtype != jnp.bool_:
-        raise ValueError(f"`mask` must be a boolean array of shape {z.shape}, got "
-                         f"{mask.dtype} {mask.shape}")
+    mask = _checked_mask(mask, z.shape)
     bad = mask & ~jnp.isfinite(z)
     if _concrete_true(jnp.any(bad)):
         r, c = np.argwhere(np.asarray(bad))[0]
         raise ValueError(f"`z` is not finite at row {r}, column {c}, where `mask` is True")
     return jnp.where(mask, z, 0.0).astype(jnp.float64), mask
+
+
+def _checked_mask(mask, shape):
+    mask = jnp.asarray(mask)
+    if mask.shape != shape or mask.dtype != jnp.bool_:
+        raise ValueError(f"`mask` must be a boolean array of shape {shape}, got "
+                         f"{mask.dtype} {mask.shape}")
+    return mask
 
 
 @jax.jit
@@ -595,10 +600,7 @@ def _with_fault_detection(model, z, mask, steady_state, full, at_rest, tests,
         raise TypeError(f"`z` must be an array of rates, got {type(z).__name__}") from None
     finite = jnp.isfinite(raw) if jnp.issubdtype(raw.dtype, jnp.floating) else None
     if finite is not None and mask is not None:
-        mask = jnp.asarray(mask)
-        if mask.shape != raw.shape or mask.dtype != jnp.bool_:
-            raise ValueError(f"`mask` must be a boolean array of shape {raw.shape}, got "
-                             f"{mask.dtype} {mask.shape}")
+        mask = _checked_mask(mask, raw.shape)
     given = mask
     if finite is not None:
         mask = finite if mask is None else mask & finite
