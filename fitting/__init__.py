@@ -19,6 +19,9 @@ from ._tune import LOSSES as LOSSES
 from ._tune import TuneResult as TuneResult
 from ._tune import filter_losses as filter_losses
 from ._tune import tune_filter as tune_filter
+from ._virtual_gyro import VirtualGyro as VirtualGyro
+from ._virtual_gyro import plot_virtual_gyro as plot_virtual_gyro
+from ._virtual_gyro import virtual_gyro as virtual_gyro
 
 try:
     __version__ = version("gyrojax")

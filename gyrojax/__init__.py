@@ -24,6 +24,9 @@ from ._fusion import fuse as fuse
 from ._fusion import fused_noise as fused_noise
 from ._fusion import lowpass as lowpass
 from ._fusion import optimal_combination as optimal_combination
+from ._fusion import rate_bandwidth as rate_bandwidth
+from ._fusion import static_prior as static_prior
+from ._fusion import static_q_omega as static_q_omega
 from ._kalman import FilterResult as FilterResult
 from ._kalman import kalman_filter as kalman_filter
 from ._kalman import rts_smoother as rts_smoother

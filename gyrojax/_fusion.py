@@ -16,6 +16,16 @@ Fusion variants, one interface (`fuse`):
   and cannot tell its bias from the rate, and the common rate makes the local errors
   correlated, so this is suboptimal: it does not coincide with the other two.
 
+The rate's bandwidth. In steady state the filter of a random-walk rate of PSD q_omega seen
+through white noise of density N_f is a first-order low-pass with corner
+f_c = sqrt(q_omega) / (2 pi N_f) [Hz] (`rate_bandwidth`): q_omega trades the rate's noise
+against its lag. A static log, by which a gyro is characterised, wants the fused output to be a
+gyro sampled at fs like its inputs, with the rate unfiltered: `static_q_omega` puts f_c at
+STATIC_BANDWIDTH_FS = 5 fs, ten times the Nyquist frequency (the first tau's Allan deviation
+within about 0.1% of the unfiltered combination's, measured in `tests/test_virtual_gyro.py`).
+The bias estimates, which take each gyro's drift out against the others, do not depend on
+q_omega; the common drift no array can see stays in the output, at the drift floor.
+
 Baselines: one gyro, the plain average, the optimal fixed linear combination
 c = Q_b^-1 1 / (1^T Q_b^-1 1) (minimum drift), and a causal Butterworth low-pass filter.
 """
@@ -27,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._args import check_fs, real
+from ._args import check_fs, real, whole
 from ._array_model import GyroArrayModel
 from ._kalman import (
     FilterResult,
@@ -39,6 +49,7 @@ from ._kalman import (
 )
 
 FUSION_METHODS = ("measurement", "weighted", "track")
+STATIC_BANDWIDTH_FS = 5.0  # [fs]: a static log's rate bandwidth, ten times Nyquist
 
 
 class FusedNoise(eqx.Module):
@@ -75,6 +86,43 @@ def fused_noise(model: GyroArrayModel) -> FusedNoise:
                       K=jnp.sqrt(q_star),
                       drift_growth=model.q_omega * q_star / (model.q_omega + q_star),
                       weights_white=rinv1 * white_c, weights_drift=qinv1 * q_star)
+
+
+def rate_bandwidth(model: GyroArrayModel) -> float:
+    """The corner frequency [Hz] of the filter's rate estimate, sqrt(q_omega) / (2 pi N_f) with
+    N_f the fused white floor (`fused_noise`): above fs / 2 the rate passes unfiltered."""
+    return float(jnp.sqrt(model.q_omega) / (2.0 * jnp.pi * fused_noise(model).N))
+
+
+def static_q_omega(params, fs: float, bandwidth: float | None = None) -> float:
+    """The q_omega [u^2/s^3] that gives the rate the corner frequency `bandwidth` [Hz]
+    (default STATIC_BANDWIDTH_FS fs: unfiltered, for a static log), for the gyros of `params`
+    (what `GyroArrayModel.from_noise` takes, or a `GyroArrayModel`)."""
+    fs = check_fs(fs)
+    bandwidth = STATIC_BANDWIDTH_FS * fs if bandwidth is None else real(
+        bandwidth, "bandwidth", "a positive frequency [Hz]", lambda v: v > 0)
+    probe = params if isinstance(params, GyroArrayModel) else GyroArrayModel.from_noise(
+        params, fs, q_omega=1.0)
+    return float((2.0 * jnp.pi * bandwidth * fused_noise(probe).N) ** 2)
+
+
+def static_prior(n_gyros: int, bias_sd: float = 10.0, omega_sd: float = 1e3) -> np.ndarray:
+    """The prior covariance P0 [u^2] of a static log's filter: the biases' differences unknown
+    (`bias_sd` each), their mean taken as 0, and the rate's level unknown (`omega_sd`).
+
+    The mean bias and the rate are one unobservable sum, split by the prior alone. With the
+    rate unfiltered (`static_q_omega`) and the biases' default prior, the mean bias would take
+    a share of the first samples' noise and keep it as an offset for good; pinned, the fused
+    output keeps the gyros' mean bias 1^T b / n, as any gyro's output keeps its own."""
+    n = whole(n_gyros, "n_gyros", 1, "a positive number of gyros")
+    bias_sd, omega_sd = (real(v, name, "a positive prior standard deviation [u]", lambda v: v > 0)
+                         for name, v in (("bias_sd", bias_sd), ("omega_sd", omega_sd)))
+    mean = np.full((n, n), 1.0 / n)
+    p0 = np.zeros((n + 1, n + 1))
+    # 1e-6 of the variance along the mean: positive definite, far below the rate's per step
+    p0[:n, :n] = bias_sd ** 2 * (np.eye(n) - mean + 1e-6 * mean)
+    p0[n, n] = omega_sd ** 2
+    return p0
 
 
 def optimal_combination(model: GyroArrayModel, z):

@@ -44,6 +44,59 @@ def q_omega_from_data(z, fs: float, model_white_var: float) -> float:
     return float(max(inc * fs, Q_OMEGA_FLOOR))
 
 
+MOTION_LAG = 8  # [samples]: longer than a sensor's internal filtering correlates its noise
+MOTION_Z = 3.0  # standard errors of the motion statistic that make a log one that moves
+
+
+def _change_products(x, lag: int):
+    x = x - x.mean()
+    t = x.size - 2 * lag - 1
+    return (x[lag + 1:lag + 1 + t] - x[lag:lag + t]) * (x[2 * lag + 1:] - x[:t])
+
+
+def _block_se(prod, n_blocks: int = 64) -> float:
+    blocks = prod[:prod.size // n_blocks * n_blocks].reshape(n_blocks, -1).mean(axis=1)
+    return float(blocks.std(ddof=1) / np.sqrt(n_blocks))
+
+
+def motion_statistic(z, lag: int = MOTION_LAG) -> tuple[float, float]:
+    """Whether the array's average moves, from the data alone: (S [u^2], its standard error
+    without motion).
+
+    S = mean over k of (x_k - x_{k-1}) (x_{k+L} - x_{k-L-1}), x the average of the gyros,
+    is the sum of the autocovariances of its one-sample changes over lags |h| <= L (the sum
+    telescopes). For stationary noise (white, or correlated over fewer than L samples by a
+    sensor's filter; drifts add far less) it is 0, whatever its level: no noise model is
+    needed. A random-walk rate gives q_omega dt, and smooth motion far more.
+
+    The standard error is that of 64 block means of the same products on a contrast of the
+    gyros (signs alternating), in which the common rate cancels, scaled to the average's
+    noise variance (read from the gyros' differences from their mean, independent gyros
+    assumed): the noise's own scatter, whatever the motion. With one gyro there is no
+    contrast, and the blocks of the average itself serve (motion then widens it)."""
+    z = np.asarray(z, dtype=np.float64)
+    n = z.shape[1]
+    if z.shape[0] - 2 * lag - 1 < 64 * 4 * (2 * lag + 2):  # blocks 4x the products' span
+        return float("nan"), float("nan")
+    s = _change_products(z.mean(axis=1), lag)
+    if n == 1:
+        return float(s.mean()), _block_se(s)
+    used = n - n % 2  # an odd gyro left out: the signs must cancel
+    y = z @ (np.where(np.arange(n) % 2 == 0, 1.0, -1.0) * (np.arange(n) < used))
+    # scaled to the average's noise variance sum_i var_i / n^2, which for independent gyros
+    # is sum_i Var(z_i - mean z) / (n (n - 1)): no motion in either
+    target = np.var(z - z.mean(axis=1, keepdims=True), axis=0).sum() / (n * (n - 1))
+    y = y * np.sqrt(target / np.var(y))
+    return float(s.mean()), _block_se(_change_products(y, lag))
+
+
+def shows_motion(z) -> bool:
+    """`motion_statistic` more than MOTION_Z standard errors above 0 (a log too short to
+    tell counts as moving: the filter is then tuned for motion, as without this test)."""
+    s, se = motion_statistic(z)
+    return not s <= MOTION_Z * se
+
+
 def default_q_omega(z, fs: float, params: NoiseParams) -> float:
     """`q_omega_from_data` [u^2/s^3] with the average's white variance from `params`' N
     (mean N_i^2 fs / n for n independent gyros): the default wherever none is given."""

@@ -1058,18 +1058,82 @@ def test_a_truth_that_moves_during_the_rest_period_is_refused(tmp_path, capsys, 
     assert not out.exists()
 
 
-def test_fuse_says_when_a_static_log_leaves_q_omega_at_its_floor(tmp_path, capsys):
+def test_fuse_takes_a_log_without_motion_as_static(tmp_path, capsys):
+    """A log whose increments have less than the white part is fused as a static log, whose
+    datasheet a constant gyro cannot have: a clear error naming it, and nothing written."""
     from gyrojax.cli import main
 
     log, fit_json, z, truth, params = _rate_table_files(tmp_path, 6.0, 200.0)
-    static = tmp_path / "static.csv"  # constant: its increments have less than the white part
-    np.savetxt(static, np.full((1200, 2), [0.1, -0.2]), delimiter=",", header="g1,g2",
-               comments="")
+    static = tmp_path / "static.csv"
+    white = np.random.default_rng(0).normal(0.0, float(params.N[0]) * np.sqrt(200.0), len(z))
+    np.savetxt(static, np.column_stack([white, np.full(len(z), -0.2)]), delimiter=",",
+               header="g1,g2", comments="")
+    out = tmp_path / "out"
     assert main(["fuse", str(static), "--rate", "200", "--params", str(fit_json), "--out",
-                 str(tmp_path / "out"), "--quiet"]) == 0
-    assert "shows no motion beyond the gyros' white noise" in capsys.readouterr().err
-    doc = json.loads((tmp_path / "out" / "fused.json").read_text())
-    assert doc["q_omega"]["value"] == 1e-12
+                 str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "shows no motion beyond the gyros' noise: fused as a static log" in err
+    assert "gyro 'g2' is constant: it has no noise to characterise" in err
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_fuse_static_writes_the_virtual_gyros_datasheet(tmp_path, capsys):
+    """`fuse --static`: the rate unfiltered (bandwidth 5 fs, in fused.json), datasheet.json
+    with every gyro's and the fused output's fit and the predicted floors (the fused N within
+    its 95% interval of N_f: one fixed seed), datasheet.png, the table on stderr, and a
+    binned fused.png for a log of 60,000 samples."""
+    import jax
+
+    import gyrojax as gj
+
+    n, k = np.array([3e-3, 4e-3, 5e-3]), np.full(3, 2e-4)
+    z = np.asarray(gj.simulate(jax.random.key(5), gj.NoiseParams(N=n, K=k), 100.0, 60_000))
+    log = tmp_path / "static.csv"
+    np.savetxt(log, z, delimiter=",", header="gx1,gx2,gx3", comments="")
+    fit_json = tmp_path / "fit.json"
+    fit_json.write_text(json.dumps({"unit": "deg/s", "channels": [
+        {"name": f"gx{i + 1}", "params": {"N": {"value": float(n[i]), "kept": True},
+                                          "K": {"value": float(k[i]), "kept": True}}}
+        for i in range(3)]}))
+    out = tmp_path / "out"
+    res = run_here(capsys, "fuse", str(log), "--rate", "100", "--params", str(fit_json),
+                   "--static", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    assert "puts the rate's bandwidth at 5 fs = 500 Hz" in res.stderr
+    assert "| fused |" in res.stderr and "predicted floor" in res.stderr
+    fused = json.loads((out / "fused.json").read_text())
+    assert fused["static"] is True
+    assert fused["rate_bandwidth"]["value"] == pytest.approx(500.0)
+    sheet = json.loads((out / "datasheet.json").read_text())
+    n_f = 1.0 / np.sqrt(np.sum(n ** -2.0))
+    assert sheet["predicted"]["N"]["value"] == pytest.approx(n_f, rel=1e-12)
+    got = sheet["curves"]["fused"]["params"]["N"]
+    assert got["low"] <= n_f <= got["high"] and got["unit"] == "deg/s/sqrt(Hz)"
+    assert set(sheet["curves"]) == {"gx1", "gx2", "gx3", "fused"}
+    assert (out / "datasheet.png").stat().st_size > 10_000
+    assert (out / "fused.png").stat().st_size > 10_000
+
+
+def test_binned_plot_bins_match_their_definition():
+    """fuse's plot bins: min, mean and max of each bin of k samples, NaN left out, a bin of
+    NaN only NaN, the tail shorter than a bin dropped."""
+    from gyrojax.cli.fuse import _binned
+
+    x = np.random.default_rng(1).normal(size=(103, 2))
+    x[10:20, 0] = np.nan
+    x[3, 1] = np.nan
+    lo, mean, hi = _binned(x, 10)
+    assert lo.shape == (10, 2)
+    for b in range(10):
+        for c in range(2):
+            part = x[10 * b:10 * b + 10, c]
+            part = part[np.isfinite(part)]
+            if part.size == 0:
+                assert np.isnan(lo[b, c]) and np.isnan(mean[b, c]) and np.isnan(hi[b, c])
+            else:
+                assert (lo[b, c], hi[b, c]) == (part.min(), part.max())
+                assert mean[b, c] == pytest.approx(part.mean(), rel=1e-12)
 
 
 def test_fuse_bad_params_exit_cleanly(tmp_path, capsys):

@@ -1,5 +1,9 @@
 """`gyrojax fuse`: the Kalman fusion of an array log (one column per gyro of one axis) into one
-rate, with the noise from a `gyrojax fit` JSON, scored against a truth column where given."""
+rate, with the noise from a `gyrojax fit` JSON, scored against a truth column where given.
+
+A static log (`--static`, or a log that shows no motion beyond the gyros' white noise) is
+fused as a virtual gyro: the rate passes unfiltered (`gyrojax.static_q_omega`) and the fused
+output gets its own datasheet beside its gyros' (`fitting.virtual_gyro`)."""
 
 import contextlib
 import sys
@@ -37,7 +41,13 @@ def _longest_present(mask, path) -> slice:
 def run(args) -> int:
     from .. import _rate_experiment as rx
     from .._array_model import GyroArrayModel
-    from .._fusion import fused_noise
+    from .._fusion import (
+        STATIC_BANDWIDTH_FS,
+        fused_noise,
+        rate_bandwidth,
+        static_prior,
+        static_q_omega,
+    )
     from .._io import atomic_write, write_json
     from .._io.checks import nonfinite_kept
     from .._kalman import kalman_filter
@@ -46,6 +56,8 @@ def run(args) -> int:
     if args.detect_faults and args.truth is not None:
         raise ValueError("--detect-faults does not go with --truth: the rate-table scores "
                          "compare the filter without it against the baselines")
+    if args.static and args.truth is not None:
+        raise ValueError("--static is for a log at rest; --truth is a rate table's: give one")
     _params_from_fit_json(args.params, None, args.units)  # a bad --params before a long read
     with nonfinite_kept() if args.detect_faults else contextlib.nullcontext():
         log = _read_gyro_log(args.file, args.columns, args.truth, args, say)
@@ -76,6 +88,7 @@ def run(args) -> int:
         else:
             _check_still(args, data[:n_rest] if mask is None else np.where(
                 mask[:n_rest], data[:n_rest], np.nan), params, rate, rest_s)
+    static = False
     if truth is not None:
         res = rx.run_rate_table(data, truth, rate, params, q_omega=args.q_omega,
                                 rest_s=n_rest / rate, unit=args.units)
@@ -87,16 +100,26 @@ def run(args) -> int:
                                               **({} if clock is None else {"clock": clock})})
         _save_figure(rx.plot_rate_table(res), out / "rate_table.png")
     else:
-        q_omega = args.q_omega
-        if q_omega is None:  # from the longest stretch where every gyro is present
+        q_omega, static = args.q_omega, args.static
+        if q_omega is None and not static:  # from the longest stretch where every gyro is present
             stretch = slice(None) if mask is None else _longest_present(mask, args.file)
             q_omega = rx.default_q_omega(data[stretch], rate, params)
-            if q_omega <= rx.Q_OMEGA_FLOOR:
-                _note(args, f"the log shows no motion beyond the gyros' white noise, so q_omega "
-                            f"is {q_omega:g} ({args.units})^2/s^3 and the fused rate barely "
-                            "moves; give --q-omega for a log with motion")
+            if q_omega <= rx.Q_OMEGA_FLOOR or not rx.shows_motion(data[stretch]):
+                static, q_omega = True, None
+                _note(args, "the log shows no motion beyond the gyros' noise: fused as a "
+                            "static log (a virtual gyro; --static says so, --q-omega "
+                            "overrides)")
+        if q_omega is None:
+            q_omega = static_q_omega(params, rate)
+            _note(args, f"static log: q_omega {q_omega:.4g} ({args.units})^2/s^3 puts the "
+                        f"rate's bandwidth at {STATIC_BANDWIDTH_FS:g} fs = "
+                        f"{STATIC_BANDWIDTH_FS * rate:g} Hz, so the fused output passes the "
+                        "rate unfiltered, a gyro sampled like its inputs")
     # --rest 0: the first sample's rate is unknown
-    model = GyroArrayModel.from_noise(params, rate, q_omega, **rx.rate_prior(rest_s != 0))
+    prior = rx.rate_prior(rest_s != 0)
+    if static:  # the fused output keeps the gyros' mean bias, as a gyro does
+        prior = {"P0": static_prior(data.shape[1], **prior)}
+    model = GyroArrayModel.from_noise(params, rate, q_omega, **prior)
     detect = ({"fault_detection": True, "p_false_alarm": args.p_false_alarm}
               if args.detect_faults else {})
     if args.detect_faults and data.shape[1] < 2:
@@ -108,6 +131,9 @@ def run(args) -> int:
     # from the log's first sample: with --gaps longest the stretch starts later
     t = (0.0 if clock is None else clock["start_s"]) + np.arange(data.shape[0]) / rate
     faults = _fault_record(res_kf, names, t, args) if args.detect_faults else None
+    # before any file is written: a failure here leaves none behind
+    sheet = _datasheet(model, data, given_mask if args.detect_faults else mask, omega, names,
+                       args, say) if static else None
     fn = fused_noise(model)
     table = np.column_stack([t, omega, sd])
     atomic_write(out / "fused.csv", lambda tmp: np.savetxt(
@@ -117,6 +143,9 @@ def run(args) -> int:
         "file": str(args.file), "unit": args.units, "fs": rate, "gyros": names,
         **({} if clock is None else {"clock": clock}),
         "q_omega": {"value": q_omega, "unit": f"({args.units})^2/s^3"},
+        "rate_bandwidth": {"value": rate_bandwidth(model), "unit": "Hz",
+                           "unfiltered": bool(rate_bandwidth(model) >= rate / 2)},
+        "static": static,
         "rest": {"seconds": rest_s if rest_s is not None else 0.0,
                  "zero_rate_update": bool(rest_s)},
         "fused_noise_prediction": {
@@ -124,26 +153,85 @@ def run(args) -> int:
             "K": {"value": float(fn.K), "unit": f"{args.units}/s/sqrt(Hz)"},
             "drift_growth": {"value": float(fn.drift_growth), "unit": f"({args.units})^2/s"}},
         **({} if faults is None else {"faults": faults})})
+    _save_figure(_plot_fused(t, data if mask is None else np.where(mask, data, np.nan), omega,
+                             names, args, res_kf if faults is not None else None),
+                 out / "fused.png")
+    written = ["fused.csv", "fused.json", "fused.png"]
+    if sheet is not None:
+        write_json(out / "datasheet.json", sheet[0])
+        _save_figure(sheet[1], out / "datasheet.png")
+        written += ["datasheet.json", "datasheet.png"]
+    written += ["rate_table.json", "rate_table.png"] if truth is not None else []
+    say(f"wrote {', '.join(str(out / w) for w in written[:-1])} and {out / written[-1]}")
+    return 0
+
+
+_PLOT_POINTS = 2000  # beyond this many samples the plot shows bins, not every sample
+
+
+def _binned(x, k: int):
+    """Per bin of k samples (T, C) -> the bins' min, mean and max (NaN ignored; a bin of
+    NaN only is NaN)."""
+    t = x.shape[0] // k * k
+    b = x[:t].reshape(-1, k, *x.shape[1:])
+    count = np.isfinite(b).sum(axis=1)
+    total = np.where(np.isfinite(b), b, 0.0).sum(axis=1)
+    mean = np.where(count > 0, total / np.maximum(count, 1), np.nan)
+    return (np.fmin.reduce(b, axis=1), mean, np.fmax.reduce(b, axis=1))
+
+
+def _plot_fused(t, shown, omega, names, args, res_faults):
+    """The fused rate over the raw gyros. A long log is drawn in bins of k samples: the raw
+    gyros' range per bin as a band, each gyro's bin means, and the fused rate's range and
+    means: what a reader can see, not 10^5 overdrawn samples."""
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(10, 4), layout="constrained")
     ax = fig.subplots()
-    shown = data if mask is None else np.where(mask, data, np.nan)  # gaps left blank
-    for i, nm in enumerate(names):
-        ax.plot(t, shown[:, i], lw=0.4, alpha=0.6, label=f"raw {nm}")
-    ax.plot(t, omega, "k", lw=0.8, label="Kalman filter")
-    if faults is not None:
-        _shade_faults(ax, t, res_kf, names)
+    k = max(1, shown.shape[0] // _PLOT_POINTS)
+    if k == 1:  # gaps left blank
+        for i, nm in enumerate(names):
+            ax.plot(t, shown[:, i], lw=0.4, alpha=0.6, label=f"raw {nm}")
+        ax.plot(t, omega, "k", lw=0.8, label="Kalman filter")
+    else:
+        tb = _binned(t, k)[1]
+        lo, _, hi = _binned(shown, k)
+        ax.fill_between(tb, np.fmin.reduce(lo, axis=1), np.fmax.reduce(hi, axis=1),
+                        color="0.8", lw=0, label=f"raw gyros: range per {k} samples")
+        means = _binned(shown, k)[1]
+        for i, nm in enumerate(names):
+            ax.plot(tb, means[:, i], lw=0.6, alpha=0.8, label=f"raw {nm}: mean per bin")
+        flo, fmean, fhi = _binned(omega, k)
+        ax.fill_between(tb, flo, fhi, color="k", alpha=0.3, lw=0,
+                        label="Kalman filter: range per bin")
+        ax.plot(tb, fmean, "k", lw=1.0, label="Kalman filter: mean per bin")
+    if res_faults is not None:
+        _shade_faults(ax, t, res_faults, names)
     ax.set_xlabel("time [s]")
     ax.set_ylabel(f"rate [{args.units}]")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7, ncol=2)
     ax.set_title(f"{Path(args.file).name}: fused rate")
-    _save_figure(fig, out / "fused.png")
-    written = ["fused.csv", "fused.json", "fused.png"] + (
-        ["rate_table.json", "rate_table.png"] if truth is not None else [])
-    say(f"wrote {', '.join(str(out / w) for w in written[:-1])} and {out / written[-1]}")
-    return 0
+    return fig
+
+
+def _datasheet(model, data, mask, omega, names, args, say):
+    """A static log: the fused output's Allan deviation and fit beside every gyro's
+    (`fitting.virtual_gyro`): (datasheet.json's content, datasheet.png's figure)."""
+    from fitting import plot_virtual_gyro, virtual_gyro
+
+    from ..units import unit_kind
+
+    say("virtual gyro: the Allan deviations and noise fits of every gyro and of the fused "
+        "output (about a minute)")
+    vg = virtual_gyro(model, data, mask, names=names, fused=omega)
+    shown = "deg/h" if unit_kind(args.units) == "rate" else args.units
+    fig = plot_virtual_gyro(vg, args.units, shown,
+                            title=f"{Path(args.file).name}: the virtual gyro")
+    if not args.quiet:
+        print(vg.table(args.units), file=sys.stderr)
+    return ({"file": str(args.file), "unit": args.units, "fs": model.fs,
+             **vg.to_json(args.units)}, fig)
 
 
 def _fault_record(res, names, t, args) -> dict:
@@ -185,8 +273,14 @@ def add_parser(sub) -> None:
     fuse.add_argument("--params", required=True, help="`gyrojax fit` JSON, one channel per gyro")
     fuse.add_argument("--units", help=_UNITS_HELP)
     fuse.add_argument("--columns", help="comma-separated gyro column names or 0-based indices")
-    fuse.add_argument("--q-omega", type=_positive, help="rate random-walk PSD [unit^2/s^3] "
-                      "(default: from the data)")
+    fuse.add_argument("--q-omega", type=_positive, help="rate random-walk PSD [unit^2/s^3], "
+                      "the filter's bandwidth knob (default: from the data; on a static log, a "
+                      "bandwidth of 5 fs: the rate unfiltered)")
+    fuse.add_argument("--static", action="store_true",
+                      help="the log is at rest: fuse it as a virtual gyro and write its "
+                      "datasheet (the fused Allan deviation beside every gyro's, fitted N, B, K "
+                      "with intervals, the predicted floors) to datasheet.json and "
+                      "datasheet.png (automatic where the log shows no motion)")
     fuse.add_argument("--truth", help="a rate-table truth column: score raw, low-pass and "
                       "Kalman outputs against it")
     fuse.add_argument("--rest", type=_number,
