@@ -8,8 +8,18 @@ Continuous Q = blkdiag(Q_b, q_omega), Q_b = D_K C_b D_K, R = D_N C_v D_N; at dt 
 discrete model is exact: Van Loan's matrix exponential, which for the random walks is just
 Q dt, and R_d = R / dt (the variance of a white-noise sample of PSD N^2 at rate fs).
 
+Gauss-Markov bias states. A gyro whose noise has a first-order Gauss-Markov term (G_i, Tc_i:
+stationary standard deviation and correlation time, `NoiseParams.G`, `.Tc`) carries it as a
+state g_i of its own: dg = -g / Tc dt + sqrt(2 G^2 / Tc) dW, and z_i = omega + b_i + g_i + v_i.
+The state becomes X = [b_1 .. b_N, g_(each gyro with one), omega] (the rate stays last) and
+H = [I_N | S | 1_N], S selecting each g's gyro. Exactly discretised, g_(k+1) = e^(-dt/Tc) g_k
+with the stationary variance G^2 (1 - e^(-2 dt / Tc)) per step. Bias instability (flicker) has
+no finite-state form; one or two Gauss-Markov terms fitted in its place
+(`fitting.fit_allan(..., terms=("N", "K", "G"))`) carry most of it.
+
 Units: rates in the log's unit u, time in s. N_i [u/sqrt(Hz)] = [u sqrt(s)], K_i [u/s/sqrt(Hz)],
-q_omega [u^2/s^3] (the rate's random-walk PSD: Var(omega(t + dt) - omega(t)) = q_omega dt).
+q_omega [u^2/s^3] (the rate's random-walk PSD: Var(omega(t + dt) - omega(t)) = q_omega dt),
+G_i [u], Tc_i [s].
 """
 
 import equinox as eqx
@@ -64,6 +74,8 @@ class GyroArrayModel(eqx.Module):
     - `corr_white`, `corr_rrw`: correlation between gyros of the white noise and of the bias
       random walks (identity: independent gyros).
     - `x0` [u], `P0` [u^2]: the state's prior mean and covariance at the first sample.
+    - `G` [u], `Tc` [s]: each gyro's Gauss-Markov bias term (G 0 where it has none);
+      `markov`: the gyros that carry one as a state, in state order.
     - `fs` [Hz], `omega_model` ("random_walk" or "gauss_markov"), `tau_omega` [s] (Gauss-Markov
       correlation time).
     """
@@ -77,34 +89,47 @@ class GyroArrayModel(eqx.Module):
     P0: Float[Array, "n1 n1"]
     tau_omega: Float[Array, ""]
     fs: float = eqx.field(static=True)
+    G: Float[Array, " n"] | None = None
+    Tc: Float[Array, " n"] | None = None
     omega_model: str = eqx.field(static=True, default="random_walk")
+    markov: tuple = eqx.field(static=True, default=())
 
     @property
     def n_gyros(self) -> int:
         return int(self.N.shape[-1])
 
+    @property
+    def n_states(self) -> int:
+        """The state's dimension: N biases, one Gauss-Markov state per gyro in `markov`, the
+        rate."""
+        return self.n_gyros + len(self.markov) + 1
+
     @classmethod
     def from_noise(cls, params, fs: float, q_omega: float, *, corr_white=None, corr_rrw=None,
                    omega_model: str = "random_walk", tau_omega: float = np.inf,
-                   bias_sd: float = 10.0, omega_sd: float = 1e-3, x0=None, P0=None):
+                   bias_sd: float = 10.0, omega_sd: float = 1e-3, x0=None, P0=None,
+                   markov_states: bool = True):
         """The array model from fitted noise, in one call.
 
         **Arguments:**
 
         - `params`: a `NoiseParams` with one entry per gyro (`N`, `K` of shape (N,)), an
-          `AllanFit` fitted on an array log, or a list of per-gyro `AllanFit`s. Only N and K
-          enter the filter (bias instability has no finite-state form; it is left out, as in
-          the paper). A K the fit dropped is taken at its upper bound (`AllanFit.upper`), the
-          conservative choice.
+          `AllanFit` fitted on an array log, or a list of per-gyro `AllanFit`s. N and K enter
+          the filter, and a Gauss-Markov term (G, Tc) as a state of its own (bias instability
+          has no finite-state form; it is left out, as in the paper). A K the fit dropped is
+          taken at its upper bound (`AllanFit.upper`), the conservative choice.
         - `fs` [Hz]; `q_omega` [u^2/s^3]: how fast the true rate may wander (the filter's
           bandwidth knob; it has no Allan counterpart).
         - `corr_white`, `corr_rrw`: N x N correlation matrices (validated positive definite).
         - `omega_model`: "random_walk" (default) or "gauss_markov" with `tau_omega` [s].
-        - `bias_sd` [u], `omega_sd` [u]: the default prior P0 = diag(bias_sd^2 .., omega_sd^2)
-          with x0 = 0: biases unknown, the log starting at rest (the usual bias-initialisation
-          period). `x0`, `P0` override it.
+        - `bias_sd` [u], `omega_sd` [u]: the default prior P0 = diag(bias_sd^2 .., G_j^2 ..,
+          omega_sd^2) with x0 = 0: biases unknown, each Gauss-Markov state at its stationary
+          variance, the log starting at rest (the usual bias-initialisation period). `x0`,
+          `P0` override it (one entry per state, `n_states`).
+        - `markov_states`: carry the Gauss-Markov terms as states (default); False leaves
+          them out, as the filter without them.
         """
-        arw, rrw = _noise_arrays(params)
+        arw, rrw, gm, tc = _noise_arrays(params)
         if arw.ndim != 1 or arw.shape != rrw.shape:
             raise ValueError(f"`params` must hold one N and one K per gyro (1-D, equal "
                              f"lengths), got N {arw.shape} and K {rrw.shape}")
@@ -124,16 +149,27 @@ class GyroArrayModel(eqx.Module):
             raise ValueError("a Gauss-Markov rate needs a finite `tau_omega` > 0 [s]")
         cw = np.eye(n) if corr_white is None else _check_correlation(corr_white, n, "corr_white")
         cb = np.eye(n) if corr_rrw is None else _check_correlation(corr_rrw, n, "corr_rrw")
-        x0 = np.zeros(n + 1) if x0 is None else _float_array(x0, "x0")
+        if gm.shape != (n,) or tc.shape != (n,):
+            raise ValueError(f"`params` must hold one G and one Tc per gyro ({n}), got G "
+                             f"{gm.shape} and Tc {tc.shape}")
+        bad = (gm < 0) | ~np.isfinite(gm) | ((gm > 0) & ~(np.isfinite(tc) & (tc > 0)))
+        if np.any(bad):
+            i = int(np.argmax(bad))
+            raise ValueError(f"gyro {i}'s Gauss-Markov term needs G >= 0 [u] and, where G > 0, "
+                             f"a finite Tc > 0 [s]; got G {gm[i]:g}, Tc {tc[i]:g}")
+        markov = tuple(int(i) for i in np.flatnonzero(gm > 0)) if markov_states else ()
+        dim = n + len(markov) + 1
+        x0 = np.zeros(dim) if x0 is None else _float_array(x0, "x0")
         if P0 is None:
             bias_sd, omega_sd = (real(v, name, "a positive prior standard deviation [u]",
                                       lambda v: v > 0)
                                  for name, v in (("bias_sd", bias_sd), ("omega_sd", omega_sd)))
-            P0 = np.diag(np.r_[np.full(n, bias_sd ** 2), omega_sd ** 2])
+            P0 = np.diag(np.r_[np.full(n, bias_sd ** 2), gm[list(markov)] ** 2, omega_sd ** 2])
         P0 = _float_array(P0, "P0")
-        if x0.shape != (n + 1,) or P0.shape != (n + 1, n + 1):
-            raise ValueError(f"`x0` must have shape ({n + 1},) and `P0` ({n + 1}, {n + 1}): "
-                             f"the state is [b_1 .. b_{n}, omega]")
+        if x0.shape != (dim,) or P0.shape != (dim, dim):
+            states = f"b_1 .. b_{n}, " + "".join(f"g_{i + 1}, " for i in markov) + "omega"
+            raise ValueError(f"`x0` must have shape ({dim},) and `P0` ({dim}, {dim}): the "
+                             f"state is [{states}]")
         if not np.allclose(P0, P0.T, rtol=1e-12, atol=0.0):
             raise ValueError("`P0` must be symmetric")
         if np.linalg.eigvalsh(0.5 * (P0 + P0.T)).min() <= 0:
@@ -141,18 +177,27 @@ class GyroArrayModel(eqx.Module):
         return cls(N=jnp.asarray(arw), K=jnp.asarray(rrw),
                    q_omega=jnp.asarray(float(q_omega)), corr_white=jnp.asarray(cw),
                    corr_rrw=jnp.asarray(cb), x0=jnp.asarray(x0), P0=jnp.asarray(P0),
-                   tau_omega=jnp.asarray(float(tau_omega)), fs=float(fs),
-                   omega_model=omega_model)
+                   tau_omega=jnp.asarray(float(tau_omega)), G=jnp.asarray(gm),
+                   Tc=jnp.asarray(np.where(gm > 0, tc, np.inf)), fs=float(fs),
+                   omega_model=omega_model, markov=markov)
 
     def continuous(self):
         """Continuous-time (A, Q_c, H, R_c): dX = A X dt + dW, Cov dW = Q_c dt."""
-        n = self.n_gyros
+        n, d = self.n_gyros, self.n_states
         qb = self.K[:, None] * self.corr_rrw * self.K[None, :]
-        qc = jnp.zeros((n + 1, n + 1)).at[:n, :n].set(qb).at[n, n].set(self.q_omega)
-        a = jnp.zeros((n + 1, n + 1))
+        qc = jnp.zeros((d, d)).at[:n, :n].set(qb).at[-1, -1].set(self.q_omega)
+        a = jnp.zeros((d, d))
         if self.omega_model == "gauss_markov":
-            a = a.at[n, n].set(-1.0 / self.tau_omega)
-        h = jnp.concatenate([jnp.eye(n), jnp.ones((n, 1))], axis=1)
+            a = a.at[-1, -1].set(-1.0 / self.tau_omega)
+        select = np.zeros((n, len(self.markov)))
+        if self.markov:
+            idx = np.array(self.markov)
+            g, tc = self.G[idx], self.Tc[idx]
+            on = np.arange(n, n + idx.size)
+            a = a.at[on, on].set(-1.0 / tc)
+            qc = qc.at[on, on].set(2.0 * g ** 2 / tc)
+            select[idx, np.arange(idx.size)] = 1.0
+        h = jnp.concatenate([jnp.eye(n), jnp.asarray(select), jnp.ones((n, 1))], axis=1)
         r = self.N[:, None] * self.corr_white * self.N[None, :]
         return a, qc, h, r
 
@@ -169,24 +214,35 @@ class GyroArrayModel(eqx.Module):
         the rate)."""
         rng = np.random.default_rng(seed)
         n_samples = whole(n_samples, "n_samples", 1, "a positive number of samples")
-        f, q, _, r = (np.asarray(a) for a in self.discrete())
-        n = self.n_gyros
+        f, q, h, r = (np.asarray(a) for a in self.discrete())
+        n, d = self.n_gyros, self.n_states
         fd = np.diagonal(f)
         lq, lr = _factor(q), _factor(r)
-        x = np.empty((n_samples, n + 1))
-        x[0] = np.asarray(self.x0) + _factor(np.asarray(self.P0)) @ rng.standard_normal(n + 1)
-        steps = rng.standard_normal((n_samples - 1, n + 1)) @ lq.T
+        x = np.empty((n_samples, d))
+        x[0] = np.asarray(self.x0) + _factor(np.asarray(self.P0)) @ rng.standard_normal(d)
+        steps = rng.standard_normal((n_samples - 1, d)) @ lq.T
         walk = fd == 1.0  # F is diagonal: each entry a random walk, or an AR(1) (Gauss-Markov)
         x[1:, walk] = x[0, walk] + np.cumsum(steps[:, walk], axis=0)
-        for k in range(1, n_samples if not walk.all() else 1):
-            x[k, ~walk] = fd[~walk] * x[k - 1, ~walk] + steps[k - 1, ~walk]
+        if not walk.all():
+            x[:, ~walk] = np.asarray(_ar1(jnp.asarray(fd[~walk]), jnp.asarray(x[0, ~walk]),
+                                          jnp.asarray(steps[:, ~walk])))
         if omega is not None:
             omega = np.asarray(omega, dtype=np.float64)
             if omega.shape != (n_samples,):
                 raise ValueError(f"`omega` must have shape ({n_samples},), got {omega.shape}")
-            x[:, n] = omega
-        z = x[:, :n] + x[:, n:] + rng.standard_normal((n_samples, n)) @ lr.T
+            x[:, -1] = omega
+        z = x @ np.asarray(h).T + rng.standard_normal((n_samples, n)) @ lr.T
         return z, x
+
+
+@jax.jit
+def _ar1(a, x0, steps):
+    """x_0 = x0, x_k = a x_(k-1) + steps_(k-1), per column: (T, C) with T = len(steps) + 1."""
+    def step(x, e):
+        x = a * x + e
+        return x, x
+
+    return jnp.concatenate([x0[None], jax.lax.scan(step, x0, steps)[1]])
 
 
 def _factor(a: np.ndarray) -> np.ndarray:
@@ -205,7 +261,7 @@ def _factor(a: np.ndarray) -> np.ndarray:
 def _discrete(model: GyroArrayModel):
     a, qc, h, r = model.continuous()
     dt = 1.0 / model.fs
-    if model.omega_model == "random_walk":
+    if model.omega_model == "random_walk" and not model.markov:
         f, q = jnp.eye(a.shape[0]), qc * dt  # Van Loan's result for A = 0, exactly
     else:
         f, q = van_loan(a, qc, dt)
@@ -218,19 +274,27 @@ def _is_fit(obj) -> bool:
 
 
 def _noise_arrays(params):
-    """(N_i, K_i) per gyro from NoiseParams, an AllanFit, or a list of AllanFits."""
+    """(N_i, K_i, G_i, Tc_i) per gyro from NoiseParams, an AllanFit, or a list of AllanFits
+    (G 0 where a gyro has no Gauss-Markov term)."""
+    def arrays(p: NoiseParams, k):
+        g = np.atleast_1d(np.asarray(p.G, dtype=np.float64))
+        n = np.atleast_1d(np.asarray(p.N, dtype=np.float64))
+        return (n, np.atleast_1d(np.asarray(k, dtype=np.float64)),
+                np.broadcast_to(g, n.shape).copy(),
+                np.broadcast_to(np.atleast_1d(np.asarray(p.Tc, dtype=np.float64)),
+                                n.shape).copy())
+
     def from_fit(fit):
-        k = fit.params.K if "K" in fit.terms else fit.upper.K
-        return np.atleast_1d(np.asarray(fit.params.N)), np.atleast_1d(np.asarray(k))
+        p = fit.params if "G" in fit.terms else eqx.tree_at(lambda q: q.G, fit.params,
+                                                            jnp.zeros_like(fit.params.G))
+        return arrays(p, fit.params.K if "K" in fit.terms else fit.upper.K)
 
     if isinstance(params, NoiseParams):
         p = params.broadcast()
-        return (np.atleast_1d(np.asarray(p.N, dtype=np.float64)),
-                np.atleast_1d(np.asarray(p.K, dtype=np.float64)))
+        return arrays(p, p.K)
     if _is_fit(params):
         return from_fit(params)
     if isinstance(params, (list, tuple)) and params and all(_is_fit(f) for f in params):
-        n, k = zip(*(from_fit(f) for f in params))
-        return np.concatenate(n), np.concatenate(k)
+        return tuple(np.concatenate(a) for a in zip(*(from_fit(f) for f in params)))
     raise TypeError("`params` must be a NoiseParams with one entry per gyro, an AllanFit, or a "
                     f"list of AllanFits; got {type(params).__name__}")

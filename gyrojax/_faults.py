@@ -131,9 +131,12 @@ def ewma_quantile(q: float, upper: bool) -> float:
     return 0.5 * (lo + hi)
 
 
-def innovation_cov(p, r):
-    """S = H P H^T + R for the array's H = [I | 1], written on P's blocks (no product)."""
+def innovation_cov(p, r, h=None):
+    """S = H P H^T + R; for the array's H = [I | 1] (`h` None, or P without Gauss-Markov
+    states) written on P's blocks, without a product."""
     n = r.shape[0]
+    if p.shape[0] != n + 1:
+        return h @ p @ h.T + r
     cross = p[:n, n]
     return p[:n, :n] + cross[:, None] + cross[None, :] + p[n, n] + r
 

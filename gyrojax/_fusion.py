@@ -42,6 +42,7 @@ from ._array_model import GyroArrayModel
 from ._kalman import (
     FilterResult,
     _check_inputs,
+    _gyro_biases,
     check_at_rest,
     check_model,
     kalman_filter,
@@ -73,7 +74,9 @@ class FusedNoise(eqx.Module):
 
 
 def fused_noise(model: GyroArrayModel) -> FusedNoise:
-    """The analytic limits of fusing `model`'s gyros (see the module docstring)."""
+    """The analytic limits of fusing `model`'s gyros (see the module docstring). Gauss-Markov
+    bias states leave them as they are: being stationary, they add a bump between the white
+    floor (short taus) and the random-walk drift floor (long taus), which are the limits."""
     check_model(model)
     _, qc, _, rc = model.continuous()
     n = model.n_gyros
@@ -106,9 +109,12 @@ def static_q_omega(params, fs: float, bandwidth: float | None = None) -> float:
     return float((2.0 * jnp.pi * bandwidth * fused_noise(probe).N) ** 2)
 
 
-def static_prior(n_gyros: int, bias_sd: float = 10.0, omega_sd: float = 1e3) -> np.ndarray:
+def static_prior(n_gyros: int, bias_sd: float = 10.0, omega_sd: float = 1e3,
+                 markov_sd=()) -> np.ndarray:
     """The prior covariance P0 [u^2] of a static log's filter: the biases' differences unknown
-    (`bias_sd` each), their mean taken as 0, and the rate's level unknown (`omega_sd`).
+    (`bias_sd` each), their mean taken as 0, and the rate's level unknown (`omega_sd`);
+    `markov_sd`: the stationary standard deviation G [u] of each Gauss-Markov state, in the
+    model's state order (`GyroArrayModel.markov`), its prior.
 
     The mean bias and the rate are one unobservable sum, split by the prior alone. With the
     rate unfiltered (`static_q_omega`) and the biases' default prior, the mean bias would take
@@ -117,11 +123,15 @@ def static_prior(n_gyros: int, bias_sd: float = 10.0, omega_sd: float = 1e3) -> 
     n = whole(n_gyros, "n_gyros", 1, "a positive number of gyros")
     bias_sd, omega_sd = (real(v, name, "a positive prior standard deviation [u]", lambda v: v > 0)
                          for name, v in (("bias_sd", bias_sd), ("omega_sd", omega_sd)))
+    g = np.asarray(markov_sd, dtype=np.float64).reshape(-1)
+    if not np.all(np.isfinite(g) & (g > 0)):
+        raise ValueError(f"`markov_sd` must hold positive standard deviations [u], got {g}")
     mean = np.full((n, n), 1.0 / n)
-    p0 = np.zeros((n + 1, n + 1))
+    p0 = np.zeros((n + g.size + 1, n + g.size + 1))
     # 1e-6 of the variance along the mean: positive definite, far below the rate's per step
     p0[:n, :n] = bias_sd ** 2 * (np.eye(n) - mean + 1e-6 * mean)
-    p0[n, n] = omega_sd ** 2
+    p0[n:-1, n:-1] = np.diag(g ** 2)
+    p0[-1, -1] = omega_sd ** 2
     return p0
 
 
@@ -195,12 +205,15 @@ def _track_filters(model: GyroArrayModel, z, mask, at_rest=None):
     idx = np.arange(n)
 
     def local(i):
+        keep = [i] + ([n + model.markov.index(i)] if i in model.markov else []) + [-1]
         sub = GyroArrayModel(
             N=model.N[i][None], K=model.K[i][None], q_omega=model.q_omega,
-            corr_white=jnp.eye(1), corr_rrw=jnp.eye(1),
-            x0=jnp.stack([model.x0[i], model.x0[n]]),
-            P0=jnp.array([[model.P0[i, i], model.P0[i, n]], [model.P0[n, i], model.P0[n, n]]]),
-            tau_omega=model.tau_omega, fs=model.fs, omega_model=model.omega_model)
+            corr_white=jnp.eye(1), corr_rrw=jnp.eye(1), x0=model.x0[jnp.array(keep)],
+            P0=model.P0[jnp.ix_(jnp.array(keep), jnp.array(keep))],
+            tau_omega=model.tau_omega, fs=model.fs, omega_model=model.omega_model,
+            G=None if model.G is None else model.G[i][None],
+            Tc=None if model.Tc is None else model.Tc[i][None],
+            markov=(0,) if i in model.markov else ())
         return kalman_filter(sub, z[:, i:i + 1], mask[:, i:i + 1], at_rest=at_rest)
 
     res = [local(i) for i in idx]
@@ -251,5 +264,4 @@ def fuse(model: GyroArrayModel, z, method: str = "measurement", mask=None, *,
         raise ValueError("the weighted-measurement variant takes no mask")
     f, q, h, r = model.discrete()
     xs, pw = _information_scan(f, q, h, r, model.x0, model.P0, zc, at_rest)
-    n = model.n_gyros
-    return FilterResult(omega=xs[:, n], omega_var=pw, bias=xs[:, :n])
+    return FilterResult(omega=xs[:, -1], omega_var=pw, bias=_gyro_biases(xs, h))

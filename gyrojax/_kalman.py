@@ -12,6 +12,10 @@ sample is a scalar update that is skipped. With correlated white noise and a mas
 would mix a missing gyro into the others, so that case takes a joint update (Cholesky of S,
 Joseph form) with the masked rows removed.
 
+Gauss-Markov bias states (`GyroArrayModel`, `markov`) add one state g_i per such gyro before
+the rate, which stays the last entry, and H = [I | S | 1]; F stays diagonal. The array's own
+H = [I | 1] is then read as a dense row.
+
 The common mode [1_N; -1] is unobservable: P grows along it without bound while the gain
 converges. `steady_state_gain` gets the converged gain from the observable part alone (see its
 docstring), and `kalman_filter(..., steady_state=True)` runs the fixed-gain recursion.
@@ -48,9 +52,11 @@ class FilterResult(eqx.Module):
     """Output of `kalman_filter` / `rts_smoother` over T samples of N gyros.
 
     - `omega` (T,) [u]: the fused rate; `omega_var` (T,) [u^2] its error variance.
-    - `bias` (T, N) [u]: each gyro's estimated bias.
-    - `mean` (T, N+1), `cov` (T, N+1, N+1): the full state, only with `full=True`.
-    - `gain`: the steady-state gain (N+1, N) with `steady_state=True`, else None.
+    - `bias` (T, N) [u]: each gyro's estimated bias (b_i, plus g_i where it has a
+      Gauss-Markov state).
+    - `mean` (T, S), `cov` (T, S, S): the full state (S = `model.n_states`), only with
+      `full=True`.
+    - `gain`: the steady-state gain (S, N) with `steady_state=True`, else None.
     - `converged_at`: the sample from which the full filter reused its converged gain
       (`kalman_filter`'s `converged_gain`; T where the gain never settled); None where the
       recursion was not checked (a mask, `full=True`, a log of 16,384 samples or fewer).
@@ -361,7 +367,6 @@ def _filter_scan(f, q, h, r, x0, p0, z, mask, joint: bool, full: bool,
     update = _make_update(h, r, joint, diagonal_r)
     fd = jnp.diagonal(f)  # the model's F is diagonal: predict elementwise
     ff = jnp.outer(fd, fd)
-    n = h.shape[0]
 
     def run(pick):
         filter_step = _filter_step(update, fd, ff, q)
@@ -378,9 +383,9 @@ def _filter_scan(f, q, h, r, x0, p0, z, mask, joint: bool, full: bool,
     # One stacked output, read from the new carry, and the filtered values recovered outside
     # the loop (F is diagonal and invertible): on XLA:CPU a step that writes several outputs,
     # or values the carry does not hold, ran about 2x slower (measured at N = 2).
-    out = run(lambda xn, pn: jnp.concatenate([xn, pn[n, n][None]]))
-    xs, pw = out[:, :n + 1], out[:, n + 1]
-    return xs / fd, (pw - q[n, n]) / fd[n] ** 2
+    out = run(lambda xn, pn: jnp.concatenate([xn, pn[-1, -1][None]]))
+    xs, pw = out[:, :-1], out[:, -1]
+    return xs / fd, (pw - q[-1, -1]) / fd[-1] ** 2
 
 
 def _filter_step(update, fd, ff, q):
@@ -430,31 +435,32 @@ def _converging_scan(f, q, h, r, x0, p0, z, diagonal_r: bool, at_rest=None, rest
     fd = jnp.diagonal(f)
     ff = jnp.outer(fd, fd)
     n_steps, n = z.shape
+    d = f.shape[0]
     present = jnp.ones(n, bool)
-    x_zero, z_zero = jnp.zeros(n + 1), jnp.zeros(n)
+    x_zero, z_zero = jnp.zeros(d), jnp.zeros(n)
 
     def gain_of(p):
         return jax.jacfwd(lambda zk: update(x_zero, p, zk, present)[0])(z_zero)
 
     def full_chunk(c, zk, rest_k, chunk_end):
         x, p, gain, _, pww, _, _ = c
-        p_start = p[n, n]
+        p_start = p[-1, -1]
         filter_step = _filter_step(update, fd, ff, q)
 
         def step(carry, inp):
             _, (xn, pn) = filter_step(*carry, inp[0], present, inp[1])
-            return (xn, pn), jnp.concatenate([xn, pn[n, n][None]])
+            return (xn, pn), jnp.concatenate([xn, pn[-1, -1][None]])
 
         (x, p), out = jax.lax.scan(step, (x, p), (zk, rest_k))
         new_gain = gain_of(p)
         change = jnp.max(jnp.abs(new_gain - gain)) / jnp.max(jnp.abs(new_gain))
         done = (change < _GAIN_TOL) & (chunk_end >= rest_end)
-        growth = (p[n, n] - p_start) / zk.shape[0]
-        return (x, p, new_gain, done, p[n, n], growth, chunk_end), out
+        growth = (p[-1, -1] - p_start) / zk.shape[0]
+        return (x, p, new_gain, done, p[-1, -1], growth, chunk_end), out
 
     def fixed_chunk(c, zk, rest_k, chunk_end):
         x, p, gain, done, pww, growth, at = c
-        x, xs = jax.lax.scan(_fixed_gain_step(fd, jnp.eye(n + 1) - gain @ h, gain), x, zk)
+        x, xs = jax.lax.scan(_fixed_gain_step(fd, jnp.eye(d) - gain @ h, gain), x, zk)
         steps = jnp.arange(1, zk.shape[0] + 1, dtype=z.dtype)
         out = jnp.concatenate([xs, (pww + steps * growth)[:, None]], axis=1)
         return (x, p, gain, done, pww + zk.shape[0] * growth, growth, at), out
@@ -464,25 +470,26 @@ def _converging_scan(f, q, h, r, x0, p0, z, diagonal_r: bool, at_rest=None, rest
         rk = None if at_rest is None else jax.lax.dynamic_slice_in_dim(at_rest, start, length)
         return jax.lax.cond(c[3], fixed_chunk, full_chunk, c, zk, rk, start + length)
 
-    gain0 = jnp.full((n + 1, n), jnp.inf)
-    carry = (x0, p0, gain0, jnp.asarray(False), p0[n, n], jnp.zeros((), z.dtype),
+    gain0 = jnp.full((d, n), jnp.inf)
+    carry = (x0, p0, gain0, jnp.asarray(False), p0[-1, -1], jnp.zeros((), z.dtype),
              jnp.asarray(n_steps))
     n_full, tail = divmod(n_steps, _CHUNK)
 
-    def into(start, length):  # each chunk's output written in place into one (T, n + 2) buffer
+    def into(start, length):  # each chunk's output written in place into one (T, d + 1) buffer
         def body(i, state):
             c, buf = state
             c, out = run(c, start(i), length)
             return c, jax.lax.dynamic_update_slice_in_dim(buf, out, start(i), 0)
         return body
 
-    state = (carry, jnp.zeros((n_steps, n + 2), z.dtype))
+    state = (carry, jnp.zeros((n_steps, d + 1), z.dtype))
     state = jax.lax.fori_loop(0, n_full, into(lambda i: i * _CHUNK, _CHUNK), state)
     if tail:
         state = into(lambda i: n_full * _CHUNK, tail)(0, state)
     carry, out = state
-    xs, pw = out[:, :n + 1], out[:, n + 1]
-    return (*_fields(xs / fd, (pw - q[n, n]) / fd[n] ** 2), jnp.minimum(carry[6], n_steps))
+    xs, pw = out[:, :-1], out[:, -1]
+    return (*_fields(xs / fd, (pw - q[-1, -1]) / fd[-1] ** 2, h),
+            jnp.minimum(carry[6], n_steps))
 
 
 def _traced(tree) -> bool:
@@ -547,7 +554,7 @@ def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = F
     correlated = _traced(model.corr_white) or not np.array_equal(model.corr_white, np.eye(n))
     # H = [I | 1] read directly for a few uncorrelated gyros; beyond, whitened dense rows
     # measured faster (9.4 against 11.4 us/step at N = 16)
-    structured = not correlated and n <= _SMALL
+    structured = not correlated and n <= _SMALL and not model.markov
     if steady_state:
         if not all_present:
             raise ValueError("`steady_state=True` assumes every gyro at every step; use the "
@@ -564,6 +571,9 @@ def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = F
         w = max(end_rest + (settling_steps(model, gain) if warmup is None else warmup), 1)
         w = int(min(w, z.shape[0]))
         head = None if at_rest is None else at_rest[:w]
+        if full and model.markov:
+            raise ValueError("`steady_state=True` with `full=True` returns [bias, omega]: "
+                             "for the Gauss-Markov states run the full filter")
         omega, omega_var, bias = _steady_scan(f, q, h, r, model.x0, model.P0, z, gain,
                                               growth, w, structured, head)
         mean = jnp.concatenate([bias, omega[:, None]], axis=1) if full else None
@@ -577,8 +587,8 @@ def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = F
     if full:
         xs, ps = _filter_scan(f, q, h, r, model.x0, model.P0, z, mask, joint, True,
                               structured, at_rest)
-        return FilterResult(omega=xs[:, n], omega_var=ps[:, n, n], bias=xs[:, :n], mean=xs,
-                            cov=ps)
+        return FilterResult(omega=xs[:, -1], omega_var=ps[:, -1, -1],
+                            bias=_gyro_biases(xs, h), mean=xs, cov=ps)
     omega, pw, bias = _filtered_fields(f, q, h, r, model.x0, model.P0, z, mask, joint,
                                        structured, at_rest)
     return FilterResult(omega=omega, omega_var=pw, bias=bias)
@@ -608,7 +618,7 @@ def _with_fault_detection(model, z, mask, steady_state, full, at_rest, tests,
     at_rest = check_at_rest(at_rest, z.shape[0])
     f, q, h, r = model.discrete()
     correlated = _traced(model.corr_white) or not np.array_equal(model.corr_white, np.eye(n))
-    structured = not correlated and n <= _SMALL
+    structured = not correlated and n <= _SMALL and not model.markov
     every = (given is None and at_rest is None and converged_gain
              and z.shape[0] > _MIN_CHUNKS * _CHUNK and not _traced(model)
              and not _traced(raw) and bool(np.all(np.asarray(mask))))
@@ -622,8 +632,8 @@ def _with_fault_detection(model, z, mask, steady_state, full, at_rest, tests,
     valid = used if at_rest is None else used | at_rest
     nonfinite = (jnp.zeros(z.shape, bool) if finite is None else
                  ~finite if given is None else ~finite & jnp.asarray(given))
-    return FilterResult(omega=jnp.where(valid, xs[:, n], jnp.nan),
-                        omega_var=jnp.where(valid, pw, jnp.nan), bias=xs[:, :n],
+    return FilterResult(omega=jnp.where(valid, xs[:, -1], jnp.nan),
+                        omega_var=jnp.where(valid, pw, jnp.nan), bias=_gyro_biases(xs, h),
                         excluded=excluded, fault_started=started, nonfinite=nonfinite,
                         valid=valid)
 
@@ -636,13 +646,19 @@ def _detecting_scan(f, q, h, r, x0, p0, z, mask, tests, joint: bool, diagonal_r:
     each exclusion that starts there."""
     update = _make_update(h, r, joint, diagonal_r)
     n = h.shape[0]
-    step = _detecting_step(update, f, q, r, n, tests)
+    step = _detecting_step(update, f, q, h, r, tests)
     inputs = (z, mask) if at_rest is None else (z, mask, at_rest)
     _, (out, flags) = jax.lax.scan(step, (x0, p0, Statistics.start(n)), inputs)
     return _unpacked(out, flags, f, q)
 
 
-def _detecting_step(update, f, q, r, n, tests):
+def _predicted_measurement(x, h):
+    """H x: for H = [I | 1] its entries x_i + x_N, else the product (Gauss-Markov states)."""
+    n = h.shape[0]
+    return x[:n] + x[n] if x.shape[0] == n + 1 else _mv(h, x)
+
+
+def _detecting_step(update, f, q, h, r, tests):
     """One step of `_detecting_scan`: the tests on the predicted state, then the update
     without the gyros excluded, then the prediction; outputs the predicted state and rate
     variance, and the exclusions packed with the kinds that start (two outputs)."""
@@ -652,11 +668,11 @@ def _detecting_step(update, f, q, r, n, tests):
     def step(carry, inp):
         x, p, stats = carry
         zk, mk = inp[0], inp[1]
-        e = jnp.where(mk, zk - x[:n] - x[n], 0.0)
-        stats, started = fault_step(stats, e, innovation_cov(p, r), mk, tests)
+        e = jnp.where(mk, zk - _predicted_measurement(x, h), 0.0)
+        stats, started = fault_step(stats, e, innovation_cov(p, r, h), mk, tests)
         _, (xn, pn) = filter_step(x, p, zk, mk & ~stats.excluded, *inp[2:])
         flags = started + jnp.int8(_EXCLUDED) * stats.excluded.astype(jnp.int8)
-        return (xn, pn, stats), (jnp.concatenate([xn, pn[n, n][None]]), flags)
+        return (xn, pn, stats), (jnp.concatenate([xn, pn[-1, -1][None]]), flags)
 
     return step
 
@@ -685,9 +701,10 @@ def _converging_detecting_scan(f, q, h, r, x0, p0, z, tests, diagonal_r: bool):
     update = _make_update(h, r, False, diagonal_r)
     fd = jnp.diagonal(f)
     n_steps, n = z.shape
-    step = _detecting_step(update, f, q, r, n, tests)
+    d = f.shape[0]
+    step = _detecting_step(update, f, q, h, r, tests)
     present = jnp.ones(n, bool)
-    x_zero, z_zero = jnp.zeros(n + 1), jnp.zeros(n)
+    x_zero, z_zero = jnp.zeros(d), jnp.zeros(n)
 
     def gain_of(p):
         return jax.jacfwd(lambda zk: update(x_zero, p, zk, present)[0])(z_zero)
@@ -704,15 +721,15 @@ def _converging_detecting_scan(f, q, h, r, x0, p0, z, tests, diagonal_r: bool):
 
     def fixed_chunk(c, zk):
         x, p, stats, gain, done, growth, since = c
-        a = jnp.eye(n + 1) - gain @ h
-        sd = parity_sd(innovation_cov(p, r))
+        a = jnp.eye(d) - gain @ h
+        sd = parity_sd(innovation_cov(p, r, h))
 
         def fixed(carry, zk_):
             x, stats, k = carry
-            stats, started = tests_step(stats, parity_all(zk_ - x[:n] - x[n], sd), present,
-                                        present, tests)
+            stats, started = tests_step(stats, parity_all(zk_ - _predicted_measurement(x, h),
+                                                          sd), present, present, tests)
             xn = fd * (_mv(a, x) + _mv(gain, zk_))
-            pww = p[n, n] + (since + k + 1.0) * growth[n, n]
+            pww = p[-1, -1] + (since + k + 1.0) * growth[-1, -1]
             flags = started + jnp.int8(_EXCLUDED) * stats.excluded.astype(jnp.int8)
             return (xn, stats, k + 1.0), (jnp.concatenate([xn, pww[None]]), flags)
 
@@ -728,7 +745,7 @@ def _converging_detecting_scan(f, q, h, r, x0, p0, z, tests, diagonal_r: bool):
         zk = jax.lax.dynamic_slice_in_dim(z, start, length)
         return jax.lax.cond(c[4], fixed_chunk, full_chunk, c, zk)
 
-    carry = (x0, p0, Statistics.start(n), jnp.full((n + 1, n), jnp.inf), jnp.asarray(False),
+    carry = (x0, p0, Statistics.start(n), jnp.full((d, n), jnp.inf), jnp.asarray(False),
              jnp.zeros_like(p0), jnp.zeros((), z.dtype))
     n_full, tail = divmod(n_steps, _CHUNK)
 
@@ -740,7 +757,7 @@ def _converging_detecting_scan(f, q, h, r, x0, p0, z, tests, diagonal_r: bool):
                     jax.lax.dynamic_update_slice_in_dim(flag_buf, flags, start(i), 0))
         return body
 
-    state = (carry, jnp.zeros((n_steps, n + 2), z.dtype), jnp.zeros((n_steps, n), jnp.int8))
+    state = (carry, jnp.zeros((n_steps, d + 1), z.dtype), jnp.zeros((n_steps, n), jnp.int8))
     state = jax.lax.fori_loop(0, n_full, into(lambda i: i * _CHUNK, _CHUNK), state)
     if tail:
         state = into(lambda i: n_full * _CHUNK, tail)(0, state)
@@ -751,16 +768,25 @@ def _converging_detecting_scan(f, q, h, r, x0, p0, z, tests, diagonal_r: bool):
 _EXCLUDED = 8  # the flag of an excluded gyro, above the kind codes
 
 
-def _fields(xs, pw):
+def _gyro_biases(xs, h):
+    """Each gyro's whole bias (T, N) from the states: b_i, plus g_i where it has a
+    Gauss-Markov state (H x - omega)."""
+    n = h.shape[0]
+    if xs.shape[1] == n + 1:
+        return xs[:, :n]
+    return xs[:, :n] + xs[:, n:-1] @ h[:, n:-1].T
+
+
+def _fields(xs, pw, h):
     """(omega, omega_var, bias) from the stacked state: sliced inside the compiled function,
     where it fuses with the step that wrote xs (outside, each slice was another pass)."""
-    return xs[:, -1], pw, xs[:, :-1]
+    return xs[:, -1], pw, _gyro_biases(xs, h)
 
 
 @eqx.filter_jit
 def _filtered_fields(f, q, h, r, x0, p0, z, mask, joint: bool, diagonal_r: bool, at_rest):
     return _fields(*_filter_scan(f, q, h, r, x0, p0, z, mask, joint, False, diagonal_r,
-                                 at_rest))
+                                 at_rest), h)
 
 
 @eqx.filter_jit
@@ -775,7 +801,7 @@ def _steady_scan(f, q, h, r, x0, p0, z, gain, growth, warmup: int, structured: b
     xs_tail = _fixed_gain_scan(f, h, gain, jnp.diagonal(f) * xs_head[-1], z[warmup:])
     k = jnp.arange(1, z.shape[0] - warmup + 1, dtype=z.dtype)
     return _fields(jnp.concatenate([xs_head, xs_tail]),
-                   jnp.concatenate([pw_head, pw_head[-1] + k * growth]))
+                   jnp.concatenate([pw_head, pw_head[-1] + k * growth]), h)
 
 
 @jax.jit
@@ -811,38 +837,46 @@ def _steady_state(model: GyroArrayModel):
     """(gain, growth per step of the rate's error variance, filtered covariance) at steady
     state, without forming the diverging covariance."""
     f, q, h, r = model.discrete()
-    n = model.n_gyros
+    n, d = model.n_gyros, model.n_states
     if model.omega_model == "gauss_markov":
         # omega decays while the biases do not, so the full state is observable
         pm = _dare_filter(f, q, h, r)
         s = h @ pm @ h.T + r
         gain = jnp.linalg.solve(s, h @ pm).T
-        a = jnp.eye(n + 1) - gain @ h
+        a = jnp.eye(d) - gain @ h
         post = a @ pm @ a.T + gain @ r @ gain.T
         return gain, jnp.zeros(()), post
-    # Random-walk rate: d = b + 1 omega is an N-dim random walk observed directly (z = d + v),
-    # fully observable: P_d from the DARE. c = omega is unobservable, but its cross-covariance
-    # with d obeys p <- p S^-1 R + q_w 1^T, which contracts to p = q_w 1^T P_d^-1 S, so its gain
-    # is K_c = q_w 1^T P_d^-1 and the biases' gain is K_d - 1 K_c.
-    qb, qw = q[:n, :n], q[n, n]
+    # Random-walk rate: y = (d, g) with d = b + 1 omega (an N-dim random walk) and g the
+    # Gauss-Markov states is observed as z = H_y y + v, H_y = [I | S], and fully observable:
+    # its predicted covariance P_y from the DARE, its gain K_y. c = omega is unobservable, but
+    # its predicted cross-covariance p with y obeys p <- p A_y^T + q_cy, A_y = F_y (I - K_y H_y)
+    # the (stable) predicted error dynamics and q_cy = (q_w 1^T, 0): p = q_cy (I - A_y^T)^-1,
+    # and c's gain is p H_y^T S^-1. Without Gauss-Markov states p = q_w 1^T P_d^-1 S. The
+    # biases' gain is then K_d - 1 K_c.
+    m = d - n - 1
     ones = jnp.ones(n)
-    qd = qb + qw * jnp.outer(ones, ones)
-    pm = _dare_filter(jnp.eye(n), qd, jnp.eye(n), r)
-    s = pm + r
-    k_d = jnp.linalg.solve(s, pm).T
-    k_c = qw * jnp.linalg.solve(pm, ones)
-    gain = jnp.concatenate([k_d - jnp.outer(ones, k_c), k_c[None, :]], axis=0)
-    p_cd = qw * ones @ jnp.linalg.solve(pm, s)  # predicted Cov(c, d)
-    growth = qw - p_cd @ jnp.linalg.solve(s, p_cd)
-    post_dd = pm - pm @ jnp.linalg.solve(s, pm)
-    post_cd = p_cd - k_c @ pm
-    # filtered covariance of (d, c) mapped to x = (d - 1 c, c); the c-c entry is the
+    qw = q[-1, -1]
+    fy = f[:-1, :-1]
+    hy = h[:, :-1]
+    qy = q[:-1, :-1].at[:n, :n].add(qw * jnp.outer(ones, ones))
+    pm = _dare_filter(fy, qy, hy, r)
+    s = hy @ pm @ hy.T + r
+    k_y = jnp.linalg.solve(s, hy @ pm).T
+    a_y = fy @ (jnp.eye(d - 1) - k_y @ hy)
+    q_cy = jnp.concatenate([qw * ones, jnp.zeros(m)])
+    p_cy = jnp.linalg.solve(jnp.eye(d - 1) - a_y, q_cy)  # (I - A_y^T)^-T q_cy^T, transposed
+    k_c = jnp.linalg.solve(s, hy @ p_cy)
+    k_d = k_y[:n]
+    gain = jnp.concatenate([k_d - jnp.outer(ones, k_c), k_y[n:], k_c[None, :]], axis=0)
+    growth = qw - p_cy @ hy.T @ jnp.linalg.solve(s, hy @ p_cy)
+    post_yy = pm - k_y @ hy @ pm
+    post_cy = p_cy - k_c @ hy @ pm
+    # filtered covariance of (y, c) mapped to x = (d - 1 c, g, c); the c-c entry is the
     # steady-state part at the first step (the growth is added per step by the caller)
-    p_cc = jnp.asarray(model.P0[n, n])
-    t = jnp.concatenate([jnp.concatenate([jnp.eye(n), -ones[:, None]], 1),
-                         jnp.concatenate([jnp.zeros((1, n)), jnp.ones((1, 1))], 1)], 0)
-    pdc = jnp.block([[post_dd, post_cd[:, None]], [post_cd[None, :], p_cc[None, None]]])
-    return gain, growth, t @ pdc @ t.T
+    p_cc = jnp.asarray(model.P0[-1, -1])
+    t = jnp.eye(d).at[:n, -1].set(-1.0)
+    pyc = jnp.block([[post_yy, post_cy[:, None]], [post_cy[None, :], p_cc[None, None]]])
+    return gain, growth, t @ pyc @ t.T
 
 
 def settling_steps(model: GyroArrayModel, gain=None) -> int:
@@ -858,7 +892,8 @@ def settling_steps(model: GyroArrayModel, gain=None) -> int:
 
 
 def steady_state_gain(model: GyroArrayModel):
-    """The converged Kalman gain (N+1, N) of `model`, without forming the diverging P."""
+    """The converged Kalman gain (`model.n_states`, N) of `model`, without forming the
+    diverging P."""
     check_model(model)
     return _steady_state(model)[0]
 
@@ -887,6 +922,6 @@ def rts_smoother(model: GyroArrayModel, z, mask=None, *, full: bool = False,
     res = kalman_filter(model, z, mask, full=True, at_rest=at_rest)
     f, q, _, _ = model.discrete()
     xs, ps = _smoother_scan(f, q, res.mean, res.cov)
-    n = model.n_gyros
-    return FilterResult(omega=xs[:, n], omega_var=ps[:, n, n], bias=xs[:, :n],
+    return FilterResult(omega=xs[:, -1], omega_var=ps[:, -1, -1],
+                        bias=_gyro_biases(xs, model.discrete()[2]),
                         mean=xs if full else None, cov=ps if full else None)

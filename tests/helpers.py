@@ -91,3 +91,29 @@ def clean_windows(present: np.ndarray, ms) -> np.ndarray:
     window by window (from the running count of missing samples)."""
     missing = np.r_[0, np.cumsum(~present)]
     return np.array([np.sum(missing[2 * m:] - missing[: -2 * m] == 0) for m in ms])
+
+
+def numpy_kalman_filter(model, z, mask=None, at_rest=None):
+    """Textbook covariance-form Kalman filter on the same discrete matrices. A sample at rest
+    adds the row e^T of the rate (the last state) to H, measuring 0 with no noise, in one
+    joint update."""
+    f, q, h, r = (np.asarray(a) for a in model.discrete())
+    n, d = z.shape[1], f.shape[0]
+    x, p = np.asarray(model.x0).copy(), np.asarray(model.P0).copy()
+    xs, ps = [], []
+    for k in range(len(z)):
+        keep = np.ones(n, bool) if mask is None else mask[k]
+        hk, rk, zk = h[keep], r[np.ix_(keep, keep)], z[k, keep]
+        if at_rest is not None and at_rest[k]:
+            hk = np.vstack([hk, np.eye(d)[-1]])
+            rk = np.pad(rk, ((0, 1), (0, 1)))
+            zk = np.r_[zk, 0.0]
+        if len(zk):
+            s = hk @ p @ hk.T + rk
+            gain = p @ hk.T @ np.linalg.inv(s)
+            x = x + gain @ (zk - hk @ x)
+            p = p - gain @ hk @ p
+        xs.append(x.copy())
+        ps.append(p.copy())
+        x, p = f @ x, f @ p @ f.T + q
+    return np.array(xs), np.array(ps)

@@ -925,6 +925,38 @@ def test_fuse_detects_a_failed_gyro(tmp_path, capsys):
         assert not bad.exists() or not any(bad.iterdir())
 
 
+def test_fuse_carries_a_fitted_gauss_markov_term_as_a_state(tmp_path, capsys):
+    """A fit JSON whose channel kept G with a resolved Tc gives that gyro a Gauss-Markov
+    state (fused.json names it); a G without a finite Tc, or not kept, gives none. The fused
+    rate is `kalman_filter`'s with the same model."""
+    import gyrojax as gj
+
+    fs, n = 100.0, 3
+    p = gj.NoiseParams(N=np.full(n, 0.02), K=np.full(n, 2e-3), G=np.array([0.0, 0.05, 0.0]),
+                       Tc=np.array([np.inf, 3.0, np.inf]))
+    model = gj.GyroArrayModel.from_noise(p, fs, q_omega=4.0)
+    z, _ = model.simulate(1, 3000)
+    log = tmp_path / "array.csv"
+    np.savetxt(log, z, delimiter=",", header="g1,g2,g3", comments="")
+    markov = [({"value": 0.03, "kept": False}, {"value": 2.0}),
+              ({"value": 0.05, "kept": True}, {"value": 3.0, "resolved": True}),
+              ({"value": 0.04, "kept": True}, {"value": None, "resolved": False})]
+    chans = [{"name": f"g{i + 1}", "params": {"N": {"value": 0.02, "kept": True},
+                                              "K": {"value": 2e-3, "kept": True},
+                                              "G": g, "Tc": tc}}
+             for i, (g, tc) in enumerate(markov)]
+    fit_json = tmp_path / "fit.json"
+    fit_json.write_text(json.dumps({"unit": "deg/s", "channels": chans}))
+    out = tmp_path / "fused"
+    res = run_here(capsys, "fuse", log, "--rate", "100", "--params", fit_json, "--q-omega",
+                   "4", "--out", out)
+    assert res.returncode == 0, res.stderr
+    assert json.loads((out / "fused.json").read_text())["gauss_markov_states"] == ["g2"]
+    fused = np.loadtxt(out / "fused.csv", delimiter=",", skiprows=1)
+    ref = np.asarray(gj.kalman_filter(model, z).omega)
+    np.testing.assert_allclose(fused[:, 1], ref, rtol=0, atol=1e-9 * np.std(ref))
+
+
 def test_fuse_fills_a_gap_with_masked_samples(tmp_path, capsys):
     """fuse --time --gaps fill: the samples that follow a gap land on their own slots of the
     uniform grid, and the fused rate is the masked filter's on the log with those slots

@@ -5,7 +5,7 @@ import jax
 import numpy as np
 import pytest
 import scipy.signal
-from helpers import extended_precision_filter
+from helpers import extended_precision_filter, numpy_kalman_filter
 
 import gyrojax as gj
 
@@ -32,31 +32,6 @@ def _log(model, t, seed=0):
     return x[:, n], x @ h.T + v
 
 
-def _numpy_filter(model, z, mask=None, at_rest=None):
-    """Textbook covariance-form Kalman filter on the same discrete matrices. A sample at rest
-    adds the row e_n^T (the rate) to H, measuring 0 with no noise, in one joint update."""
-    f, q, h, r = (np.asarray(a) for a in model.discrete())
-    n = z.shape[1]
-    x, p = np.asarray(model.x0).copy(), np.asarray(model.P0).copy()
-    xs, ps = [], []
-    for k in range(len(z)):
-        keep = np.ones(n, bool) if mask is None else mask[k]
-        hk, rk, zk = h[keep], r[np.ix_(keep, keep)], z[k, keep]
-        if at_rest is not None and at_rest[k]:
-            hk = np.vstack([hk, np.eye(n + 1)[n]])
-            rk = np.pad(rk, ((0, 1), (0, 1)))
-            zk = np.r_[zk, 0.0]
-        if len(zk):
-            s = hk @ p @ hk.T + rk
-            gain = p @ hk.T @ np.linalg.inv(s)
-            x = x + gain @ (zk - hk @ x)
-            p = p - gain @ hk @ p
-        xs.append(x.copy())
-        ps.append(p.copy())
-        x, p = f @ x, f @ p @ f.T + q
-    return np.array(xs), np.array(ps)
-
-
 def test_discretisation_is_exact():
     """Random-walk states: Q dt and R fs; the Gauss-Markov rate: Van Loan equals the closed
     form q tau / 2 (1 - exp(-2 dt / tau)) and Phi = exp(-dt / tau)."""
@@ -81,7 +56,7 @@ def test_filter_equals_an_independent_filter(corr):
     m = _array(3, corr)
     _, z = _log(m, 2000)
     res = gj.kalman_filter(m, z, full=True)
-    xs, ps = _numpy_filter(m, z)
+    xs, ps = numpy_kalman_filter(m, z)
     scale = np.std(xs[:, 3])
     assert np.max(np.abs(np.asarray(res.omega) - xs[:, 3])) < 1e-9 * scale
     assert np.max(np.abs(np.asarray(res.bias) - xs[:, :3])) < 1e-9 * np.std(xs[:, :3])
@@ -119,7 +94,7 @@ def test_masked_samples_contribute_nothing(corr):
     mask[500:800, 1] = False  # a failed gyro for a while
     z_bad = np.where(mask, z, np.nan)
     res = gj.kalman_filter(m, z_bad, mask)
-    xs, _ = _numpy_filter(m, z, mask)
+    xs, _ = numpy_kalman_filter(m, z, mask)
     np.testing.assert_allclose(res.omega, xs[:, 3], atol=1e-9 * np.std(xs[:, 3]))
 
 
@@ -176,7 +151,7 @@ def test_zero_rate_update_equals_an_independent_filter(n, corr, masked):
     flags = _rest_flags(len(z))
     mask = np.random.default_rng(4).random(z.shape) > 0.2 if masked else None
     res = gj.kalman_filter(m, z, mask, at_rest=flags, full=True)
-    xs, ps = _numpy_filter(m, z, mask, flags)
+    xs, ps = numpy_kalman_filter(m, z, mask, flags)
     omega = np.asarray(res.omega)
     assert np.all(omega[flags] == 0.0) and np.all(np.asarray(res.omega_var)[flags] == 0.0)
     assert np.max(np.abs(omega - xs[:, n])) < 1e-9 * np.std(xs[:, n])

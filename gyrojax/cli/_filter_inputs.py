@@ -13,7 +13,8 @@ from ._progress import _note
 
 
 def _params_from_fit_json(path, n_gyros, unit, gyro_names=None, sampled=None):
-    """Per-gyro N and K from a `gyrojax fit` JSON (a dropped K at its upper bound); `n_gyros`
+    """Per-gyro N, K and a kept Gauss-Markov term (G, Tc) from a `gyrojax fit` JSON (a dropped
+    K at its upper bound); `n_gyros`
     None takes every fitted channel. With the log's `gyro_names`, fitted channels of the same
     names are matched to them by name (any order); other names are matched by position, with
     a note on stderr, unless a name is at another position in the log (a slip, such as the
@@ -52,6 +53,7 @@ def _params_from_fit_json(path, n_gyros, unit, gyro_names=None, sampled=None):
              for c in channels]
         fs = [c.get("fs") for c in channels]
         q = [(c["params"].get("Q") or {}).get("value") or 0.0 for c in channels]
+        g, tc = zip(*(_markov_of(c["params"]) for c in channels)) if channels else ((), ())
     except (ValueError, KeyError, TypeError, AttributeError) as e:
         what = f"no {e}" if isinstance(e, KeyError) else str(e)
         raise ValueError(f"{path}: not a `gyrojax fit` JSON: a fitted channel's record is "
@@ -64,7 +66,8 @@ def _params_from_fit_json(path, n_gyros, unit, gyro_names=None, sampled=None):
             pick = [bare.index(g) for g in log_bare]
             _note(None, f"{path}: using its channels {[names[i] for i in pick]} (of {names}) "
                         "for the log's gyros, by name")
-            names, n, k, fs, q = ([v[i] for i in pick] for v in (names, n, k, fs, q))
+            names, n, k, fs, q, g, tc = ([v[i] for i in pick]
+                                         for v in (names, n, k, fs, q, g, tc))
             channels = [channels[i] for i in pick]
     if n_gyros is not None and len(channels) != n_gyros:
         raise ValueError(f"{path}: has {len(channels)} fitted channel(s), the log has {n_gyros} "
@@ -82,7 +85,7 @@ def _params_from_fit_json(path, n_gyros, unit, gyro_names=None, sampled=None):
             bare, log_bare = [_unit_free(g) for g in names], [_unit_free(g) for g in gyro_names]
         if sorted(bare) == sorted(log_bare) and len(set(bare)) == len(bare):
             order = [bare.index(g) for g in log_bare]
-            n, k, fs, q = ([v[i] for i in order] for v in (n, k, fs, q))
+            n, k, fs, q, g, tc = ([v[i] for i in order] for v in (n, k, fs, q, g, tc))
         else:
             moved = [g for i, g in enumerate(log_bare) if g in bare and bare.index(g) != i]
             if moved:
@@ -96,7 +99,20 @@ def _params_from_fit_json(path, n_gyros, unit, gyro_names=None, sampled=None):
     if sampled is not None:
         sampled.update(fs=fs, Q=[v * factor if isinstance(v, (int, float)) else 0.0
                                  for v in q])
-    return NoiseParams(N=np.asarray(n) * factor, K=np.asarray(k) * factor)
+    return NoiseParams(N=np.asarray(n) * factor, K=np.asarray(k) * factor,
+                       G=np.asarray(g, dtype=np.float64) * factor,
+                       Tc=np.asarray(tc, dtype=np.float64))
+
+
+def _markov_of(params: dict) -> tuple[float, float]:
+    """A fitted channel's Gauss-Markov term (G [its unit], Tc [s]), kept with a finite Tc;
+    (0, inf) where it has none: the filter then carries no Gauss-Markov state for it."""
+    g, tc = params.get("G") or {}, params.get("Tc") or {}
+    value, time = g.get("value"), tc.get("value")
+    if (g.get("kept") and isinstance(value, (int, float)) and value > 0
+            and isinstance(time, (int, float)) and 0 < time < np.inf):
+        return float(value), float(time)
+    return 0.0, np.inf
 
 
 _NOISE_MISMATCH = 2.0  # the log's sample-to-sample noise against the fit's, as an ADEV ratio

@@ -117,9 +117,11 @@ def run(args) -> int:
                         "rate unfiltered, a gyro sampled like its inputs")
     # --rest 0: the first sample's rate is unknown
     prior = rx.rate_prior(rest_s != 0)
-    if static:  # the fused output keeps the gyros' mean bias, as a gyro does
-        prior = {"P0": static_prior(data.shape[1], **prior)}
     model = GyroArrayModel.from_noise(params, rate, q_omega, **prior)
+    if static:  # the fused output keeps the gyros' mean bias, as a gyro does
+        g = np.asarray(model.G)[list(model.markov)]
+        model = GyroArrayModel.from_noise(params, rate, q_omega, P0=static_prior(
+            data.shape[1], **prior, markov_sd=g))
     detect = ({"fault_detection": True, "p_false_alarm": args.p_false_alarm}
               if args.detect_faults else {})
     if args.detect_faults and data.shape[1] < 2:
@@ -146,6 +148,7 @@ def run(args) -> int:
         "rate_bandwidth": {"value": rate_bandwidth(model), "unit": "Hz",
                            "unfiltered": bool(rate_bandwidth(model) >= rate / 2)},
         "static": static,
+        "gauss_markov_states": [names[i] for i in model.markov],
         "rest": {"seconds": rest_s if rest_s is not None else 0.0,
                  "zero_rate_update": bool(rest_s)},
         "fused_noise_prediction": {
