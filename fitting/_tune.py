@@ -165,15 +165,22 @@ def _with_theta(model: GyroArrayModel, theta):
     return eqx.tree_at(lambda m: (m.N, m.K, m.q_omega), model, (v[:n], v[n:2 * n], v[2 * n]))
 
 
+def _structured(model: GyroArrayModel) -> bool:
+    """Whether H = [I | 1] can be read directly: uncorrelated white noise, no Gauss-Markov
+    states (those take dense rows)."""
+    return (not model.markov
+            and bool(np.array_equal(np.asarray(model.corr_white), np.eye(model.n_gyros))))
+
+
 def _loss_parts(model: GyroArrayModel, z, truth, weight, chunk: int, structured: bool = False,
                 rest=None):
     """(sum of weighted squared rate errors, sum of innovation NLL) over the log, by a
     checkpointed two-level scan. z, truth, weight (and the zero-rate flags `rest`, if any)
     are padded to a multiple of `chunk` (padding has weight 0 and is masked out of the
     updates). The NLL is that of the gyros given the rest. `structured` (uncorrelated white
-    noise only) reads H = [I | 1] directly with R's diagonal instead of whitened dense rows:
-    the same filter, with a value and gradient 1.5x (tracking) to 2.4x (NLL) faster at N = 2
-    (`benchmarks/bench_tuning.py`), as in `kalman_filter`."""
+    noise, no Gauss-Markov states) reads H = [I | 1] directly with R's diagonal instead of
+    whitened dense rows: the same filter, with a value and gradient 1.5x (tracking) to 2.4x
+    (NLL) faster at N = 2 (`benchmarks/bench_tuning.py`), as in `kalman_filter`."""
     f, q, h, r = model.discrete()
     if structured:
         hw, li, r_rows, log_det_r = None, None, jnp.diagonal(r), 0.0
@@ -193,7 +200,7 @@ def _loss_parts(model: GyroArrayModel, z, truth, weight, chunk: int, structured:
         x, p, nll_k = _sequential_update(x, p, zw, mk, hw, r_rows)
         if rest is not None:
             x, p = pin_rate(x, p, inp[3])
-        err = x[n] - tk
+        err = x[-1] - tk  # the rate: the last state
         sq = sq + wk * err * err
         nll = nll + jnp.where(wk > 0, nll_k + log_det_r, 0.0)
         return (fd * x, ff * p + q, sq, nll), None
@@ -255,7 +262,7 @@ def filter_losses(model: GyroArrayModel, z, omega_true=None, *, burn_in: int = 0
     (as in `kalman_filter`). For exploring loss landscapes."""
     zp, tp, wp, rp, chunk, n_scored, t_len = _prepare(
         model, z, omega_true, burn_in, needs_truth=False, what="tracking", at_rest=at_rest)
-    structured = bool(np.array_equal(np.asarray(model.corr_white), np.eye(model.n_gyros)))
+    structured = _structured(model)
     sq, nll = _loss_parts_jit(model, zp, tp, wp, chunk, structured, rp)
     return {"tracking": float(sq) / n_scored if omega_true is not None else float("nan"),
             "nll": float(nll) / t_len}
@@ -268,7 +275,8 @@ def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking
                 burn_in: int = 0, at_rest=None, combined_weight: float = 1.0,
                 max_steps: int = 200, rtol: float = 1e-7, atol: float = 1e-9,
                 verbose: bool = False) -> TuneResult:
-    """Refine `model`'s N_i, K_i and q_omega by BFGS (optimistix) through the Kalman filter.
+    """Refine `model`'s N_i, K_i and q_omega by BFGS (optimistix) through the Kalman filter
+    (Gauss-Markov bias states, where the model has them, are held at their G and Tc).
 
     **Arguments:**
 
@@ -302,7 +310,7 @@ def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking
     free = np.ones(2 * n + 1, bool)
     if loss == "tracking":
         free[0] = False  # the scale: tracking error cannot fix it
-    structured = bool(np.array_equal(np.asarray(model.corr_white), np.eye(n)))
+    structured = _structured(model)
     history = []
     call = next(_CALLS)
     _HISTORIES[call] = (history, verbose)

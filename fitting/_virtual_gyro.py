@@ -155,7 +155,7 @@ def virtual_gyro(model: GyroArrayModel, z, mask=None, *, names=None, fused=None,
 
     - `model`: the array model (`GyroArrayModel.from_noise`); for a datasheet its q_omega
       should pass the rate unfiltered (`gyrojax.static_q_omega`), with the prior
-      `P0=gyrojax.static_prior(n)`.
+      `P0=gyrojax.static_prior(n, markov_sd=...)` (the G of each Gauss-Markov state, if any).
     - `z`: the static log, (T, N) [u]; `mask`: (T, N) bool, False at missing samples (the
       curves then use only the samples where every gyro has a value).
     - `names`: one per gyro (default "gyro 0", ...).

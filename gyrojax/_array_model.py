@@ -210,8 +210,8 @@ class GyroArrayModel(eqx.Module):
         x_{k+1} = F x_k + w_k, w ~ N(0, Q), and each sample is z_k = H x_k + v_k,
         v ~ N(0, R) (`discrete`): exactly what the filter assumes. `omega` ((T,) [u]), where
         given, replaces the modelled rate (a rate-table profile). `seed`: an int or a
-        `np.random.Generator`. Returns (z (T, N) [u], the states (T, N+1): the biases, then
-        the rate)."""
+        `np.random.Generator`. Returns (z (T, N) [u], the states (T, `n_states`): the
+        biases, the Gauss-Markov states, then the rate)."""
         rng = np.random.default_rng(seed)
         n_samples = whole(n_samples, "n_samples", 1, "a positive number of samples")
         f, q, h, r = (np.asarray(a) for a in self.discrete())

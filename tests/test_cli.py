@@ -927,7 +927,7 @@ def test_fuse_detects_a_failed_gyro(tmp_path, capsys):
 
 def test_fuse_carries_a_fitted_gauss_markov_term_as_a_state(tmp_path, capsys):
     """A fit JSON whose channel kept G with a resolved Tc gives that gyro a Gauss-Markov
-    state (fused.json names it); a G without a finite Tc, or not kept, gives none. The fused
+    state (fused.json names it); a G whose Tc lies beyond the taus, or not kept, gives none. The fused
     rate is `kalman_filter`'s with the same model."""
     import gyrojax as gj
 
@@ -940,7 +940,7 @@ def test_fuse_carries_a_fitted_gauss_markov_term_as_a_state(tmp_path, capsys):
     np.savetxt(log, z, delimiter=",", header="g1,g2,g3", comments="")
     markov = [({"value": 0.03, "kept": False}, {"value": 2.0}),
               ({"value": 0.05, "kept": True}, {"value": 3.0, "resolved": True}),
-              ({"value": 0.04, "kept": True}, {"value": None, "resolved": False})]
+              ({"value": 0.04, "kept": True}, {"value": 400.0, "resolved": False})]
     chans = [{"name": f"g{i + 1}", "params": {"N": {"value": 0.02, "kept": True},
                                               "K": {"value": 2e-3, "kept": True},
                                               "G": g, "Tc": tc}}

@@ -128,14 +128,16 @@ def test_structured_rows_match_whitened_rows():
     np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-10)
 
 
-@pytest.mark.parametrize("rest", [False, True])
-def test_filter_losses_match_kalman_filter(rest):
+@pytest.mark.parametrize("rest, markov", [(False, False), (True, False), (False, True)])
+def test_filter_losses_match_kalman_filter(rest, markov):
     """`filter_losses` against a direct evaluation: the tracking MSE from `kalman_filter`'s
     rate, the NLL from the innovations of a plain numpy filter on the same matrices; with a
     rest period, that filter conditions on omega = 0 there after each update (the NLL of the
-    gyros given the rest)."""
+    gyros given the rest); with a Gauss-Markov state on the second gyro (dense H rows)."""
     rng = np.random.default_rng(3)
-    p = gj.NoiseParams(N=np.array([0.01, 0.02]), K=np.array([1e-3, 2e-3]))
+    p = gj.NoiseParams(N=np.array([0.01, 0.02]), K=np.array([1e-3, 2e-3]),
+                       **({"G": np.array([0.0, 0.05]), "Tc": np.array([np.inf, 1.0])}
+                          if markov else {}))
     model = gj.GyroArrayModel.from_noise(p, 100.0, q_omega=0.5)
     t = 500
     truth = np.cumsum(rng.normal(0, 0.07, t))
@@ -153,10 +155,10 @@ def test_filter_losses_match_kalman_filter(rest):
         e = zk - h @ x
         nll += np.linalg.slogdet(s)[1] + e @ np.linalg.solve(s, e)
         k = pc @ h.T @ np.linalg.inv(s)
-        x, pc = x + k @ e, (np.eye(3) - k @ h) @ pc
-        if still:  # condition on the rate's entry being 0
-            g = pc[:, 2] / pc[2, 2]
-            x, pc = x - g * x[2], pc - np.outer(g, pc[2])
+        x, pc = x + k @ e, (np.eye(len(x)) - k @ h) @ pc
+        if still:  # condition on the rate's entry (the last) being 0
+            g = pc[:, -1] / pc[-1, -1]
+            x, pc = x - g * x[-1], pc - np.outer(g, pc[-1])
         x, pc = f @ x, f @ pc @ f.T + q
     np.testing.assert_allclose(got["nll"], nll / t, rtol=1e-9)
     assert np.isnan(fitting.filter_losses(model, z)["tracking"])

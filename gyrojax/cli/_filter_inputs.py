@@ -105,12 +105,14 @@ def _params_from_fit_json(path, n_gyros, unit, gyro_names=None, sampled=None):
 
 
 def _markov_of(params: dict) -> tuple[float, float]:
-    """A fitted channel's Gauss-Markov term (G [its unit], Tc [s]), kept with a finite Tc;
-    (0, inf) where it has none: the filter then carries no Gauss-Markov state for it."""
+    """A fitted channel's Gauss-Markov term (G [its unit], Tc [s]), kept, with a resolved
+    finite Tc; (0, inf) where it has none, or where Tc lies beyond the fit's taus (G and Tc
+    then split a slope the curve does not resolve): no Gauss-Markov state for it."""
     g, tc = params.get("G") or {}, params.get("Tc") or {}
     value, time = g.get("value"), tc.get("value")
-    if (g.get("kept") and isinstance(value, (int, float)) and value > 0
-            and isinstance(time, (int, float)) and 0 < time < np.inf):
+    number = lambda v: isinstance(v, (int, float)) and not isinstance(v, bool)  # noqa: E731
+    if (g.get("kept") is True and number(value) and value > 0 and number(time)
+            and 0 < time < np.inf and tc.get("resolved", True) is not False):
         return float(value), float(time)
     return 0.0, np.inf
 
