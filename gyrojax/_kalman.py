@@ -87,6 +87,10 @@ class FilterResult(eqx.Module):
         if self.excluded is None:
             raise ValueError("the filter ran without `fault_detection`: no faults were looked "
                              "for")
+        if np.ndim(self.excluded) != 2:
+            raise ValueError(f"`faults()` lists one log's events; this result holds a batch "
+                             f"(`excluded` has shape {np.shape(self.excluded)}, from vmap): "
+                             "index it first, e.g. jax.tree.map(lambda a: a[i], result)")
         return fault_events(np.asarray(self.excluded), np.asarray(self.fault_started),
                             np.asarray(self.nonfinite))
 
@@ -159,6 +163,7 @@ def _mv(a, x):
     return jnp.sum(a * x[None, :], axis=1)
 
 
+DEFAULT_P_FALSE_ALARM = 1e-6  # per gyro and sample
 _SMALL = 4  # up to this many gyros the rows are unrolled into the step; beyond, a scan
 _SCALAR = 2  # up to this many gyros the step is written entry by entry (see _scalar_update)
 
@@ -499,7 +504,7 @@ def _traced(tree) -> bool:
 def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = False,
                   warmup: int | None = None, full: bool = False,
                   at_rest=None, converged_gain: bool = True, fault_detection: bool = False,
-                  p_false_alarm: float = 1e-6) -> FilterResult:
+                  p_false_alarm: float | None = None) -> FilterResult:
     """Fuse an array log into one rate with the Kalman filter of `model`.
 
     **Arguments:**
@@ -532,7 +537,8 @@ def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = F
     - `fault_detection`: test every gyro at every step against the others and leave a gyro
       that fails out of the update until it passes again (`gyrojax._faults` says how; N >= 2,
       and with N = 2 a disagreement flags both). NaN or inf samples are then masked and
-      reported instead of refused. `p_false_alarm`: the probability, per gyro and sample,
+      reported instead of refused. `p_false_alarm` (default 1e-6; only with
+      `fault_detection`): the probability, per gyro and sample,
       that a healthy gyro is excluded. The result's `excluded`, `valid` and `faults()` say
       what happened. With `converged_gain`, on a log of more than 16,384 samples with every
       gyro at every step and no rest, the converged gain is reused while no gyro is excluded
@@ -540,8 +546,12 @@ def kalman_filter(model: GyroArrayModel, z, mask=None, *, steady_state: bool = F
       recursion runs at every step.
     """
     if fault_detection:
+        p = DEFAULT_P_FALSE_ALARM if p_false_alarm is None else p_false_alarm
         return _with_fault_detection(model, z, mask, steady_state, full, at_rest,
-                                     FaultTests.for_rate(p_false_alarm), converged_gain)
+                                     FaultTests.for_rate(p), converged_gain)
+    if p_false_alarm is not None:
+        raise ValueError("`p_false_alarm` sets the fault tests: pass `fault_detection=True` "
+                         "with it (without, no gyro is tested)")
     given = mask
     z, mask = _check_inputs(model, z, mask)
     # "every sample present" is read from the mask as given (and checked): under jit, a

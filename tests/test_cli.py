@@ -927,8 +927,8 @@ def test_fuse_detects_a_failed_gyro(tmp_path, capsys):
 
 def test_fuse_carries_a_fitted_gauss_markov_term_as_a_state(tmp_path, capsys):
     """A fit JSON whose channel kept G with a resolved Tc gives that gyro a Gauss-Markov
-    state (fused.json names it); a G whose Tc lies beyond the taus, or not kept, gives none. The fused
-    rate is `kalman_filter`'s with the same model."""
+    state (fused.json names it); a G whose Tc lies beyond the taus, or not kept, gives none.
+    The fused rate is `kalman_filter`'s with the same model."""
     import gyrojax as gj
 
     fs, n = 100.0, 3

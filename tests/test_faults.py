@@ -220,6 +220,10 @@ def test_detection_under_jit_and_vmap_with_masks_and_rest():
         assert not np.asarray(one.nonfinite).any()
         assert np.asarray(one.valid)[rest].all()
     assert np.asarray(batched[1][1])[1500:1600, 0].any()
+    whole = jax.vmap(lambda z, m: gj.kalman_filter(model, z, m, fault_detection=True))(zs, mask)
+    with pytest.raises(ValueError, match="holds a batch"):
+        whole.faults()
+    assert jax.tree.map(lambda a: a[1], whole).faults()[0]["gyro"] == 0
 
 
 @pytest.mark.parametrize(("n", "kwargs", "match"), [
@@ -256,10 +260,14 @@ def test_injected_faults_are_what_they_say():
 
 
 def test_faults_need_the_detection():
+    """No faults without the detection, and its probability is refused without it rather
+    than ignored."""
     r = gj.kalman_filter(_model(3), np.zeros((50, 3)))
     assert r.excluded is None
     with pytest.raises(ValueError, match="without `fault_detection`"):
         r.faults()
+    with pytest.raises(ValueError, match="pass `fault_detection=True` with it"):
+        gj.kalman_filter(_model(3), np.zeros((50, 3)), p_false_alarm=1e-4)
 
 
 def test_simulated_logs_follow_the_model():

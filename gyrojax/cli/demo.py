@@ -151,7 +151,7 @@ def _filter_params(fits, names):
     from .._array_model import _noise_arrays
     from .._noise import NoiseParams
 
-    n, k = _noise_arrays([fits[a] for a in names])
+    n, k = _noise_arrays([fits[a] for a in names])[:2]  # the paper's filter: N and K
     return NoiseParams(N=n, K=k)
 
 
