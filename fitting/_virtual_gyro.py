@@ -81,6 +81,7 @@ class VirtualGyro(eqx.Module):
         the predicted floors, the filter's bandwidth and the Allan deviations, JSON-ready."""
         ds = units.datasheet_units(unit)
         p = self.predicted
+        n_sheet, k_sheet = self._predicted_datasheet(unit)
 
         def fitted(fit):
             if isinstance(fit, str):
@@ -97,11 +98,9 @@ class VirtualGyro(eqx.Module):
             "curves": {nm: fitted(f) for nm, f in zip(self.names, self.fits)},
             "predicted": {
                 "N": {"value": float(p.N), "unit": f"{unit}/sqrt(Hz)"},
-                "N_datasheet": {"value": float(units.to_datasheet(_n_only(p.N), unit).N),
-                                "unit": ds["N"]},
+                "N_datasheet": {"value": n_sheet, "unit": ds["N"]},
                 "K": {"value": float(p.K), "unit": f"{unit}/s/sqrt(Hz)"},
-                "K_datasheet": {"value": float(units.to_datasheet(_k_only(p.K), unit).K),
-                                "unit": ds["K"]}},
+                "K_datasheet": {"value": k_sheet, "unit": ds["K"]}},
             "white_gain_over_best_gyro": json_number(self.white_gain()),
             "q_omega": {"value": self.q_omega, "unit": f"({unit})^2/s^3"},
             "rate_bandwidth": {"value": self.bandwidth, "unit": "Hz",
@@ -111,6 +110,11 @@ class VirtualGyro(eqx.Module):
             "allan_deviation": {"tau_s": tau.tolist(),
                                 **{nm: adev[:, i].tolist() for i, nm in enumerate(self.names)},
                                 "unit": unit}}
+
+    def _predicted_datasheet(self, unit: str) -> tuple[float, float]:
+        """The predicted white and drift floors N_f, K_f in datasheet units."""
+        sheet = units.to_datasheet(NoiseParams(N=self.predicted.N, K=self.predicted.K), unit)
+        return float(sheet.N), float(sheet.K)
 
     def table(self, unit: str) -> str:
         """A markdown table of N, B, K per curve in datasheet units, the fused row last, with
@@ -125,18 +129,9 @@ class VirtualGyro(eqx.Module):
             sheet = fit.to_datasheet(unit)
             cells = [_cell(sheet[k], k in fit.terms) for k in ("N", "B", "K")]
             rows.append(f"| {nm} | " + " | ".join(cells) + " |")
-        n_pred = float(units.to_datasheet(_n_only(self.predicted.N), unit).N)
-        k_pred = float(units.to_datasheet(_k_only(self.predicted.K), unit).K)
+        n_pred, k_pred = self._predicted_datasheet(unit)
         rows.append(f"| predicted floor | {n_pred:.4g} | (not modelled) | {k_pred:.4g} |")
         return "\n".join(rows)
-
-
-def _n_only(n):
-    return NoiseParams(N=n)
-
-
-def _k_only(k):
-    return NoiseParams(K=k)
 
 
 def _cell(entry, kept: bool) -> str:

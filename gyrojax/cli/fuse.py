@@ -117,11 +117,10 @@ def run(args) -> int:
                         "rate unfiltered, a gyro sampled like its inputs")
     # --rest 0: the first sample's rate is unknown
     prior = rx.rate_prior(rest_s != 0)
-    model = GyroArrayModel.from_noise(params, rate, q_omega, **prior)
     if static:  # the fused output keeps the gyros' mean bias, as a gyro does
-        g = np.asarray(model.G)[list(model.markov)]
-        model = GyroArrayModel.from_noise(params, rate, q_omega, P0=static_prior(
-            data.shape[1], **prior, markov_sd=g))
+        g = np.asarray(params.G)  # in state order: each gyro with G > 0 carries a state
+        prior = {"P0": static_prior(data.shape[1], **prior, markov_sd=g[g > 0])}
+    model = GyroArrayModel.from_noise(params, rate, q_omega, **prior)
     detect = ({"fault_detection": True, "p_false_alarm": args.p_false_alarm}
               if args.detect_faults else {})
     if args.detect_faults and data.shape[1] < 2:
@@ -137,6 +136,7 @@ def run(args) -> int:
     sheet = _datasheet(model, data, given_mask if args.detect_faults else mask, omega, names,
                        args, say) if static else None
     fn = fused_noise(model)
+    bandwidth = rate_bandwidth(model)
     table = np.column_stack([t, omega, sd])
     atomic_write(out / "fused.csv", lambda tmp: np.savetxt(
         tmp, table, delimiter=",", header=f"t_s,omega_{args.units},omega_sd_{args.units}",
@@ -145,8 +145,8 @@ def run(args) -> int:
         "file": str(args.file), "unit": args.units, "fs": rate, "gyros": names,
         **({} if clock is None else {"clock": clock}),
         "q_omega": {"value": q_omega, "unit": f"({args.units})^2/s^3"},
-        "rate_bandwidth": {"value": rate_bandwidth(model), "unit": "Hz",
-                           "unfiltered": bool(rate_bandwidth(model) >= rate / 2)},
+        "rate_bandwidth": {"value": bandwidth, "unit": "Hz",
+                           "unfiltered": bool(bandwidth >= rate / 2)},
         "static": static,
         "gauss_markov_states": [names[i] for i in model.markov],
         "rest": {"seconds": rest_s if rest_s is not None else 0.0,
@@ -198,10 +198,9 @@ def _plot_fused(t, shown, omega, names, args, res_faults):
         ax.plot(t, omega, "k", lw=0.8, label="Kalman filter")
     else:
         tb = _binned(t, k)[1]
-        lo, _, hi = _binned(shown, k)
+        lo, means, hi = _binned(shown, k)
         ax.fill_between(tb, np.fmin.reduce(lo, axis=1), np.fmax.reduce(hi, axis=1),
                         color="0.8", lw=0, label=f"raw gyros: range per {k} samples")
-        means = _binned(shown, k)[1]
         for i, nm in enumerate(names):
             ax.plot(tb, means[:, i], lw=0.6, alpha=0.8, label=f"raw {nm}: mean per bin")
         flo, fmean, fhi = _binned(omega, k)
