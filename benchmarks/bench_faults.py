@@ -20,11 +20,14 @@ N 0.02 u/sqrt(Hz), K 2e-3 u/s/sqrt(Hz), q_omega 4 u^2/s^3 (u: deg/s, say). Measu
   a moving rate with a rest first: its RMSE over the samples after the fault against the
   filter given only the 7 healthy gyros (the floor: within 10%), and the filter without
   detection.
-- Cost per step: the filter with detection against the filter without, each with the
-  converged gain it reuses on a long log with every gyro (detection: while no gyro is
-  excluded) and with the full recursion that a mask, or `converged_gain=False`, takes.
+- Cost per step on a log of 10^6 samples without a fault: the filter with detection against
+  the filter without, which reuses its converged gain (detection: while no gyro is
+  excluded), at p 1e-6 (its false alarms' exclusions included: the gain follows each changed
+  mask until it has settled again) and at p 1e-9 (none expected); what one exclusion costs,
+  from the difference; and the full recursion that a mask, or `converged_gain=False`, takes,
+  without and with detection.
 
-Usage: python benchmarks/bench_faults.py [--plot PNG] [--record] [--quick]
+Usage: python benchmarks/bench_faults.py [--plot PNG] [--record] [--quick] [--cost]
 """
 
 import argparse
@@ -202,27 +205,35 @@ def after_exclusion(runs):
     return out
 
 
-def cost(t_len=200_000):
-    """us/step per array size: converged-gain filter, full recursion (a mask), detection."""
+def cost(t_len=1_000_000, t_full=200_000):
+    """us/step per array size, best of 3: the converged-gain filter without detection, and
+    with detection at p 1e-6 and at p 1e-9 (no false alarm expected in the log: its
+    exclusions are counted) on a log of `t_len` samples; the full recursion (a mask, or
+    `converged_gain=False`) without and with detection on its first `t_full` samples."""
     import gyrojax as gj
+
+    def best_of_3(z, **kw):
+        result = gj.kalman_filter(m, z, **kw)
+        result.omega.block_until_ready()
+        best = np.inf
+        for _ in range(3):
+            t0 = time.perf_counter()
+            gj.kalman_filter(m, z, **kw).omega.block_until_ready()
+            best = min(best, time.perf_counter() - t0)
+        return best / z.shape[0] * 1e6, result
 
     rows = []
     for n in (4, 8, 16):
         m = model(n)
         z, _ = m.simulate(5, t_len)
-        times = {}
-        for name, kw in (("converged gain", {}), ("full recursion", {"converged_gain": False}),
-                         ("detection", {"fault_detection": True}),
-                         ("detection, full", {"fault_detection": True,
-                                              "converged_gain": False})):
-            gj.kalman_filter(m, z, **kw).omega.block_until_ready()
-            best = np.inf
-            for _ in range(3):
-                t0 = time.perf_counter()
-                gj.kalman_filter(m, z, **kw).omega.block_until_ready()
-                best = min(best, time.perf_counter() - t0)
-            times[name] = best / t_len * 1e6
-        rows.append((n, times))
+        row = {"plain": best_of_3(z)[0],
+               "plain, full": best_of_3(z[:t_full], converged_gain=False)[0],
+               "detection, full": best_of_3(z[:t_full], fault_detection=True,
+                                            converged_gain=False)[0]}
+        for p in (1e-6, 1e-9):
+            row[p], result = best_of_3(z, fault_detection=True, p_false_alarm=p)
+            row[p, "exclusions"] = sum(ev["kind"] != "nonfinite" for ev in result.faults())
+        rows.append((n, row))
     return rows
 
 
@@ -266,17 +277,11 @@ def plot(path, examples, delay_rows):
     plt.close(fig)
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--plot", help="the figure: a step fault excluded, and the delays")
-    ap.add_argument("--record", action="store_true", help="append to benchmarks/RESULTS.md")
-    ap.add_argument("--quick", action="store_true", help="short logs (a smoke run)")
-    args = ap.parse_args()
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
+def accuracy_tables(quick: bool):
+    """The false alarms, the delays and the fused rate after a fault: (table lines, the
+    examples and the delay rows the figure draws)."""
     lines = []
-    plan = ([(1e-3, 20_000), (1e-4, 40_000)] if args.quick else
+    plan = ([(1e-3, 20_000), (1e-4, 40_000)] if quick else
             [(1e-3, 100_000), (1e-4, 400_000), (1e-6, 2_000_000)])
     lines += ["| p_false_alarm | samples x gyros | exclusions started | per healthy "
               "gyro-sample | / p | outlier / drift / noise / stuck |", "|---|---|---|---|---|---|"]
@@ -285,7 +290,7 @@ def main() -> int:
         lines.append(f"| {p:g} | {t_len:,} x {GYROS} | {count} | {rate:.3g} "
                      f"(s.e. {math.sqrt(max(count, 1)) / healthy:.2g}) | {rate / p:.2f} | "
                      + " / ".join(str(v) for v in by_kind.values()) + " |")
-    runs = 6 if args.quick else 24
+    runs = 6 if quick else 24
     step_sizes = (0.1, 0.2, 0.3, 0.5, 1.0)
     ramp_slopes = (0.005, 0.01, 0.02, 0.05, 0.2)
     delay_rows = {"step": delays("step", step_sizes, runs, 1e-6),
@@ -298,28 +303,57 @@ def main() -> int:
             median = f"{np.median(got):.0f}" if got.size else "-"
             lines.append(f"| {kind} | {size:g} {unit} | {runs - missed} of {runs} | "
                          f"{found:.2f} | {mean} | {theory:.1f} | {median} |")
-    examples = after_exclusion(3 if args.quick else 10)
+    examples = after_exclusion(3 if quick else 10)
     lines += ["", "| fault on 1 of 8 gyros | RMSE after it / healthy-only filter: with "
               "detection, mean (largest) | without detection, mean |", "|---|---|---|"]
     for kind, (ratios, plain_ratios, _) in examples.items():
         lines.append(f"| {kind} | {ratios.mean():.3f} ({ratios.max():.3f}) | "
                      f"{plain_ratios.mean():.2f} |")
-    lines += ["", "| gyros | without detection: converged gain [us/step] | full recursion | "
-              "detection: converged gain | full recursion | / without, converged | / without, "
-              "full |", "|---|---|---|---|---|---|---|"]
-    for n, times in cost(20_000 if args.quick else 200_000):
-        c, f = times["converged gain"], times["full recursion"]
-        d, df = times["detection"], times["detection, full"]
-        lines.append(f"| {n} | {c:.2f} | {f:.2f} | {d:.2f} | {df:.2f} | {d / c:.1f} | "
-                     f"{df / f:.1f} |")
+    return lines + [""], examples, delay_rows
+
+
+def cost_table(t_len: int) -> list[str]:
+    lines = ["| gyros | without detection [us/step] | detection, p 1e-6 | exclusions | "
+             "/ without | detection, p 1e-9 | exclusions | / without | full recursion: "
+             "without | with detection | one exclusion costs [ms] | in full-recursion "
+             "steps |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for n, row in cost(t_len, min(t_len, 200_000)):
+        plain, det, quiet = row["plain"], row[1e-6], row[1e-9]
+        count = row[1e-6, "exclusions"]
+        # each exclusion's share of the difference between the two rates' runs [ms]
+        each = ((det - quiet) * t_len / 1e3 / count if count and not row[1e-9, "exclusions"]
+                else float("nan"))
+        lines.append(f"| {n} | {plain:.3f} | {det:.3f} | {count} | {det / plain:.2f} | "
+                     f"{quiet:.3f} | {row[1e-9, 'exclusions']} | {quiet / plain:.2f} | "
+                     f"{row['plain, full']:.2f} | {row['detection, full']:.2f} | {each:.0f} | "
+                     f"{each * 1e3 / row['plain, full']:,.0f} |")
+    return lines
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--plot", help="the figure: a step fault excluded, and the delays")
+    ap.add_argument("--record", action="store_true", help="append to benchmarks/RESULTS.md")
+    ap.add_argument("--quick", action="store_true", help="short logs (a smoke run)")
+    ap.add_argument("--cost", action="store_true", help="only the cost per step")
+    args = ap.parse_args()
+    if args.cost and args.plot:
+        ap.error("--plot draws the accuracy runs, which --cost leaves out")
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    lines = []
+    if not args.cost:
+        lines, examples, delay_rows = accuracy_tables(args.quick)
+    lines += cost_table(40_000 if args.quick else 1_000_000)
     print("\n".join(lines))
     if args.plot:
         plot(args.plot, examples, delay_rows)
     if args.record:
+        command = "python benchmarks/bench_faults.py" + (" --cost" if args.cost else "")
         with open(Path(__file__).with_name("RESULTS.md"), "a") as f:
             f.write(f"\n### Fault detection and exclusion ({datetime.date.today()}, "
-                    f"{platform.machine()}, `python benchmarks/bench_faults.py`)\n\n"
-                    + "\n".join(lines) + "\n")
+                    f"{platform.machine()}, `{command}`)\n\n" + "\n".join(lines) + "\n")
     return 0
 
 

@@ -38,10 +38,12 @@ back once its bias variance, grown while excluded, takes the step).
 Samples that are not finite are masked and reported, never used.
 """
 
+import functools
 import math
 from statistics import NormalDist
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -65,10 +67,16 @@ class FaultTests(NamedTuple):
         if not (0.0 < p < 0.1) or not math.isfinite(p):
             raise ValueError(f"`p_false_alarm` must be a probability in (0, 0.1) (per gyro and "
                              f"sample), got {p_false_alarm!r}")
-        third = p / 3
-        c = NormalDist().inv_cdf(1.0 - third / 2)
-        return cls(c, cusum_threshold(2.0 / third), ewma_quantile(third / 2, upper=False),
-                   ewma_quantile(third / 2, upper=True))
+        return cls(*_thresholds(p))
+
+
+@functools.lru_cache(maxsize=64)
+def _thresholds(p: float) -> tuple:
+    # the saddlepoint quantiles take a few tenths of a second: once per rate, not per call
+    third = p / 3
+    c = NormalDist().inv_cdf(1.0 - third / 2)
+    return (c, cusum_threshold(2.0 / third), ewma_quantile(third / 2, upper=False),
+            ewma_quantile(third / 2, upper=True))
 
 
 def siegmund_arl(h: float, drift: float) -> float:
@@ -104,7 +112,7 @@ def ewma_tail(x: float, upper: bool) -> float:
         return float(np.sum(w / (1 - 2 * w * t)))
 
     lo, hi = -1e6, 1 / (2 * w.max()) * (1 - 1e-12)  # K'(t) = x, K' increasing
-    for _ in range(200):
+    for _ in range(80):  # 2^-80 of the bracket: t to double precision
         mid = 0.5 * (lo + hi)
         lo, hi = (mid, hi) if k1(mid) < x else (lo, mid)
     t = 0.5 * (lo + hi)
@@ -121,7 +129,7 @@ def ewma_quantile(q: float, upper: bool) -> float:
     """The bound the EWMA of chi-square(1) samples exceeds (`upper`) or falls below with
     probability q (`ewma_tail`, inverted by bisection)."""
     lo, hi = (1.0 + 1e-6, 20.0) if upper else (1e-3, 1.0 - 1e-6)
-    for _ in range(100):
+    for _ in range(60):  # 2^-60 of the bracket: x to double precision
         mid = 0.5 * (lo + hi)
         tail = ewma_tail(mid, upper)
         if upper:
@@ -212,12 +220,7 @@ def tests_step(stats: Statistics, u, testable, present, tests: FaultTests):
                      jnp.minimum(jnp.maximum(stats.down - u - CUSUM_SHIFT, 0.0), cap),
                      stats.down)
     power = jnp.where(testable, stats.power + EWMA_WEIGHT * (u * u - stats.power), stats.power)
-    # how far beyond its threshold each test is (> 1: an alarm), written elementwise so the
-    # step stays one fused loop
-    outlier = jnp.abs(u) / tests.outlier
-    drift = jnp.maximum(up, down) / tests.cusum
-    noise = power / tests.high
-    stuck = tests.low / jnp.maximum(power, 1e-300)
+    outlier, drift, noise, stuck = _ratios(u, up, down, power, tests)
     score = jnp.maximum(jnp.maximum(outlier, drift), jnp.maximum(noise, stuck))
     alarm = testable & (score > 1.0)
     kind = jnp.where(score == outlier, 1, jnp.where(score == drift, 2,
@@ -239,6 +242,36 @@ def tests_step(stats: Statistics, u, testable, present, tests: FaultTests):
     stats = Statistics(jnp.where(restart, 0.0, up), jnp.where(restart, 0.0, down),
                        jnp.where(restart, 1.0, power), clean, excluded)
     return stats, jnp.where(new, kind, 0).astype(jnp.int8)
+
+
+def tests_block(stats: Statistics, u, tests: FaultTests):
+    """`tests_step` over a block of steps (L, N), for a block that starts with every gyro
+    healthy and present: the statistics at its end, and whether any test alarmed in it (then
+    the block must be run again step by step: its first alarm excludes a gyro). Without an
+    exclusion the recursions are elementwise, so they run as a loop of their own with one
+    small kernel a step, beside the filter's (on XLA:CPU a few times cheaper than the
+    tests inside the filter's step, and than cumulative sums over the block)."""
+    def step(c, uk):
+        up, down, power, worst = c
+        up = jnp.maximum(up + uk - CUSUM_SHIFT, 0.0)
+        down = jnp.maximum(down - uk - CUSUM_SHIFT, 0.0)
+        power = power + EWMA_WEIGHT * (uk * uk - power)
+        ratios = _ratios(uk, up, down, power, tests)
+        worst = jnp.maximum(jnp.maximum(worst, jnp.maximum(ratios[0], ratios[1])),
+                            jnp.maximum(ratios[2], ratios[3]))
+        return (up, down, power, worst), None
+
+    start = (stats.up, stats.down, stats.power, jnp.zeros_like(stats.power))
+    (up, down, power, worst), _ = jax.lax.scan(step, start, u)
+    end = Statistics(up, down, power, stats.clean + u.shape[0], stats.excluded)
+    return end, jnp.any(worst > 1.0)
+
+
+def _ratios(u, up, down, power, tests: FaultTests):
+    """How far beyond its threshold each test is (> 1: an alarm), per gyro: outlier, drift,
+    noise, stuck. Written elementwise, so a step's tests stay one fused loop."""
+    return (jnp.abs(u) / tests.outlier, jnp.maximum(up, down) / tests.cusum,
+            power / tests.high, tests.low / jnp.maximum(power, 1e-300))
 
 
 def fault_events(excluded: np.ndarray, started: np.ndarray, nonfinite: np.ndarray) -> list:

@@ -43,7 +43,7 @@ from ._faults import (
     innovation_cov,
     parity_all,
     parity_sd,
-    tests_step,
+    tests_block,
 )
 from ._precision import require_float64
 
@@ -618,7 +618,19 @@ def _with_fault_detection(model, z, mask, steady_state, full, at_rest, tests,
         raw = jnp.asarray(z)
     except TypeError:
         raise TypeError(f"`z` must be an array of rates, got {type(z).__name__}") from None
-    finite = jnp.isfinite(raw) if jnp.issubdtype(raw.dtype, jnp.floating) else None
+    f, q, h, r = model.discrete()
+    correlated = _traced(model.corr_white) or not np.array_equal(model.corr_white, np.eye(n))
+    structured = not correlated and n <= _SMALL and not model.markov
+    floating = jnp.issubdtype(raw.dtype, jnp.floating)
+    if (mask is None and at_rest is None and converged_gain and floating
+            and not _traced(model) and not _traced(raw) and raw.ndim == 2
+            and raw.shape[0] > _MIN_CHUNKS * _CHUNK and not _any_nonfinite(raw)):
+        # every gyro at every step (the usual log): one check on the host, then the
+        # converged gain while every gyro is used, and the result's fields in the same program
+        z, _ = _check_inputs(model, raw, None)
+        return FilterResult(**_converging_detecting_scan(f, q, h, r, model.x0, model.P0, z,
+                                                         tests, structured))
+    finite = jnp.isfinite(raw) if floating else None
     if finite is not None and mask is not None:
         mask = _checked_mask(mask, raw.shape)
     given = mask
@@ -626,18 +638,8 @@ def _with_fault_detection(model, z, mask, steady_state, full, at_rest, tests,
         mask = finite if mask is None else mask & finite
     z, mask = _check_inputs(model, raw, mask)
     at_rest = check_at_rest(at_rest, z.shape[0])
-    f, q, h, r = model.discrete()
-    correlated = _traced(model.corr_white) or not np.array_equal(model.corr_white, np.eye(n))
-    structured = not correlated and n <= _SMALL and not model.markov
-    every = (given is None and at_rest is None and converged_gain
-             and z.shape[0] > _MIN_CHUNKS * _CHUNK and not _traced(model)
-             and not _traced(raw) and bool(np.all(np.asarray(mask))))
-    if every:
-        xs, pw, excluded, started = _converging_detecting_scan(f, q, h, r, model.x0, model.P0,
-                                                               z, tests, structured)
-    else:
-        xs, pw, excluded, started = _detecting_scan(f, q, h, r, model.x0, model.P0, z, mask,
-                                                    tests, correlated, structured, at_rest)
+    xs, pw, excluded, started = _detecting_scan(f, q, h, r, model.x0, model.P0, z, mask,
+                                                tests, correlated, structured, at_rest)
     used = jnp.any(mask & ~excluded, axis=1)
     valid = used if at_rest is None else used | at_rest
     nonfinite = (jnp.zeros(z.shape, bool) if finite is None else
@@ -698,16 +700,24 @@ def _unpacked(out, flags, f, q):
 @eqx.filter_jit
 def _converging_detecting_scan(f, q, h, r, x0, p0, z, tests, diagonal_r: bool):
     """`_detecting_scan` on a log with every gyro at every step, the covariance recursion
-    stopped while no gyro is excluded and the gain has converged (as `_converging_scan`).
+    stopped while no gyro is excluded and the gain has converged (as `_converging_scan`);
+    returns `FilterResult`'s fields.
 
-    In chunks of `_CHUNK` steps. A full chunk runs `_detecting_step` and compares its gain
-    with the previous chunk's; once the change is below `_GAIN_TOL` with every gyro used at
-    the chunk's end, the next chunks run the fixed-gain step with the tests on residuals
-    scaled by the converged covariance's S (`parity_all`), which are the full step's
-    numbers to rounding. A fixed-gain chunk in which an exclusion starts is run again with
-    the full step from its start, with the covariance grown by the unobservable common
-    mode's steady increment since the last full chunk (which moves no gain); the full
-    chunks go on until the gain has settled again with every gyro back."""
+    In chunks of `_CHUNK` steps, each one of three kinds:
+
+    - with a gyro excluded at its start: `_detecting_step`, step by step;
+    - else, while the gain settles: the full recursion without tests, then the tests over
+      the chunk on each step's S (`tests_block`);
+    - once the gain has changed by less than `_GAIN_TOL` over a chunk with every gyro used:
+      the fixed-gain step, then the tests on residuals scaled by the converged S, which are
+      the full step's numbers to rounding.
+
+    The tests over a chunk run as a loop of their own, beside the filter's: one small fused
+    kernel a step instead of the dozen the tests cost inside the filter's step (XLA:CPU).
+    A chunk of the second or third kind in which a test alarms is run again step by step
+    from its start (the third with the covariance grown by the unobservable common mode's
+    steady increment since the last full chunk, which moves no gain); the full chunks go on
+    until the gain has settled again with every gyro back."""
     update = _make_update(h, r, False, diagonal_r)
     fd = jnp.diagonal(f)
     n_steps, n = z.shape
@@ -719,10 +729,33 @@ def _converging_detecting_scan(f, q, h, r, x0, p0, z, tests, diagonal_r: bool):
     def gain_of(p):
         return jax.jacfwd(lambda zk: update(x_zero, p, zk, present)[0])(z_zero)
 
+    filter_step = _filter_step(update, fd, jnp.outer(fd, fd), q)
+
+    def step_by_step(x, p, stats, zk):
+        return jax.lax.scan(step, (x, p, stats), (zk, jnp.ones(zk.shape, bool)))
+
+    def tested_after(x, p, stats, zk):
+        # every gyro healthy at the start: the full recursion, then the tests over the chunk
+        # at once on each step's S (`tests_block`); run again step by step on an alarm
+        def plain(carry, zk_):
+            _, (xn, pn) = filter_step(*carry, zk_, present)
+            return (xn, pn), (xn, pn)
+
+        (x1, p1), (xs, ps) = jax.lax.scan(plain, (x, p), zk)
+        sd = jax.vmap(lambda pk: parity_sd(innovation_cov(pk, r, h)))(
+            jnp.concatenate([p[None], ps[:-1]]))
+        predicted = jnp.concatenate([x[None], xs[:-1]])
+        u = jax.vmap(parity_all)(
+            zk - jax.vmap(_predicted_measurement, in_axes=(0, None))(predicted, h), sd)
+        stats1, alarm = tests_block(stats, u, tests)
+        out = jnp.concatenate([xs, ps[:, -1, -1][:, None]], axis=1)
+        return jax.lax.cond(alarm, step_by_step, lambda *_: (
+            (x1, p1, stats1), (out, jnp.zeros(zk.shape, jnp.int8))), x, p, stats, zk)
+
     def full_chunk(c, zk):
         x, p, stats, gain, _, _, _ = c
-        ones = jnp.ones(zk.shape, bool)
-        (x1, p1, stats1), (out, flags) = jax.lax.scan(step, (x, p, stats), (zk, ones))
+        (x1, p1, stats1), (out, flags) = jax.lax.cond(
+            jnp.any(stats.excluded), step_by_step, tested_after, x, p, stats, zk)
         new_gain = gain_of(p1)
         change = jnp.max(jnp.abs(new_gain - gain)) / jnp.max(jnp.abs(new_gain))
         done = (change < _GAIN_TOL) & ~jnp.any(stats1.excluded)
@@ -731,25 +764,21 @@ def _converging_detecting_scan(f, q, h, r, x0, p0, z, tests, diagonal_r: bool):
 
     def fixed_chunk(c, zk):
         x, p, stats, gain, done, growth, since = c
-        a = jnp.eye(d) - gain @ h
         sd = parity_sd(innovation_cov(p, r, h))
-
-        def fixed(carry, zk_):
-            x, stats, k = carry
-            stats, started = tests_step(stats, parity_all(zk_ - _predicted_measurement(x, h),
-                                                          sd), present, present, tests)
-            xn = fd * (_mv(a, x) + _mv(gain, zk_))
-            pww = p[-1, -1] + (since + k + 1.0) * growth[-1, -1]
-            flags = started + jnp.int8(_EXCLUDED) * stats.excluded.astype(jnp.int8)
-            return (xn, stats, k + 1.0), (jnp.concatenate([xn, pww[None]]), flags)
-
-        (x1, stats1, _), (out, flags) = jax.lax.scan(fixed, (x, stats, 0.0), zk)
-        fault = jnp.any(flags >= _EXCLUDED)  # an exclusion started here (none was on before)
-        steps = since + zk.shape[0]
+        x1, xs = jax.lax.scan(_fixed_gain_step(fd, jnp.eye(d) - gain @ h, gain), x, zk)
+        predicted = jnp.concatenate([x[None], xs[:-1]])  # the state each step is tested on
+        u = jax.vmap(parity_all, in_axes=(0, None))(
+            zk - jax.vmap(_predicted_measurement, in_axes=(0, None))(predicted, h), sd)
+        stats1, alarm = tests_block(stats, u, tests)
+        steps = jnp.arange(1, zk.shape[0] + 1, dtype=z.dtype)
+        out = jnp.concatenate([xs, (p[-1, -1] + (since + steps) * growth[-1, -1])[:, None]],
+                              axis=1)
+        flags = jnp.zeros(zk.shape, jnp.int8)
         grown = p + since * growth
+        # an alarm here excludes a gyro: the chunk is run again with the full step
         return jax.lax.cond(
-            fault, lambda: full_chunk((x, grown, stats, gain, done, growth, since), zk),
-            lambda: ((x1, p, stats1, gain, done, growth, steps), (out, flags)))
+            alarm, lambda: full_chunk((x, grown, stats, gain, done, growth, since), zk),
+            lambda: ((x1, p, stats1, gain, done, growth, since + zk.shape[0]), (out, flags)))
 
     def run(c, start, length):
         zk = jax.lax.dynamic_slice_in_dim(z, start, length)
@@ -772,7 +801,12 @@ def _converging_detecting_scan(f, q, h, r, x0, p0, z, tests, diagonal_r: bool):
     if tail:
         state = into(lambda i: n_full * _CHUNK, tail)(0, state)
     _, out, flags = state
-    return _unpacked(out, flags, f, q)
+    xs, pw, excluded, started = _unpacked(out, flags, f, q)
+    valid = jnp.any(~excluded, axis=1)
+    return dict(omega=jnp.where(valid, xs[:, -1], jnp.nan),
+                omega_var=jnp.where(valid, pw, jnp.nan), bias=_gyro_biases(xs, h),
+                excluded=excluded, fault_started=started, nonfinite=jnp.zeros(z.shape, bool),
+                valid=valid)
 
 
 _EXCLUDED = 8  # the flag of an excluded gyro, above the kind codes

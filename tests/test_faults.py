@@ -1,6 +1,7 @@
 """Fault detection and exclusion in the array filter (`gyrojax._faults`)."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy import stats
@@ -151,6 +152,43 @@ def test_the_converged_gain_gives_the_full_recursions_results():
     np.testing.assert_allclose(fast.omega, full.omega, rtol=0,
                                atol=1e-12 * float(np.std(np.asarray(full.omega))))
     np.testing.assert_allclose(fast.omega_var, full.omega_var, rtol=1e-9)
+
+
+def test_the_tests_over_a_block_are_the_step_by_steps():
+    """`tests_block` (the tests as a loop of their own over a chunk in which every gyro
+    starts healthy) gives `tests_step`'s statistics at the block's end exactly, and says
+    whether any step alarmed: on healthy residuals (no alarm), and with one outlier, one
+    drift and one lasting variance change put in (each an alarm, as step by step)."""
+    tests = _faults.FaultTests.for_rate(1e-6)
+    n, length = 5, 1024
+    rng = np.random.default_rng(8)
+    present = np.ones(n, bool)
+    start = _faults.Statistics(rng.uniform(0, 2, n), rng.uniform(0, 2, n),
+                               rng.uniform(0.9, 1.1, n), np.full(n, 7, np.int32),
+                               np.zeros(n, bool))
+
+    def by_step(u):
+        stats, alarm = start, False
+        for uk in u:
+            before = stats
+            stats, new = _faults.tests_step(stats, uk, present, present, tests)
+            alarm |= bool(np.any(np.asarray(new)))
+            if alarm:
+                return before, True
+        return stats, False
+
+    healthy = rng.standard_normal((length, n))
+    spiked, drifting, noisy = healthy.copy(), healthy.copy(), healthy.copy()
+    spiked[400, 2] = 6.0
+    drifting[300:, 1] += 1.5
+    noisy[200:, 4] *= 3.0
+    for u, alarmed in ((healthy, False), (spiked, True), (drifting, True), (noisy, True)):
+        end, alarm = _faults.tests_block(start, jnp.asarray(u), tests)
+        want, want_alarm = by_step(u)
+        assert bool(alarm) == want_alarm == alarmed
+        if not alarmed:
+            for got, ref in zip(end, want):
+                np.testing.assert_array_equal(np.asarray(got), np.asarray(ref))
 
 
 def test_two_gyros_flag_both_where_they_disagree():
