@@ -10,7 +10,9 @@ vmapped over sizes), and each run carries only its mean, over its own size's row
 gyros are exchangeable (the same N and K, equicorrelated: every Allan-derived model here), the
 fused rate is exactly that of a two-state filter of the array mean (`common_mode_rates`, chosen
 by `common_mode_exact`), 2-3x faster again; the tuned models, whose gyros differ, take the
-shared-gain recursion.
+shared-gain recursion. A Gauss-Markov bias term of the gyro (G, Tc) is in every simulated log;
+with `markov_states` it is a state of every gyro's filter (the padding's too, masked, so every
+size's model has the same states), and the rates come from the shared-gain recursion.
 
 Per run and size:
 - the static output's Allan variance, fitted (`fit_allan`, terms N and K, above the filter's
@@ -77,6 +79,7 @@ class MonteCarloResult(eqx.Module):
     - `tuned_q_omega` (sizes,) [u^2/s^3], `tuned_k_ratio` (sizes,): the tuned q_omega and mean
       K_i / K (NaN without tuning); `q_omega` [u^2/s^3]: the Allan-derived filter's.
     - `seconds`: wall time; `n_devices`: devices the runs were sharded over.
+    - `markov_states`: whether the filters carried the gyros' Gauss-Markov term as states.
     """
 
     sizes: tuple = eqx.field(static=True)
@@ -96,6 +99,7 @@ class MonteCarloResult(eqx.Module):
     tuned_k_ratio: np.ndarray
     seconds: float = eqx.field(static=True)
     n_devices: int = eqx.field(static=True)
+    markov_states: bool = eqx.field(static=True, default=False)
 
     def improvement(self) -> dict:
         """Per size: the mean and standard error over runs of each run's one-gyro / N-gyro
@@ -141,7 +145,8 @@ class MonteCarloResult(eqx.Module):
         return {"runs": self.runs, "rho": self.rho, "fs_hz": self.fs, "unit": u,
                 "q_omega": {"value": self.q_omega, "unit": f"({u})^2/s^3"},
                 "rmse_raw_gyro_mean": {"value": float(np.mean(self.rmse_raw)), "unit": u},
-                "seconds": self.seconds, "devices": self.n_devices, "sizes": rows}
+                "gauss_markov_states": self.markov_states, "seconds": self.seconds,
+                "devices": self.n_devices, "sizes": rows}
 
     def table_markdown(self) -> str:
         u = self.unit
@@ -194,15 +199,19 @@ def _equicorrelation(n: int, rho: float) -> np.ndarray:
     return np.full((n, n), rho) + (1.0 - rho) * np.eye(n)
 
 
-def _padded_model(n_gyros, arw, rrw, n_max, fs, q_omega, rho) -> GyroArrayModel:
+def _padded_model(n_gyros, arw, rrw, n_max, fs, q_omega, rho, markov=None) -> GyroArrayModel:
     """An `n_max`-gyro model whose first `n_gyros` are the array (its own correlation block)
-    and the rest padding (identity block, always masked)."""
+    and the rest padding (identity block, always masked). `markov`: (G, Tc) of a Gauss-Markov
+    bias state for every gyro, padding included (so every size's model has the same states),
+    or None."""
     c = np.eye(n_max)
     c[:n_gyros, :n_gyros] = _equicorrelation(n_gyros, rho)
     arw = np.resize(np.asarray(arw, float), n_max)
     rrw = np.resize(np.asarray(rrw, float), n_max)
-    return GyroArrayModel.from_noise(NoiseParams(N=arw, K=rrw), fs, q_omega, corr_white=c,
-                                     corr_rrw=c)
+    gm = {} if markov is None else {"G": np.resize(np.asarray(markov[0], float), n_max),
+                                    "Tc": np.resize(np.asarray(markov[1], float), n_max)}
+    return GyroArrayModel.from_noise(NoiseParams(N=arw, K=rrw, **gm), fs, q_omega,
+                                     corr_white=c, corr_rrw=c)
 
 
 def _global(a, sharding):
@@ -228,6 +237,7 @@ def padded_filter(model: GyroArrayModel, z, mask_row, diagonal_r: bool, at_rest=
     per-run reference for `shared_gain_rates`. `diagonal_r` (uncorrelated white noise) takes
     the filter's structured H rows, about 2x faster under `vmap` than the whitened rows."""
     f, q, h, r = model.discrete()
+    diagonal_r = diagonal_r and not model.markov  # the structured rows are H = [I | 1]'s
     mask = jnp.broadcast_to(mask_row, z.shape)
     xs, _ = _filter_scan(f, q, h, r, model.x0, model.P0, z, mask, False, False, diagonal_r,
                          at_rest)
@@ -269,29 +279,37 @@ def shared_gain_rates(models: GyroArrayModel, z, sizes, diagonal_r: bool,
     and masked, vmapped over sizes), a block of steps at a time, and each run carries only its
     mean, the posterior x <- x' + K_k (z_k - H x') with x' = F x (x' = x0 at the first step:
     the carry starts at F^-1 x0, exact for a random-walk rate, where F = I), the runs side by
-    side as the columns of one matrix.
+    side as the columns of one matrix. Gauss-Markov bias states (a padded model has one for
+    every gyro or none) are rows of the mean like the biases.
     K_k is the derivative of `padded_filter`'s own update with respect to z_k (the update is
     linear in z), so this is the same filter, to rounding. A padded gyro's column of K_k is
     exactly 0 and its bias never reaches the rate, so each size's mean recursion keeps only
     its own gyros' biases and the rate (N + 1 rows, N columns): the same sums without the
     zero terms, a third of the padded products for sizes 1, 2, 4, 8. Where `at_rest` (T,),
-    the zero-rate update follows: x <- x - g_k x[n]. The rate is read after the update (the
+    the zero-rate update follows: x <- x - g_k omega. The rate is read after the update (the
     prediction opens the next step); z is read and the rates written in place, a step at a
     time."""
     sizes, at_rest = _check_many(models, z, sizes, at_rest, block)
     n_steps, n, n_runs = z.shape
+    markov = bool(models.markov)
+    if models.markov not in ((), tuple(range(n))):
+        raise ValueError("the padded models carry a Gauss-Markov state for every gyro or for "
+                         f"none (`_padded_model`), got states for gyros {models.markov}")
+    d = models.x0.shape[1]  # [b_1..b_n, (g_1..g_n,) omega]
+    diagonal_r = diagonal_r and not markov  # the structured rows are H = [I | 1]'s
     masks = jnp.asarray(np.arange(n)[None, :] < np.asarray(sizes)[:, None])
     f, q, h, r = jax.vmap(lambda m: m.discrete())(models)
     # the measurement update's constants per size, outside the recursion
     consts = jax.vmap(lambda h_s, r_s: _update_constants(h_s, r_s, diagonal_r))(h, r)
 
-    fd = jnp.diagonal(f, axis1=1, axis2=2)  # (sizes, n + 1)
+    fd = jnp.diagonal(f, axis1=1, axis2=2)  # (sizes, d)
     ff = fd[:, :, None] * fd[:, None, :]
-    x_zero, z_zero = jnp.zeros(n + 1), jnp.zeros(n)
-    # each size's own rows of the state: its gyros' biases and the rate
-    rows = [np.r_[0:size, n] for size in sizes]
+    x_zero, z_zero = jnp.zeros(d), jnp.zeros(n)
+    # each size's own rows of the state: its gyros' biases (and Gauss-Markov states), the rate
+    rows = [np.r_[0:size, n:n + size, d - 1] if markov else np.r_[0:size, n]
+            for size in sizes]
 
-    def covariance_step(p, rest_k):  # p (sizes, n + 1, n + 1)
+    def covariance_step(p, rest_k):  # p (sizes, d, d)
         def one(p_s, q_s, ff_s, mask_s, c):
             update = _sequential_from(c, diagonal_r, _UNROLLED_ROWS)
             gain, p_post = jax.jacfwd(lambda zk: update(x_zero, p_s, zk, mask_s),
@@ -314,7 +332,7 @@ def shared_gain_rates(models: GyroArrayModel, z, sizes, diagonal_r: bool,
 
     fd_own = [fd[i, rows[i]][:, None] for i in range(len(sizes))]
 
-    def mean_step(xs, gains, zk):  # xs: per size (N + 1, runs); H = [I | 1]
+    def mean_step(xs, gains, zk):  # xs: per size (own rows, runs); H = [I | (I |) 1]
         """One step of every size's mean. The carried state is the last step's posterior,
         predicted here, where the prediction fuses into the innovation's kernel (the whole
         filter 3-9% faster than carrying the predicted state, its rates bitwise the same on
@@ -323,10 +341,11 @@ def shared_gain_rates(models: GyroArrayModel, z, sizes, diagonal_r: bool,
         for i, size in enumerate(sizes):
             x = fd_own[i] * xs[i]
             gain = gains[i] if at_rest is None else gains[i][0]
-            x = x + gain @ (zk[:size] - x[:size] - x[size:])
+            predicted = x[:size] + x[-1:] + (x[size:2 * size] if markov else 0.0)
+            x = x + gain @ (zk[:size] - predicted)
             if at_rest is not None:
                 _, g, keep = gains[i]
-                x = jnp.where(keep[:, None], x - g[:, None] * x[size][None, :], 0.0)
+                x = jnp.where(keep[:, None], x - g[:, None] * x[-1][None, :], 0.0)
             rates.append(x[-1])
             new.append(x)
         return new, jnp.stack(rates)
@@ -371,7 +390,10 @@ def common_mode_exact(model: GyroArrayModel, n_gyros: int, rtol: float = 1e-12) 
     an eigenvector of the bias blocks of Q, R and P0, each bias's cross-covariance with the
     rate in P0 and Q the same, and one bias transition for all. Identical, equicorrelated
     gyros (every `monte_carlo` model before tuning) pass; a tuned model, whose gyros differ,
-    does not. `rtol`: relative to each block's largest entry."""
+    does not, nor does a model with Gauss-Markov bias states (the reduction has none).
+    `rtol`: relative to each block's largest entry."""
+    if model.markov:
+        return False
     n = int(n_gyros)
     f, q, _, r = (np.asarray(a) for a in model.discrete())
     p0 = np.asarray(model.P0)
@@ -473,17 +495,17 @@ def common_mode_rates(models: GyroArrayModel, z, sizes, block: int = 100, at_res
 
 
 def _make_chunk(p_sim, fs, n_static, truth, white_l, rrw_l, flicker, diagonal_r, rest, sizes,
-                *, tuned: bool, common_mode=(False, False)):
+                *, tuned: bool, common_mode=(False, False), markov: bool = False):
     """The compiled chunk of runs for the array sizes `sizes` (static); without `tuned` (no
     tuning: the tuned models are the Allan-derived ones) their rate-table filter is not run a
     second time. `common_mode` (static): whether the Allan-derived and the tuned models'
     rates come from `common_mode_rates` (exchangeable gyros, `common_mode_exact`) instead of
-    `shared_gain_rates`."""
+    `shared_gain_rates`. `markov`: the logs have the gyros' Gauss-Markov terms."""
     def simulate(key):
         k_static, k_rate = jax.random.split(key)
-        static = _simulate(k_static, p_sim, fs, n_static, white_l, rrw_l, flicker, 2)
+        static = _simulate(k_static, p_sim, fs, n_static, white_l, rrw_l, flicker, 2, markov)
         z = truth[:, None] + _simulate(k_rate, p_sim, fs, truth.shape[0], white_l, rrw_l,
-                                       flicker, 2)
+                                       flicker, 2, markov)
         return static, z
 
     # the filters know the rate-table log's rest (a zero-rate update); the static logs are
@@ -518,14 +540,16 @@ def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
                 static_seconds: float = 600.0,
                 rate_seconds: float = 30.0, rest_seconds: float = REST_SECONDS,
                 tune_seconds: float = 0.0, chunk: int | None = None, seed: int = 0,
-                devices=None, unit: str = "u", progress=None) -> MonteCarloResult:
+                devices=None, unit: str = "u", progress=None,
+                markov_states: bool = True) -> MonteCarloResult:
     """Monte-Carlo of the array filter over seeds and array sizes (see the module docstring).
 
     **Arguments:**
 
     - `params`: one gyro type's noise (scalar fields) in the rate unit `unit`; every gyro of
       the simulated arrays has it (quantization, bias instability and ramp included in the
-      simulation; the filter models N and K only, as the paper's).
+      simulation; the filter models N and K, as the paper's, and a Gauss-Markov term G, Tc as
+      a state of every gyro with `markov_states`).
     - `fs` [Hz]; `q_omega` [u^2/s^3]: the Allan-derived filter's rate process noise; default
       from the profile itself, Var(diff(omega)) fs (the random walk with the profile's
       increments).
@@ -541,6 +565,10 @@ def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
     - `chunk`: runs per compiled call (default: about 1 GiB of working memory, a multiple of
       the device count); `devices`: the devices to shard the runs over (default all).
     - `seed`: the base seed; `progress`: optional callable(str) for progress messages.
+    - `markov_states`: where `params` has a Gauss-Markov term (G > 0), the filters carry it
+      as a state of every gyro (default); False leaves it out of the filters (the logs keep
+      it). Their rates then come from the shared-gain recursion over all the states (the
+      two-state reduction of exchangeable gyros has no Gauss-Markov state).
 
     **Returns:**
 
@@ -594,8 +622,10 @@ def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
         q_omega = float(np.var(np.diff(np.asarray(truth))) * fs)
     q_omega = real(q_omega, "q_omega", "a positive PSD [u^2/s^3]", lambda v: v > 0)
     arw0, rrw0 = float(params.N), float(params.K)
-    models = [_padded_model(n, np.full(n, arw0), np.full(n, rrw0), n_max, fs, q_omega, rho)
-              for n in sizes]
+    simulated_gm = float(params.G) > 0
+    gm = (float(params.G), float(params.Tc)) if simulated_gm and markov_states else None
+    models = [_padded_model(n, np.full(n, arw0), np.full(n, rrw0), n_max, fs, q_omega, rho,
+                            gm) for n in sizes]
 
     c_all = _equicorrelation(n_max, rho)
     tuned_q = np.full(len(sizes), np.nan)
@@ -613,17 +643,20 @@ def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
             c = c_all[:n, :n]
             noise = _simulate(jax.random.fold_in(k_train, n), p_n, jnp.asarray(fs),
                               train_truth.size, correlation_factor(c, n, "rho"),
-                              correlation_factor(c, n, "rho"), float(params.B) > 0, 2)
+                              correlation_factor(c, n, "rho"), float(params.B) > 0, 2,
+                              simulated_gm)
+            own_gm = {} if gm is None else {"G": np.full(n, gm[0]), "Tc": np.full(n, gm[1])}
             start = GyroArrayModel.from_noise(NoiseParams(N=np.full(n, arw0),
-                                                          K=np.full(n, rrw0)),
+                                                          K=np.full(n, rrw0), **own_gm),
                                               fs, q_omega, corr_white=c, corr_rrw=c)
             res = tune_filter(start, train_truth[:, None] + np.asarray(noise), train_truth,
                               burn_in=rest, at_rest=rest_flags(train_truth.size, rest))
             tm = res.model
             tuned_q[j] = float(tm.q_omega)
             tuned_k[j] = float(np.mean(np.asarray(tm.K))) / rrw0
-            tuned_models.append(_padded_model(n, np.asarray(tm.N), np.asarray(tm.K), n_max, fs,
-                                              float(tm.q_omega), rho))
+            tuned_models.append(_padded_model(
+                n, np.asarray(tm.N), np.asarray(tm.K), n_max, fs, float(tm.q_omega), rho,
+                None if gm is None else (np.asarray(tm.G), np.asarray(tm.Tc))))
 
     lchol = correlation_factor(c_all, n_max, "rho")
     p_sim = jax.tree.map(lambda a: jnp.full(n_max, a), params.broadcast())
@@ -632,7 +665,8 @@ def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
                            tuned=tune_seconds > 0,
                            common_mode=tuple(all(common_mode_exact(m, n) for m, n in
                                                  zip(ms, sizes))
-                                             for ms in (models, tuned_models)))
+                                             for ms in (models, tuned_models)),
+                           markov=simulated_gm)
     if chunk is None:
         # simulation (flicker grid 2x, complex) and the outputs dominate: ~64 bytes per
         # sample per gyro and run
@@ -689,7 +723,7 @@ def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
         rrw_pred=np.array([math.sqrt(float(p.drift_growth)) for p in preds]),
         rmse_allan=rmse_a, rmse_tuned=rmse_t, rmse_raw=rmse_raw, q_omega=float(q_omega),
         tuned_q_omega=tuned_q, tuned_k_ratio=tuned_k, seconds=time.perf_counter() - t_start,
-        n_devices=n_dev)
+        n_devices=n_dev, markov_states=gm is not None)
 
 
 def plot_monte_carlo(results):

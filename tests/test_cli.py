@@ -1334,6 +1334,27 @@ def test_montecarlo_writes_json_table_and_plot(tmp_path, capsys):
     assert (out / "montecarlo.png").stat().st_size > 10_000
 
 
+@pytest.mark.parametrize("leave_out", [False, pytest.param(True, marks=pytest.mark.slow)])
+def test_montecarlo_carries_a_fitted_gauss_markov_term(tmp_path, capsys, leave_out):
+    """A Gauss-Markov term kept by the fit (with a resolved Tc) is simulated and, unless
+    --no-markov-states, a state of the filters: said in the JSON with its units."""
+    fit_json = tmp_path / "fit.json"
+    chans = [{"name": "g", "params": {"N": {"value": 0.6, "kept": True},
+                                      "K": {"value": 3.6, "kept": True},
+                                      "G": {"value": 36.0, "kept": True},
+                                      "Tc": {"value": 4.0, "resolved": True}}}]
+    fit_json.write_text(json.dumps({"unit": "deg/h", "channels": chans}))
+    out = tmp_path / "mc"
+    res = run_here(capsys, "montecarlo", "--sizes", "2", "--runs", "2", "--static", "30",
+                   "--rate-table", "4", "--params", str(fit_json), "--out", str(out),
+                   *(["--no-markov-states"] if leave_out else []))
+    assert res.returncode == 0, res.stderr
+    doc = json.loads((out / "montecarlo.json").read_text())
+    assert doc["gyro"]["G"] == {"value": pytest.approx(0.01), "unit": "deg/s"}
+    assert doc["gyro"]["Tc"] == {"value": 4.0, "unit": "s"}
+    assert doc["scenarios"][0]["gauss_markov_states"] is (not leave_out)
+
+
 @pytest.mark.parametrize("args, message", [
     (["--rho", "-0.5", "--sizes", "1,4"], "does not give a positive definite correlation"),
     (["--sizes", "1,x"], "--sizes must be comma-separated ints"),

@@ -92,6 +92,34 @@ def test_shared_gains_equal_the_filter_of_each_run(common, rho, rest):
     np.testing.assert_allclose(alone, out[:, :1], rtol=0, atol=1e-12 * np.std(out[:, 0]))
 
 
+@pytest.mark.parametrize("rho, rest", [(0.0, 0), pytest.param(0.3, 1100,
+                                                                marks=pytest.mark.slow)])
+def test_shared_gains_with_gauss_markov_states_equal_the_filter_of_each_run(rho, rest):
+    """With a Gauss-Markov bias state for every gyro (G 0.02, Tc 5 s: X = [b, g, omega]),
+    `shared_gain_rates` is `kalman_filter` on each unpadded array with its states, run by
+    run, to rounding (1e-11 of the rate's spread), with R diagonal and whitened, with a
+    rest; the exchangeable-gyro reduction, which has no such state, is not chosen for it."""
+    sizes, n_max, runs, steps = (1, 3, 5), 5, 3, 2500
+    gm = (0.02, 5.0)
+    models = [_padded_model(n, np.full(n, 0.01), np.full(n, 1e-3), n_max, FS, 1.0, rho, gm)
+              for n in sizes]
+    assert models[0].markov == tuple(range(n_max))
+    assert not any(common_mode_exact(m, n) for m, n in zip(models, sizes))
+    z = np.random.default_rng(4).normal(size=(runs, steps, n_max)) * 0.1
+    flags = np.arange(steps) < rest if rest else None
+    out = np.asarray(shared_gain_rates(_stack(models), z.transpose(1, 2, 0), sizes,
+                                       rho == 0.0, 1024, flags))
+    for j, n in enumerate(sizes):
+        c = np.full((n, n), rho) + (1 - rho) * np.eye(n)
+        small = gj.GyroArrayModel.from_noise(
+            gj.NoiseParams(N=np.full(n, 0.01), K=np.full(n, 1e-3), G=np.full(n, gm[0]),
+                           Tc=np.full(n, gm[1])), FS, 1.0, corr_white=c, corr_rrw=c)
+        assert small.n_states == 2 * n + 1
+        for i in range(runs):
+            ref = np.asarray(gj.kalman_filter(small, z[i, :, :n], at_rest=flags).omega)
+            np.testing.assert_allclose(out[:, j, i], ref, rtol=0, atol=1e-11 * np.std(ref))
+
+
 @pytest.mark.parametrize("common", [False, True])
 @pytest.mark.parametrize("steps, rest", [(0, 0), (1, 0), (3, 2), (4, 0), (5, 2), (9, 6)])
 def test_shared_gains_at_the_block_boundaries(steps, rest, common):
@@ -229,6 +257,23 @@ def test_compiled_chunk_equals_the_filter_run_by_run():
                                        atol=1e-11 * np.std(ref_static[s]))
             assert ra[r, s] == pytest.approx(rmse(ref_rate[s] - truth), rel=1e-10)
             assert rt[r, s] == pytest.approx(rmse(ref_rate[s] - truth), rel=1e-10)
+
+
+@pytest.mark.slow
+def test_monte_carlo_simulates_the_gauss_markov_term():
+    """A Gauss-Markov term of `params` is in the simulated logs (it was once dropped): one raw
+    gyro's mean square error is N^2 fs + G^2 + the random walk's K^2 t at the scored samples'
+    mean t (6 s: 6e-6). Tolerance: 25%, about 3.5 standard errors of the mean square over 16
+    runs of 8 s scored at Tc 0.5 s (G^2's part: relative variance 2 Tc / T per run, 8.8% over
+    the runs, 7% of the total; the white part's is far smaller); without the term it would be
+    0.2 of the truth. The filters carry the states (`markov_states`), or not."""
+    p = gj.NoiseParams(N=0.01, K=1e-3, G=0.2, Tc=0.5)
+    for states in (True, False):
+        res = fitting.monte_carlo(p, FS, sizes=(2,), runs=16, static_seconds=10.0,
+                                  rate_seconds=10.0, markov_states=states)
+        assert res.markov_states is states and res.to_json()["gauss_markov_states"] is states
+    expected = 0.01 ** 2 * FS + 0.2 ** 2 + 1e-3 ** 2 * 6.0
+    assert np.mean(res.rmse_raw ** 2) == pytest.approx(expected, rel=0.25)
 
 
 def test_monte_carlo_improvement_follows_fused_noise():

@@ -39,7 +39,10 @@ def run(args) -> int:
         if not 0 <= args.channel < every.N.shape[0]:
             raise ValueError(f"{args.params}: no channel {args.channel} (it has "
                              f"{every.N.shape[0]})")
-        params = NoiseParams(N=float(every.N[args.channel]), K=float(every.K[args.channel]))
+        # a kept Gauss-Markov term is simulated, and a state of the filters unless
+        # --no-markov-states
+        params = NoiseParams(N=float(every.N[args.channel]), K=float(every.K[args.channel]),
+                             G=float(every.G[args.channel]), Tc=float(every.Tc[args.channel]))
         source = f"{args.params}, channel {args.channel}"
     else:
         if args.units != "deg/s":
@@ -54,11 +57,15 @@ def run(args) -> int:
         results.append(fitting.monte_carlo(
             params, args.rate, args.q_omega, sizes=sizes, runs=args.runs, rho=rho,
             static_seconds=args.static, rate_seconds=args.rate_table, tune_seconds=args.tune,
-            seed=args.seed, unit=args.units, progress=lambda m, r=rho: say(f"rho {r:g}: {m}")))
+            seed=args.seed, unit=args.units, markov_states=not args.no_markov_states,
+            progress=lambda m, r=rho: say(f"rho {r:g}: {m}")))
     out = Path(args.out)
     doc = {"gyro": {"source": source, "N": {"value": float(params.N),
                                             "unit": f"{args.units}/sqrt(Hz)"},
-                    "K": {"value": float(params.K), "unit": f"{args.units}/s/sqrt(Hz)"}},
+                    "K": {"value": float(params.K), "unit": f"{args.units}/s/sqrt(Hz)"},
+                    **({"G": {"value": float(params.G), "unit": args.units},
+                        "Tc": {"value": float(params.Tc), "unit": "s"}}
+                       if float(params.G) > 0 else {})},
            "scenarios": [r.to_json() for r in results]}
     first = doc["scenarios"][0]["sizes"]  # the first --rho's, at the top level as a summary
     doc = {"sizes": [row["n_gyros"] for row in first],
@@ -100,6 +107,9 @@ def add_parser(sub) -> None:
                     "(default 0: no tuning)")
     mc.add_argument("--q-omega", type=_positive, help="rate random-walk PSD [unit^2/s^3] "
                     "(default: from the profile)")
+    mc.add_argument("--no-markov-states", action="store_true",
+                    help="a Gauss-Markov term of --params is simulated but left out of the "
+                    "filters (default: a state of every gyro)")
     mc.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     mc.add_argument("--out", required=True, help="output folder")
     mc.add_argument("--quiet", action="store_true", help="no progress on stderr (notes stay)")
