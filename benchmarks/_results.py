@@ -6,4 +6,4 @@ from pathlib import Path
 def record(text: str) -> None:
     """Append `text` and a blank line to RESULTS.md, next to this file."""
     with open(Path(__file__).with_name("RESULTS.md"), "a") as f:
-        f.write(text + "\n")
+        f.write(text + "\n\n")

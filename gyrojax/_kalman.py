@@ -106,7 +106,9 @@ def check_model(model) -> None:
                         f"{type(model).__name__}")
 
 
-def _check_inputs(model: GyroArrayModel, z, mask):
+def _check_inputs(model: GyroArrayModel, z, mask, finite_checked: bool = False):
+    """(z as float64, mask) checked against the model, or a clear error; `finite_checked`:
+    the caller has found z finite (no second pass over the log)."""
     require_float64()
     check_model(model)
     try:
@@ -121,7 +123,7 @@ def _check_inputs(model: GyroArrayModel, z, mask):
     if z.shape[0] < 1:
         raise ValueError("`z` has no samples")
     if mask is None:
-        if _concrete_true(_any_nonfinite(z)):
+        if not finite_checked and _concrete_true(_any_nonfinite(z)):
             r, c = np.argwhere(~np.isfinite(np.asarray(z)))[0]
             raise ValueError(f"`z` is not finite at row {r}, column {c}; pass `mask` (False "
                              "there) to skip missing samples")
@@ -622,14 +624,15 @@ def _with_fault_detection(model, z, mask, steady_state, full, at_rest, tests,
     correlated = _traced(model.corr_white) or not np.array_equal(model.corr_white, np.eye(n))
     structured = not correlated and n <= _SMALL and not model.markov
     floating = jnp.issubdtype(raw.dtype, jnp.floating)
-    if (mask is None and at_rest is None and converged_gain and floating
+    real_valued = floating or jnp.issubdtype(raw.dtype, jnp.integer)
+    if (mask is None and at_rest is None and converged_gain and real_valued
             and not _traced(model) and not _traced(raw) and raw.ndim == 2
             and raw.shape[0] > _MIN_CHUNKS * _CHUNK and not _any_nonfinite(raw)):
         # every gyro at every step (the usual log): one check on the host, then the
         # converged gain while every gyro is used, and the result's fields in the same program
-        z, _ = _check_inputs(model, raw, None)
+        z, _ = _check_inputs(model, raw, None, finite_checked=True)
         return FilterResult(**_converging_detecting_scan(f, q, h, r, model.x0, model.P0, z,
-                                                         tests, structured))
+                                                         tests, correlated, structured))
     finite = jnp.isfinite(raw) if floating else None
     if finite is not None and mask is not None:
         mask = _checked_mask(mask, raw.shape)
@@ -698,7 +701,7 @@ def _unpacked(out, flags, f, q):
 
 
 @eqx.filter_jit
-def _converging_detecting_scan(f, q, h, r, x0, p0, z, tests, diagonal_r: bool):
+def _converging_detecting_scan(f, q, h, r, x0, p0, z, tests, joint: bool, diagonal_r: bool):
     """`_detecting_scan` on a log with every gyro at every step, the covariance recursion
     stopped while no gyro is excluded and the gain has converged (as `_converging_scan`);
     returns `FilterResult`'s fields.
@@ -714,15 +717,18 @@ def _converging_detecting_scan(f, q, h, r, x0, p0, z, tests, diagonal_r: bool):
 
     The tests over a chunk run as a loop of their own, beside the filter's: one small fused
     kernel a step instead of the dozen the tests cost inside the filter's step (XLA:CPU).
-    A chunk of the second or third kind in which a test alarms is run again step by step
-    from its start (the third with the covariance grown by the unobservable common mode's
-    steady increment since the last full chunk, which moves no gain); the full chunks go on
-    until the gain has settled again with every gyro back."""
+    A chunk of the third kind in which a test alarms is run again as one of the second (with
+    the covariance grown by the unobservable common mode's steady increment since the last
+    full chunk, which moves no gain), and one of the second in which a test alarms, step by
+    step from its start; the full chunks go on until the gain has settled again with every
+    gyro back. Step by step, correlated white noise (`joint`) takes the joint update, as in
+    `_detecting_scan`: a whitened row mixes the gyros, so leaving an excluded gyro's row out
+    of the sequential update would leave its sample in the others'."""
     update = _make_update(h, r, False, diagonal_r)
     fd = jnp.diagonal(f)
     n_steps, n = z.shape
     d = f.shape[0]
-    step = _detecting_step(update, f, q, h, r, tests)
+    step = _detecting_step(_make_update(h, r, joint, diagonal_r), f, q, h, r, tests)
     present = jnp.ones(n, bool)
     x_zero, z_zero = jnp.zeros(d), jnp.zeros(n)
 

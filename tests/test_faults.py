@@ -154,6 +154,27 @@ def test_the_converged_gain_gives_the_full_recursions_results():
     np.testing.assert_allclose(fast.omega_var, full.omega_var, rtol=1e-9)
 
 
+def test_the_converged_gain_with_correlated_gyros_leaves_the_faulty_one_out():
+    """Correlated white noise (rho 0.3): a whitened row mixes the gyros, so an excluded
+    gyro must leave the update jointly (leaving its row out of the sequential update once let
+    its stepped samples into the others'). The converged path's exclusions are the full
+    recursion's exactly, and its rates the same to rounding, before and after the step."""
+    n = 4
+    c = np.full((n, n), 0.3) + 0.7 * np.eye(n)
+    model = gj.GyroArrayModel.from_noise(gj.NoiseParams(N=np.full(n, N_WHITE),
+                                                        K=np.full(n, K_RRW)),
+                                         FS, Q_OMEGA, bias_sd=0.5, omega_sd=1.0,
+                                         corr_white=c)
+    z, _ = model.simulate(13, 40_000)
+    z = gj.inject_fault(z, 2, 30_000, "step", 1.0)
+    fast = gj.kalman_filter(model, z, fault_detection=True)
+    full = gj.kalman_filter(model, z, fault_detection=True, converged_gain=False)
+    assert np.array_equal(np.asarray(fast.excluded), np.asarray(full.excluded))
+    assert [ev["gyro"] for ev in full.faults()] == [2]
+    np.testing.assert_allclose(fast.omega, full.omega, rtol=0,
+                               atol=1e-11 * float(np.std(np.asarray(full.omega))))
+
+
 def test_the_tests_over_a_block_are_the_step_by_steps():
     """`tests_block` (the tests as a loop of their own over a chunk in which every gyro
     starts healthy) gives `tests_step`'s statistics at the block's end exactly, and says
