@@ -737,6 +737,14 @@ def _converging_detecting_scan(f, q, h, r, x0, p0, z, tests, joint: bool, diagon
 
     filter_step = _filter_step(update, fd, jnp.outer(fd, fd), q)
 
+    def tests_on(x, xs, zk, sd, stats):
+        # the tests over a chunk, each step's residuals on the state before its update
+        # (x the chunk's first, then the predictions xs but the last), scaled by sd (L, N)
+        predicted = jnp.concatenate([x[None], xs[:-1]])
+        u = jax.vmap(parity_all)(
+            zk - jax.vmap(_predicted_measurement, in_axes=(0, None))(predicted, h), sd)
+        return tests_block(stats, u, tests)
+
     def step_by_step(x, p, stats, zk):
         return jax.lax.scan(step, (x, p, stats), (zk, jnp.ones(zk.shape, bool)))
 
@@ -750,10 +758,7 @@ def _converging_detecting_scan(f, q, h, r, x0, p0, z, tests, joint: bool, diagon
         (x1, p1), (xs, ps) = jax.lax.scan(plain, (x, p), zk)
         sd = jax.vmap(lambda pk: parity_sd(innovation_cov(pk, r, h)))(
             jnp.concatenate([p[None], ps[:-1]]))
-        predicted = jnp.concatenate([x[None], xs[:-1]])
-        u = jax.vmap(parity_all)(
-            zk - jax.vmap(_predicted_measurement, in_axes=(0, None))(predicted, h), sd)
-        stats1, alarm = tests_block(stats, u, tests)
+        stats1, alarm = tests_on(x, xs, zk, sd, stats)
         out = jnp.concatenate([xs, ps[:, -1, -1][:, None]], axis=1)
         return jax.lax.cond(alarm, step_by_step, lambda *_: (
             (x1, p1, stats1), (out, jnp.zeros(zk.shape, jnp.int8))), x, p, stats, zk)
@@ -770,12 +775,9 @@ def _converging_detecting_scan(f, q, h, r, x0, p0, z, tests, joint: bool, diagon
 
     def fixed_chunk(c, zk):
         x, p, stats, gain, done, growth, since = c
-        sd = parity_sd(innovation_cov(p, r, h))
+        sd = jnp.broadcast_to(parity_sd(innovation_cov(p, r, h)), zk.shape)
         x1, xs = jax.lax.scan(_fixed_gain_step(fd, jnp.eye(d) - gain @ h, gain), x, zk)
-        predicted = jnp.concatenate([x[None], xs[:-1]])  # the state each step is tested on
-        u = jax.vmap(parity_all, in_axes=(0, None))(
-            zk - jax.vmap(_predicted_measurement, in_axes=(0, None))(predicted, h), sd)
-        stats1, alarm = tests_block(stats, u, tests)
+        stats1, alarm = tests_on(x, xs, zk, sd, stats)
         steps = jnp.arange(1, zk.shape[0] + 1, dtype=z.dtype)
         out = jnp.concatenate([xs, (p[-1, -1] + (since + steps) * growth[-1, -1])[:, None]],
                               axis=1)
