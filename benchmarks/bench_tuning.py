@@ -6,9 +6,11 @@ On one simulated rate-table log of the paper's two AM-GYRO V02 (N = 2, T = 10^5 
 rematerialisation) and as a plain matrix-form filter written in a few lines of `jax.numpy`
 with `jax.grad` through an ordinary `lax.scan` (the peer: what one writes first). Both are
 jitted, warmed up, and timed as the best of `--repeat` calls; their values and gradients are
-checked against each other first. Then full `tune_filter` runs to convergence (tracking and
-NLL; compile and the final Hessian included in their time), and BFGS (optimistix, the same
-settings) on the naive loss for the tracking case.
+checked against each other first. Then `tune_filter` runs to convergence (tracking and NLL;
+compile and the scores at the optimum included in their time) as one BFGS solve, without its
+validation refits and simulated logs (`validation_every=0, noise_logs=0`), and BFGS
+(optimistix, the same settings) with the Hessian at the optimum on the naive loss for the
+tracking case: the same work both ways.
 
 Usage: python benchmarks/bench_tuning.py [--steps 100000] [--repeat 5] [--record]
 """
@@ -88,15 +90,17 @@ def main():
     # tune_filter's loss, exactly as it pads and weighs the log
     chunk = max(int(math.ceil(math.sqrt(t_len))), 1)
     pad = (-t_len) % chunk
-    w = jnp.where(jnp.arange(t_len) >= burn_in, 1.0, 1e-300)
+    scored = jnp.concatenate([jnp.arange(t_len) >= burn_in, jnp.zeros(pad, bool)])
     zp = jnp.concatenate([jnp.asarray(z), jnp.zeros((pad, 2))])
     tp = jnp.concatenate([jnp.asarray(truth), jnp.zeros(pad)])
-    wp = jnp.concatenate([w, jnp.zeros(pad)])
+    vp = jnp.concatenate([jnp.ones(t_len, bool), jnp.zeros(pad, bool)])
 
     def ours(which, structured=True):
         def loss(th):
-            sq, nll = _loss_parts(_with_theta(model, th), zp, tp, wp, chunk, structured)
-            return sq / (t_len - burn_in) if which == 0 else nll / t_len
+            err, nll = _loss_parts(_with_theta(model, th), zp, tp, vp, chunk, structured)
+            if which == 0:
+                return jnp.sum(jnp.where(scored, err * err, 0.0)) / (t_len - burn_in)
+            return jnp.sum(nll) / t_len
         return jax.jit(jax.value_and_grad(loss))
 
     def naive(which):
@@ -130,13 +134,14 @@ def main():
                      f"{rel_g:.1e} | | |")
         print(f"{name} value+grad done", flush=True)
 
-    lines += ["", "Full tuning to convergence (BFGS, rtol 1e-7; compile and the final Hessian "
-              "included):", "",
+    lines += ["", "Full tuning to convergence (BFGS, rtol 1e-7; compile and the scores at the "
+              "optimum included):", "",
               "| run | seconds | status | steps | evaluations | s per evaluation | "
               "us/step per evaluation |", "|---|---|---|---|---|---|---|"]
     for loss in ("tracking", "nll"):
         t0 = time.perf_counter()
-        res = tune_filter(model, z, truth, loss, burn_in=burn_in)
+        res = tune_filter(model, z, truth, loss, burn_in=burn_in, validation_every=0,
+                          noise_logs=0)
         wall = time.perf_counter() - t0
         n_eval = len(res.loss_history)
         lines.append(f"| tune_filter, loss={loss!r} | {wall:.1f} | {res.status[:40]} | "

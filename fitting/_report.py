@@ -134,12 +134,16 @@ def covers(fit: AllanFit, truth_datasheet: dict, unit: str) -> dict:
 
 
 def plot_tune_loss(res, unit: str):
-    """The loss of a `TuneResult` at every evaluation (line-search trials included) and its
-    running best, with the start value for reference. The axis spans the start and the best
-    value; trials far above it (rejected line-search steps) are drawn at its top edge."""
+    """The training loss of a `TuneResult` at every evaluation (line-search trials and the
+    refits of the validation's candidates included), its running best, and the held-out
+    blocks' loss at the same evaluations, with the start values for reference. The axis
+    spans the start and the best values; trials far above it (rejected line-search steps)
+    are drawn at its top edge."""
     from matplotlib.figure import Figure
 
     hist = np.asarray(res.loss_history)
+    val = np.asarray(res.validation_history)
+    has_val = val.size == hist.size and bool(np.isfinite(val).any())
     ylabel = {"tracking": f"mean squared rate error [({unit})^2]",
               "nll": "innovation NLL per sample [1]",
               "combined": "NLL + weight x tracking / start [1]"}[res.loss]
@@ -148,20 +152,66 @@ def plot_tune_loss(res, unit: str):
     k = np.arange(1, len(hist) + 1)
     best = np.minimum.accumulate(np.where(np.isfinite(hist), hist, np.inf))
     lo, hi = float(best[-1]), float(hist[0])
+    if has_val:
+        lo, hi = min(lo, float(np.nanmin(val))), max(hi, float(val[0]))
     span = max(hi - lo, 1e-12 * max(abs(hi), 1e-300))
     top = hi + 0.25 * span
     above = ~(hist <= top)  # NaN included
-    ax.plot(k[~above], hist[~above], ".", ms=4, alpha=0.6, label="every evaluation")
+    ax.plot(k[~above], hist[~above], ".", ms=4, alpha=0.6, label="training blocks")
     if above.any():
         ax.plot(k[above], np.full(above.sum(), top), "^", ms=5, color="C3",
                 label=f"trial above the axis ({above.sum()})")
-    ax.plot(k, best, lw=1.2, label="best so far")
-    ax.axhline(hi, color="k", ls=":", lw=0.8, label=f"start: {hi:.6g}")
+    ax.plot(k, best, lw=1.2, label="training: best so far")
+    if has_val:
+        shown = val <= top
+        ax.plot(k[shown], val[shown], ".", ms=3, alpha=0.6, color="C2",
+                label="held-out blocks (same evaluations)")
+        chosen = next((r for r in res.validation if r.get("chosen")), None)
+        if chosen is not None:
+            ax.axhline(chosen["validation_loss"], color="C2", ls="--", lw=0.8,
+                       label=f"held-out, chosen ({chosen['name']}): "
+                             f"{chosen['validation_loss']:.6g}")
+    ax.axhline(float(hist[0]), color="k", ls=":", lw=0.8, label=f"start: {float(hist[0]):.6g}")
     ax.set_ylim(lo - 0.1 * span, top + 0.05 * span)
     ax.set_xlabel("loss evaluation")
     ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(f"tune_filter, loss={res.loss!r}: {res.status[:40]}, {res.steps} BFGS steps, "
-                 f"{res.seconds:.1f} s; best {lo:.6g}")
+                 f"{res.seconds:.1f} s; best {float(best[-1]):.6g}", fontsize=9)
+    return fig
+
+
+def plot_tune_intervals(res, unit: str):
+    """Each free parameter's tuned value over its start, with its 95% interval (and the
+    bootstrap's, where run), on a log axis; the parameters not identified in grey."""
+    from matplotlib.figure import Figure
+
+    from ._tune import _flat
+
+    start = dict(zip(res.names, _flat(res.start)))
+    tuned = dict(zip(res.names, _flat(res.model)))
+    names = list(res.intervals)
+    fig = Figure(figsize=(8, 0.5 + 0.45 * len(names) + 1.0), layout="constrained")
+    ax = fig.subplots()
+    boot = (res.bootstrap or {}).get("params", {})
+    for y, name in enumerate(names):
+        color = "C0" if res.identifiable[name] else "0.6"
+        lo, hi = res.intervals[name]
+        s = start[name]
+        lo_s, hi_s = max(lo / s, 1e-6), min(hi / s, 1e6)
+        ax.plot([lo_s, hi_s], [y, y], color=color, lw=3, alpha=0.6,
+                label="95% interval (identified)" if res.identifiable[name] and y == 0 else None)
+        ax.plot(tuned[name] / s, y, "o", color=color)
+        if name in boot:
+            ax.plot([boot[name]["low"] / s, boot[name]["high"] / s], [y + 0.2, y + 0.2],
+                    color="C1", lw=1.5, label="bootstrap 95%" if y == 0 else None)
+    ax.axvline(1.0, color="k", ls=":", lw=0.8, label="start")
+    ax.set_xscale("log")
+    ax.set_yticks(range(len(names)),
+                  [f"{n}{'' if res.identifiable[n] else ' (not identified)'}" for n in names])
+    ax.set_xlabel("tuned / start [1] (interval clipped to 1e-6 .. 1e6)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8, loc="best")
+    ax.set_title(f"tune_filter: chosen {res.chosen!r}", fontsize=9)
     return fig

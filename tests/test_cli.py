@@ -1202,12 +1202,13 @@ def test_tune_scores_the_held_out_part(tmp_path, capsys):
 
     Checked against what can fail: the start values are the fit JSON's; N_1 is held (tracking
     fixes only ratios); every held-out and training-part RMSE in tune.json is recomputed here
-    from the JSON's numbers through `kalman_filter` (to 1e-9); the training-part MSE of the
-    tuned filter is one of tune_filter's own loss evaluations and no larger than the start's
-    (BFGS only accepts descent). On the held-out part the tuned filter must be within 1% of
-    the Allan-derived one: measured over seeds 0-5 at this size (both filters with the
-    zero-rate update over the rest) the ratio was 0.99994-1.00077: the Allan-derived filter
-    is already at the tracking optimum here, and tuning moves only what the log barely sees.
+    from the JSON's numbers through `kalman_filter` (to 1e-9), and so are the tuner's own
+    training and held-out block losses of the start and of the chosen candidate; the chosen
+    one is within one standard error of the best on the held-out blocks. On the held-out
+    part the tuned filter must be within 1% of the Allan-derived one: measured over seeds 0-5
+    at this size (both filters with the zero-rate update over the rest) the ratio was
+    0.99994-1.00077: the Allan-derived filter is already at the tracking optimum here, and
+    tuning moves only what the log barely sees.
     """
     import gyrojax as gj
 
@@ -1252,20 +1253,34 @@ def test_tune_scores_the_held_out_part(tmp_path, capsys):
                                                     rel=1e-9)
         assert held[name]["units"] == {"rmse": "deg/s", "max_error": "deg/s",
                                        "angle_drift": "deg"}
+        # the tuner's own training and held-out blocks within the training part
+        length = tune["blocks"]["samples"]
+        n_blocks = (n_train - rest) // length
+        t = np.arange(rest, n_train)
+        out_block = np.minimum((t - rest) // length, n_blocks - 1) % 3 == 2
+        sq = e[rest:n_train] ** 2
+        wanted = "start" if which == "start" else tune["validation"]["chosen"]
+        row = next(r for r in tune["validation"]["candidates"] if r["name"] == wanted)
+        assert row["train_loss"] == pytest.approx(sq[~out_block].mean(), rel=1e-9)
+        assert row["validation_loss"] == pytest.approx(sq[out_block].mean(), rel=1e-9)
+        if which == "start":
+            assert hist[0] == pytest.approx(sq[~out_block].mean(), rel=1e-9)
     raw = z[:, 0] - z[:rest, 0].mean()  # offset removed over the rest period
     assert held["raw gyro 1"]["rmse"] == pytest.approx(
         np.sqrt(np.mean((raw - truth)[n_train:] ** 2)), rel=1e-9)
     assert "average" in held and any(k.startswith("low-pass") for k in held)
-    mse_start, mse_tuned = train[allan]["rmse"] ** 2, train[tuned]["rmse"] ** 2
-    assert hist[0] == pytest.approx(mse_start, rel=1e-9)
-    assert min(abs(h - mse_tuned) for h in hist) < 1e-6 * mse_tuned
-    assert mse_tuned <= mse_start
+    assert tune["blocks"]["validation"] == n_blocks // 3
+    rows = tune["validation"]["candidates"]
+    chosen = next(r for r in rows if r["chosen"])
+    best = min(r["validation_loss"] for r in rows if r["eligible"])
+    assert chosen["validation_loss"] - best <= chosen["validation_se"]
     assert held[tuned]["rmse"] <= 1.01 * held[allan]["rmse"]
     assert doc["verdict"]["not_worse"] is True
     md = (out / "tune.md").read_text()
     assert "| N_2 | deg/s/sqrt(Hz) |" in md and "held-out RMSE [deg/s]" in md
     assert "N_1 is held" in md
-    for name in ("tune_loss.png", "tune_error.png"):
+    assert "## Validation within the training part" in md and "| start |" in md
+    for name in ("tune_loss.png", "tune_intervals.png", "tune_error.png"):
         assert (out / name).stat().st_size > 10_000
 
 
@@ -1279,6 +1294,11 @@ def test_tune_scores_the_held_out_part(tmp_path, capsys):
         (None, ["--rest", "30"], "--rest 30 s (3000 samples in the part read) must be at "
                                  "least one sample"),
         (None, ["--params", "nope.json"], "nope.json: no such file"),
+        (None, ["--validation-every", "1"], "--validation-every must be 0 (no validation) or "
+                                            "at least 2, got 1"),
+        (None, ["--block-seconds", "0"], "--block-seconds must be a positive duration [s]"),
+        (None, ["--bootstrap", "1"], "--bootstrap must be 0 or at least 2, got 1"),
+        (None, ["--noise-logs", "-2"], "--noise-logs must be 0 or at least 2, got -2"),
     ],
 )
 def test_tune_bad_input_exits_cleanly_without_output(tmp_path, capsys, edit, args, message):

@@ -35,13 +35,13 @@ def test_gradients_match_finite_differences(structured, rest):
     model, z, omega = _simulated(2500)
     chunk = 50
     theta = jnp.log(jnp.r_[model.N, model.K, model.q_omega]) + 0.3
-    w = jnp.ones(len(omega))
+    w = jnp.ones(len(omega), bool)
     flags = jnp.arange(len(omega)) < 300 if rest else None
 
     def loss(th, which):
-        sq, nll = _loss_parts(_with_theta(model, th), jnp.asarray(z), jnp.asarray(omega), w,
-                              chunk, structured, flags)
-        return sq if which == 0 else nll
+        err, nll = _loss_parts(_with_theta(model, th), jnp.asarray(z), jnp.asarray(omega), w,
+                               chunk, structured, flags)
+        return jnp.sum(err * err) if which == 0 else jnp.sum(nll)
 
     for which in (0, 1):
         g = np.asarray(jax.grad(loss)(theta, which))
@@ -110,6 +110,12 @@ def test_bad_input():
         (dict(burn_in=200), ValueError, r"`burn_in` must be a number of samples in \[0, 200\)"),
         (dict(at_rest=np.ones(20, bool)), ValueError, r"`at_rest` must be a boolean array of "
                                                       r"shape \(200,\)"),
+        (dict(validation_every=1), ValueError, "`validation_every` must be 0 .* or an int >= 2"),
+        (dict(validation_every=-3), ValueError, "`validation_every` must be 0"),
+        (dict(noise_logs=1), ValueError, "`noise_logs` must be 0 or a number of logs >= 2"),
+        (dict(bootstrap=1), ValueError, "`bootstrap` must be 0 or a number of refits >= 2"),
+        (dict(bootstrap=2.5), TypeError, "`bootstrap` must be 0 or a number of refits"),
+        (dict(block_seconds=0.0), ValueError, "`block_seconds` must be a positive duration"),
     ]
     for kwargs, exc, match in cases:
         with pytest.raises(exc, match=match):
@@ -118,14 +124,17 @@ def test_bad_input():
 
 def test_structured_rows_match_whitened_rows():
     """The two forms of the update (H = [I | 1] with R's diagonal, and whitened dense rows)
-    are one filter: both loss parts agree to rounding (1e-10 relative)."""
+    are one filter: both loss parts agree sample by sample to rounding (1e-10 of each part's
+    largest magnitude: a rate error near 0 has no relative precision)."""
     import jax.numpy as jnp
 
     model, z, omega = _simulated(1000, seed=3)
-    w = jnp.ones(len(omega))
+    w = jnp.ones(len(omega), bool)
     a = _loss_parts(model, jnp.asarray(z), jnp.asarray(omega), w, 40, False)
     b = _loss_parts(model, jnp.asarray(z), jnp.asarray(omega), w, 40, True)
-    np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-10)
+    for x, y in zip(a, b):
+        np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=0,
+                                   atol=1e-10 * float(np.abs(x).max()))
 
 
 @pytest.mark.parametrize("rest, markov", [(False, False), (True, False), (False, True)])
@@ -162,3 +171,106 @@ def test_filter_losses_match_kalman_filter(rest, markov):
         x, pc = f @ x, f @ pc @ f.T + q
     np.testing.assert_allclose(got["nll"], nll / t, rtol=1e-9)
     assert np.isnan(fitting.filter_losses(model, z)["tracking"])
+
+
+@pytest.mark.parametrize("loss", ["tracking", "nll", "combined"])
+def test_scores_are_the_blocks_shares_differentiated(loss):
+    """The block scores from the one forward pass (per sample 2 e de for tracking, dl for
+    the NLL, summed per block) equal the block shares differentiated directly (jacfwd of
+    the shares) to rounding (1e-9 relative), and the expected Hessian (Gauss-Newton, outer
+    products of the NLL's scores) is symmetric positive definite."""
+    import jax
+    import jax.numpy as jnp
+
+    from fitting import _tune as tu
+
+    true, z, omega = _simulated(3000, seed=4)
+    logs = tu._prepare(true, z, omega, 200, needs_truth=True, what="tracking")
+    blocks = tu._cut_blocks(logs, 200, 200, 3)
+    free = (loss != "tracking", True, True, True, True)
+    problem = tu._Problem(true, logs, blocks, jnp.float64(2.5), jnp.float64(0.7), loss, True,
+                          free)
+    w = jnp.asarray(~blocks.validation, jnp.float64)
+    phi = problem.phi0() + 0.2
+    g, hess = tu._scores(problem, phi, w)
+    want = jax.jacfwd(lambda p: problem.parts(problem.sums(p), w))(phi)
+    np.testing.assert_allclose(np.asarray(g), np.asarray(want), rtol=1e-9,
+                               atol=1e-9 * float(np.abs(want).max()))
+    hess = np.asarray(hess)
+    np.testing.assert_allclose(hess, hess.T, rtol=1e-12)
+    assert np.linalg.eigvalsh(hess).min() > 0
+
+
+def test_long_run_covariance_against_its_definition():
+    """`_long_run_cov` against the Bartlett-window sum written out: lags within one log only
+    (a block of the next log is not its neighbour), and the sample covariance of one row for
+    independent rows."""
+    from fitting._tune import _long_run_cov
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(14, 2))
+    log_of = np.array([0] * 8 + [1] * 6)
+    c = x - x.mean(0)
+    m = int(np.floor(4 * (14 / 100) ** (2 / 9)))
+    want = c.T @ c
+    for lag in range(1, m + 1):
+        for t in range(lag, 14):
+            if log_of[t] == log_of[t - lag]:
+                g = np.outer(c[t], c[t - lag])
+                want += (1 - lag / (m + 1)) * (g + g.T)
+    want *= 14 / 13
+    np.testing.assert_allclose(_long_run_cov(x, log_of), want, rtol=1e-12)
+    np.testing.assert_allclose(_long_run_cov(x, None), np.cov(x.T), rtol=1e-12)
+
+
+def test_several_logs_are_one_loss():
+    """Logs given as a list (of different lengths) and the losses of each: `filter_losses`
+    over the list is the sample-weighted mean of the logs' own; an (L, T, N) array and a
+    list of the same logs give the same tuning, bit for bit."""
+    true, z1, o1 = _simulated(900, seed=5)
+    _, z2, o2 = _simulated(600, seed=6)
+    a = fitting.filter_losses(true, z1, o1, burn_in=100)
+    b = fitting.filter_losses(true, z2, o2, burn_in=100)
+    both = fitting.filter_losses(true, [z1, z2], [o1, o2], burn_in=100)
+    assert both["tracking"] == pytest.approx((800 * a["tracking"] + 500 * b["tracking"]) / 1300,
+                                             rel=1e-12)
+    assert both["nll"] == pytest.approx((900 * a["nll"] + 600 * b["nll"]) / 1500, rel=1e-12)
+    _, z3, o3 = _simulated(900, seed=7)
+    kw = dict(burn_in=100, max_steps=5, noise_logs=2)
+    r1 = tune_filter(true, [z1, z3], [o1, o3], **kw)
+    r2 = tune_filter(true, np.stack([z1, z3]), np.stack([o1, o3]), **kw)
+    np.testing.assert_array_equal(np.asarray(r1.loss_history), np.asarray(r2.loss_history))
+    assert r1.blocks["logs"] == 2 and r1.blocks["n"] >= 12
+    with pytest.raises(ValueError, match=r"\(log 1\)"):
+        tune_filter(true, [z1, z3[:, :1]], [o1, o3], **kw)
+    with pytest.raises(ValueError, match="`omega_true` has 1 entries for 2 logs"):
+        tune_filter(true, [z1, z3], [o1], **kw)
+
+
+def test_validation_and_identifiability_in_the_result():
+    """On a short log from the true model (a start the data cannot improve on beyond their
+    noise): every candidate's held-out loss and its standard error are reported, the chosen
+    one is within one standard error of the best eligible one, and no candidate less
+    conservative than the chosen one was needed; the intervals contain the tuned values; the
+    JSON carries the validation and the blocks."""
+    true, z, omega = _simulated(6000, seed=8)
+    res = tune_filter(true, z, omega, burn_in=300, max_steps=30)
+    rows = res.validation
+    assert rows[0]["name"] == "start" and rows[-1]["name"].startswith("tuned")
+    best = min(r["validation_loss"] for r in rows if r["eligible"])
+    chosen = [r for r in rows if r["chosen"]]
+    assert len(chosen) == 1 and chosen[0]["name"] == res.chosen and chosen[0]["eligible"]
+    assert chosen[0]["validation_loss"] - best <= chosen[0]["validation_se"]
+    first = next(i for i, r in enumerate(rows) if r["within_noise"] and r["eligible"])
+    assert rows[first]["chosen"]
+    # the optimum that moves a parameter the log does not identify is not eligible
+    assert rows[-1]["eligible"] == all(res.identifiable[k] for k in res.names if k != "N_1")
+    assert res.validation_history.shape == res.loss_history.shape
+    for name, (lo, hi) in res.intervals.items():
+        value = float(np.r_[res.model.N, res.model.K, res.model.q_omega][res.names.index(name)])
+        assert lo <= value <= hi, name
+    doc = res.to_json("deg/s")
+    assert doc["validation"]["chosen"] == res.chosen
+    assert len(doc["validation"]["candidates"]) == len(rows)
+    assert doc["blocks"]["validation"] >= 2 and doc["bootstrap"] is None
+    assert "held-out loss" in res.validation_table()

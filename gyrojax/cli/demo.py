@@ -117,8 +117,8 @@ def _demo_tune(fits, names, out, seed, say, duration: float = 200.0, max_steps: 
                                      "angle_drift": "deg"}} for k, v in fresh.items()},
             "tuned_over_allan_rmse": json_number(ratio)}})
     print("\n" + report)
-    say(f"wrote {out / 'tuning.md'}, {out / 'tuning.json'}, {out / 'tuning_loss.png'} and "
-        f"{out / 'tuning_error.png'}")
+    say(f"wrote {out / 'tuning.md'}, {out / 'tuning.json'}, {out / 'tuning_loss.png'}, "
+        f"{out / 'tuning_intervals.png'} and {out / 'tuning_error.png'}")
     say(f"summary: on held-out data the tuned filter is {verdict['word']} than the "
         f"Allan-derived one (RMSE {verdict['tuned_rmse']:.4g} against "
         f"{verdict['allan_rmse']:.4g} deg/s); on an independent log the ratio is {ratio:.3f}")

@@ -23,11 +23,12 @@ ALLAN_KF, TUNED_KF = "Kalman filter, Allan-derived", "Kalman filter, tuned"
 
 
 def _tune_and_score(z, truth, fs, params, *, q_omega, loss, holdout, rest_s, burn_in_s,
-                    max_steps, unit, say, verbose, first_row=0, start_s=0.0):
+                    max_steps, unit, say, verbose, first_row=0, start_s=0.0, tuning=None):
     """Tune the Allan-derived filter on the first (1 - holdout) of a rate-table log and score
     it, the tuned filter and the baselines on the held-out rest. Validates before any work.
     `rest_s` and `burn_in_s` count from the file's first sample; the part read (`z`) starts
-    `start_s` after it (with --gaps longest)."""
+    `start_s` after it (with --gaps longest). `tuning`: more of `tune_filter`'s options
+    (validation blocks, simulated logs, bootstrap)."""
     from fitting import tune_filter
 
     from .. import _rate_experiment as rx
@@ -59,14 +60,14 @@ def _tune_and_score(z, truth, fs, params, *, q_omega, loss, holdout, rest_s, bur
         f"{burn / fs:g} s), q_omega start {q_omega:.4g} ({unit})^2/s^3, {q_source}")
     res = tune_filter(start, z[:n_train], truth[:n_train], loss, burn_in=burn,
                       at_rest=rx.at_rest(n_train, skip),
-                      max_steps=max_steps, verbose=verbose)
+                      max_steps=max_steps, verbose=verbose, **(tuning or {}))
     say(f"  {_short_status(res.status)} after {res.steps} BFGS steps "
         f"({len(res.loss_history)} loss evaluations) in {res.seconds:.1f} s; scoring on the "
         f"held-out {t_len - n_train:,} samples")
     # the rest in the part read (with --gaps longest it starts `start_s` into the file)
     held = rx.run_holdout(z, truth, fs, {ALLAN_KF: start, TUNED_KF: res.model}, n_train,
                           rest_s=skip / fs, unit=unit)
-    settings = {"loss": loss, "holdout": holdout, "rest_s": rest_s,
+    settings = {"loss": loss, "holdout": holdout, "rest_s": rest_s, **(tuning or {}),
                 "rest_in_part_read_s": skip / fs, "burn_in_s": burn / fs,
                 "q_omega_start": {"value": q_omega, "unit": f"({unit})^2/s^3",
                                   "source": q_source}}
@@ -136,8 +137,11 @@ def _tune_notes(res, held, mismatch: str) -> list:
             "tuned values carry over to another log.")
     weak = [k for k in res.names if not res.identifiable[k] and not res._held(k)]
     if weak:
-        notes.append(f"Not constrained by this log (flat directions of the loss): "
-                     f"{', '.join(weak)}; their tuned values mean little.")
+        notes.append(f"Not identified by this log: {', '.join(weak)}. A change by a factor of 2 "
+                     "moves the loss by less than its own noise (standard error of ln above "
+                     "ln(2) / 2, measured over the log's blocks and over logs simulated from the "
+                     "tuned model), so their tuned values mean little; the held-out blocks "
+                     f"decided how far they moved (chosen: {res.chosen}).")
     gone = [k for k, v in ratios.items() if v < 1e-6 or v > 1e6]
     if gone:
         notes.append(f"Driven to the edge of the range (more than 10^6 from the start): "
@@ -146,11 +150,34 @@ def _tune_notes(res, held, mismatch: str) -> list:
     return notes
 
 
+def _validation_section(res, fs) -> list:
+    """The tuner's own validation and bootstrap, as report lines."""
+    b = res.blocks
+    if not b["validation"]:
+        return ["## Validation within the training part", "",
+                "None (--validation-every 0): the tuned values are the training loss's optimum."]
+    lines = ["## Validation within the training part", "",
+             f"The training part was cut into {b['n']} blocks of {b['seconds']:g} s; "
+             f"{b['validation']} of them (every third) were held out of the training loss. Each "
+             "candidate is scored on them; the most conservative one within one standard error "
+             "of the best was chosen (the standard error of the difference, the larger of its "
+             "spread over the held-out blocks and over logs simulated from the tuned model).",
+             "", res.validation_table()]
+    if res.bootstrap is not None:
+        bs = res.bootstrap
+        lines += ["", f"Parametric bootstrap: {bs['replicates']} refits on logs simulated from "
+                  f"the tuned model ({bs['converged']} converged); its 95% intervals are in the "
+                  "first table."]
+    else:
+        lines += ["", "No bootstrap was run (--bootstrap N refits on N simulated logs)."]
+    return lines
+
+
 def _tune_report(out, stem, title, res, held, settings, unit, mismatch, meta, extra_md="",
                  extra_json=None):
-    """Write <stem>.json, <stem>.md, <stem>_loss.png and <stem>_error.png; returns the report
-    text and the verdict."""
-    from fitting._report import plot_tune_loss
+    """Write <stem>.json, <stem>.md, <stem>_loss.png, <stem>_intervals.png and
+    <stem>_error.png; returns the report text and the verdict."""
+    from fitting._report import plot_tune_intervals, plot_tune_loss
 
     from .. import _rate_experiment as rx
     from .._io import atomic_write, write_json
@@ -168,6 +195,7 @@ def _tune_report(out, stem, title, res, held, settings, unit, mismatch, meta, ex
             f"[{res.to_json(unit)['loss_history']['unit']}].", "",
             "## Allan-derived (start) vs tuned", "", res.comparison(unit), "",
             "Scale-free ratios:", "", res.ratio_table(), "",
+            *_validation_section(res, fs), "",
             "## Held-out scores", "", rx.holdout_markdown(held), "",
             f"**Tuned filter on held-out data: {verdict['word']}** than the Allan-derived "
             f"one: RMSE {verdict['tuned_rmse']:.4g} {unit} against "
@@ -180,10 +208,12 @@ def _tune_report(out, stem, title, res, held, settings, unit, mismatch, meta, ex
            "scores": rx.holdout_json(held),
            "verdict": {k: v for k, v in verdict.items() if k != "word"}, **(extra_json or {})}
     loss_fig = plot_tune_loss(res, unit)
+    interval_fig = plot_tune_intervals(res, unit)
     err_fig = rx.plot_holdout_error(held, ALLAN_KF, TUNED_KF)
     write_json(out / f"{stem}.json", doc)
     atomic_write(out / f"{stem}.md", lambda tmp: Path(tmp).write_text(report))
     _save_figure(loss_fig, out / f"{stem}_loss.png")
+    _save_figure(interval_fig, out / f"{stem}_intervals.png")
     _save_figure(err_fig, out / f"{stem}_error.png")
     return report, verdict
 
@@ -196,6 +226,7 @@ def run(args) -> int:
                          f"held out for scoring), got {args.holdout}")
     if args.q_omega is not None and not (np.isfinite(args.q_omega) and args.q_omega > 0):
         raise ValueError(f"--q-omega must be a positive PSD [unit^2/s^3], got {args.q_omega}")
+    tuning = _tuning_options(args)
     _params_from_fit_json(args.params, None, args.units)  # a bad --params before a long read
     log = _read_gyro_log(args.file, args.columns, args.truth, args, say)
     data, names, truth, rate, clock = log[:5]
@@ -212,7 +243,7 @@ def run(args) -> int:
         holdout=args.holdout, rest_s=args.rest, burn_in_s=args.burn_in,
         start_s=0.0 if clock is None else clock["start_s"],
         max_steps=args.max_steps, unit=args.units, say=say, verbose=not args.quiet,
-        first_row=log.first_row)
+        first_row=log.first_row, tuning=tuning)
     mismatch = ("Where the gyros have noise it lacks (bias instability, quantization, "
                 "temperature drift; a K the fit dropped enters at its upper bound), the "
                 "Allan values are not the filter's best setting.")
@@ -224,14 +255,30 @@ def run(args) -> int:
                                **({} if clock is None else {"clock": clock})})
     if not args.quiet:
         print(report, file=sys.stderr)
-    say(f"wrote {out / 'tune.json'}, {out / 'tune.md'}, {out / 'tune_loss.png'} and "
-        f"{out / 'tune_error.png'}")
+    say(f"wrote {out / 'tune.json'}, {out / 'tune.md'}, {out / 'tune_loss.png'}, "
+        f"{out / 'tune_intervals.png'} and {out / 'tune_error.png'}")
     if res.status != "success":
         print(f"gyrojax: tuning did not converge ({_short_status(res.status)}); the outputs "
               "hold the last iterate (try --max-steps, or see tune.md for a parameter that "
               "ran off)", file=sys.stderr)
         return 1
     return 0
+
+
+def _tuning_options(args) -> dict:
+    """`tune_filter`'s validation, simulated-noise and bootstrap options from the command line
+    (checked before any reading)."""
+    if args.validation_every < 0 or args.validation_every == 1:
+        raise ValueError(f"--validation-every must be 0 (no validation) or at least 2, got "
+                         f"{args.validation_every}")
+    if not (np.isfinite(args.block_seconds) and args.block_seconds > 0):
+        raise ValueError(f"--block-seconds must be a positive duration [s], got "
+                         f"{args.block_seconds}")
+    for flag, v in (("--noise-logs", args.noise_logs), ("--bootstrap", args.bootstrap)):
+        if v < 0 or v == 1:
+            raise ValueError(f"{flag} must be 0 or at least 2, got {v}")
+    return {"validation_every": args.validation_every, "block_seconds": args.block_seconds,
+            "noise_logs": args.noise_logs, "bootstrap": args.bootstrap}
 
 
 def add_parser(sub) -> None:
@@ -259,5 +306,14 @@ def add_parser(sub) -> None:
                       "end, held out for scoring (default %(default)s)")
     tune.add_argument("--max-steps", type=int, default=200, help="BFGS steps at most "
                       "(default %(default)s)")
+    tune.add_argument("--validation-every", type=int, default=3, help="every that-many-th "
+                      "time block of the training part is held out to choose among the "
+                      "candidates (0: none; default %(default)s)")
+    tune.add_argument("--block-seconds", type=_number, default=30.0, help="length of those "
+                      "blocks [s] (default %(default)s)")
+    tune.add_argument("--noise-logs", type=int, default=8, help="logs simulated from the "
+                      "tuned model on which the loss's noise is measured (default %(default)s)")
+    tune.add_argument("--bootstrap", type=int, default=0, help="refits on that many simulated "
+                      "logs for bootstrap intervals (default %(default)s: none)")
     tune.add_argument("--quiet", action="store_true", help="no progress or loss lines")
     tune.set_defaults(func=run)
