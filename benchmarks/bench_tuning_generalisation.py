@@ -8,9 +8,8 @@ model's rate random walk; biases unknown (drawn from the filter's prior). Tuning
 off: N_2 x sqrt(10), K_1 x 10, K_2 / 10, q_omega x 10. Training logs: seeds 1-4; scoring logs:
 seeds 1001-1008, the same for every filter. Per training log:
 
-- `tune_filter` as it is (validation blocks, noise from simulated logs), and without its
-  validation and simulated noise (`validation_every=0, noise_logs=0`: the one BFGS solve it
-  was before);
+- `tune_filter` as it is (validation blocks, noise from simulated logs), and with the
+  blocks' noise alone and no validation (`validation_every=0, noise_logs=0`);
 - the identified ratios against the truth, which parameters are reported as identified, the
   chosen candidate, and the RMSE of the tuned filter over the scoring logs against the true
   model's filter (mean of the per-log ratios).
@@ -22,7 +21,12 @@ values, where the Allan-derived filter is already at the optimum.
 Floors (issue 37): identified ratios within 15% of the truth; the mean RMSE ratio <= 1.02;
 K reported as not identified; the paper profile's filter unchanged within the loss's noise.
 
-Usage: python benchmarks/bench_tuning_generalisation.py [--seeds 1,2,3,4] [--record]
+`--noise` instead measures why the blocks alone cannot give the loss's noise: at the true
+parameters, on logs 1-8, the spread of the training loss's gradient over the logs against each
+log's own long-run estimate from its blocks; and at log 1's optimum, the standard errors from
+the exact Hessian against the expected (Gauss-Newton) one `tune_filter` uses.
+
+Usage: python benchmarks/bench_tuning_generalisation.py [--seeds 1,2,3,4] [--noise] [--record]
 """
 
 import argparse
@@ -43,27 +47,26 @@ Q_OMEGA = 4.0
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="1,2,3,4", help="training logs' seeds")
+    ap.add_argument("--noise", action="store_true", help="the loss's noise, blocks against logs")
     ap.add_argument("--record", action="store_true", help="append the tables to RESULTS.md")
     args = ap.parse_args()
+    if args.noise:
+        text = noise_check()
+        print(text)
+        if args.record:
+            record("\n" + text)
+        return
 
     import jax
 
-    jax.config.update("jax_enable_x64", True)
     import gyrojax as gj
     from fitting import tune_filter
     from gyrojax import _rate_experiment as rx
 
-    true = gj.GyroArrayModel.from_noise(gj.NoiseParams(N=N, K=K), FS, Q_OMEGA)
+    true, rest, log = _setup()
     start = gj.GyroArrayModel.from_noise(
         gj.NoiseParams(N=N * np.array([1.0, 10 ** 0.5]), K=K * np.array([10.0, 0.1])), FS,
         10 * Q_OMEGA)
-    rest = np.arange(T) < REST
-
-    def log(seed):
-        z, states = true.simulate(seed, T)
-        omega = states[:, -1]
-        table = np.where(rest, 0.0, omega - omega[REST])  # at rest, then the random walk
-        return z - omega[:, None] + table[:, None], table
 
     def rmse(model, z, truth):
         est = np.asarray(gj.kalman_filter(model, z, at_rest=rest).omega)
@@ -94,7 +97,7 @@ def main():
     for seed in seeds:
         z, truth = train[seed]
         for label, kw in (("as it is", {}),
-                          ("one BFGS solve", dict(validation_every=0, noise_logs=0))):
+                          ("blocks' noise only", dict(validation_every=0, noise_logs=0))):
             t0 = time.perf_counter()
             res = tune_filter(start, z, truth, at_rest=rest, burn_in=REST, **kw)
             wall = time.perf_counter() - t0
@@ -164,6 +167,93 @@ def main():
     print(text)
     if args.record:
         record("\n" + text)
+
+
+def _setup():
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import gyrojax as gj
+
+    true = gj.GyroArrayModel.from_noise(gj.NoiseParams(N=N, K=K), FS, Q_OMEGA)
+    rest = np.arange(T) < REST
+
+    def log(seed):
+        z, states = true.simulate(seed, T)
+        omega = states[:, -1]
+        table = np.where(rest, 0.0, omega - omega[REST])
+        return z - omega[:, None] + table[:, None], table
+
+    return true, rest, log
+
+
+def noise_check() -> str:
+    """The training loss's score spread over independent logs against the blocks' estimate,
+    and the exact against the expected Hessian at an optimum that fitted its log."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    import gyrojax as gj
+    from fitting import _tune as tu
+
+    true, rest, log = _setup()
+    names = ("N_2", "K_1", "K_2", "q_omega")
+
+    def problem(model, z, truth):
+        logs = tu._prepare(model, z, truth, REST, needs_truth=True, what="tracking",
+                           at_rest=rest)
+        blocks = tu._cut_blocks(logs, REST, int(30 * FS), 3)
+        pr = tu._Problem(model, logs, blocks, jnp.float64(1.0), jnp.float64(1.0), "tracking",
+                         True, (False, True, True, True, True))
+        w = jnp.asarray(~blocks.validation, jnp.float64)
+        sq, _ = tu._sums_jit(pr, pr.phi0())
+        scale = jnp.sum(w * sq) / jnp.sum(w * blocks.sq_count)
+        return eqx.tree_at(lambda p: p.scale, pr, scale), w, blocks
+
+    totals, within = [], []
+    for seed in range(1, 9):
+        pr, w, blocks = problem(true, *log(seed))
+        g, _ = tu._scores(pr, pr.phi0(), w)
+        g = np.asarray(g)[~blocks.validation]
+        totals.append(g.sum(axis=0))
+        within.append(np.sqrt(np.diagonal(tu._long_run_cov(g, blocks.log_of[~blocks.validation]))))
+    across = np.std(totals, axis=0, ddof=1)
+    within = np.asarray(within)
+    lines = [f"### bench_tuning_generalisation.py --noise, {datetime.date.today()}, "
+             f"{platform.machine()}, {os.cpu_count()} cores", "",
+             "The training loss's gradient at the true parameters (logs 1-8, 30 s blocks, every "
+             "third held out): its spread over the 8 logs, and each log's estimate of it from "
+             "its own blocks (long-run, Bartlett).", "",
+             "| parameter | s.d. over the logs | blocks' estimate: median (range) over the logs | "
+             "median / over the logs |", "|---|---|---|---|"]
+    for j, name in enumerate(names):
+        med = float(np.median(within[:, j]))
+        lines.append(f"| {name} | {across[j]:.3g} | {med:.3g} ({within[:, j].min():.3g} - "
+                     f"{within[:, j].max():.3g}) | {med / across[j]:.2f} |")
+    start = gj.GyroArrayModel.from_noise(
+        gj.NoiseParams(N=N * np.array([1.0, 10 ** 0.5]), K=K * np.array([10.0, 0.1])), FS,
+        10 * Q_OMEGA)
+    z, truth = log(1)
+    pr, w, blocks = problem(start, z, truth)
+    # the training loss's optimum under the weak prior (the candidate "tuned"), directly
+    sol = tu._tuner._solve(pr, pr.phi0(), jnp.full(4, tu.PRIOR_WEIGHT), w, w, None,
+                           max_steps=200, rtol=1e-7, atol=1e-9)
+    phi = sol.value
+    k_tuned = np.exp(np.asarray(phi)[1:3])
+    g, gauss_newton = tu._scores(pr, phi, w)
+    exact = jax.hessian(lambda p: jnp.sum(w * pr.parts(pr.sums(p), w)))(phi)
+    rows = np.asarray(g)[~blocks.validation]
+    se = {label: tu._noise._sandwich(rows, np.asarray(h), blocks.log_of[~blocks.validation])[1]
+          for label, h in (("exact", exact), ("Gauss-Newton", gauss_newton))}
+    lines += ["", "At log 1's optimum (K / truth "
+              f"{', '.join(f'{v:.3g}' for v in k_tuned / K)}), the blocks' "
+              "sandwich standard error of each ln parameter with the exact Hessian and with "
+              "the expected (Gauss-Newton) one:", "",
+              "| parameter | exact | Gauss-Newton |", "|---|---|---|"]
+    lines += [f"| {name} | {se['exact'][j]:.3g} | {se['Gauss-Newton'][j]:.3g} |"
+              for j, name in enumerate(names)]
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

@@ -73,10 +73,15 @@ def test_nll_tuning_recovers_the_model_it_was_simulated_from():
 
 
 @pytest.mark.slow
-def test_tracking_tuning_moves_the_identifiable_ratios_towards_the_truth():
-    """Tracking error fixes ratios only (N_1 is held). From a start 3-10x off, the tuned
-    q_omega / N_1^2 and N_2^2 / N_1^2 are closer to the truth than the start, and the loss
-    falls. (No standard error is claimed for tracking; see `fitting._tune`.)"""
+def test_tracking_tuning_needs_a_rest_to_identify_the_ratios():
+    """Tracking error fixes ratios only (N_1 is held). On a log without a rest the common mode
+    of the biases is never observed, and its error swamps what the parameters change: from a
+    start 3-10x off, every ratio is reported not identified and the start's values are kept
+    (the chosen candidate holds them all). With 20 s at rest at the start (`at_rest`, and the
+    loss's burn-in) the same model's log identifies q_omega / N_1^2 and N_2^2 / N_1^2, and
+    they come out within 15% of the truth (the issue's floor; their s.e. of ln is about 0.02
+    at this length, and K, not identified, is held at its 10x-off start, which biases them
+    by a few percent: `benchmarks/RESULTS.md`)."""
     true, z, omega = _simulated(30_000, seed=2)
     start = gj.GyroArrayModel.from_noise(
         gj.NoiseParams(N=np.asarray(true.N) * np.array([1.0, 3.0]), K=np.asarray(true.K) * 10),
@@ -84,12 +89,24 @@ def test_tracking_tuning_moves_the_identifiable_ratios_towards_the_truth():
     res = tune_filter(start, z, omega, loss="tracking", burn_in=500)
     assert not res.identifiable["N_1"]  # held: the scale
     assert float(res.model.N[0]) == pytest.approx(float(start.N[0]), rel=1e-12)
-    assert res.loss_history[-1] < 0.9 * res.loss_history[0]
+    assert not any(res.identifiable.values())
+    # held by a prior of weight HOLD_WEIGHT against the loss's pull: within 1% of the start
+    # (measured 0.3%), against the 3-10x it started off
+    np.testing.assert_allclose(np.r_[res.model.N, res.model.K, res.model.q_omega],
+                               np.r_[start.N, start.K, start.q_omega], rtol=1e-2)
+
+    rest = np.arange(30_000) < 2000
+    zr, states = true.simulate(2, 30_000)
+    w = states[:, -1]
+    table = np.where(rest, 0.0, w - w[2000])
+    res = tune_filter(start, zr - w[:, None] + table[:, None], table, at_rest=rest,
+                      burn_in=2000)
     n1 = float(true.N[0])
     for label, want in (("q_omega / N_1^2", float(true.q_omega) / n1**2),
                         ("N_2^2 / N_1^2", float(true.N[1]) ** 2 / n1**2)):
-        r = res.ratios[label]
-        assert abs(np.log(r["tuned"] / want)) < abs(np.log(r["start"] / want)), (label, r)
+        name = "q_omega" if label.startswith("q") else "N_2"
+        assert res.identifiable[name], (label, res.stderr_log)
+        assert abs(np.log(res.ratios[label]["tuned"] / want)) < np.log(1.15), (label, res.ratios)
 
 
 def test_bad_input():
@@ -274,3 +291,45 @@ def test_validation_and_identifiability_in_the_result():
     assert len(doc["validation"]["candidates"]) == len(rows)
     assert doc["blocks"]["validation"] >= 2 and doc["bootstrap"] is None
     assert "held-out loss" in res.validation_table()
+
+
+def test_a_rested_rate_walks_on_from_zero():
+    """The NLL's simulated logs hold the rate at 0 over a rest and let it walk on from 0 with
+    the same steps (no jump at the rest's end): against a loop written out."""
+    from fitting._tune._noise import _rested
+
+    rng = np.random.default_rng(1)
+    rate = np.cumsum(rng.normal(size=40))
+    rest = np.zeros(40, bool)
+    rest[5:9] = rest[20:22] = True
+    want = rate.copy()
+    for t in range(40):
+        if rest[t]:
+            want[t] = 0.0
+        elif t > 0 and (rest[:t]).any():
+            want[t] = want[t - 1] + rate[t] - rate[t - 1]
+    np.testing.assert_allclose(_rested(rate, rest), want, rtol=0, atol=1e-12)
+
+
+@pytest.mark.slow
+def test_the_combined_loss_with_a_gauss_markov_state_and_a_bootstrap():
+    """End to end on a model with a Gauss-Markov state (dense rows): the combined loss
+    without validation (the last eligible candidate kept), a two-refit bootstrap; and a log
+    written as a list of rows is one log."""
+    p = gj.NoiseParams(N=np.array([0.01, 0.02]), K=np.array([1e-3, 2e-3]),
+                       G=np.array([0.0, 0.05]), Tc=np.array([np.inf, 1.0]))
+    model = gj.GyroArrayModel.from_noise(p, FS, q_omega=0.1)
+    z, states = model.simulate(9, 2400)
+    res = tune_filter(model, z, states[:, -1], loss="combined", validation_every=0,
+                      bootstrap=2, noise_logs=2, max_steps=10)
+    assert res.blocks["validation"] == 0
+    last = max(i for i, r in enumerate(res.validation) if r["eligible"])
+    assert [r["chosen"] for r in res.validation] == [i == last
+                                                     for i in range(len(res.validation))]
+    assert res.bootstrap["replicates"] == 2 and set(res.bootstrap["params"]) == set(
+        res.intervals)
+    doc = res.to_json("deg/s")
+    assert doc["bootstrap"]["replicates"] == 2
+    assert "bootstrap 95%" in res.comparison("deg/s")
+    one = fitting.filter_losses(model, z[:300].tolist(), states[:300, -1].tolist())
+    assert one == fitting.filter_losses(model, z[:300], states[:300, -1])

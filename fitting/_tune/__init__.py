@@ -41,11 +41,15 @@ it fits that log's realisation. `tune_filter` therefore works in four steps.
    loss the rise at a step d is d / (2 s.e.) of the noise's standard deviations). With
    `bootstrap`, refits on simulated logs (a parametric bootstrap) must agree.
 3. Candidates. The start; where a parameter is not identified, the refit with it held at
-   its start (`HOLD_WEIGHT`) and the identified ones free; and the optimum of step 1, which
-   moves it as well. That last one is scored but is not eligible while a parameter is not
-   identified: no evidence from the log itself can license moving one. The held-out blocks
-   share the log's realisation with the training blocks, and a tuning that fitted it (the
-   common-mode error above) looks better on them too. Measured on the issue's example
+   its start (`HOLD_WEIGHT`) and the others free; and the optimum of step 1, which moves it
+   as well. The parameters are held one at a time, the least identified first, and step 2
+   measured again at each refit until every free one is identified: an optimum that ran a
+   parameter off simulates a noisier world than the log's, which alone would leave nothing
+   identified (two logs as one batch in notebook 04: K_1 identified once K_2 is held).
+   The optimum of step 1 is scored, but is not eligible while a parameter is not identified:
+   no evidence from the log itself can license moving one. The held-out blocks share the
+   log's realisation with the training blocks, and a tuning that fitted it (the common-mode
+   error above) looks better on them too. Measured on the issue's example
    (`benchmarks/RESULTS.md`, training log seed 3): the free K's beat K held at the start by
    3.5% of the loss on the held-out blocks, 2.9 standard errors of that difference over the
    blocks; over 8 logs simulated from the true model K held was the better by 5% on average;

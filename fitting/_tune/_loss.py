@@ -102,7 +102,8 @@ def _one_log(model, z, omega_true, burn_in, at_rest, *, needs_truth: bool, what:
         raise type(err)(f"{err}{where}") from None
     if omega_true is not None or needs_truth:
         if omega_true is None:
-            raise ValueError(f"loss={what!r} needs `omega_true`, the rate table's true rate")
+            raise ValueError(f"loss={what!r} needs `omega_true`, the rate table's true rate"
+                             f"{where}")
         truth = jnp.asarray(omega_true, jnp.float64)
         if truth.shape != (t_len,) or not bool(jnp.all(jnp.isfinite(truth))):
             raise ValueError(f"`omega_true` must be {t_len} finite values, one per sample"
@@ -145,7 +146,9 @@ class _Logs(eqx.Module):
 def _prepare(model, z, omega_true, burn_in, *, needs_truth: bool, what: str, at_rest=None):
     """The logs (one (T, N) array, or several: a list or an (L, T, N) array, with
     `omega_true` and `at_rest` given the same way) checked and stacked (`_Logs`)."""
-    several = isinstance(z, (list, tuple)) or np.ndim(z) == 3
+    # a list of logs, not a log written as a list of rows
+    several = ((isinstance(z, (list, tuple)) and len(z) > 0 and np.ndim(z[0]) == 2)
+               or np.ndim(z) == 3)
     zs = _as_logs(z, several, "z")
     if not zs:
         raise ValueError("`z` holds no log")
@@ -183,8 +186,9 @@ def filter_losses(model: GyroArrayModel, z, omega_true=None, *, burn_in: int = 0
     u^2: -2 ln L / T up to a constant)}`, with the filter's zero-rate update where `at_rest`
     (as in `kalman_filter`). For exploring loss landscapes. Several logs (a list, or arrays
     with the logs on the first axis) give the losses over all of them."""
-    logs = _prepare(model, z, omega_true, burn_in, needs_truth=False, what="tracking",
-                    at_rest=at_rest)
+    truths = omega_true if isinstance(omega_true, (list, tuple)) else [omega_true]
+    logs = _prepare(model, z, omega_true, burn_in, at_rest=at_rest, what="tracking",
+                    needs_truth=omega_true is not None and any(t is not None for t in truths))
     err, nll = _per_sample_jit(model, logs, _structured(model))
     sq = err * err
     scored = jnp.arange(logs.z.shape[1]) >= burn_in
@@ -223,7 +227,6 @@ class _Blocks(eqx.Module):
     held_out: tuple = eqx.field(static=True)
     logs_of: tuple = eqx.field(static=True)
     n: int = eqx.field(static=True)
-    length: int = eqx.field(static=True)
 
     @property
     def validation(self) -> np.ndarray:
@@ -254,8 +257,7 @@ def _cut_blocks(logs: _Logs, burn_in: int, length: int, every: int) -> _Blocks:
     sq_ids, nll_ids = (np.where(np.stack(a) < 0, total, np.stack(a)) for a in (sq_ids, nll_ids))
     count = [np.bincount(a.ravel(), minlength=total + 1)[:total] for a in (sq_ids, nll_ids)]
     return _Blocks(jnp.asarray(sq_ids), jnp.asarray(nll_ids), jnp.asarray(count[0], float),
-                   jnp.asarray(count[1], float), tuple(validation), tuple(log_of), total,
-                   length)
+                   jnp.asarray(count[1], float), tuple(validation), tuple(log_of), total)
 
 
 def _block_sums(model, logs: _Logs, blocks: _Blocks, structured: bool):

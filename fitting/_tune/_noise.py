@@ -110,23 +110,33 @@ def _sandwich(g: np.ndarray, hess: np.ndarray, log_of):
     return cov, se
 
 
-def _simulated(model, logs: _Logs, loss: str, seed: int, count: int):
+def _simulated(model, logs: _Logs, loss: str, seed: int, count: int, stream: int = 0):
     """`count` sets of logs drawn from `model` (`GyroArrayModel.simulate`), each like the real
-    ones: their lengths and padding, their true rate (for the NLL, the model's own rate, 0
-    where at rest). Yields (L, T, N) arrays, one set at a time."""
+    ones: their lengths and padding, their true rate (for the NLL, the model's own rate
+    random walk, at 0 where at rest and walking on from 0 after). Yields (L, T, N) arrays,
+    one set at a time; `stream` separates draws for different uses (the noise, the
+    bootstrap) under one seed."""
     t_pad = logs.z.shape[1]
     for s in range(count):
         zs = []
         for i, t_len in enumerate(logs.lengths):
-            rng = np.random.default_rng([seed, s, i])
+            rng = np.random.default_rng([seed, stream, s, i])
             if loss == "nll":
                 z, x = model.simulate(rng, t_len)
                 if logs.rest is not None:
-                    z = z - (x[:, -1] * np.asarray(logs.rest[i, :t_len]))[:, None]
+                    rate = x[:, -1]
+                    z = z - (rate - _rested(rate, np.asarray(logs.rest[i, :t_len])))[:, None]
             else:
                 z, _ = model.simulate(rng, t_len, omega=np.asarray(logs.truth[i, :t_len]))
             zs.append(np.pad(z, ((0, t_pad - t_len), (0, 0))))
         yield jnp.asarray(np.stack(zs))
+
+
+def _rested(rate: np.ndarray, rest: np.ndarray) -> np.ndarray:
+    """A rate path held at 0 where `rest`, and walking on from 0 with the same steps after
+    each rest (before the first, as it was)."""
+    last = np.maximum.accumulate(np.where(rest, np.arange(len(rate)), -1))
+    return np.where(last >= 0, rate - rate[np.maximum(last, 0)], rate)
 
 
 def _with_logs(problem: _Problem, z) -> _Problem:

@@ -27,7 +27,9 @@ class TuneResult(eqx.Module):
       its standard error of ln(value) (`stderr_log`: the larger of the blocks' and the
       simulated logs' sandwich; inf where the loss has no curvature) below ln(2) / 2, and the
       bootstrap's as well where one was run.
-    - `intervals`: per free parameter, the 95% interval (value x exp(+-1.96 s.e.));
+    - `intervals`: per free parameter, the 95% interval (value x exp(+-1.96 s.e.), the s.e.
+      measured at the training loss's optimum; given the parameters held at their start, so
+      a held value that is far off biases the others beyond them);
       `bootstrap`: None, or the refits' s.e. of ln(value) and 2.5-97.5% interval.
     - `ratios`: the scale-free quantities K_i^2/N_1^2, N_i^2/N_1^2, q_omega/N_1^2, tuned and
       start, with a standard error of ln(ratio) where it is identified.
@@ -194,8 +196,9 @@ def _ratios(start, tuned, names, ident, free, covs):
             w[pos[i]] = 1.0 if name == "q_omega" else 2.0
         if 0 in pos:
             w[pos[0]] -= 2.0
-        se = (float(np.sqrt(max(max(w @ c @ w for c in covs), 0.0))) if ident[name]
-              else float("nan"))
+        # a ratio to a free N_1 is known only where N_1 is identified too
+        known = ident[name] and (0 not in pos or ident[names[0]])
+        se = float(np.sqrt(max(max(w @ c @ w for c in covs), 0.0))) if known else float("nan")
         out[label] = {"start": float(va), "tuned": float(vb),
                       "stderr_ln": se if np.isfinite(se) else float("nan")}
     return out

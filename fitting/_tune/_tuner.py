@@ -94,6 +94,7 @@ def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking
     if bootstrap == 1:
         raise ValueError("`bootstrap` must be 0 or a number of refits >= 2")
     max_steps = whole(max_steps, "max_steps", 1, "a positive int")
+    seed = whole(seed, "seed", 0, "an int >= 0 (the simulations' seed)")
     logs = _prepare(model, z, omega_true, burn_in, needs_truth=loss != "nll", what=loss,
                     at_rest=at_rest)
     n_scored = sum(t - burn_in for t in logs.lengths)
@@ -101,9 +102,9 @@ def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking
     blocks = _cut_blocks(logs, burn_in, length, validation_every)
     train = ~blocks.validation
     if validation_every and (train.sum() < 2 or blocks.validation.sum() < 2):
-        raise ValueError(f"the log is too short for validation: {blocks.n} block(s) of "
-                         f"{length} samples; pass validation_every=0 (gyrojax tune: "
-                         "--validation-every 0)")
+        raise ValueError(f"the log is too short for validation every {validation_every} "
+                         f"blocks: {blocks.n} block(s) of {length} samples; pass a smaller "
+                         "`validation_every`, or 0 (gyrojax tune: --validation-every)")
     n = model.n_gyros
     free = np.ones(2 * n + 1, bool)
     if loss == "tracking":
@@ -136,34 +137,48 @@ def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking
     try:
         weak_prior = jnp.full(len(phi0), PRIOR_WEIGHT)
         sol = _solve(problem, phi0, weak_prior, w_train, w_val, jnp.int64(call), **options)
-        statuses = [sol.result]
         steps += int(sol.stats["num_steps"])
         phi_hat = sol.value
         tuned_hat = _with_theta(model, problem.theta(phi_hat))
         say(f"optimum of the training loss after {steps} BFGS steps; its noise over the "
             f"blocks and on {noise_logs} simulated logs")
         covs, se = _noise(problem, tuned_hat, phi_hat, w_train, noise_logs, seed)
-        ident = se < IDENTIFIED_SE_LN
         boot = None
         if bootstrap:
             say(f"parametric bootstrap: {bootstrap} refits")
-            boot = _bootstrap(problem, tuned_hat, phi_hat, weak_prior, w_train, bootstrap, seed,
+            boot = _bootstrap(problem, tuned_hat, phi0, weak_prior, w_train, bootstrap, seed,
                               options)
-            ident &= boot["se"] < IDENTIFIED_SE_LN
-        # the candidates, the most conservative first: the start; where a parameter is not
-        # identified, the refit with it held at its start; and the optimum of the training
-        # loss, which moves it as well, scored but not eligible (why: the package docstring)
-        candidates = [("start", np.inf, phi0, True)]
-        if not ident.all():
-            say("refit with the parameters not identified held at their start: "
-                + ", ".join(nm for nm, ok in zip(free_names, ident) if not ok))
-            phi = jnp.where(jnp.asarray(ident), phi_hat, phi0)
-            prior = jnp.where(jnp.asarray(ident), PRIOR_WEIGHT, HOLD_WEIGHT)
-            s = _solve(problem, phi, prior, w_train, w_val, jnp.int64(call), **options)
-            statuses.append(s.result)
+            se = np.maximum(se, boot["se"])
+        # The parameters not identified are held at their start one at a time, the least
+        # identified first, and the noise measured again at each refit: an optimum that moved
+        # one far (K run off) simulates a noisier world than the log's, which would leave
+        # nothing identified.
+        held = np.zeros(len(phi0), bool)
+        phi, fit_result = phi_hat, sol.result
+        while (weak := ~held & ~(se < IDENTIFIED_SE_LN)).any():
+            worst = int(np.argmax(np.where(weak, np.nan_to_num(se, posinf=1e300), -1.0)))
+            held[worst] = True
+            say(f"{free_names[worst]} not identified (s.e. of ln {se[worst]:.3g}): held at its "
+                "start, the rest refitted")
+            prior = jnp.where(jnp.asarray(held), HOLD_WEIGHT, PRIOR_WEIGHT)
+            s = _solve(problem, jnp.where(jnp.asarray(held), phi0, phi), prior, w_train, w_val,
+                       jnp.int64(call), **options)
             steps += int(s.stats["num_steps"])
-            candidates.append(("not identified held at the start", HOLD_WEIGHT, s.value, True))
-        candidates.append(("tuned (weak prior only)", PRIOR_WEIGHT, phi_hat, bool(ident.all())))
+            phi, fit_result = s.value, s.result
+            held_se = se[held]
+            covs, se = _noise(problem, _with_theta(model, problem.theta(phi)), phi, w_train,
+                              noise_logs, seed)
+            se[held] = held_se  # a held parameter keeps the s.e. that held it
+        ident = ~held
+        # the candidates, the most conservative first: the start; the refit with the
+        # parameters not identified held; and the optimum of the training loss, which moves
+        # them as well, scored but not eligible then (why: the package docstring)
+        candidates = [("start", np.inf, phi0, True, sol.result)]
+        if held.any():
+            candidates.append(("not identified held at the start", HOLD_WEIGHT, phi, True,
+                               fit_result))
+        candidates.append(("tuned (weak prior only)", PRIOR_WEIGHT, phi_hat,
+                           not held.any(), sol.result))
         if validation_every:
             say(f"{len(candidates)} candidates scored on the held-out blocks")
         table, chosen = _choose(problem, candidates, w_train, w_val, blocks, tuned_hat,
@@ -173,8 +188,9 @@ def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking
         jax.effects_barrier()  # every evaluation's callback has run (also after an error)
         del _HISTORIES[call]
     seconds = time.perf_counter() - t0
-    bad = [r for r in statuses if r != optx.RESULTS.successful]
-    status = "success" if not bad else str(bad[0])
+    # the chosen candidate's solve (the start's: the free optimum's, which judged it)
+    result = candidates[chosen][4]
+    status = "success" if result == optx.RESULTS.successful else str(result)
     theta = problem.theta(candidates[chosen][2])
     tuned = _with_theta(model, theta)
     stderr = {k: np.nan for k in names}
@@ -196,15 +212,17 @@ def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking
         seconds=seconds, intervals=intervals, validation=table, chosen=table[chosen]["name"],
         bootstrap=None if boot is None else _bootstrap_summary(boot, free_names),
         blocks={"n": blocks.n, "samples": length, "seconds": length / model.fs,
+                "every": validation_every,
                 "validation": int(blocks.validation.sum()), "logs": len(logs.lengths)})
 
 
 MIN_BLOCKS = 12  # blocks per tuning at least (shorter blocks on short logs)
 
 
-# The prior weight [per ln-unit^2 of the optimised loss, which is 1 at the start] that holds a
-# parameter the log does not identify at its start: 1e8 times PRIOR_WEIGHT, far above the
-# loss's curvature along such a direction (measured 1e-7 to 0.1).
+# The prior weight [per ln-unit^2 of the optimised loss: the tracking MSE over its start
+# value, or the NLL per sample] that holds a parameter the log does not identify at its
+# start: 1e8 times PRIOR_WEIGHT, far above the loss's curvature along such a direction
+# (measured 1e-7 to 0.1).
 HOLD_WEIGHT = 1e2
 
 
@@ -257,7 +275,7 @@ def _choose(problem, candidates, w_train, w_val, blocks, tuned, noise_logs: int,
     its spreads over the held-out blocks (long-run) and over logs simulated from the tuned
     model. Without validation, the last eligible one."""
     rows, parts = [], []
-    for name, lam, phi, eligible in candidates:
+    for name, lam, phi, eligible, _ in candidates:
         sums = _sums_jit(problem, phi)
         rows.append({"name": name, "prior_weight": float(lam), "eligible": bool(eligible),
                      "train_loss": float(problem.value(sums, w_train)),
@@ -289,26 +307,29 @@ def _choose(problem, candidates, w_train, w_val, blocks, tuned, noise_logs: int,
     return rows, chosen
 
 
-def _bootstrap(problem, tuned, phi_hat, prior, w_train, replicates: int, seed: int, options):
-    """Refits from the optimum, each on a set of logs simulated from the tuned model (the
-    same draws as the noise's, `_simulated`), four at a time side by side (vmapped).
-    Returns the refits' ln parameters, their standard deviation and which converged."""
+def _bootstrap(problem, tuned, phi0, prior, w_train, replicates: int, seed: int, options):
+    """Refits from the start, as the tuning itself, each on a set of logs simulated from the
+    tuned model (draws of their own, not the noise's), four at a time side by side
+    (vmapped). Returns the converged refits' ln parameters, their standard deviation and
+    which converged."""
     phis, ok = [], []
     batch = []
-    for k, zs in enumerate(_simulated(tuned, problem.logs, problem.loss, seed, replicates)):
+    draws = _simulated(tuned, problem.logs, problem.loss, seed, replicates, stream=1)
+    for k, zs in enumerate(draws):
         batch.append(zs)
         if len(batch) == 4 or k == replicates - 1:
-            sols = _bootstrap_solve(problem, jnp.stack(batch), phi_hat, prior, w_train,
+            sols = _bootstrap_solve(problem, jnp.stack(batch), phi0, prior, w_train,
                                     **options)
             phis.append(np.asarray(sols.value))
             ok.append(np.asarray(sols.result == optx.RESULTS.successful))
             batch = []
-    phis = np.concatenate(phis)
-    return {"phi": phis, "se": np.std(phis, axis=0, ddof=1), "converged": np.concatenate(ok)}
+    phis, ok = np.concatenate(phis), np.concatenate(ok)
+    good = phis[ok] if ok.sum() >= 2 else phis
+    return {"phi": good, "se": np.std(good, axis=0, ddof=1), "converged": ok}
 
 
 @eqx.filter_jit
-def _bootstrap_solve(problem, zs, phi_hat, prior, w_train, *, max_steps, rtol, atol):
-    return jax.vmap(lambda z: _minimise(_with_logs(problem, z), phi_hat, prior, w_train,
+def _bootstrap_solve(problem, zs, phi_init, prior, w_train, *, max_steps, rtol, atol):
+    return jax.vmap(lambda z: _minimise(_with_logs(problem, z), phi_init, prior, w_train,
                                         w_train, None, max_steps=max_steps, rtol=rtol,
                                         atol=atol))(zs)

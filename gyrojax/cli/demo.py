@@ -60,9 +60,10 @@ def run(args) -> int:
 def _demo_tune(fits, names, out, seed, say, duration: float = 200.0, max_steps: int = 100):
     """Learned tuning on a simulated rate-table log: tune the Allan-derived filter (the fitted
     N, K) on the first half, score on the held-out second half, and both filters on a second,
-    independent log. At most `max_steps` BFGS steps keep the step's time bounded (about 20 s
-    here, 10^5 samples tuned): where a parameter runs off towards 0 or infinity the solver
-    would otherwise use all of the default 200."""
+    independent log. At most `max_steps` BFGS steps per solve keep the step's time bounded
+    (about 50 s here, 10^5 samples tuned, with the validation's refit and simulated logs):
+    where a parameter runs off towards 0 or infinity the solver would otherwise use all of
+    the default 200."""
     import jax
 
     from .. import _rate_experiment as rx

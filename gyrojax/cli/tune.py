@@ -140,8 +140,8 @@ def _tune_notes(res, held, mismatch: str) -> list:
         notes.append(f"Not identified by this log: {', '.join(weak)}. A change by a factor of 2 "
                      "moves the loss by less than its own noise (standard error of ln above "
                      "ln(2) / 2, measured over the log's blocks and over logs simulated from the "
-                     "tuned model), so their tuned values mean little; the held-out blocks "
-                     f"decided how far they moved (chosen: {res.chosen}).")
+                     "tuned model), so the tuned filter keeps them at their start values "
+                     f"(chosen: {res.chosen}).")
     gone = [k for k, v in ratios.items() if v < 1e-6 or v > 1e6]
     if gone:
         notes.append(f"Driven to the edge of the range (more than 10^6 from the start): "
@@ -158,10 +158,13 @@ def _validation_section(res, fs) -> list:
                 "None (--validation-every 0): the tuned values are the training loss's optimum."]
     lines = ["## Validation within the training part", "",
              f"The training part was cut into {b['n']} blocks of {b['seconds']:g} s; "
-             f"{b['validation']} of them (every third) were held out of the training loss. Each "
-             "candidate is scored on them; the most conservative one within one standard error "
-             "of the best was chosen (the standard error of the difference, the larger of its "
-             "spread over the held-out blocks and over logs simulated from the tuned model).",
+             f"{b['validation']} of them (one in {b['every']}) were held out of the training "
+             "loss. Each eligible candidate is scored on them; the most conservative one within "
+             "one standard error of the best was chosen (the standard error of the difference, "
+             "the larger of its spread over the held-out blocks and over logs simulated from "
+             "the tuned model). A candidate that moves a parameter the log does not identify "
+             "is not eligible: the held-out blocks share the log's realisation, which it may "
+             "have fitted.",
              "", res.validation_table()]
     if res.bootstrap is not None:
         bs = res.bootstrap
