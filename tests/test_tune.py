@@ -252,6 +252,7 @@ def test_several_logs_are_one_loss():
     assert both["tracking"] == pytest.approx((800 * a["tracking"] + 500 * b["tracking"]) / 1300,
                                              rel=1e-12)
     assert both["nll"] == pytest.approx((900 * a["nll"] + 600 * b["nll"]) / 1500, rel=1e-12)
+    assert np.isnan(fitting.filter_losses(true, [z1, z2], [None, None])["tracking"])
     _, z3, o3 = _simulated(900, seed=7)
     kw = dict(burn_in=100, max_steps=5, noise_logs=2)
     r1 = tune_filter(true, [z1, z3], [o1, o3], **kw)

@@ -187,14 +187,15 @@ def filter_losses(model: GyroArrayModel, z, omega_true=None, *, burn_in: int = 0
     (as in `kalman_filter`). For exploring loss landscapes. Several logs (a list, or arrays
     with the logs on the first axis) give the losses over all of them."""
     truths = omega_true if isinstance(omega_true, (list, tuple)) else [omega_true]
+    has_truth = omega_true is not None and any(t is not None for t in truths)
     logs = _prepare(model, z, omega_true, burn_in, at_rest=at_rest, what="tracking",
-                    needs_truth=omega_true is not None and any(t is not None for t in truths))
+                    needs_truth=has_truth)
     err, nll = _per_sample_jit(model, logs, _structured(model))
     sq = err * err
     scored = jnp.arange(logs.z.shape[1]) >= burn_in
     n_scored = sum(t - burn_in for t in logs.lengths)
     return {"tracking": (float(jnp.sum(jnp.where(scored, sq, 0.0))) / n_scored
-                         if omega_true is not None else float("nan")),
+                         if has_truth else float("nan")),
             "nll": float(jnp.sum(nll)) / sum(logs.lengths)}
 
 

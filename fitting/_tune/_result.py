@@ -28,8 +28,8 @@ class TuneResult(eqx.Module):
       simulated logs' sandwich; inf where the loss has no curvature) below ln(2) / 2, and the
       bootstrap's as well where one was run.
     - `intervals`: per free parameter, the 95% interval (value x exp(+-1.96 s.e.), the s.e.
-      measured at the training loss's optimum; given the parameters held at their start, so
-      a held value that is far off biases the others beyond them);
+      measured at the last refit; given the parameters held at their start, so a held value
+      that is far off biases the others beyond them);
       `bootstrap`: None, or the refits' s.e. of ln(value) and 2.5-97.5% interval.
     - `ratios`: the scale-free quantities K_i^2/N_1^2, N_i^2/N_1^2, q_omega/N_1^2, tuned and
       start, with a standard error of ln(ratio) where it is identified.

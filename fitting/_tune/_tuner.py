@@ -156,7 +156,8 @@ def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking
         held = np.zeros(len(phi0), bool)
         phi, fit_result = phi_hat, sol.result
         while (weak := ~held & ~(se < IDENTIFIED_SE_LN)).any():
-            worst = int(np.argmax(np.where(weak, np.nan_to_num(se, posinf=1e300), -1.0)))
+            worst = int(np.argmax(np.where(weak, np.nan_to_num(se, nan=1e300, posinf=1e300),
+                                           -1.0)))
             held[worst] = True
             say(f"{free_names[worst]} not identified (s.e. of ln {se[worst]:.3g}): held at its "
                 "start, the rest refitted")
@@ -168,6 +169,8 @@ def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking
             held_se = se[held]
             covs, se = _noise(problem, _with_theta(model, problem.theta(phi)), phi, w_train,
                               noise_logs, seed)
+            if boot is not None:  # the bootstrap's verdict stands at every refit
+                se = np.maximum(se, boot["se"])
             se[held] = held_se  # a held parameter keeps the s.e. that held it
         ident = ~held
         # the candidates, the most conservative first: the start; the refit with the
@@ -324,8 +327,9 @@ def _bootstrap(problem, tuned, phi0, prior, w_train, replicates: int, seed: int,
             ok.append(np.asarray(sols.result == optx.RESULTS.successful))
             batch = []
     phis, ok = np.concatenate(phis), np.concatenate(ok)
-    good = phis[ok] if ok.sum() >= 2 else phis
-    return {"phi": good, "se": np.std(good, axis=0, ddof=1), "converged": ok}
+    if ok.sum() < 2:  # no spread to measure: nothing is confirmed
+        return {"phi": phis, "se": np.full(phis.shape[1], np.inf), "converged": ok}
+    return {"phi": phis[ok], "se": np.std(phis[ok], axis=0, ddof=1), "converged": ok}
 
 
 @eqx.filter_jit
