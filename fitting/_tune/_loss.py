@@ -293,9 +293,12 @@ class _Problem(eqx.Module):
         """The free ln parameters at the start."""
         return self.theta()[np.flatnonzero(self.free)]
 
+    def model_at(self, phi) -> GyroArrayModel:
+        """The start model with the free parameters at `phi`."""
+        return _with_theta(self.model, self.theta(phi))
+
     def sums(self, phi):
-        return _block_sums(_with_theta(self.model, self.theta(phi)), self.logs, self.blocks,
-                           self.structured)
+        return _block_sums(self.model_at(phi), self.logs, self.blocks, self.structured)
 
     def value(self, sums, w):
         """The loss as documented over the blocks weighted `w` (0 / 1 / bootstrap counts):

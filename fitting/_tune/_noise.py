@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._loss import _Logs, _per_sample, _Problem, _with_theta
+from ._loss import _Logs, _per_sample, _Problem
 
 # A parameter is identified when its standard error of ln(value) is below ln(2) / 2: a change
 # by a factor of 2 then moves the training loss by more than the loss's own noise (for a
@@ -29,8 +29,7 @@ def _scores(problem: _Problem, phi, w_train):
       identity for l = -2 ln L_t, whose scores are martingale differences);
     - combined: their sum, weighted as the loss."""
     def per_sample(ph):
-        out = _per_sample(_with_theta(problem.model, problem.theta(ph)), problem.logs,
-                          problem.structured)
+        out = _per_sample(problem.model_at(ph), problem.logs, problem.structured)
         return out, out[0]
 
     (de, dl), err = jax.jacfwd(per_sample, has_aux=True)(phi)

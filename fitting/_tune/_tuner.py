@@ -18,7 +18,7 @@ from gyrojax._kalman import (
     check_model,
 )
 
-from ._loss import LOSSES, _cut_blocks, _prepare, _Problem, _structured, _sums_jit, _with_theta
+from ._loss import LOSSES, _cut_blocks, _prepare, _Problem, _structured, _sums_jit
 from ._noise import IDENTIFIED_SE_LN, _long_run_cov, _noise, _sim_values, _simulated, _with_logs
 from ._result import TuneResult, _bootstrap_summary, _names, _ratios
 
@@ -139,16 +139,22 @@ def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking
         sol = _solve(problem, phi0, weak_prior, w_train, w_val, jnp.int64(call), **options)
         steps += int(sol.stats["num_steps"])
         phi_hat = sol.value
-        tuned_hat = _with_theta(model, problem.theta(phi_hat))
+        tuned_hat = problem.model_at(phi_hat)
         say(f"optimum of the training loss after {steps} BFGS steps; its noise over the "
             f"blocks and on {noise_logs} simulated logs")
-        covs, se = _noise(problem, tuned_hat, phi_hat, w_train, noise_logs, seed)
         boot = None
         if bootstrap:
             say(f"parametric bootstrap: {bootstrap} refits")
             boot = _bootstrap(problem, tuned_hat, phi0, weak_prior, w_train, bootstrap, seed,
                               options)
-            se = np.maximum(se, boot["se"])
+
+        def noise_at(phi):
+            """The covariances and standard errors at `phi`; the bootstrap's verdict, where
+            one ran, stands at every point."""
+            covs, se = _noise(problem, problem.model_at(phi), phi, w_train, noise_logs, seed)
+            return covs, se if boot is None else np.maximum(se, boot["se"])
+
+        covs, se = noise_at(phi_hat)
         # The parameters not identified are held at their start one at a time, the least
         # identified first, and the noise measured again at each refit: an optimum that moved
         # one far (K run off) simulates a noisier world than the log's, which would leave
@@ -167,10 +173,7 @@ def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking
             steps += int(s.stats["num_steps"])
             phi, fit_result = s.value, s.result
             held_se = se[held]
-            covs, se = _noise(problem, _with_theta(model, problem.theta(phi)), phi, w_train,
-                              noise_logs, seed)
-            if boot is not None:  # the bootstrap's verdict stands at every refit
-                se = np.maximum(se, boot["se"])
+            covs, se = noise_at(phi)
             se[held] = held_se  # a held parameter keeps the s.e. that held it
         ident = ~held
         # the candidates, the most conservative first: the start; the refit with the
@@ -184,8 +187,8 @@ def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking
                            not held.any(), sol.result))
         if validation_every:
             say(f"{len(candidates)} candidates scored on the held-out blocks")
-        table, chosen = _choose(problem, candidates, w_train, w_val, blocks, tuned_hat,
-                                noise_logs, seed, validated=bool(validation_every))
+        table, chosen = _choose(problem, candidates, w_train, w_val, tuned_hat, noise_logs,
+                                seed, validated=bool(validation_every))
         say(f"chosen: {table[chosen]['name']}")
     finally:
         jax.effects_barrier()  # every evaluation's callback has run (also after an error)
@@ -195,7 +198,7 @@ def tune_filter(model: GyroArrayModel, z, omega_true=None, loss: str = "tracking
     result = candidates[chosen][4]
     status = "success" if result == optx.RESULTS.successful else str(result)
     theta = problem.theta(candidates[chosen][2])
-    tuned = _with_theta(model, theta)
+    tuned = problem.model_at(candidates[chosen][2])
     stderr = {k: np.nan for k in names}
     identifiable = {k: False for k in names}
     intervals = {}
@@ -270,13 +273,14 @@ def _minimise(problem: _Problem, phi_init, prior, w, w_val, call, *, max_steps, 
 _solve = eqx.filter_jit(_minimise)
 
 
-def _choose(problem, candidates, w_train, w_val, blocks, tuned, noise_logs: int, seed: int,
+def _choose(problem, candidates, w_train, w_val, tuned, noise_logs: int, seed: int,
             validated: bool):
-    """Score each candidate (name, prior weight, phi, eligible) on the held-out blocks; among
-    the eligible ones choose the first (the most conservative) whose validation loss exceeds
-    the best eligible one's by at most one standard error of the difference: the larger of
-    its spreads over the held-out blocks (long-run) and over logs simulated from the tuned
-    model. Without validation, the last eligible one."""
+    """Score each candidate (name, prior weight, phi, eligible, solver result) on the
+    held-out blocks; among the eligible ones choose the first (the most conservative) whose
+    validation loss exceeds the best eligible one's by at most one standard error of the
+    difference: the larger of its spreads over the held-out blocks (long-run) and over logs
+    simulated from the tuned model. Without validation, the last eligible one."""
+    blocks = problem.blocks
     rows, parts = [], []
     for name, lam, phi, eligible, _ in candidates:
         sums = _sums_jit(problem, phi)
