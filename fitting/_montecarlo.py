@@ -26,12 +26,23 @@ Padding is exact: masked gyros contribute nothing, and with correlated noise the
 R and Q_b are block-diagonal (the size's own N x N block, identity for the padding), so whitening
 by R's Cholesky factor never mixes a padded column into a present one.
 
-Runs are processed in chunks of `chunk` (memory stays bounded) and each chunk's runs axis is
-sharded over `devices` with `jax.sharding`; each run's key is the `i`-th of one split, so the
-result does not depend on the chunking or on the number of devices. The inputs are built as
-global arrays from values every process can compute alone and the outputs are gathered with
-`process_allgather`, so the same call is meant to run under `jax.distributed` on several hosts
-(tested on one host with forced devices only).
+Runs are processed in blocks of `chunk` runs per device: each compiled call takes one block
+per device of the mesh (`devices`, `jax.sharding`), and each block's static outputs are fitted
+where they were computed, as one batch. Each run's key is the `i`-th of one split of the seed
+and a block is always the same runs, so for the same `chunk` the result is the same bit for bit
+on one device, on several, or on several processes: XLA's CPU code rounds differently for
+another batch shape, and the batched fit stops elsewhere within its tolerance for another
+batch, which is why the block, not the call, is the unit. The default `chunk` (8 runs, fewer
+where that would pass about 1 GiB of working memory per device) depends on the logs' size
+alone, never on the device count.
+
+Under `jax.distributed` (several processes, each with its own devices: `initialize_processes`,
+`gyrojax montecarlo --processes N`) the mesh is global: each process simulates, filters and
+fits the blocks of its own devices, the inputs are global arrays built from values every
+process computes alone (the keys and the models come from the seed), and the per-run results
+are gathered with `process_allgather`. A training log's tuning runs in every process alike.
+Devices past runs / chunk blocks get padding runs to filter: lower `chunk` to spread few runs
+over many devices.
 """
 
 import math
@@ -62,6 +73,9 @@ from ._allan_fit import AllanFit, fit_allan
 from ._tune import tune_filter
 
 REST_SECONDS = 2.0  # the rate-table logs' default start at rest [s]
+# the default block of runs per device: enough to fill a CPU's vector units, few enough that
+# 32 runs spread over 4 processes; never derived from the device count (see the docstring)
+_DEFAULT_BLOCK = 8
 _MIN_STATIC_SAMPLES = 1000  # the static log's Allan fit needs a few decades of tau
 
 
@@ -78,7 +92,8 @@ class MonteCarloResult(eqx.Module):
       the tuned filter (`rmse_tuned` NaN without tuning); `rmse_raw` (runs,) [u]: one raw gyro.
     - `tuned_q_omega` (sizes,) [u^2/s^3], `tuned_k_ratio` (sizes,): the tuned q_omega and mean
       K_i / K (NaN without tuning); `q_omega` [u^2/s^3]: the Allan-derived filter's.
-    - `seconds`: wall time; `n_devices`: devices the runs were sharded over.
+    - `seconds`: wall time; `n_devices`: devices the runs were sharded over (neither is in
+      `to_json`: the same seed and `chunk` give the same JSON on any machine).
     - `markov_states`: whether the filters carried the gyros' Gauss-Markov term as states.
     """
 
@@ -145,8 +160,7 @@ class MonteCarloResult(eqx.Module):
         return {"runs": self.runs, "rho": self.rho, "fs_hz": self.fs, "unit": u,
                 "q_omega": {"value": self.q_omega, "unit": f"({u})^2/s^3"},
                 "rmse_raw_gyro_mean": {"value": float(np.mean(self.rmse_raw)), "unit": u},
-                "gauss_markov_states": self.markov_states, "seconds": self.seconds,
-                "devices": self.n_devices, "sizes": rows}
+                "gauss_markov_states": self.markov_states, "sizes": rows}
 
     def table_markdown(self) -> str:
         u = self.unit
@@ -562,8 +576,11 @@ def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
       RMSEs are scored after the rest).
     - `tune_seconds`: with > 0, each size's filter is also tuned (`tune_filter`, tracking loss)
       on one training rate-table log of this length, drawn apart from the runs.
-    - `chunk`: runs per compiled call (default: about 1 GiB of working memory, a multiple of
-      the device count); `devices`: the devices to shard the runs over (default all).
+    - `chunk`: runs per device per compiled call, the block (default 8, fewer where 8 would
+      take more than about 1 GiB of working memory per device; at most `runs`); the same
+      `chunk` gives the same result bit for bit on any number of devices or processes.
+      `devices`: the devices to shard the runs over
+      (default all, every process's under `jax.distributed`).
     - `seed`: the base seed; `progress`: optional callable(str) for progress messages.
     - `markov_states`: where `params` has a Gauss-Markov term (G > 0), the filters carry it
       as a state of every gyro (default); False leaves it out of the filters (the logs keep
@@ -671,11 +688,13 @@ def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
         # simulation (flicker grid 2x, complex) and the outputs dominate: ~64 bytes per
         # sample per gyro and run
         per_run = 64 * n_max * (n_static + truth.shape[0]) + 8 * len(sizes) * n_static
-        chunk = max(1, int(2 ** 30 // per_run))
-    chunk = max(n_dev, int(math.ceil(min(chunk, runs) / n_dev)) * n_dev)
+        chunk = max(1, min(_DEFAULT_BLOCK, int(2 ** 30 // per_run)))
+    chunk = min(whole(chunk, "chunk", 1, "a positive number of runs per device"), runs)
+    per_call = chunk * n_dev
     mesh = Mesh(np.asarray(devices), ("runs",))
     shard = NamedSharding(mesh, PartitionSpec("runs"))
     replicated = NamedSharding(mesh, PartitionSpec())
+    chunk_fn = jax.jit(chunk_fn, out_shardings=shard)  # one block per device, in and out
     consts = jax.tree.map(lambda a: _global(a, replicated),
                           (_stack(models), _stack(tuned_models)))
     keys = jax.random.split(jax.random.PRNGKey(seed), runs)
@@ -684,33 +703,48 @@ def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
     # (the filter low-passes the white floor below it) and after the warm-up transient
     skip = min(n_static // 4, int(round(fs * 20 * max(_tracking_time(m) for m in models))))
     tau_min = 50.0 * max(_tracking_time(m) for m in models)
+    # the fits of this process's blocks (NaN elsewhere); gathered from their owners at the end
     arw = np.full((runs, len(sizes)), np.nan)
     rrw = np.full((runs, len(sizes)), np.nan)
+    fitted_here = np.zeros(runs, bool)
     rmse_a = np.zeros((runs, len(sizes)))
     rmse_t = np.zeros((runs, len(sizes)))
     rmse_raw = np.zeros(runs)
-    for lo in range(0, runs, chunk):
-        hi = min(lo + chunk, runs)
+    n_proc = jax.process_count()
+    for lo in range(0, runs, per_call):
+        hi = min(lo + per_call, runs)
         k = keys[lo:hi]
-        if k.shape[0] < chunk:  # the last chunk padded to the compiled size, extras dropped
-            k = jnp.concatenate([k, jnp.repeat(k[-1:], chunk - k.shape[0], axis=0)])
+        if k.shape[0] < per_call:  # the last call padded to the compiled size, extras dropped
+            k = jnp.concatenate([k, jnp.repeat(k[-1:], per_call - k.shape[0], axis=0)])
         say(f"runs {lo + 1}-{hi} of {runs}: simulating and filtering ({n_dev} "
-            f"device{'s' if n_dev > 1 else ''})")
-        outs = process_allgather(chunk_fn(_global(k, shard), *consts), tiled=True)
-        out_static, ra, rt, rr = (np.asarray(a) for a in outs)
-        m = hi - lo
-        rmse_a[lo:hi], rmse_t[lo:hi], rmse_raw[lo:hi] = ra[:m], rt[:m], rr[:m]
-        series = out_static[:m, :, skip:]  # (m, sizes, T)
-        av = allan_variance(series.reshape(m * len(sizes), -1).T, fs)
+            f"device{'s' if n_dev > 1 else ''}" + (f", {n_proc} processes)" if n_proc > 1
+                                                    else ")"))
+        out_static, *scores = chunk_fn(_global(k, shard), *consts)
+        ra, rt, rr = (np.asarray(process_allgather(a, tiled=True))[:hi - lo] for a in scores)
+        rmse_a[lo:hi], rmse_t[lo:hi], rmse_raw[lo:hi] = ra, rt, rr
         say(f"runs {lo + 1}-{hi} of {runs}: fitting the outputs' Allan variances")
-        fits = fit_allan(av, terms=("N", "K"), tau_min=tau_min, throw=False)
-        for i, fit in enumerate(fits):
-            r, s = divmod(i, len(sizes))
-            if not (isinstance(fit, AllanFit) and fit.status.startswith("success")):
-                continue
-            arw[lo + r, s] = float(fit.params.N)
-            if "K" in fit.terms:
-                rrw[lo + r, s] = float(fit.params.K)
+        for part in sorted(out_static.addressable_shards,
+                           key=lambda p: p.index[0].indices(per_call)[0]):
+            b_lo = lo + part.index[0].indices(per_call)[0]  # its block: runs b_lo .. b_hi - 1
+            b_hi = min(b_lo + chunk, hi)
+            if b_lo >= hi:
+                continue  # a block of padding only
+            m = b_hi - b_lo
+            series = np.asarray(part.data)[:m, :, skip:]  # (m, sizes, T)
+            av = allan_variance(series.reshape(m * len(sizes), -1).T, fs)
+            fits = fit_allan(av, terms=("N", "K"), tau_min=tau_min, throw=False)
+            for i, fit in enumerate(fits):
+                r, s = divmod(i, len(sizes))
+                if not (isinstance(fit, AllanFit) and fit.status.startswith("success")):
+                    continue
+                arw[b_lo + r, s] = float(fit.params.N)
+                if "K" in fit.terms:
+                    rrw[b_lo + r, s] = float(fit.params.K)
+            fitted_here[b_lo:b_hi] = True
+    if n_proc > 1:  # each run's fit from the process that owns its block
+        owner = np.argmax(np.asarray(process_allgather(fitted_here)), axis=0)
+        arw, rrw = (np.asarray(process_allgather(a))[owner, np.arange(runs)]
+                    for a in (arw, rrw))
     if tune_seconds <= 0:
         rmse_t[:] = np.nan
     preds = [fused_noise(GyroArrayModel.from_noise(

@@ -308,24 +308,30 @@ def test_monte_carlo_improvement_follows_fused_noise():
 
 @pytest.mark.slow
 def test_sharded_over_four_devices_equals_one_device_and_any_chunking():
-    """The runs axis sharded over 4 (forced host) devices gives the single-device result, and
-    so does another chunking (3 runs per call, the last chunk padded): each run's draws come
-    from its own key. The filtered results agree to rounding (1e-12). The fitted ARWs agree
-    to 1e-5 relative: the vmapped fit of a batch of another size takes other solver paths
-    through its two stages and stops elsewhere within its tolerance (measured 3.5e-6), a
-    thousandth of the estimate's own standard error."""
+    """The runs axis sharded over 4 (forced host) devices, one block of `chunk` runs each per
+    call, gives the single-device result with the same `chunk` bit for bit: the same blocks,
+    compiled and fitted alike. Another chunking (3 runs per block, the last block padded)
+    agrees to rounding in the filtered results (1e-12: XLA's CPU code rounds another batch
+    shape differently) and to 1e-5 relative in the fitted ARWs: the vmapped fit of a batch
+    of another size takes other solver paths through its two stages and stops elsewhere
+    within its tolerance (measured 3.5e-6), a thousandth of the estimate's own standard
+    error."""
     script = textwrap.dedent("""
         import json, sys
         import jax, numpy as np
         import gyrojax as gj, fitting
         assert len(jax.devices()) == 4, jax.devices()
         p = gj.NoiseParams(N=0.01, K=1e-3)
-        kw = dict(sizes=(2,), runs=4, static_seconds=40.0, rate_seconds=4.0)
-        one = fitting.monte_carlo(p, 100.0, devices=jax.devices()[:1], chunk=3, **kw)
-        four = fitting.monte_carlo(p, 100.0, chunk=4, **kw)
+        kw = dict(sizes=(2,), runs=6, static_seconds=40.0, rate_seconds=4.0)
+        one = fitting.monte_carlo(p, 100.0, devices=jax.devices()[:1], chunk=1, **kw)
+        four = fitting.monte_carlo(p, 100.0, chunk=1, **kw)
+        other = fitting.monte_carlo(p, 100.0, devices=jax.devices()[:1], chunk=3, **kw)
         assert four.n_devices == 4 and one.n_devices == 1
+        assert json.dumps(one.to_json()) == json.dumps(four.to_json())
+        for name in ("rmse_allan", "rmse_raw", "arw", "rrw"):
+            np.testing.assert_array_equal(getattr(one, name), getattr(four, name), name)
         for name, rtol in (("rmse_allan", 1e-12), ("rmse_raw", 1e-12), ("arw", 1e-5)):
-            a, b = getattr(one, name), getattr(four, name)
+            a, b = getattr(one, name), getattr(other, name)
             assert np.allclose(a, b, rtol=rtol, atol=0, equal_nan=True), (
                 name, np.nanmax(np.abs(a / b - 1)))
         print("ok")

@@ -88,6 +88,8 @@ def _format_time_column(args) -> None:
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
+    # `gyrojax montecarlo --processes N` runs the same command line again in each process
+    args.argv = [str(a) for a in (sys.argv[1:] if argv is None else argv)]
     _use_compilation_cache()
     if getattr(args, "topic", None) is not None:
         topics = [t.strip() for t in args.topic.split(",")]

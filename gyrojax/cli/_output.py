@@ -8,13 +8,28 @@ from pathlib import Path
 import numpy as np
 
 
-def _save_figure(fig, path):
-    from .._io import atomic_write
-
+def _plot_format(fig, path) -> str:
     fmt = Path(path).suffix.lower().lstrip(".") or "png"
     if fmt not in fig.canvas.get_supported_filetypes():
         raise ValueError(f"{path}: cannot write a plot as {fmt!r}; use .png, .pdf or .svg")
+    return fmt
+
+
+def _save_figure(fig, path):
+    from .._io import atomic_write
+
+    fmt = _plot_format(fig, path)
     atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=130, format=fmt))
+
+
+def _figure_bytes(fig, path) -> bytes:
+    """The plot `_save_figure` would write at `path`, as bytes (drawn where the work ran, a
+    Dask worker perhaps, and written with the command's other files)."""
+    import io
+
+    buffer = io.BytesIO()
+    fig.savefig(buffer, dpi=130, format=_plot_format(fig, path))
+    return buffer.getvalue()
 
 
 def _params_json(params, unit, names):

@@ -2,13 +2,14 @@
 (gyros and accelerometers, each in its own unit), as JSON, plots and the noise configurations
 of Kalibr, OpenVINS, VINS-Fusion and ORB-SLAM3 (`fitting._configs`)."""
 
+import copy
 import sys
 from pathlib import Path
 
 from ._columns import _batch_units, channel_units
 from ._logs import _constant_channels, _log_allan
 from ._options import _UNITS_HELP, _number, _timing_options
-from ._output import _file_parts, _output_stems, _save_figure, plots_to_a_folder
+from ._output import _figure_bytes, _file_parts, _output_stems, plots_to_a_folder
 from ._progress import _Bar, _note
 
 _MIN_FIT_SAMPLES = 100
@@ -16,6 +17,7 @@ _MIN_FIT_SAMPLES = 100
 
 @plots_to_a_folder
 def run(args) -> int:
+    from fitting._batch import map_files
     from fitting._configs import FORMATS, estimator_config
 
     from .._io import atomic_write, stream_name, write_json
@@ -44,20 +46,44 @@ def run(args) -> int:
         _note(args, "files share a name; their plots and Kalibr files are named "
               + ", ".join(f"{f} -> {st}" for f, st in zip(args.files, stems)
                           if Path(f).stem != st))
-    # per file and stream: reading (and its timestamps), the Allan deviation, the fit
+    # per file: its streams read (and their timestamps), the Allan deviations, the fits, the
+    # plots drawn; one task each (`fitting._batch`), here or on Dask workers
     topics = getattr(args, "topics", None) or [getattr(args, "topic", None)]
-    bar = _Bar((3 + (args.time is not None)) * len(args.files) * len(topics), args.quiet)
-    channels, kalibr_files, config_files, failures = [], {}, {}, 0
-    for path, stem in zip(args.files, stems):
-        axes, rates_of = {}, {}  # over the file's streams: channel -> Kalibr values, rate
-        for topic in topics:
-            args.topic = topic
-            entries, stream_axes, rate = _fit_stream(path, stem, args, terms, bar,
-                                                     plot_units, several=len(topics) > 1)
-            channels += entries
-            failures += sum(e["status"].startswith("failed") for e in entries)
-            axes.update(stream_axes)
-            rates_of.update(dict.fromkeys(stream_axes, rate))
+    client = _client(args)
+    try:
+        if client is None:
+            bar = _Bar((3 + (args.time is not None)) * len(args.files) * len(topics), args.quiet)
+            task = _FileTask(args, terms, plot_units, bar.step)
+        else:  # one step per file, as it comes back
+            bar = _Bar(len(args.files), args.quiet)
+            task = _FileTask(args, terms, plot_units, None)
+
+        def done(i, outcome):
+            if client is not None:
+                if outcome.value is not None and outcome.value["messages"]:
+                    print(outcome.value["messages"], end="", file=sys.stderr)
+                bar.step(f"{Path(args.files[i]).name}: "
+                         + ("done" if outcome.error is None else "failed"))
+            if outcome.error is not None and len(args.files) > 1:  # one file: its error below
+                where = "" if str(args.files[i]) in outcome.error else f"{args.files[i]}: "
+                print(f"gyrojax: error: {where}{outcome.error}", file=sys.stderr)
+
+        outcomes = map_files(task, list(zip(args.files, stems)), client=client, on_done=done)
+    finally:
+        if client is not None:
+            _close(client, args)
+    failed = [(f, o) for f, o in zip(args.files, outcomes) if o.error is not None]
+    if len(failed) == len(args.files):
+        raise ValueError(failed[0][1].error if len(failed) == 1 else
+                         f"none of the {len(failed)} files could be fitted (above)")
+    channels, kalibr_files, config_files = [], {}, {}
+    for path, stem, outcome in zip(args.files, stems, outcomes):
+        if outcome.error is not None:
+            continue
+        entries, axes, rates_of = (outcome.value[k] for k in ("entries", "axes", "rates"))
+        channels += entries
+        for target, image in outcome.value["figures"]:
+            atomic_write(target, lambda tmp, b=image: Path(tmp).write_bytes(b))
         if args.kalibr and axes:
             named = [n for n in (stream_name(path, t) for t in topics) if n]
             rate = _update_rate(axes, rates_of)
@@ -70,16 +96,104 @@ def run(args) -> int:
                 config_files.setdefault(str(path), []).append(str(target))
                 if fmt == "kalibr":
                     kalibr_files[str(path)] = str(target)
+    failures = sum(e["status"].startswith("failed") for e in channels) + len(failed)
     rates = {c["fs"] for c in channels}  # one per file with --time: then per channel only
     write_json(args.json, {"unit": args.units, "fs": rates.pop() if len(rates) == 1 else None,
                            "channels": channels,
-                           "kalibr_files": kalibr_files, "config_files": config_files})
+                           "kalibr_files": kalibr_files, "config_files": config_files,
+                           "failed_files": [{"file": str(f), "error": o.error,
+                                             "finished": o.finished} for f, o in failed]})
     if not args.quiet:
         for c in channels:
             kept = "+".join(c["terms"]) or "-"
             print(f"{c['file']} {c['name']}: {kept} ({c['status']})", file=sys.stderr)
         print(f"wrote {args.json}", file=sys.stderr)
+    if failed:
+        unfinished = [str(f) for f, o in failed if not o.finished]
+        print(f"gyrojax: {len(failed)} of {len(args.files)} files failed (their results and "
+              "files are left out; the JSON's failed_files lists them)"
+              + (f"; not finished: {', '.join(unfinished)}" if unfinished else ""),
+              file=sys.stderr)
     return 1 if failures else 0
+
+
+class _FileTask:
+    """One file's work (`_fit_file`), picklable for a Dask worker: with `say` None it runs
+    there, quiet, and its notes come back as text to print here."""
+
+    def __init__(self, args, terms, plot_units, say):
+        self.args, self.terms, self.plot_units, self.say = args, terms, plot_units, say
+
+    def __getstate__(self):
+        return {**self.__dict__, "say": None}
+
+    def __call__(self, item):
+        path, stem = item
+        if self.say is not None:
+            return _fit_file(path, stem, self.args, self.terms, self.plot_units, self.say)
+        import contextlib
+        import io
+
+        from . import _use_compilation_cache
+
+        _use_compilation_cache()  # on the worker: its compiles kept for the next run
+        args = copy.copy(self.args)
+        args.quiet = True
+        notes = io.StringIO()
+        with contextlib.redirect_stderr(notes):
+            out = _fit_file(path, stem, args, self.terms, self.plot_units, lambda _m: None)
+        return {**out, "messages": notes.getvalue()}
+
+
+def _fit_file(path, stem, args, terms, plot_units, say) -> dict:
+    """Every stream of one file fitted: its JSON entries, {channel: Kalibr values}, {channel:
+    rate}, and its plots as (path, image bytes), written by the caller with the others."""
+    topics = getattr(args, "topics", None) or [getattr(args, "topic", None)]
+    args = copy.copy(args)  # the stream is picked on a copy: the task may run anywhere
+    entries, axes, rates_of, figures = [], {}, {}, []
+    for topic in topics:
+        args.topic = topic
+        got, stream_axes, rate, images = _fit_stream(path, stem, args, terms, say, plot_units,
+                                                     several=len(topics) > 1)
+        entries += got
+        figures += images
+        axes.update(stream_axes)
+        rates_of.update(dict.fromkeys(stream_axes, rate))
+    return {"entries": entries, "axes": axes, "rates": rates_of, "figures": figures,
+            "messages": ""}
+
+
+def _client(args):
+    """The Dask client of --workers (a local cluster) or --scheduler, or None. Dask's own
+    logs are silenced: what went wrong with a file or the cluster is said once, here."""
+    if args.workers is None and args.scheduler is None:
+        return None
+    import logging
+
+    from fitting._batch import connect, local_client
+
+    logging.getLogger("distributed").setLevel(logging.CRITICAL)
+
+    if args.workers is not None and args.scheduler is not None:
+        raise ValueError("--workers starts a local cluster and --scheduler uses a running one; "
+                         "give one of them")
+    if args.scheduler is not None:
+        return connect(args.scheduler)
+    if not args.workers >= 1:
+        raise ValueError(f"--workers must be 1 or more processes, got {args.workers}")
+    return local_client(args.workers)
+
+
+def _close(client, args) -> None:
+    """The client closed, and the local cluster of --workers; a scheduler already gone
+    (its files are reported as not finished) is not an error here."""
+    cluster = client.cluster if args.workers is not None else None
+    try:
+        client.close(timeout=10)
+        if cluster is not None:
+            cluster.close(timeout=10)
+    except Exception:  # noqa: BLE001  (the outcome is reported already)
+        pass
 
 
 def _update_rate(axes: dict, rates_of: dict) -> float:
@@ -91,10 +205,11 @@ def _update_rate(axes: dict, rates_of: dict) -> float:
     return (gyro or list(rates_of.values()))[0]
 
 
-def _fit_stream(path, stem, args, terms, bar, plot_units, several: bool):
+def _fit_stream(path, stem, args, terms, say, plot_units, several: bool):
     """One stream of a log (the file, or one --topic of a bag): its Allan deviations and fits,
-    plots; returns the JSON entries, {channel: Kalibr values} and the rate [Hz]. With
-    `several` streams per file the channels are told apart by their topic."""
+    plots; returns the JSON entries, {channel: Kalibr values}, the rate [Hz] and the plots as
+    (path, image bytes). With `several` streams per file the channels are told apart by their
+    topic."""
     from fitting import fit_allan
     from fitting._report import fit_note, kalibr_values
 
@@ -104,7 +219,7 @@ def _fit_stream(path, stem, args, terms, bar, plot_units, several: bool):
 
     topic = args.topic if several else None
     allan, names, clock = _log_allan(path, args.rate, args.columns, "log", 0.683,
-                                     args.chunk_size, bar.step, args.quiet, args)
+                                     args.chunk_size, say, args.quiet, args)
     rate = allan.fs
     units_of = channel_units(args, names)
     where = f"{path}" + (f" topic {topic}" if topic else "")
@@ -114,15 +229,15 @@ def _fit_stream(path, stem, args, terms, bar, plot_units, several: bool):
     for i in _constant_channels(allan):
         raise ValueError(f"{where}: column {names[i]!r} is constant: it has no noise to fit; "
                          "leave it out with --columns")
-    bar.step(f"{Path(path).name}: Allan deviation, {len(allan.tau)} taus")
+    say(f"{Path(path).name}: Allan deviation, {len(allan.tau)} taus")
     try:
         fits = fit_allan(allan, terms=terms, select=not args.no_select, throw=False)
     except ValueError as e:  # e.g. a constant channel: an AVAR of zeros
         raise ValueError(f"{where}: {e}") from None
     fits = fits if isinstance(fits, list) else [fits]
-    bar.step(f"{Path(path).name}: fitted {len(fits)} channel(s)")
+    say(f"{Path(path).name}: fitted {len(fits)} channel(s)")
     key = (lambda n: f"{topic} {n}") if topic else (lambda n: n)  # noqa: E731
-    entries, axes, notes, models = [], {}, [], []
+    entries, axes, notes, models, figures = [], {}, [], [], []
     for name, fit, unit in zip(names, fits, units_of):
         entry = {"name": name, "file": str(path), "fs": rate, "unit": unit,
                  "kind": unit_kind(unit), "n_samples": allan.n_samples}
@@ -155,8 +270,9 @@ def _fit_stream(path, stem, args, terms, bar, plot_units, several: bool):
             fig = plot_allan(allan.channel(i), models[i], unit=units_of[i],
                              display_unit=shown, names=[f"{stem}: {label}"],
                              model_fs=rate, notes=[notes[i]], model_label="fitted model")
-            _save_figure(fig, Path(args.plot) / f"{stem}_{part}.png")
-    return entries, axes, rate
+            target = Path(args.plot) / f"{stem}_{part}.png"
+            figures.append((target, _figure_bytes(fig, target)))
+    return entries, axes, rate, figures
 
 
 def add_parser(sub) -> None:
@@ -187,6 +303,10 @@ def add_parser(sub) -> None:
                      help="fit exactly --terms instead of selecting the supported ones")
     fit.add_argument("--chunk-size", type=int, help="read .npy logs out of core in chunks of "
                      "this many samples (automatic above 1 GiB as float64)")
+    fit.add_argument("--workers", type=int, help="fit the files on a local Dask cluster of this "
+                     "many processes (pip install 'gyrojax[cluster]'); the same results")
+    fit.add_argument("--scheduler", help="fit the files on the running dask.distributed "
+                     "cluster at this address (tcp://HOST:8786; its workers need gyrojax)")
     fit.add_argument("--quiet", action="store_true",
                     help="no progress on stderr (notes and errors stay)")
     fit.set_defaults(func=run, accelerometers=True, several_topics=True)

@@ -11,6 +11,9 @@ from ._progress import _Progress
 
 
 def run(args) -> int:
+    if args.processes is not None and args.process_id is None:
+        return _launch(args)
+    lead = _join(args)  # before any JAX computation
     import fitting  # the command line may use both sides
     from fitting._montecarlo import REST_SECONDS, check_correlation
 
@@ -18,7 +21,7 @@ def run(args) -> int:
     from .._io import atomic_write, write_json
     from .._noise import NoiseParams
 
-    say = _Progress(args.quiet)
+    say = _Progress(args.quiet or not lead)
     sizes = _number_list(args.sizes, "--sizes", int)
     if min(sizes) < 1:
         raise ValueError(f"--sizes: array sizes are numbers of gyros, 1 or more; got "
@@ -58,7 +61,11 @@ def run(args) -> int:
             params, args.rate, args.q_omega, sizes=sizes, runs=args.runs, rho=rho,
             static_seconds=args.static, rate_seconds=args.rate_table, tune_seconds=args.tune,
             seed=args.seed, unit=args.units, markov_states=not args.no_markov_states,
-            progress=lambda m, r=rho: say(f"rho {r:g}: {m}")))
+            chunk=args.chunk, progress=lambda m, r=rho: say(f"rho {r:g}: {m}")))
+        say(f"rho {rho:g}: {results[-1].seconds:.1f} s over {results[-1].n_devices} "
+            f"device(s)")
+    if not lead:
+        return 0  # process 0 writes the outputs
     out = Path(args.out)
     doc = {"gyro": {"source": source, "N": {"value": float(params.N),
                                             "unit": f"{args.units}/sqrt(Hz)"},
@@ -83,6 +90,60 @@ def run(args) -> int:
         print(md, file=sys.stderr)
     say(f"wrote {out / 'montecarlo.json'}, {out / 'montecarlo.md'} and {out / 'montecarlo.png'}")
     return 0
+
+
+def _check_processes(args) -> None:
+    together = [o for o, v in (("--coordinator", args.coordinator),
+                               ("--num-processes", args.num_processes),
+                               ("--process-id", args.process_id)) if v is not None]
+    if together and len(together) < 3:
+        raise ValueError("--coordinator, --num-processes and --process-id go together (one "
+                         f"process of a program run on several); got only {', '.join(together)}")
+    if args.processes is not None and not args.processes >= 1:
+        raise ValueError(f"--processes must be 1 or more local processes, got {args.processes}")
+    if args.processes is not None and together and args.num_processes != args.processes:
+        raise ValueError("--processes launches its own processes; leave out --num-processes")
+    if args.chunk is not None and args.chunk < 1:
+        raise ValueError(f"--chunk must be 1 or more runs per device, got {args.chunk}")
+
+
+def _join(args) -> bool:
+    """Join the program's other processes where this is one of several; True for the one
+    that writes the outputs (process 0, or the only one)."""
+    _check_processes(args)
+    if args.coordinator is None:
+        return True
+    from fitting._processes import initialize_processes
+
+    try:
+        initialize_processes(args.coordinator, args.num_processes, args.process_id)
+    except RuntimeError as e:
+        raise ValueError(str(e)) from None
+    return args.process_id == 0
+
+
+def _launch(args) -> int:
+    """--processes N: this command as N local processes of one program (`launch_local`);
+    process 0 shows progress and writes the outputs."""
+    from fitting._processes import launch_local
+
+    _check_processes(args)
+    outcome = launch_local(["-m", "gyrojax", *args.argv], args.processes)
+    failed = [(i, rc, tail) for i, (rc, tail, stopped) in enumerate(outcome)
+              if rc != 0 and not stopped]
+    if not failed:
+        return 0
+    for i, rc, tail in failed:
+        if i == 0:
+            continue  # its own error is on stderr already
+        how = f"was killed by signal {-rc}" if rc < 0 else f"exited with status {rc}"
+        last = " | ".join(line for line in tail.strip().splitlines()[-3:])
+        print(f"gyrojax: error: process {i} of {args.processes} {how}" + (f": {last}" if last
+              else ""), file=sys.stderr)
+    if outcome[0][0] != 0:  # process 0 writes the outputs, all or none
+        print(f"gyrojax: the {args.processes} processes stopped; no output was written",
+              file=sys.stderr)
+    return max(rc if rc > 0 else 1 for _, rc, _ in failed)
 
 
 def add_parser(sub) -> None:
@@ -111,6 +172,17 @@ def add_parser(sub) -> None:
                     help="a Gauss-Markov term of --params is simulated but left out of the "
                     "filters (default: a state of every gyro)")
     mc.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    mc.add_argument("--chunk", type=int, help="runs per device per compiled call (default 8, "
+                    "fewer for long logs); the same --chunk gives the same result on any "
+                    "number of devices or processes")
+    mc.add_argument("--processes", type=int, help="run as this many local JAX processes "
+                    "(jax.distributed, CPU collectives), each with its share of the runs")
+    mc.add_argument("--coordinator", help="HOST:PORT of process 0, for one process of a run on "
+                    "several machines (with --num-processes and --process-id)")
+    mc.add_argument("--num-processes", type=int, help="processes of the run (with "
+                    "--coordinator)")
+    mc.add_argument("--process-id", type=int, help="this process's number, 0 to "
+                    "--num-processes - 1 (0 writes the outputs)")
     mc.add_argument("--out", required=True, help="output folder")
     mc.add_argument("--quiet", action="store_true", help="no progress on stderr (notes stay)")
     mc.set_defaults(func=run)
