@@ -43,8 +43,12 @@ class Outcome(NamedTuple):
 
 
 def _message(e: BaseException) -> str:
+    """What went wrong, for the user: the message of an error about the input (which names
+    the file, row and column), the type too for anything else."""
+    from ._allan_fit import FitError
+
     text = str(e).strip()
-    if isinstance(e, (ValueError, OSError)) and text:
+    if isinstance(e, (ValueError, TypeError, OSError, FitError)) and text:
         return text
     return f"{type(e).__name__}: {text}" if text else type(e).__name__
 
@@ -71,13 +75,21 @@ def local_client(workers: int, memory_limit: str | float = "auto"):
     # Dask starts its workers with MALLOC_TRIM_THRESHOLD_=65536, which turns off glibc's
     # dynamic mmap threshold: every large array is a fresh mmap, zeroed page by page. A
     # 10^7-sample fit took 1.4x as long (bench_scale_out.py); unset here, glibc's default.
-    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+    # and one file at a time on a worker (saturation 1: none queued behind it), so a worker
+    # that dies takes only its own file's task with it, not the next one's too
+    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+                          "distributed.scheduler.worker-saturation": 1.0}):
         # the workers' own logs are silenced: a file's failure comes back as its error
-        cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True,
-                               memory_limit=memory_limit, dashboard_address=None,
-                               silence_logs=logging.CRITICAL,
-                               # its HTTP routes on a free port (8787 may be another's)
-                               scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
+        try:
+            cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1,
+                                   processes=True, memory_limit=memory_limit,
+                                   dashboard_address=None, silence_logs=logging.CRITICAL,
+                                   # its HTTP routes on a free port (8787 may be another's)
+                                   scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
+        except Exception as e:  # Dask's RuntimeError, with the cause in its chain
+            cause = e.__cause__ or e
+            raise ValueError(f"a local Dask cluster of {int(workers)} worker(s) could not "
+                             f"start ({_message(cause)[:300]})") from None
     return Client(cluster)
 
 
@@ -120,27 +132,40 @@ def map_files(task: Callable, items: Sequence, *, client=None,
     # pure=False: the same file twice is two tasks (the CLI refuses it; the API may not)
     futures = client.map(task, items, pure=False)
     index = {f.key: i for i, f in enumerate(futures)}
-    try:
-        for future in as_completed(futures):
-            i = index[future.key]
-            if future.status == "finished":
-                record(i, Outcome(future.result(), None))
-            elif future.status == "error":
-                e = future.exception()
-                name = type(e).__name__
-                if name == "KilledWorker":
-                    record(i, Outcome(None, f"its worker died while fitting it ({e})"))
-                else:
-                    record(i, Outcome(None, _message(e)))
-            else:  # cancelled: the scheduler or the connection went away
-                record(i, Outcome(None, f"not finished: its task was {future.status} (the "
-                                  "scheduler or the connection to it went away)", False))
-    except Exception as e:  # the connection lost while waiting
-        why = _message(e)
-        for i in range(len(items)):
-            if i not in done:
-                record(i, Outcome(None, f"not finished: the cluster went away ({why})", False))
+    ended = as_completed(futures)
+    del futures  # each result is let go on its worker once it is here (release below)
+    while True:
+        try:
+            future = next(ended)
+        except StopIteration:
+            break
+        except Exception as e:  # the connection lost while waiting
+            why = _message(e)
+            for i in range(len(items)):
+                if i not in done:
+                    record(i, Outcome(None, f"not finished: the cluster went away ({why})",
+                                      False))
+            break
+        record(index[future.key], _outcome(future))
+        future.release()
     return [done[i] for i in range(len(items))]
+
+
+def _outcome(future) -> Outcome:
+    """A Dask task's end as an Outcome: its result, its error, or that it never ended."""
+    if future.status == "cancelled":  # the scheduler or the connection went away
+        return Outcome(None, "not finished: its task was cancelled (the scheduler or the "
+                       "connection to it went away)", False)
+    try:  # "lost" too: a result held by a worker that died since is computed again
+        return Outcome(future.result(), None)
+    except Exception as e:
+        if type(e).__name__ == "KilledWorker":
+            first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+            return Outcome(None, f"its worker died while fitting it ({first[:300]})")
+        if future.status == "error":  # the task's own error
+            return Outcome(None, _message(e))
+        return Outcome(None, f"not finished: its result could not be fetched "
+                       f"({_message(e)})", False)
 
 
 class FileFit(NamedTuple):
@@ -229,8 +254,11 @@ def fit_files(paths, fs: float, *, columns=None, topic: str | None = None,
     One `FileFit` per path; a file that failed has its `error` and no fits (the others are
     unaffected).
     """
+    from gyrojax._allan import _check_confidence
     from gyrojax._allan_stream import check_chunk_size
     from gyrojax._args import check_fs
+
+    from ._allan_fit.fit import check_terms
 
     paths = [os.fspath(p) for p in ([paths] if isinstance(paths, (str, os.PathLike))
                                     else paths)]
@@ -241,6 +269,8 @@ def fit_files(paths, fs: float, *, columns=None, topic: str | None = None,
                          "both")
     if chunk_size is not None:
         check_chunk_size(chunk_size)
+    terms = check_terms(terms)  # once, not as every file's failure
+    _check_confidence(confidence)
     options = _FitOptions(check_fs(fs), columns, topic, tuple(terms), bool(select), chunk_size,
                           float(confidence))
     count = [0]
@@ -252,8 +282,8 @@ def fit_files(paths, fs: float, *, columns=None, topic: str | None = None,
 
     own = local_client(workers) if workers is not None else None
     try:
-        outcomes = map_files(_Task(_fit_one, options), paths, client=client or own,
-                             on_done=on_done)
+        outcomes = map_files(_Task(_fit_one, options), paths,
+                             client=client if client is not None else own, on_done=on_done)
     finally:
         if own is not None:
             own.close()

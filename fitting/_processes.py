@@ -43,7 +43,7 @@ def initialize_processes(coordinator: str, num_processes: int, process_id: int,
     # the runtime aborts the process (a C++ fatal error, no exception) on a coordinator it
     # cannot reach or a port it cannot bind: both are checked here first, with a clear error
     if process_id == 0:
-        _check_bindable(host, port, coordinator)
+        _check_bindable(port, coordinator)
     else:
         _wait_reachable(host, port, coordinator, process_id, num_processes, timeout_seconds)
     if jax.config.jax_platforms in (None, "", "cpu"):
@@ -54,13 +54,15 @@ def initialize_processes(coordinator: str, num_processes: int, process_id: int,
                                    initialization_timeout=int(timeout_seconds))
     except Exception as e:  # the runtime's errors are long C++ status texts
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise RuntimeError(f"process {process_id} of {num_processes} could not join the "
-                           f"coordinator at {coordinator} within {timeout_seconds} s "
+        raise RuntimeError(f"process {process_id} of {num_processes}: jax.distributed could "
+                           f"not start with the coordinator at {coordinator} "
                            f"({first[:300]})") from None
 
 
-def _check_bindable(host: str, port: int, coordinator: str) -> None:
+def _check_bindable(port: int, coordinator: str) -> None:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        # as the runtime binds: a port left in TIME_WAIT by an earlier run is free to it
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind(("0.0.0.0", port))
         except OSError as e:
@@ -90,7 +92,8 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def launch_local(command: list[str], n: int, poll_seconds: float = 0.2) -> list[tuple[int, str]]:
+def launch_local(command: list[str], n: int,
+                 poll_seconds: float = 0.2) -> list[tuple[int, str, bool]]:
     """Run `command` (argv, without the interpreter) as `n` local processes of one program,
     each given `--coordinator 127.0.0.1:PORT --num-processes n --process-id i`. Process 0's
     output is this one's; the others' is kept and returned for those that fail. When one

@@ -32,6 +32,8 @@ def _exit_on_two(x):
 
 @pytest.fixture(scope="module")
 def client():
+    # Dask's default allowed-failures (3): a task whose worker dies is tried on 3 more
+    # workers, each death a worker's restart
     c = local_client(2)
     yield c
     c.close()
@@ -56,7 +58,7 @@ def test_map_files_on_dask_workers_isolates_a_failure_and_a_dead_worker(client):
     assert [o.value for o in out] == [0, 1, 4, None, 16, 25]
     assert out[3].error == "three is refused" and sorted(seen) == list(range(6))
     out = map_files(_exit_on_two, [0, 1, 2, 3], client=client)
-    assert [o.value for o in out] == [10, 11, None, 13]
+    assert [o.value for o in out] == [10, 11, None, 13], [o.error for o in out]
     assert "its worker died while fitting it" in out[2].error and out[2].finished
 
 
@@ -227,6 +229,8 @@ def test_fit_cli_on_two_workers_writes_what_the_serial_run_writes(tmp_path):
                                 for x, d in ((a[name], "serial"), (b[name], "dask")))
         assert a[name] == b[name], name
     assert "bad.csv: non-finite value nan" in dask.stderr
+    for res in (serial, dask):  # a note for the whole command once, not once per file
+        assert res.stderr.count("reading the rates as deg/s, the default") == 1, res.stderr
     res = _fit_cli(paths[:1], tmp_path / "x", "--scheduler", "tcp://127.0.0.1:9")
     assert res.returncode == 2 and "cannot reach the Dask scheduler" in res.stderr
     assert not (tmp_path / "x").exists()
@@ -249,7 +253,10 @@ def test_a_scheduler_that_goes_away_keeps_the_finished_and_lists_the_rest(tmp_pa
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+    # the worker unpickles this module's task function: it needs the tests on its path
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [os.path.dirname(__file__), *filter(None, [os.environ.get("PYTHONPATH")])])}
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "env": env}
     scheduler = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler",
                                   "--port", str(port), "--no-dashboard"], **quiet)
     worker = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker",

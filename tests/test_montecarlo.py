@@ -309,8 +309,9 @@ def test_monte_carlo_improvement_follows_fused_noise():
 @pytest.mark.slow
 def test_sharded_over_four_devices_equals_one_device_and_any_chunking():
     """The runs axis sharded over 4 (forced host) devices, one block of `chunk` runs each per
-    call, gives the single-device result with the same `chunk` bit for bit: the same blocks,
-    compiled and fitted alike. Another chunking (3 runs per block, the last block padded)
+    call, gives the single-device result with the same `chunk` bit for bit: the same blocks
+    (7 runs in blocks of 2, the last one padded and on the last device), compiled and fitted
+    alike. Another chunking (3 runs per block, the last block padded)
     agrees to rounding in the filtered results (1e-12: XLA's CPU code rounds another batch
     shape differently) and to 1e-5 relative in the fitted ARWs: the vmapped fit of a batch
     of another size takes other solver paths through its two stages and stops elsewhere
@@ -322,9 +323,9 @@ def test_sharded_over_four_devices_equals_one_device_and_any_chunking():
         import gyrojax as gj, fitting
         assert len(jax.devices()) == 4, jax.devices()
         p = gj.NoiseParams(N=0.01, K=1e-3)
-        kw = dict(sizes=(2,), runs=6, static_seconds=40.0, rate_seconds=4.0)
-        one = fitting.monte_carlo(p, 100.0, devices=jax.devices()[:1], chunk=1, **kw)
-        four = fitting.monte_carlo(p, 100.0, chunk=1, **kw)
+        kw = dict(sizes=(2,), runs=7, static_seconds=40.0, rate_seconds=4.0)
+        one = fitting.monte_carlo(p, 100.0, devices=jax.devices()[:1], chunk=2, **kw)
+        four = fitting.monte_carlo(p, 100.0, chunk=2, **kw)
         other = fitting.monte_carlo(p, 100.0, devices=jax.devices()[:1], chunk=3, **kw)
         assert four.n_devices == 4 and one.n_devices == 1
         assert json.dumps(one.to_json()) == json.dumps(four.to_json())

@@ -446,6 +446,17 @@ def _without_vanished(fit, allan, channel, terms, fs, d, confidence, criterion, 
     return dataclasses.replace(redo, status=status)
 
 
+def check_terms(terms) -> tuple:
+    """`terms` as a tuple of names from TERMS, or a clear error."""
+    if isinstance(terms, str) or not isinstance(terms, (tuple, list)):
+        raise TypeError(f"`terms` must be a tuple of names from {TERMS}, got {terms!r}")
+    terms = tuple(terms)
+    bad = [t for t in terms if t not in TERMS]
+    if bad or not terms:
+        raise ValueError(f"`terms` must be a non-empty subset of {TERMS}, got {terms}")
+    return terms
+
+
 def fit_allan(
     allan: AllanVariance,
     terms=("Q", "N", "B", "K", "R", "G"),
@@ -488,12 +499,7 @@ def fit_allan(
     if np.any(np.abs(m - np.round(m)) > 1e-6 * m) or np.any(m < 0.5):
         raise ValueError(f"`fs` = {fs:g} Hz does not match the Allan variance's taus (tau * fs "
                          f"must be whole cluster sizes; it was computed at {allan.fs:g} Hz)")
-    if isinstance(terms, str) or not isinstance(terms, (tuple, list)):
-        raise TypeError(f"`terms` must be a tuple of names from {TERMS}, got {terms!r}")
-    terms = tuple(terms)
-    bad = [t for t in terms if t not in TERMS]
-    if bad or not terms:
-        raise ValueError(f"`terms` must be a non-empty subset of {TERMS}, got {terms}")
+    terms = check_terms(terms)
     confidence = real(confidence, "confidence", "a number in (0, 1)", lambda v: 0 < v < 1)
     if criterion not in ("bic", "aic"):
         raise ValueError(f"`criterion` must be 'bic' or 'aic', got {criterion!r}")

@@ -57,8 +57,14 @@ class _Bar:
         print(("\r" if self.tty else "") + line[:160], end=end, file=sys.stderr, flush=True)
 
 
-def _note(args, message) -> None:
+def _note(args, message, kind: str = "note") -> None:
     """A note on stderr: printed with --quiet too (that silences progress, not findings);
-    not by a `_batch_units` probe, whose notes come once, after it."""
-    if not getattr(args, "_probe", False):
-        print(f"gyrojax: note: {message}", file=sys.stderr)
+    not by a `_batch_units` probe, whose notes come once, after it. Where `args._notes` is a
+    list (a file's task on a Dask worker) the line goes there, to be printed by the command."""
+    if getattr(args, "_probe", False):
+        return
+    line = f"gyrojax: {kind}: {message}"
+    if getattr(args, "_notes", None) is not None:
+        args._notes.append(line)
+    else:
+        print(line, file=sys.stderr)

@@ -3,10 +3,11 @@
 of Kalibr, OpenVINS, VINS-Fusion and ORB-SLAM3 (`fitting._configs`)."""
 
 import copy
+import os
 import sys
 from pathlib import Path
 
-from ._columns import _batch_units, channel_units
+from ._columns import _batch_units, _note_default_units, channel_units
 from ._logs import _constant_channels, _log_allan
 from ._options import _UNITS_HELP, _number, _timing_options
 from ._output import _figure_bytes, _file_parts, _output_stems, plots_to_a_folder
@@ -41,6 +42,7 @@ def run(args) -> int:
         raise ValueError(f"--terms must be comma-separated names from {','.join(TERMS)}, got "
                          f"{args.terms!r}")
     _batch_units(args)  # every file's columns and units, before the first file's minutes
+    _note_default_units(args)  # once, here: each file's task works on a copy of args
     stems = _output_stems(args.files)
     if (args.plot or args.kalibr) and stems != [Path(f).stem for f in args.files]:
         _note(args, "files share a name; their plots and Kalibr files are named "
@@ -49,32 +51,39 @@ def run(args) -> int:
     # per file: its streams read (and their timestamps), the Allan deviations, the fits, the
     # plots drawn; one task each (`fitting._batch`), here or on Dask workers
     topics = getattr(args, "topics", None) or [getattr(args, "topic", None)]
+    per_file = (3 + (args.time is not None)) * len(topics)  # the steps of a file's stages
     client = _client(args)
     try:
         if client is None:
-            bar = _Bar((3 + (args.time is not None)) * len(args.files) * len(topics), args.quiet)
+            bar = _Bar(per_file * len(args.files), args.quiet)
             task = _FileTask(args, terms, plot_units, bar.step)
         else:  # one step per file, as it comes back
             bar = _Bar(len(args.files), args.quiet)
             task = _FileTask(args, terms, plot_units, None)
 
         def done(i, outcome):
+            value = outcome.value or {}
+            error = outcome.error or value.get("error")
+            for line in value.get("messages", []):  # a worker's notes, in its file's turn
+                print(line, file=sys.stderr)
             if client is not None:
-                if outcome.value is not None and outcome.value["messages"]:
-                    print(outcome.value["messages"], end="", file=sys.stderr)
-                bar.step(f"{Path(args.files[i]).name}: "
-                         + ("done" if outcome.error is None else "failed"))
-            if outcome.error is not None and len(args.files) > 1:  # one file: its error below
-                where = "" if str(args.files[i]) in outcome.error else f"{args.files[i]}: "
-                print(f"gyrojax: error: {where}{outcome.error}", file=sys.stderr)
+                bar.step(f"{Path(args.files[i]).name}: " + ("done" if error is None
+                                                            else "failed"))
+            elif error is not None:  # the failed file's stages left: the bar ends full
+                for _ in range(per_file * (i + 1) - bar.done):
+                    bar.step(f"{Path(args.files[i]).name}: failed")
+            if error is not None and len(args.files) > 1:  # one file: its error below
+                print(f"gyrojax: error: {_named(args.files[i], error)}", file=sys.stderr)
 
         outcomes = map_files(task, list(zip(args.files, stems)), client=client, on_done=done)
     finally:
         if client is not None:
             _close(client, args)
+    outcomes = [o if not (o.value or {}).get("error") else
+                o._replace(value=None, error=o.value["error"]) for o in outcomes]
     failed = [(f, o) for f, o in zip(args.files, outcomes) if o.error is not None]
     if len(failed) == len(args.files):
-        raise ValueError(failed[0][1].error if len(failed) == 1 else
+        raise ValueError(_named(*failed[0][:1], failed[0][1].error) if len(failed) == 1 else
                          f"none of the {len(failed)} files could be fitted (above)")
     channels, kalibr_files, config_files = [], {}, {}
     for path, stem, outcome in zip(args.files, stems, outcomes):
@@ -117,12 +126,20 @@ def run(args) -> int:
     return 1 if failures else 0
 
 
+def _named(path, error: str) -> str:
+    """An error about a file, naming it where the message does not."""
+    return error if str(path) in error else f"{path}: {error}"
+
+
 class _FileTask:
     """One file's work (`_fit_file`), picklable for a Dask worker: with `say` None it runs
-    there, quiet, and its notes come back as text to print here."""
+    there, quiet, from this command's folder (relative paths read the same files, where the
+    worker sees this file system), its notes and its error returned as values, printed here
+    in the file's turn."""
 
     def __init__(self, args, terms, plot_units, say):
         self.args, self.terms, self.plot_units, self.say = args, terms, plot_units, say
+        self.cwd = os.getcwd()
 
     def __getstate__(self):
         return {**self.__dict__, "say": None}
@@ -131,18 +148,20 @@ class _FileTask:
         path, stem = item
         if self.say is not None:
             return _fit_file(path, stem, self.args, self.terms, self.plot_units, self.say)
-        import contextlib
-        import io
+        from fitting._batch import _message
 
         from . import _use_compilation_cache
 
         _use_compilation_cache()  # on the worker: its compiles kept for the next run
+        if os.path.isdir(self.cwd) and os.getcwd() != self.cwd:
+            os.chdir(self.cwd)
         args = copy.copy(self.args)
-        args.quiet = True
-        notes = io.StringIO()
-        with contextlib.redirect_stderr(notes):
+        args.quiet, args._notes = True, []
+        try:
             out = _fit_file(path, stem, args, self.terms, self.plot_units, lambda _m: None)
-        return {**out, "messages": notes.getvalue()}
+        except Exception as e:  # the file's failure, with the notes that came before it
+            return {"error": _message(e), "messages": args._notes}
+        return {**out, "messages": args._notes}
 
 
 def _fit_file(path, stem, args, terms, plot_units, say) -> dict:
@@ -159,8 +178,7 @@ def _fit_file(path, stem, args, terms, plot_units, say) -> dict:
         figures += images
         axes.update(stream_axes)
         rates_of.update(dict.fromkeys(stream_axes, rate))
-    return {"entries": entries, "axes": axes, "rates": rates_of, "figures": figures,
-            "messages": ""}
+    return {"entries": entries, "axes": axes, "rates": rates_of, "figures": figures}
 
 
 def _client(args):
@@ -179,7 +197,7 @@ def _client(args):
                          "give one of them")
     if args.scheduler is not None:
         return connect(args.scheduler)
-    if not args.workers >= 1:
+    if not args.workers >= 1:  # before Dask's start-up
         raise ValueError(f"--workers must be 1 or more processes, got {args.workers}")
     return local_client(args.workers)
 
@@ -246,7 +264,7 @@ def _fit_stream(path, stem, args, terms, say, plot_units, several: bool):
         if clock is not None:
             entry["clock"] = clock
         if isinstance(fit, str):
-            print(f"gyrojax: {where} column {name!r}: fit failed: {fit}", file=sys.stderr)
+            _note(args, f"{where} column {name!r}: fit failed: {fit}", kind="error")
             entry.update(status=f"failed: {fit}", terms=[], params=None)
             notes.append(f"fit failed: {fit}")
             models.append(None)

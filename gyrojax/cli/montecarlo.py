@@ -11,49 +11,17 @@ from ._progress import _Progress
 
 
 def run(args) -> int:
+    _check_processes(args)
     if args.processes is not None and args.process_id is None:
+        _scenario(args)  # bad input refused here, before N processes start
         return _launch(args)
     lead = _join(args)  # before any JAX computation
     import fitting  # the command line may use both sides
-    from fitting._montecarlo import REST_SECONDS, check_correlation
 
-    from .. import _paper
     from .._io import atomic_write, write_json
-    from .._noise import NoiseParams
 
     say = _Progress(args.quiet or not lead)
-    sizes = _number_list(args.sizes, "--sizes", int)
-    if min(sizes) < 1:
-        raise ValueError(f"--sizes: array sizes are numbers of gyros, 1 or more; got "
-                         f"{args.sizes}")
-    rhos = _number_list(args.rho, "--rho", float)
-    for rho in rhos:  # all of them before the first scenario's minutes of work
-        check_correlation(rho, max(sizes), f"--rho {rho:g}")
-    if args.tune < 0:
-        raise ValueError(f"--tune must be 0 (no tuning) or a training log length in s, got "
-                         f"{args.tune:g}")
-    if args.rate_table <= REST_SECONDS:
-        raise ValueError(f"--rate-table {args.rate_table:g} s must be longer than the "
-                         f"{REST_SECONDS:g} s at rest that start it")
-    if args.params is None and args.channel != 0:
-        raise ValueError("--channel picks a channel of --params; give --params too")
-    if args.params is not None:
-        every = _params_from_fit_json(args.params, None, args.units)
-        if not 0 <= args.channel < every.N.shape[0]:
-            raise ValueError(f"{args.params}: no channel {args.channel} (it has "
-                             f"{every.N.shape[0]})")
-        # a kept Gauss-Markov term is simulated, and a state of the filters unless
-        # --no-markov-states
-        params = NoiseParams(N=float(every.N[args.channel]), K=float(every.K[args.channel]),
-                             G=float(every.G[args.channel]), Tc=float(every.Tc[args.channel]))
-        source = f"{args.params}, channel {args.channel}"
-    else:
-        if args.units != "deg/s":
-            raise ValueError("the default gyro (AM-GYRO V02, Table 3) is given in deg/s; pass "
-                             "--params for another unit")
-        x = _paper.am_gyro_v02("deg/s")
-        params = NoiseParams(N=float(x.N[0]), K=float(x.K[0]), B=float(x.B[0]))
-        source = "AM-GYRO V02 X axis (Cho & Kwag 2021, Table 3)"
+    sizes, rhos, params, source = _scenario(args)
     say(f"gyro: {source}; sizes {sizes}, {args.runs} runs, rho {rhos}, fs {args.rate:g} Hz")
     results = []
     for rho in rhos:
@@ -92,6 +60,51 @@ def run(args) -> int:
     return 0
 
 
+def _scenario(args):
+    """The checked settings: sizes, correlations, the gyro's NoiseParams and where it came
+    from."""
+    from fitting._montecarlo import REST_SECONDS, check_correlation
+
+    from .. import _paper
+    from .._noise import NoiseParams
+
+    sizes = _number_list(args.sizes, "--sizes", int)
+    if min(sizes) < 1:
+        raise ValueError(f"--sizes: array sizes are numbers of gyros, 1 or more; got "
+                         f"{args.sizes}")
+    rhos = _number_list(args.rho, "--rho", float)
+    for rho in rhos:  # all of them before the first scenario's minutes of work
+        check_correlation(rho, max(sizes), f"--rho {rho:g}")
+    if args.runs < 1:
+        raise ValueError(f"--runs must be 1 or more, got {args.runs}")
+    if args.tune < 0:
+        raise ValueError(f"--tune must be 0 (no tuning) or a training log length in s, got "
+                         f"{args.tune:g}")
+    if args.rate_table <= REST_SECONDS:
+        raise ValueError(f"--rate-table {args.rate_table:g} s must be longer than the "
+                         f"{REST_SECONDS:g} s at rest that start it")
+    if args.params is None and args.channel != 0:
+        raise ValueError("--channel picks a channel of --params; give --params too")
+    if args.params is not None:
+        every = _params_from_fit_json(args.params, None, args.units)
+        if not 0 <= args.channel < every.N.shape[0]:
+            raise ValueError(f"{args.params}: no channel {args.channel} (it has "
+                             f"{every.N.shape[0]})")
+        # a kept Gauss-Markov term is simulated, and a state of the filters unless
+        # --no-markov-states
+        params = NoiseParams(N=float(every.N[args.channel]), K=float(every.K[args.channel]),
+                             G=float(every.G[args.channel]), Tc=float(every.Tc[args.channel]))
+        source = f"{args.params}, channel {args.channel}"
+    else:
+        if args.units != "deg/s":
+            raise ValueError("the default gyro (AM-GYRO V02, Table 3) is given in deg/s; pass "
+                             "--params for another unit")
+        x = _paper.am_gyro_v02("deg/s")
+        params = NoiseParams(N=float(x.N[0]), K=float(x.K[0]), B=float(x.B[0]))
+        source = "AM-GYRO V02 X axis (Cho & Kwag 2021, Table 3)"
+    return sizes, rhos, params, source
+
+
 def _check_processes(args) -> None:
     together = [o for o, v in (("--coordinator", args.coordinator),
                                ("--num-processes", args.num_processes),
@@ -110,7 +123,6 @@ def _check_processes(args) -> None:
 def _join(args) -> bool:
     """Join the program's other processes where this is one of several; True for the one
     that writes the outputs (process 0, or the only one)."""
-    _check_processes(args)
     if args.coordinator is None:
         return True
     from fitting._processes import initialize_processes
@@ -127,7 +139,6 @@ def _launch(args) -> int:
     process 0 shows progress and writes the outputs."""
     from fitting._processes import launch_local
 
-    _check_processes(args)
     outcome = launch_local(["-m", "gyrojax", *args.argv], args.processes)
     failed = [(i, rc, tail) for i, (rc, tail, stopped) in enumerate(outcome)
               if rc != 0 and not stopped]
