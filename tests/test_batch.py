@@ -62,6 +62,13 @@ def test_map_files_on_dask_workers_isolates_a_failure_and_a_dead_worker(client):
     assert "its worker died while fitting it" in out[2].error and out[2].finished
 
 
+def test_nothing_of_dask_is_imported_unless_asked_for():
+    code = ("import sys, gyrojax, fitting, gyrojax.cli\n"
+            "assert not {'dask', 'distributed'} & set(sys.modules), 'imported'\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr[-2000:]
+
+
 def test_an_unreachable_scheduler_is_named():
     with pytest.raises(ValueError, match="cannot reach the Dask scheduler at "
                                          "tcp://127.0.0.1:9"):
@@ -78,6 +85,7 @@ def _logs(tmp_path, n_files=3, n=20_000):
     return paths
 
 
+@pytest.mark.slow
 def test_fit_files_here_equals_fit_allan_and_a_bad_file_fails_alone(tmp_path):
     good = _logs(tmp_path, 2)
     bad = tmp_path / "bad.csv"
