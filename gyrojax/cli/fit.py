@@ -119,8 +119,8 @@ def run(args) -> int:
         print(f"wrote {args.json}", file=sys.stderr)
     if failed:
         unfinished = [str(f) for f, o in failed if not o.finished]
-        print(f"gyrojax: {len(failed)} of {len(args.files)} files failed (their results and "
-              "files are left out; the JSON's failed_files lists them)"
+        print(f"gyrojax: {len(failed)} of {len(args.files)} files failed: no results or "
+              "files of theirs were written; the JSON's failed_files lists them"
               + (f"; not finished: {', '.join(unfinished)}" if unfinished else ""),
               file=sys.stderr)
     return 1 if failures else 0
