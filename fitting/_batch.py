@@ -1,19 +1,20 @@
 """Fitting many logs: one task per file, run here one after the other or on a Dask cluster.
 
 A production line or a fleet characterises hundreds of IMUs, one multi-hour log each. Every
-file is independent, so a file is one task: read, Allan variance (out of core for a large
-`.npy`, so a worker's memory stays at a few chunks), noise-model fit. `map_files` runs the
+file is independent, so a file is one task: read, Allan variance (out of core for a `.npy`
+above 1 GiB, so a worker's memory does not grow with the log), noise-model fit. `map_files` runs the
 tasks and hands each result back as it comes, in any order, and returns them in input order:
 
 - without a client, here, one after the other;
-- with a `dask.distributed.Client`, as one Dask task per file (`client.map`). Each worker is a
-  process with its own JAX runtime: its first file pays the compiles, the later ones reuse
-  them (and the persistent compilation cache, where configured, saves them across runs).
-  A cluster of one's own should start its workers without Dask's default
-  MALLOC_TRIM_THRESHOLD_ (`local_client` does; see there). Dask retries a task whose worker
-  died (its `allowed-failures`, 3 by default) and then gives up on that file alone
-  (`KilledWorker`); a scheduler that goes away leaves the files not finished as such, never
-  as results.
+- with a `dask.distributed.Client`, as one Dask task per file, sent as worker threads come
+  free (`map_files` says why). Each worker is a process with its own JAX runtime: its first
+  file pays the compiles, the later ones reuse them (and the persistent compilation cache,
+  where configured, saves them across runs). A cluster of one's own should start its
+  workers without Dask's default MALLOC_TRIM_THRESHOLD_ (`local_client` does; see there).
+  Dask retries a task whose worker died (its `allowed-failures`, 3 by default) and then gives
+  up on that file alone (`KilledWorker`); a scheduler that goes away leaves the files not
+  finished as such, never as results. A worker's memory peaks at about 1.6 GiB for a
+  10^7-sample, 3-axis log (`bench_scale_out.py`).
 
 A task that raises is that file's failure: its message is the result's `error`, and the other
 files go on. The results are the same bit for bit either way: the same code runs on the same
@@ -23,6 +24,7 @@ data in each worker's own process (tested against the serial run, `tests/test_ba
 client or `workers` is asked for.
 """
 
+import itertools
 import logging
 import os
 import time
@@ -75,10 +77,7 @@ def local_client(workers: int, memory_limit: str | float = "auto"):
     # Dask starts its workers with MALLOC_TRIM_THRESHOLD_=65536, which turns off glibc's
     # dynamic mmap threshold: every large array is a fresh mmap, zeroed page by page. A
     # 10^7-sample fit took 1.4x as long (bench_scale_out.py); unset here, glibc's default.
-    # and one file at a time on a worker (saturation 1: none queued behind it), so a worker
-    # that dies takes only its own file's task with it, not the next one's too
-    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
-                          "distributed.scheduler.worker-saturation": 1.0}):
+    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
         # the workers' own logs are silenced: a file's failure comes back as its error
         try:
             cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1,
@@ -129,17 +128,28 @@ def map_files(task: Callable, items: Sequence, *, client=None,
 
     from dask.distributed import as_completed
 
-    # pure=False: the same file twice is two tasks (the CLI refuses it; the API may not)
-    futures = client.map(task, items, pure=False)
-    index = {f.key: i for i, f in enumerate(futures)}
-    ended = as_completed(futures)
-    del futures  # each result is let go on its worker once it is here (release below)
+    # A task is sent only when a worker thread is free: Dask would queue a small batch's
+    # tasks on the workers up front, and a worker that dies counts against every task it
+    # holds, so a file queued behind a fatal one would be retried and could be given up.
+    todo = iter(enumerate(items))
+    index: dict = {}
+    ended = as_completed()
+
+    def fill() -> None:  # as many tasks in flight as the cluster has threads now
+        free = max(1, sum(client.nthreads().values())) - (len(index) - len(done))
+        for i, item in itertools.islice(todo, max(free, 0)):
+            # pure=False: the same file twice is two tasks (the CLI refuses it; the API may)
+            future = client.submit(task, item, pure=False)
+            index[future.key] = i
+            ended.add(future)
+
     while True:
         try:
+            fill()
+            if len(index) == len(done):
+                break  # every task sent has ended, and none is left to send
             future = next(ended)
-        except StopIteration:
-            break
-        except Exception as e:  # the connection lost while waiting
+        except Exception as e:  # the connection lost while sending or waiting
             why = _message(e)
             for i in range(len(items)):
                 if i not in done:
@@ -147,7 +157,7 @@ def map_files(task: Callable, items: Sequence, *, client=None,
                                       False))
             break
         record(index[future.key], _outcome(future))
-        future.release()
+        future.release()  # its result let go on the worker
     return [done[i] for i in range(len(items))]
 
 

@@ -549,6 +549,46 @@ def _make_chunk(p_sim, fs, n_static, truth, white_l, rrw_l, flicker, diagonal_r,
     return jax.jit(chunk)
 
 
+def check_settings(params, fs, sizes, runs, rho, static_seconds, rate_seconds, rest_seconds,
+                   tune_seconds):
+    """`monte_carlo`'s settings checked (also before `gyrojax montecarlo --processes` starts
+    its processes): the sorted sizes with 1, runs, fs and the four durations, as numbers."""
+    if not isinstance(params, NoiseParams) or params.shape != ():
+        raise ValueError("`params` must be one gyro's NoiseParams (scalar fields): every gyro "
+                         "of the simulated arrays shares it")
+    check_params(params)
+    if not (float(params.N) > 0 and float(params.K) > 0):
+        raise ValueError(f"`params` needs N > 0 and K > 0 (the filter's model), got N = "
+                         f"{float(params.N)}, K = {float(params.K)}")
+    try:
+        sizes = sorted({int(s) for s in sizes} | {1})
+    except (TypeError, ValueError):
+        raise ValueError(f"`sizes` must be positive integers, got {sizes!r}") from None
+    if sizes[0] < 1:
+        raise ValueError(f"`sizes` must be positive integers, got {sizes}")
+    n_max = sizes[-1]
+    runs = whole(runs, "runs", 1, "a positive integer")
+    check_correlation(rho, n_max)
+    fs = check_fs(fs)
+    static_seconds, rate_seconds, rest_seconds = (
+        real(v, name, "a positive number", lambda v: v > 0)
+        for name, v in (("static_seconds", static_seconds), ("rate_seconds", rate_seconds),
+                        ("rest_seconds", rest_seconds)))
+    tune_seconds = real(tune_seconds, "tune_seconds", "a number >= 0 (0: no tuning)",
+                        lambda v: v >= 0)
+    if rest_seconds >= rate_seconds:
+        raise ValueError(f"`rest_seconds` ({rest_seconds}) must be shorter than "
+                         f"`rate_seconds` ({rate_seconds})")
+    if 0 < tune_seconds <= rest_seconds:
+        raise ValueError(f"`tune_seconds` ({tune_seconds}) must be longer than "
+                         f"`rest_seconds` ({rest_seconds}), which starts the training log")
+    if static_seconds * fs < _MIN_STATIC_SAMPLES:
+        raise ValueError(f"`static_seconds` ({static_seconds}) must give at least "
+                         f"{_MIN_STATIC_SAMPLES} samples at {fs:g} Hz, for the output's "
+                         "Allan fit")
+    return sizes, runs, fs, static_seconds, rate_seconds, rest_seconds, tune_seconds
+
+
 def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
                 sizes=(1, 2, 4, 8, 16), runs: int = 32, rho: float = 0.0,
                 static_seconds: float = 600.0,
@@ -593,39 +633,10 @@ def monte_carlo(params: NoiseParams, fs: float, q_omega: float | None = None, *,
     """
     t_start = time.perf_counter()
     say = progress or (lambda _m: None)
-    if not isinstance(params, NoiseParams) or params.shape != ():
-        raise ValueError("`params` must be one gyro's NoiseParams (scalar fields): every gyro "
-                         "of the simulated arrays shares it")
-    check_params(params)
-    if not (float(params.N) > 0 and float(params.K) > 0):
-        raise ValueError(f"`params` needs N > 0 and K > 0 (the filter's model), got N = "
-                         f"{float(params.N)}, K = {float(params.K)}")
-    try:
-        sizes = sorted({int(s) for s in sizes} | {1})
-    except (TypeError, ValueError):
-        raise ValueError(f"`sizes` must be positive integers, got {sizes!r}") from None
-    if sizes[0] < 1:
-        raise ValueError(f"`sizes` must be positive integers, got {sizes}")
+    sizes, runs, fs, static_seconds, rate_seconds, rest_seconds, tune_seconds = (
+        check_settings(params, fs, sizes, runs, rho, static_seconds, rate_seconds,
+                       rest_seconds, tune_seconds))
     n_max = sizes[-1]
-    runs = whole(runs, "runs", 1, "a positive integer")
-    check_correlation(rho, n_max)
-    fs = check_fs(fs)
-    static_seconds, rate_seconds, rest_seconds = (
-        real(v, name, "a positive number", lambda v: v > 0)
-        for name, v in (("static_seconds", static_seconds), ("rate_seconds", rate_seconds),
-                        ("rest_seconds", rest_seconds)))
-    tune_seconds = real(tune_seconds, "tune_seconds", "a number >= 0 (0: no tuning)",
-                        lambda v: v >= 0)
-    if rest_seconds >= rate_seconds:
-        raise ValueError(f"`rest_seconds` ({rest_seconds}) must be shorter than "
-                         f"`rate_seconds` ({rate_seconds})")
-    if 0 < tune_seconds <= rest_seconds:
-        raise ValueError(f"`tune_seconds` ({tune_seconds}) must be longer than "
-                         f"`rest_seconds` ({rest_seconds}), which starts the training log")
-    if static_seconds * fs < _MIN_STATIC_SAMPLES:
-        raise ValueError(f"`static_seconds` ({static_seconds}) must give at least "
-                         f"{_MIN_STATIC_SAMPLES} samples at {fs:g} Hz, for the output's "
-                         "Allan fit")
     devices = list(jax.devices() if devices is None else devices)
     n_dev = len(devices)
     if n_dev == 0:

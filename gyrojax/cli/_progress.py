@@ -45,8 +45,8 @@ class _Bar:
         self.start = time.perf_counter()
         self.tty = sys.stderr.isatty()
 
-    def step(self, message: str):
-        self.done += 1
+    def step(self, message: str, steps: int = 1):
+        self.done += steps
         if self.quiet:
             return
         filled = int(self.width * self.done / self.total)
@@ -57,13 +57,13 @@ class _Bar:
         print(("\r" if self.tty else "") + line[:160], end=end, file=sys.stderr, flush=True)
 
 
-def _note(args, message, kind: str = "note") -> None:
+def _note(args, message, kind: str | None = "note") -> None:
     """A note on stderr: printed with --quiet too (that silences progress, not findings);
     not by a `_batch_units` probe, whose notes come once, after it. Where `args._notes` is a
     list (a file's task on a Dask worker) the line goes there, to be printed by the command."""
     if getattr(args, "_probe", False):
         return
-    line = f"gyrojax: {kind}: {message}"
+    line = f"gyrojax: {kind}: {message}" if kind else f"gyrojax: {message}"
     if getattr(args, "_notes", None) is not None:
         args._notes.append(line)
     else:

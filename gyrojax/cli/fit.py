@@ -70,8 +70,8 @@ def run(args) -> int:
                 bar.step(f"{Path(args.files[i]).name}: " + ("done" if error is None
                                                             else "failed"))
             elif error is not None:  # the failed file's stages left: the bar ends full
-                for _ in range(per_file * (i + 1) - bar.done):
-                    bar.step(f"{Path(args.files[i]).name}: failed")
+                bar.step(f"{Path(args.files[i]).name}: failed",
+                         steps=max(per_file * (i + 1) - bar.done, 0))
             if error is not None and len(args.files) > 1:  # one file: its error below
                 print(f"gyrojax: error: {_named(args.files[i], error)}", file=sys.stderr)
 
@@ -264,7 +264,7 @@ def _fit_stream(path, stem, args, terms, say, plot_units, several: bool):
         if clock is not None:
             entry["clock"] = clock
         if isinstance(fit, str):
-            _note(args, f"{where} column {name!r}: fit failed: {fit}", kind="error")
+            _note(args, f"{where} column {name!r}: fit failed: {fit}", kind=None)
             entry.update(status=f"failed: {fit}", terms=[], params=None)
             notes.append(f"fit failed: {fit}")
             models.append(None)

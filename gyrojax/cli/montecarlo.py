@@ -63,7 +63,7 @@ def run(args) -> int:
 def _scenario(args):
     """The checked settings: sizes, correlations, the gyro's NoiseParams and where it came
     from."""
-    from fitting._montecarlo import REST_SECONDS, check_correlation
+    from fitting._montecarlo import REST_SECONDS, check_correlation, check_settings
 
     from .. import _paper
     from .._noise import NoiseParams
@@ -75,8 +75,6 @@ def _scenario(args):
     rhos = _number_list(args.rho, "--rho", float)
     for rho in rhos:  # all of them before the first scenario's minutes of work
         check_correlation(rho, max(sizes), f"--rho {rho:g}")
-    if args.runs < 1:
-        raise ValueError(f"--runs must be 1 or more, got {args.runs}")
     if args.tune < 0:
         raise ValueError(f"--tune must be 0 (no tuning) or a training log length in s, got "
                          f"{args.tune:g}")
@@ -102,6 +100,9 @@ def _scenario(args):
         x = _paper.am_gyro_v02("deg/s")
         params = NoiseParams(N=float(x.N[0]), K=float(x.K[0]), B=float(x.B[0]))
         source = "AM-GYRO V02 X axis (Cho & Kwag 2021, Table 3)"
+    for rho in rhos:  # the library's own checks, before any process starts
+        check_settings(params, args.rate, sizes, args.runs, rho, args.static, args.rate_table,
+                       REST_SECONDS, args.tune)
     return sizes, rhos, params, source
 
 
