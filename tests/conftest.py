@@ -33,7 +33,8 @@ jax.config.update("jax_numpy_dtype_promotion", "strict")
 # The test files, slowest first, in the default run and in the slow one (`-m slow`): their
 # summed `--durations=0` times in one run on 2 cores, 2026-12-24 (default: 376, 294, 253, 192,
 # 123, 74, 73, 64, 52, 35, 26 and 24 s; slow: 147, 126, 95, 60, 43, 28, 26 and 16 s; the
-# slow tests of test_batch.py, added 2026-12-25, about 190 s alone). xdist's
+# slow tests of test_batch.py, added 2026-12-25, about 190 s alone, and the notebooks' runs,
+# moved there that day, 190 s). xdist's
 # `--dist loadfile` hands out whole files, and by default the files with the most tests first:
 # a long file with few tests then started among the last and ran alone at the end. With
 # `--no-loadscope-reorder` it follows this order instead (longest first), and the short files
@@ -42,7 +43,8 @@ _SLOWEST_FIRST = ("test_real_curves.py", "test_fit.py", "test_cli.py", "test_not
                   "test_montecarlo.py", "test_kalman.py", "test_estimator_stats.py",
                   "test_tune.py", "test_simulate.py", "test_allan.py", "test_logs.py",
                   "test_noise.py", "test_clock.py")
-_SLOWEST_FIRST_OF_SLOW = ("test_batch.py", "test_fit_markov.py", "test_cli.py", "test_table3.py",
+_SLOWEST_FIRST_OF_SLOW = ("test_batch.py", "test_notebooks.py", "test_fit_markov.py",
+                          "test_cli.py", "test_table3.py",
                           "test_estimator_stats.py", "test_montecarlo.py", "test_kalman.py",
                           "test_tune.py", "test_allan.py")
 

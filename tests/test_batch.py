@@ -199,6 +199,7 @@ def _tree(folder):
             if p.is_file()}
 
 
+@pytest.mark.slow
 def test_fit_cli_batch_with_a_bad_file_keeps_the_others(tmp_path):
     """A file that fails mid-batch is reported with its error; the others' JSON entries,
     Kalibr files and plots are written, the bad one has none, and the exit status is 1."""

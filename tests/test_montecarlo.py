@@ -276,6 +276,7 @@ def test_monte_carlo_simulates_the_gauss_markov_term():
     assert np.mean(res.rmse_raw ** 2) == pytest.approx(expected, rel=0.25)
 
 
+@pytest.mark.slow  # statistical, 30 s
 def test_monte_carlo_improvement_follows_fused_noise():
     """The fitted ARW of the fused static output improves with N as `fused_noise` says.
 
