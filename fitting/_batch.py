@@ -208,23 +208,17 @@ class _FitOptions(NamedTuple):
     confidence: float
 
 
-_IN_MEMORY_BYTES = 1 << 30  # a .npy larger than this as float64 is read out of core
-
-
 def _fit_one(path: str, options: _FitOptions):
     """The task: one log read, its Allan variance and fit (returns the fields of a FileFit)."""
     import gyrojax  # noqa: F401  (float64 mode, on a worker too)
     from gyrojax import allan_variance
+    from gyrojax._allan_stream import npy_shape, reads_out_of_core
     from gyrojax._io import _parse_columns, column_names, load_log
 
     from ._allan_fit import fit_allan
 
     start = time.perf_counter()
-    shape = None
-    if path.lower().endswith(".npy") and os.path.exists(path):
-        shape = np.load(path, mmap_mode="r").shape
-    if shape is not None and len(shape) in (1, 2) and (
-            options.chunk_size is not None or 8 * int(np.prod(shape)) > _IN_MEMORY_BYTES):
+    if reads_out_of_core(npy_shape(path), options.chunk_size):
         names = column_names(path)
         cols = _parse_columns(options.columns, names, path)
         allan = allan_variance(path, options.fs, confidence=options.confidence,

@@ -45,6 +45,28 @@ from ._tau_grid import cluster_sizes
 
 DEFAULT_CHUNK = 1 << 20
 
+# A .npy log larger than this as float64 is read out of core (the in-memory path holds a few
+# copies of it); a chunk size asks for that at any size.
+IN_MEMORY_BYTES = 1 << 30
+
+
+def npy_shape(path) -> tuple | None:
+    """The shape of a .npy file from its header, None where it is not one or cannot be read
+    (the reader that follows reports why)."""
+    if not str(path).lower().endswith(".npy"):
+        return None
+    try:
+        return np.load(path, mmap_mode="r", allow_pickle=False).shape
+    except (ValueError, OSError):
+        return None
+
+
+def reads_out_of_core(shape: tuple | None, chunk_size) -> bool:
+    """Whether a log of `shape` (`npy_shape`) is read out of core: a 1-D or 2-D .npy, with a
+    chunk size asked for or larger than IN_MEMORY_BYTES as float64."""
+    return shape is not None and len(shape) in (1, 2) and (
+        chunk_size is not None or 8 * int(np.prod(shape)) > IN_MEMORY_BYTES)
+
 
 class _NpyFile:
     """Row blocks of a 1-D or 2-D C-ordered `.npy` file, read with plain file I/O (no mmap)."""

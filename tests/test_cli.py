@@ -575,8 +575,9 @@ def test_host_stamped_npy_log_out_of_core_equals_in_memory(tmp_path, capsys, mon
 
 
 def test_large_npy_logs_are_read_out_of_core(tmp_path, monkeypatch):
-    """Above _IN_MEMORY_BYTES a .npy goes through the out-of-core reader (a 10^9-sample log
+    """Above IN_MEMORY_BYTES a .npy goes through the out-of-core reader (a 10^9-sample log
     held in memory as float64, a few copies of it, would not fit), with the same result."""
+    from gyrojax import _allan_stream
     from gyrojax._allan import allan_variance
     from gyrojax.cli import _logs as _cli
 
@@ -584,13 +585,13 @@ def test_large_npy_logs_are_read_out_of_core(tmp_path, monkeypatch):
     path = tmp_path / "log.npy"
     np.save(path, x)
     said = []
-    monkeypatch.setattr(_cli, "_IN_MEMORY_BYTES", x.size * 8 - 1)
+    monkeypatch.setattr(_allan_stream, "IN_MEMORY_BYTES", x.size * 8 - 1)
     allan, names, clock = _cli._log_allan(path, 100.0, "2,col0", "log", 0.683, None,
                                           said.append)
     assert names == ["col2", "col0"] and "out of core" in said[-1] and clock is None
     ref = allan_variance(x[:, [2, 0]].astype(np.float64), 100.0, "log")
     np.testing.assert_allclose(allan.avar, ref.avar, rtol=1e-12)
-    monkeypatch.setattr(_cli, "_IN_MEMORY_BYTES", x.size * 8)
+    monkeypatch.setattr(_allan_stream, "IN_MEMORY_BYTES", x.size * 8)
     _, names, _ = _cli._log_allan(path, 100.0, None, "log", 0.683, None, said.append)
     assert names == ["col0", "col1", "col2"] and "out of core" not in said[-1]
 

@@ -1,11 +1,10 @@
 """Reading a rate log for a command: the columns picked, the timestamps turned into the
 sensor's sample grid (jitter, dropouts, repeated messages; `gyrojax.sample_clock`) and what
---gaps does with its missing samples, and the Allan variance of a log in memory or,
-above `_IN_MEMORY_BYTES` or with --chunk-size, out of core from a .npy file (with --time,
-only its time column is read into memory, for the grid the channels are placed on as they
-stream). The formats themselves are read by `gyrojax._io`."""
+--gaps does with its missing samples, and the Allan variance of a log in memory or, above
+`gyrojax._allan_stream.IN_MEMORY_BYTES` or with --chunk-size, out of core from a .npy file
+(with --time, only its time column is read into memory, for the grid the channels are placed
+on as they stream). The formats themselves are read by `gyrojax._io`."""
 
-import math
 from pathlib import Path
 from typing import NamedTuple
 
@@ -20,20 +19,6 @@ from ._columns import (
     _refuse_time_column,
 )
 from ._progress import _note, _Percent
-
-# A .npy log larger than this as float64 is read out of core (the in-memory path holds a few
-# copies of it); --chunk-size asks for that at any size.
-_IN_MEMORY_BYTES = 1 << 30
-
-
-def _npy_shape(path) -> tuple | None:
-    """The shape of a .npy file from its header, None where it cannot be read (the reader
-    that follows reports why)."""
-    try:
-        return np.load(path, mmap_mode="r", allow_pickle=False).shape
-    except (ValueError, OSError):
-        return None
-
 
 _JITTER_NOTE = 0.05  # rms interval jitter, as a fraction of 1/rate, that earns a note
 
@@ -185,7 +170,7 @@ def _timed_out_of_core(path, rate, columns, args, say):
     8 bytes a row) for the sample grid, which `allan_variance(grid=)` then places the
     channels on as it streams them. Returns (the channels' column indices, their names, the
     grid, the rate, the --time record)."""
-    from .._allan_stream import read_column
+    from .._allan_stream import npy_shape, read_column
     from .._clock import TIME_UNITS
     from .._io import column_names, exact_integer_column
 
@@ -196,7 +181,7 @@ def _timed_out_of_core(path, rate, columns, args, say):
     if getattr(args, "sort_stamps", False):
         raise ValueError(f"{path}: --sort-stamps reorders the rows in memory, and this log is "
                          "read out of core; sort it first")
-    _check_clock_memory(path, _npy_shape(path)[0])
+    _check_clock_memory(path, npy_shape(path)[0])
     time_name = names[roles["time"]]
     stamps = exact_integer_column(path, roles["time"], read_column(path, roles["time"]))
     clock, record = _sample_grid(path, stamps, rate, time_name, False, "data row", args)
@@ -290,21 +275,20 @@ def _sorted_by_stamp(path, stamps, data, truth, args):
 def _log_allan(path, rate, columns, taus, confidence, chunk_size, say, quiet=False,
                args=None):
     """The Allan variance of a rate log file and its channel names. A .npy is read out of
-    core with `chunk_size`, or when it is larger than _IN_MEMORY_BYTES as float64 (with the
+    core with `chunk_size`, or when it is larger than IN_MEMORY_BYTES as float64 (with the
     fraction done shown as it goes). Also returns the --time record (`_load_timed`), or
     None."""
     from .._allan import allan_variance
-    from .._allan_stream import DEFAULT_CHUNK, check_chunk_size
+    from .._allan_stream import DEFAULT_CHUNK, check_chunk_size, npy_shape, reads_out_of_core
     from .._dropouts import GAP_METHODS
     from .._io import _parse_columns, column_names
 
-    shape = _npy_shape(path) if str(path).lower().endswith(".npy") else None
+    shape = npy_shape(path)
     if chunk_size is not None and shape is None:
         raise ValueError(f"{path}: --chunk-size (out of core) needs a readable .npy file")
     if chunk_size is not None:
         check_chunk_size(chunk_size, "--chunk-size")
-    out_of_core = shape is not None and len(shape) in (1, 2) and (
-        chunk_size is not None or 8 * math.prod(shape) > _IN_MEMORY_BYTES)
+    out_of_core = reads_out_of_core(shape, chunk_size)
     if out_of_core:
         timed = {}
         if getattr(args, "time", None) is not None:
