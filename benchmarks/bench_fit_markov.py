@@ -14,7 +14,12 @@ bench_fit_accuracy.py counts a dropped term: covered when the truth lies below i
 bound (`AllanFit.upper`, the fit's statement about it), in the column "G by [0, upper]".
 The aims (issue 32): G kept, coverage between 90% and 99%, |bias| below one standard error.
 
-Usage: python benchmarks/bench_fit_markov.py [--runs 50] [--tc 1,10,100] [--record]
+`--criterion aic` selects by AIC instead of BIC; `--longest F` fits only the taus whose cluster
+size is at most F times the log's length (default 0.5: every tau the Allan variance has; the
+last, m = n/2, is a single second difference).
+
+Usage: python benchmarks/bench_fit_markov.py [--runs 50] [--tc 1,10,100] [--criterion bic]
+    [--longest 0.5] [--record]
 """
 
 import argparse
@@ -49,8 +54,13 @@ def main():
     ap.add_argument("--batch", type=int, default=10, help="logs fitted together")
     ap.add_argument("--tc", default=",".join(f"{t:g}" for t in CASES),
                     help="correlation times [s] to run, of %(default)s")
+    ap.add_argument("--criterion", default="bic", choices=["bic", "aic"])
+    ap.add_argument("--longest", type=float, default=0.5,
+                    help="fit the taus with m <= this fraction of the log's samples")
     ap.add_argument("--record", action="store_true")
     args = ap.parse_args()
+    if not 0 < args.longest <= 0.5:
+        ap.error(f"--longest must be in (0, 0.5], got {args.longest:g}")
 
     wanted = {float(t) for t in args.tc.split(",")}
     if not wanted <= set(CASES):
@@ -61,7 +71,10 @@ def main():
     import fitting
     import gyrojax as gj
 
-    lines = [f"### bench_fit_markov.py: {args.runs} logs per Tc at {FS:g} Hz, "
+    options = "".join(
+        ([f"selection by {args.criterion.upper()}, "] if args.criterion != "bic" else [])
+        + ([f"taus with m <= {args.longest:g} n, "] if args.longest < 0.5 else []))
+    lines = [f"### bench_fit_markov.py: {args.runs} logs per Tc at {FS:g} Hz, {options}"
              f"{datetime.date.today()}, {platform.machine()}, {os.cpu_count()} cores", "",
              "| Tc [s] | G kept | Tc resolved | parameter | rel. bias (s.e.) | rel. RMSE | "
              "bias of ln (s.e.): selected / model-averaged / terms given | "
@@ -89,8 +102,13 @@ def main():
             logs = np.stack([np.asarray(gj.simulate(jax.random.key(s), truth, FS, n_samples))
                              for s in seeds], 1)
             allan = gj.allan_variance(logs, FS)
-            selected = fitting.fit_allan(allan, throw=False)
-            given = fitting.fit_allan(allan, terms=("N", "G", "K"), select=False, throw=False)
+            kept_taus = int(np.sum(np.asarray(allan.m) <= args.longest * n_samples))
+            if kept_taus < len(allan.tau):
+                allan = allan._with(per_tau=lambda a: a[:kept_taus],
+                                    per_point=lambda a: a[:kept_taus])
+            selected = fitting.fit_allan(allan, criterion=args.criterion, throw=False)
+            given = fitting.fit_allan(allan, terms=("N", "G", "K"), select=False,
+                                      criterion=args.criterion, throw=False)
             for fit, told in zip(selected, given):
                 for t in est:
                     cover["given", t].append(not isinstance(told, str) and covered(
