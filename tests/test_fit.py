@@ -394,6 +394,53 @@ def test_selection_widened_interval_is_buckland_about_the_selected_estimate():
         np.testing.assert_array_equal(hi2, hi)
 
 
+def test_rate_walk_widened_spans_the_fit_with_the_random_walk_added_back():
+    """A Gauss-Markov pick without K: G's and Tc's intervals span the Wald intervals of the
+    candidate that adds K back (its covariance (J^T J)^-1, here diagonal by construction);
+    the others, and every other case (K kept, K not asked for, the nested fit failed or its
+    Tc outside the taus), are left as they were."""
+    from fitting._allan_fit.select import _rate_walk_widened
+
+    n, n_tau, z = M._N_THETA, 20, 1.96
+    tau = np.geomspace(1.0, 1e4, n_tau)
+    ng, nkg = np.zeros(n), np.zeros(n)
+    ng[[M.THETA.index(t) for t in ("N", "G", "Tc")]] = 1.0
+    nkg[[M.THETA.index(t) for t in ("N", "K", "G", "Tc")]] = 1.0
+    masks = np.stack([ng, nkg])
+    feasible = np.array([True, True])
+    g, tc = M.THETA.index("G"), M.THETA.index("Tc")
+    theta_k = np.zeros(n)
+    theta_k[[1, 3, g, tc]] = -5.0, -11.0, -7.2, np.log(90.0)
+    scale = np.zeros(n)  # J's column i is scale_i e_i: Var(theta_i) = 1 / scale_i^2
+    scale[[1, 3, g, tc]] = 50.0, 2.0, 10.0, 4.0
+    jac_k = np.zeros((n_tau, n))
+    for row, i in enumerate([1, 3, g, tc]):
+        jac_k[row, i] = scale[i]
+    fitted = (np.stack([np.zeros(n), theta_k]), np.array([30.0, 10.0]), np.array([True, True]),
+              np.stack([np.zeros((n_tau, n)), jac_k]))
+    theta = np.zeros(n)
+    theta[[1, g, tc]] = -5.0, -7.0, np.log(130.0)
+    lo, hi = theta - 0.1, theta + 0.1
+    requested = np.ones(n, bool)
+    lo_w, hi_w = _rate_walk_widened(lo, hi, ng, requested, fitted, masks, feasible, n_tau, z,
+                                    tau)
+    for i in (g, tc):
+        assert lo_w[i] == pytest.approx(min(lo[i], theta_k[i] - z / scale[i]), rel=1e-12)
+        assert hi_w[i] == pytest.approx(max(hi[i], theta_k[i] + z / scale[i]), rel=1e-12)
+    assert lo_w[tc] < lo[tc] and lo_w[g] < lo[g]  # widened on the side the nested fit lies
+    assert (lo_w[1], hi_w[1]) == (lo[1], hi[1])
+    no_k = requested.copy()
+    no_k[3] = False
+    beyond = (np.stack([np.zeros(n), np.where(np.arange(n) == tc, np.log(2e4), theta_k)]),
+              *fitted[1:])
+    failed = (fitted[0], fitted[1], np.array([True, False]), fitted[3])
+    for args in ((lo, hi, nkg, requested, fitted), (lo, hi, ng, no_k, fitted),
+                 (lo, hi, ng, requested, beyond), (lo, hi, ng, requested, failed)):
+        lo2, hi2 = _rate_walk_widened(*args, masks, feasible, n_tau, z, tau)
+        np.testing.assert_array_equal(lo2, lo)
+        np.testing.assert_array_equal(hi2, hi)
+
+
 def test_intervals_are_likelihood_ratio_bounds(arw_rrw_log, monkeypatch):
     """Each kept term's interval ends where its profile chi-square (the term held there, the
     others refitted under the fit's weights) is z^2 above the fit's: checked by refitting at

@@ -54,3 +54,35 @@ def test_a_gauss_markov_beyond_the_taus_is_said_so():
     # one candidate: the averaged Tc is the fit's own
     assert float(fit.averaged.Tc) == pytest.approx(float(fit.params.Tc), rel=1e-12)
     assert "outside the taus" in fit_note(fit, "deg/s")
+
+
+def test_a_markov_pick_without_the_random_walk_spans_the_fit_with_it(monkeypatch):
+    """At Tc = 10 s the random walk (crossing the bump at 250 s of a 5243 s log) is weak, and
+    the selection keeps N + G: its G and Tc intervals are those `_rate_walk_widened` returned,
+    the selected ones stretched to the N + K + G candidate's (in this log, Tc's lower end
+    from 9.04 s to 8.92 s)."""
+    from fitting._allan_fit import fit as F
+    from fitting._allan_fit.model import THETA
+
+    seen = []
+    original = F._rate_walk_widened
+
+    def spy(lo, hi, *args):
+        out = original(lo, hi, *args)
+        seen.append((np.array(lo), np.array(hi), out))
+        return out
+
+    monkeypatch.setattr(F, "_rate_walk_widened", spy)
+    tc = 10.0
+    truth = gj.NoiseParams(N=0.005, G=0.01 / np.sqrt(tc), Tc=tc, K=1e-5)
+    x = np.asarray(gj.simulate(jax.random.key(101), truth, FS, 1 << 19))
+    fit = fitting.fit_allan(gj.allan_variance(x, FS))
+    assert "G" in fit.terms and "K" not in fit.terms, fit.terms
+    (lo, hi, (lo_w, hi_w)), = seen
+    for t in ("G", "Tc"):
+        i = THETA.index(t)
+        np.testing.assert_allclose(float(getattr(fit.ci_low, t)), np.exp(lo_w[i]), rtol=1e-12)
+        np.testing.assert_allclose(float(getattr(fit.ci_high, t)), np.exp(hi_w[i]), rtol=1e-12)
+        assert lo_w[i] <= lo[i] and hi_w[i] >= hi[i]
+    i_tc = THETA.index("Tc")
+    assert lo_w[i_tc] < lo[i_tc] - 0.005  # 9.04 -> 8.92 s: by 0.014 in ln

@@ -50,7 +50,14 @@ from .model import (
     _params_from_theta,
 )
 from .result import AllanFit, FitError
-from .select import _better_start, _candidates, _model_average, _select, _selection_widened
+from .select import (
+    _better_start,
+    _candidates,
+    _model_average,
+    _rate_walk_widened,
+    _select,
+    _selection_widened,
+)
 from .solve import _solve_all
 from .weights import _bucket, _pad_w, _pad_y, _whitening
 
@@ -334,6 +341,9 @@ def _fit_all(allan, masks, fs, d, confidence, criterion):
         cands = _candidates(theta_all[c], chi2_all[c], ok_all[c], jac_all[c], all_masks_np,
                             feasible, k_free, penalty, n_tau)
         lo, hi = _selection_widened(theta[c], lo, hi, active, cands)
+        if not mis[c]:
+            lo, hi = _rate_walk_widened(lo, hi, mask, requested, (theta_all[c], chi2_all[c],
+                                        ok_all[c], jac_all[c]), masks, feasible, n_tau, z, tau)
         m_j = jnp.asarray(mask)
         est, low, high = (_params_from_theta(jnp.asarray(t), m_j) for t in (theta[c], lo, hi))
         f0_resolved = bool(active[5]) and not (d.discrete and hi[5] >= math.log(fs / 2))

@@ -30,9 +30,12 @@ class AllanFit(eqx.Module):
       `NoiseParams` in the data's rate unit and seconds: likelihood-ratio (profile) intervals
       for the terms (sandwich Wald where the model is not the curve's), Wald for f0, each
       term's and Tc's widened by the selection's uncertainty where other candidate term sets
-      carry weight and place it differently (`select._selection_widened`). Terms that were
-      not kept are 0 in all three. When the bias-instability cutoff is not resolved,
-      `params.f0` is inf and `ci_low.f0` is its lower bound.
+      carry weight and place it differently (`select._selection_widened`), and for a
+      Gauss-Markov term kept without a rate random walk, G's and Tc's spanning the fit that
+      adds K back (`select._rate_walk_widened`: where K is weak, Tc can lengthen to take its
+      rise, so the estimate can come out high). Terms that were not kept are 0 in all three.
+      When the bias-instability cutoff is not resolved, `params.f0` is inf and `ci_low.f0` is
+      its lower bound.
     - `upper`: an upper bound on every term: `ci_high` where the term was kept; where it was
       dropped, the upper end of its interval in the fit that adds it back ("K < upper.K": what
       the log still allows).

@@ -13,13 +13,15 @@ by the same unconditional standard error. A selected model's interval is conditi
 selection: where the data hesitate between term sets that place a parameter differently, it
 covers less than it claims (Tc of a Gauss-Markov term at 100 s, a random walk beyond it
 described as K, a plateau B or a ramp from log to log: 84% for 95% intervals, 88% widened;
-`benchmarks/RESULTS.md`).
+`benchmarks/RESULTS.md`). A Gauss-Markov pick without K is also stretched to the fit that adds
+K back (`_rate_walk_widened`; 94% in those 50 logs, 92% in 200). The estimate itself keeps
+the selection's bias there: ln Tc +0.055 (s.e. 0.016) at 100 s, unbiased (+0.010) told N, G, K.
 """
 
 import numpy as np
 
 from .intervals import _param_cov
-from .model import _N_THETA, _TC, _TERM_IDX
+from .model import _G, _K, _N_THETA, _TC, _TERM_IDX
 
 
 def _better_start(chi2, ok, nc):
@@ -118,4 +120,48 @@ def _selection_widened(theta, lo, hi, on, cands):
         stretch = w_i @ np.sqrt(1.0 + (ln[has, i] - theta[i]) ** 2 / var_ln[s, i])
         lo[i] = theta[i] - stretch * (theta[i] - lo[i])
         hi[i] = theta[i] + stretch * (hi[i] - theta[i])
+    return lo, hi
+
+
+def _rate_walk_widened(lo, hi, mask, requested, fitted, masks, feasible, n_tau, z, tau):
+    """A Gauss-Markov pick without the rate random walk: G's and Tc's intervals (ln scale)
+    widened to span the Wald intervals of the candidate that adds K back, where that one
+    converged with Tc inside the taus.
+
+    Below Tc a Gauss-Markov term rises as a rate random walk does, so where K is weak in a
+    log (it crosses the bump near the longest taus) a model without it lets Tc lengthen to
+    take K's rise, and it wins by a wide margin (in one log of 50 at Tc = 100 s, N + G beat
+    N + K + G by 38). The pick's interval, conditional on there being no K, then misses
+    the truth on the low side, and the selection's weights, which give the nested model
+    almost none, do not widen it (`_selection_widened`). The nested model holds the pick, so
+    its interval is valid whether K is there or not (told N, G, K the fit covered Tc in 98%
+    of those logs, against 88% selected): spanning both keeps the pick's estimate and covers
+    what the data still allow with K. Where K is truly absent, the nested fit drives K to 0
+    and its Tc is the pick's, so little changes. Not applied to a misspecified fit, whose
+    sandwich intervals already carry the discrepancy.
+
+    `fitted` is (theta, chi2, ok, jac) of every start of every candidate, `masks` the
+    candidates' (nc, _N_THETA). The estimate is left as the selection made it."""
+    if not (mask[_G] > 0.5 and mask[_K] < 0.5 and requested[_K]):
+        return lo, hi
+    want = np.array(mask, float)
+    want[_K] = 1.0
+    match = np.flatnonzero(np.all(np.asarray(masks) == want, axis=1) & feasible)
+    if not match.size:
+        return lo, hi
+    theta_all, chi2_all, ok_all, jac_all = fitted
+    pick, c2 = _better_start(chi2_all, ok_all, len(masks))
+    m = match[0]
+    j = pick[m]
+    theta_k = np.asarray(theta_all[j], float)
+    if not (np.isfinite(c2[m]) and tau[0] <= np.exp(theta_k[_TC]) <= tau[-1]):
+        return lo, hi
+    on = want > 0.5
+    var = np.zeros(_N_THETA)
+    var[on] = np.diagonal(_param_cov(jac_all[j], on, c2[m], n_tau)[0])
+    lo, hi = np.array(lo, float), np.array(hi, float)
+    for i in (_G, _TC):
+        half = z * np.sqrt(max(var[i], 0.0))
+        lo[i] = min(lo[i], theta_k[i] - half)
+        hi[i] = max(hi[i], theta_k[i] + half)
     return lo, hi
