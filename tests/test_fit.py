@@ -396,9 +396,11 @@ def test_selection_widened_interval_is_buckland_about_the_selected_estimate():
 
 def test_rate_walk_widened_spans_the_fit_with_the_random_walk_added_back():
     """A Gauss-Markov pick without K: G's and Tc's intervals span the Wald intervals of the
-    candidate that adds K back (its covariance (J^T J)^-1, here diagonal by construction);
-    the others, and every other case (K kept, K not asked for, the nested fit failed or its
-    Tc outside the taus), are left as they were."""
+    candidate that adds K back, from its better start (its covariance (J^T J)^-1, diagonal
+    by construction, scaled by chi^2/dof above 1; a standard error capped at
+    _PROFILE_SD_CAP); the others, and every other case (K kept, K not asked for, the nested
+    fit failed or its Tc outside the taus), are left as they were."""
+    from fitting._allan_fit.intervals import _PROFILE_SD_CAP
     from fitting._allan_fit.select import _rate_walk_widened
 
     n, n_tau, z = M._N_THETA, 20, 1.96
@@ -409,32 +411,50 @@ def test_rate_walk_widened_spans_the_fit_with_the_random_walk_added_back():
     masks = np.stack([ng, nkg])
     feasible = np.array([True, True])
     g, tc = M.THETA.index("G"), M.THETA.index("Tc")
-    theta_k = np.zeros(n)
-    theta_k[[1, 3, g, tc]] = -5.0, -11.0, -7.2, np.log(90.0)
-    scale = np.zeros(n)  # J's column i is scale_i e_i: Var(theta_i) = 1 / scale_i^2
-    scale[[1, 3, g, tc]] = 50.0, 2.0, 10.0, 4.0
-    jac_k = np.zeros((n_tau, n))
-    for row, i in enumerate([1, 3, g, tc]):
-        jac_k[row, i] = scale[i]
-    fitted = (np.stack([np.zeros(n), theta_k]), np.array([30.0, 10.0]), np.array([True, True]),
-              np.stack([np.zeros((n_tau, n)), jac_k]))
+
+    def nested(tc_scale):
+        """(theta, J) of the N + K + G start: J's column i is scale_i e_i."""
+        theta_k = np.zeros(n)
+        theta_k[[1, 3, g, tc]] = -5.0, -11.0, -7.2, np.log(90.0)
+        scale = np.zeros(n)
+        scale[[1, 3, g, tc]] = 50.0, 2.0, 10.0, tc_scale
+        jac_k = np.zeros((n_tau, n))
+        for row, i in enumerate([1, 3, g, tc]):
+            jac_k[row, i] = scale[i]
+        return theta_k, jac_k, scale
+
+    def fitted(theta_k, jac_k):
+        """Two starts per candidate (slot s of candidate m at s * 2 + m): N + K + G's better
+        one (chi^2 24, over 16 dof) in the second slot, a worse one with another Tc and no
+        curvature in the first."""
+        other = np.where(np.arange(n) == tc, np.log(50.0), theta_k)
+        return (np.stack([np.zeros(n), other, np.zeros(n), theta_k]),
+                np.array([30.0, 40.0, 31.0, 24.0]), np.ones(4, bool),
+                np.stack([np.zeros((n_tau, n)), np.zeros((n_tau, n)), np.zeros((n_tau, n)),
+                          jac_k]))
+
     theta = np.zeros(n)
     theta[[1, g, tc]] = -5.0, -7.0, np.log(130.0)
     lo, hi = theta - 0.1, theta + 0.1
     requested = np.ones(n, bool)
-    lo_w, hi_w = _rate_walk_widened(lo, hi, ng, requested, fitted, masks, feasible, n_tau, z,
-                                    tau)
-    for i in (g, tc):
-        assert lo_w[i] == pytest.approx(min(lo[i], theta_k[i] - z / scale[i]), rel=1e-12)
-        assert hi_w[i] == pytest.approx(max(hi[i], theta_k[i] + z / scale[i]), rel=1e-12)
-    assert lo_w[tc] < lo[tc] and lo_w[g] < lo[g]  # widened on the side the nested fit lies
-    assert (lo_w[1], hi_w[1]) == (lo[1], hi[1])
+    scaled = 24.0 / (n_tau - 4)
+    for tc_scale in (4.0, 0.5):  # Tc's sd sqrt(1.5) / 4 = 0.31; sqrt(1.5) / 0.5, capped at 1
+        theta_k, jac_k, scale = nested(tc_scale)
+        lo_w, hi_w = _rate_walk_widened(lo, hi, ng, requested, fitted(theta_k, jac_k), masks,
+                                        feasible, n_tau, z, tau)
+        for i in (g, tc):
+            half = z * min(np.sqrt(scaled) / scale[i], _PROFILE_SD_CAP)
+            assert lo_w[i] == pytest.approx(min(lo[i], theta_k[i] - half), rel=1e-12)
+            assert hi_w[i] == pytest.approx(max(hi[i], theta_k[i] + half), rel=1e-12)
+        assert lo_w[tc] < lo[tc] and lo_w[g] < lo[g]  # widened on the side the nested fit lies
+        assert (lo_w[1], hi_w[1]) == (lo[1], hi[1])
     no_k = requested.copy()
     no_k[3] = False
-    beyond = (np.stack([np.zeros(n), np.where(np.arange(n) == tc, np.log(2e4), theta_k)]),
-              *fitted[1:])
-    failed = (fitted[0], fitted[1], np.array([True, False]), fitted[3])
-    for args in ((lo, hi, nkg, requested, fitted), (lo, hi, ng, no_k, fitted),
+    theta_k, jac_k, _ = nested(4.0)
+    good = fitted(theta_k, jac_k)
+    beyond = fitted(np.where(np.arange(n) == tc, np.log(2e4), theta_k), jac_k)
+    failed = (good[0], good[1], np.array([True, False, True, False]), good[3])  # both starts
+    for args in ((lo, hi, nkg, requested, good), (lo, hi, ng, no_k, good),
                  (lo, hi, ng, requested, beyond), (lo, hi, ng, requested, failed)):
         lo2, hi2 = _rate_walk_widened(*args, masks, feasible, n_tau, z, tau)
         np.testing.assert_array_equal(lo2, lo)

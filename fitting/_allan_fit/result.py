@@ -31,9 +31,11 @@ class AllanFit(eqx.Module):
       for the terms (sandwich Wald where the model is not the curve's), Wald for f0, each
       term's and Tc's widened by the selection's uncertainty where other candidate term sets
       carry weight and place it differently (`select._selection_widened`), and for a
-      Gauss-Markov term kept without a rate random walk, G's and Tc's spanning the fit that
-      adds K back (`select._rate_walk_widened`: where K is weak, Tc can lengthen to take its
-      rise, so the estimate can come out high). Terms that were not kept are 0 in all three.
+      Gauss-Markov term kept without a requested rate random walk, G's and Tc's spanning the
+      Wald intervals of the candidate that adds K back where it converged with Tc inside
+      the taus, in a fit that is not misspecified (`select._rate_walk_widened`: where K is
+      weak, Tc can lengthen to take its rise, so the estimate can come out high). `cov_log`
+      stays the selected model's. Terms that were not kept are 0 in all three.
       When the bias-instability cutoff is not resolved, `params.f0` is inf and `ci_low.f0` is
       its lower bound.
     - `upper`: an upper bound on every term: `ci_high` where the term was kept; where it was

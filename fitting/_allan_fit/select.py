@@ -18,9 +18,11 @@ K back (`_rate_walk_widened`; 94% in those 50 logs, 92% in 200). The estimate it
 the selection's bias there: ln Tc +0.055 (s.e. 0.016) at 100 s, unbiased (+0.010) told N, G, K.
 """
 
+import math
+
 import numpy as np
 
-from .intervals import _param_cov
+from .intervals import _PROFILE_SD_CAP, _param_cov
 from .model import _G, _K, _N_THETA, _TC, _TERM_IDX
 
 
@@ -125,7 +127,8 @@ def _selection_widened(theta, lo, hi, on, cands):
 
 def _rate_walk_widened(lo, hi, mask, requested, fitted, masks, feasible, n_tau, z, tau):
     """A Gauss-Markov pick without the rate random walk: G's and Tc's intervals (ln scale)
-    widened to span the Wald intervals of the candidate that adds K back, where that one
+    widened to span the Wald intervals of the candidate that adds K back (under the pick's
+    weights, as every candidate is solved), where K was requested and that candidate
     converged with Tc inside the taus.
 
     Below Tc a Gauss-Markov term rises as a rate random walk does, so where K is weak in a
@@ -134,11 +137,15 @@ def _rate_walk_widened(lo, hi, mask, requested, fitted, masks, feasible, n_tau, 
     N + K + G by 38). The pick's interval, conditional on there being no K, then misses
     the truth on the low side, and the selection's weights, which give the nested model
     almost none, do not widen it (`_selection_widened`). The nested model holds the pick, so
-    its interval is valid whether K is there or not (told N, G, K the fit covered Tc in 98%
-    of those logs, against 88% selected): spanning both keeps the pick's estimate and covers
-    what the data still allow with K. Where K is truly absent, the nested fit drives K to 0
-    and its Tc is the pick's, so little changes. Not applied to a misspecified fit, whose
-    sandwich intervals already carry the discrepancy.
+    it describes the log whether K is there or not (the fit told N, G, K, with its own
+    weights and profile intervals, covered Tc in 98% of those logs, against 88% selected);
+    spanning both keeps the pick's estimate and takes in what the data still allow with K
+    (Tc then covered in 94%, `benchmarks/RESULTS.md`). Where K is truly absent, the nested
+    fit drives K to 0 and its Tc is the pick's, so little changes. The nested candidate's
+    standard errors are capped at `_PROFILE_SD_CAP` in ln units: where K trades off with Tc
+    along a nearly flat direction, pinv's variance is no variance at all (as the
+    candidates' own variances in `_selection_widened`). Not applied to a misspecified fit,
+    whose sandwich intervals already carry the discrepancy.
 
     `fitted` is (theta, chi2, ok, jac) of every start of every candidate, `masks` the
     candidates' (nc, _N_THETA). The estimate is left as the selection made it."""
@@ -161,7 +168,9 @@ def _rate_walk_widened(lo, hi, mask, requested, fitted, masks, feasible, n_tau, 
     var[on] = np.diagonal(_param_cov(jac_all[j], on, c2[m], n_tau)[0])
     lo, hi = np.array(lo, float), np.array(hi, float)
     for i in (_G, _TC):
-        half = z * np.sqrt(max(var[i], 0.0))
+        if not np.isfinite(var[i]):
+            continue
+        half = z * min(math.sqrt(max(var[i], 0.0)), _PROFILE_SD_CAP)
         lo[i] = min(lo[i], theta_k[i] - half)
         hi[i] = max(hi[i], theta_k[i] + half)
     return lo, hi
